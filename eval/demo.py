@@ -55,7 +55,9 @@ class DemoConfig:
                    counts=(1, 5, 10), picture_poses=2, dataset_step_mm=30.0, dataset_samples=6000)
 
 
-def _load_pools(spec, world, extractor, generator, progress, keep):
+def load_pools(spec, world, extractor, generator, progress, keep):
+    """The feature pools of ``spec`` for every head in ``HEADS``, from the cache or built (then
+    cached): ({head: FeaturePool}, kept images, {"render_s", "features_s", "cached"})."""
     key = pool_cache_key(spec, extractor.identity, generator.folder, world.config)
     path = cache_dir("pools") / f"pool-{key}.npz"
     if path.exists():
@@ -83,7 +85,9 @@ def _evaluate(cfg: DemoConfig):
     return functools.partial(sharded.evaluate, devices=cfg.devices)
 
 
-def _choose_default(pools: dict, cfg: DemoConfig, generator) -> tuple[str, str, dict]:
+def choose_default(pools: dict, cfg: DemoConfig, generator) -> tuple[str, str, dict]:
+    """The project's default (feature head, memory option set), chosen on TRAINING-condition games:
+    (head, config name in ``trials.candidate_configs``, {head/name: mean NMAE})."""
     scores = {}
     for head, pool in pools.items():
         n = pool.features.shape[-1]
@@ -120,8 +124,8 @@ def run(out_dir: str | Path = "runs/demo", cfg: DemoConfig = DemoConfig(), progr
     with World(WorldConfig()) as world:
         train_spec = PoolSpec(cfg.train_poses, "train", cfg.train_conditions, seed=cfg.seed)
         test_spec = PoolSpec(cfg.test_poses, "test", cfg.test_conditions, seed=cfg.seed + 100)
-        train_pools, _, ta = _load_pools(train_spec, world, extractor, generator, progress, 0)
-        test_pools, images, tb = _load_pools(test_spec, world, extractor, generator, progress,
+        train_pools, _, ta = load_pools(train_spec, world, extractor, generator, progress, 0)
+        test_pools, images, tb = load_pools(test_spec, world, extractor, generator, progress,
                                              cfg.picture_poses)
     timings["render_and_features_s"] = time.perf_counter() - t
     timings["render_s"] = ta["render_s"] + tb["render_s"]
@@ -131,7 +135,7 @@ def run(out_dir: str | Path = "runs/demo", cfg: DemoConfig = DemoConfig(), progr
         f"F {timings['features_s']:.1f} s)")
 
     t = time.perf_counter()
-    head, name, scores = _choose_default(train_pools, cfg, generator)
+    head, name, scores = choose_default(train_pools, cfg, generator)
     default_cfg = trials.candidate_configs(test_pools[head].features.shape[-1])[name]
     log(f"default chosen on training conditions: {head} keys, {name}")
 

@@ -85,6 +85,16 @@ def prior_latents(n: int, latent_dim: int, seed: int) -> np.ndarray:
     return np.asarray(jax.random.normal(jax.random.PRNGKey(seed), (n, latent_dim)), np.float32)
 
 
+def pool_conditions(spec: PoolSpec) -> list[list]:
+    """The conditions of a pool, B lists of L (the base condition, then its changed variants):
+    a pure function of the spec, so a cached pool's conditions can be recovered."""
+    from robots.examiner.conditions import perturb, sample_conditions
+
+    base = sample_conditions(spec.split, spec.n_conditions, seed=spec.seed)
+    rng = np.random.default_rng(spec.seed + 1)
+    return [[c] + [perturb(c, level, rng) for level in spec.levels[1:]] for c in base]
+
+
 def build_pools(spec: PoolSpec, world, extractor, generator: Generator,
                 heads: dict[str, tuple[int, bool]], progress: bool = True, keep_images: int = 0):
     """Render and extract one pool per feature head from a single pass of the ViT.
@@ -108,13 +118,9 @@ def build_pools(spec: PoolSpec, world, extractor, generator: Generator,
 
     from tqdm import tqdm
 
-    from robots.examiner.conditions import perturb, sample_conditions
-
     latents = prior_latents(spec.n_poses, generator.latent_dim, spec.seed)
     poses = np.asarray(jax.jit(generator.g)(jnp.asarray(latents)), np.float32)
-    base = sample_conditions(spec.split, spec.n_conditions, seed=spec.seed)
-    rng = np.random.default_rng(spec.seed + 1)
-    conds = [[c] + [perturb(c, level, rng) for level in spec.levels[1:]] for c in base]
+    conds = pool_conditions(spec)
     feats = {name: [] for name in heads}
     kept = np.zeros((spec.n_conditions, len(spec.levels), keep_images, world.config.height,
                      world.config.width, 3), np.uint8)

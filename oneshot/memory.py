@@ -324,7 +324,7 @@ def observe(memory: Memory, queries: Array) -> Memory:
     )
 
 
-def use(memory: Memory, query: Array, log_scale: Array | None = None) -> Array:
+def use(memory: Memory, query: Array, log_scale: Array | None = None, slot_bias: Array | None = None) -> Array:
     """The memory's answer A(q, K, V) = softmax(s(q, K) / d) V over the stored pairs.
 
     Args:
@@ -332,6 +332,9 @@ def use(memory: Memory, query: Array, log_scale: Array | None = None) -> Array:
       query: (..., n) features q, any leading batch.
       log_scale: () log d (or log t for cosine); defaults to ``memory.log_scale``. Pass it to
         differentiate with respect to the temperature.
+      slot_bias: (C,) log-weights b added to the logits, softmax(s / d + b): pair i counts
+        exp(b_i) times. Zeros give the plain answer, and the gradient with respect to b at zero
+        is each pair's influence (how the answer moves as the pair is weighted up or removed).
 
     Returns:
       (..., m) the answer; the config's prior where the memory is empty (never NaN).
@@ -340,12 +343,12 @@ def use(memory: Memory, query: Array, log_scale: Array | None = None) -> Array:
     q = _check_last(cfg, query, "key_dim", "query")
     batch = q.shape[:-1]
     qp = _prepare_queries(memory, q.reshape(-1, cfg.key_dim), log_scale)
-    state = _scan_keys(memory, qp)
+    state = _scan_keys(memory, qp, _check_bias(cfg, slot_bias, qp.dtype))
     value = _finish(cfg, state, memory.values.dtype)
     return value.reshape(batch + (cfg.value_dim,))
 
 
-def attend(memory: Memory, query: Array, log_scale: Array | None = None) -> Attention:
+def attend(memory: Memory, query: Array, log_scale: Array | None = None, slot_bias: Array | None = None) -> Attention:
     """The answer with its attention weights and the 'empty' flag.
 
     This materialises the (..., C) weights; for large batches over large memories use :func:`use`.
@@ -354,6 +357,7 @@ def attend(memory: Memory, query: Array, log_scale: Array | None = None) -> Atte
       memory: the memory.
       query: (..., n) features q.
       log_scale: () log d (or log t); defaults to ``memory.log_scale``.
+      slot_bias: (C,) log-weights added to the logits (see :func:`use`).
 
     Returns:
       :class:`Attention` with value (..., m), weights (..., C) (all zero when empty) and empty ().
@@ -363,6 +367,9 @@ def attend(memory: Memory, query: Array, log_scale: Array | None = None) -> Atte
     batch = q.shape[:-1]
     qp = _prepare_queries(memory, q.reshape(-1, cfg.key_dim), log_scale)
     logits = _logits(memory, qp, memory.keys)
+    bias = _check_bias(cfg, slot_bias, logits.dtype)
+    if bias is not None:
+        logits = logits + bias
     valid = jnp.broadcast_to(memory.valid, logits.shape)
     if cfg.top_k is not None and cfg.top_k < cfg.capacity:
         masked = jnp.where(valid, logits, _neg(logits.dtype))
@@ -644,8 +651,19 @@ def _chunk_size(cfg: MemoryConfig, batch: int) -> int:
     return max(1, min(cfg.capacity, cfg.max_logits // max(batch, 1)))
 
 
-def _scan_keys(memory: Memory, qp: Array):
-    """Fold blocks of keys into an online-softmax (or top-k) state; one block when small."""
+def _check_bias(cfg: MemoryConfig, bias: Array | None, dtype) -> Array | None:
+    if bias is None:
+        return None
+    bias = jnp.asarray(bias)
+    if bias.shape != (cfg.capacity,):
+        raise InputError(f"slot_bias must have shape (capacity,) = ({cfg.capacity},), got {tuple(bias.shape)}")
+    return bias.astype(dtype)
+
+
+def _scan_keys(memory: Memory, qp: Array, bias: Array | None = None):
+    """Fold blocks of keys into an online-softmax (or top-k) state; one block when small.
+
+    ``bias`` (C,) is added to the logits of each slot (None: no bias)."""
     cfg = memory.config
     b = qp.shape[0]
     chunk = _chunk_size(cfg, b)
@@ -663,10 +681,11 @@ def _scan_keys(memory: Memory, qp: Array):
         keys = lax.dynamic_slice_in_dim(memory.keys, start, size)
         values = lax.dynamic_slice_in_dim(memory.values, start, size)
         valid = lax.dynamic_slice_in_dim(memory.valid, start, size)
-        return keys, values, valid
+        b = None if bias is None else lax.dynamic_slice_in_dim(bias, start, size)
+        return keys, values, valid, b
 
     if n_full == 1 and rem == 0:
-        return fold(memory, state, qp, memory.keys, memory.values, memory.valid)
+        return fold(memory, state, qp, memory.keys, memory.values, memory.valid, bias)
     if n_full > 0:
         def body(st, i):
             return fold(memory, st, qp, *block(i * chunk, chunk)), None
@@ -674,12 +693,16 @@ def _scan_keys(memory: Memory, qp: Array):
         state, _ = lax.scan(body, state, jnp.arange(n_full, dtype=jnp.int32))
     if rem:
         start = n_full * chunk
-        state = fold(memory, state, qp, memory.keys[start:], memory.values[start:], memory.valid[start:])
+        state = fold(memory, state, qp, memory.keys[start:], memory.values[start:], memory.valid[start:],
+                     None if bias is None else bias[start:])
     return state
 
 
-def _fold_softmax(memory: Memory, st: _Softmax, qp: Array, keys: Array, values: Array, valid: Array) -> _Softmax:
+def _fold_softmax(memory: Memory, st: _Softmax, qp: Array, keys: Array, values: Array, valid: Array,
+                  bias: Array | None = None) -> _Softmax:
     logits = _logits(memory, qp, keys)
+    if bias is not None:
+        logits = logits + bias
     neg = _neg(logits.dtype)
     safe = jnp.where(valid, logits, neg)
     mx = jnp.maximum(st.mx, jnp.max(safe, axis=-1))
@@ -690,8 +713,11 @@ def _fold_softmax(memory: Memory, st: _Softmax, qp: Array, keys: Array, values: 
     return _Softmax(mx, s, acc)
 
 
-def _fold_topk(memory: Memory, st: _TopK, qp: Array, keys: Array, values: Array, valid: Array) -> _TopK:
+def _fold_topk(memory: Memory, st: _TopK, qp: Array, keys: Array, values: Array, valid: Array,
+               bias: Array | None = None) -> _TopK:
     logits = _logits(memory, qp, keys)
+    if bias is not None:
+        logits = logits + bias
     neg = _neg(logits.dtype)
     safe = jnp.where(valid, logits, neg)
     kc = min(st.logits.shape[1], keys.shape[0])

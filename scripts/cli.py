@@ -18,6 +18,7 @@ from oneshot.errors import InputError
 COMMANDS = [
     "cmd_demo",
     "cmd_trials",
+    "cmd_gradients",
     "cmd_protocol",
     "cmd_robot",
     "cmd_dataset",
