@@ -10,6 +10,7 @@ from eval.figures import _plt
 from oneshot import io
 
 _LEVELS = ("same", "mild", "strong")
+_LOSS_COLOURS = {"joint": "tab:green", "cartesian": "tab:orange"}
 
 
 def temperature_figure(results: dict, path: str | Path) -> Path:
@@ -31,7 +32,7 @@ def temperature_figure(results: dict, path: str | Path) -> Path:
         for loss_name, lr in t["losses"].items():
             learned = np.asarray(lr["learned_scale"])
             ax.plot(learned, np.full_like(learned, 100 * lr["held_out"]["all"]["mean"]), "*", ms=12,
-                    label=f"learned ({loss_name} loss): {np.median(learned):.3g}")
+                    color=_LOSS_COLOURS[loss_name], label=f"learned ({loss_name} loss): {np.median(learned):.3g}")
         ax.set_xlabel(f"{sym} ({'cosine / t' if cosine else 'q.k / d'})")
         ax.set_ylabel("NMAE (%), mean of levels")
         ax.set_title(f"{name}: {st['head']} keys, {st['memory']['similarity']}")
@@ -41,7 +42,7 @@ def temperature_figure(results: dict, path: str | Path) -> Path:
         for loss_name, lr in t["losses"].items():
             traj = np.asarray(lr["trajectory_scale"])  # (S, steps)
             for s in range(traj.shape[0]):
-                ax.semilogy(traj[s], color="tab:green" if loss_name == "joint" else "tab:orange", alpha=0.8,
+                ax.semilogy(traj[s], color=_LOSS_COLOURS[loss_name], alpha=0.8,
                             label=f"{loss_name} loss" if s == 0 else None)
         for (ref_name, v), c in zip(t["references"].items(), ("tab:red", "tab:purple")):
             ax.axhline(v, color=c, ls=":", label=ref_name)
@@ -83,7 +84,8 @@ def projection_figure(results: dict, path: str | Path) -> Path:
             ax.plot(loss[s], alpha=0.8)
         ax.set_xlabel("Adam step (training games)")
         ax.set_ylabel("training loss")
-        ax.set_title(f"learning the rank-{p['learned_rank']} key transform, one line per seed")
+        ax.set_title(f"learning the rank-{p['learned_rank']} key transform from {p.get('learned_from', 'identity')}, "
+                     "one line per seed", fontsize=10)
         ax.grid(alpha=0.3)
     fig.tight_layout()
     return io.save_figure(fig, path)

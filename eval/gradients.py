@@ -231,8 +231,9 @@ def within_pose_directions(features: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return vt.T.astype(np.float32), (sv**2 / max(k * (b * l - 1), 1)).astype(np.float32)
 
 
-def nuisance_params(u: np.ndarray, r: int, q: int, seed: int = 0) -> dict:
-    """A, B (n, q) with T = I - U_r U_r^T (the first r columns), the other q - r columns small."""
+def nuisance_params(u: np.ndarray, r: int, q: int, seed: int = 0, noise: float = 1e-3) -> dict:
+    """A, B (n, q) with T = I - U_r U_r^T (the first r columns); in the other q - r columns A is
+    ``noise`` small (a start for learning; 0 gives exactly I - U_r U_r^T)."""
     n = u.shape[0]
     q = max(q, r, 1)
     rng = np.random.default_rng(seed)
@@ -243,7 +244,7 @@ def nuisance_params(u: np.ndarray, r: int, q: int, seed: int = 0) -> dict:
         basis[:, m:] = rng.normal(size=(n, q - m)).astype(np.float32) / math.sqrt(n)
     a = np.zeros((n, q), np.float32)
     a[:, :r] = -basis[:, :r]
-    a[:, r:] = 1e-3 * rng.normal(size=(n, q - r)).astype(np.float32) / math.sqrt(n)
+    a[:, r:] = noise * rng.normal(size=(n, q - r)).astype(np.float32) / math.sqrt(n)
     return {"A": jnp.asarray(a), "B": jnp.asarray(basis)}
 
 
@@ -291,20 +292,32 @@ def query_jacobian(config: M.MemoryConfig, generator: Callable, keys: Array, val
     return jax.jacrev(lambda q: losses.answer(mem, generator, q))(query)
 
 
-def influence_check(config: M.MemoryConfig, generator: Callable, error: Callable, data: Split) -> dict:
+def influence_check(config: M.MemoryConfig, generator: Callable, error: Callable, data: Split,
+                    chunk: int = 8) -> dict:
     """Over many games: does removing the pair with the most harmful gradient lower the held-out
     loss more often than removing a random pair?
 
-    Returns per-game arrays: "loss" (G,), "bias" (G, P), "removed" (G, P), and the summary.
+    Games run ``chunk`` at a time (vmapped under one ``jit``), which bounds the memory the
+    removals take (P memories of P - 1 pairs per game).
+
+    Returns per-game arrays: "loss" (G,), "bias" (G, P), "removed" (G, P), "delta" (G, P) (the
+    change of L when pair i is removed), and the summary.
     """
 
     def one(cond, teach, test):
         f = data.features[cond]
-        return influence(config, generator, error, f[0, teach], data.latents[teach], f[:, test],
-                         data.poses[test][None])
+        r = influence(config, generator, error, f[0, teach], data.latents[teach], f[:, test],
+                      data.poses[test][None])
+        return {k: r[k] for k in ("loss", "bias", "removed")}
 
-    out = jax.jit(jax.vmap(one))(data.condition, data.teach, data.test)
-    out = jax.tree.map(np.asarray, {k: out[k] for k in ("loss", "bias", "removed")})
+    fn = jax.jit(jax.vmap(one))
+    g = int(data.condition.shape[0])
+    parts = []
+    for s in range(0, g, chunk):
+        idx = np.minimum(np.arange(s, s + chunk), g - 1)  # the last chunk repeats a game (same shape)
+        res = fn(data.condition[idx], data.teach[idx], data.test[idx])
+        parts.append(jax.tree.map(lambda x: np.asarray(x)[: min(chunk, g - s)], res))
+    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     base = out["loss"][:, None]
     delta = out["removed"] - base  # (G, P) change of L when pair i is removed
     worst = np.argmax(out["bias"], axis=1)
@@ -353,10 +366,11 @@ class GradientsConfig:
     batch: int = 8  # training games per step
     seeds: int = 4
     lr_scale: float = 0.05
-    lr_proj: float = 0.01
+    lr_proj: float = 2e-3
     rank: int = 16  # q, the rank of the learned part of the key transform
-    ranks: tuple[int, ...] = (0, 1, 2, 4, 8, 16, 32, 64)  # r of the closed-form start, chosen on training games
-    penalty: float = 1.0  # weight of ||A - A0||^2 + ||B - B0||^2
+    ranks: tuple[int, ...] = (0, 1, 2, 4, 8, 16, 32, 64)  # r of the closed-form map, chosen on training games
+    penalty: float = 1e-3  # weight of ||A - A0||^2 + ||B - B0||^2
+    learn_from: str = "identity"  # start of the learned transform: "identity" or "nuisance" (the closed form)
     sweep_points: int = 25
     influence_games: int = 200
     loss: str = "joint"
@@ -405,7 +419,7 @@ def run(out_dir: str | Path = "runs/gradients", cfg: GradientsConfig = Gradients
         train_k = min(k, cfg.train_poses - n_tests)
         draws = trials.draw_games(train_pools["cls"], cfg.seeds * cfg.steps * cfg.batch, train_k, n_tests,
                                   seed=dcfg.seed + 21)
-        sel_games = trials.draw_games(train_pools["cls"], max(16, cfg.batch * 2), train_k, n_tests, seed=dcfg.seed + 31)
+        sel_games = trials.draw_games(train_pools["cls"], 48, train_k, n_tests, seed=dcfg.seed + 31)
         results = {"config": dataclasses.asdict(cfg), "demo_config": dataclasses.asdict(dcfg),
                    "levels": list(test_pools["cls"].levels), "taught_pairs": k, "train_taught_pairs": train_k,
                    "studies": {}}
@@ -538,16 +552,15 @@ def projection_study(mcfg, generator, error, train: Split, held: Split, sel: Spl
     nmae = jax.jit(per_game_nmae(answer, generator))
     u, var = within_pose_directions(train_features)
     raw = np.asarray(nmae({}, held))
-    sel_scores = {}
-    for r in cfg.ranks:
-        if r > u.shape[1]:
-            continue
-        sel_scores[r] = float(np.mean(np.asarray(nmae(nuisance_params(u, r, r), sel))))
+    sel_scores, how = select_rank(nmae, train_features, sel, cfg.ranks)
     r_best = min(sel_scores, key=sel_scores.get)
-    p0 = nuisance_params(u, r_best, cfg.rank, seed=0)
-    nuis = np.asarray(nmae(p0, held))
-    # seeds: the same start, different small random columns and training game draws
-    starts = [nuisance_params(u, r_best, cfg.rank, seed=s) for s in range(cfg.seeds)]
+    nuis = np.asarray(nmae(nuisance_params(u, r_best, r_best, noise=0.0), held))
+    if cfg.learn_from not in ("identity", "nuisance"):
+        raise InputError(f"learn_from must be 'identity' or 'nuisance', got {cfg.learn_from!r}")
+    r_start = r_best if cfg.learn_from == "nuisance" else 0
+    p0 = nuisance_params(u, r_start, cfg.rank, seed=0)
+    # seeds: the same start up to small random columns, and different training game draws
+    starts = [nuisance_params(u, r_start, cfg.rank, seed=s) for s in range(cfg.seeds)]
     params0 = jax.tree.map(lambda *x: jnp.stack(x), *starts)
     q = params0["A"].shape[-1]
 
@@ -559,11 +572,12 @@ def projection_study(mcfg, generator, error, train: Split, held: Split, sel: Spl
     per_seed = np.stack([np.asarray(nmae(jax.tree.map(lambda x: x[s], fitted["params"]), held))
                          for s in range(cfg.seeds)])
     learned = per_seed.mean(0)
-    log(f"  key space: r = {r_best} nuisance directions removed (chosen on training games from "
-        f"{sorted(sel_scores)}), learned rank-{q} correction")
+    log(f"  key space: r = {r_best} nuisance directions removed (chosen from {sorted(sel_scores)} {how}); "
+        f"learned rank-{q} correction from {cfg.learn_from}")
     return {
-        "rank_chosen": r_best, "selection_train_nmae": sel_scores, "within_pose_variance": var[:64],
-        "learned_rank": q,
+        "rank_chosen": r_best, "selection_train_nmae": sel_scores, "selection": how,
+        "within_pose_variance": var[:64],
+        "learned_rank": q, "learned_from": cfg.learn_from,
         "raw": _level_table(raw, levels),
         "nuisance": _level_table(nuis, levels), "nuisance_minus_raw": _paired(nuis, raw, levels),
         "learned": _level_table(learned, levels), "learned_minus_raw": _paired(learned, raw, levels),
@@ -571,6 +585,30 @@ def projection_study(mcfg, generator, error, train: Split, held: Split, sel: Spl
         "train_loss": np.asarray(fitted["loss"]),
         "seed_spread_nmae": float(np.std(per_seed.mean(axis=(1, 2)))),
     }
+
+
+def select_rank(nmae: Callable, features: np.ndarray, sel: Split, ranks) -> tuple[dict, str]:
+    """Mean NMAE of games under training conditions for each number r of removed directions.
+
+    With several training conditions the directions are estimated without the condition a game is
+    played in (leave one condition out), so the choice is not fitted to its own games; with one
+    condition they come from the same condition (said in the returned text)."""
+    b = features.shape[0]
+    q = max(ranks)
+    conds = np.asarray(sel.condition)
+    folds = range(b) if b > 1 else [None]
+    per_r = {r: np.zeros(len(conds)) for r in ranks}
+    for c in folds:
+        u, _ = within_pose_directions(features if c is None else np.delete(features, c, axis=0))
+        mask = np.ones(len(conds), bool) if c is None else conds == c
+        for r in ranks:
+            if r > u.shape[1]:
+                continue
+            per_game = np.asarray(nmae(nuisance_params(u, r, q, noise=0.0), sel)).mean(0)  # (G,)
+            per_r[r][mask] = per_game[mask]
+    scores = {r: float(v.mean()) for r, v in per_r.items() if np.all(v > 0)}
+    how = "leaving each training condition out" if b > 1 else "on the one training condition (in sample)"
+    return scores, how
 
 
 def _jacobians(mcfg, generator, held: Split, games: int) -> dict:
@@ -596,7 +634,7 @@ def _log_study(name: str, r: dict, log) -> None:
     t = r["temperature"]
     for loss_name, lr in t["losses"].items():
         d = lr["held_out_minus_fixed"]["all"]
-        log(f"  temperature ({loss_name} loss): learned {np.round(lr['learned_scale'], 3).tolist()} -> held-out NMAE "
+        log(f"  temperature ({loss_name} loss): learned {', '.join(f'{v:.3g}' for v in lr['learned_scale'])} -> held-out NMAE "
             f"{100 * lr['held_out']['all']['mean']:.2f}% ({100 * d['mean']:+.2f} ± {100 * d['ci95']:.2f} vs fixed)")
     p = r["projection"]
     for part in ("raw", "nuisance", "learned"):

@@ -1,0 +1,260 @@
+"""Gradients through the memory: the losses against references, check_grads over the whole chain
+(memory -> G -> forward kinematics -> Cartesian loss), finite at the edges, learning that learns,
+influence that finds a planted bad pair, and the study end to end."""
+
+import dataclasses
+import functools
+import json
+import subprocess
+import sys
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from jax.test_util import check_grads
+
+from eval import gradients as GR
+from eval import trials
+from eval.metrics import nmae, point_errors_mm
+from oneshot import losses
+from oneshot import memory as M
+from oneshot import vae
+from oneshot.errors import InputError
+from train import vae as T
+
+
+@pytest.fixture(scope="module")
+def decoder64():
+    """A freshly initialised VAE decoder in float64 (the chain's correctness needs no training)."""
+    cfg = T.default_model_config()
+    with jax.enable_x64(True):
+        params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), vae.init_params(cfg, jax.random.key(5)))
+    return functools.partial(vae.decode, cfg, params)
+
+
+@pytest.fixture(scope="module")
+def decoder32():
+    cfg = T.default_model_config()
+    return vae.make_generator(cfg, vae.init_params(cfg, jax.random.key(5)))
+
+
+def test_losses_equal_the_metrics_without_smoothing():
+    rng = np.random.default_rng(0)
+    from robots.icub import constants as C
+
+    lo, hi = C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1]
+    a, b = (jnp.asarray(rng.uniform(lo, hi, size=(6, 10))) for _ in range(2))
+    np.testing.assert_allclose(GR.icub_joint_error(a, b, eps=0.0), nmae(a, b), rtol=1e-6)
+    elbow, wrist = point_errors_mm(a, b)
+    np.testing.assert_allclose(GR.icub_cartesian_error(a, b, eps=0.0), (elbow + wrist) / 2, rtol=1e-5)
+    # smoothing moves the value by at most eps per joint, and the loss is 0 at the target
+    np.testing.assert_allclose(GR.icub_joint_error(a, b, eps=0.01), nmae(a, b), atol=0.01 / np.min(hi - lo))
+    assert np.all(np.asarray(GR.icub_cartesian_error(a, a)) == 0) and np.all(np.asarray(GR.icub_joint_error(a, a)) == 0)
+
+
+def test_check_grads_whole_chain_memory_generator_kinematics_cartesian(decoder64):
+    """d/d(query, keys, values, log d) of the Cartesian error of G(A(q, K, V)), float64, fwd + rev."""
+    rng = np.random.default_rng(1)
+    with jax.enable_x64(True):
+        cfg = M.MemoryConfig(capacity=8, key_dim=12, value_dim=2, dtype="float64")
+        keys, values = rng.normal(size=(6, 12)), rng.normal(size=(6, 2))
+        mem = M.acquire_many(M.init(cfg), jnp.asarray(keys), jnp.asarray(values))
+        q = rng.normal(size=(3, 12))
+        targets = jnp.asarray(decoder64(jnp.asarray(rng.normal(size=(3, 2)))))
+
+        def f(q, k, v, log_scale):
+            m = dataclasses.replace(mem, keys=mem.keys.at[:6].set(k), values=mem.values.at[:6].set(v))
+            return losses.imitation_loss(m, decoder64, GR.icub_cartesian_error, q, targets, log_scale=log_scale)
+
+        args = (jnp.asarray(q), jnp.asarray(keys), jnp.asarray(values), jnp.asarray(np.log(2.0)))
+        assert float(f(*args)) > 1.0  # mm: a real error, not a flat spot
+        check_grads(jax.jit(f), args, order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-6)
+
+
+def _synthetic_split(rng, b=2, l=3, k=12, n=10, games=3, teach=6, test=4, m=2):
+    feats = rng.normal(size=(b, l, k, n))
+    pool = trials.FeaturePool(feats.astype(np.float32), rng.normal(size=(k, m)).astype(np.float32),
+                              np.zeros((k, 10), np.float32))
+    g = trials.draw_games(pool, games, teach, test, seed=3)
+    return feats, g
+
+
+def test_check_grads_learned_temperature_and_projection_losses(decoder64):
+    rng = np.random.default_rng(2)
+    feats, g = _synthetic_split(rng)
+    with jax.enable_x64(True):
+        latents = jnp.asarray(rng.normal(size=(12, 2)))
+        poses = decoder64(jnp.asarray(rng.normal(size=(12, 2))))
+        data = GR.Split(jnp.asarray(feats), latents, poses, *(jnp.asarray(a) for a in (g.condition, g.teach, g.test)))
+        for mcfg in (M.MemoryConfig(1, 10, 2, dtype="float64", scale=2.0),
+                     M.MemoryConfig(1, 10, 2, dtype="float64", similarity="cosine", temperature=0.3)):
+            one = GR.game_loss(GR.answer_fn(mcfg), decoder64, GR.icub_joint_error)
+            loss = GR.batch_loss(one)
+
+            def temp(ls):
+                return loss({"log_scale": ls}, *data)
+
+            check_grads(jax.jit(temp), (jnp.asarray(0.4),), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-5,
+                        eps=1e-6)
+            p = GR.nuisance_params(np.linalg.qr(rng.normal(size=(10, 3)))[0].astype(np.float64), 2, 3)
+            p = {k: jnp.asarray(v, jnp.float64) + 0.05 * rng.normal(size=v.shape) for k, v in p.items()}
+
+            def proj(a, bm):
+                return loss({"A": a, "B": bm}, *data)
+
+            check_grads(jax.jit(proj), (p["A"], p["B"]), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-5,
+                        eps=1e-6)
+
+
+@functools.cache
+def _edge_grads(generator):
+    """Jitted once per memory config: loss and grads w.r.t. query, keys, values, log d, slot bias."""
+
+    def f(q, keys, values, log_scale, bias, mem, target):
+        m = dataclasses.replace(mem, keys=keys, values=values)
+        return losses.imitation_loss(m, generator, GR.icub_cartesian_error, q, target, log_scale=log_scale,
+                                     slot_bias=bias)
+
+    grad = jax.value_and_grad(f, argnums=(0, 1, 2, 3, 4))
+    return jax.jit(lambda mem, q, target: grad(q, mem.keys, mem.values, mem.log_scale,
+                                                 jnp.zeros(mem.config.capacity), mem, target))
+
+
+@pytest.mark.parametrize("case", ["empty", "one", "full_reject", "full_ring"])
+def test_gradients_finite_at_the_edges(decoder32, case):
+    rng = np.random.default_rng(4)
+    cap = 5
+    cfg = M.MemoryConfig(capacity=cap, key_dim=16, value_dim=2, full="ring" if case == "full_ring" else "reject")
+    mem = M.init(cfg)
+    stored = {"empty": 0, "one": 1, "full_reject": 9, "full_ring": 9}[case]
+    if stored:
+        mem = M.acquire_many(mem, jnp.asarray(40 * rng.normal(size=(stored, 16)), jnp.float32),
+                             jnp.asarray(rng.normal(size=(stored, 2)), jnp.float32))
+    q = jnp.asarray(40 * rng.normal(size=(4, 16)), jnp.float32)
+    target = decoder32(jnp.asarray(rng.normal(size=(4, 2)), jnp.float32))
+
+    value, grads = _edge_grads(decoder32)(mem, q, target)
+    assert np.isfinite(float(value))
+    for g in grads:
+        assert np.all(np.isfinite(np.asarray(g)))
+    if case == "empty":  # the prior answers: nothing to move
+        for g in grads:
+            np.testing.assert_array_equal(np.asarray(g), 0.0)
+    else:
+        assert np.any(np.asarray(grads[2]) != 0)  # the values steer the answer
+
+
+def test_influence_finds_a_planted_bad_pair_and_removal_is_exact():
+    """Poses are decoded from latents; one taught pair carries a wrong latent. Its dL/db is the
+    largest, removing it lowers the held-out loss, and 'removed' equals a memory built without it."""
+    rng = np.random.default_rng(6)
+    n, p = 32, 10
+    from robots.icub import constants as C
+
+    mid = jnp.asarray(C.POSE_LIMITS_DEG.mean(1), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(2, 10)) * 8.0, jnp.float32)
+
+    def decoder32(z):  # a linear generator: degrees move in proportion to the latent
+        return mid + z @ w
+
+    centres = rng.normal(size=(p, n)) * 3.0
+    latents = rng.normal(size=(p, 2)).astype(np.float32)
+    keys = jnp.asarray(centres, jnp.float32)
+    queries = jnp.asarray(centres + 0.3 * rng.normal(size=(p, n)), jnp.float32)  # new images of the taught poses
+    targets = decoder32(jnp.asarray(latents))
+    bad = 3
+    values = latents.copy()
+    values[bad] = -values[bad] * 2 + 1.5
+    cfg = M.MemoryConfig(1, n, 2, scale=60.0)
+    out = jax.jit(functools.partial(GR.influence, cfg, decoder32, GR.icub_joint_error))(
+        keys, jnp.asarray(values), queries, targets)
+    assert int(np.argmax(out["bias"])) == bad
+    assert float(out["removed"][bad]) < float(out["loss"])
+    keep = np.array([i for i in range(p) if i != bad])
+    mem = M.acquire_many(M.init(dataclasses.replace(cfg, capacity=p - 1)), keys[keep], jnp.asarray(values[keep]))
+    ref = losses.imitation_loss(mem, decoder32, GR.icub_joint_error, queries, targets)
+    np.testing.assert_allclose(float(out["removed"][bad]), float(ref), rtol=1e-5)
+    assert out["keys"].shape == (p, n) and np.abs(np.asarray(out["values"][bad])).sum() > 0
+
+
+def test_fit_learns_the_temperature_and_seeds_are_independent(decoder32):
+    """Features a smooth function of the latent (random Fourier features): the held-out loss is
+    lowest near d = 10. Adam on log d from d = 100, 30 and 300 lowers the training loss and brings
+    every start into that basin; a seed run inside the vmapped batch equals the same seed run alone."""
+    rng = np.random.default_rng(7)
+    k, n = 24, 24
+    latents = rng.normal(size=(k, 2)).astype(np.float32)
+    om, ph = rng.normal(size=(2, n)) * 1.5, rng.uniform(0, 2 * np.pi, n)
+    emb = 4.0 * np.cos(latents @ om + ph)
+    feats = np.stack([[emb + 0.3 * rng.normal(size=(k, n)) for _ in range(2)]]).astype(np.float32)  # (1, 2, k, n)
+    poses = np.asarray(decoder32(jnp.asarray(latents)))
+    pool = trials.FeaturePool(feats, latents, poses, levels=("same", "mild"))
+    steps, batch = 40, 4
+    draws = trials.draw_games(pool, 3 * steps * batch, 14, 8, seed=1)
+    data = GR.split_of(pool, draws)
+    loss = GR.batch_loss(GR.game_loss(GR.answer_fn(M.MemoryConfig(1, n, 2, scale=60.0)), decoder32,
+                                      GR.icub_joint_error))
+    sweep = {d: float(jax.jit(loss)({"log_scale": jnp.log(float(d))}, *data)) for d in (1, 10, 100, 300)}
+    assert sweep[10] < sweep[1] and sweep[10] < 0.7 * sweep[100] < sweep[300]
+    starts = jnp.log(jnp.asarray([100.0, 30.0, 300.0]))
+    out = GR.fit(loss, {"log_scale": starts}, data, draws, steps, batch, optax.adam(0.1))
+    curve = np.asarray(out["loss"])
+    assert np.all(curve[:, -5:].mean(1) < 0.9 * curve[:, :5].mean(1))
+    learned = np.exp(np.asarray(out["params"]["log_scale"]))
+    assert np.all((learned > 2.0) & (learned < 30.0)), learned
+    part = slice(steps * batch, 2 * steps * batch)
+    alone = GR.fit(loss, {"log_scale": starts[1:2]}, data,
+                   trials.Games(draws.condition[part], draws.teach[part], draws.test[part]), steps, batch,
+                   optax.adam(0.1))
+    np.testing.assert_allclose(np.asarray(alone["loss"][0]), curve[1], rtol=1e-4, atol=1e-6)
+
+
+def test_within_pose_directions_recover_the_nuisance_subspace():
+    """Features = pose part + condition part along 3 known directions: the top 3 within-pose
+    directions span them, and I - U U^T removes the condition change."""
+    rng = np.random.default_rng(8)
+    n, k, b, l = 40, 30, 3, 3
+    nuis = np.linalg.qr(rng.normal(size=(n, 3)))[0]
+    pose = rng.normal(size=(k, n))
+    cond = rng.normal(size=(b, l, 3)) * 5.0
+    feats = pose[None, None] + (cond @ nuis.T)[:, :, None, :] + 0.01 * rng.normal(size=(b, l, k, n))
+    u, var = GR.within_pose_directions(feats)
+    cosines = np.linalg.svd(u[:, :3].T @ nuis, compute_uv=False)
+    assert np.all(cosines > 0.999)
+    assert var[2] > 100 * var[3]
+    p = GR.nuisance_params(u, 3, 3)
+    x = jnp.asarray(feats.reshape(-1, n), jnp.float32)
+    moved = np.asarray(GR.transform(p, x)).reshape(b, l, k, n)
+    spread = moved.std(axis=(0, 1)).mean()
+    assert spread < 0.02 and feats.std(axis=(0, 1)).mean() > 1.0
+
+
+def test_bad_loss_name_is_a_clear_error():
+    with pytest.raises(InputError, match="loss must be one of"):
+        GR.error_fn("huber")
+
+
+def test_gradients_quick_end_to_end(tmp_path):
+    out = tmp_path / "grad"
+    proc = subprocess.run([sys.executable, "-m", "scripts.cli", "gradients", "--quick", "--quiet", "--out", str(out)],
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads((out / "gradients.json").read_text())
+    for name in ("paper", "default"):
+        st = r["studies"][name]
+        t = st["temperature"]["losses"]["joint"]
+        loss = np.asarray(t["train_loss"])
+        assert np.all(np.isfinite(loss)) and loss.shape == (2, 25)
+        p = st["projection"]
+        for part in ("raw", "nuisance", "learned"):
+            assert 0.0 < p[part]["all"]["mean"] < 0.5
+    infl = r["influence"]
+    # measured: the gradient ranks the pairs better than chance
+    assert infl["p_lower_removing_most_harmful"] > infl["p_lower_removing_random"]
+    assert infl["spearman_predicted_vs_actual"] > 0.2
+    for name in ("temperature.png", "projection.png", "influence.png"):
+        img = cv2.imread(str(out / name))
+        assert img is not None and img.std() > 10
