@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     rows = []
     for p in pairs:
         for b in batches:
-            flops_fwd = 4.0 * p * b * n  # q.K and the weighted sum (the decoder and kinematics are small)
+            flops_fwd = 2.0 * p * b * (n + 2)  # q.K and the weighted sum of values (G and the FK are small)
             est = 4 * flops_fwd / rate
             row = {"pairs": p, "batch": b}
             if est > budget:
@@ -128,13 +128,15 @@ def main(argv=None) -> int:
                 ts.append(time.perf_counter() - t0)
             f_s, s_s = float(np.median(tf)), float(np.median(ts))
             row.update(forward_s=f_s, value_and_grad_s=s_s, ratio=s_s / f_s, compile_forward_s=c_fwd,
-                       compile_step_s=c_step, forward_gflops=flops_fwd / f_s / 1e9, finite=ok)
+                       compile_step_s=c_step, forward_gflops=flops_fwd / f_s / 1e9,
+                       forward_of_matmul_rate=flops_fwd / f_s / rate, finite=ok)
             rows.append(row)
             print(f"pairs={p:>9,} batch={b:>5}: forward {1e3 * f_s:9.3f} ms, value+grad {1e3 * s_s:9.3f} ms, "
                   f"ratio {s_s / f_s:5.2f} (compile {c_fwd:.2f} s / {c_step:.2f} s)", flush=True)
     print()
     print_table([r for r in rows if "ratio" in r],
-                ["pairs", "batch", "forward_s", "value_and_grad_s", "ratio", "forward_gflops", "compile_step_s"])
+                ["pairs", "batch", "forward_s", "value_and_grad_s", "ratio", "forward_gflops", "forward_of_matmul_rate",
+                 "compile_step_s"])
     done = [r["ratio"] for r in rows if "ratio" in r]
     summary = {"median_ratio": float(np.median(done)) if done else None,
                "max_ratio": float(np.max(done)) if done else None}
