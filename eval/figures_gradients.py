@@ -99,7 +99,7 @@ def influence_figure(images: np.ndarray, bias_grad: np.ndarray, delta: np.ndarra
     order = np.argsort(bias_grad)  # most helpful (most negative dL/db) first
     show = min(show, len(order) // 2)
     picks = list(order[:show]) + list(order[::-1][:show])
-    fig = plt.figure(figsize=(2.4 * max(2 * show, 4), 6.6))
+    fig = plt.figure(figsize=(2.0 * max(2 * show, 4), 6.4))
     gs = fig.add_gridspec(2, max(2 * show, 4), height_ratios=[1, 1.25])
     for i, j in enumerate(picks):
         ax = fig.add_subplot(gs[0, i])

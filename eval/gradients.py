@@ -21,11 +21,12 @@ Parts:
 1. Temperature: a sweep of held-out NMAE against d (dot) or t (cosine), and log d learned with
    Adam on training games, several initial values (seeds) vmapped under one ``jit``, the training
    loop in ``lax.scan``.
-2. Key space: a linear map T(x) = x + (x A) B^T of rank q. Its closed-form start removes the
-   directions along which features of one pose move when only the conditions change (top
-   eigenvectors of the within-pose scatter: A = -U_r, B = U_r, so T = I - U_r U_r^T), r chosen on
-   training games; then A and B are learned through the memory (metric learning through
-   attention), with a penalty towards the start.
+2. Key space: a linear map T(x) = x + (x A) B^T of rank q. The closed form removes the directions
+   along which features of one pose move when only the conditions change (top eigenvectors of the
+   within-pose scatter: A = -U_r, B = U_r, so T = I - U_r U_r^T), r chosen on training games
+   leaving each training condition out. The learned map trains A and B through the memory (metric
+   learning through attention) from the identity (or from the closed form: ``learn_from``), with
+   a weak pull towards its start.
 3. Influence: for each held-out game, dL/db_i for per-pair log-weights b (softmax(s/d + b); removing
    pair i is b_i -> -inf, so the pair with the largest dL/db_i is predicted the most harmful),
    dL/dk_i and dL/dv_i, and the Jacobian of the answered pose with respect to the query; checked
