@@ -170,7 +170,8 @@ def per_game_nmae(answer: Callable, generator: Callable) -> Callable:
 
 
 def fit(loss: Callable, params0: dict, data: Split, draws: trials.Games, steps: int, batch: int,
-        optimizer: optax.GradientTransformation, penalty: Callable | None = None) -> dict:
+        optimizer: optax.GradientTransformation, penalty: Callable | None = None,
+        devices: int | None = None) -> dict:
     """Adam (or any Optax optimizer) on a game loss, one run per seed, all seeds vmapped under one
     ``jit`` and the steps in ``lax.scan``.
 
@@ -182,6 +183,8 @@ def fit(loss: Callable, params0: dict, data: Split, draws: trials.Games, steps: 
       steps, batch: optimisation steps and games per step.
       optimizer: the Optax transformation.
       penalty: params -> () added to the loss (e.g. a pull towards the start).
+      devices: split the seeds over this many devices (a ``seeds`` mesh axis; S must be a multiple
+        of it); the pool is replicated. None: the default device.
 
     Returns:
       {"params": final (S, ...), "loss": (S, steps) training loss per step (penalty excluded),
@@ -193,14 +196,14 @@ def fit(loss: Callable, params0: dict, data: Split, draws: trials.Games, steps: 
     teach = jnp.asarray(draws.teach).reshape(shape + (-1,))
     test = jnp.asarray(draws.test).reshape(shape + (-1,))
 
-    def objective(p, c, te, ts):
-        value = loss(p, data.features, data.latents, data.poses, c, te, ts)
+    def objective(p, d, c, te, ts):
+        value = loss(p, d.features, d.latents, d.poses, c, te, ts)
         return value + (penalty(p) if penalty is not None else 0.0), value
 
-    def one_seed(p0, conds, teaches, tests):
+    def one_seed(d, p0, conds, teaches, tests):
         def step(carry, xs):
             p, st = carry
-            (_, value), g = jax.value_and_grad(objective, has_aux=True)(p, *xs)
+            (_, value), g = jax.value_and_grad(objective, has_aux=True)(p, d, *xs)
             updates, st = optimizer.update(g, st, p)
             p = optax.apply_updates(p, updates)
             return (p, st), (value, p)
@@ -208,7 +211,20 @@ def fit(loss: Callable, params0: dict, data: Split, draws: trials.Games, steps: 
         (p, _), (values, traj) = lax.scan(step, (p0, optimizer.init(p0)), (conds, teaches, tests))
         return p, values, traj
 
-    p, values, traj = jax.jit(jax.vmap(one_seed))(params0, cond, teach, test)
+    if devices is not None:
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        from oneshot import sharding as S
+
+        mesh = S.make_mesh(devices, axis="seeds")
+        if s % mesh.size:
+            raise InputError(f"{s} seeds cannot be split evenly over {mesh.size} devices")
+        split, whole = NamedSharding(mesh, PartitionSpec("seeds")), NamedSharding(mesh, PartitionSpec())
+        params0, cond, teach, test = jax.tree.map(lambda x: S.place(np.asarray(x), split), (params0, cond, teach, test))
+        data = jax.tree.map(lambda x: S.place(np.asarray(x), whole), data)
+    p, values, traj = jax.jit(jax.vmap(one_seed, in_axes=(None, 0, 0, 0, 0)))(data, params0, cond, teach, test)
+    if devices is not None:
+        p, values, traj = jax.tree.map(lambda x: jnp.asarray(S.gather(x)), (p, values, traj))
     return {"params": p, "loss": values, "trajectory": traj}
 
 
@@ -372,6 +388,7 @@ class GradientsConfig:
     ranks: tuple[int, ...] = (0, 1, 2, 4, 8, 16, 32, 64)  # r of the closed-form map, chosen on training games
     penalty: float = 1e-3  # weight of ||A - A0||^2 + ||B - B0||^2
     learn_from: str = "identity"  # start of the learned transform: "identity" or "nuisance" (the closed form)
+    devices: int | None = None  # split the seeds over this many devices (None: the default device)
     sweep_points: int = 25
     influence_games: int = 200
     loss: str = "joint"
@@ -531,7 +548,7 @@ def temperature_study(mcfg, generator, error, train: Split, held: Split, sel: Sp
     for loss_name in LOSSES if not cfg.quick else (cfg.loss,):
         one = game_loss(answer, generator, error_fn(loss_name))
         fitted = fit(batch_loss(one), {"log_scale": jnp.asarray(starts, jnp.float32)}, train, draws, cfg.steps,
-                     cfg.batch, optax.adam(cfg.lr_scale))
+                     cfg.batch, optax.adam(cfg.lr_scale), devices=cfg.devices)
         learned = np.asarray(fitted["params"]["log_scale"])
         per_seed = np.stack([np.asarray(nmae({"log_scale": jnp.float32(v)}, held)) for v in learned])  # (S, L, G)
         avg = per_seed.mean(0)
@@ -569,7 +586,8 @@ def projection_study(mcfg, generator, error, train: Split, held: Split, sel: Spl
         return cfg.penalty * sum(jnp.sum((p[k] - p0[k]) ** 2) for k in ("A", "B"))
 
     one = game_loss(answer, generator, error)
-    fitted = fit(batch_loss(one), params0, train, draws, cfg.steps, cfg.batch, optax.adam(cfg.lr_proj), penalty_fn)
+    fitted = fit(batch_loss(one), params0, train, draws, cfg.steps, cfg.batch, optax.adam(cfg.lr_proj), penalty_fn,
+                 devices=cfg.devices)
     per_seed = np.stack([np.asarray(nmae(jax.tree.map(lambda x: x[s], fitted["params"]), held))
                          for s in range(cfg.seeds)])
     learned = per_seed.mean(0)

@@ -16,6 +16,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="the error the key transform is trained on (the temperature is learned on both)")
     p.add_argument("--steps", type=int, help="Adam steps (default 150, 25 with --quick)")
     p.add_argument("--seeds", type=int, help="runs vmapped at once (default 4, 2 with --quick)")
+    p.add_argument("--devices", type=int, default=None,
+                   help="split the seeds over this many devices (the seed count must be a multiple of it)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -23,16 +25,27 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
+    from oneshot.sharding import maybe_initialize_distributed
+
+    maybe_initialize_distributed()
     from eval.gradients import GradientsConfig, run as run_study
     from oneshot.errors import InputError
 
     cfg = GradientsConfig.small() if args.quick else GradientsConfig()
     changes = {"loss": args.loss}
-    for name in ("steps", "seeds"):
+    for name in ("steps", "seeds", "devices"):
         v = getattr(args, name)
         if v is not None:
             if v < 1:
                 raise InputError(f"--{name} must be >= 1, got {v}")
             changes[name] = v
-    run_study(args.out, dataclasses.replace(cfg, **changes), progress=not args.quiet)
+    cfg = dataclasses.replace(cfg, **changes)
+    if cfg.devices is not None:
+        import jax
+
+        if cfg.devices > jax.device_count():
+            raise InputError(f"--devices must be in 1..{jax.device_count()} (the devices JAX sees), got {cfg.devices}")
+        if cfg.seeds % cfg.devices:
+            raise InputError(f"--seeds ({cfg.seeds}) must be a multiple of --devices ({cfg.devices})")
+    run_study(args.out, cfg, progress=not args.quiet)
     return 0

@@ -94,6 +94,28 @@ CHILD = textwrap.dedent(r'''
                 diffs[f"{part}/{meth}/{metric}"] = float(np.max(np.abs(a - b) / (1.0 + np.abs(a))))
     out["trials"] = diffs
     out["trials_nmae_mean"] = float(one["novel"]["paper"]["nmae"].mean())
+
+    # the gradient study's seeds split over the 4 devices: the same training as on one device
+    import optax
+    from eval import gradients as GR
+    steps, batch = 6, 3
+    draws = trials.draw_games(pool, 4 * steps * batch, 6, 4, seed=5)
+    data = GR.split_of(pool, draws)
+    loss = GR.batch_loss(GR.game_loss(GR.answer_fn(dataclasses.replace(trials.paper_config(), scale=3.0)), gen,
+                                      GR.icub_joint_error))
+    starts = {"log_scale": jnp.log(jnp.asarray([1.0, 3.0, 10.0, 30.0], jnp.float32))}
+    a = GR.fit(loss, starts, data, draws, steps, batch, optax.adam(0.1))
+    b = GR.fit(loss, starts, data, draws, steps, batch, optax.adam(0.1), devices=4)
+    out["fit_seeds_max_diff"] = float(max(np.max(np.abs(np.asarray(a[k]["log_scale"] if k != "loss" else a[k])
+                                                          - np.asarray(b[k]["log_scale"] if k != "loss" else b[k])))
+                                          for k in ("params", "loss")))
+    out["fit_loss_moved"] = float(np.max(np.abs(np.diff(np.asarray(a["loss"]), axis=1))))
+    try:
+        GR.fit(loss, {"log_scale": starts["log_scale"][:3]}, data, trials.Games(draws.condition[:54],
+               draws.teach[:54], draws.test[:54]), steps, batch, optax.adam(0.1), devices=4)
+        out["fit_uneven_error"] = ""
+    except Exception as e:
+        out["fit_uneven_error"] = str(e)
     print("RESULT" + json.dumps(out))
 ''')
 
@@ -131,6 +153,12 @@ def test_sharded_trials_equal_one_device(child):
     assert 0.0 < child["trials_nmae_mean"] < 1.0
 
 
+def test_gradient_seeds_split_over_devices_equal_one_device(child):
+    assert child["fit_seeds_max_diff"] < 5e-4  # float32 sums in another order, through 6 Adam steps
+    assert child["fit_loss_moved"] > 0  # the runs really trained
+    assert "cannot be split evenly over 4 devices" in child["fit_uneven_error"]
+
+
 def test_distributed_env():
     assert S.distributed_env({}) is None
     assert S.distributed_env({"SLURM_JOB_ID": "7", "SLURM_NTASKS": "1"}) is None
@@ -158,3 +186,7 @@ def test_cli_devices_out_of_range(capsys):
 
     assert main(["trials", "--devices", "64", "--games", "1"]) == 2
     assert "--devices must be in 1..1" in capsys.readouterr().err
+    assert main(["gradients", "--devices", "64", "--quick"]) == 2
+    assert "--devices must be in 1..1" in capsys.readouterr().err
+    assert main(["gradients", "--devices", "0", "--quick"]) == 2
+    assert "--devices must be >= 1" in capsys.readouterr().err
