@@ -24,7 +24,7 @@ from eval import trials
 from eval.game import PoolSpec, build_pools, ensure_dataset, ensure_generator, pool_cache_key
 from eval.metrics import OPERATIONAL_NMAE, mean_ci
 from oneshot import io
-from oneshot.paths import cache_dir
+from oneshot.paths import build_lock, cache_dir
 
 HEADS = {"cls": 0, "pool4_relative": (4, True)}
 """Feature heads compared: the paper's CLS token, and patch tokens pooled on a 4x4 grid minus the
@@ -60,6 +60,11 @@ def load_pools(spec, world, extractor, generator, progress, keep):
     cached): ({head: FeaturePool}, kept images, {"render_s", "features_s", "cached"})."""
     key = pool_cache_key(spec, extractor.identity, generator.folder, world.config)
     path = cache_dir("pools") / f"pool-{key}.npz"
+    with build_lock(path):
+        return _load_or_build_pools(path, spec, world, extractor, generator, progress, keep)
+
+
+def _load_or_build_pools(path, spec, world, extractor, generator, progress, keep):
     if path.exists():
         try:
             with np.load(path, allow_pickle=False) as f:

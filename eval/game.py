@@ -19,7 +19,7 @@ import numpy as np
 from eval.trials import LEVELS, FeaturePool
 from oneshot import vae
 from oneshot.errors import InputError
-from oneshot.paths import cache_dir
+from oneshot.paths import build_lock, cache_dir
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -61,12 +61,13 @@ def ensure_generator(dataset_path: Path, progress: bool = True, log=print) -> tu
     digest = hashlib.sha256(f"{dataset_path.name}|{train_vae.TrainConfig()}".encode()).hexdigest()[:12]
     folder = cache_dir("models") / f"vae-{digest}"
     built = False
-    try:
-        cfg, params = vae.load_checkpoint(folder)
-    except InputError:
-        train_vae.run_train_vae(dataset_path, folder, progress=progress, log=log)
-        cfg, params = vae.load_checkpoint(folder)
-        built = True
+    with build_lock(folder):
+        try:
+            cfg, params = vae.load_checkpoint(folder)
+        except InputError:
+            train_vae.run_train_vae(dataset_path, folder, progress=progress, log=log)
+            cfg, params = vae.load_checkpoint(folder)
+            built = True
     return Generator(cfg, params, folder), built
 
 

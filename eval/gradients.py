@@ -49,7 +49,7 @@ import optax
 from jax import Array, lax
 
 from eval import trials
-from eval.metrics import POSE_RANGE_DEG, mean_ci, pose_metrics
+from eval.metrics import POSE_RANGE_DEG, mean_ci, nmae
 from oneshot import losses
 from oneshot import memory as M
 from oneshot.errors import InputError
@@ -160,7 +160,7 @@ def per_game_nmae(answer: Callable, generator: Callable) -> Callable:
     def one(params, features, latents, poses, cond, teach, test):
         f = features[cond]
         latent = answer(params, f[0, teach], latents[teach], f[:, test])
-        return pose_metrics(generator(latent), poses[test][None])["nmae"].mean(-1)  # (L,)
+        return nmae(generator(latent), poses[test][None]).mean(-1)  # (L,)
 
     def fn(params, s: Split):
         per = jax.vmap(one, in_axes=(None, None, None, None, 0, 0, 0))(params, *s)
@@ -398,7 +398,7 @@ class GradientsConfig:
     def small(cls) -> "GradientsConfig":
         """A version that fits in a test (reuses the quick demo's pools)."""
         return cls(train_poses=16, train_conditions=1, steps=25, batch=4, seeds=2, ranks=(0, 2, 4), rank=4,
-                   sweep_points=7, influence_games=16, quick=True)
+                   sweep_points=5, influence_games=8, quick=True)
 
 
 def run(out_dir: str | Path = "runs/gradients", cfg: GradientsConfig = GradientsConfig(), progress: bool = True,
@@ -532,7 +532,7 @@ def _paired(a: np.ndarray, b: np.ndarray, levels) -> dict:
 def temperature_study(mcfg, generator, error, train: Split, held: Split, sel: Split, draws, cfg) -> dict:
     levels = ("same", "mild", "strong")[: held.features.shape[1]]
     answer = answer_fn(mcfg)
-    nmae = jax.jit(per_game_nmae(answer, generator))
+    per_game = jax.jit(per_game_nmae(answer, generator))
     grid = _scale_grid(mcfg, cfg.sweep_points)
     sweep = jax.jit(jax.vmap(per_game_nmae(answer, generator), in_axes=({"log_scale": 0}, None)))
     held_sweep = np.asarray(sweep({"log_scale": jnp.log(jnp.asarray(grid, jnp.float32))}, held))  # (S, L, G)
@@ -543,14 +543,14 @@ def temperature_study(mcfg, generator, error, train: Split, held: Split, sel: Sp
     starts = math.log(ref) + np.linspace(-1.0, 1.0, cfg.seeds) if cfg.seeds > 1 else np.array([math.log(ref)])
     out = {"grid": grid, "held_out_sweep_nmae": held_sweep.mean(axis=(1, 2)),
            "train_sweep_nmae": train_sweep.mean(axis=(1, 2)), "references": refs, "losses": {}}
-    fixed = {nm: np.asarray(nmae({"log_scale": jnp.float32(math.log(v))}, held)) for nm, v in refs.items()}
+    fixed = {nm: np.asarray(per_game({"log_scale": jnp.float32(math.log(v))}, held)) for nm, v in refs.items()}
     out["fixed"] = {nm: _level_table(v, levels) for nm, v in fixed.items()}
     for loss_name in LOSSES if not cfg.quick else (cfg.loss,):
         one = game_loss(answer, generator, error_fn(loss_name))
         fitted = fit(batch_loss(one), {"log_scale": jnp.asarray(starts, jnp.float32)}, train, draws, cfg.steps,
                      cfg.batch, optax.adam(cfg.lr_scale), devices=cfg.devices)
         learned = np.asarray(fitted["params"]["log_scale"])
-        per_seed = np.stack([np.asarray(nmae({"log_scale": jnp.float32(v)}, held)) for v in learned])  # (S, L, G)
+        per_seed = np.stack([np.asarray(per_game({"log_scale": jnp.float32(v)}, held)) for v in learned])  # (S, L, G)
         avg = per_seed.mean(0)
         out["losses"][loss_name] = {
             "start_scale": np.exp(starts), "learned_scale": np.exp(learned),
@@ -567,12 +567,12 @@ def projection_study(mcfg, generator, error, train: Split, held: Split, sel: Spl
                      train_features: np.ndarray, log) -> dict:
     levels = ("same", "mild", "strong")[: held.features.shape[1]]
     answer = answer_fn(mcfg)
-    nmae = jax.jit(per_game_nmae(answer, generator))
+    per_game = jax.jit(per_game_nmae(answer, generator))
     u, var = within_pose_directions(train_features)
-    raw = np.asarray(nmae({}, held))
-    sel_scores, how = select_rank(nmae, train_features, sel, cfg.ranks)
+    raw = np.asarray(per_game({}, held))
+    sel_scores, how = select_rank(per_game, train_features, sel, cfg.ranks)
     r_best = min(sel_scores, key=sel_scores.get)
-    nuis = np.asarray(nmae(nuisance_params(u, r_best, r_best, noise=0.0), held))
+    nuis = np.asarray(per_game(nuisance_params(u, r_best, r_best, noise=0.0), held))
     if cfg.learn_from not in ("identity", "nuisance"):
         raise InputError(f"learn_from must be 'identity' or 'nuisance', got {cfg.learn_from!r}")
     r_start = r_best if cfg.learn_from == "nuisance" else 0
@@ -588,7 +588,7 @@ def projection_study(mcfg, generator, error, train: Split, held: Split, sel: Spl
     one = game_loss(answer, generator, error)
     fitted = fit(batch_loss(one), params0, train, draws, cfg.steps, cfg.batch, optax.adam(cfg.lr_proj), penalty_fn,
                  devices=cfg.devices)
-    per_seed = np.stack([np.asarray(nmae(jax.tree.map(lambda x: x[s], fitted["params"]), held))
+    per_seed = np.stack([np.asarray(per_game(jax.tree.map(lambda x: x[s], fitted["params"]), held))
                          for s in range(cfg.seeds)])
     learned = per_seed.mean(0)
     log(f"  key space: r = {r_best} nuisance directions removed (chosen from {sorted(sel_scores)} {how}); "
@@ -606,7 +606,7 @@ def projection_study(mcfg, generator, error, train: Split, held: Split, sel: Spl
     }
 
 
-def select_rank(nmae: Callable, features: np.ndarray, sel: Split, ranks) -> tuple[dict, str]:
+def select_rank(per_game: Callable, features: np.ndarray, sel: Split, ranks) -> tuple[dict, str]:
     """Mean NMAE of games under training conditions for each number r of removed directions.
 
     With several training conditions the directions are estimated without the condition a game is
@@ -623,8 +623,8 @@ def select_rank(nmae: Callable, features: np.ndarray, sel: Split, ranks) -> tupl
         for r in ranks:
             if r > u.shape[1]:
                 continue
-            per_game = np.asarray(nmae(nuisance_params(u, r, q, noise=0.0), sel)).mean(0)  # (G,)
-            per_r[r][mask] = per_game[mask]
+            scores = np.asarray(per_game(nuisance_params(u, r, q, noise=0.0), sel)).mean(0)  # (G,)
+            per_r[r][mask] = scores[mask]
     scores = {r: float(v.mean()) for r, v in per_r.items() if np.all(v > 0)}
     how = "leaving each training condition out" if b > 1 else "on the one training condition (in sample)"
     return scores, how

@@ -1,14 +1,9 @@
 """Gradients through the memory: the losses against references, check_grads over the whole chain
 (memory -> G -> forward kinematics -> Cartesian loss), finite at the edges, learning that learns,
-influence that finds a planted bad pair, and the study end to end."""
+influence that finds a planted bad pair (the study end to end: test_gradients_cli.py)."""
 
 import dataclasses
 import functools
-import json
-import subprocess
-import sys
-
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -123,13 +118,13 @@ def _edge_grads(generator):
                                                  jnp.zeros(mem.config.capacity), mem, target))
 
 
-@pytest.mark.parametrize("case", ["empty", "one", "full_reject", "full_ring"])
+@pytest.mark.parametrize("case", ["empty", "one", "full"])
 def test_gradients_finite_at_the_edges(decoder32, case):
     rng = np.random.default_rng(4)
     cap = 5
-    cfg = M.MemoryConfig(capacity=cap, key_dim=16, value_dim=2, full="ring" if case == "full_ring" else "reject")
+    cfg = M.MemoryConfig(capacity=cap, key_dim=16, value_dim=2)
     mem = M.init(cfg)
-    stored = {"empty": 0, "one": 1, "full_reject": 9, "full_ring": 9}[case]
+    stored = {"empty": 0, "one": 1, "full": 9}[case]  # 9 offered to 5 slots: the memory is full
     if stored:
         mem = M.acquire_many(mem, jnp.asarray(40 * rng.normal(size=(stored, 16)), jnp.float32),
                              jnp.asarray(rng.normal(size=(stored, 2)), jnp.float32))
@@ -235,26 +230,3 @@ def test_within_pose_directions_recover_the_nuisance_subspace():
 def test_bad_loss_name_is_a_clear_error():
     with pytest.raises(InputError, match="loss must be one of"):
         GR.error_fn("huber")
-
-
-def test_gradients_quick_end_to_end(tmp_path):
-    out = tmp_path / "grad"
-    proc = subprocess.run([sys.executable, "-m", "scripts.cli", "gradients", "--quick", "--quiet", "--out", str(out)],
-                          capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    r = json.loads((out / "gradients.json").read_text())
-    for name in ("paper", "default"):
-        st = r["studies"][name]
-        t = st["temperature"]["losses"]["joint"]
-        loss = np.asarray(t["train_loss"])
-        assert np.all(np.isfinite(loss)) and loss.shape == (2, 25)
-        p = st["projection"]
-        for part in ("raw", "nuisance", "learned"):
-            assert 0.0 < p[part]["all"]["mean"] < 0.5
-    infl = r["influence"]
-    # measured: the gradient ranks the pairs better than chance
-    assert infl["p_lower_removing_most_harmful"] > infl["p_lower_removing_random"]
-    assert infl["spearman_predicted_vs_actual"] > 0.2
-    for name in ("temperature.png", "projection.png", "influence.png"):
-        img = cv2.imread(str(out / name))
-        assert img is not None and img.std() > 10

@@ -250,18 +250,21 @@ def ensure(config: DatasetConfig, path: str | Path | None = None, progress: bool
            force: bool = False) -> tuple[Path, dict, bool]:
     """The dataset for ``config`` at ``path`` (default: the cache), built only if missing or made
     with other settings. Returns (path, arrays, built)."""
+    from oneshot.paths import build_lock
+
     config.validate()
     path = Path(path) if path is not None else default_path(config)
-    if path.exists() and not force:
-        try:
-            data = load(path)
-            if meta(data).get("config") == json.loads(json.dumps(config.to_json())):
-                return path, data, False
-        except InputError:
-            pass
     io._prepare_dir(path)
-    data = build(config, progress)
-    save(path, data)
+    with build_lock(path):
+        if path.exists() and not force:
+            try:
+                data = load(path)
+                if meta(data).get("config") == json.loads(json.dumps(config.to_json())):
+                    return path, data, False
+            except InputError:
+                pass
+        data = build(config, progress)
+        save(path, data)
     return path, data, True
 
 
