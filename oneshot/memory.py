@@ -366,10 +366,7 @@ def attend(memory: Memory, query: Array, log_scale: Array | None = None, slot_bi
     q = _check_last(cfg, query, "key_dim", "query")
     batch = q.shape[:-1]
     qp = _prepare_queries(memory, q.reshape(-1, cfg.key_dim), log_scale)
-    logits = _logits(memory, qp, memory.keys)
-    bias = _check_bias(cfg, slot_bias, logits.dtype)
-    if bias is not None:
-        logits = logits + bias
+    logits = _logits(memory, qp, memory.keys, _check_bias(cfg, slot_bias, qp.dtype))
     valid = jnp.broadcast_to(memory.valid, logits.shape)
     if cfg.top_k is not None and cfg.top_k < cfg.capacity:
         masked = jnp.where(valid, logits, _neg(logits.dtype))
@@ -620,15 +617,17 @@ def _prepare_queries(memory: Memory, q: Array, log_scale: Array | None) -> Array
     return q * jnp.exp(-ls)
 
 
-def _logits(memory: Memory, qp: Array, keys: Array) -> Array:
-    """(B, c) logits of prepared queries (B, n) against a block of keys (c, n)."""
+def _logits(memory: Memory, qp: Array, keys: Array, bias: Array | None = None) -> Array:
+    """(B, c) logits of prepared queries (B, n) against a block of keys (c, n), plus the block's
+    slot bias (c,) when given."""
     cfg = memory.config
     if cfg.similarity == "cosine":
         if cfg.center_keys:
             keys = keys - key_mean(memory)
         keys = _normalise(keys)
     # K q'^T rather than q' K^T: XLA:CPU lowers the latter to a slow loop for a single query
-    return _dot(cfg, keys, qp.T).T
+    logits = _dot(cfg, keys, qp.T).T
+    return logits if bias is None else logits + bias
 
 
 class _Softmax(NamedTuple):
@@ -700,9 +699,7 @@ def _scan_keys(memory: Memory, qp: Array, bias: Array | None = None):
 
 def _fold_softmax(memory: Memory, st: _Softmax, qp: Array, keys: Array, values: Array, valid: Array,
                   bias: Array | None = None) -> _Softmax:
-    logits = _logits(memory, qp, keys)
-    if bias is not None:
-        logits = logits + bias
+    logits = _logits(memory, qp, keys, bias)
     neg = _neg(logits.dtype)
     safe = jnp.where(valid, logits, neg)
     mx = jnp.maximum(st.mx, jnp.max(safe, axis=-1))
@@ -715,9 +712,7 @@ def _fold_softmax(memory: Memory, st: _Softmax, qp: Array, keys: Array, values: 
 
 def _fold_topk(memory: Memory, st: _TopK, qp: Array, keys: Array, values: Array, valid: Array,
                bias: Array | None = None) -> _TopK:
-    logits = _logits(memory, qp, keys)
-    if bias is not None:
-        logits = logits + bias
+    logits = _logits(memory, qp, keys, bias)
     neg = _neg(logits.dtype)
     safe = jnp.where(valid, logits, neg)
     kc = min(st.logits.shape[1], keys.shape[0])

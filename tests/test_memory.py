@@ -529,3 +529,32 @@ def test_query_centring_adapts_to_a_shifted_room():
     err_adapted = _quality(observe(adaptive, room_b), room_b, latents)[0]
     assert err_keyed > 1.5 * err_home
     assert err_adapted < 0.7 * err_keyed and err_adapted < 1.25 * err_home
+
+
+@pytest.mark.parametrize("options", [dict(), dict(chunk=4), dict(top_k=3, chunk=5)], ids=str)
+def test_slot_bias_weights_pairs_as_numpy_and_minus_inf_removes_them(options):
+    """softmax(s / d + b) V: the bias multiplies pair i's weight by exp(b_i), in use and attend,
+    through chunked and top-k folds; b_i = -inf is the memory without pair i."""
+    rng = np.random.default_rng(21)
+    cap, n, m, count = 12, 6, 2, 9
+    with jax.enable_x64(True):
+        mem, keys, values = filled(rng, cap, n, m, count, dtype="float64", **options)
+        q = rng.normal(size=(4, n))
+        b = np.concatenate([rng.normal(size=count), rng.normal(size=cap - count) * 100])  # empty slots stay empty
+        d = n ** (1 / 3)
+        logits = q @ keys.T / d + b[:count]
+        if "top_k" in options:
+            kth = np.sort(logits, -1)[:, -options["top_k"]][:, None]
+            logits = np.where(logits >= kth, logits, -np.inf)
+        w = np.exp(logits - logits.max(-1, keepdims=True))
+        ref = (w / w.sum(-1, keepdims=True)) @ values
+        np.testing.assert_allclose(M.use(mem, q, slot_bias=jnp.asarray(b)), ref, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(M.attend(mem, q, slot_bias=jnp.asarray(b)).value, ref, rtol=1e-10, atol=1e-12)
+        removed = np.zeros(cap)
+        removed[2] = -np.inf
+        keep = np.arange(count) != 2
+        ref2, _ = np_attention(q, keys[keep], values[keep], np.ones(count - 1, bool), d,
+                               top_k=options.get("top_k"))
+        np.testing.assert_allclose(M.use(mem, q, slot_bias=jnp.asarray(removed)), ref2, rtol=1e-10, atol=1e-12)
+    with pytest.raises(InputError, match=r"slot_bias must have shape \(capacity,\) = \(12,\)"):
+        M.use(mem, q, slot_bias=jnp.zeros(5))
