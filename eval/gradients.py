@@ -99,20 +99,10 @@ def answer_fn(config: M.MemoryConfig) -> Callable:
     "A", "B" (the key transform); ACQUIRE stores the k transformed pairs, USE answers."""
 
     def answer(params: dict, keys: Array, values: Array, queries: Array) -> Array:
-        cfg = dataclasses.replace(config, capacity=keys.shape[0])
-        mem = M.acquire_many(M.init(cfg), transform(params, keys), values)
-        if cfg.center_queries:
-            mem = M.observe(mem, transform(params, queries).reshape(-1, cfg.key_dim))
-        return M.use(mem, transform(params, queries), log_scale=params.get("log_scale"))
+        return trials.memory_answer(config, transform(params, keys), values, transform(params, queries),
+                                    log_scale=params.get("log_scale"))
 
     return answer
-
-
-def method_of(config: M.MemoryConfig, params: dict) -> trials.Method:
-    """The memory with fixed (learned) params as a ``trials`` method."""
-    fn = answer_fn(config)
-    frozen = jax.tree.map(jnp.asarray, params)
-    return lambda keys, values, queries: fn(frozen, keys, values, queries)
 
 
 class Split(NamedTuple):
@@ -282,20 +272,18 @@ def influence(config: M.MemoryConfig, generator: Callable, error: Callable, keys
        "keys": (P, n) dL/dk_i, "values": (P, m) dL/dv_i,
        "removed": (P,) the loss with pair i really removed}.
     """
-    cfg = dataclasses.replace(config, capacity=keys.shape[0])
     p = keys.shape[0]
 
     def loss(bias, k, v):
-        mem = M.acquire_many(M.init(cfg), k, v)
+        mem = M.of_pairs(config, k, v)
         return losses.imitation_loss(mem, generator, error, queries, targets, slot_bias=bias)
 
     value, (g_b, g_k, g_v) = jax.value_and_grad(loss, argnums=(0, 1, 2))(jnp.zeros(p, keys.dtype), keys, values)
-    cfg_less = dataclasses.replace(config, capacity=max(p - 1, 1))
 
     def without(i):
         j = jnp.arange(p - 1)
         idx = jnp.where(j < i, j, j + 1)
-        mem = M.acquire_many(M.init(cfg_less), keys[idx], values[idx])
+        mem = M.of_pairs(config, keys[idx], values[idx])
         return losses.imitation_loss(mem, generator, error, queries, targets)
 
     removed = jax.vmap(without)(jnp.arange(p)) if p > 1 else jnp.full((1,), jnp.nan)
@@ -304,8 +292,7 @@ def influence(config: M.MemoryConfig, generator: Callable, error: Callable, keys
 
 def query_jacobian(config: M.MemoryConfig, generator: Callable, keys: Array, values: Array, query: Array) -> Array:
     """(10, n) d pose / d query of the answered pose G(A(q, K, V)) at one query (n,)."""
-    cfg = dataclasses.replace(config, capacity=keys.shape[0])
-    mem = M.acquire_many(M.init(cfg), keys, values)
+    mem = M.of_pairs(config, keys, values)
     return jax.jacrev(lambda q: losses.answer(mem, generator, q))(query)
 
 
@@ -405,7 +392,7 @@ def run(out_dir: str | Path = "runs/gradients", cfg: GradientsConfig = Gradients
         log=print) -> dict:
     """The study on the embedded defaults; writes ``gradients.json`` and PNG figures into ``out_dir``."""
     from eval import demo as D
-    from eval.game import PoolSpec, ensure_dataset, ensure_generator
+    from eval.game import PoolSpec, ensure_dataset, ensure_generator, pool_conditions
     from oneshot import io
     from oneshot.extractor import load_extractor
     from robots.scene import World, WorldConfig
@@ -470,7 +457,7 @@ def run(out_dir: str | Path = "runs/gradients", cfg: GradientsConfig = Gradients
         figs = [F.temperature_figure(results, out_dir / "temperature.png"),
                 F.projection_figure(results, out_dir / "projection.png")]
         g = 0
-        conds = _conditions(test_spec)
+        conds = pool_conditions(test_spec)
         cond = conds[int(infl_games.condition[g])][0]
         teach = infl_games.teach[g]
         images = world.render(test_pools[h].poses[teach], cond, takes=np.zeros(len(teach), int))
@@ -480,12 +467,6 @@ def run(out_dir: str | Path = "runs/gradients", cfg: GradientsConfig = Gradients
     io.write_json(out_dir / "gradients.json", _jsonable(results))
     log(f"wrote {out_dir / 'gradients.json'}, " + ", ".join(str(f) for f in figs))
     return results
-
-
-def _conditions(spec):
-    from eval.game import pool_conditions
-
-    return pool_conditions(spec)
 
 
 def _jsonable(x):

@@ -80,15 +80,21 @@ def draw_games(pool: FeaturePool, n_games: int, n_teach: int, n_test: int, seed:
                  test=perm[:, n_teach:n_teach + n_test])
 
 
+def memory_answer(config: M.MemoryConfig, keys: Array, values: Array, queries: Array,
+                  log_scale: Array | None = None) -> Array:
+    """ACQUIRE the k pairs (keys (k, n), values (k, m)), then USE on the queries (..., n); with
+    query centring the queries are observed first. ``log_scale`` overrides the config's d (or t)."""
+    mem = M.of_pairs(config, keys, values)
+    if config.center_queries:
+        mem = M.observe(mem, queries.reshape(-1, queries.shape[-1]))
+    return M.use(mem, queries, log_scale=log_scale)
+
+
 def memory_method(config: M.MemoryConfig) -> Method:
     """The attention memory as a method: ACQUIRE the k pairs, then USE on the queries."""
 
     def method(keys: Array, values: Array, queries: Array) -> Array:
-        cfg = dataclasses.replace(config, capacity=keys.shape[0])
-        mem = M.acquire_many(M.init(cfg), keys, values)
-        if cfg.center_queries:
-            mem = M.observe(mem, queries.reshape(-1, queries.shape[-1]))
-        return M.use(mem, queries)
+        return memory_answer(config, keys, values, queries)
 
     return method
 

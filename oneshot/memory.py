@@ -449,6 +449,17 @@ def _write(memory: Memory, slot: Array, key: Array, value: Array, store: Array) 
                                written=memory.written + store.astype(jnp.int32))
 
 
+def of_pairs(config: MemoryConfig, keys: Array, values: Array) -> Memory:
+    """A memory of exactly these B pairs: ``config`` with capacity B, the pairs ACQUIREd in order.
+
+    Args:
+      config: the options (its capacity is replaced by B).
+      keys: (B, n); values: (B, m).
+    """
+    cfg = dataclasses.replace(config, capacity=keys.shape[0])
+    return acquire_many(init(cfg), keys, values)
+
+
 def acquire_many(memory: Memory, keys: Array, values: Array) -> Memory:
     """ACQUIRE a batch of pairs, as if one at a time in order.
 
