@@ -62,6 +62,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array, lax
 
+from oneshot import cpu_kernel
 from oneshot.errors import InputError
 from oneshot.io import read_npz, write_npz
 
@@ -343,8 +344,11 @@ def use(memory: Memory, query: Array, log_scale: Array | None = None, slot_bias:
     q = _check_last(cfg, query, "key_dim", "query")
     batch = q.shape[:-1]
     qp = _prepare_queries(memory, q.reshape(-1, cfg.key_dim), log_scale)
-    state = _scan_keys(memory, qp, _check_bias(cfg, slot_bias, qp.dtype))
-    value = _finish(cfg, state, memory.values.dtype)
+    bias = _check_bias(cfg, slot_bias, qp.dtype)
+    if bias is None and _kernel_applies(memory, qp):
+        value = _kernel_answer(memory, qp)
+    else:
+        value = _finish(cfg, _scan_keys(memory, qp, bias), memory.values.dtype)
     return value.reshape(batch + (cfg.value_dim,))
 
 
@@ -366,7 +370,7 @@ def attend(memory: Memory, query: Array, log_scale: Array | None = None, slot_bi
     q = _check_last(cfg, query, "key_dim", "query")
     batch = q.shape[:-1]
     qp = _prepare_queries(memory, q.reshape(-1, cfg.key_dim), log_scale)
-    logits = _logits(memory, qp, memory.keys, _check_bias(cfg, slot_bias, qp.dtype))
+    logits = _logits(cfg, qp, memory.keys, _key_centre(memory), _check_bias(cfg, slot_bias, qp.dtype))
     valid = jnp.broadcast_to(memory.valid, logits.shape)
     if cfg.top_k is not None and cfg.top_k < cfg.capacity:
         masked = jnp.where(valid, logits, _neg(logits.dtype))
@@ -628,13 +632,19 @@ def _prepare_queries(memory: Memory, q: Array, log_scale: Array | None) -> Array
     return q * jnp.exp(-ls)
 
 
-def _logits(memory: Memory, qp: Array, keys: Array, bias: Array | None = None) -> Array:
-    """(B, c) logits of prepared queries (B, n) against a block of keys (c, n), plus the block's
-    slot bias (c,) when given."""
+def _key_centre(memory: Memory) -> Array | None:
+    """What the key side of the similarity subtracts: mu_K for centred cosine, else None (for the
+    dot product the key side of centring is a constant per query, which softmax ignores)."""
     cfg = memory.config
+    return key_mean(memory) if cfg.similarity == "cosine" and cfg.center_keys else None
+
+
+def _logits(cfg: MemoryConfig, qp: Array, keys: Array, centre: Array | None, bias: Array | None = None) -> Array:
+    """(B, c) logits of prepared queries (B, n) against a block of keys (c, n), with the key
+    centre of :func:`_key_centre`, plus the block's slot bias (c,) when given."""
     if cfg.similarity == "cosine":
-        if cfg.center_keys:
-            keys = keys - key_mean(memory)
+        if centre is not None:
+            keys = keys - centre
         keys = _normalise(keys)
     # K q'^T rather than q' K^T: XLA:CPU lowers the latter to a slow loop for a single query
     logits = _dot(cfg, keys, qp.T).T
@@ -671,10 +681,15 @@ def _check_bias(cfg: MemoryConfig, bias: Array | None, dtype) -> Array | None:
 
 
 def _scan_keys(memory: Memory, qp: Array, bias: Array | None = None):
-    """Fold blocks of keys into an online-softmax (or top-k) state; one block when small.
+    """Fold blocks of the memory's keys into an online-softmax (or top-k) state; one block when small.
 
     ``bias`` (C,) is added to the logits of each slot (None: no bias)."""
-    cfg = memory.config
+    return _scan(memory.config, memory.keys, memory.values, memory.valid, _key_centre(memory), qp, bias)
+
+
+def _scan(cfg: MemoryConfig, all_keys: Array, all_values: Array, all_valid: Array, centre: Array | None,
+          qp: Array, bias: Array | None = None):
+    """:func:`_scan_keys` on the arrays it reads (keys (C, n), values (C, m), valid (C,), centre)."""
     b = qp.shape[0]
     chunk = _chunk_size(cfg, b)
     n_full, rem = divmod(cfg.capacity, chunk)
@@ -688,42 +703,42 @@ def _scan_keys(memory: Memory, qp: Array, bias: Array | None = None):
         fold = _fold_topk
 
     def block(start, size):
-        keys = lax.dynamic_slice_in_dim(memory.keys, start, size)
-        values = lax.dynamic_slice_in_dim(memory.values, start, size)
-        valid = lax.dynamic_slice_in_dim(memory.valid, start, size)
+        keys = lax.dynamic_slice_in_dim(all_keys, start, size)
+        values = lax.dynamic_slice_in_dim(all_values, start, size)
+        valid = lax.dynamic_slice_in_dim(all_valid, start, size)
         b = None if bias is None else lax.dynamic_slice_in_dim(bias, start, size)
         return keys, values, valid, b
 
     if n_full == 1 and rem == 0:
-        return fold(memory, state, qp, memory.keys, memory.values, memory.valid, bias)
+        return fold(cfg, centre, state, qp, all_keys, all_values, all_valid, bias)
     if n_full > 0:
         def body(st, i):
-            return fold(memory, st, qp, *block(i * chunk, chunk)), None
+            return fold(cfg, centre, st, qp, *block(i * chunk, chunk)), None
 
         state, _ = lax.scan(body, state, jnp.arange(n_full, dtype=jnp.int32))
     if rem:
         start = n_full * chunk
-        state = fold(memory, state, qp, memory.keys[start:], memory.values[start:], memory.valid[start:],
+        state = fold(cfg, centre, state, qp, all_keys[start:], all_values[start:], all_valid[start:],
                      None if bias is None else bias[start:])
     return state
 
 
-def _fold_softmax(memory: Memory, st: _Softmax, qp: Array, keys: Array, values: Array, valid: Array,
-                  bias: Array | None = None) -> _Softmax:
-    logits = _logits(memory, qp, keys, bias)
+def _fold_softmax(cfg: MemoryConfig, centre: Array | None, st: _Softmax, qp: Array, keys: Array, values: Array,
+                  valid: Array, bias: Array | None = None) -> _Softmax:
+    logits = _logits(cfg, qp, keys, centre, bias)
     neg = _neg(logits.dtype)
     safe = jnp.where(valid, logits, neg)
     mx = jnp.maximum(st.mx, jnp.max(safe, axis=-1))
     p = jnp.where(valid, jnp.exp(safe - mx[:, None]), 0.0)
     alpha = jnp.exp(st.mx - mx)
     s = st.s * alpha + jnp.sum(p, axis=-1)
-    acc = st.acc * alpha[:, None] + _dot(memory.config, p, values)
+    acc = st.acc * alpha[:, None] + _dot(cfg, p, values)
     return _Softmax(mx, s, acc)
 
 
-def _fold_topk(memory: Memory, st: _TopK, qp: Array, keys: Array, values: Array, valid: Array,
-               bias: Array | None = None) -> _TopK:
-    logits = _logits(memory, qp, keys, bias)
+def _fold_topk(cfg: MemoryConfig, centre: Array | None, st: _TopK, qp: Array, keys: Array, values: Array,
+               valid: Array, bias: Array | None = None) -> _TopK:
+    logits = _logits(cfg, qp, keys, centre, bias)
     neg = _neg(logits.dtype)
     safe = jnp.where(valid, logits, neg)
     kc = min(st.logits.shape[1], keys.shape[0])
@@ -751,6 +766,79 @@ def _finish(cfg: MemoryConfig, state, dtype) -> Array:
     nonempty = state.s > 0
     value = state.acc / jnp.where(nonempty, state.s, 1.0)[:, None]
     return jnp.where(nonempty[:, None], value, jnp.asarray(cfg.prior_value, dtype))
+
+
+# ---------------------------------------------------------------------------------------------
+# The fused CPU kernel (oneshot.cpu_kernel) for small batches; XLA under vmap and for derivatives.
+
+
+def _kernel_applies(memory: Memory, qp: Array) -> bool:
+    """Whether USE of these prepared queries goes to the fused CPU kernel (decided at trace time)."""
+    cfg = memory.config
+    if (cfg.top_k is not None and cfg.top_k < cfg.capacity) or qp.shape[0] > cpu_kernel.MAX_BATCH:
+        return False
+    if memory.keys.dtype != jnp.float32 or memory.values.dtype != jnp.float32 or qp.dtype != jnp.float32:
+        return False
+    if cfg.similarity == "dot" and cfg.capacity * cfg.key_dim > cpu_kernel.MAX_DOT_FLOATS:
+        return False  # keys far beyond the caches: XLA's multi-threaded matrix product streams them faster
+    return jax.default_backend() == "cpu" and cpu_kernel.available()
+
+
+def _kernel_mode(cfg: MemoryConfig) -> str:
+    return "dot" if cfg.similarity == "dot" else ("cosine_centred" if cfg.center_keys else "cosine")
+
+
+def _kernel_answer(memory: Memory, qp: Array) -> Array:
+    """(B, m) answers through the kernel; only the arrays it reads enter (so jit drops the rest)."""
+    cfg = memory.config
+    centre = _key_centre(memory)
+    centre = np.zeros((cfg.key_dim,), np.float32) if centre is None else centre  # a literal, no XLA op
+    return _kernel_pairs(cfg, memory.keys, memory.values, memory.valid, centre, qp)
+
+
+def _xla_pairs(cfg: MemoryConfig, keys: Array, values: Array, valid: Array, centre: Array, qp: Array) -> Array:
+    """What the kernel computes, on the XLA path."""
+    state = _scan(cfg, keys, values, valid, centre if _kernel_mode(cfg) == "cosine_centred" else None, qp)
+    return _finish(cfg, state, values.dtype)
+
+
+def _kernel_call(cfg: MemoryConfig, keys, values, valid, centre, qp) -> Array:
+    prior = np.asarray(cfg.prior_value, np.float32)
+    return cpu_kernel.attend(keys, values, valid, qp, centre, prior, _kernel_mode(cfg), _NORM_EPS)
+
+
+@functools.partial(jax.custom_batching.custom_vmap)
+def _kernel_unbatched(cfg_box, keys, values, valid, centre, qp):
+    return _kernel_call(cfg_box.config, keys, values, valid, centre, qp)
+
+
+@_kernel_unbatched.def_vmap
+def _kernel_vmap_rule(axis_size, in_batched, cfg_box, *arrays):
+    # A batch of memories or of query sets: XLA's batched matrix products, not a loop of kernels.
+    axes = [0 if b else None for b in in_batched[1:]]
+    fn = functools.partial(_xla_pairs, cfg_box.config)
+    return jax.vmap(fn, in_axes=axes, axis_size=axis_size)(*arrays), True
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _kernel_pairs(cfg: MemoryConfig, keys, values, valid, centre, qp) -> Array:
+    return lax.platform_dependent(keys, values, valid, centre, qp,
+                                  cpu=lambda *a: _kernel_unbatched(_ConfigBox(cfg), *a),
+                                  default=functools.partial(_xla_pairs, cfg))
+
+
+@_kernel_pairs.defjvp
+def _kernel_pairs_jvp(cfg, primals, tangents):
+    # Derivatives (and their primal) come from the XLA path, which computes the same function.
+    return jax.jvp(functools.partial(_xla_pairs, cfg), primals, tangents)
+
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=[], meta_fields=["config"])
+@dataclasses.dataclass(frozen=True)
+class _ConfigBox:
+    """A static config as an (array-less) pytree, so that custom_vmap can carry it."""
+
+    config: MemoryConfig
 
 
 def _nearest_slot(memory: Memory, key: Array) -> Array:
