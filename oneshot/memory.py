@@ -325,7 +325,11 @@ def observe(memory: Memory, queries: Array) -> Memory:
     )
 
 
-def use(memory: Memory, query: Array, log_scale: Array | None = None, slot_bias: Array | None = None) -> Array:
+IMPLEMENTATIONS = (None, "xla", "cpu_kernel")
+
+
+def use(memory: Memory, query: Array, log_scale: Array | None = None, slot_bias: Array | None = None,
+        implementation: str | None = None) -> Array:
     """The memory's answer A(q, K, V) = softmax(s(q, K) / d) V over the stored pairs.
 
     Args:
@@ -336,16 +340,25 @@ def use(memory: Memory, query: Array, log_scale: Array | None = None, slot_bias:
       slot_bias: (C,) log-weights b added to the logits, softmax(s / d + b): pair i counts
         exp(b_i) times. Zeros give the plain answer, and the gradient with respect to b at zero
         is each pair's influence (how the answer moves as the pair is weighted up or removed).
+      implementation: None (automatic): the fused CPU kernel (:mod:`oneshot.cpu_kernel`) where it
+        applies (CPU, float32, at most ``cpu_kernel.MAX_BATCH`` queries, no top-k, no slot bias;
+        XLA under ``vmap`` and for derivatives), XLA otherwise; "xla": always XLA; "cpu_kernel":
+        the kernel, or an error saying why it does not apply.
 
     Returns:
       (..., m) the answer; the config's prior where the memory is empty (never NaN).
     """
     cfg = memory.config
+    if implementation not in IMPLEMENTATIONS:
+        raise InputError(f"use: implementation must be one of {IMPLEMENTATIONS}, got {implementation!r}")
     q = _check_last(cfg, query, "key_dim", "query")
     batch = q.shape[:-1]
     qp = _prepare_queries(memory, q.reshape(-1, cfg.key_dim), log_scale)
     bias = _check_bias(cfg, slot_bias, qp.dtype)
-    if bias is None and _kernel_applies(memory, qp):
+    why_not = "a slot bias is given" if bias is not None else _kernel_refusal(memory, qp)
+    if implementation == "cpu_kernel" and why_not:
+        raise InputError(f"use: the CPU kernel does not apply: {why_not}")
+    if implementation != "xla" and not why_not:
         value = _kernel_answer(memory, qp)
     else:
         value = _finish(cfg, _scan_keys(memory, qp, bias), memory.values.dtype)
@@ -772,16 +785,24 @@ def _finish(cfg: MemoryConfig, state, dtype) -> Array:
 # The fused CPU kernel (oneshot.cpu_kernel) for small batches; XLA under vmap and for derivatives.
 
 
-def _kernel_applies(memory: Memory, qp: Array) -> bool:
-    """Whether USE of these prepared queries goes to the fused CPU kernel (decided at trace time)."""
+def _kernel_refusal(memory: Memory, qp: Array) -> str:
+    """Why USE of these prepared queries does not go to the fused CPU kernel ("" if it does);
+    decided at trace time."""
     cfg = memory.config
-    if (cfg.top_k is not None and cfg.top_k < cfg.capacity) or qp.shape[0] > cpu_kernel.MAX_BATCH:
-        return False
+    if cfg.top_k is not None and cfg.top_k < cfg.capacity:
+        return "top_k is set"
+    if qp.shape[0] > cpu_kernel.MAX_BATCH:
+        return f"{qp.shape[0]} queries > cpu_kernel.MAX_BATCH = {cpu_kernel.MAX_BATCH}"
     if memory.keys.dtype != jnp.float32 or memory.values.dtype != jnp.float32 or qp.dtype != jnp.float32:
-        return False
+        return "the memory is not float32"
     if cfg.similarity == "dot" and cfg.capacity * cfg.key_dim > cpu_kernel.MAX_DOT_FLOATS:
-        return False  # keys far beyond the caches: XLA's multi-threaded matrix product streams them faster
-    return jax.default_backend() == "cpu" and cpu_kernel.available()
+        # keys far beyond the caches: XLA's multi-threaded matrix product streams them faster
+        return f"dot product over capacity x key_dim > cpu_kernel.MAX_DOT_FLOATS = {cpu_kernel.MAX_DOT_FLOATS}"
+    if jax.default_backend() != "cpu":
+        return f"the default backend is {jax.default_backend()}"
+    if not cpu_kernel.available():
+        return cpu_kernel.status()["why"]
+    return ""
 
 
 def _kernel_mode(cfg: MemoryConfig) -> str:

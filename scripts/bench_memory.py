@@ -30,6 +30,7 @@ FULL_COUNTS = [10, 100, 1_000, 10_000, 100_000, 1_000_000]
 FULL_BATCHES = [1, 16, 256, 4096]
 QUICK_COUNTS = [10, 1_000, 10_000, 100_000]
 QUICK_BATCHES = [1, 64, 1024]
+SIMILARITY_CONFIGS = {"dot": {}, "cosine-centred": {"similarity": "cosine", "temperature": 0.01, "center_keys": True}}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -40,6 +41,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--batches", type=int, nargs="+", help="query batch sizes (default 1 ... 4,096)")
     p.add_argument("--key-dim", type=int, default=384, help="n, feature size")
     p.add_argument("--value-dim", type=int, default=2, help="m, latent size")
+    p.add_argument("--similarity", nargs="+", default=["dot"], choices=list(SIMILARITY_CONFIGS),
+                   help="memory configs: dot (the paper's rule) and/or cosine-centred (the demo's default)")
+    p.add_argument("--sync-dispatch", action="store_true",
+                   help="run CPU computations inline in the calling thread (jax_cpu_enable_async_dispatch=False)")
     p.add_argument("--precision", nargs="+", default=["highest"], choices=["default", "high", "highest"],
                    help="matrix-product precision(s) of USE (GPUs: default = TF32)")
     p.add_argument("--max-logits", type=int, default=1 << 26, help="chunking threshold of USE (logits at once)")
@@ -125,7 +130,13 @@ def use_cost(count: int, batch: int, n: int, m: int) -> tuple[float, float]:
     return flops, nbytes
 
 
-def numpy_use(keys, values, valid, q, d):
+def numpy_use(keys, values, valid, q, d, cosine_centred=False):
+    if cosine_centred:  # keys centred on the mean of the valid keys, both sides normalised
+        mu = keys[valid].mean(axis=0)
+        keys = keys - mu
+        keys = keys / np.sqrt((keys * keys).sum(axis=1, keepdims=True) + 1e-12)
+        q = q - mu
+        q = q / np.sqrt((q * q).sum(axis=1, keepdims=True) + 1e-12)
     logits = (q / np.float32(d)) @ keys.T
     logits = np.where(valid, logits, -np.inf)
     mx = logits.max(axis=1, keepdims=True)
@@ -133,9 +144,11 @@ def numpy_use(keys, values, valid, q, d):
     return (p @ values) / p.sum(axis=1, keepdims=True)
 
 
-def build_memory(jax, jnp, M, count: int, n: int, m: int, precision: str, max_logits: int, seed: int = 0):
+def build_memory(jax, jnp, M, count: int, n: int, m: int, precision: str, max_logits: int, seed: int = 0,
+                 similarity: str = "dot"):
     """A full memory of ``count`` random DINO-like pairs (norm ~40), filled through acquire_many."""
-    cfg = M.MemoryConfig(capacity=count, key_dim=n, value_dim=m, precision=precision, max_logits=max_logits)
+    cfg = M.MemoryConfig(capacity=count, key_dim=n, value_dim=m, precision=precision, max_logits=max_logits,
+                         **SIMILARITY_CONFIGS[similarity])
     key = jax.random.PRNGKey(seed)
     common = 33.0 * jax.random.normal(jax.random.fold_in(key, 0), (n,)) / math.sqrt(n)
     fill = jax.jit(lambda k: (common + 22.0 * jax.random.normal(k, (count, n)) / math.sqrt(n),
@@ -146,8 +159,15 @@ def build_memory(jax, jnp, M, count: int, n: int, m: int, precision: str, max_lo
     return jax.block_until_ready(mem)
 
 
-def bench_use(jax, jnp, M, args, machine, counts, batches, precision, case_seconds, numpy_seconds, min_time):
+def bench_use(jax, jnp, M, args, machine, counts, batches, precision, case_seconds, numpy_seconds, min_time,
+              similarity="dot"):
+    """USE rows. Where the fused CPU kernel serves a row, the XLA path is timed beside it, and so is
+    the dispatch floor: a jitted function of the same (memory, queries) that computes nothing."""
+    from oneshot import cpu_kernel
+
     rows = []
+    xla_use = jax.jit(lambda mem, q: M.use(mem, q, implementation="xla"))
+    floor = jax.jit(lambda mem, q: jnp.zeros((q.shape[0], m), q.dtype))
     n, m = args.key_dim, args.value_dim
     peak = machine["matmul_flops"][precision]
     bw = machine["read_bandwidth"]
@@ -159,12 +179,13 @@ def bench_use(jax, jnp, M, args, machine, counts, batches, precision, case_secon
             for b in batches:
                 rows.append({"pairs": count, "batch": b, "precision": precision, "skipped": "memory too large for --case-seconds"})
             continue
-        mem = build_memory(jax, jnp, M, count, n, m, precision, args.max_logits)
+        mem = build_memory(jax, jnp, M, count, n, m, precision, args.max_logits, similarity=similarity)
         centre = jax.jit(M.key_mean)(mem)
         host = None
         for b in batches:
             flops, nbytes = use_cost(count, b, n, m)
-            row = {"pairs": count, "batch": b, "precision": precision, "flops": flops, "bytes": nbytes}
+            row = {"pairs": count, "batch": b, "precision": precision, "similarity": similarity,
+                   "flops": flops, "bytes": nbytes}
             if flops / peak > case_seconds:
                 row["skipped"] = f"estimated {flops / peak:.1f} s > --case-seconds"
                 rows.append(row)
@@ -182,6 +203,14 @@ def bench_use(jax, jnp, M, args, machine, counts, batches, precision, case_secon
                        bytes_per_s=nbytes / sec, bandwidth_fraction=nbytes / sec / bw,
                        roofline_s=roof, roofline_fraction=roof / sec,
                        chunked=b * count > args.max_logits)
+            kernel = cpu_kernel.TARGET in use.lower(mem, q).as_text()
+            row["implementation"] = "cpu_kernel" if kernel else "xla"
+            if kernel:
+                xla_use(mem, q).block_until_ready()
+                tx = time_calls(lambda: xla_use(mem, q).block_until_ready(), min_time)
+                row.update(xla_latency_s=tx["median_s"], speedup_vs_xla=tx["median_s"] / sec)
+                floor(mem, q).block_until_ready()
+                row["dispatch_floor_s"] = time_calls(lambda: floor(mem, q).block_until_ready(), min_time)["median_s"]
             est_np = flops / np_peak * 1.5 + 2e-8 * b * count
             if est_np > numpy_seconds or b * count > (1 << 28):
                 row["numpy"] = f"skipped (estimated {est_np:.2g} s > {numpy_seconds} s)"
@@ -189,10 +218,11 @@ def bench_use(jax, jnp, M, args, machine, counts, batches, precision, case_secon
                 if host is None:
                     host = (np.asarray(mem.keys), np.asarray(mem.values), np.asarray(mem.valid), math.exp(float(mem.log_scale)))
                 qh = np.asarray(q)
-                ref = numpy_use(host[0], host[1], host[2], qh, host[3])
+                cc = similarity == "cosine-centred"
+                ref = numpy_use(host[0], host[1], host[2], qh, host[3], cc)
                 got = np.asarray(use(mem, q))
                 row["max_abs_diff_vs_numpy"] = float(np.max(np.abs(got - ref)))
-                tn = time_calls(lambda: numpy_use(host[0], host[1], host[2], qh, host[3]), min_time, min_calls=2)
+                tn = time_calls(lambda: numpy_use(host[0], host[1], host[2], qh, host[3], cc), min_time, min_calls=2)
                 row["numpy_latency_s"] = tn["median_s"]
                 row["speedup_vs_numpy"] = tn["median_s"] / sec
             rows.append(row)
@@ -304,19 +334,32 @@ def print_report(result: dict) -> None:
           + ", ".join(f"{k} {fmt_si(v, 'B/s')}" for k, v in mc["bandwidth_probes"].items())
           + f"); numpy matmul {fmt_si(mc['numpy_matmul_flops'], 'FLOP/s')}")
     print()
-    head = f"{'pairs':>9} {'batch':>5} {'prec':>7} {'compile':>8} {'latency':>10} {'queries/s':>11} {'FLOP/s':>13} {'%peak':>6} {'B/s':>11} {'%bw':>6} {'%roof':>6} {'numpy':>10} {'x numpy':>8}"
-    print("USE  (A(q, K, V) = softmax(q K^T / d) V, n = %d, m = %d)" % (result["key_dim"], result["value_dim"]))
+    head = (f"{'sim':>6} {'pairs':>9} {'batch':>5} {'prec':>7} {'impl':>6} {'compile':>8} {'latency':>10} {'queries/s':>11} "
+            f"{'FLOP/s':>13} {'%peak':>6} {'B/s':>11} {'%bw':>6} {'%roof':>6} {'numpy':>10} {'x numpy':>8} "
+            f"{'xla':>10} {'x xla':>6} {'floor':>9}")
+    print("USE  (A(q, K, V) = softmax(q K^T / d) V, n = %d, m = %d; sim: dot = the paper's rule, cos = cosine on "
+          "centred keys, t = 0.01)" % (result["key_dim"], result["value_dim"]))
+    print("impl: kernel = the fused CPU kernel, timed beside the XLA path ('xla'); floor = a jitted call of the "
+          "same (memory, queries) that computes nothing")
+    print(f"dispatch: {'sync (inline)' if result.get('sync_dispatch') else 'async (JAX default)'}; "
+          f"cpu kernel: {result.get('cpu_kernel')}")
     print(head)
     for r in result["use"]:
+        sim = "dot" if r.get("similarity", "dot") == "dot" else "cos"
         if "skipped" in r:
-            print(f"{r['pairs']:>9} {r['batch']:>5} {r['precision']:>7}  skipped: {r['skipped']}")
+            print(f"{sim:>6} {r['pairs']:>9} {r['batch']:>5} {r['precision']:>7}  skipped: {r['skipped']}")
             continue
         npy = fmt_time(r["numpy_latency_s"]) if "numpy_latency_s" in r else "skipped"
         sp = f"{r['speedup_vs_numpy']:.1f}" if "speedup_vs_numpy" in r else "-"
-        print(f"{r['pairs']:>9} {r['batch']:>5} {r['precision']:>7} {r['compile_s']:>7.2f}s {fmt_time(r['latency_s']):>10} "
+        impl = "kernel" if r.get("implementation") == "cpu_kernel" else "xla"
+        xla = fmt_time(r["xla_latency_s"]) if "xla_latency_s" in r else "-"
+        sx = f"{r['speedup_vs_xla']:.2f}" if "speedup_vs_xla" in r else "-"
+        fl = fmt_time(r["dispatch_floor_s"]) if "dispatch_floor_s" in r else "-"
+        print(f"{sim:>6} {r['pairs']:>9} {r['batch']:>5} {r['precision']:>7} {impl:>6} {r['compile_s']:>7.2f}s "
+              f"{fmt_time(r['latency_s']):>10} "
               f"{r['queries_per_s']:>11.3g} {fmt_si(r['flops_per_s'], 'FLOP/s'):>13} {100 * r['flops_fraction']:>5.1f}% "
               f"{fmt_si(r['bytes_per_s'], 'B/s'):>11} {100 * r['bandwidth_fraction']:>5.1f}% {100 * r['roofline_fraction']:>5.1f}% "
-              f"{npy:>10} {sp:>8}")
+              f"{npy:>10} {sp:>8} {xla:>10} {sx:>6} {fl:>9}")
     print()
     print(f"ACQUIRE (capacity {result['acquire'][0]['capacity']}, donated buffers; 'no donation' copies the memory)")
     print(f"{'config':>14} {'stored':>9} {'latency':>10} {'no donation':>12} {'compile':>8}")
@@ -334,8 +377,14 @@ def goals(result: dict) -> dict:
     rows = [r for r in result["use"] if "latency_s" in r]
     one = [r for r in rows if r["pairs"] == 1000 and r["batch"] == 1]
     if result["backend"] == "cpu" and one:
-        best = min(r["latency_s"] for r in one)
-        out["cpu_single_query_1000_pairs_under_50us"] = {"latency_us": best * 1e6, "met": best < 50e-6}
+        for r in one:
+            name = "cpu_single_query_1000_pairs_under_50us" + ("" if r.get("similarity", "dot") == "dot" else "_" + r["similarity"])
+            g = {"latency_us": r["latency_s"] * 1e6, "implementation": r.get("implementation", "xla"),
+                 "met": r["latency_s"] < 50e-6}
+            if "xla_latency_s" in r:
+                g.update(xla_latency_us=r["xla_latency_s"] * 1e6, dispatch_floor_us=r["dispatch_floor_s"] * 1e6,
+                         compute_us=(r["latency_s"] - r["dispatch_floor_s"]) * 1e6)
+            out[name] = g
     big = [r for r in rows if r["pairs"] == 1_000_000 and r["batch"] == 4096]
     if result["backend"] != "cpu" and big:
         r = max(big, key=lambda r: r["bandwidth_fraction"])
@@ -356,6 +405,9 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
+    if args.sync_dispatch:  # before the first computation creates the CPU client
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
+    from oneshot import cpu_kernel
     from oneshot import memory as M
     from oneshot.io import write_json
 
@@ -370,13 +422,15 @@ def main(argv=None) -> int:
         "device": getattr(dev, "device_kind", str(dev)), "backend": backend, "jax": jax.__version__,
         "numpy": np.__version__, "python": platform.python_version(), "cpu_count": os.cpu_count(),
         "quick": args.quick, "key_dim": args.key_dim, "value_dim": args.value_dim, "max_logits": args.max_logits,
+        "sync_dispatch": args.sync_dispatch, "cpu_kernel": cpu_kernel.status() if backend == "cpu" else None,
     }
     t0 = time.perf_counter()
     result["machine"] = measure_machine(jax, jnp, args.quick, args.precision)
     result["use"] = []
-    for p in args.precision:
-        result["use"] += bench_use(jax, jnp, M, args, result["machine"], counts, batches, p, case_seconds,
-                                   numpy_seconds, min_time)
+    for sim in args.similarity:
+        for p in args.precision:
+            result["use"] += bench_use(jax, jnp, M, args, result["machine"], counts, batches, p, case_seconds,
+                                       numpy_seconds, min_time, similarity=sim)
     capacity = args.acquire_capacity or max(c for c in counts if 4.0 * c * args.key_dim * 3 / result["machine"]["read_bandwidth"] <= case_seconds)
     result["acquire"], result["acquire_numpy"] = bench_acquire(jax, jnp, M, args, max(capacity, 1000), min_time)
     result["goals"] = goals(result)
