@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 TARGET = "oneshot_attend_f32"
 SOURCE = Path(__file__).with_name("csrc") / "attend_cpu.cc"
 MAX_BATCH = 8  # beyond this XLA's GEMM (one pass over K for the whole batch, all cores) wins
-MAX_DOT_FLOATS = 1 << 22  # dot product over more keys (16 MB): XLA's multi-threaded GEMV streams them faster
+MAX_DOT_FLOATS = 1 << 20  # dot product over more keys (4 MB): XLA's GEMV streams them as fast (measured at 10,000 x 384)
 MODES = {"dot": 0, "cosine": 1, "cosine_centred": 2}
 
 _lock = threading.Lock()

@@ -43,6 +43,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--value-dim", type=int, default=2, help="m, latent size")
     p.add_argument("--similarity", nargs="+", default=["dot"], choices=list(SIMILARITY_CONFIGS),
                    help="memory configs: dot (the paper's rule) and/or cosine-centred (the demo's default)")
+    p.add_argument("--stored-fraction", type=float, default=1.0,
+                   help="memories of capacity = count hold this fraction of it (a memory filling up); default full")
     p.add_argument("--sync-dispatch", action="store_true",
                    help="run CPU computations inline in the calling thread (jax_cpu_enable_async_dispatch=False)")
     p.add_argument("--precision", nargs="+", default=["highest"], choices=["default", "high", "highest"],
@@ -145,8 +147,9 @@ def numpy_use(keys, values, valid, q, d, cosine_centred=False):
 
 
 def build_memory(jax, jnp, M, count: int, n: int, m: int, precision: str, max_logits: int, seed: int = 0,
-                 similarity: str = "dot"):
-    """A full memory of ``count`` random DINO-like pairs (norm ~40), filled through acquire_many."""
+                 similarity: str = "dot", stored: int | None = None):
+    """A memory of capacity ``count`` holding ``stored`` (default ``count``) random DINO-like pairs
+    (norm ~40), filled through acquire_many."""
     cfg = M.MemoryConfig(capacity=count, key_dim=n, value_dim=m, precision=precision, max_logits=max_logits,
                          **SIMILARITY_CONFIGS[similarity])
     key = jax.random.PRNGKey(seed)
@@ -154,6 +157,8 @@ def build_memory(jax, jnp, M, count: int, n: int, m: int, precision: str, max_lo
     fill = jax.jit(lambda k: (common + 22.0 * jax.random.normal(k, (count, n)) / math.sqrt(n),
                               jax.random.uniform(jax.random.fold_in(k, 1), (count, m), minval=-1, maxval=1)))
     keys, values = fill(jax.random.fold_in(key, 1))
+    if stored is not None and stored < count:
+        keys, values = keys[:stored], values[:stored]
     mem = jax.jit(M.acquire_many, donate_argnums=0)(M.init(cfg), keys, values)
     del keys, values
     return jax.block_until_ready(mem)
@@ -179,12 +184,13 @@ def bench_use(jax, jnp, M, args, machine, counts, batches, precision, case_secon
             for b in batches:
                 rows.append({"pairs": count, "batch": b, "precision": precision, "skipped": "memory too large for --case-seconds"})
             continue
-        mem = build_memory(jax, jnp, M, count, n, m, precision, args.max_logits, similarity=similarity)
+        stored = max(1, round(args.stored_fraction * count))
+        mem = build_memory(jax, jnp, M, count, n, m, precision, args.max_logits, similarity=similarity, stored=stored)
         centre = jax.jit(M.key_mean)(mem)
         host = None
         for b in batches:
             flops, nbytes = use_cost(count, b, n, m)
-            row = {"pairs": count, "batch": b, "precision": precision, "similarity": similarity,
+            row = {"pairs": count, "stored": stored, "batch": b, "precision": precision, "similarity": similarity,
                    "flops": flops, "bytes": nbytes}
             if flops / peak > case_seconds:
                 row["skipped"] = f"estimated {flops / peak:.1f} s > --case-seconds"
@@ -341,6 +347,9 @@ def print_report(result: dict) -> None:
           "centred keys, t = 0.01)" % (result["key_dim"], result["value_dim"]))
     print("impl: kernel = the fused CPU kernel, timed beside the XLA path ('xla'); floor = a jitted call of the "
           "same (memory, queries) that computes nothing")
+    if result.get("stored_fraction", 1.0) < 1.0:
+        print(f"memories hold {result['stored_fraction']:g} of their capacity ('pairs' is the capacity; bytes and "
+              "FLOPs count all slots)")
     print(f"dispatch: {'sync (inline)' if result.get('sync_dispatch') else 'async (JAX default)'}; "
           f"cpu kernel: {result.get('cpu_kernel')}")
     print(head)
@@ -375,7 +384,7 @@ def print_report(result: dict) -> None:
 def goals(result: dict) -> dict:
     out = {}
     rows = [r for r in result["use"] if "latency_s" in r]
-    one = [r for r in rows if r["pairs"] == 1000 and r["batch"] == 1]
+    one = [r for r in rows if r["pairs"] == 1000 and r["batch"] == 1 and r.get("stored", 1000) == 1000]
     if result["backend"] == "cpu" and one:
         for r in one:
             name = "cpu_single_query_1000_pairs_under_50us" + ("" if r.get("similarity", "dot") == "dot" else "_" + r["similarity"])
@@ -422,7 +431,7 @@ def main(argv=None) -> int:
         "device": getattr(dev, "device_kind", str(dev)), "backend": backend, "jax": jax.__version__,
         "numpy": np.__version__, "python": platform.python_version(), "cpu_count": os.cpu_count(),
         "quick": args.quick, "key_dim": args.key_dim, "value_dim": args.value_dim, "max_logits": args.max_logits,
-        "sync_dispatch": args.sync_dispatch, "cpu_kernel": cpu_kernel.status() if backend == "cpu" else None,
+        "sync_dispatch": args.sync_dispatch, "stored_fraction": args.stored_fraction, "cpu_kernel": cpu_kernel.status() if backend == "cpu" else None,
     }
     t0 = time.perf_counter()
     result["machine"] = measure_machine(jax, jnp, args.quick, args.precision)
