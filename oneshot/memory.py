@@ -394,7 +394,7 @@ def attend(memory: Memory, query: Array, log_scale: Array | None = None, slot_bi
     mx = jnp.max(safe, axis=-1, keepdims=True)
     p = jnp.where(valid, jnp.exp(safe - mx), 0.0)
     s = jnp.sum(p, axis=-1, keepdims=True)
-    nonempty = s > 0
+    nonempty = (s > 0) | jnp.isnan(s)  # a NaN feature answers NaN, not the prior
     weights = p / jnp.where(nonempty, s, 1.0)
     value = _dot(cfg, weights, memory.values)
     prior = jnp.asarray(cfg.prior_value, value.dtype)
@@ -776,7 +776,7 @@ def _finish(cfg: MemoryConfig, state, dtype) -> Array:
         mx = jnp.max(safe, axis=-1, keepdims=True)
         p = jnp.where(state.valid, jnp.exp(safe - mx), 0.0)
         state = _Softmax(mx[:, 0], jnp.sum(p, axis=-1), jnp.sum(p[:, :, None] * state.values, axis=1))
-    nonempty = state.s > 0
+    nonempty = (state.s > 0) | jnp.isnan(state.s)  # a NaN feature answers NaN, not the prior
     value = state.acc / jnp.where(nonempty, state.s, 1.0)[:, None]
     return jnp.where(nonempty[:, None], value, jnp.asarray(cfg.prior_value, dtype))
 

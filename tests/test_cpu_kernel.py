@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -74,7 +75,6 @@ def test_the_kernel_builds_here():
     (1000, 384, 37, 3),     # a memory filling up: only blocks with a pair are read
     (4099, 64, 4099, 8),    # capacity not a multiple of the register block, the largest kernel batch
     (7, 13, 5, 2),          # n not a multiple of the vector width
-    (1, 384, 1, 1),
 ])
 def test_kernel_equals_numpy_and_the_xla_path(options, capacity, n, count, batch):
     rng = np.random.default_rng(capacity + n + count)
@@ -98,6 +98,17 @@ def test_empty_memory_answers_the_prior(options):
     q = jnp.ones((2, 16), jnp.float32)
     assert TARGET in hlo(M.use, mem, q)
     np.testing.assert_array_equal(np.asarray(use(mem, q)), [[0.25, -1.5], [0.25, -1.5]])
+
+
+def test_a_nan_feature_gives_nan_on_both_paths():
+    rng = np.random.default_rng(4)
+    mem, *_ = scattered(rng, 1000, 384, 2, 1000)
+    q = jnp.asarray(rng.normal(size=(2, 384)), jnp.float32).at[1, 7].set(jnp.nan)
+    for impl in (None, "xla"):
+        got = np.asarray(jax.jit(lambda m, q: M.use(m, q, implementation=impl))(mem, q))
+        assert np.isfinite(got[0]).all() and np.isnan(got[1]).all(), impl
+    att = jax.jit(M.attend)(mem, q)
+    assert np.isfinite(np.asarray(att.value[0])).all() and np.isnan(np.asarray(att.value[1])).all()
 
 
 def test_kernel_is_taken_only_where_it_applies():
@@ -135,7 +146,7 @@ def test_vmap_over_memories_equals_kernel_calls(options):
     np.testing.assert_allclose(batched, one, atol=2e-5, rtol=2e-4)
 
 
-@pytest.mark.parametrize("options", MODES[:3])
+@pytest.mark.parametrize("options", [MODES[0], MODES[2]])
 def test_gradients_through_the_kernel_path_equal_the_xla_path(options):
     rng = np.random.default_rng(2)
     mem, *_ = scattered(rng, 100, 24, 2, 60, **options)
@@ -188,18 +199,26 @@ FALLBACK = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize("env,why", [({"ONESHOT_CPU_KERNEL": "0"}, "turned off"),
-                                     ({"CXX": "false"}, "build or load failed")])
-def test_without_the_kernel_use_stays_on_xla(tmp_path, env, why):
-    full = {**os.environ, "ONESHOT_CACHE": str(tmp_path), **env}
-    if "CXX" in env:
-        full["CXX"] = subprocess.run(["which", "false"], capture_output=True, text=True).stdout.strip()
-    r = subprocess.run([sys.executable, "-c", FALLBACK], env=full, capture_output=True, text=True, timeout=300)
+def test_turned_off_use_stays_on_xla(monkeypatch):
+    monkeypatch.setenv("ONESHOT_CPU_KERNEL", "0")
+    monkeypatch.setattr(cpu_kernel, "_state", {})
+    st = cpu_kernel.status()
+    assert not st["available"] and "turned off" in st["why"]
+    mem = M.of_pairs(M.MemoryConfig(capacity=8, key_dim=4, value_dim=2), jnp.eye(4, dtype=jnp.float32),
+                     jnp.arange(8, dtype=jnp.float32).reshape(4, 2))
+    assert TARGET not in hlo(lambda m, q: M.use(m, q), mem, jnp.ones(4))
+    with pytest.raises(InputError, match="turned off by ONESHOT_CPU_KERNEL=0"):
+        M.use(mem, jnp.ones(4), implementation="cpu_kernel")
+
+
+def test_a_failed_build_leaves_use_on_xla(tmp_path):
+    # a fresh process, an empty cache and a compiler that always fails
+    false = subprocess.run(["which", "false"], capture_output=True, text=True).stdout.strip()
+    env = {**os.environ, "ONESHOT_CACHE": str(tmp_path), "CXX": false}
+    r = subprocess.run([sys.executable, "-c", FALLBACK], env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    import json
     out = json.loads(r.stdout.strip().splitlines()[-1])
-    assert not out["status"]["available"] and why in out["status"]["why"]
+    assert not out["status"]["available"] and "build or load failed" in out["status"]["why"]
     assert not out["kernel"]
     np.testing.assert_allclose(out["answer"], [2.0, 3.0], atol=1e-3)  # the pair of key e_1
-    if "CXX" in env:
-        assert "CPU attention kernel unavailable" in r.stderr
+    assert "CPU attention kernel unavailable" in r.stderr

@@ -160,7 +160,8 @@ def test_play_sim_end_to_end_matches_the_offline_memory(tmp_path, generator):
             assert np.max(np.abs(np.asarray(l["examiner_pose"]) - l["pose"])) <= 1.0
         g = generator.g
         for l in uses[:: max(1, len(uses) // 6)]:
-            v = np.asarray(M.use(ref, jnp.asarray(feats(l["examiner_pose"]))))
+            # the live USE step returns the weights too, so it answers through M.attend
+            v = np.asarray(M.attend(ref, jnp.asarray(feats(l["examiner_pose"]))).value)
             np.testing.assert_allclose(l["latent"], v, rtol=1e-5, atol=1e-6)
             pose = np.asarray(g(jnp.asarray(v)))
             assert l["nmae"] == pytest.approx(pose_nmae(pose, np.asarray(l["examiner_pose"])), abs=1e-6)

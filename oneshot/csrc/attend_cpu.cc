@@ -147,9 +147,14 @@ void run_chunk(Job& j, int64_t c) {
   for (int64_t b = 0; b < B; ++b) {
     const float* lg = logits.data() + b * rows;
     float mx = kNeg;
-    for (int64_t i = 0; i < rows; ++i) mx = std::max(mx, lg[i]);
+    bool nan = false;
+    for (int64_t i = 0; i < rows; ++i) {
+      mx = std::max(mx, lg[i]);
+      nan |= std::isnan(lg[i]);
+    }
     float* st = j.state.data() + (c * B + b) * w;
-    st[0] = mx;
+    st[0] = nan ? std::numeric_limits<float>::quiet_NaN() : mx;  // a NaN feature gives a NaN answer, as on XLA
+    if (nan) continue;
     st[1] = 0.f;
     for (int64_t t = 0; t < m; ++t) st[2 + t] = 0.f;
     if (mx == kNeg) continue;
@@ -235,8 +240,16 @@ ffi::Error Attend(ffi::ThreadPool pool, Keys keys, Keys values, Mask valid, Keys
   const int64_t w = 2 + m;
   for (int64_t b = 0; b < B; ++b) {
     float mx = kNeg;
-    for (int64_t c = 0; c < j.n_chunks; ++c) mx = std::max(mx, j.state[(c * B + b) * w]);
+    bool nan = false;
+    for (int64_t c = 0; c < j.n_chunks; ++c) {
+      mx = std::max(mx, j.state[(c * B + b) * w]);
+      nan |= std::isnan(j.state[(c * B + b) * w]);
+    }
     float* o = out + b * m;
+    if (nan) {
+      for (int64_t t = 0; t < m; ++t) o[t] = std::numeric_limits<float>::quiet_NaN();
+      continue;
+    }
     if (mx == kNeg) {
       for (int64_t t = 0; t < m; ++t) o[t] = pr[t];
       continue;
