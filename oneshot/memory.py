@@ -44,7 +44,9 @@ top-k. The options:
 
 USE over many keys and a batch of queries is evaluated in chunks of keys with an online
 (log-sum-exp merging) softmax once the batch × capacity logits would exceed ``max_logits``, so a
-batch of 4,096 queries over 1,000,000 pairs never materialises the 4·10^9 logits.
+batch of 4,096 queries over 1,000,000 pairs never materialises the 4·10^9 logits. On the CPU, USE of
+up to ``cpu_kernel.MAX_BATCH`` float32 queries runs one fused kernel (:mod:`oneshot.cpu_kernel`) that
+reads only the key rows holding a pair; under ``vmap`` and for derivatives it is the XLA path.
 """
 
 from __future__ import annotations
@@ -346,7 +348,8 @@ def use(memory: Memory, query: Array, log_scale: Array | None = None, slot_bias:
         the kernel, or an error saying why it does not apply.
 
     Returns:
-      (..., m) the answer; the config's prior where the memory is empty (never NaN).
+      (..., m) the answer; the config's prior where the memory is empty (NaN only for a NaN
+      feature).
     """
     cfg = memory.config
     if implementation not in IMPLEMENTATIONS:
@@ -355,7 +358,8 @@ def use(memory: Memory, query: Array, log_scale: Array | None = None, slot_bias:
     batch = q.shape[:-1]
     qp = _prepare_queries(memory, q.reshape(-1, cfg.key_dim), log_scale)
     bias = _check_bias(cfg, slot_bias, qp.dtype)
-    why_not = "a slot bias is given" if bias is not None else _kernel_refusal(memory, qp)
+    why_not = "" if implementation == "xla" else (
+        "a slot bias is given" if bias is not None else _kernel_refusal(memory, qp))
     if implementation == "cpu_kernel" and why_not:
         raise InputError(f"use: the CPU kernel does not apply: {why_not}")
     if implementation != "xla" and not why_not:
@@ -796,7 +800,7 @@ def _kernel_refusal(memory: Memory, qp: Array) -> str:
     if memory.keys.dtype != jnp.float32 or memory.values.dtype != jnp.float32 or qp.dtype != jnp.float32:
         return "the memory is not float32"
     if cfg.similarity == "dot" and cfg.capacity * cfg.key_dim > cpu_kernel.MAX_DOT_FLOATS:
-        # keys far beyond the caches: XLA's multi-threaded matrix product streams them faster
+        # keys beyond the caches: XLA's matrix-vector product streams them as fast
         return f"dot product over capacity x key_dim > cpu_kernel.MAX_DOT_FLOATS = {cpu_kernel.MAX_DOT_FLOATS}"
     if jax.default_backend() != "cpu":
         return f"the default backend is {jax.default_backend()}"
@@ -828,7 +832,7 @@ def _kernel_call(cfg: MemoryConfig, keys, values, valid, centre, qp) -> Array:
     return cpu_kernel.attend(keys, values, valid, qp, centre, prior, _kernel_mode(cfg), _NORM_EPS)
 
 
-@functools.partial(jax.custom_batching.custom_vmap)
+@jax.custom_batching.custom_vmap
 def _kernel_unbatched(cfg_box, keys, values, valid, centre, qp):
     return _kernel_call(cfg_box.config, keys, values, valid, centre, qp)
 
