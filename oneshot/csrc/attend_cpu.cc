@@ -36,6 +36,9 @@ namespace ffi = xla::ffi;
 
 namespace {
 
+constexpr float kNeg = -std::numeric_limits<float>::infinity();
+constexpr int kBlock = 4;  // key rows per register block
+
 // Eight float lanes; GCC and Clang lower this to AVX (two SSE/NEON halves where narrower).
 typedef float v8 __attribute__((vector_size(32)));
 
@@ -51,44 +54,42 @@ inline float hsum(v8 v) {
   return s;
 }
 
-// out[r] = k_r . q for R consecutive rows of length n starting at k.
-template <int R>
-inline void dot_rows(const float* __restrict k, int64_t n, const float* __restrict q, float* out) {
-  v8 acc[R];
-  for (int r = 0; r < R; ++r) acc[r] = v8{};
+// out[r] = k_r . q for R consecutive rows of length n starting at k; with SQ, in the same pass,
+// sq[r] = |k_r - c|^2 (c null: |k_r|^2), the squared norm cosine needs.
+template <int R, bool SQ>
+inline void dot_rows(const float* __restrict k, int64_t n, const float* __restrict q, const float* __restrict c,
+                     float* out, float* sq) {
+  v8 acc[R], acs[R];
+  for (int r = 0; r < R; ++r) acc[r] = acs[r] = v8{};
   int64_t i = 0;
   for (; i + 8 <= n; i += 8) {
     const v8 qv = load8(q + i);
-    for (int r = 0; r < R; ++r) acc[r] += load8(k + r * n + i) * qv;
+    const v8 cv = SQ && c ? load8(c + i) : v8{};
+    for (int r = 0; r < R; ++r) {
+      const v8 kv = load8(k + r * n + i);
+      acc[r] += kv * qv;
+      if (SQ) {
+        const v8 d = kv - cv;
+        acs[r] += d * d;
+      }
+    }
   }
   for (int r = 0; r < R; ++r) {
-    float s = hsum(acc[r]);
-    for (int64_t j = i; j < n; ++j) s += k[r * n + j] * q[j];
+    float s = hsum(acc[r]), t = hsum(acs[r]);
+    for (int64_t j = i; j < n; ++j) {
+      s += k[r * n + j] * q[j];
+      const float d = k[r * n + j] - (c ? c[j] : 0.f);
+      t += d * d;
+    }
     out[r] = s;
+    if (SQ) sq[r] = t;
   }
 }
 
-// out[r] = |k_r - c|^2 (c may be null: |k_r|^2).
-template <int R>
-inline void sq_rows(const float* __restrict k, int64_t n, const float* __restrict c, float* out) {
-  v8 acc[R];
-  for (int r = 0; r < R; ++r) acc[r] = v8{};
-  int64_t i = 0;
-  for (; i + 8 <= n; i += 8) {
-    const v8 cv = c ? load8(c + i) : v8{};
-    for (int r = 0; r < R; ++r) {
-      const v8 d = load8(k + r * n + i) - cv;
-      acc[r] += d * d;
-    }
-  }
-  for (int r = 0; r < R; ++r) {
-    float s = hsum(acc[r]);
-    for (int64_t j = i; j < n; ++j) {
-      const float d = k[r * n + j] - (c ? c[j] : 0.f);
-      s += d * d;
-    }
-    out[r] = s;
-  }
+template <bool SQ>
+inline void dot_block(const float* k, int64_t nb, int64_t n, const float* q, const float* c, float* out, float* sq) {
+  if (nb == kBlock) return dot_rows<kBlock, SQ>(k, n, q, c, out, sq);
+  for (int64_t t = 0; t < nb; ++t) dot_rows<1, SQ>(k + t * n, n, q, c, out + t, sq + t);
 }
 
 using Keys = ffi::Buffer<ffi::F32, 2>;
@@ -96,8 +97,6 @@ using Vec = ffi::Buffer<ffi::F32, 1>;
 using Mask = ffi::Buffer<ffi::PRED, 1>;
 using Out = ffi::ResultBuffer<ffi::F32, 2>;
 
-constexpr float kNeg = -std::numeric_limits<float>::infinity();
-constexpr int kBlock = 4;                  // key rows per register block
 constexpr int64_t kMinChunkFloats = 65536;  // 256 KB of keys: below this a helper costs more than it saves
 
 struct Job {
@@ -125,15 +124,14 @@ void run_chunk(Job& j, int64_t c) {
   for (int64_t i = b0; i < b1; ++i) {
     const int64_t r = j.blocks[i], nb = std::min<int64_t>(kBlock, j.capacity - r);
     const float* k = j.keys + r * n;
-    if (j.mode != 0) {
-      if (nb == kBlock) sq_rows<kBlock>(k, n, j.centre, norms);
-      else for (int64_t t = 0; t < nb; ++t) sq_rows<1>(k + t * n, n, j.centre, norms + t);
-      for (int64_t t = 0; t < nb; ++t) norms[t] = 1.f / std::sqrt(norms[t] + j.eps);
-    }
     for (int64_t b = 0; b < B; ++b) {
       const float* q = j.queries + b * n;
-      if (nb == kBlock) dot_rows<kBlock>(k, n, q, dots);
-      else for (int64_t t = 0; t < nb; ++t) dot_rows<1>(k + t * n, n, q, dots + t);
+      if (j.mode != 0 && b == 0) {  // cosine: the norms come with the first query's dots
+        dot_block<true>(k, nb, n, q, j.centre, dots, norms);
+        for (int64_t t = 0; t < nb; ++t) norms[t] = 1.f / std::sqrt(norms[t] + j.eps);
+      } else {
+        dot_block<false>(k, nb, n, q, nullptr, dots, nullptr);
+      }
       float* out = logits.data() + b * rows + (i - b0) * kBlock;
       for (int64_t t = 0; t < nb; ++t) {
         if (!j.valid[r + t]) continue;
@@ -198,7 +196,7 @@ ffi::Error Attend(ffi::ThreadPool pool, Keys keys, Keys values, Mask valid, Keys
     j.cq.resize(B);
     for (int64_t b = 0; b < B; ++b) {
       float s = 0.f;
-      dot_rows<1>(j.centre, n, j.queries + b * n, &s);
+      dot_rows<1, false>(j.centre, n, j.queries + b * n, nullptr, &s, nullptr);
       j.cq[b] = s;
     }
   }
