@@ -127,8 +127,11 @@ def status() -> dict[str, object]:
     return {"available": ok, "why": str(_state["why"]), "path": str(_state["path"]) if ok else None}
 
 
-def attend(keys, values, valid, queries, centre, prior, mode: str, eps: float, max_threads: int = 1 << 20):
-    """(B, m) answers of prepared queries (B, n); see ``csrc/attend_cpu.cc`` for the modes."""
+def attend(keys, values, valid, queries, query_centre, key_centre, log_scale, prior, mode: str, eps: float,
+           max_threads: int = 1 << 20):
+    """(B, m) answers of raw queries (B, n); see ``csrc/attend_cpu.cc`` for the modes. The centres
+    are (n,) or (0,) for none (the key centre only in mode "cosine_centred"); log_scale is ()."""
     out = jax.ShapeDtypeStruct((queries.shape[0], values.shape[1]), queries.dtype)
-    return jax.ffi.ffi_call(TARGET, out)(keys, values, valid, queries, centre, prior, mode=MODES[mode],
-                                         eps=np.float32(eps), max_threads=np.int64(max_threads))
+    return jax.ffi.ffi_call(TARGET, out)(keys, values, valid, queries, query_centre, key_centre, log_scale, prior,
+                                         mode=np.int64(MODES[mode]), eps=np.float32(eps),
+                                         max_threads=np.int64(max_threads))

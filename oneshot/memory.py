@@ -356,16 +356,16 @@ def use(memory: Memory, query: Array, log_scale: Array | None = None, slot_bias:
         raise InputError(f"use: implementation must be one of {IMPLEMENTATIONS}, got {implementation!r}")
     q = _check_last(cfg, query, "key_dim", "query")
     batch = q.shape[:-1]
-    qp = _prepare_queries(memory, q.reshape(-1, cfg.key_dim), log_scale)
-    bias = _check_bias(cfg, slot_bias, qp.dtype)
+    q = q.reshape(-1, cfg.key_dim).astype(memory.keys.dtype)
+    bias = _check_bias(cfg, slot_bias, q.dtype)
     why_not = "" if implementation == "xla" else (
-        "a slot bias is given" if bias is not None else _kernel_refusal(memory, qp))
+        "a slot bias is given" if bias is not None else _kernel_refusal(memory, q))
     if implementation == "cpu_kernel" and why_not:
         raise InputError(f"use: the CPU kernel does not apply: {why_not}")
     if implementation != "xla" and not why_not:
-        value = _kernel_answer(memory, qp)
+        value = _kernel_answer(memory, q, log_scale)
     else:
-        value = _finish(cfg, _scan_keys(memory, qp, bias), memory.values.dtype)
+        value = _finish(cfg, _scan_keys(memory, _prepare_queries(memory, q, log_scale), bias), memory.values.dtype)
     return value.reshape(batch + (cfg.value_dim,))
 
 
@@ -639,14 +639,26 @@ def _dot(cfg: MemoryConfig, a: Array, b: Array) -> Array:
 
 def _prepare_queries(memory: Memory, q: Array, log_scale: Array | None) -> Array:
     """(B, n) queries centred, normalised (cosine) and divided by d, ready for q' K^T."""
+    return _prepare(memory.config, q.astype(memory.keys.dtype), _query_centre_used(memory),
+                    _log_scale(memory, log_scale, memory.keys.dtype))
+
+
+def _query_centre_used(memory: Memory) -> Array | None:
     cfg = memory.config
-    q = q.astype(memory.keys.dtype)
-    if cfg.center_queries or cfg.center_keys:
-        q = q - query_centre(memory)
+    return query_centre(memory) if cfg.center_queries or cfg.center_keys else None
+
+
+def _log_scale(memory: Memory, log_scale: Array | None, dtype) -> Array:
+    return memory.log_scale if log_scale is None else jnp.asarray(log_scale, dtype)
+
+
+def _prepare(cfg: MemoryConfig, q: Array, centre: Array | None, log_scale: Array) -> Array:
+    """:func:`_prepare_queries` on arrays: (q - centre), normalised for cosine, times exp(-log d)."""
+    if centre is not None:
+        q = q - centre
     if cfg.similarity == "cosine":
         q = _normalise(q)
-    ls = memory.log_scale if log_scale is None else jnp.asarray(log_scale, q.dtype)
-    return q * jnp.exp(-ls)
+    return q * jnp.exp(-log_scale)
 
 
 def _key_centre(memory: Memory) -> Array | None:
@@ -790,7 +802,7 @@ def _finish(cfg: MemoryConfig, state, dtype) -> Array:
 
 
 def _kernel_refusal(memory: Memory, qp: Array) -> str:
-    """Why USE of these prepared queries does not go to the fused CPU kernel ("" if it does);
+    """Why USE of these (B, n) queries does not go to the fused CPU kernel ("" if it does);
     decided at trace time."""
     cfg = memory.config
     if cfg.top_k is not None and cfg.top_k < cfg.capacity:
@@ -813,28 +825,35 @@ def _kernel_mode(cfg: MemoryConfig) -> str:
     return "dot" if cfg.similarity == "dot" else ("cosine_centred" if cfg.center_keys else "cosine")
 
 
-def _kernel_answer(memory: Memory, qp: Array) -> Array:
-    """(B, m) answers through the kernel; only the arrays it reads enter (so jit drops the rest)."""
-    cfg = memory.config
-    centre = _key_centre(memory)
-    centre = np.zeros((cfg.key_dim,), np.float32) if centre is None else centre  # a literal, no XLA op
-    return _kernel_pairs(cfg, memory.keys, memory.values, memory.valid, centre, qp)
+_ABSENT = np.zeros((0,), np.float32)  # an absent centre: a size-0 literal, no XLA op
 
 
-def _xla_pairs(cfg: MemoryConfig, keys: Array, values: Array, valid: Array, centre: Array, qp: Array) -> Array:
-    """What the kernel computes, on the XLA path."""
-    state = _scan(cfg, keys, values, valid, centre if _kernel_mode(cfg) == "cosine_centred" else None, qp)
+def _kernel_answer(memory: Memory, q: Array, log_scale: Array | None) -> Array:
+    """(B, m) answers of raw queries (B, n) through the kernel; only the arrays it reads enter (so
+    jit drops the rest)."""
+    qc, kc = _query_centre_used(memory), _key_centre(memory)
+    return _kernel_pairs(memory.config, memory.keys, memory.values, memory.valid, q,
+                         _ABSENT if qc is None else qc, _ABSENT if kc is None else kc,
+                         _log_scale(memory, log_scale, q.dtype))
+
+
+def _xla_pairs(cfg: MemoryConfig, keys: Array, values: Array, valid: Array, q: Array, query_centre: Array,
+               key_centre: Array, log_scale: Array) -> Array:
+    """What the kernel computes, on the XLA path (size-0 centres are absent)."""
+    qp = _prepare(cfg, q, query_centre if query_centre.shape[0] else None, log_scale)
+    state = _scan(cfg, keys, values, valid, key_centre if key_centre.shape[0] else None, qp)
     return _finish(cfg, state, values.dtype)
 
 
-def _kernel_call(cfg: MemoryConfig, keys, values, valid, centre, qp) -> Array:
+def _kernel_call(cfg: MemoryConfig, keys, values, valid, q, query_centre, key_centre, log_scale) -> Array:
     prior = np.asarray(cfg.prior_value, np.float32)
-    return cpu_kernel.attend(keys, values, valid, qp, centre, prior, _kernel_mode(cfg), _NORM_EPS)
+    return cpu_kernel.attend(keys, values, valid, q, query_centre, key_centre, log_scale, prior,
+                             _kernel_mode(cfg), _NORM_EPS)
 
 
 @jax.custom_batching.custom_vmap
-def _kernel_unbatched(cfg_box, keys, values, valid, centre, qp):
-    return _kernel_call(cfg_box.config, keys, values, valid, centre, qp)
+def _kernel_unbatched(cfg_box, *arrays):
+    return _kernel_call(cfg_box.config, *arrays)
 
 
 @_kernel_unbatched.def_vmap
@@ -846,9 +865,8 @@ def _kernel_vmap_rule(axis_size, in_batched, cfg_box, *arrays):
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _kernel_pairs(cfg: MemoryConfig, keys, values, valid, centre, qp) -> Array:
-    return lax.platform_dependent(keys, values, valid, centre, qp,
-                                  cpu=lambda *a: _kernel_unbatched(_ConfigBox(cfg), *a),
+def _kernel_pairs(cfg: MemoryConfig, *arrays) -> Array:
+    return lax.platform_dependent(*arrays, cpu=lambda *a: _kernel_unbatched(_ConfigBox(cfg), *a),
                                   default=functools.partial(_xla_pairs, cfg))
 
 

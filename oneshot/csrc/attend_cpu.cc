@@ -13,7 +13,7 @@
 //   0  dot:             logit = k . q'
 //   1  cosine:          logit = (k . q') / sqrt(|k|^2 + eps)
 //   2  cosine, centred: logit = ((k - c) . q') / sqrt(|k - c|^2 + eps), c = the key mean
-// q' arrives prepared (centred, normalised, divided by d or t) exactly as for the XLA path.
+// q' is prepared here (centred, normalised, divided by d or t) as memory._prepare does it.
 //
 // Work claiming: the caller and the helpers take chunks from an atomic counter, and the caller
 // waits only for chunks a helper has already taken (and so is running). A helper that starts late
@@ -96,6 +96,7 @@ using Keys = ffi::Buffer<ffi::F32, 2>;
 using Vec = ffi::Buffer<ffi::F32, 1>;
 using Mask = ffi::Buffer<ffi::PRED, 1>;
 using Out = ffi::ResultBuffer<ffi::F32, 2>;
+using Scalar = ffi::Buffer<ffi::F32, 0>;
 
 constexpr int64_t kMinChunkFloats = 65536;  // 256 KB of keys: below this a helper costs more than it saves
 
@@ -109,7 +110,8 @@ struct Job {
   float eps;
   std::vector<int32_t> blocks;  // first rows of the register blocks holding a valid slot
   int64_t chunk_blocks, n_chunks;
-  std::vector<float> cq;     // (batch,) c . q'_b (mode 2)
+  std::vector<float> prepared;  // (batch, n) q'_b
+  std::vector<float> cq;        // (batch,) c . q'_b (mode 2)
   std::vector<float> state;  // (n_chunks, batch, 2 + m): max, sum, acc[m]
   std::atomic<int64_t> next{0};
   std::atomic<int64_t> done{0};
@@ -175,12 +177,17 @@ void work(Job& j) {
   }
 }
 
-ffi::Error Attend(ffi::ThreadPool pool, Keys keys, Keys values, Mask valid, Keys queries, Vec centre, Vec prior,
-                  int64_t mode, float eps, int64_t max_threads, Out answers) {
+// Queries arrive raw; they are prepared here as memory._prepare does (one XLA op fewer for each step):
+// q' = (q - c_q) / |q - c_q| (cosine) * exp(-log_scale), c_q the query centre (empty: none).
+ffi::Error Attend(ffi::ThreadPool pool, Keys keys, Keys values, Mask valid, Keys queries, Vec query_centre,
+                  Vec key_centre, Scalar log_scale, Vec prior, int64_t mode, float eps, int64_t max_threads,
+                  Out answers) {
   const auto kd = keys.dimensions(), vd = values.dimensions(), qd = queries.dimensions();
   const int64_t C = kd[0], n = kd[1], m = vd[1], B = qd[0];
-  if (vd[0] != C || valid.dimensions()[0] != C || qd[1] != n || centre.dimensions()[0] != n ||
-      prior.dimensions()[0] != m || answers->dimensions()[0] != B || answers->dimensions()[1] != m)
+  const int64_t nqc = query_centre.dimensions()[0], nkc = key_centre.dimensions()[0];
+  if (vd[0] != C || valid.dimensions()[0] != C || qd[1] != n || (nqc != 0 && nqc != n) ||
+      nkc != (mode == 2 ? n : 0) || prior.dimensions()[0] != m || answers->dimensions()[0] != B ||
+      answers->dimensions()[1] != m)
     return ffi::Error::InvalidArgument("oneshot_attend_f32: inconsistent shapes");
   if (mode < 0 || mode > 2) return ffi::Error::InvalidArgument("oneshot_attend_f32: mode must be 0, 1 or 2");
 
@@ -189,9 +196,23 @@ ffi::Error Attend(ffi::ThreadPool pool, Keys keys, Keys values, Mask valid, Keys
   j.keys = keys.typed_data();
   j.values = values.typed_data();
   j.valid = valid.typed_data();
-  j.queries = queries.typed_data();
-  j.centre = mode == 2 ? centre.typed_data() : nullptr;
+  j.centre = mode == 2 ? key_centre.typed_data() : nullptr;
   j.capacity = C, j.n = n, j.m = m, j.batch = B, j.mode = mode, j.eps = eps;
+  j.prepared.assign(queries.typed_data(), queries.typed_data() + B * n);
+  const float* qc = nqc ? query_centre.typed_data() : nullptr;
+  const float scale = std::exp(-*log_scale.typed_data());
+  for (int64_t b = 0; b < B; ++b) {
+    float* q = j.prepared.data() + b * n;
+    if (qc) for (int64_t i = 0; i < n; ++i) q[i] -= qc[i];
+    float f = scale;
+    if (mode != 0) {
+      float ss = 0.f, ignored = 0.f;
+      dot_rows<1, false>(q, n, q, nullptr, &ss, &ignored);
+      f /= std::sqrt(ss + eps);
+    }
+    for (int64_t i = 0; i < n; ++i) q[i] *= f;
+  }
+  j.queries = j.prepared.data();
   if (mode == 2) {
     j.cq.resize(B);
     for (int64_t b = 0; b < B; ++b) {
@@ -274,9 +295,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(OneshotAttendF32, Attend,
                                   .Arg<Keys>()  // keys (C, n)
                                   .Arg<Keys>()  // values (C, m)
                                   .Arg<Mask>()  // valid (C,)
-                                  .Arg<Keys>()  // prepared queries (B, n)
-                                  .Arg<Vec>()   // key mean (n,), used in mode 2
-                                  .Arg<Vec>()   // prior (m,)
+                                  .Arg<Keys>()    // raw queries (B, n)
+                                  .Arg<Vec>()     // query centre (n,), or (0,): none
+                                  .Arg<Vec>()     // key mean (n,) in mode 2, else (0,)
+                                  .Arg<Scalar>()  // log d (dot) or log t (cosine)
+                                  .Arg<Vec>()     // prior (m,)
                                   .Attr<int64_t>("mode")
                                   .Attr<float>("eps")
                                   .Attr<int64_t>("max_threads")
