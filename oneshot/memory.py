@@ -801,15 +801,15 @@ def _finish(cfg: MemoryConfig, state, dtype) -> Array:
 # The fused CPU kernel (oneshot.cpu_kernel) for small batches; XLA under vmap and for derivatives.
 
 
-def _kernel_refusal(memory: Memory, qp: Array) -> str:
+def _kernel_refusal(memory: Memory, q: Array) -> str:
     """Why USE of these (B, n) queries does not go to the fused CPU kernel ("" if it does);
     decided at trace time."""
     cfg = memory.config
     if cfg.top_k is not None and cfg.top_k < cfg.capacity:
         return "top_k is set"
-    if qp.shape[0] > cpu_kernel.MAX_BATCH:
-        return f"{qp.shape[0]} queries > cpu_kernel.MAX_BATCH = {cpu_kernel.MAX_BATCH}"
-    if memory.keys.dtype != jnp.float32 or memory.values.dtype != jnp.float32 or qp.dtype != jnp.float32:
+    if q.shape[0] > cpu_kernel.MAX_BATCH:
+        return f"{q.shape[0]} queries > cpu_kernel.MAX_BATCH = {cpu_kernel.MAX_BATCH}"
+    if memory.keys.dtype != jnp.float32 or memory.values.dtype != jnp.float32 or q.dtype != jnp.float32:
         return "the memory is not float32"
     if cfg.similarity == "dot" and cfg.capacity * cfg.key_dim > cpu_kernel.MAX_DOT_FLOATS:
         # keys beyond the caches: XLA's matrix-vector product streams them as fast

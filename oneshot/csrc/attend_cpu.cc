@@ -177,7 +177,7 @@ void work(Job& j) {
   }
 }
 
-// Queries arrive raw; they are prepared here as memory._prepare does (one XLA op fewer for each step):
+// Queries arrive raw and are prepared here as memory._prepare does (no XLA ops for them):
 // q' = (q - c_q) / |q - c_q| (cosine) * exp(-log_scale), c_q the query centre (empty: none).
 ffi::Error Attend(ffi::ThreadPool pool, Keys keys, Keys values, Mask valid, Keys queries, Vec query_centre,
                   Vec key_centre, Scalar log_scale, Vec prior, int64_t mode, float eps, int64_t max_threads,
@@ -206,8 +206,8 @@ ffi::Error Attend(ffi::ThreadPool pool, Keys keys, Keys values, Mask valid, Keys
     if (qc) for (int64_t i = 0; i < n; ++i) q[i] -= qc[i];
     float f = scale;
     if (mode != 0) {
-      float ss = 0.f, ignored = 0.f;
-      dot_rows<1, false>(q, n, q, nullptr, &ss, &ignored);
+      float ss = 0.f;
+      dot_rows<1, false>(q, n, q, nullptr, &ss, nullptr);
       f /= std::sqrt(ss + eps);
     }
     for (int64_t i = 0; i < n; ++i) q[i] *= f;
