@@ -49,7 +49,8 @@ def acquire_step(memory: M.Memory, latent: Array, features: Array) -> M.Memory:
       features: (n,) k = F(image of the person copying it).
 
     Returns:
-      The new memory (the pair may be refused by the full policy or the novelty gate).
+      The new memory (the pair may be refused by the full policy, the novelty gate, or a NaN or
+      infinity in ``features`` or ``latent``; ``written`` grows by one only when it is stored).
     """
     return M.acquire(memory, features, latent)
 

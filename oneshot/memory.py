@@ -10,7 +10,9 @@ ACQUIRE is O(n + m) and updates the buffers in place when they are donated
 (``jax.jit(acquire, donate_argnums=0)``). That needs care: XLA copies a donated buffer whenever a
 value read from it leaves the update (for instance an overwritten key that must leave the running
 sum), so ACQUIRE never reads K outside the row update: the running sum is kept only when the config
-centres, and the ring policy carries the key it will overwrite next (``ring_next``).
+centres, and the ring policy carries the key it will overwrite next (``ring_next``). ACQUIRE refuses
+a pair holding a NaN or an infinity (nothing changes, ``written`` does not grow), so one bad feature
+never poisons the memory; :func:`load` checks every invariant of a file before trusting it.
 
 Every function here is pure and works on one memory; queries may carry any leading batch. Batch
 independent memories with ``jax.vmap`` (build them under ``jax.vmap`` or stack single memories
@@ -123,36 +125,41 @@ class MemoryConfig:
     def __post_init__(self) -> None:
         for name in ("capacity", "key_dim", "value_dim", "max_logits"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise InputError(f"memory config: {name} must be a positive integer, got {v!r}")
+            if not _is_int(v) or v < 1:
+                raise _config_error(name, "a positive integer", v)
         if isinstance(self.scale, str):
             if self.scale not in SCALES:
-                raise InputError(f"memory config: scale must be one of {SCALES} or a number > 0, got {self.scale!r}")
-        elif isinstance(self.scale, bool) or not (float(self.scale) > 0 and math.isfinite(float(self.scale))):
-            raise InputError(f"memory config: scale must be one of {SCALES} or a number > 0, got {self.scale!r}")
-        if self.similarity not in SIMILARITIES:
-            raise InputError(f"memory config: similarity must be one of {SIMILARITIES}, got {self.similarity!r}")
-        if not (float(self.temperature) > 0 and math.isfinite(float(self.temperature))):
-            raise InputError(f"memory config: temperature must be > 0, got {self.temperature!r}")
-        if not 0.0 <= float(self.query_momentum) < 1.0:
-            raise InputError(f"memory config: query_momentum must be in [0, 1), got {self.query_momentum!r}")
-        if self.top_k is not None and (isinstance(self.top_k, bool) or not isinstance(self.top_k, (int, np.integer)) or self.top_k < 1):
-            raise InputError(f"memory config: top_k must be None or a positive integer, got {self.top_k!r}")
-        if self.full not in FULL_POLICIES:
-            raise InputError(f"memory config: full must be one of {FULL_POLICIES}, got {self.full!r}")
-        if self.novelty is not None and not float(self.novelty) >= 0:
-            raise InputError(f"memory config: novelty must be None or >= 0, got {self.novelty!r}")
+                raise _config_error("scale", f"one of {SCALES} or a number > 0", self.scale)
+        elif not (_is_real(self.scale) and float(self.scale) > 0):
+            raise _config_error("scale", f"one of {SCALES} or a number > 0", self.scale)
+        _check_choice("similarity", self.similarity, SIMILARITIES)
+        if not (_is_real(self.temperature) and float(self.temperature) > 0):
+            raise _config_error("temperature", "a number > 0", self.temperature)
+        for name in ("center_keys", "center_queries"):
+            v = getattr(self, name)
+            if not isinstance(v, (bool, np.bool_)):
+                raise _config_error(name, "true or false", v)
+            object.__setattr__(self, name, bool(v))
+        if not (_is_real(self.query_momentum) and 0.0 <= float(self.query_momentum) < 1.0):
+            raise _config_error("query_momentum", "a number in [0, 1)", self.query_momentum)
+        if self.top_k is not None and (not _is_int(self.top_k) or self.top_k < 1):
+            raise _config_error("top_k", "None or a positive integer", self.top_k)
+        _check_choice("full", self.full, FULL_POLICIES)
+        if self.novelty is not None:
+            infinite = isinstance(self.novelty, (float, np.floating)) and self.novelty == math.inf
+            if not ((_is_real(self.novelty) or infinite) and float(self.novelty) >= 0):
+                raise _config_error("novelty", "None or a number >= 0", self.novelty)
         if self.prior is not None:
+            if not isinstance(self.prior, (list, tuple, np.ndarray)) or not all(_is_real(x) for x in self.prior):
+                raise _config_error("prior", f"None or value_dim={self.value_dim} finite numbers", self.prior)
             prior = tuple(float(x) for x in self.prior)
             if len(prior) != self.value_dim:
                 raise InputError(f"memory config: prior must have value_dim={self.value_dim} numbers, got {len(prior)}")
             object.__setattr__(self, "prior", prior)
-        if self.chunk is not None and (isinstance(self.chunk, bool) or not isinstance(self.chunk, (int, np.integer)) or self.chunk < 1):
-            raise InputError(f"memory config: chunk must be None or a positive integer, got {self.chunk!r}")
-        if self.precision not in PRECISIONS:
-            raise InputError(f"memory config: precision must be one of {tuple(PRECISIONS)}, got {self.precision!r}")
-        if self.dtype not in DTYPES:
-            raise InputError(f"memory config: dtype must be one of {DTYPES}, got {self.dtype!r}")
+        if self.chunk is not None and (not _is_int(self.chunk) or self.chunk < 1):
+            raise _config_error("chunk", "None or a positive integer", self.chunk)
+        _check_choice("precision", self.precision, tuple(PRECISIONS))
+        _check_choice("dtype", self.dtype, DTYPES)
 
     @property
     def initial_scale(self) -> float:
@@ -185,17 +192,35 @@ class MemoryConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> MemoryConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
+        if not isinstance(d, dict):
+            raise InputError(f"memory config: expected a JSON object of config fields, got {type(d).__name__}")
+        fields = dataclasses.fields(cls)
+        unknown = sorted(set(d) - {f.name for f in fields})
         if unknown:
             raise InputError(f"memory config: unknown fields {unknown}")
-        d = dict(d)
-        if d.get("prior") is not None:
-            d["prior"] = tuple(d["prior"])
-        try:
-            return cls(**d)
-        except TypeError as e:
-            raise InputError(f"memory config: {e}") from None
+        missing = [f.name for f in fields if f.default is dataclasses.MISSING and f.name not in d]
+        if missing:
+            raise InputError(f"memory config: missing fields {missing}")
+        return cls(**d)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_real(v: Any) -> bool:
+    """A finite real number (not a bool, a string or a container)."""
+    return (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+            and math.isfinite(float(v)))
+
+
+def _config_error(name: str, expected: str, got: Any) -> InputError:
+    return InputError(f"memory config: {name} must be {expected}, got {got!r}")
+
+
+def _check_choice(name: str, v: Any, choices: tuple[str, ...]) -> None:
+    if not isinstance(v, str) or v not in choices:
+        raise _config_error(name, f"one of {choices}", v)
 
 
 _DATA_FIELDS = ("keys", "values", "valid", "count", "written", "key_sum", "ring_next", "log_scale", "query_mean",
@@ -419,6 +444,11 @@ def acquire(memory: Memory, key: Array, value: Array) -> Memory:
     memory is full, and with centring also a copy of K on every call (the replaced key must leave
     the running sum). Whether the pair was stored shows as ``written`` growing by one.
 
+    A pair whose key or value holds a NaN or an infinity (in the memory's dtype) is refused like a
+    pair that a full "reject" memory refuses: nothing changes (no slot, no key sum, same count and
+    ``written``), so one bad feature never poisons the memory. The check is traced logic, so
+    ACQUIRE stays jittable and vmappable.
+
     Args:
       memory: the memory.
       key: (n,) features k = F(image).
@@ -432,11 +462,11 @@ def acquire(memory: Memory, key: Array, value: Array) -> Memory:
     value = _check_exact(cfg, value, (cfg.value_dim,), "value").astype(memory.values.dtype)
     cap = cfg.capacity
     full = memory.count >= cap
-    store = jnp.asarray(True)
+    store = _finite_pair(key, value)
     if cfg.novelty is not None:
         answer = use(memory, key)
         far = jnp.sum((answer - value) ** 2) > float(cfg.novelty) ** 2
-        store = far | is_empty(memory)
+        store = store & (far | is_empty(memory))
     removed = None
     if cfg.full == "reject":
         store = store & ~full
@@ -459,6 +489,11 @@ def acquire(memory: Memory, key: Array, value: Array) -> Memory:
     if cfg.full == "ring":
         new = dataclasses.replace(new, ring_next=new.keys[new.written % cap])
     return new
+
+
+def _finite_pair(key: Array, value: Array) -> Array:
+    """() bool (or (B,) for (B, n) keys and (B, m) values): every number of the pair is finite."""
+    return jnp.all(jnp.isfinite(key), axis=-1) & jnp.all(jnp.isfinite(value), axis=-1)
 
 
 def _write(memory: Memory, slot: Array, key: Array, value: Array, store: Array) -> Memory:
@@ -486,7 +521,8 @@ def acquire_many(memory: Memory, keys: Array, values: Array) -> Memory:
 
     Reject and ring policies without novelty gating are one vectorised scatter (in place when
     donated, except ring with centring, which reads the keys it replaces); the others scan
-    :func:`acquire`.
+    :func:`acquire`. As in :func:`acquire`, a pair with a non-finite number is refused and the
+    pairs after it move up (``written`` grows by the number of pairs stored).
 
     Args:
       memory: the memory.
@@ -513,36 +549,46 @@ def acquire_many(memory: Memory, keys: Array, values: Array) -> Memory:
 
         memory, _ = lax.scan(step, memory, (keys, values))
         return memory
+    finite = _finite_pair(keys, values)
+    rank = jnp.cumsum(finite.astype(jnp.int32)) - 1  # each finite pair's place among the finite ones
+    total = jnp.sum(finite.astype(jnp.int32))
     if cfg.full == "reject":
-        slots = memory.count + jnp.arange(b, dtype=jnp.int32)
+        # a refused pair goes to slot ``cap``, out of range, which the scatter drops
+        slots = jnp.where(finite, memory.count + rank, cap)
         ok = slots < cap
         new = dataclasses.replace(
             memory,
             keys=memory.keys.at[slots].set(keys, mode="drop"),
             values=memory.values.at[slots].set(values, mode="drop"),
             valid=memory.valid.at[slots].set(True, mode="drop"),
-            count=jnp.minimum(memory.count + b, cap).astype(jnp.int32),
+            count=jnp.minimum(memory.count + total, cap).astype(jnp.int32),
             written=memory.written + jnp.sum(ok).astype(jnp.int32),
         )
         if cfg.tracks_key_sum:
             new = dataclasses.replace(new, key_sum=memory.key_sum + jnp.sum(jnp.where(ok[:, None], keys, 0.0), axis=0))
         return new
+    # Ring: only the last ``cap`` finite pairs survive. A stable sort puts the finite pairs last, in
+    # order (the identity when all are finite), so that the last ``cap`` rows hold them.
     skipped = max(b - cap, 0)
-    keys, values = keys[skipped:], values[skipped:]
-    start = memory.written + skipped
-    slots = (start + jnp.arange(keys.shape[0], dtype=jnp.int32)) % cap
+    order = jnp.argsort(finite, stable=True)
+    keys, values, finite = keys[order][skipped:], values[order][skipped:], finite[order][skipped:]
+    kept = keys.shape[0]
+    row = jnp.arange(kept, dtype=jnp.int32)
+    pos = memory.written + total - kept + row  # the ring position of each kept row (finite rows only)
+    # refused rows go to distinct slots beyond the capacity, which the scatter drops
+    slots = jnp.where(finite, pos % cap, cap + row)
     new = dataclasses.replace(
         memory,
-        keys=memory.keys.at[slots].set(keys, unique_indices=True),
-        values=memory.values.at[slots].set(values, unique_indices=True),
-        valid=memory.valid.at[slots].set(True, unique_indices=True),
-        count=jnp.minimum(memory.written + b, cap).astype(jnp.int32),
-        written=memory.written + b,
+        keys=memory.keys.at[slots].set(keys, mode="drop", unique_indices=True),
+        values=memory.values.at[slots].set(values, mode="drop", unique_indices=True),
+        valid=memory.valid.at[slots].set(True, mode="drop", unique_indices=True),
+        count=jnp.minimum(memory.written + total, cap).astype(jnp.int32),
+        written=memory.written + total,
     )
     if cfg.tracks_key_sum:
-        was = (start + jnp.arange(keys.shape[0], dtype=jnp.int32)) >= cap
-        removed = jnp.sum(jnp.where(was[:, None], memory.keys[slots], 0.0), axis=0)
-        new = dataclasses.replace(new, key_sum=memory.key_sum + jnp.sum(keys, axis=0) - removed)
+        was = finite & (pos >= cap)
+        removed = jnp.sum(jnp.where(was[:, None], memory.keys[jnp.minimum(slots, cap - 1)], 0.0), axis=0)
+        new = dataclasses.replace(new, key_sum=memory.key_sum + jnp.sum(jnp.where(finite[:, None], keys, 0.0), axis=0) - removed)
     return dataclasses.replace(new, ring_next=new.keys[new.written % cap])
 
 
@@ -558,7 +604,21 @@ def save(path: str | os.PathLike, memory: Memory) -> Path:
 
 
 def load(path: str | os.PathLike, expect: MemoryConfig | None = None) -> Memory:
-    """Read a memory written by :func:`save`.
+    """Read a memory written by :func:`save`, checking every invariant of the file first.
+
+    The file is not trusted: besides the format, the config and the shapes, each field must hold
+    what ACQUIRE could have made (for each memory of a batch):
+
+    * ``count`` and ``written``: integers; 0 <= count <= capacity; ``written`` equals ``count``
+      ("reject"), is at least ``count`` ("redundant"), or has min(written, capacity) = count
+      ("ring");
+    * ``valid``: bool, exactly the first ``count`` slots;
+    * every float field finite in the config's dtype, ``query_decay`` in [0, 1];
+    * with centring, ``key_sum`` the sum of the valid keys (within the rounding of ``written``
+      running-sum updates); with the ring policy, ``ring_next`` the key at slot written % capacity.
+
+    A float64 memory needs jax's x64 mode: loading one without it raises (it would otherwise
+    become float32 silently).
 
     Args:
       path: the .npz file.
@@ -567,6 +627,9 @@ def load(path: str | os.PathLike, expect: MemoryConfig | None = None) -> Memory:
 
     Returns:
       The memory, its arrays on the default device.
+
+    Raises:
+      InputError: one line naming the file, the field and what it should hold.
     """
     path = Path(path)
     data = read_npz(path, "memory file")
@@ -582,6 +645,10 @@ def load(path: str | os.PathLike, expect: MemoryConfig | None = None) -> Memory:
         diff = [f"{f.name}={getattr(config, f.name)!r} (expected {getattr(expect, f.name)!r})"
                 for f in dataclasses.fields(MemoryConfig) if getattr(config, f.name) != getattr(expect, f.name)]
         raise InputError(f"{path}: memory config differs: " + ", ".join(diff))
+    if jax.dtypes.canonicalize_dtype(jnp.dtype(config.dtype)) != jnp.dtype(config.dtype):
+        raise InputError(f"{path}: config field 'dtype' is {config.dtype!r} but jax's x64 mode is off, so the "
+                         "memory would silently become float32; enable it first "
+                         "(jax.config.update('jax_enable_x64', True) or JAX_ENABLE_X64=1)")
     c, n, m = config.capacity, config.key_dim, config.value_dim
     trailing = {"keys": (c, n), "values": (c, m), "valid": (c,), "count": (), "written": (), "key_sum": (n,), "ring_next": (n,),
                 "log_scale": (), "query_mean": (n,), "query_decay": ()}
@@ -593,12 +660,83 @@ def load(path: str | os.PathLike, expect: MemoryConfig | None = None) -> Memory:
         want = batch + shape
         if data[name].shape != want:
             raise InputError(f"{path}: field {name!r} has shape {data[name].shape}, config (capacity={c}, key_dim={n}, value_dim={m}) needs {want}")
-    dt = jnp.dtype(config.dtype)
-    leaves = {
-        name: jnp.asarray(data[name], bool if name == "valid" else jnp.int32 if name in ("count", "written") else dt)
-        for name in _DATA_FIELDS
-    }
+    arrays = _checked_fields(path, config, data)
+    leaves = {name: jnp.asarray(a) for name, a in arrays.items()}
     return Memory(config=config, **leaves)
+
+
+_FLOAT_FIELDS = ("keys", "values", "key_sum", "ring_next", "log_scale", "query_mean", "query_decay")
+
+
+def _checked_fields(path: Path, cfg: MemoryConfig, data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The file's data fields in the memory's dtypes, once every invariant of :func:`load` holds."""
+
+    def bad(name: str, what: str) -> InputError:
+        return InputError(f"{path}: field {name!r} {what}")
+
+    def first(x: np.ndarray) -> Any:
+        return np.asarray(x).ravel()[0].item()
+
+    for name in ("count", "written"):
+        if data[name].dtype.kind not in "iu":
+            raise bad(name, f"has dtype {data[name].dtype}; expected an integer")
+    if data["valid"].dtype != np.bool_:
+        raise bad("valid", f"has dtype {data['valid'].dtype}; expected bool")
+    for name in _FLOAT_FIELDS:
+        if data[name].dtype.kind not in "fiu":
+            raise bad(name, f"has dtype {data[name].dtype}; expected {cfg.dtype}")
+    cap = cfg.capacity
+    count = data["count"].astype(np.int64)
+    written = data["written"].astype(np.int64)
+    valid = data["valid"]
+    if np.any((count < 0) | (count > cap)):
+        raise bad("count", f"is {first(count[(count < 0) | (count > cap)])}; expected 0 to capacity={cap}")
+    if np.any((written < 0) | (written > np.iinfo(np.int32).max)):
+        raise bad("written", f"is {first(written[(written < 0) | (written > np.iinfo(np.int32).max)])}; "
+                  f"expected 0 to {np.iinfo(np.int32).max}")
+    held = valid.sum(axis=-1)
+    if np.any(held != count):
+        i = np.argwhere(held != count)[0]
+        raise bad("count", f"is {count[tuple(i)]} but field 'valid' marks {held[tuple(i)]} slots; expected the number of valid slots")
+    if np.any(valid != (np.arange(cap) < count[..., None])):
+        raise bad("valid", "marks slots other than the first 'count'; expected slots 0 .. count-1 valid and no other")
+    if cfg.full == "reject" and np.any(written != count):
+        i = tuple(np.argwhere(written != count)[0])
+        raise bad("written", f"is {written[i]} but 'count' is {count[i]}; a 'reject' memory stores each pair once, expected written = count")
+    if cfg.full == "redundant" and np.any(written < count):
+        i = tuple(np.argwhere(written < count)[0])
+        raise bad("written", f"is {written[i]} but 'count' is {count[i]}; expected written >= count")
+    if cfg.full == "ring" and np.any(np.minimum(written, cap) != count):
+        i = tuple(np.argwhere(np.minimum(written, cap) != count)[0])
+        raise bad("written", f"is {written[i]} but 'count' is {count[i]}; a ring memory has count = min(written, capacity={cap})")
+    dt = np.dtype(cfg.dtype)
+    out: dict[str, np.ndarray] = {"valid": valid, "count": count.astype(np.int32), "written": written.astype(np.int32)}
+    with np.errstate(over="ignore", invalid="ignore"):
+        for name in _FLOAT_FIELDS:
+            x = data[name].astype(dt)
+            if not np.all(np.isfinite(x)):
+                raise bad(name, f"holds NaN or inf (as {cfg.dtype}); expected finite numbers")
+            out[name] = x
+    decay = out["query_decay"]
+    if np.any((decay < 0) | (decay > 1)):
+        raise bad("query_decay", f"is {first(decay[(decay < 0) | (decay > 1)])}; expected a number in [0, 1]")
+    keys = out["keys"]
+    if cfg.tracks_key_sum:
+        # Each ACQUIRE moves the running sum by at most two roundings of at most eps * |sum|, and
+        # |sum| <= count * max|k|; the batched ACQUIRE's sums stay within the same bound; x2 margin.
+        ref = np.sum(np.where(valid[..., None], keys.astype(np.float64), 0.0), axis=-2)
+        scale = np.max(np.abs(keys), axis=(-2, -1), initial=0.0) * np.maximum(count, 1)
+        tol = 4.0 * float(np.finfo(dt).eps) * np.maximum(written, 1) * scale
+        err = np.max(np.abs(out["key_sum"] - ref), axis=-1, initial=0.0)
+        if np.any(err > tol):
+            i = tuple(np.argwhere(err > tol)[0])
+            raise bad("key_sum", f"is {err[i]:.3g} away from the sum of the valid keys (rounding allows {tol[i]:.3g}); "
+                      "expected the sum of the valid keys")
+    if cfg.full == "ring":
+        nxt = np.take_along_axis(keys, (written % cap)[..., None, None].astype(np.int64), axis=-2)[..., 0, :]
+        if not np.array_equal(out["ring_next"], nxt):
+            raise bad("ring_next", "differs from the key at slot written % capacity; expected that key (the ring's next overwrite)")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

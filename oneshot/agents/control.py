@@ -4,7 +4,9 @@ ACQUIRE: the agent shows a latent v (writes ``act``); a SHORT whistle stores the
 current ``features``, v) with the jitted ACQUIRE step and shows the next latent. USE: every new
 ``features`` q gives v = A(q, K, V) with the jitted USE step, written to ``act``. A LONG whistle
 toggles the mode. Whistles arrive through ``events`` (every one, in order, none lost); features
-through a trigger (the newest only). An empty memory in USE keeps the robot at rest (``act`` with
+through a trigger (the newest only). A pair that ACQUIRE refuses (a full memory, the novelty gate,
+or features with a NaN or an infinity) is said in ``status``; after non-finite features the same
+latent stays shown. An empty memory in USE keeps the robot at rest (``act`` with
 no latent) and says so in ``status``; it never crashes.
 
 Blocks written: ``act`` (``Act``), ``mode`` ("ACQUIRE" / "USE"), ``status`` (``Status``) and
@@ -139,10 +141,11 @@ class ControlAgent(Agent):
                 self._latents = None
         return self._rng.standard_normal(m).astype(np.float32)
 
-    def _show_next(self) -> None:
+    def _show_next(self, note: str = "") -> None:
         self.shown = self._next_latent()
         self._act(self.shown, -1, None)
-        self._status(f"ACQUIRE: showing latent {np.round(self.shown, 3).tolist()}, {self.pairs} pairs stored")
+        note = f"{note}; " if note else ""
+        self._status(f"ACQUIRE: {note}showing latent {np.round(self.shown, 3).tolist()}, {self.pairs} pairs stored")
 
     def _store(self) -> None:
         feats: Features | None = self.read(self.features_name)
@@ -150,15 +153,28 @@ class ControlAgent(Agent):
             self.refused += 1
             self._status("ACQUIRE: whistle ignored, no features yet")
             return
-        before = int(self.memory.count)
+        # ACQUIRE says whether it stored the pair by ``written`` growing (``count`` stays put when
+        # a full ring memory overwrites its oldest pair).
+        before = int(self.memory.written)
         self.memory = self.steps.acquire(self.memory, jnp.asarray(self.shown), jnp.asarray(feats.q))
-        count = int(self.memory.count)
-        if count > before:
+        if int(self.memory.written) > before:
             self.pairs += 1
-            self.write("stored", Stored(feats.q, self.shown, feats.frame_index, count, self.board.clock()))
-        else:
-            self.refused += 1
-        self._show_next()
+            self.write("stored", Stored(feats.q, self.shown, feats.frame_index, int(self.memory.count), self.board.clock()))
+            self._show_next()
+            return
+        self.refused += 1
+        with np.errstate(over="ignore", invalid="ignore"):  # finite in the memory's dtype, as ACQUIRE checks
+            finite = np.all(np.isfinite(np.asarray(feats.q).astype(self.memory.keys.dtype)))
+        if not finite:
+            # ACQUIRE refuses a non-finite pair; the same latent stays shown so that a whistle on
+            # the next good frame stores the pair the person is copying.
+            self._status(f"ACQUIRE: pair refused, the features of frame {feats.frame_index} are not finite "
+                         f"(NaN or inf); still showing latent {np.round(self.shown, 3).tolist()}, whistle again "
+                         f"({self.pairs} pairs stored)")
+            return
+        cfg = self.memory.config
+        why = "the memory is full" if int(self.memory.count) >= cfg.capacity else "not novel enough"
+        self._show_next(f"pair refused ({why})")
 
     def _toggle(self) -> None:
         self.mode = USE if self.mode == ACQUIRE else ACQUIRE
