@@ -26,6 +26,9 @@ from eval.metrics import OPERATIONAL_NMAE, mean_ci
 from oneshot import io
 from oneshot.paths import build_lock, cache_dir
 
+OUTPUT_FILES = ("metrics.json", "learning_curve.png", "game.png")
+"""What ``run`` writes into its output folder."""
+
 HEADS = {"cls": 0, "pool4_relative": (4, True)}
 """Feature heads compared: the paper's CLS token, and patch tokens pooled on a 4x4 grid minus the
 image's mean patch token (spatial, and less dominated by clothing and background colour)."""
@@ -112,7 +115,7 @@ def run(out_dir: str | Path = "runs/demo", cfg: DemoConfig = DemoConfig(), progr
     from oneshot.extractor import load_extractor
     from robots.scene import World, WorldConfig
 
-    out_dir = Path(out_dir)
+    out_dir = io.check_output_dir(out_dir, "output folder", OUTPUT_FILES)  # before minutes of work
     t0 = time.perf_counter()
     timings = {}
     dataset_path, built = ensure_dataset(progress, cfg.dataset_step_mm, cfg.dataset_samples)

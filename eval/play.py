@@ -8,7 +8,9 @@ frame. The camera renders the examiner through ``robots.scene.World`` in the pos
 
 Written to ``out``: ``log.jsonl`` (every stored pair and every USE answer, with its NMAE against the
 pose the examiner was copying), ``play.gif`` (robot eye view | robot pose), ``memory.npz``
-(``oneshot.memory.save``, also when a source dies) and ``summary.json``.
+(``oneshot.memory.save``, also when a source dies; an earlier session's ``memory.npz`` there is
+kept as ``memory.1.npz``, ``memory.2.npz``, ...) and ``summary.json``. The memory holds at least
+``pairs`` pairs (``PlaySpec.capacity``); a whistle that stores no pair is always said.
 """
 
 from __future__ import annotations
@@ -32,7 +34,14 @@ from oneshot.agents.control import ACQUIRE, USE, ControlAgent
 from oneshot.agents.whistle import SimulatedAudio, Whistle
 from oneshot.blackboard import Blackboard
 from oneshot.game import make_steps
-from oneshot.io import atomic_path, write_json
+from oneshot.errors import InputError
+from oneshot.io import atomic_path, keep_previous, write_json
+
+DEFAULT_CAPACITY = 64
+"""Memory capacity of a session that does not ask for more (a simulated one sizes it to its pairs)."""
+
+OUTPUT_FILES = ("memory.npz", "log.jsonl", "play.gif", "summary.json")
+"""What a session writes into its output folder."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,7 +56,9 @@ class PlaySpec:
       camera_fps: frames a second of the simulated camera.
       speed_deg_s: the robot's joint speed limit [deg/s].
       gif_fps: frames a second of the animated GIF (0: none).
-      capacity: memory capacity C.
+      capacity: memory capacity C; None (default): the larger of 64 and ``pairs``. A capacity
+        below ``pairs`` is refused (``InputError``): the memory would reject the pairs beyond it
+        and the session would never reach USE.
       seed: latents shown (ACQUIRE), new poses (USE), the condition.
       split: the condition split of the examiner.
     """
@@ -59,9 +70,16 @@ class PlaySpec:
     camera_fps: float = 10.0
     speed_deg_s: float = 60.0
     gif_fps: float = 4.0
-    capacity: int = 64
+    capacity: int | None = None
     seed: int = 0
     split: str = "test"
+
+    def __post_init__(self):
+        if self.capacity is None:
+            object.__setattr__(self, "capacity", max(DEFAULT_CAPACITY, int(self.pairs)))
+        if self.capacity < self.pairs:
+            raise InputError(f"play: memory capacity {self.capacity} < {self.pairs} pairs to teach; "
+                             f"expected a capacity >= {self.pairs}")
 
 
 def pixel_features(image: np.ndarray) -> np.ndarray:
@@ -242,13 +260,33 @@ def write_jsonl(path: Path, lines: list[dict]) -> Path:
     return path
 
 
+def _save_memory(out: Path, memory) -> tuple[Path, Path | None]:
+    """Save the session's memory as ``out/memory.npz``, an earlier one there kept as ``memory.N.npz``:
+    (where the memory went, where the earlier one went or None). Should the earlier one not move,
+    it stays and the new memory goes to the first free ``memory.N.npz`` instead: nothing is lost."""
+    path = out / "memory.npz"
+    try:
+        previous = keep_previous(path)
+    except InputError:
+        n = 1
+        while (out / f"memory.{n}.npz").exists():
+            n += 1
+        path, previous = out / f"memory.{n}.npz", None
+    return M.save(path, memory), previous
+
+
 def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAgent | None, out: Path,
-               seconds: float, log=print) -> dict:
+               seconds: float, log=print, pairs_requested: int | None = None) -> dict:
     """Run agents on a blackboard until one asks to stop or ``seconds`` pass; save everything.
 
+    A ``memory.npz`` already in ``out`` (an earlier session's) is kept as ``memory.N.npz`` (the
+    first free N) and said; short whistles that stored no pair (memory full, no features yet) are
+    counted and said, and so is a session that stored fewer than ``pairs_requested`` pairs.
+
     Returns:
-      The summary (also in ``out/summary.json``): stop reasons, errors, agent stats, pairs, answers,
-      latencies frame -> joint command [s].
+      The summary (also in ``out/summary.json``): stop reasons, errors, agent stats, pairs (stored,
+      refused, requested), memory capacity, where the previous memory went, answers, latencies
+      frame -> joint command [s].
     """
     out.mkdir(parents=True, exist_ok=True)
     board = Blackboard()
@@ -262,16 +300,26 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
     finally:
         stuck = board.stop(timeout=10.0)
         wall = time.monotonic() - t0
-        memory_path = M.save(out / "memory.npz", control.memory)
+        memory_path, previous = _save_memory(out, control.memory)
     reasons = board.stop_reasons
     for r in reasons:
         log(f"play: stopped: {r}")
     for e in board.errors:
         log(f"play: error in {e.agent} ({e.where}): {e.error}")
+    if previous is not None:
+        log(f"play: kept the previous session's memory as {previous} (not overwritten)")
+    capacity = int(control.memory.config.capacity)
+    full = int(control.memory.count) >= capacity
+    if control.refused:
+        log(f"play: {control.refused} short whistle(s) stored no pair (the memory holds "
+            f"{int(control.memory.count)} of {capacity} pairs{', full' if full else ''}; a whistle is also "
+            "refused before the first features, on features that are not finite, or for a pair not novel enough)")
     action = next((a for a in agents if isinstance(a, ActionAgent)), None)
     summary = {
         "wall_s": wall, "stop_reasons": reasons, "errors": [e.error for e in board.errors], "stuck": stuck,
-        "pairs": control.pairs, "answers": control.answers, "short_whistles": control.short_whistles,
+        "pairs": control.pairs, "refused": control.refused, "capacity": capacity,
+        "pairs_requested": pairs_requested, "previous_memory": None if previous is None else str(previous),
+        "answers": control.answers, "short_whistles": control.short_whistles,
         "long_whistles": control.long_whistles, "mode": control.mode, "memory": str(memory_path),
         "latency_s": list(action.latencies) if action else [], "agents": board.stats(),
     }
@@ -283,6 +331,9 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
         summary["use_nmae_mean"] = float(np.mean(uses)) if uses else None
     write_json(out / "summary.json", summary)
     log(f"play: {control.pairs} pairs stored, {control.answers} USE answers; memory saved to {memory_path}")
+    if pairs_requested is not None and control.pairs < pairs_requested:
+        log(f"play: only {control.pairs} of the {pairs_requested} pairs asked for were stored; the session "
+            f"{'never reached' if control.mode != USE else 'reached'} USE")
     return summary
 
 
@@ -334,7 +385,7 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
             ExaminerAgent(scene, audio, spec, use_poses),
             recorder,
         ]
-        return run_system(agents, control, recorder, out, spec.seconds, log)
+        return run_system(agents, control, recorder, out, spec.seconds, log, pairs_requested=spec.pairs)
 
 
 def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extractor: Callable | None = None,

@@ -3,6 +3,8 @@
 A blackboard holds named blocks, each the latest accepted value with its validity and priority.
 ``write(name, value, validity=0, priority=0)`` succeeds only when the block is empty, its value has
 expired (``validity`` seconds after it was written; 0 = never) or its priority is <= the new one.
+Both are checked to be finite real numbers (validity >= 0): a NaN priority, which compares as
+neither lower nor higher than anything, or a string, is a ValueError, never a silent override.
 Every accepted write wakes the agents attached to that name (``oneshot.agents.Agent``): an agent
 triggered on a name runs once for any number of writes that came while it was busy and reads the
 latest value (wakes coalesce), while an agent that lists a name in ``events`` is handed every
@@ -22,10 +24,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import numbers
 import threading
 import time
 import traceback
 from typing import Any, Callable
+
+import numpy as np
 
 log = logging.getLogger("oneshot.blackboard")
 
@@ -79,6 +84,22 @@ class AgentError:
     time: float
 
 
+def _number(name: str, field: str, x: Any) -> float:
+    """``x`` as a float if it is a finite real number (int, float, NumPy scalar; not bool), else a
+    ValueError naming the block and the field."""
+    t = type(x)
+    if t is not float and t is not int and (isinstance(x, (bool, np.bool_)) or not isinstance(x, numbers.Real)):
+        raise ValueError(f"blackboard write {name!r}: {field} must be a finite real number, "
+                         f"got {t.__name__} {x!r}")
+    try:
+        x = float(x)
+    except OverflowError:
+        x = math.inf
+    if not math.isfinite(x):
+        raise ValueError(f"blackboard write {name!r}: {field} must be a finite real number, got {x!r}")
+    return x
+
+
 class Blackboard:
     """A thread-safe blackboard and the set of agents attached to it.
 
@@ -111,15 +132,26 @@ class Blackboard:
         Args:
           name: the block.
           value: anything; readers share the object, so do not mutate it afterwards.
-          validity: seconds the value holds against lower priorities; 0 = forever.
+          validity: seconds the value holds against lower priorities; 0 = forever. A finite real
+            number >= 0.
           priority: accepted when the current value is absent, expired, or has priority <= this.
+            A finite real number (a NaN would compare as neither lower nor higher than anything).
           writer: who writes (for logs and ``Entry.writer``).
 
         Returns:
           True when accepted (the block changed and its agents were woken), False when refused.
+
+        Raises:
+          ValueError: ``validity`` or ``priority`` is not a finite real number (a string, a bool,
+            NaN, an infinity), or ``validity`` is negative.
         """
-        if validity < 0 or not math.isfinite(validity):
-            raise ValueError(f"blackboard write {name!r}: validity must be >= 0 s, got {validity}")
+        validity = _number(name, "validity", validity)
+        if validity < 0:
+            raise ValueError(f"blackboard write {name!r}: validity must be a finite number of seconds >= 0 "
+                             f"(0 = forever), got {validity!r}")
+        return self._write(name, value, validity, _number(name, "priority", priority), writer)
+
+    def _write(self, name: str, value: Any, validity: float, priority: float, writer: str | None) -> bool:
         with self._lock:
             now = self.clock()
             current = self._blocks.get(name)
@@ -127,7 +159,7 @@ class Blackboard:
                 return False
             version = self._versions.get(name, 0) + 1
             self._versions[name] = version
-            entry = Entry(name, value, version, now, float(validity), priority, writer)
+            entry = Entry(name, value, version, now, validity, priority, writer)
             self._blocks[name] = entry
             for agent in self._triggers.get(name, ()):
                 agent._notify(entry, event=False)
@@ -286,7 +318,8 @@ class Blackboard:
         with self._lock:
             self._errors.append(err)
             errors = tuple(self._errors)
-        self.write(ERRORS, errors, priority=math.inf, writer="blackboard")
+        # Priority +inf, which ``write`` refuses to anyone else: nobody overwrites the error record.
+        self._write(ERRORS, errors, 0.0, math.inf, "blackboard")
         return err
 
     @property

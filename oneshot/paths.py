@@ -7,6 +7,7 @@ from the internet at run time.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 from pathlib import Path
 from typing import Iterator
@@ -20,12 +21,20 @@ def cache_dir(*parts: str) -> Path:
     return path
 
 
+def lock_path(target: str | os.PathLike) -> Path:
+    """The lock file of ``target``: in the cache's ``locks`` folder (never beside ``target``, which
+    may be a user's output path), named after ``target`` and a hash of its absolute path."""
+    target = Path(target).expanduser().resolve()
+    digest = hashlib.sha256(os.fsencode(target)).hexdigest()[:16]
+    return cache_dir("locks") / f"{target.name[:80]}-{digest}.lock"
+
+
 @contextlib.contextmanager
 def build_lock(target: str | os.PathLike) -> Iterator[None]:
-    """Hold an exclusive lock beside ``target`` (``target.lock``) while checking for it and
-    building it, so that two processes that need the same cached file build it once: the second
-    waits, then finds it made. An advisory ``flock`` (released if the holder dies); where the
-    platform has none, no lock."""
+    """Hold an exclusive lock on ``target`` while checking for it and building it, so that two
+    processes that need the same file build it once: the second waits, then finds it made. An
+    advisory ``flock`` (released if the holder dies) on ``lock_path(target)``, a file in the cache
+    folder, so nothing is left beside ``target``; where the platform has none, no lock."""
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -33,7 +42,7 @@ def build_lock(target: str | os.PathLike) -> Iterator[None]:
     except ImportError:  # not POSIX
         yield
         return
-    with open(target.with_name(target.name + ".lock"), "a") as fh:
+    with open(lock_path(target), "a") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
         try:
             yield

@@ -37,8 +37,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from train.dataset import DatasetConfig, ensure, figure_reachable, meta
+    from oneshot.io import check_output_dir, check_output_file
+    from train.dataset import FIGURE_FILE, DatasetConfig, ensure, figure_reachable, meta
 
+    if args.out is not None:
+        check_output_file(args.out, "--out")
+    if args.figures:
+        check_output_dir(args.figures, "--figures", (FIGURE_FILE,))
     config = DatasetConfig(step_mm=args.step_mm, x_mm=args.x_mm, y_mm=args.y_mm, z_mm=args.z_mm,
                            samples=args.samples, seed=args.seed, tol_mm=args.tol_mm,
                            collision_filter=not args.no_collision_filter).validate()
@@ -51,6 +56,6 @@ def run(args: argparse.Namespace) -> int:
               f"{c.get('collide_with_body', 0)}, reachable {c['reachable']} (IK {c['ik_seconds']:.1f} s)")
     print(f"  redrawn for arm-arm contact: {info['redrawn_arm_arm_collisions']}")
     if args.figures:
-        fig = figure_reachable(data, Path(args.figures) / "fig2_reachable.png")
+        fig = figure_reachable(data, Path(args.figures) / FIGURE_FILE)
         print(f"wrote {fig}")
     return 0

@@ -19,8 +19,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from eval.demo import DemoConfig, run as run_demo
+    from eval.demo import OUTPUT_FILES, DemoConfig, run as run_demo
+    from oneshot.io import check_output_dir
 
+    check_output_dir(args.out, "--out", OUTPUT_FILES)
     cfg = DemoConfig.quick() if args.quick else DemoConfig()
     run_demo(args.out, dataclasses.replace(cfg, seed=args.seed), progress=not args.quiet)
     return 0

@@ -67,6 +67,10 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if not args.images:
         raise InputError("features: give at least one IMAGE file (or --models / --download NAME)")
+    if args.out:
+        from oneshot.io import check_output_file
+
+        check_output_file(args.out, "--out")
 
     import cv2
 

@@ -30,6 +30,7 @@ def run(args: argparse.Namespace) -> int:
     maybe_initialize_distributed()
     from eval.gradients import GradientsConfig, run as run_study
     from oneshot.errors import InputError
+    from oneshot.io import check_output_dir
 
     cfg = GradientsConfig.small() if args.quick else GradientsConfig()
     changes = {"loss": args.loss}
@@ -47,5 +48,6 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--devices must be in 1..{jax.device_count()} (the devices JAX sees), got {cfg.devices}")
         if cfg.seeds % cfg.devices:
             raise InputError(f"--seeds ({cfg.seeds}) must be a multiple of --devices ({cfg.devices})")
+    check_output_dir(args.out, "--out", ("gradients.json", "temperature.png", "projection.png", "influence.png"))
     run_study(args.out, cfg, progress=not args.quiet)
     return 0

@@ -29,39 +29,48 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import os
-    from pathlib import Path
 
     os.environ.setdefault("MUJOCO_GL", "egl")
 
     from eval.game import ensure_dataset, ensure_generator
-    from eval.play import PlaySpec, pixel_features, run_live, run_sim
+    from eval.play import OUTPUT_FILES, PlaySpec, pixel_features, run_live, run_sim
     from oneshot.errors import InputError
+    from oneshot.io import check_output_dir
 
     if not 1 <= args.pairs <= 1000:
         raise InputError(f"--pairs {args.pairs}: expected 1..1000")
     if args.seconds is not None and not args.seconds > 0:
         raise InputError(f"--seconds {args.seconds}: expected > 0")
+    if not args.sim and args.robot != "sim" and not args.robot.startswith("yarp://"):
+        raise InputError(f"--robot {args.robot!r}: expected yarp://HOST:PORT or 'sim'")
+    out = check_output_dir(args.out, "--out", OUTPUT_FILES)
+    spec = None
+    if args.sim:  # the memory is sized to the pairs asked for (PlaySpec refuses less)
+        spec = PlaySpec(pairs=args.pairs, use_poses=args.use_poses, seed=args.seed, seconds=args.seconds or 120.0)
+    if (out / "memory.npz").is_file():
+        print(f"play: {out / 'memory.npz'} from an earlier session will be kept (moved to memory.N.npz)")
     step, samples = (30.0, 6000) if args.quick else (10.0, 60_000)
     dataset, _ = ensure_dataset(progress=False, step_mm=step, samples=samples)
     generator, _ = ensure_generator(dataset, progress=False)
     extractor = pixel_features if args.extractor == "pixels" else None
-    out = Path(args.out)
-    if args.sim:
-        spec = PlaySpec(pairs=args.pairs, use_poses=args.use_poses, seed=args.seed,
-                        seconds=args.seconds or 120.0)
+    if spec is not None:
         summary = run_sim(spec, out, generator, extractor)
     else:
         if args.robot == "sim":
             from robots.icub.sim import SimICub
 
             robot = SimICub()
-        elif args.robot.startswith("yarp://"):
+        else:
             from robots.icub.yarp import ICubSim
 
             robot = ICubSim(args.robot)
-        else:
-            raise InputError(f"--robot {args.robot!r}: expected yarp://HOST:PORT or 'sim'")
         summary = run_live(args.camera, robot, generator, out, audio=args.audio, extractor=extractor,
                            seconds=args.seconds or 600.0, seed=args.seed)
-    print(f"play: wrote {out} ({summary['pairs']} pairs, {summary['answers']} answers)")
-    return 1 if summary["errors"] else 0
+    refused = f", {summary['refused']} whistles refused" if summary.get("refused") else ""
+    print(f"play: wrote {out} ({summary['pairs']} pairs{refused}, {summary['answers']} answers)")
+    if summary.get("previous_memory"):
+        print(f"play: the previous memory.npz is kept as {summary['previous_memory']}")
+    short = spec is not None and summary["pairs"] < spec.pairs
+    if short:
+        print(f"play: only {summary['pairs']} of the {spec.pairs} pairs asked for were stored")
+    return 1 if summary["errors"] or short else 0

@@ -17,8 +17,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from eval.protocol import ProtocolConfig, run as run_protocol
     from oneshot.errors import InputError
+    from oneshot.io import check_output_dir
 
     if args.poses < 2 or args.images < 2:
         raise InputError("the protocol needs at least 2 poses and 2 images per pose")
+    check_output_dir(args.out, "--out", ("protocol.png", "protocol.json"))
     run_protocol(args.out, ProtocolConfig(poses=args.poses, images_per_pose=args.images, seed=args.seed))
     return 0

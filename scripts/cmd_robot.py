@@ -32,6 +32,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--size {args.size!r}: expected WIDTHxHEIGHT, e.g. 640x480") from None
     if not (16 <= width <= 1280 and 16 <= height <= 960):
         raise InputError(f"--size {args.size}: width must be in [16, 1280] and height in [16, 960]")
+    io.check_output_file(args.out, "--out")
     image = render_pose(arms["right"], arms["left"], camera=args.camera, width=width, height=height)
     path = io.write_png(args.out, image)
     print(f"wrote {path} ({width}x{height}, camera {args.camera})")

@@ -42,13 +42,25 @@ def add_parser(subparsers) -> None:
     p.add_argument("--constraint-weight", type=float, default=10.0,
                    help="weight of coupled-limit violations of prior latents (0: off)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-onnx", action="store_true", help="do not export decoder.onnx")
+    p.add_argument("--no-onnx", action="store_true",
+                   help="do not export decoder.onnx (one left in --out by an earlier run is removed)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from pathlib import Path
+
+    from oneshot.errors import InputError
+    from oneshot.io import check_output_dir
     from train import vae as T
+
+    if not Path(args.data).is_file():
+        raise InputError(f"--data {args.data}: no such dataset file (expected a pose dataset .npz; "
+                         "make one with `oneshot dataset`)")
+    check_output_dir(args.out, "--out", T.CHECKPOINT_FILES)
+    if args.figures is not None:
+        check_output_dir(args.figures, "--figures", T.FIGURE_FILES)
 
     cfg = T.default_model_config(args.latent_dim, args.widths, args.widths)
     tcfg = T.TrainConfig(

@@ -32,11 +32,13 @@ def run(args: argparse.Namespace) -> int:
     from oneshot.sharding import maybe_initialize_distributed
 
     maybe_initialize_distributed()
-    from eval.demo import DemoConfig, run as run_demo
+    from eval.demo import OUTPUT_FILES, DemoConfig, run as run_demo
     from oneshot.errors import InputError
+    from oneshot.io import check_output_dir
 
     if args.games < 1 or args.tests < 1 or args.conditions < 1:
         raise InputError("games, tests and conditions must be >= 1")
+    check_output_dir(args.out, "--out", OUTPUT_FILES)
     if args.devices is not None:
         import jax
 

@@ -23,7 +23,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import os
-    from pathlib import Path
 
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless unless the user chose otherwise
 
@@ -40,12 +39,12 @@ def run(args: argparse.Namespace) -> int:
     noise = DEFAULT_NOISE_DEG if args.noise is None else args.noise
     if not 0 <= noise <= 45:
         raise InputError(f"--noise {noise}: expected 0..45 degrees")
+    out = io.check_output_dir(args.out, "--out", ("contact_sheet.png", "contact_sheet.json"))
     poses = demo_poses(args.poses, args.seed)
     conditions = sample_conditions(args.split, args.conditions, args.seed)
     config = WorldConfig(imitation=ImitationConfig(mode=args.mode, noise_deg=noise))
     with World(config) as world:
         sheet = contact_sheet(world, poses, conditions)
-    out = Path(args.out)
     png = io.write_png(out / "contact_sheet.png", sheet)
     meta = io.write_json(out / "contact_sheet.json", {
         "poses_deg": poses, "conditions": [c.to_dict() for c in conditions],

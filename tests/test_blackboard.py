@@ -528,3 +528,38 @@ def test_perception_drops_stale_frames_and_never_repeats_one():
     # Each frame taken was fresh: it waited at most about one extraction for F.
     latency = np.array([f.time - f.frame_time for f in feats])
     assert np.median(latency) < 0.2
+
+
+# -- validation of priority and validity -----------------------------------------------------------
+
+@pytest.mark.parametrize("field, bad", [
+    ("priority", float("nan")), ("priority", "10"), ("priority", None), ("priority", True),
+    ("priority", float("inf")), ("priority", -float("inf")), ("priority", np.float64("nan")),
+    ("validity", float("nan")), ("validity", "1"), ("validity", -1), ("validity", float("inf")),
+    ("validity", False),
+])
+def test_priority_and_validity_must_be_finite_real_numbers(field, bad):
+    bb = Blackboard(clock=FakeClock())
+    assert bb.write("cmd", "boss", priority=10)
+    with pytest.raises(ValueError, match=f"blackboard write 'cmd': {field} must be a finite"):
+        bb.write("cmd", "intruder", **{field: bad})
+    e = bb.entry("cmd")
+    assert (e.value, e.priority, e.version) == ("boss", 10, 1)  # a bad write changes nothing
+
+
+def test_numpy_numbers_are_accepted_and_stored_as_floats():
+    bb = Blackboard(clock=FakeClock())
+    assert bb.write("a", 1, priority=np.int64(3), validity=np.float32(0.5))
+    e = bb.entry("a")
+    assert type(e.priority) is float and type(e.validity) is float and (e.priority, e.validity) == (3.0, 0.5)
+    assert not bb.write("a", 2, priority=np.float32(2.5))
+
+
+def test_stress_loses_no_event_of_any_writer():
+    """The blackboard benchmark's check, small: 4 threads x 500 operations, 2 event listeners."""
+    from scripts.bench_blackboard import stress
+
+    r = stress(threads=4, ops=500, listeners=2, drain_timeout=JOIN_S)
+    assert r["writes"] == r["accepted"] == 1000 and r["reads"] == 1000
+    assert (r["lost"], r["duplicated"], r["out_of_order"]) == (0, 0, 0), r
+    assert r["ops_per_s"] > 0

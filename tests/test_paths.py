@@ -28,3 +28,19 @@ def test_second_process_waits_and_reuses(tmp_path):
         p.join(30)
     assert sorted(log.get(timeout=5) for _ in procs) == ["built", "reused"]
     assert target.read_text() == "made"
+
+
+def test_no_lock_file_is_left_beside_the_target(tmp_path, monkeypatch):
+    """A build lock of a user's output path (``oneshot dataset --out``) lives in the cache folder."""
+    monkeypatch.setenv("ONESHOT_CACHE", str(tmp_path / "cache"))
+    target = tmp_path / "out" / "d.npz"
+    with build_lock(target):
+        target.write_text("made")
+    assert sorted(p.name for p in target.parent.iterdir()) == ["d.npz"]
+    from oneshot.paths import lock_path
+
+    lock = lock_path(target)
+    assert lock.parent == tmp_path / "cache" / "locks" and lock.exists()
+    # The same file by another spelling has the same lock; another file has another.
+    assert lock_path(tmp_path / "out" / ".." / "out" / "d.npz") == lock
+    assert lock_path(tmp_path / "out" / "e.npz") != lock

@@ -236,3 +236,71 @@ def test_play_cli_with_yarp_robot_stops_when_the_server_goes_away(tmp_path, gene
     assert s["pairs"] == 1 and s["short_whistles"] == 1  # the whistle in the WAV stored one pair
     assert int(M.load(out / "memory.npz").count) == 1
     assert any(c.startswith("set poss") for c in server.commands("/icubSim/right_arm/rpc:i"))
+
+
+def test_play_sizes_the_memory_to_the_pairs_asked_for(tmp_path, monkeypatch):
+    """``play --sim --pairs 100`` used to teach into a 64-slot memory: 36 pairs rejected, no USE."""
+    from eval import game, play
+    from oneshot.errors import InputError
+    from scripts.cli import main
+
+    assert play.PlaySpec(pairs=5).capacity == 64
+    assert play.PlaySpec(pairs=100).capacity >= 100
+    with pytest.raises(InputError, match="capacity 64 < 100 pairs"):
+        play.PlaySpec(pairs=100, capacity=64)
+    seen = {}
+
+    def fake_run_sim(spec, out, generator, extractor):
+        seen["spec"] = spec
+        return {"pairs": spec.pairs, "answers": 3, "errors": [], "refused": 0, "previous_memory": None}
+
+    monkeypatch.setattr(game, "ensure_dataset", lambda **k: ("dataset.npz", False))
+    monkeypatch.setattr(game, "ensure_generator", lambda d, **k: (None, False))
+    monkeypatch.setattr(play, "run_sim", fake_run_sim)
+    assert main(["play", "--sim", "--pairs", "100", "--out", str(tmp_path / "p")]) == 0
+    assert seen["spec"].pairs == 100 and seen["spec"].capacity >= 100
+
+
+def _scripted_session(steps, out, value, capacity=2, whistles=3):
+    """A session of the control agent and a script that shows features then whistles ``whistles``
+    times, saved by ``run_system``: (summary, log lines)."""
+    from eval.play import run_system
+    from oneshot.agents import FunctionAgent, StopAgent
+
+    control = ControlAgent(steps, M.init(capacity, 4, 2), np.full((10, 2), value, np.float32))
+    sent = []
+
+    def script(agent, wake):
+        if agent.read("act") is None:
+            return
+        if not sent:
+            agent.write("features", Features(np.ones(4, np.float32), 0, 0.0, 0.0, 0.0, 0))
+            for _ in range(whistles):
+                agent.write("whistle", Whistle.SHORT)
+            sent.append(True)
+        elif control.short_whistles == whistles:
+            raise StopAgent("script done")
+
+    lines = []
+    s = run_system([control, FunctionAgent("script", script, period=0.01, stops_system=True)], control, None,
+                   out, 30.0, log=lines.append)
+    return s, lines
+
+
+def test_refused_pairs_are_said_and_the_previous_memory_is_kept(tmp_path):
+    steps = make_steps(_linear_g)
+    out = tmp_path / "play"
+    s, lines = _scripted_session(steps, out, 1.0)
+    assert s["stop_reasons"] == ["script: script done"] and not s["errors"]
+    # Three whistles into a 2-slot memory: 2 stored, the third refused, and the log says so.
+    assert (s["pairs"], s["refused"], s["capacity"]) == (2, 1, 2)
+    assert any("1 short whistle(s) stored no pair" in l and "2 of 2 pairs, full" in l for l in lines), lines
+    assert s["previous_memory"] is None
+    # A second session into the same folder keeps the first one's memory, and says where.
+    s2, lines2 = _scripted_session(steps, out, 2.0, capacity=4, whistles=1)
+    assert s2["previous_memory"] == str(out / "memory.1.npz") and s2["refused"] == 0
+    assert any(f"kept the previous session's memory as {out / 'memory.1.npz'}" in l for l in lines2), lines2
+    first, second = M.load(out / "memory.1.npz"), M.load(out / "memory.npz")
+    assert int(first.count) == 2 and np.all(np.asarray(first.values[:2]) == 1.0)
+    assert int(second.count) == 1 and np.all(np.asarray(second.values[:1]) == 2.0)
+    assert sorted(p.name for p in out.iterdir()) == ["memory.1.npz", "memory.npz", "summary.json"]

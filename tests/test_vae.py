@@ -431,3 +431,42 @@ def test_figures_are_written(trained):
     for name in names:
         img = cv2.imread(str(figs / name))
         assert img is not None and img.shape[0] > 200 and img.std() > 10
+
+
+def test_no_onnx_into_an_old_checkpoint_removes_its_stale_decoder(tmp_path):
+    """``train-vae --no-onnx`` into a folder of an earlier run used to keep that run's decoder.onnx
+    (and latent_sizes.json), which no longer matched the new params.npz."""
+    out = tmp_path / "ckpt"
+    out.mkdir()
+    (out / vae.ONNX_FILE).write_bytes(b"an earlier run's decoder")
+    (out / "latent_sizes.json").write_text("{}")
+    (out / "notes.txt").write_text("the user's own file")
+    lines = []
+    T.run_train_vae(T.synthetic_pose_dataset(240, seed=2, arm_dim=1), out, T.default_model_config(),
+                    T.TrainConfig(epochs=1, batch_size=32), onnx=False, progress=False, log=lines.append)
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "metrics.json", "notes.txt", "params.npz"]
+    assert any(f"removed {out / vae.ONNX_FILE}" in l for l in lines), lines
+    assert any(f"removed {out / 'latent_sizes.json'}" in l for l in lines), lines
+
+
+def test_cli_checks_the_output_folders_before_training(tmp_path, monkeypatch):
+    def no_training(*a, **k):
+        raise AssertionError("training started before the output paths were checked")
+
+    monkeypatch.setattr(T, "train_vae", no_training)
+    data = T.save_pose_dataset(tmp_path / "d.npz", T.synthetic_pose_dataset(60, seed=0))
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    parser = argparse.ArgumentParser()
+    cmd_train_vae.add_parser(parser.add_subparsers())
+    for argv, message in [
+        (["--out", str(afile)], r"--out .*afile: is a file, expected a folder"),
+        (["--out", str(tmp_path / "o"), "--figures", str(afile)], r"--figures .*afile: is a file"),
+        (["--out", "/proc/oneshot-ckpt"], r"--out /proc/oneshot-ckpt: cannot write in /proc"),
+    ]:
+        args = parser.parse_args(["train-vae", "--data", str(data), "--quiet", *argv])
+        with pytest.raises(InputError, match=message):
+            args.func(args)
+    args = parser.parse_args(["train-vae", "--data", str(tmp_path / "none.npz"), "--out", str(tmp_path / "o")])
+    with pytest.raises(InputError, match="--data .*none.npz: no such dataset file"):
+        args.func(args)

@@ -30,6 +30,7 @@ from robots.icub import ik
 from robots.icub.kinematics import arm_points, pose_points
 
 KIND_NAMES = ("left", "right", "symmetric", "different")
+FIGURE_FILE = "fig2_reachable.png"
 FORMAT_VERSION = 2
 
 
@@ -253,9 +254,9 @@ def ensure(config: DatasetConfig, path: str | Path | None = None, progress: bool
     from oneshot.paths import build_lock
 
     config.validate()
-    path = Path(path) if path is not None else default_path(config)
+    path = io.check_output_file(path, "dataset path") if path is not None else default_path(config)
     io._prepare_dir(path)
-    with build_lock(path):
+    with build_lock(path):  # the lock file lives in the cache folder, not beside ``path``
         if path.exists() and not force:
             try:
                 data = load(path)

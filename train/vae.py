@@ -610,6 +610,15 @@ def format_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> s
 # The whole run behind ``oneshot train-vae``
 
 
+FIGURE_FILES = ("vae_training_curve.png", "vae_pose_grid.png", "vae_wrist_over_latent.png")
+"""The PNG figures ``write_figures`` writes."""
+
+LATENT_SIZES_FILE = "latent_sizes.json"
+
+CHECKPOINT_FILES = (vae.PARAMS_FILE, vae.CONFIG_FILE, vae.METRICS_FILE, vae.ONNX_FILE, LATENT_SIZES_FILE)
+"""Everything ``run_train_vae`` may write into a checkpoint folder."""
+
+
 def write_figures(
     figures_dir: str | os.PathLike,
     cfg: vae.VAEConfig,
@@ -631,12 +640,13 @@ def write_figures(
     G = jax.jit(vae.make_generator(cfg, params))
     mu, _ = jax.jit(lambda p, x: reconstruct(cfg, p, x))(params, jnp.asarray(test_ds.joints_deg))
     pts = test_ds.points_m if test_ds.points_m is not None else F.pose_points_np(test_ds.joints_deg)
+    curve, grid, wrist = FIGURE_FILES
     return [
-        F.plot_training_curve(history, d / "vae_training_curve.png"),
+        F.plot_training_curve(history, d / curve),
         F.plot_pose_grid(
-            lambda z: np.asarray(G(z)), d / "vae_pose_grid.png", cfg.latent_dim, draw=pose_drawer or F.draw_stick_figure
+            lambda z: np.asarray(G(z)), d / grid, cfg.latent_dim, draw=pose_drawer or F.draw_stick_figure
         ),
-        F.plot_wrist_over_latent(np.asarray(mu), pts, d / "vae_wrist_over_latent.png"),
+        F.plot_wrist_over_latent(np.asarray(mu), pts, d / wrist),
     ]
 
 
@@ -654,6 +664,10 @@ def run_train_vae(
     """Train, evaluate and save a VAE checkpoint (``params.npz``, ``config.json``, ``metrics.json``,
     optionally ``decoder.onnx``, figures and a latent-size table ``latent_sizes.json``).
 
+    The output folders are checked before any work. Files of an earlier run in ``out_dir`` that this
+    run does not write again (``decoder.onnx`` without ``onnx``, ``latent_sizes.json`` without
+    ``latent_sizes``) would no longer match the new parameters: they are removed, and said.
+
     Args:
       data: a dataset ``.npz`` path (see ``load_pose_dataset``) or a ``PoseDataset``.
       out_dir: the checkpoint folder.
@@ -665,8 +679,11 @@ def run_train_vae(
     Returns:
       The metrics written to ``metrics.json``.
     """
-    from oneshot.io import write_json
+    from oneshot.io import check_output_dir, write_json
 
+    check_output_dir(out_dir, "checkpoint folder", CHECKPOINT_FILES)
+    if figures_dir is not None:
+        check_output_dir(figures_dir, "figures folder", FIGURE_FILES)
     ds = data if isinstance(data, PoseDataset) else load_pose_dataset(data)
     cfg = cfg or default_model_config()
     train_ds, test_ds = split_dataset(ds, tcfg.test_fraction, tcfg.seed)
@@ -688,6 +705,12 @@ def run_train_vae(
     out = vae.save_checkpoint(out_dir, cfg, res.params, {"train": tcfg.to_dict(), "data": data_info}, metrics)
     if onnx:
         vae.export_decoder_onnx(cfg, res.params, out / vae.ONNX_FILE)
+    stale = [] if onnx else [vae.ONNX_FILE]
+    stale += [] if latent_sizes else [LATENT_SIZES_FILE]
+    for name in stale:
+        if (out / name).is_file():
+            (out / name).unlink()
+            log(f"train-vae: removed {out / name} (from an earlier run; it does not match the new parameters)")
     log(
         f"train-vae: {res.seconds:.2f} s ({res.compile_seconds:.2f} s compiling); test RMSE "
         f"{metrics['test_rmse_deg']:.2f} deg (mean predictor {metrics['mean_predictor_rmse_deg']:.2f}); "
@@ -708,6 +731,6 @@ def run_train_vae(
         rows = latent_size_table(
             train_ds, test_ds, latent_sizes, tcfg, widths=cfg.encoder_widths
         )
-        write_json(out / "latent_sizes.json", {"rows": rows, "train": tcfg.to_dict(), "n_train": len(train_ds)})
+        write_json(out / LATENT_SIZES_FILE, {"rows": rows, "train": tcfg.to_dict(), "n_train": len(train_ds)})
         log(format_table(rows, ["latent_dim", "test_rmse_deg", "prior_within_limits_and_coupled", "train_seconds"]))
     return metrics
