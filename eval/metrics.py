@@ -27,7 +27,9 @@ def nmae(pose: Array, target: Array, joints: np.ndarray | None = None) -> Array:
     """(...,) normalised mean absolute joint error of poses (..., 10) [deg]."""
     err = jnp.abs(pose - target) / jnp.asarray(POSE_RANGE_DEG, jnp.result_type(pose, float))
     if joints is not None:
-        err = err[..., joints]
+        # static integer indexing, not a gather with an array constant: a jitted gather traced
+        # without x64 fails when the same function is later called under ``jax.enable_x64``
+        err = jnp.stack([err[..., int(j)] for j in joints], axis=-1)
     return jnp.mean(err, axis=-1)
 
 

@@ -45,22 +45,57 @@ CHILD = textwrap.dedent(r'''
 
     mesh = S.make_mesh(4)
     use = jax.jit(S.use, static_argnames=("mesh", "axis"))
-    errs = {}
+    errs, bounds = {}, {}
     # float32, a common component as strong as the pose-dependent part (logits ~ 50)
     keys, values, valid, queries = data(1.0, 1.0)
-    f32 = lambda x: jnp.asarray(x, jnp.float32)
+
+    def memory(cfg, dtype):
+        cast = lambda x: jnp.asarray(x, dtype)
+        mem = dataclasses.replace(M.init(cfg), keys=cast(keys), values=cast(values), valid=jnp.asarray(valid),
+                                  count=jnp.asarray(valid.sum(), jnp.int32),
+                                  key_sum=cast((keys * valid[:, None]).sum(0)) if cfg.tracks_key_sum
+                                  else jnp.zeros(n, dtype))
+        return M.observe(mem, cast(queries[:5])) if cfg.center_queries else mem
+
+    def logit_magnitude(cfg):
+        """Largest sum of |terms| of one logit (float64): what the rounding of a logit scales with."""
+        q, k = queries, keys[valid]
+        if cfg.center_keys:
+            k = k - k.mean(0)
+        if cfg.center_queries:
+            q = q - queries[:5].mean(0)
+        if cfg.similarity == "cosine":
+            # centring and normalising add a relative error of the inputs' size over the centred size
+            norm = lambda x: np.linalg.norm(x, axis=-1)
+            grow = 2 * (norm(keys).max() + norm(keys[valid].mean(0))) / norm(k).min()
+            q, k = q / np.linalg.norm(q, axis=1, keepdims=True), k / np.linalg.norm(k, axis=1, keepdims=True)
+            return float((np.abs(q) @ np.abs(k).T).max() / cfg.initial_scale * grow)
+        return float((np.abs(q) @ np.abs(k).T).max() / cfg.initial_scale)
+
+    def bound(cfg, eps):
+        """Rounding bound of one answer: a logit is a sum of n products (and a centre a sum of C
+        keys), so its error is below eps (n + C) times its magnitude; the softmax turns a logit
+        error e into at most 2 e max|v| in the answer, and its weighted sum adds eps C max|v|."""
+        dl = eps * (n + C) * logit_magnitude(cfg)
+        return float((2 * dl + eps * C) * np.abs(values).max())
+
     for name, opts in {"dot": {}, "cosine_centred": {"similarity": "cosine", "temperature": 0.05, "center_keys": True},
                        "dot_centred_queries_chunk16": {"center_queries": True, "scale": 2.0, "chunk": 16}}.items():
         cfg = M.MemoryConfig(capacity=C, key_dim=n, value_dim=m, **opts)
-        mem = dataclasses.replace(M.init(cfg), keys=f32(keys), values=f32(values), valid=jnp.asarray(valid),
-                                  count=jnp.asarray(valid.sum(), jnp.int32),
-                                  key_sum=f32((keys * valid[:, None]).sum(0)) if cfg.tracks_key_sum
-                                  else jnp.zeros(n, jnp.float32))
-        if cfg.center_queries:
-            mem = M.observe(mem, f32(queries[:5]))
+        mem = memory(cfg, jnp.float32)
         sm = S.shard_memory(mem, mesh)
         assert sm.config.capacity == 204 and len(sm.keys.sharding.device_set) == 4
-        errs[name] = float(jnp.max(jnp.abs(use(sm, f32(queries), mesh) - M.use(mem, f32(queries)))))
+        errs[name] = float(jnp.max(jnp.abs(use(sm, jnp.asarray(queries, jnp.float32), mesh)
+                                           - M.use(mem, jnp.asarray(queries, jnp.float32)))))
+        bounds[name] = 2 * bound(cfg, float(np.finfo(np.float32).eps))  # both sides round
+        # the same in float64, where the two summation orders must agree to float64 rounding
+        with jax.enable_x64(True):
+            cfg64 = dataclasses.replace(cfg, dtype="float64")
+            mem64 = memory(cfg64, jnp.float64)
+            got = S.use(S.shard_memory(mem64, mesh), jnp.asarray(queries), mesh)
+            errs[name + "_f64"] = float(jnp.max(jnp.abs(got - M.use(mem64, jnp.asarray(queries)))))
+            bounds[name + "_f64"] = 2 * bound(cfg64, float(np.finfo(np.float64).eps))
+    out["use_bounds"] = bounds
     # the plain-array entry point against NumPy in float64: a strong common component (logits ~ 470,
     # as with raw DINO CLS features), where float32 itself is only good to ~1e-4
     keys, values, valid, queries = data(3.0, 0.3)
@@ -136,9 +171,12 @@ def test_four_devices(child):
 
 
 def test_sharded_use_equals_use(child):
-    errs = child["use"]
+    errs, bounds = child["use"], child["use_bounds"]
     for name in ("dot", "cosine_centred", "dot_centred_queries_chunk16"):
-        assert errs[name] < 1e-5, (name, errs[name])
+        # float32 within its derived rounding bound; float64 within its own (~1e-10): a wrong
+        # shard combination would be off by the size of the answers (~1), in both
+        assert errs[name] <= bounds[name], (name, errs[name], bounds[name])
+        assert errs[name + "_f64"] <= bounds[name + "_f64"] < 1e-8, (name, errs[name + "_f64"], bounds[name + "_f64"])
     assert errs["strong_f64_vs_use"] < 1e-10
     assert errs["strong_f64_vs_numpy"] < 1e-10
     assert errs["empty_is_prior"] == 0.0

@@ -1,5 +1,8 @@
 """Vectorised trials: equal to the same games one by one, baselines and metrics against references."""
 
+import dataclasses
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -33,15 +36,43 @@ def test_metrics_against_numpy():
     assert float(same["nmae"].max()) == 0.0 and float(same["wrist_mm"].max()) < 1e-3
 
 
+def _rounding_bound(pool, games, k, eps):
+    """Relative rounding bound of a game's error metric: each logit is a sum of n products and the
+    answer a weighted sum of k values, so a logit moves by at most eps (n + k) times the largest sum
+    of |terms| of a logit over d; the answer's relative error is at most twice that (softmax) plus
+    eps k, and G and the metric add a few more roundings of the same size."""
+    n = pool.features.shape[-1]
+    f = pool.features[games.condition].astype(np.float64)
+    keys = np.take_along_axis(f[:, 0], games.teach[:, :k, None], 1)
+    terms = max(np.max(np.abs(np.take_along_axis(f[:, level], games.test[:, :, None], 1))
+                       @ np.abs(keys).transpose(0, 2, 1)) for level in range(f.shape[1])) / n ** (1 / 3)
+    return eps * (n + k) * (2 * terms + 10)
+
+
 def test_vectorised_games_equal_games_one_by_one(setup):
+    """The same games vectorised, one jitted game at a time and as the live system plays them
+    (stepwise ACQUIRE/USE): equal in float64 to float64 rounding, and in float32 within the float32
+    rounding bound (other CPUs sum in other orders, so float32 results are not bit-equal)."""
     pool, generator, games = setup
-    config = trials.paper_config()
-    vec = trials.evaluate(pool, games, {"paper": trials.memory_method(config)}, [30], generator, taught=False)
-    one = trials.evaluate_one_by_one(pool, games, trials.memory_method(config), 30, generator)
-    step = trials.play_stepwise(pool, games, config, 30, generator)
-    for name in ("nmae", "wrist_mm", "elbow_mm"):
-        np.testing.assert_allclose(vec["novel"]["paper"][name][0], one[name], rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(vec["novel"]["paper"][name][0], step[name], rtol=1e-4, atol=1e-5)
+    k = 30
+
+    def three(pool, config):
+        vec = trials.evaluate(pool, games, {"paper": trials.memory_method(config)}, [k], generator, taught=False)
+        one = trials.evaluate_one_by_one(pool, games, trials.memory_method(config), k, generator)
+        step = trials.play_stepwise(pool, games, config, k, generator)
+        return vec["novel"]["paper"], one, step
+
+    for dtype in (np.float32, np.float64):
+        with jax.enable_x64(dtype == np.float64):
+            p = trials.FeaturePool(pool.features.astype(dtype), pool.latents.astype(dtype), pool.poses.astype(dtype))
+            vec, one, step = three(p, dataclasses.replace(trials.paper_config(), dtype=np.dtype(dtype).name))
+            rtol = 2 * _rounding_bound(pool, games, k, float(np.finfo(dtype).eps))
+            for name in ("nmae", "wrist_mm", "elbow_mm"):
+                assert vec[name].dtype == dtype
+                np.testing.assert_allclose(vec[name][0], one[name], rtol=rtol, err_msg=f"{dtype.__name__} {name}")
+                np.testing.assert_allclose(vec[name][0], step[name], rtol=rtol, err_msg=f"{dtype.__name__} {name}")
+        if dtype == np.float64:
+            assert rtol < 1e-9  # a discriminating check: a different game differs by ~1e-1
 
 
 def test_learning_curve_improves_and_taught_poses_are_recalled(setup):
