@@ -363,7 +363,7 @@ def test_stop_joins_every_thread_quickly():
     with bb:
         assert _wait_until(lambda: len(spins) > 3)
         assert len(_agent_threads()) == 4
-        assert all(not t.daemon for t in _agent_threads())
+        assert all(t.daemon for t in _agent_threads())  # daemons: one stuck past stop() never keeps the process alive
         t0 = time.monotonic()
     assert time.monotonic() - t0 < 1.0
     assert not _agent_threads()

@@ -52,3 +52,37 @@ def test_robot_bad_pose_is_a_one_line_error_with_exit_code_2(tmp_path, pose, mes
     assert len(err) == 1 and message in err[0], proc.stderr
     assert "Traceback" not in proc.stderr
     assert not out.exists()
+
+
+def test_robot_pose_with_a_joint_twice_is_a_one_line_error(tmp_path, capsys):
+    out = tmp_path / "x.png"
+    assert main(["robot", "--pose", "left_elbow=90 left_elbow=30", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["oneshot robot: error: pose: left_elbow is given twice ('left_elbow=90' and 'left_elbow=30'); "
+                   "expected each joint once"]
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "spec, joint",
+    [
+        ("left_elbow=90 left_elbow=30", "left_elbow"),
+        ("right=-40,60,20,70 right_elbow=50", "right_elbow"),
+        ("right_shoulder_roll=40 right=-40,60", "right_shoulder_roll"),
+        ("left=-40,60 left=-30,50", "left_shoulder_pitch"),
+    ],
+)
+def test_a_joint_given_twice_is_an_error_naming_it(spec, joint):
+    from oneshot.errors import InputError
+    from robots.icub.pose import parse_pose
+
+    with pytest.raises(InputError, match=f"pose: {joint} is given twice"):
+        parse_pose(spec)
+
+
+def test_each_joint_once_is_fine():
+    from robots.icub.pose import parse_pose
+
+    arms = parse_pose("right=-40,60,20 right_elbow=70 left_elbow=30")
+    np.testing.assert_allclose(arms["right"][:4], [-40, 60, 20, 70])
+    assert arms["left"][3] == 30

@@ -46,8 +46,11 @@ def test_sim_robot_moves_at_the_speed_limit():
         robot.advance(0.25)
     assert robot.settled(0.5)
     np.testing.assert_allclose(robot.read_pose(), goal, atol=0.5)
-    # Out-of-limit commands are clipped to iCub_SIM's limits.
-    np.testing.assert_allclose(robot.send_pose(np.full(10, 500.0))[:5], [10, 160.8, 80, 106, 90])
+    # Out-of-limit commands go to the nearest legal pose (iCub_SIM's ranges, iKin's coupled shoulder limits).
+    from robots.icub.constants import within_limits
+
+    sent = robot.send_pose(np.full(10, 500.0))
+    assert within_limits(sent[:5]) and within_limits(sent[5:])
 
 
 def _linear_g(latent):

@@ -1,9 +1,12 @@
-"""The YARP client against a fake name server and iCubSim arm ports on 127.0.0.1 (tests/fake_yarp.py)."""
+"""The YARP client against a fake name server and iCubSim arm ports on 127.0.0.1 (tests/fake_yarp.py),
+hostile ones included: replies that drip, endless Welcome lines, a huge line, malformed registrations."""
 
+import logging
 import re
 import socket
 import threading
 import time
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -11,9 +14,11 @@ import pytest
 from oneshot.errors import InputError
 from robots.icub import constants as C
 from robots.icub import yarp
-from tests.fake_yarp import FakeYarp
+from robots.icub.pose import project_to_limits
+from tests.fake_yarp import FakeClock, FakeYarp, bounded
 
 TIMEOUT = 0.5
+RIGHT, LEFT = "/icubSim/right_arm/rpc:i", "/icubSim/left_arm/rpc:i"
 
 
 @pytest.fixture
@@ -84,14 +89,27 @@ def test_nothing_listens_names_host_and_port():
     assert time.monotonic() - t0 < 2.0
 
 
+def _arrive(robot, clock, max_steps=10_000):
+    """Tick the robot (20 ms of fake time a tick) until both arms were sent their targets."""
+    for _ in range(max_steps):
+        if robot.arrived:
+            return
+        clock.advance(0.02)
+        robot.advance(0.02)
+    raise AssertionError("the arms never reached their targets")
+
+
 def test_icubsim_pose_round_trip(fake):
-    with yarp.ICubSim(f"yarp://127.0.0.1:{fake.port}", timeout=TIMEOUT) as robot:
+    clock = FakeClock()
+    with yarp.ICubSim(f"yarp://127.0.0.1:{fake.port}", timeout=TIMEOUT, clock=clock, sleep=clock.sleep) as robot:
         start = robot.read_pose()
         np.testing.assert_allclose(start, np.concatenate([C.REST_DEG[:5]] * 2))
         pose = np.array([-40.0, 60.0, 20.0, 70.0, 10.0, -80.0, 30.0, 0.0, 90.0, -5.0])
+        assert C.within_limits(pose[:5]) and C.within_limits(pose[5:])
         sent = robot.send_pose(pose)
-        np.testing.assert_allclose(sent, pose)
-        np.testing.assert_allclose(robot.read_pose(), pose, atol=1e-4)
+        np.testing.assert_allclose(sent, pose)  # a legal pose is the target unchanged
+        _arrive(robot, clock)
+        np.testing.assert_allclose(robot.read_pose(), pose, atol=1e-9)
         for i, side in enumerate(C.SIDES):
             state = fake.state[f"{side}_arm"]
             np.testing.assert_allclose(state[:5], pose[5 * i:5 * i + 5], atol=1e-4)
@@ -100,15 +118,21 @@ def test_icubsim_pose_round_trip(fake):
             np.testing.assert_allclose(state[7:], np.arange(9) + 10.0)
             cmds = fake.commands(f"/icubSim/{side}_arm/rpc:i")
             sets = [c for c in cmds if c.startswith("set poss")]
-            assert len(sets) == 1 and len(sets[0][len("set poss ("):-1].split()) == 16
-        # Out-of-range values are clipped to iCub_SIM's limits (degrees) before sending.
-        sent = robot.send_pose([-200, 200, 0, 0, 0, 20, -10, 100, 50, 95])
-        np.testing.assert_allclose(sent, [-95, 160.8, 0, 15.5, 0, 10, 0, 80, 50, 90])
-        np.testing.assert_allclose(robot.read_pose(), sent, atol=1e-4)
+            assert len(sets) >= 1 and all(len(c[len("set poss ("):-1].split()) == 16 for c in sets)
+        # Out-of-range values are brought onto the nearest legal pose before sending.
+        wild = np.array([-200, 200, 0, 0, 0, 20, -10, 100, 50, 95], float)
+        sent = robot.send_pose(wild)
+        clipped = np.clip(wild, C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1])
+        np.testing.assert_allclose(sent, np.concatenate([project_to_limits(clipped[:5]), project_to_limits(clipped[5:])]))
+        assert C.within_limits(sent[:5]) and C.within_limits(sent[5:])
+        _arrive(robot, clock)
+        np.testing.assert_allclose(robot.read_pose(), sent, atol=1e-9)
         arm = robot.arms["left"]
-        arm.set_pos(3, 42.5)
-        assert fake.state["left_arm"][3] == pytest.approx(42.5)
-        assert arm.get_encs()[3] == pytest.approx(42.5)
+        clock.advance(yarp.STEP_HORIZON_S)  # after a pause a step may cover 60 deg/s * 0.1 s = 6 deg
+        arm.set_pos(3, sent[8] - 5.0)  # so this 5 deg move goes in one command
+        assert fake.commands(LEFT)[-1] == f"set pos 3 {yarp.wire_number(sent[8] - 5.0)}"
+        assert fake.state["left_arm"][3] == pytest.approx(sent[8] - 5.0)
+        assert arm.get_encs()[3] == pytest.approx(sent[8] - 5.0)
 
 
 def test_client_side_checks(fake):
@@ -136,7 +160,7 @@ def test_no_reply_times_out():
     with FakeYarp(silent=True) as server:
         t0 = time.monotonic()
         with pytest.raises(yarp.YarpError, match=r"/icubSim/right_arm/rpc:i at 127\.0\.0\.1:\d+: no reply within 0\.3 s to 'get encs'"):
-            yarp.ICubSim(f"yarp://127.0.0.1:{server.port}", timeout=0.3)
+            yarp.ICubSim(f"yarp://127.0.0.1:{server.port}", timeout=0.3, retries=0)
         assert time.monotonic() - t0 < 2.0
 
 
@@ -174,3 +198,123 @@ def test_robot_agent_stops_the_system_with_a_message_when_yarp_goes_away():
     (reason,) = bb.stop_reasons
     assert re.match(r"action: failed: YarpError: /icubSim/(right|left)_arm/rpc:i at 127\.0\.0\.1:\d+: ", reason), reason
     assert [e.agent for e in bb.errors] == ["action"]
+
+
+# -- hostile servers: nothing hangs, nothing is buffered without bound ------------------------------
+
+
+def test_a_reply_that_drips_in_is_bounded_by_a_total_deadline():
+    """One byte every 0.05 s: each read returns well within the 0.3 s timeout, yet the reply as a
+    whole must come within 0.3 s of sending the command."""
+    with FakeYarp(drip_s=0.05) as server:
+        conn = yarp.Connection("127.0.0.1", server.registry[RIGHT], RIGHT, timeout=0.3)
+        t0 = time.monotonic()
+        with pytest.raises(yarp.YarpError, match=r"rpc:i at 127\.0\.0\.1:\d+: no reply within 0\.3 s to 'get encs'"):
+            bounded(lambda: conn.request("get encs"), 3.0)
+        elapsed = time.monotonic() - t0
+        assert 0.3 <= elapsed < 2 * 0.3  # it ends at its deadline, long before a second one would pass
+        assert conn.broken  # a late reply would be taken for the next command's: never reused
+        with pytest.raises(yarp.YarpError, match="failed earlier"):
+            conn.request("get encs")
+
+
+def test_endless_welcome_lines_end_in_a_timeout():
+    with FakeYarp(welcome_flood=True) as server:
+        conn = yarp.Connection("127.0.0.1", server.registry[RIGHT], RIGHT, timeout=0.3)
+        with pytest.raises(yarp.YarpError, match=r"no reply within 0\.3 s to 'get encs' \(\d+ Welcome / end-of-message lines skipped\)"):
+            bounded(lambda: conn.request("get encs"), 3.0)
+
+
+def test_a_huge_reply_line_is_refused_cheaply():
+    size = 64 * 2**20
+    with FakeYarp(huge_reply=size) as server:
+        conn = yarp.Connection("127.0.0.1", server.registry[RIGHT], RIGHT, timeout=2.0)
+        tracemalloc.start()
+        try:
+            with pytest.raises(yarp.YarpError, match=r"reply line longer than \d+ bytes to 'get encs' \(refused\)"):
+                bounded(lambda: conn.request("get encs"), 4.0)
+            _, peak = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+    # The client holds at most MAX_LINE + RECV_CHUNK bytes (a bytearray over-allocates by < 2x), one
+    # received chunk, and the fake server its 64 KiB send chunk: far below the 64 MiB line.
+    bound = 2 * (yarp.MAX_LINE + yarp.RECV_CHUNK) + yarp.RECV_CHUNK + 65536
+    assert peak < bound + 256 * 1024, f"peak {peak} bytes"  # + 256 KiB for the threads' own objects
+    assert peak < size / 64
+
+
+@pytest.mark.parametrize(
+    "registration, shown",
+    [
+        (b"registration name /icubSim/right_arm/rpc:i ip \xff\xfe\xfd port 10002 type tcp\n", "ip '\ufffd\ufffd\ufffd'"),
+        (b"registration name /icubSim/right_arm/rpc:i ip " + b"a" * 64 + b".local port 10002 type tcp\n", "ip 'aaaa"),
+        (b"registration name /icubSim/right_arm/rpc:i ip 127.0.0.1 port 99999 type tcp\n", "port '99999'"),
+        ("registration name /icubSim/right_arm/rpc:i ip 127.0.0.1 port \u0661\u0662 type tcp\n".encode(), "port '\u0661\u0662'"),
+        (b"registration name /icubSim/right_arm/rpc:i ip 127.0.0.1\x00 port 10002 type tcp\n", "ip '127.0.0.1\\x00'"),
+    ],
+)
+def test_a_malformed_address_from_the_name_server_is_a_one_line_error(registration, shown):
+    with FakeYarp(registration=registration) as server:
+        with pytest.raises(yarp.YarpError) as e:
+            bounded(lambda: yarp.ICubSim(f"yarp://127.0.0.1:{server.port}", timeout=TIMEOUT), 3.0)
+    message = str(e.value)
+    assert message.startswith(f"YARP name server at 127.0.0.1:{server.port}: port /icubSim/right_arm/rpc:i has a malformed address: ")
+    assert shown in message and "\n" not in message
+
+
+def test_a_name_server_end_line_alone_means_not_registered():
+    """yarpserver answers a query for an unknown port with its end line alone: no wait for a timeout."""
+    with FakeYarp(registration=b"") as server:
+        t0 = time.monotonic()
+        with pytest.raises(yarp.YarpError, match=r"port /icubSim/right_arm/rpc:i is not registered \(reply: ''\)"):
+            bounded(lambda: yarp.query(RIGHT, "127.0.0.1", server.port, 2.0), 3.0)
+        assert time.monotonic() - t0 < 2.0  # answered, not timed out
+
+
+@pytest.mark.parametrize("address", ["yarp://h\u00e9t:10000", "yarp://a b:10000", "yarp://" + "x" * 64 + ".lan:1"])
+def test_a_malformed_host_is_refused(address):
+    with pytest.raises(InputError, match="YARP address .*: host must be a host name or IP address"):
+        yarp.parse_address(address)
+
+
+# -- reconnecting ------------------------------------------------------------------------------------
+
+
+def test_a_timeout_reconnects_with_backoff_and_says_so(caplog):
+    with FakeYarp(mute_first=1) as server:
+        with caplog.at_level(logging.WARNING, logger="robots.icub.yarp"):
+            robot = bounded(lambda: yarp.ICubSim(f"yarp://127.0.0.1:{server.port}", timeout=0.3), 5.0)
+        try:
+            np.testing.assert_allclose(robot.read_pose(), np.concatenate([C.REST_DEG[:5]] * 2))
+            assert robot.arms["right"].rpc.reconnects == 1
+        finally:
+            robot.close()
+        assert [name for name, _ in server.connects].count(RIGHT) == 2  # the first connection dropped
+        (warning,) = [r.getMessage() for r in caplog.records]
+        assert re.search(r"YARP /icubSim/right_arm/rpc:i: .*no reply within 0\.3 s to 'get encs'; "
+                         r"reconnecting in 0\.1 s \(attempt 1 of 2\)", warning), warning
+
+
+def test_reconnect_attempts_are_bounded():
+    timeout, retries = 0.2, 2
+    with FakeYarp(silent=True) as server:
+        t0 = time.monotonic()
+        with pytest.raises(yarp.YarpError, match=r"no reply within 0\.2 s to 'get encs'; gave up after 2 reconnect attempt\(s\)"):
+            bounded(lambda: yarp.ICubSim(f"yarp://127.0.0.1:{server.port}", timeout=timeout, retries=retries), 5.0)
+        elapsed = time.monotonic() - t0
+    least = (retries + 1) * timeout + sum(yarp.BACKOFF_S * 2**i for i in range(retries))  # 0.9 s
+    assert least <= elapsed < 2 * least
+
+
+def test_interrupt_ends_a_call_in_progress_at_once():
+    with FakeYarp() as server:
+        robot = yarp.ICubSim(f"yarp://127.0.0.1:{server.port}", timeout=5.0)
+        server.silent = True
+        threading.Timer(0.2, robot.interrupt).start()
+        t0 = time.monotonic()
+        with pytest.raises(yarp.YarpError, match=r"rpc:i at 127\.0\.0\.1:\d+: interrupted"):
+            bounded(robot.read_pose, 3.0)
+        assert time.monotonic() - t0 < 1.0  # far sooner than the 5 s timeout
+        with pytest.raises(yarp.YarpError, match="interrupted; not sending 'get encs'"):
+            robot.read_pose()
+        robot.close()

@@ -1,9 +1,11 @@
 """The action agent: ``act`` (a latent v) -> G(v) -> joint angles [deg] -> a robot backend.
 
-A backend is any object with ``send_pose(pose_deg (10,)) -> (10,)`` and ``read_pose() -> (10,)``
-in degrees, and optionally ``advance(dt)`` (a simulation that must be stepped): the MuJoCo iCub
-(``robots.icub.sim.SimICub``) or iCubSim / a real iCub over YARP (``robots.icub.yarp.ICubSim``). This
-module does not import either: the caller builds the backend.
+A backend is any object with ``send_pose(pose_deg (10,)) -> (10,)`` (returning the target it heads
+for) and ``read_pose() -> (10,)`` in degrees, optionally ``advance(dt)``, called on every tick (a
+simulation steps its physics; the YARP client sends its next speed-limited step toward the target),
+and optionally ``interrupt()``, called when the system stops, to end a call blocked on the robot:
+the MuJoCo iCub (``robots.icub.sim.SimICub``) or iCubSim / a real iCub over YARP
+(``robots.icub.yarp.ICubSim``). This module does not import either: the caller builds the backend.
 
 The agent wakes on every ``act`` (coalescing: the newest act wins) and every ``period`` seconds, when
 it steps a simulated backend (by the wall time elapsed, times ``speedup``) and writes ``robot``
@@ -23,8 +25,10 @@ import numpy as np
 
 from oneshot.agents.base import Agent, Wake
 
-REST_POSE_DEG = np.array([-25.0, 20.0, 0.0, 50.0, 0.0] * 2)
-"""iCub_SIM's home pose of both arms' joints 0-4 [deg] (the robot's rest)."""
+REST_POSE_DEG = np.array([-25.0, 26.5, 0.0, 50.0, 0.0] * 2)
+"""The robot's rest, both arms' joints 0-4 [deg]: iCub_SIM's home with the shoulder roll at 26.5
+instead of 20 deg, the nearest round pose within iKin's coupled shoulder limits (the home breaks the
+torso-clearance limit q1 >= 26.42 - 0.0427 q2), so the backends send it unchanged."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +82,12 @@ class ActionAgent(Agent):
 
     def setup(self) -> None:
         self._tick()
+
+    def interrupt(self) -> None:
+        """Unblock a call waiting on the robot (e.g. a YARP reply) so that the agent stops promptly."""
+        interrupt = getattr(self.robot, "interrupt", None)
+        if interrupt is not None:
+            interrupt()
 
     def step(self, wake: Wake) -> None:
         act = self.read(self.input)

@@ -9,15 +9,19 @@ An agent subclasses ``Agent`` and implements ``step(wake)``; the thread calls it
 - every ``period`` seconds when a period is given (missed ticks coalesce into one, never a burst);
 - back to back when neither is given (an agent whose ``step`` blocks on its own source, e.g. a camera).
 
-``step`` returns False, or raises ``StopAgent(reason)``, to end the agent cleanly; any other exception is
-reported on the blackboard (``Blackboard.errors``, block ``system.errors``) and, with
+``step`` returns False, or raises ``StopAgent(reason)``, to end the agent cleanly; an exception raised
+once a stop was requested (typically a blocked call that ``interrupt()`` ended) ends it as stopped;
+any other exception is reported on the blackboard (``Blackboard.errors``, block ``system.errors``) and, with
 ``on_error="stop"`` (default), ends only this agent; with ``on_error="continue"`` it keeps running
 until ``max_errors`` steps in a row have failed.
 An agent made with ``stops_system=True`` asks the whole system to stop when it ends, giving its
 reason (``Blackboard.stop_reasons``): a camera whose video has ended, a robot that went away.
 
-Threads are not daemons: ``Blackboard.stop()`` asks each agent to stop, calls its ``interrupt()``
-(which a subclass overrides to unblock I/O) and joins every thread within a timeout.
+Stopping is bounded: ``Blackboard.stop()`` asks each agent to stop, calls its ``interrupt()`` (which a
+subclass overrides to unblock its I/O: the action agent interrupts its robot, the camera agent its
+source) and joins every thread within a timeout, naming the agents that did not end. The threads
+are daemons, so an agent stuck in a call that nothing can interrupt never keeps the process alive
+after that: a clean stop still runs every ``teardown`` of the agents that end within the timeout.
 """
 
 from __future__ import annotations
@@ -109,7 +113,11 @@ class Agent:
         """Runs in the agent's thread after the last step, whatever ended it (close devices here)."""
 
     def interrupt(self) -> None:
-        """Called from the stopping thread after a stop request, to unblock a step waiting on I/O."""
+        """Called from the stopping thread after a stop request, to unblock a step waiting on I/O.
+
+        It must return promptly (never wait on the agent's own thread); what it unblocks should
+        raise or return in the agent's thread, which then ends as ``stopped``.
+        """
 
     # -- helpers for steps -------------------------------------------------------------------------
 
@@ -168,7 +176,8 @@ class Agent:
     def _start(self) -> None:
         if self._thread is not None:
             return
-        self._thread = threading.Thread(target=self._run, name=f"agent-{self.name}", daemon=False)
+        # A daemon: stop() joins it within its timeout; one stuck past that must not keep the process alive.
+        self._thread = threading.Thread(target=self._run, name=f"agent-{self.name}", daemon=True)
         self._thread.start()
 
     def _request_stop(self) -> None:
@@ -214,6 +223,9 @@ class Agent:
             self._finish(reason)
             return
         except Exception as e:
+            if self._stop.is_set():  # ended by interrupt() during a stop: not a failure
+                self._finish(f"stopped (setup ended with {type(e).__name__}: {e})")
+                return
             self._count_error()
             self.board.report(self.name, "setup", e)
             self._finish(f"failed in setup: {type(e).__name__}: {e}")
@@ -234,6 +246,9 @@ class Agent:
                     break
                 except Exception as e:
                     self._count_step(t0, wake)
+                    if self._stop.is_set():  # ended by interrupt() during a stop: not a failure
+                        reason = f"stopped (the step in progress ended with {type(e).__name__}: {e})"
+                        break
                     self._count_error()
                     self.board.report(self.name, "step", e)
                     failed_in_a_row += 1

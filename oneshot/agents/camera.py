@@ -63,6 +63,10 @@ class FrameSource:
     def read(self) -> np.ndarray | None:
         raise NotImplementedError
 
+    def interrupt(self) -> None:
+        """Called from another thread when the system stops: unblock a ``read`` in progress if the
+        source can (the default can't; the agent's own waits between frames end at once anyway)."""
+
     def close(self) -> None:
         pass
 
@@ -208,6 +212,9 @@ class CameraAgent(Agent):
         self.write(self.output, Frame(image, self.frames, self.board.clock(), src.description))
         self.frames += 1
         return None
+
+    def interrupt(self) -> None:
+        self.source.interrupt()
 
     def teardown(self) -> None:
         self.source.close()
