@@ -21,6 +21,7 @@ from oneshot import memory as M
 from oneshot.errors import InputError
 
 from test_memory import np_attention
+from tolerance import attention_bound
 
 use = jax.jit(M.use)
 TARGET = f'custom_call_target="{cpu_kernel.TARGET}"'
@@ -85,11 +86,15 @@ def test_kernel_equals_numpy_and_the_xla_path(options, capacity, n, count, batch
     cfg = mem.config
     d = cfg.initial_scale
     centre = keys[valid].mean(0) if cfg.center_keys else None
-    if not (cfg.similarity == "cosine" and cfg.center_keys and count == 1):  # else 0/0 in NumPy
+    degenerate = cfg.similarity == "cosine" and cfg.center_keys and count == 1  # one centred key is 0: 0/0
+    bound = attention_bound(q, keys[valid], values[valid], d, cfg.similarity,
+                            key_centre=None if degenerate else centre, sides=1)
+    if not degenerate:
         ref, _ = np_attention(np.asarray(q), keys, values, valid, d, sim=cfg.similarity, center=centre,
                               kmean=centre if cfg.similarity == "cosine" else None)
-        np.testing.assert_allclose(got, ref, atol=2e-5, rtol=2e-4)
-    np.testing.assert_allclose(got, np.asarray(xla_use_jit(mem, q)), atol=2e-5, rtol=2e-4)
+        assert np.max(np.abs(got - ref)) <= bound, (np.max(np.abs(got - ref)), bound)  # float64 reference
+    xla = np.asarray(xla_use_jit(mem, q))
+    assert np.max(np.abs(got - xla)) <= 2 * bound, (np.max(np.abs(got - xla)), 2 * bound)  # both round
 
 
 @pytest.mark.parametrize("options", MODES[:3])
@@ -143,7 +148,16 @@ def test_vmap_over_memories_equals_kernel_calls(options):
     one = np.stack([np.asarray(use(m, q[i])) for i, m in enumerate(mems)])
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *mems)
     batched = np.asarray(jax.jit(jax.vmap(M.use))(stacked, q))
-    np.testing.assert_allclose(batched, one, atol=2e-5, rtol=2e-4)
+    for i, m in enumerate(mems):
+        v = np.asarray(m.valid)
+        if not v.any():
+            np.testing.assert_array_equal(batched[i], one[i])  # the prior, exactly
+            continue
+        keys = np.asarray(m.keys)[v]
+        centre = keys.mean(0) if m.config.center_keys and v.sum() > 1 else None
+        bound = attention_bound(q[i], keys, np.asarray(m.values)[v], m.config.initial_scale,
+                                m.config.similarity, key_centre=centre)
+        assert np.max(np.abs(batched[i] - one[i])) <= bound, (i, np.max(np.abs(batched[i] - one[i])), bound)
 
 
 @pytest.mark.parametrize("options", [MODES[0], MODES[2]])
@@ -175,8 +189,8 @@ def test_concurrent_callers_get_their_own_answers():
     mem, keys, values, valid = scattered(rng, 2000, 128, 2, 2000)
     qs = jnp.asarray(3.0 + rng.normal(size=(64, 128)), jnp.float32)
     alone = [np.asarray(use(mem, q)) for q in qs]
-    np.testing.assert_allclose(np.stack(alone), np.asarray(jax.jit(jax.vmap(lambda q: xla_use(mem, q)))(qs)),
-                               atol=1e-4, rtol=1e-3)
+    bound = attention_bound(qs, keys[valid], values[valid], mem.config.initial_scale)
+    assert np.max(np.abs(np.stack(alone) - np.asarray(jax.jit(jax.vmap(lambda q: xla_use(mem, q)))(qs)))) <= bound
 
     def run(i):
         return i, np.asarray(use(mem, qs[i]))

@@ -12,6 +12,7 @@ from jax.test_util import check_grads
 
 from oneshot import memory as M
 from oneshot.errors import InputError
+from tolerance import attention_bound
 
 # jitted once per shape and config: much faster to compile than eager op-by-op dispatch
 use = jax.jit(M.use)
@@ -300,8 +301,17 @@ def test_vmap_over_64_memories_equals_64_separate_calls():
     single = attend
     for i in range(b):
         one = single(mems[i], q[i])
-        np.testing.assert_allclose(batched.value[i], one.value, rtol=1e-6, atol=1e-7)
-        np.testing.assert_allclose(batched.weights[i], one.weights, rtol=1e-6, atol=1e-7)
+        v = np.asarray(mems[i].valid)
+        if v.sum() > 1:  # vmap batches the products: another summation order, within rounding
+            keys = np.asarray(mems[i].keys)[v]
+            bound = attention_bound(q[i], keys, np.asarray(mems[i].values)[v], mems[i].config.initial_scale,
+                                    key_centre=keys.mean(0))
+            assert np.max(np.abs(batched.value[i] - one.value)) <= bound
+            # a weight moves by at most 2 w e for a logit error e; the value bound has 2 e max|v|
+            assert np.max(np.abs(batched.weights[i] - one.weights)) <= bound / np.abs(np.asarray(mems[i].values)[v]).max()
+        else:  # no pair (the prior) or one (weight 1): exact
+            np.testing.assert_array_equal(batched.value[i], one.value)
+            np.testing.assert_array_equal(batched.weights[i], one.weights)
         assert bool(batched.empty[i]) == (i % 5 == 0)
     new_k, new_v = rng.normal(size=(b, n)), rng.normal(size=(b, m))
     grown = jax.jit(jax.vmap(M.acquire))(stacked, new_k, new_v)

@@ -26,6 +26,7 @@ CHILD = textwrap.dedent(r'''
     from oneshot import memory as M, sharding as S
     from eval import trials, sharded
     from scripts.bench_trials import synthetic_pool
+    from tests.tolerance import attention_bound
 
     out = {"devices": jax.device_count()}
     rng = np.random.default_rng(0)
@@ -57,27 +58,11 @@ CHILD = textwrap.dedent(r'''
                                   else jnp.zeros(n, dtype))
         return M.observe(mem, cast(queries[:5])) if cfg.center_queries else mem
 
-    def logit_magnitude(cfg):
-        """Largest sum of |terms| of one logit (float64): what the rounding of a logit scales with."""
-        q, k = queries, keys[valid]
-        if cfg.center_keys:
-            k = k - k.mean(0)
-        if cfg.center_queries:
-            q = q - queries[:5].mean(0)
-        if cfg.similarity == "cosine":
-            # centring and normalising add a relative error of the inputs' size over the centred size
-            norm = lambda x: np.linalg.norm(x, axis=-1)
-            grow = 2 * (norm(keys).max() + norm(keys[valid].mean(0))) / norm(k).min()
-            q, k = q / np.linalg.norm(q, axis=1, keepdims=True), k / np.linalg.norm(k, axis=1, keepdims=True)
-            return float((np.abs(q) @ np.abs(k).T).max() / cfg.initial_scale * grow)
-        return float((np.abs(q) @ np.abs(k).T).max() / cfg.initial_scale)
-
-    def bound(cfg, eps):
-        """Rounding bound of one answer: a logit is a sum of n products (and a centre a sum of C
-        keys), so its error is below eps (n + C) times its magnitude; the softmax turns a logit
-        error e into at most 2 e max|v| in the answer, and its weighted sum adds eps C max|v|."""
-        dl = eps * (n + C) * logit_magnitude(cfg)
-        return float((2 * dl + eps * C) * np.abs(values).max())
+    def bound(cfg, dtype):
+        centre = keys[valid].mean(0) if cfg.center_keys else None
+        qc = queries[:5].mean(0) if cfg.center_queries else None
+        return attention_bound(queries, keys[valid], values[valid], cfg.initial_scale, cfg.similarity,
+                               key_centre=centre, query_centre=qc, dtype=dtype)
 
     for name, opts in {"dot": {}, "cosine_centred": {"similarity": "cosine", "temperature": 0.05, "center_keys": True},
                        "dot_centred_queries_chunk16": {"center_queries": True, "scale": 2.0, "chunk": 16}}.items():
@@ -87,14 +72,14 @@ CHILD = textwrap.dedent(r'''
         assert sm.config.capacity == 204 and len(sm.keys.sharding.device_set) == 4
         errs[name] = float(jnp.max(jnp.abs(use(sm, jnp.asarray(queries, jnp.float32), mesh)
                                            - M.use(mem, jnp.asarray(queries, jnp.float32)))))
-        bounds[name] = 2 * bound(cfg, float(np.finfo(np.float32).eps))  # both sides round
+        bounds[name] = bound(cfg, np.float32)
         # the same in float64, where the two summation orders must agree to float64 rounding
         with jax.enable_x64(True):
             cfg64 = dataclasses.replace(cfg, dtype="float64")
             mem64 = memory(cfg64, jnp.float64)
             got = S.use(S.shard_memory(mem64, mesh), jnp.asarray(queries), mesh)
             errs[name + "_f64"] = float(jnp.max(jnp.abs(got - M.use(mem64, jnp.asarray(queries)))))
-            bounds[name + "_f64"] = 2 * bound(cfg64, float(np.finfo(np.float64).eps))
+            bounds[name + "_f64"] = bound(cfg64, np.float64)
     out["use_bounds"] = bounds
     # the plain-array entry point against NumPy in float64: a strong common component (logits ~ 470,
     # as with raw DINO CLS features), where float32 itself is only good to ~1e-4

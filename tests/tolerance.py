@@ -1,0 +1,46 @@
+"""Rounding bounds for tests that compare two valid float computations of the same attention.
+
+Two implementations of one formula (vectorised and one by one, a fused kernel and XLA, one device and
+four) sum in different orders, and which order a CPU takes depends on its vector width, so their
+float32 answers are not bit-equal and differ between machines. A test bounds the difference by what
+rounding can do, derived from the computation, instead of a constant that happens to hold on one CPU:
+
+- a logit is a sum of n products: its error is at most eps * (n + c) times the sum of the |terms|
+  (Higham's gamma_n bound; c more roundings when a centre of c keys was subtracted first), over d;
+- the softmax turns a logit error e into at most 2 e max|v| in the answer, and the weighted sum of
+  c values adds eps * c * max|v|.
+
+Both sides of a comparison round, so the bound of their difference is twice that of one side.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def logit_magnitude(queries, keys, scale: float, similarity: str = "dot", key_centre=None,
+                    query_centre=None) -> float:
+    """Largest sum of |terms| of one logit over d (or t), in float64, as the memory forms it."""
+    q = np.asarray(queries, np.float64).reshape(-1, np.shape(keys)[-1])
+    k = np.asarray(keys, np.float64)
+    k0 = k
+    if key_centre is not None:
+        k = k - np.asarray(key_centre, np.float64)
+    if query_centre is not None:
+        q = q - np.asarray(query_centre, np.float64)
+    if similarity == "cosine":
+        norm = lambda x: np.linalg.norm(x, axis=-1, keepdims=True)
+        # centring before normalising costs a relative error of the raw size over the centred size
+        grow = 2 * (norm(k0).max() + (0 if key_centre is None else np.linalg.norm(key_centre))) / norm(k).min()
+        q, k = q / norm(q), k / norm(k)
+        return float((np.abs(q) @ np.abs(k).T).max() * grow / scale)
+    return float((np.abs(q) @ np.abs(k).T).max() / scale)
+
+
+def attention_bound(queries, keys, values, scale: float, similarity: str = "dot", key_centre=None,
+                    query_centre=None, dtype=np.float32, sides: int = 2) -> float:
+    """Bound of the max difference of two answers of softmax(q K^T / d) V computed in ``dtype``."""
+    eps = float(np.finfo(dtype).eps)
+    n, c = np.shape(keys)[-1], np.shape(keys)[0]
+    dl = eps * (n + c) * logit_magnitude(queries, keys, scale, similarity, key_centre, query_centre)
+    return sides * float((2 * dl + eps * c) * np.abs(np.asarray(values, np.float64)).max())
