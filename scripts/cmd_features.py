@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from oneshot.errors import InputError
-    from oneshot.extractor import REGISTRY, ExtractorConfig, download, load_extractor, registry_table
+    from oneshot.extractor import REGISTRY, ExtractorConfig, check_image, download, load_extractor, registry_table
     from oneshot.features_cache import FeatureCache
     from oneshot.io import write_npz
     from oneshot.paths import cache_dir
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
             raise InputError(f"{path}: not an image OpenCV can read; expected a PNG/JPEG colour image")
-        images.append(image)
+        images.append(check_image(image, str(path)))  # its size, before the model loads
 
     config = ExtractorConfig(
         model=args.extractor, pool=args.pool, relative=args.relative, input_size=args.input_size, output_name=args.output_name,
@@ -91,6 +91,12 @@ def run(args: argparse.Namespace) -> int:
     extractor = load_extractor(config)
     cache = None if args.no_cache else FeatureCache(cache_dir("features"))
     features = extractor(images, cache=cache)
+    finite = np.all(np.isfinite(features.reshape(len(images), -1)), axis=1)
+    if not finite.all():
+        bad = [name for name, ok in zip(args.images, finite) if not ok]
+        more = f" (and {len(bad) - 1} more image(s))" if len(bad) > 1 else ""
+        raise InputError(f"{bad[0]}: the extractor {args.extractor} gives non-finite features (NaN or inf) for "
+                         f"this image{more}; expected finite numbers, nothing written")
 
     if args.out:
         write_npz(args.out, features=features, paths=np.array([str(p) for p in args.images]),

@@ -373,7 +373,8 @@ def test_feature_cache_never_reruns_the_vit(extractor, examiner_tokens, tmp_path
     entry = tmp_path / "features" / extractor.identity / f"{image_key(images[1])}.npz"
     entry.write_bytes(b"not an npz")
     fresh = FeatureCache(tmp_path / "features")
-    np.testing.assert_allclose(extractor(images[1], cache=fresh), first[1], rtol=0, atol=1e-6)
+    with pytest.warns(UserWarning, match=f"{entry}: cached feature is not a readable feature file"):
+        np.testing.assert_allclose(extractor(images[1], cache=fresh), first[1], rtol=0, atol=1e-6)
     assert fresh.misses == 1 and FeatureCache(tmp_path / "features").get(extractor.identity, image_key(images[1])) is not None
 
 
