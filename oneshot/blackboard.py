@@ -145,6 +145,10 @@ class Blackboard:
           ValueError: ``validity`` or ``priority`` is not a finite real number (a string, a bool,
             NaN, an infinity), or ``validity`` is negative.
         """
+        tv, tp = type(validity), type(priority)
+        if (tv is float or tv is int) and (tp is float or tp is int) and 0 <= validity < math.inf \
+                and -math.inf < priority < math.inf:  # the common case, checked fast (NaN fails it)
+            return self._write(name, value, float(validity), float(priority), writer)
         validity = _number(name, "validity", validity)
         if validity < 0:
             raise ValueError(f"blackboard write {name!r}: validity must be a finite number of seconds >= 0 "

@@ -21,6 +21,7 @@ and writes JSON.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import threading
 import time
@@ -188,9 +189,11 @@ def main(argv=None) -> int:
             "out_of_order": sum(r["out_of_order"] for r in rs) if bb else "",
         })
     info = machine()
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None  # other work on the cores skews threads
+    info["load_average_1_5_15"] = load
     print(f"blackboard stress: {args.threads} threads x {args.ops} ops (alternate write/read of one block), "
           f"{args.listeners} event listeners; median of {args.repeats} runs on {info['processor']} "
-          f"({info['cpu_count']} cores)")
+          f"({info['cpu_count']} cores" + (f", load average {load[0]:.1f})" if load else ")"))
     print_table(rows, ["method", "threads", "ops", "listeners", "ops_per_s", "ops_per_s_drained", "ratio",
                        "lost", "out_of_order"])
     bad = [r for r in runs["blackboard"] if r["lost"] or r["duplicated"] or r["out_of_order"]]
