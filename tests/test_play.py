@@ -176,7 +176,7 @@ def test_play_sim_end_to_end_matches_the_offline_memory(tmp_path, generator):
 def test_camera_ending_stops_cleanly_and_saves_the_memory(tmp_path, generator):
     from eval.play import PlaySpec, pixel_features, run_sim
 
-    def dying(scene, n=32):
+    def dying(scene, n=64):
         count = [0]
 
         def frame():
@@ -188,7 +188,7 @@ def test_camera_ending_stops_cleanly_and_saves_the_memory(tmp_path, generator):
     out = tmp_path / "dies"
     s = run_sim(spec, out, generator, extractor=pixel_features, camera_fn=dying, log=lambda *a: None)
     (reason,) = s["stop_reasons"]
-    assert reason == "camera: frame: ended after 32 frames", reason
+    assert reason == "camera: frame: ended after 64 frames", reason
     assert not s["stuck"] and not s["errors"]
     mem = M.load(out / "memory.npz")
     stored = [l for l in _lines(out) if l["event"] == "stored"]
