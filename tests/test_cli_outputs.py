@@ -5,6 +5,8 @@ import pytest
 
 from scripts.cli import main
 
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+
 
 def _no_work(*a, **k):
     raise AssertionError("the command started its work before checking its output paths")
@@ -96,3 +98,36 @@ def test_features_and_robot_out_that_is_a_folder(tmp_path, capsys, monkeypatch):
     assert line.startswith(f"oneshot features: error: --out {tmp_path}: is a folder, expected a file path")
     line = _error(capsys, ["robot", "--out", str(tmp_path)])
     assert line.startswith(f"oneshot robot: error: --out {tmp_path}: is a folder, expected a file path")
+
+
+def test_sigterm_runs_a_command_s_cleanup_like_ctrl_c(tmp_path):
+    """SIGTERM ends a command through KeyboardInterrupt, so its ``finally`` blocks (play's memory
+    save, removal of temporary files) run; the exit code is 130 as for Ctrl-C."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    child = (
+        "import argparse, sys, time\n"
+        "from scripts import cli\n"
+        "def slow(args):\n"
+        "    try:\n"
+        "        print('started', flush=True)\n"
+        "        time.sleep(60)\n"
+        "    finally:\n"
+        "        print('cleanup ran', flush=True)\n"
+        "def parser():\n"
+        "    p = argparse.ArgumentParser(prog='oneshot')\n"
+        "    sub = p.add_subparsers(dest='command')\n"
+        "    sub.add_parser('slow').set_defaults(func=slow)\n"
+        "    return p\n"
+        "cli.build_parser = parser\n"
+        "sys.exit(cli.main(['slow']))\n")
+    proc = subprocess.Popen([sys.executable, "-c", child], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    assert proc.stdout.readline().strip() == "started"
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=30)
+    assert "cleanup ran" in out and proc.returncode == 130, (out, err, proc.returncode)
+    assert "interrupted" in err
