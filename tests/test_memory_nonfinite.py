@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +14,7 @@ from oneshot.agents.perception import Features
 from oneshot.agents.whistle import Whistle
 from oneshot.blackboard import Blackboard
 from oneshot.game import make_steps
+from helpers import linear_g as _linear_g, wait_until as _wait
 
 acquire = jax.jit(M.acquire)
 acquire_many = jax.jit(M.acquire_many)
@@ -122,18 +122,6 @@ def test_of_pairs_with_a_nan_pair_holds_the_others():
 
 # ----------------------------------------------------------------------------------------------
 # the live control agent says a refused pair
-
-
-def _linear_g(latent):
-    return jnp.concatenate([latent * 10.0] * 5, axis=-1)
-
-
-def _wait(pred, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError("timed out")
-        time.sleep(0.005)
 
 
 def test_control_agent_refuses_nan_features_says_so_and_keeps_the_latent():

@@ -13,6 +13,7 @@ from oneshot.agents.perception import Features
 from oneshot.agents.whistle import Whistle
 from oneshot.blackboard import Blackboard
 from oneshot.game import make_steps
+from helpers import linear_g as _linear_g, wait_until as _wait
 
 
 @pytest.fixture(scope="module")
@@ -51,18 +52,6 @@ def test_sim_robot_moves_at_the_speed_limit():
 
     sent = robot.send_pose(np.full(10, 500.0))
     assert within_limits(sent[:5]) and within_limits(sent[5:])
-
-
-def _linear_g(latent):
-    return jnp.concatenate([latent * 10.0] * 5, axis=-1)
-
-
-def _wait(pred, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError("timed out")
-        time.sleep(0.005)
 
 
 def test_control_stores_only_on_short_whistles_and_loses_none():

@@ -12,14 +12,7 @@ from oneshot.agents import CameraAgent, FrameSource
 from oneshot.blackboard import Blackboard
 from robots.icub import yarp
 from tests.fake_yarp import FakeYarp
-
-
-def _wait_until(pred, seconds=5.0):
-    deadline = time.monotonic() + seconds
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError("timed out")
-        time.sleep(0.005)
+from helpers import wait_until as _wait_until
 
 
 def test_action_agent_blocked_on_a_silent_robot_stops_at_once():
