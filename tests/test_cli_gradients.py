@@ -1,11 +1,152 @@
-"""``oneshot gradients --quick`` end to end: it runs the study and what it measures holds up."""
+"""``oneshot gradients --quick`` end to end: it runs the study and what it measures holds up.
+
+The held-out NMAE it reports for raw keys is recomputed here in float64 NumPy, from the very pools,
+games and generator the study used (the demo's held-out games: ``eval.gradients`` documents that
+its evaluation games are exactly those): the memory's rule written out (dot product over d, or
+cosine over t on centred keys), the VAE decoder re-implemented from its checkpoint, NMAE against
+the true poses over iCub_SIM's joint ranges. The default, chosen on training conditions, must also
+beat answering the mean taught latent on the same held-out games.
+"""
 
 import json
 import subprocess
 import sys
+from types import SimpleNamespace
 
-import cv2
 import numpy as np
+
+from tests import figcheck
+
+F32 = float(np.finfo(np.float32).eps)
+LAMBDA = 6.0
+"""Probabilistic rounding-error bound: a float32 sum of n terms errs by at most
+LAMBDA * sqrt(n) * eps32 * sum|terms| except with probability 2 exp(-LAMBDA^2 / 2) ~ 3e-8 (roundings
+independent, zero mean); the worst case n * eps32 is never approached by real dot products."""
+PAPER_RULE = {"similarity": "dot", "scale": "cbrt", "center_keys": False, "center_queries": False, "top_k": None,
+              "prior": None}
+"""The published rule: softmax(q . k / d) over raw keys, d = n^(1/3)."""
+
+
+def _decoder(folder):
+    """The checkpoint's decoder G in float64 NumPy (Dense -> ReLU ... -> Dense -> tanh -> joint
+    range), and its Jacobian."""
+    cfg = json.loads((folder / "config.json").read_text())["model"]
+    with np.load(folder / "params.npz") as f:
+        p = {k: np.asarray(f[k], np.float64) for k in f.files}
+    lim = np.asarray(cfg["limits_deg"], np.float64)
+    mid, half = lim.mean(1), (lim[:, 1] - lim[:, 0]) / 2
+    n_layers = len(cfg["decoder_widths"]) + 1
+    w = [p[f"decoder/Dense_{i}/kernel"] for i in range(n_layers)]
+    b = [p[f"decoder/Dense_{i}/bias"] for i in range(n_layers)]
+
+    def hidden(z):
+        x, masks = z, []
+        for i in range(n_layers - 1):
+            x = x @ w[i] + b[i]
+            masks.append(x > 0)
+            x = np.maximum(x, 0.0)
+        return x @ w[-1] + b[-1], masks
+
+    def g(z):
+        return mid + half * np.tanh(hidden(z)[0])
+
+    def jacobian(z):  # (..., 10, m)
+        pre, masks = hidden(z)
+        j = np.broadcast_to(w[0].T, z.shape[:-1] + w[0].T.shape)
+        for i in range(1, n_layers):
+            j = np.einsum("hk,...hm->...km", w[i], masks[i - 1][..., :, None] * j)
+        return (half * (1 - np.tanh(pre) ** 2))[..., :, None] * j
+
+    return g, jacobian, sum(cfg["decoder_widths"]) + cfg["latent_dim"]
+
+
+def _attend(mcfg, keys, values, queries):
+    """The memory's answer (..., m) in float64, and a first-order bound on how far float32
+    rounding of the logits moves it: d a / d s_i = w_i (v_i - a), |ds_i| <= delta_i."""
+    n = keys.shape[-1]
+    assert not mcfg["center_queries"] and mcfg["top_k"] is None and mcfg["prior"] is None, mcfg
+    if mcfg["similarity"] == "dot":
+        d = float({"cbrt": n ** (1 / 3), "sqrt": n ** 0.5}.get(mcfg["scale"], mcfg["scale"]))
+        if mcfg["center_keys"]:  # softmax ignores the key side's constant: the query alone
+            queries = queries - keys.mean(0)
+        s = queries @ keys.T / d
+        delta = LAMBDA * np.sqrt(n) * F32 * (np.abs(queries) @ np.abs(keys).T) / d
+    else:
+        t = float(mcfg["temperature"])
+        amp_k, amp_q = np.ones(len(keys)), np.ones(queries.shape[:-1])
+        if mcfg["center_keys"]:  # centring in float32 loses the digits of the common part
+            mu = keys.mean(0)
+            amp_k = (np.linalg.norm(keys, axis=-1) + np.linalg.norm(mu)) / np.linalg.norm(keys - mu, axis=-1)
+            amp_q = (np.linalg.norm(queries, axis=-1) + np.linalg.norm(mu)) / np.linalg.norm(queries - mu, axis=-1)
+            keys, queries = keys - mu, queries - mu
+        kn = keys / np.linalg.norm(keys, axis=-1, keepdims=True)
+        qn = queries / np.linalg.norm(queries, axis=-1, keepdims=True)
+        s = qn @ kn.T / t
+        # the dot product of unit vectors, plus each vector's own relative error (a few roundings
+        # in centring and normalising, times the centring's loss of digits)
+        delta = (LAMBDA * np.sqrt(n) * F32 * (np.abs(qn) @ np.abs(kn).T)
+                 + 4 * F32 * (amp_q[..., None] + amp_k)) / t
+    s = s - s.max(-1, keepdims=True)
+    weights = np.exp(s)
+    weights /= weights.sum(-1, keepdims=True)
+    answer = weights @ values
+    spread = np.abs(values[None, None] - answer[..., None, :])  # (L, T, k, m)
+    return answer, np.einsum("...k,...k,...km->...m", weights, delta, spread)
+
+
+def _reference(r):
+    """(per study: NumPy raw-key NMAE (L,) and its float32 tolerance (L,)), mean-guess NMAE (L,)."""
+    from eval import demo as D
+    from eval import trials
+    from eval.game import PoolSpec, ensure_dataset, ensure_generator
+    from oneshot.extractor import load_extractor
+    from robots.icub import constants as C
+    from robots.scene import WorldConfig
+
+    dcfg = D.DemoConfig(**r["demo_config"])
+    path, built = ensure_dataset(False, dcfg.dataset_step_mm, dcfg.dataset_samples)
+    generator, trained = ensure_generator(path, False, log=lambda s: None)
+    assert not built and not trained  # the study's own, from the cache
+    spec = PoolSpec(dcfg.test_poses, "test", dcfg.test_conditions, seed=dcfg.seed + 100)
+
+    class NoWorld:  # the pools must come from the cache the study filled, never be rebuilt
+        config = WorldConfig()
+
+        def render(self, *a, **k):
+            raise AssertionError("the study's test pool is not in the cache")
+
+    pools, _, info = D.load_pools(spec, NoWorld(), load_extractor(), generator, False, dcfg.picture_poses)
+    assert info["cached"]
+    k = r["taught_pairs"]
+    games = trials.draw_games(pools["cls"], dcfg.test_games, k, dcfg.tests, seed=dcfg.seed + 11)
+    g, jacobian, fan_in = _decoder(generator.folder)
+    span = C.POSE_LIMITS_DEG[:, 1] - C.POSE_LIMITS_DEG[:, 0]  # iCub_SIM ranges of the 10 joints
+    n_levels = pools["cls"].features.shape[1]
+
+    def per_level(pool, answer_fn):
+        feats, lat, poses = (np.asarray(a, np.float64) for a in (pool.features, pool.latents, pool.poses))
+        nm, tol = np.zeros((n_levels, len(games.condition))), np.zeros((n_levels, len(games.condition)))
+        for i, (c, teach, test) in enumerate(zip(games.condition, games.teach, games.test)):
+            a, da = answer_fn(feats[c, 0, teach], lat[teach], feats[c][:, test])
+            nm[:, i] = (np.abs(g(a) - poses[test][None]) / span).mean(-1).mean(-1)
+            dpose = np.einsum("...jm,...m->...j", np.abs(jacobian(a)), da)
+            tol[:, i] = (dpose / span).mean(-1).mean(-1)
+        # G's own float32 roundings (fan-in summed over layers, poses < 180 deg), and the float32
+        # means over tests x joints x games of values <= 1
+        reductions = dcfg.tests * 10 * len(games.condition)
+        extra = LAMBDA * np.sqrt(fan_in) * F32 * 180.0 / span.min() + reductions * F32
+        return nm.mean(1), tol.mean(1) + extra
+
+    out = {}
+    for name, st in r["studies"].items():
+        rule = st["memory"]
+        if name == "paper":  # pinned: the study must run the published rule on CLS keys
+            assert st["head"] == "cls" and {key: rule[key] for key in PAPER_RULE} == PAPER_RULE, st
+            rule = PAPER_RULE
+        out[name] = per_level(pools[st["head"]], lambda K, V, Q, m=rule: _attend(m, K, V, Q))
+    mean_guess, _ = per_level(pools["cls"], lambda K, V, Q: (np.broadcast_to(V.mean(0), Q.shape[:-1] + V.shape[-1:]),
+                                                             np.zeros(Q.shape[:-1] + V.shape[-1:])))
+    return out, mean_guess
 
 
 def test_gradients_quick_end_to_end(tmp_path):
@@ -14,18 +155,40 @@ def test_gradients_quick_end_to_end(tmp_path):
                           capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads((out / "gradients.json").read_text())
+    levels = r["levels"]
+    ref, mean_guess = _reference(r)
     for name in ("paper", "default"):
         st = r["studies"][name]
         t = st["temperature"]["losses"]["joint"]
         loss = np.asarray(t["train_loss"])
         assert np.all(np.isfinite(loss)) and loss.shape == (2, 25)
         p = st["projection"]
+        # Raw keys: the reported NMAE is the memory's NMAE on these games, level by level.
+        nmae, tol = ref[name]
+        got = np.array([p["raw"][lvl]["mean"] for lvl in levels])
+        assert np.all(np.abs(got - nmae) <= tol), (name, got, nmae, tol)
+        assert abs(p["raw"]["all"]["mean"] - nmae.mean()) <= tol.max()
+        # The temperature study's fixed reference value is the same rule on the same games.
+        fixed = next(iter(st["temperature"]["fixed"].values()))
+        assert abs(fixed["all"]["mean"] - p["raw"]["all"]["mean"]) <= tol.max()
         for part in ("raw", "nuisance", "learned"):
-            assert 0.0 < p[part]["all"]["mean"] < 0.5
+            assert np.isfinite(p[part]["all"]["mean"]) and p[part]["all"]["ci95"] >= 0
+    # The default (chosen on training conditions) beats the mean guess on the held-out games, with
+    # raw keys and with either key transform (the paper's raw dot product need not: it does not
+    # on these small games).
+    for part in ("raw", "nuisance", "learned"):
+        assert r["studies"]["default"]["projection"][part]["all"]["mean"] < mean_guess.mean(), part
     infl = r["influence"]
     # measured: the gradient ranks the pairs better than chance
     assert infl["p_lower_removing_most_harmful"] > infl["p_lower_removing_random"]
     assert infl["spearman_predicted_vs_actual"] > 0.2
-    for name in ("temperature.png", "projection.png", "influence.png"):
-        img = cv2.imread(str(out / name))
-        assert img is not None and img.std() > 10
+    # Figures: two studies side by side (figsize 6.2 x 2 by 8.2 and 8 inches at 120 dpi). The sweep
+    # (blue), the reference d (red) and the learned value (green) are three hues; the bars of raw,
+    # nuisance-removed and learned keys three more.
+    figcheck.check_figure(out / "temperature.png", size=figcheck.expected_size((12.4, 8.2)), min_hues=3)
+    figcheck.check_figure(out / "projection.png", size=figcheck.expected_size((12.4, 8.0)), min_hues=3)
+    # Influence: the 5 most helpful and 5 most harmful taught pairs of one game (10 pictures of the
+    # examiner in 10 taught poses, figsize 20 x 6.4 in), above a scatter plot. Two taught poses may
+    # look alike at this size: ask for most, not all, to differ.
+    img = figcheck.check_figure(out / "influence.png", size=figcheck.expected_size((20.0, 6.4)), min_hues=2)
+    figcheck.check_panels(figcheck.picture_panels(img), count=10, min_distinct=6, name="influence pictures")

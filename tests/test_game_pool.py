@@ -10,6 +10,7 @@ from eval import game
 from oneshot.errors import InputError
 from robots.examiner.conditions import Condition
 from robots.scene import World, WorldConfig
+from tests import figcheck
 
 
 class PixelF:
@@ -41,7 +42,12 @@ def test_pool_holds_only_image_features_and_times_its_parts():
     pool = pools["px"]
     assert pool.features.shape == (1, 3, 4, 12 * 16 * 3)
     assert all(t is np.ndarray for t in f.seen) and len(f.seen) == 12
-    assert kept.shape[:3] == (1, 3, 2) and kept.std() > 10
+    assert kept.shape[:3] == (1, 3, 2)
+    # The kept pictures: 2 poses x 3 levels of one condition, each showing the scene, all different.
+    pictures = list(kept.reshape((-1,) + kept.shape[3:]))
+    for img in pictures:
+        figcheck.check_image(img, min_ink=0.05, min_hues=1, name="kept picture")
+    figcheck.check_panels(pictures, count=6, name="kept pictures")
     assert seconds["render_s"] > 0 and seconds["features_s"] >= 0
     # Different poses give different features; conditions are the variants of one base.
     assert np.abs(pool.features[0, 0, 0] - pool.features[0, 0, 1]).max() > 0

@@ -94,6 +94,29 @@ def test_jacobian_matches_finite_differences():
             np.testing.assert_allclose(jac[..., j], fd, atol=1e-8)
 
 
+@pytest.mark.parametrize("side", C.SIDES)
+def test_elbow_wrist_jacobian_equals_autodiff(side):
+    """The one-pass geometric Jacobian (IK's) equals jax.jacfwd of the FK, per radian, for every
+    number of leading joints up to 5; its points are the FK's elbow and wrist."""
+    from robots.icub.kinematics import elbow_wrist_jacobian
+
+    q = random_arm(np.random.default_rng(7), 6).reshape(2, 3, 7)
+    with jax.enable_x64(True):
+        q64 = jnp.asarray(q, jnp.float64)
+        fk = np.asarray(arm_points(q64, side))
+        per_deg = np.stack([np.asarray(point_jacobian(q64, side, p)) for p in ("elbow", "wrist")], -3)
+        # (up to 5: with 6 the wrist-pitch column of the elbow is z x (p - o), not 0, though the
+        # elbow lies before that joint; 7 raises IndexError, the chain stops at link 7)
+        for n in (1, 4, 5):
+            pts, jac = (np.asarray(x) for x in elbow_wrist_jacobian(q64, side, n_joints=n))
+            assert pts.shape == (2, 3, 2, 3) and jac.shape == (2, 3, 2, 3, n)
+            # float64 chains of 10 links (a few roundings each) over a 0.71 m reach; per radian
+            # from per degree multiplies the error by 180 / pi
+            tol = 8 * 10 * np.finfo(np.float64).eps * 0.71
+            np.testing.assert_allclose(pts, fk[..., 1:3, :], rtol=0, atol=tol)
+            np.testing.assert_allclose(jac, np.rad2deg(per_deg[..., :n]), rtol=0, atol=tol * 180 / np.pi)
+
+
 def test_generated_mjcf_files_are_current():
     assert XML_PATH.read_text() == icub_xml()
     assert SCENE_PATH.read_text() == scene_xml()

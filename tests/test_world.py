@@ -8,7 +8,6 @@ import dataclasses
 import pathlib
 import warnings
 
-import cv2
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -20,6 +19,7 @@ from robots.examiner import conditions as K
 from robots.examiner.imitate import targets_batch
 from robots.icub import constants as C
 from scripts.cli import main
+from tests import figcheck
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 POSES = scene.CANONICAL_POSES[:4]
@@ -157,7 +157,9 @@ def test_every_randomised_condition_renders_with_the_examiner_visible(world):
     assert imgs.shape == (len(conds), 240, 320, 3) and imgs.dtype == np.uint8
     vv, uu = np.mgrid[0:240, 0:320] + 0.5
     for img, emp, cond in zip(imgs, empty, conds):
-        assert img.std() > 10  # not blank
+        # not blank: the examiner and the floor stand out of the backdrop, over half the picture or more
+        figcheck.check_image(img, size=((240, 240), (320, 320)), min_ink=0.05, min_hues=1,
+                             name=str(cond))
         changed = np.any(img != emp, axis=-1)
         u0, v0, u1, v1 = _examiner_box(cond, POSES[1], world)
         inside = (uu > u0 - 2) & (uu < u1 + 2) & (vv > v0 - 2) & (vv < v1 + 2)
@@ -247,8 +249,10 @@ def test_bad_inputs_are_one_line_input_errors(world):
 
 def test_cli_writes_a_contact_sheet(tmp_path, capsys):
     assert main(["world", "--poses", "2", "--conditions", "2", "--out", str(tmp_path)]) == 0
-    sheet = cv2.imread(str(tmp_path / "contact_sheet.png"))
-    assert sheet.shape == (2 * 240, 3 * 320, 3)
+    sheet = figcheck.check_figure(tmp_path / "contact_sheet.png", size=((2 * 240, 2 * 240), (3 * 320, 3 * 320)),
+                                  min_hues=2)
+    # A row per pose: the robot, then its examiner seen under each condition; six different pictures.
+    figcheck.check_panels(figcheck.grid(sheet, 2, 3), count=6, name="contact sheet")
     # Each eye tile differs from the robot tile and from the other condition's tile.
     tiles = [sheet[:240, 320 * k: 320 * (k + 1)].astype(int) for k in range(3)]
     assert np.mean(np.abs(tiles[1] - tiles[2]) > 12) > 0.2

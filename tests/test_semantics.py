@@ -1,0 +1,362 @@
+"""The experiment's semantics, tested directly rather than by comparing implementations:
+
+* a game never tests a pose it taught (``trials.draw_games``, which the demo, the gradient study
+  and the benches all use; the Fig. 8 protocol never queries with the image it taught; the demo's
+  picture tests poses taught nothing about);
+* whatever is *chosen* (the demo's default head and memory option set, the gradient study's
+  learned temperature, key transform and number of removed directions) sees games under TRAINING
+  conditions only: the condition ids of every game handed to selection or fitting name conditions
+  of the ``train`` split; the held-out games (``test`` split) only reach evaluation.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from eval import trials
+from eval.game import pool_conditions
+
+
+def _pool(rng, b=2, k=12, n=6, levels=3):
+    feats = rng.normal(size=(b, levels, k, n)).astype(np.float32)
+    return trials.FeaturePool(feats, rng.normal(size=(k, 2)).astype(np.float32),
+                              rng.uniform(0, 1, size=(k, 10)).astype(np.float32))
+
+
+def _assert_disjoint_games(games: trials.Games, n_poses: int, n_conditions: int, n_teach: int, n_test: int):
+    g = len(games.condition)
+    assert games.teach.shape == (g, n_teach) and games.test.shape == (g, n_test)
+    assert np.all((games.condition >= 0) & (games.condition < n_conditions))
+    for teach, test in zip(games.teach, games.test):
+        assert np.all((teach >= 0) & (teach < n_poses)) and np.all((test >= 0) & (test < n_poses))
+        assert len(set(teach.tolist())) == n_teach, teach  # no pose taught twice
+        assert len(set(test.tolist())) == n_test, test  # no pose tested twice
+        assert not set(teach.tolist()) & set(test.tolist()), (teach, test)  # never taught and tested
+
+
+@pytest.mark.parametrize("k, n_teach, n_test", [(12, 6, 4), (12, 11, 1), (12, 1, 11), (12, 8, 4), (40, 30, 10)])
+def test_draw_games_never_tests_a_taught_pose(k, n_teach, n_test):
+    """Every game, every seed, every split of the pool including the full one (teach + test = K)."""
+    pool = _pool(np.random.default_rng(k + n_teach), b=3, k=k)
+    for seed in range(5):
+        games = trials.draw_games(pool, 50, n_teach, n_test, seed=seed)
+        _assert_disjoint_games(games, k, 3, n_teach, n_test)
+    # and the draws really vary (a constant draw would be disjoint and useless)
+    assert len({tuple(t) for t in games.teach}) > 1
+    assert len(set(games.condition.tolist())) > 1
+
+
+def test_fit_draws_and_every_study_split_are_disjoint_games():
+    """``eval.gradients.fit`` reshapes one big draw into (seeds, steps, batch) games: each remains a
+    game of ``draw_games``, so each training step also never tests a pose it taught."""
+    from eval import gradients as GR
+
+    pool = _pool(np.random.default_rng(1), b=2, k=12)
+    seeds, steps, batch, teach, test = 2, 3, 4, 7, 5
+    draws = trials.draw_games(pool, seeds * steps * batch, teach, test, seed=9)
+    data = GR.split_of(pool, draws)
+    t = np.asarray(data.teach).reshape(seeds, steps, batch, teach)
+    s = np.asarray(data.test).reshape(seeds, steps, batch, test)
+    for a, b in zip(t.reshape(-1, teach), s.reshape(-1, test)):
+        assert not set(a.tolist()) & set(b.tolist())
+
+
+def test_protocol_queries_never_use_the_taught_image():
+    """Fig. 8: pose i's image 0 is taught at step i; every query is one of the OTHER images."""
+    from eval import protocol
+
+    rng = np.random.default_rng(2)
+    p, images, n = 5, 4, 8
+    feats = rng.normal(size=(p, images, n)).astype(np.float32)
+    latents = rng.normal(size=(p, 2)).astype(np.float32)
+    seen = []
+
+    def recorder(keys, values, queries):
+        seen.append((np.asarray(keys), np.asarray(values), np.asarray(queries)))
+        return jnp.zeros(queries.shape[:-1] + (2,))
+
+    protocol.run_protocol(feats, latents, np.zeros((p, 10), np.float32), recorder,
+                          lambda v: jnp.zeros(v.shape[:-1] + (10,)))
+    assert len(seen) == p
+    for step, (keys, values, queries) in enumerate(seen):
+        np.testing.assert_array_equal(keys, feats[: step + 1, 0])
+        np.testing.assert_array_equal(values, latents[: step + 1])
+        np.testing.assert_array_equal(queries, feats[:, 1:])
+        q = queries.reshape(-1, n)
+        assert not any(np.any(np.all(q == k, axis=-1)) for k in keys)  # no taught image is a query
+
+
+def test_demo_picture_shows_poses_taught_nothing_about(monkeypatch, tmp_path):
+    """The demo's game picture answers poses 0 .. n_pic-1 after teaching the poses after them."""
+    from eval import demo
+    import eval.figures
+    import robots.icub.model
+
+    rng = np.random.default_rng(3)
+    pool = _pool(rng, b=1, k=14)
+    cfg = demo.DemoConfig.quick()  # 2 pictured poses, 10 taught
+    taught = []
+
+    def recording_method(config):
+        def method(keys, values, queries):
+            taught.append(np.asarray(keys))
+            return jnp.zeros(queries.shape[:-1] + (2,))
+        return method
+
+    class Robot:
+        def __init__(self, **kw):
+            pass
+
+        def __call__(self, pose):
+            return np.zeros((4, 4, 3), np.uint8)
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(trials, "memory_method", recording_method)
+    monkeypatch.setattr(robots.icub.model, "PoseRenderer", Robot)
+    monkeypatch.setattr(eval.figures, "game_sheet", lambda *a: tmp_path / "game.png")
+    images = np.zeros((1, 3, cfg.picture_poses, 4, 4, 3), np.uint8)
+    demo._picture(images, {"h": pool}, "h", None, lambda v: jnp.zeros(v.shape[:-1] + (10,)), cfg, tmp_path / "g.png")
+    assert taught
+    pictured = pool.features[0, :, : cfg.picture_poses].reshape(-1, pool.features.shape[-1])
+    for keys in taught:
+        assert len(keys) == cfg.teach
+        assert not any(np.any(np.all(pictured == k, axis=-1)) for k in keys)
+
+
+# ---------------------------------------------------------------------------------------------
+# Selection sees training conditions only
+
+
+class _Recorder:
+    """Stand-ins for the slow parts of ``demo.run`` / ``gradients.run``: pools made here and
+    remembered with the ``PoolSpec`` they were asked for; ``trials.evaluate`` calls recorded."""
+
+    def __init__(self, rng, n=6):
+        self.rng, self.n = rng, n
+        self.spec_of = {}  # id(pool) -> PoolSpec
+        self.pools = []  # (spec, head, pool)
+        self.evaluations = []  # (spec, games, method names, phase)
+        self.phase = "run"
+
+    def load_pools(self, spec, world, extractor, generator, progress, keep):
+        from eval.demo import HEADS
+
+        out = {}
+        for head in HEADS:
+            pool = _pool(self.rng, b=spec.n_conditions, k=spec.n_poses, n=self.n)
+            self.spec_of[id(pool)] = spec
+            self.pools.append((spec, head, pool))
+            out[head] = pool
+        images = np.zeros((spec.n_conditions, 3, keep, 4, 4, 3), np.uint8)
+        return out, images, {"render_s": 0.0, "features_s": 0.0, "cached": True}
+
+    def evaluate(self, pool, games, methods, counts, generator, oracle=None, batch_games=None, taught=True,
+                 placement=None):
+        self.evaluations.append((self.spec_of[id(pool)], games, tuple(methods), self.phase))
+        shape = (len(counts), len(pool.levels), len(games.condition))
+        names = sorted(methods)
+        res = {name: {m: np.full(shape, 0.1 + 0.01 * names.index(name))
+                      for m in ("nmae", "nmae_arm_points", "elbow_mm", "wrist_mm", "operational")}
+               for name in names}
+        out = {"novel": dict(res), "taught": dict(res) if taught else {}}
+        if oracle is not None:
+            out["novel"]["oracle"] = res[names[0]]
+        return out
+
+    def spec_of_split(self, split):
+        """The pool (spec, head, pool) whose arrays equal those of a ``gradients.Split``."""
+        hits = [(spec, head, pool) for spec, head, pool in self.pools
+                if pool.features.shape == split.features.shape
+                and np.array_equal(pool.features, np.asarray(split.features))]
+        assert len(hits) == 1
+        return hits[0]
+
+
+def _conditions_of(spec, games):
+    """The base conditions (Condition objects) that the games' condition ids name in the spec's pool."""
+    conds = pool_conditions(spec)
+    return [conds[int(c)][0] for c in np.asarray(games.condition)]
+
+
+def _fake_environment(monkeypatch, rec):
+    """Everything slow replaced: dataset, generator, extractor, the world, the pools."""
+    import oneshot.extractor
+    import robots.scene
+    from eval import demo
+    import eval.game
+
+    class Generator:
+        folder = Path("vae-fake")
+        latent_dim = 2
+
+        def __call__(self, v):
+            return jnp.zeros(v.shape[:-1] + (10,))
+
+        g = __call__
+
+        def oracle(self, pose):
+            return pose
+
+    generator = Generator()
+
+    class World:
+        def __init__(self, config=None):
+            self.config = config
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *a):
+            return False
+
+        def render(self, poses, cond, takes=None):
+            return np.zeros((len(poses), 4, 4, 3), np.uint8)
+
+    for mod in (demo, eval.game):
+        monkeypatch.setattr(mod, "ensure_dataset", lambda *a, **k: (Path("poses.npz"), False))
+        monkeypatch.setattr(mod, "ensure_generator", lambda *a, **k: (generator, False))
+    monkeypatch.setattr(oneshot.extractor, "load_extractor",
+                        lambda *a, **k: SimpleNamespace(identity="fake-F", describe=lambda: {"name": "fake"}))
+    monkeypatch.setattr(robots.scene, "World", World)
+    monkeypatch.setattr(demo, "load_pools", rec.load_pools)
+    monkeypatch.setattr(trials, "evaluate", rec.evaluate)
+    real_choose = demo.choose_default
+
+    def choose(pools, cfg, generator):
+        for pool in pools.values():
+            assert rec.spec_of[id(pool)].split == "train", rec.spec_of[id(pool)]
+        rec.phase = "selection"
+        try:
+            return real_choose(pools, cfg, generator)
+        finally:
+            rec.phase = "run"
+
+    monkeypatch.setattr(demo, "choose_default", choose)
+    return generator
+
+
+def test_demo_chooses_its_default_on_training_conditions_only(monkeypatch, tmp_path):
+    from eval import demo
+    import eval.figures
+
+    rec = _Recorder(np.random.default_rng(4))
+    _fake_environment(monkeypatch, rec)
+    monkeypatch.setattr(eval.figures, "learning_curves", lambda *a, **k: tmp_path / "curve.png")
+    monkeypatch.setattr(demo, "_picture", lambda *a, **k: tmp_path / "game.png")
+    cfg = demo.DemoConfig.quick()
+    metrics = demo.run(tmp_path / "demo", cfg, progress=False, log=lambda s: None)
+    candidates = set(trials.candidate_configs())
+    selection = [e for e in rec.evaluations if e[3] == "selection"]
+    held_out = [e for e in rec.evaluations if e[3] == "run"]
+    assert len(selection) == len(demo.HEADS) and held_out
+    for spec, games, methods, _ in selection:
+        assert set(methods) == candidates
+        assert spec.split == "train"
+        assert all(c.split == "train" for c in _conditions_of(spec, games))
+    for spec, games, methods, _ in held_out:  # the candidates never meet a held-out game
+        assert spec.split == "test" and not set(methods) & candidates
+        assert all(c.split == "test" for c in _conditions_of(spec, games))
+    assert all(s.split == "train" for s in rec.spec_of.values() if s.n_poses == cfg.train_poses)
+    assert metrics["default"]["memory"] in candidates
+
+
+def test_gradient_study_selects_and_fits_on_training_conditions_only(monkeypatch, tmp_path):
+    """The studies get (train, held, sel) splits: ``train`` (fitting) and ``sel`` (choosing r, the
+    training-side sweep) must come from the training pool, ``held`` from the test pool."""
+    from eval import gradients as GR
+    import eval.figures_gradients as F
+
+    rec = _Recorder(np.random.default_rng(5))
+    _fake_environment(monkeypatch, rec)
+    calls = []
+    level = {"mean": 0.1, "ci95": 0.0}
+
+    def temperature_study(mcfg, generator, error, train, held, sel, draws, cfg):
+        calls.append(("temperature", train, held, sel, draws, None))
+        return {"losses": {cfg.loss: {"learned_scale": [1.0], "held_out": {"all": level},
+                                      "held_out_minus_fixed": {"all": level}}}}
+
+    def projection_study(mcfg, generator, error, train, held, sel, draws, cfg, train_features, log):
+        calls.append(("projection", train, held, sel, draws, train_features))
+        return {part: {"same": level, "all": level} for part in ("raw", "nuisance", "learned")}
+
+    def influence_check(config, generator, error, data, chunk=8):
+        calls.append(("influence", None, data, None, None, None))
+        g, p = np.asarray(data.teach).shape
+        return {"bias": np.zeros((g, p)), "delta": np.zeros((g, p)),
+                "summary": {"p_lower_removing_most_harmful": 0.5, "p_lower_removing_random": 0.5}}
+
+    monkeypatch.setattr(GR, "temperature_study", temperature_study)
+    monkeypatch.setattr(GR, "projection_study", projection_study)
+    monkeypatch.setattr(GR, "influence_check", influence_check)
+    monkeypatch.setattr(GR, "_jacobians", lambda *a, **k: {})
+    for name in ("temperature_figure", "projection_figure", "influence_figure"):
+        monkeypatch.setattr(F, name, lambda *a, **k: tmp_path / "fig.png")
+    GR.run(tmp_path / "grad", GR.GradientsConfig.small(), progress=False, log=lambda s: None)
+
+    studies = [c for c in calls if c[0] in ("temperature", "projection")]
+    assert len(studies) == 4  # paper and default, two studies each
+    for kind, train, held, sel, draws, train_features in studies:
+        for split, want in ((train, "train"), (sel, "train"), (held, "test")):
+            spec, _, _ = rec.spec_of_split(split)
+            assert spec.split == want, (kind, want, spec)
+            games = SimpleNamespace(condition=np.asarray(split.condition))
+            assert all(c.split == want for c in _conditions_of(spec, games)), (kind, want)
+        # the fitting games (draws) are indexed into the training pool
+        spec, _, pool = rec.spec_of_split(train)
+        assert np.asarray(draws.condition).max() < spec.n_conditions
+        if train_features is not None:  # the within-pose directions come from the training pool
+            np.testing.assert_array_equal(train_features, pool.features)
+    # the demo's default, which the study reuses, was chosen on training pools only
+    selection = [e for e in rec.evaluations if e[3] == "selection"]
+    assert selection and all(spec.split == "train" for spec, *_ in selection)
+    assert [c for c in calls if c[0] == "influence"]
+    for call in calls:
+        if call[0] == "influence":  # the influence check measures held-out games
+            assert rec.spec_of_split(call[2])[0].split == "test"
+
+
+# ---------------------------------------------------------------------------------------------
+# The reported numbers mean what the tables say
+
+
+def test_arm_point_nmae_leaves_out_the_forearm_rotation_and_ci_is_the_normal_95_interval():
+    """``nmae_arm_points`` averages the pose numbers that move the elbow or wrist: all but the
+    prosup of each arm (numbers 4 and 9, which only turn the hands); turning the prosups changes
+    NMAE, not the arm-point NMAE nor the elbow and wrist errors. ``mean_ci`` is the mean and
+    1.96 sample standard deviations (n - 1) over sqrt(n)."""
+    from eval import metrics
+    from robots.icub import constants as C
+
+    rng = np.random.default_rng(6)
+    lo, hi = C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1]
+    a, b = rng.uniform(lo, hi, (40, 10)), rng.uniform(lo, hi, (40, 10))
+    m = {k: np.asarray(v) for k, v in metrics.pose_metrics(jnp.asarray(a), jnp.asarray(b)).items()}
+    moving = [0, 1, 2, 3, 5, 6, 7, 8]
+    ref = np.mean(np.abs(a - b)[:, moving] / (hi - lo)[moving], axis=-1)
+    # float32: 10 terms <= 1 per pose
+    np.testing.assert_allclose(m["nmae_arm_points"], ref, rtol=0, atol=10 * np.finfo(np.float32).eps)
+    turned = a.copy()
+    turned[:, [4, 9]] = rng.uniform(lo[[4, 9]], hi[[4, 9]], (40, 2))
+    t = {k: np.asarray(v) for k, v in metrics.pose_metrics(jnp.asarray(turned), jnp.asarray(b)).items()}
+    np.testing.assert_allclose(t["nmae_arm_points"], m["nmae_arm_points"], rtol=0, atol=10 * np.finfo(np.float32).eps)
+    # two float32 chains of 10 links (a few roundings each) over a 710 mm reach
+    tol_mm = 2 * 8 * 10 * np.finfo(np.float32).eps * 710.0
+    np.testing.assert_allclose(t["elbow_mm"], m["elbow_mm"], rtol=0, atol=tol_mm)
+    np.testing.assert_allclose(t["wrist_mm"], m["wrist_mm"], rtol=0, atol=tol_mm)
+    assert np.all(np.abs(t["nmae"] - m["nmae"]) > 0)
+
+    mean, half = metrics.mean_ci([1.0, 2.0, 3.0, 4.0])
+    assert mean == 2.5 and np.isclose(half, 1.96 * np.sqrt(5.0 / 3.0) / 2.0, rtol=1e-15, atol=0)
+    values = rng.normal(size=(3, 50))
+    mean, half = metrics.mean_ci(values, axis=-1)
+    np.testing.assert_allclose(mean, values.mean(-1), rtol=1e-15)
+    np.testing.assert_allclose(half, 1.96 * values.std(-1, ddof=1) / np.sqrt(50), rtol=1e-15)
+    assert np.isnan(metrics.mean_ci([0.3])[1])  # one game: no interval
