@@ -105,8 +105,6 @@ def test_elbow_wrist_jacobian_equals_autodiff(side):
         q64 = jnp.asarray(q, jnp.float64)
         fk = np.asarray(arm_points(q64, side))
         per_deg = np.stack([np.asarray(point_jacobian(q64, side, p)) for p in ("elbow", "wrist")], -3)
-        # (up to 5: with 6 the wrist-pitch column of the elbow is z x (p - o), not 0, though the
-        # elbow lies before that joint; 7 raises IndexError, the chain stops at link 7)
         for n in (1, 4, 5):
             pts, jac = (np.asarray(x) for x in elbow_wrist_jacobian(q64, side, n_joints=n))
             assert pts.shape == (2, 3, 2, 3) and jac.shape == (2, 3, 2, 3, n)
@@ -115,6 +113,10 @@ def test_elbow_wrist_jacobian_equals_autodiff(side):
             tol = 8 * 10 * np.finfo(np.float64).eps * 0.71
             np.testing.assert_allclose(pts, fk[..., 1:3, :], rtol=0, atol=tol)
             np.testing.assert_allclose(jac, np.rad2deg(per_deg[..., :n]), rtol=0, atol=tol * 180 / np.pi)
+    # the wrist's pitch and yaw come after both points: asking for their columns is an error
+    for n in (0, 6, 7):
+        with pytest.raises(ValueError, match="n_joints must be an integer 1..5"):
+            elbow_wrist_jacobian(q, side, n_joints=n)
 
 
 def test_generated_mjcf_files_are_current():

@@ -123,11 +123,16 @@ def elbow_wrist_jacobian(q_deg: Array, side: str, n_joints: int = 4) -> tuple[Ar
     Args:
       q_deg: (..., 7) degrees.
       side: "left" or "right".
-      n_joints: how many arm joints (from shoulder pitch) get a column.
+      n_joints: how many arm joints (from shoulder pitch) get a column, 1 to 5: the elbow and wrist
+        points move with shoulder pitch, roll, yaw and the elbow (prosup turns about the forearm, its
+        column is 0); the wrist's pitch and yaw come after both points, so they have no column.
 
     Returns:
       points (..., 2, 3) [m] (elbow, wrist) and jacobian (..., 2, 3, n_joints) [m per rad].
     """
+    if not isinstance(n_joints, int) or not 1 <= n_joints <= 5:
+        raise ValueError(f"elbow_wrist_jacobian: n_joints must be an integer 1..5 (the joints up to prosup), "
+                         f"got {n_joints!r}")
     q_deg = jnp.asarray(q_deg)
     dtype, shape = _float_dtype(q_deg), q_deg.shape[:-1]
     frames = _chain(q_deg, side, n_links=8)
