@@ -56,23 +56,21 @@ def test_vectorised_games_equal_games_one_by_one(setup):
     pool, generator, games = setup
     k = 30
 
-    def three(pool, config):
-        vec = trials.evaluate(pool, games, {"paper": trials.memory_method(config)}, [k], generator, taught=False)
-        one = trials.evaluate_one_by_one(pool, games, trials.memory_method(config), k, generator)
-        step = trials.play_stepwise(pool, games, config, k, generator)
-        return vec["novel"]["paper"], one, step
-
     for dtype in (np.float32, np.float64):
         with jax.enable_x64(dtype == np.float64):
             p = trials.FeaturePool(pool.features.astype(dtype), pool.latents.astype(dtype), pool.poses.astype(dtype))
-            vec, one, step = three(p, dataclasses.replace(trials.paper_config(), dtype=np.dtype(dtype).name))
+            config = dataclasses.replace(trials.paper_config(), dtype=np.dtype(dtype).name)
+            vec = trials.evaluate(p, games, {"paper": trials.memory_method(config)}, [k], generator,
+                                  taught=False)["novel"]["paper"]
+            others = {"one by one": trials.evaluate_one_by_one(p, games, trials.memory_method(config), k, generator)}
+            if dtype == np.float64:  # the stepwise loop is slow: once, where the check is sharp
+                others["stepwise"] = trials.play_stepwise(p, games, config, k, generator)
             rtol = 2 * _rounding_bound(pool, games, k, float(np.finfo(dtype).eps))
             for name in ("nmae", "wrist_mm", "elbow_mm"):
                 assert vec[name].dtype == dtype
-                np.testing.assert_allclose(vec[name][0], one[name], rtol=rtol, err_msg=f"{dtype.__name__} {name}")
-                np.testing.assert_allclose(vec[name][0], step[name], rtol=rtol, err_msg=f"{dtype.__name__} {name}")
-        if dtype == np.float64:
-            assert rtol < 1e-9  # a discriminating check: a different game differs by ~1e-1
+                for how, other in others.items():
+                    np.testing.assert_allclose(vec[name][0], other[name], rtol=rtol, err_msg=f"{dtype.__name__} {name} {how}")
+    assert rtol < 1e-9  # float64: a discriminating check (a different game differs by ~1e-1)
 
 
 def test_learning_curve_improves_and_taught_poses_are_recalled(setup):
