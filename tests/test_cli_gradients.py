@@ -11,11 +11,11 @@ beat answering the mean taught latent on the same held-out games.
 import json
 import subprocess
 import sys
-from types import SimpleNamespace
 
 import numpy as np
 
 from tests import figcheck
+from tests.helpers import checkpoint_f64
 
 F32 = float(np.finfo(np.float32).eps)
 LAMBDA = 6.0
@@ -30,11 +30,7 @@ PAPER_RULE = {"similarity": "dot", "scale": "cbrt", "center_keys": False, "cente
 def _decoder(folder):
     """The checkpoint's decoder G in float64 NumPy (Dense -> ReLU ... -> Dense -> tanh -> joint
     range), and its Jacobian."""
-    cfg = json.loads((folder / "config.json").read_text())["model"]
-    with np.load(folder / "params.npz") as f:
-        p = {k: np.asarray(f[k], np.float64) for k in f.files}
-    lim = np.asarray(cfg["limits_deg"], np.float64)
-    mid, half = lim.mean(1), (lim[:, 1] - lim[:, 0]) / 2
+    cfg, p, mid, half = checkpoint_f64(folder)
     n_layers = len(cfg["decoder_widths"]) + 1
     w = [p[f"decoder/Dense_{i}/kernel"] for i in range(n_layers)]
     b = [p[f"decoder/Dense_{i}/bias"] for i in range(n_layers)]

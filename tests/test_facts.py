@@ -254,13 +254,9 @@ def small_vae(tmp_path_factory):
 def _numpy_encoder(out):
     """The checkpoint's encoder in float64 NumPy: Dense -> ReLU -> ... -> Dense, output (mu, logvar);
     and the fan-in summed over its layers."""
-    import json
+    from helpers import checkpoint_f64
 
-    cfg = json.loads((out / "config.json").read_text())["model"]
-    with np.load(out / "params.npz") as f:
-        p = {k: np.asarray(f[k], np.float64) for k in f.files}
-    lim = np.asarray(cfg["limits_deg"], np.float64)
-    mid, half = lim.mean(1), (lim[:, 1] - lim[:, 0]) / 2
+    cfg, p, mid, half = checkpoint_f64(out)
     layers = len(cfg["encoder_widths"]) + 1
     m = cfg["latent_dim"]
 
