@@ -205,11 +205,14 @@ def test_bad_input():
 
 
 def test_cli_devices_out_of_range(capsys):
+    import jax
+
     from scripts.cli import main
 
+    n = jax.device_count()  # 1 here, or what XLA_FLAGS forces
     assert main(["trials", "--devices", "64", "--games", "1"]) == 2
-    assert "--devices must be in 1..1" in capsys.readouterr().err
+    assert f"--devices must be in 1..{n}" in capsys.readouterr().err
     assert main(["gradients", "--devices", "64", "--quick"]) == 2
-    assert "--devices must be in 1..1" in capsys.readouterr().err
+    assert f"--devices must be in 1..{n}" in capsys.readouterr().err
     assert main(["gradients", "--devices", "0", "--quick"]) == 2
     assert "--devices must be >= 1" in capsys.readouterr().err
