@@ -1,6 +1,6 @@
 """The whistle detector and agent: audio -> FFT frames -> short / long whistles -> ``whistle``.
 
-The paper's detector (DESIGN.md §5): 44.1 kHz mono audio in frames of 8192 samples (0.186 s), each
+The paper's detector: 44.1 kHz mono audio in frames of 8192 samples (0.186 s), each
 Hamming-windowed and Fourier-transformed; a frame "whistles" when its spectrum has a narrow peak (at
 most 5 bins above half the peak's magnitude) above about 1 kHz. A run of 1-4 whistling frames is a
 short whistle, reported when the run ends; a run of 5 or more (about 0.9 s) is a long whistle,

@@ -2,7 +2,7 @@
 
 Proportions are fractions of stature H after Drillis & Contini (1966), as tabulated in Winter,
 "Biomechanics and Motor Control of Human Movement" (segment lengths and landmark heights); ranges of
-motion are the AAOS averages (DESIGN.md §6). The examiner's frame: origin on the floor between the
+motion are the AAOS (American Academy of Orthopaedic Surgeons) averages. The examiner's frame: origin on the floor between the
 feet, x forward (the way the examiner faces), y to the examiner's LEFT, z up (right-handed).
 """
 
@@ -51,7 +51,7 @@ N_JOINTS = len(ARM_JOINTS)
 RANGES_DEG = np.array(
     [
         [-60.0, 180.0],  # flexion 180, extension 60
-        [-40.0, 180.0],  # abduction 180; adduction 40 (not in DESIGN.md §6: see README)
+        [-40.0, 180.0],  # abduction 180; adduction 40 (not among the AAOS averages: see README)
         [-90.0, 70.0],  # internal rotation 70, external 90 (axial rotation, see below)
         [0.0, 150.0],  # elbow flexion 150
         [-80.0, 80.0],  # pronation 80, supination 80
