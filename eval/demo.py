@@ -102,7 +102,7 @@ def choose_default(pools: dict, cfg: DemoConfig, generator) -> tuple[str, str, d
         teach = min(cfg.teach, pool.features.shape[2] - cfg.tests)
         games = trials.draw_games(pool, cfg.train_games, teach, cfg.tests, seed=cfg.seed + 7)
         methods = {name: trials.memory_method(c) for name, c in trials.candidate_configs(n).items()}
-        out = _evaluate(cfg)(pool, games, methods, [teach], generator, taught=False)
+        out = _evaluate(cfg)(games, methods, [teach], generator, taught=False)
         for name, r in out["novel"].items():
             scores[f"{head}/{name}"] = float(np.mean(r["nmae"]))
     best = min(scores, key=scores.get)
@@ -112,12 +112,41 @@ def choose_default(pools: dict, cfg: DemoConfig, generator) -> tuple[str, str, d
 
 def run(out_dir: str | Path = "runs/demo", cfg: DemoConfig = DemoConfig(), progress: bool = True,
         log=print) -> dict:
-    from oneshot.extractor import load_extractor
-    from robots.scene import World, WorldConfig
-
+    """The demo's stages: G and F, the feature pools, the default chosen on training conditions,
+    the held-out games, then the table, the figures and the metrics JSON."""
     out_dir = io.check_output_dir(out_dir, "output folder", OUTPUT_FILES)  # before minutes of work
     t0 = time.perf_counter()
     timings = {}
+    generator, extractor = _models(cfg, progress, timings, log)
+    (train_pools, test_pools, images) = _pools(cfg, extractor, generator, progress, timings, log)
+    t = time.perf_counter()
+    head, name, scores = choose_default(train_pools, cfg, generator)
+    default_cfg = trials.candidate_configs(test_pools[head].features.shape[-1])[name]
+    log(f"default chosen on training conditions: {head} keys, {name}")
+    results, counts = _held_out_games(cfg, test_pools, head, default_cfg, generator)
+    timings["memory_games_s"] = time.perf_counter() - t
+    log(f"games: {timings['memory_games_s']:.1f} s (selection on training conditions, then "
+        f"{cfg.test_games} held-out games x {len(counts)} pair counts x 8 methods, compiles included)")
+    levels = test_pools["cls"].levels
+    summary = _summary(results, counts, levels)
+    _print_table(summary, counts[-1], levels, log)
+    figures = _figures(results, counts, levels, images, test_pools, head, default_cfg, generator, cfg, out_dir)
+    metrics = {
+        "config": dataclasses.asdict(cfg), "default": {"head": head, "memory": name,
+                                                       "train_scores_nmae": scores},
+        "operational_nmae": OPERATIONAL_NMAE, "levels": list(levels), "counts": counts,
+        "summary": summary, "timings": {**timings, "total_s": time.perf_counter() - t0},
+    }
+    io.write_json(out_dir / "metrics.json", metrics)
+    log(f"wrote {out_dir / 'metrics.json'}, " + ", ".join(str(f) for f in figures))
+    return metrics
+
+
+def _models(cfg: DemoConfig, progress: bool, timings: dict, log):
+    """The embedded dataset and G (built once, then cached) and the offline F."""
+    from oneshot.extractor import load_extractor
+
+    t0 = time.perf_counter()
     dataset_path, built = ensure_dataset(progress, cfg.dataset_step_mm, cfg.dataset_samples)
     timings["dataset_s"] = time.perf_counter() - t0
     log(f"dataset: {'built' if built else 'reused'} {dataset_path}")
@@ -127,6 +156,12 @@ def run(out_dir: str | Path = "runs/demo", cfg: DemoConfig = DemoConfig(), progr
     log(f"generator: {'trained' if built else 'reused'} {generator.folder}")
     extractor = load_extractor()
     log(f"extractor: {extractor.describe().get('name', 'dinov2-s14')} ({extractor.identity[:12]})")
+    return generator, extractor
+
+
+def _pools(cfg: DemoConfig, extractor, generator, progress: bool, timings: dict, log):
+    """The training-condition and test-condition feature pools of every head (cached by content)."""
+    from robots.scene import World, WorldConfig
 
     t = time.perf_counter()
     with World(WorldConfig()) as world:
@@ -141,44 +176,34 @@ def run(out_dir: str | Path = "runs/demo", cfg: DemoConfig = DemoConfig(), progr
     log(f"feature pools: {'reused from the cache' if ta['cached'] and tb['cached'] else 'built'} "
         f"({timings['render_and_features_s']:.1f} s: render {timings['render_s']:.1f} s, "
         f"F {timings['features_s']:.1f} s)")
+    return train_pools, test_pools, images
 
-    t = time.perf_counter()
-    head, name, scores = choose_default(train_pools, cfg, generator)
-    default_cfg = trials.candidate_configs(test_pools[head].features.shape[-1])[name]
-    log(f"default chosen on training conditions: {head} keys, {name}")
 
+def _held_out_games(cfg: DemoConfig, test_pools: dict, head: str, default_cfg, generator):
+    """The paper's rule, the baselines and the oracle on CLS keys, and the default on its head,
+    all on the same held-out games, at every pair count."""
     cls = test_pools["cls"]
     games = trials.draw_games(cls, cfg.test_games, cfg.teach, cfg.tests, seed=cfg.seed + 11)
     counts = [k for k in cfg.counts if k <= cfg.teach]
-    results = _evaluate(cfg)(cls, games, {"paper": trials.memory_method(trials.paper_config()),
-                                          **trials.baseline_methods()}, counts, generator,
-                             oracle=generator.oracle)
-    chosen = _evaluate(cfg)(test_pools[head], games, {"default": trials.memory_method(default_cfg)},
-                            counts, generator)
+    evaluate = _evaluate(cfg)
+    results = evaluate(games, {"paper": trials.memory_method(trials.paper_config()),
+                               **trials.baseline_methods()}, counts, generator, oracle=generator.oracle)
+    chosen = evaluate(games.on(test_pools[head]), {"default": trials.memory_method(default_cfg)},
+                      counts, generator)
     for part in ("novel", "taught"):
         results[part] = {"default": chosen[part]["default"], **results[part]}
-    timings["memory_games_s"] = time.perf_counter() - t
-    log(f"games: {timings['memory_games_s']:.1f} s (selection on training conditions, then "
-        f"{cfg.test_games} held-out games x {len(counts)} pair counts x 8 methods, compiles included)")
+    return results, counts
 
-    summary = _summary(results, counts, cls.levels)
-    _print_table(summary, counts[-1], cls.levels, log)
-    out_dir.mkdir(parents=True, exist_ok=True)
+
+def _figures(results, counts, levels, images, test_pools, head, default_cfg, generator, cfg, out_dir):
     from eval.figures import learning_curves
 
-    curve = learning_curves(results, counts, cls.levels, out_dir / "learning_curve.png",
+    out_dir.mkdir(parents=True, exist_ok=True)
+    curve = learning_curves(results, counts, levels, out_dir / "learning_curve.png",
                             title="NMAE on novel held-out poses, held-out conditions (95% CI over games)",
                             methods=["paper", "default", "nearest", "sqrt_n", "cosine", "mlp", "mean", "oracle"])
     sheet = _picture(images, test_pools, head, default_cfg, generator, cfg, out_dir / "game.png")
-    metrics = {
-        "config": dataclasses.asdict(cfg), "default": {"head": head, "memory": name,
-                                                       "train_scores_nmae": scores},
-        "operational_nmae": OPERATIONAL_NMAE, "levels": list(cls.levels), "counts": counts,
-        "summary": summary, "timings": {**timings, "total_s": time.perf_counter() - t0},
-    }
-    io.write_json(out_dir / "metrics.json", metrics)
-    log(f"wrote {out_dir / 'metrics.json'}, {curve}, {sheet}")
-    return metrics
+    return [curve, sheet]
 
 
 def _summary(results: dict, counts, levels) -> dict:
@@ -220,17 +245,17 @@ def _picture(images, pools, head, default_cfg, generator, cfg, path):
     from eval.metrics import nmae
     from robots.icub.model import PoseRenderer
 
+    from oneshot.game import play
+
     pool = pools[head]
     n_pic = cfg.picture_poses
     teach = np.arange(n_pic, n_pic + cfg.teach)
     seen, answered, true, labels = [], [], [], []
     robot = PoseRenderer(camera="front", width=320, height=240)
-    method = trials.memory_method(default_cfg)
-    keys = jnp.asarray(pool.features[0, 0, teach])
-    vals = jnp.asarray(pool.latents[teach])
+    latents = play(jnp.asarray(pool.features[0]), jnp.asarray(pool.latents), teach, np.arange(n_pic),
+                   trials.memory_method(default_cfg))  # (L, n_pic, m)
     for li, level in enumerate(pool.levels):
-        q = jnp.asarray(pool.features[0, li, :n_pic])
-        poses = np.asarray(generator(method(keys, vals, q)))
+        poses = np.asarray(generator(latents[li]))
         for j in range(n_pic):
             seen.append(images[0, li, j])
             answered.append(robot(poses[j]))

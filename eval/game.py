@@ -16,15 +16,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from eval.trials import LEVELS, FeaturePool
+from eval.trials import FeaturePool
 from oneshot import vae
 from oneshot.errors import InputError
 from oneshot.paths import build_lock, cache_dir
+from robots.examiner.conditions import LEVELS
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class Generator:
-    """G and the oracle G(E(p)) of a trained VAE checkpoint."""
+class VAEGenerator:
+    """G and the oracle G(E(p)) of a trained VAE checkpoint (G itself is any
+    :data:`oneshot.game.Generator`; this is the project's trained one)."""
 
     cfg: vae.VAEConfig
     params: dict
@@ -54,7 +56,7 @@ def ensure_dataset(progress: bool = True, step_mm: float = 10.0, samples: int = 
     return path, built
 
 
-def ensure_generator(dataset_path: Path, progress: bool = True, log=print) -> tuple[Generator, bool]:
+def ensure_generator(dataset_path: Path, progress: bool = True, log=print) -> tuple[VAEGenerator, bool]:
     """The embedded default VAE, trained once on the default dataset and cached beside it."""
     from train import vae as train_vae
 
@@ -68,7 +70,7 @@ def ensure_generator(dataset_path: Path, progress: bool = True, log=print) -> tu
             train_vae.run_train_vae(dataset_path, folder, progress=progress, log=log)
             cfg, params = vae.load_checkpoint(folder)
             built = True
-    return Generator(cfg, params, folder), built
+    return VAEGenerator(cfg, params, folder), built
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +98,7 @@ def pool_conditions(spec: PoolSpec) -> list[list]:
     return [[c] + [perturb(c, level, rng) for level in spec.levels[1:]] for c in base]
 
 
-def build_pools(spec: PoolSpec, world, extractor, generator: Generator,
+def build_pools(spec: PoolSpec, world, extractor, generator: VAEGenerator,
                 heads: dict[str, tuple[int, bool]], progress: bool = True, keep_images: int = 0):
     """Render and extract one pool per feature head from a single pass of the ViT.
 
@@ -115,48 +117,57 @@ def build_pools(spec: PoolSpec, world, extractor, generator: Generator,
     Raises:
       InputError: the examiner is out of the robot's view in some image (it would teach nothing).
     """
-    import time
-
     from tqdm import tqdm
 
     latents = prior_latents(spec.n_poses, generator.latent_dim, spec.seed)
     poses = np.asarray(jax.jit(generator.g)(jnp.asarray(latents)), np.float32)
     conds = pool_conditions(spec)
-    feats = {name: [] for name in heads}
     kept = np.zeros((spec.n_conditions, len(spec.levels), keep_images, world.config.height,
                      world.config.width, 3), np.uint8)
-    total = spec.n_conditions * len(spec.levels) * spec.n_poses
-    batch = 16
     seconds = {"render_s": 0.0, "features_s": 0.0}
+    feats = {name: [[None] * len(spec.levels) for _ in range(spec.n_conditions)] for name in heads}
+    total = spec.n_conditions * len(spec.levels) * spec.n_poses
     with tqdm(total=total, desc=f"render + features ({spec.split} conditions)", unit="image",
               disable=not progress, leave=False) as bar:
         for b in range(spec.n_conditions):
-            per_level = {name: [] for name in heads}
             for li in range(len(spec.levels)):
-                chunks = {name: [] for name in heads}
-                empty = world.empty([conds[b][li]])[0].astype(np.int16)
-                for s in range(0, spec.n_poses, batch):
-                    p = poses[s:s + batch]
-                    t0 = time.perf_counter()
-                    images = world.render(p, conds[b][li], takes=np.full(len(p), li))
-                    seconds["render_s"] += time.perf_counter() - t0
-                    _check_in_view(images, empty, f"{spec.split} condition {b}, level "
-                                   f"{spec.levels[li]}, poses {s}..{s + len(p) - 1}")
-                    t0 = time.perf_counter()
-                    out = extractor.heads(list(images), list(heads.values()))
-                    seconds["features_s"] += time.perf_counter() - t0
-                    for name, hspec in heads.items():
-                        chunks[name].append(np.asarray(out[hspec], np.float32))
-                    if s < keep_images:
-                        n = min(keep_images - s, len(p))
-                        kept[b, li, s:s + n] = images[:n]
-                    bar.update(len(p))
+                where = f"{spec.split} condition {b}, level {spec.levels[li]}"
+                out = _render_and_extract(world, extractor, poses, conds[b][li], li, heads, where,
+                                          kept[b, li], seconds, bar)
                 for name in heads:
-                    per_level[name].append(np.concatenate(chunks[name]))
-            for name in heads:
-                feats[name].append(np.stack(per_level[name]))
-    pools = {name: FeaturePool(np.stack(feats[name]), latents, poses, spec.levels) for name in heads}
+                    feats[name][b][li] = out[name]
+    pools = {name: FeaturePool(np.stack([np.stack(row) for row in f]), latents, poses, spec.levels)
+             for name, f in feats.items()}
     return pools, kept, conds, seconds
+
+
+_RENDER_BATCH = 16
+
+
+def _render_and_extract(world, extractor, poses, condition, take: int, heads: dict, where: str,
+                        kept: np.ndarray, seconds: dict, bar) -> dict[str, np.ndarray]:
+    """Every pose under one condition, rendered and through F in batches: {head: (K, n)}; the
+    first ``len(kept)`` images are copied into ``kept``."""
+    import time
+
+    chunks = {name: [] for name in heads}
+    empty = world.empty([condition])[0].astype(np.int16)
+    for s in range(0, len(poses), _RENDER_BATCH):
+        p = poses[s:s + _RENDER_BATCH]
+        t0 = time.perf_counter()
+        images = world.render(p, condition, takes=np.full(len(p), take))
+        seconds["render_s"] += time.perf_counter() - t0
+        _check_in_view(images, empty, f"{where}, poses {s}..{s + len(p) - 1}")
+        t0 = time.perf_counter()
+        out = extractor.heads(list(images), list(heads.values()))
+        seconds["features_s"] += time.perf_counter() - t0
+        for name, hspec in heads.items():
+            chunks[name].append(np.asarray(out[hspec], np.float32))
+        if s < len(kept):
+            n = min(len(kept) - s, len(p))
+            kept[s:s + n] = images[:n]
+        bar.update(len(p))
+    return {name: np.concatenate(c) for name, c in chunks.items()}
 
 
 MIN_EXAMINER_PIXELS = 0.01

@@ -40,7 +40,7 @@ import functools
 import math
 import time
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -53,6 +53,7 @@ from eval.metrics import POSE_RANGE_DEG, mean_ci, nmae
 from oneshot import losses
 from oneshot import memory as M
 from oneshot.errors import InputError
+from oneshot.game import game_arrays, play, recall
 from robots.icub.kinematics import pose_points
 
 LOSSES = ("joint", "cartesian")
@@ -93,73 +94,59 @@ def transform(params: dict, x: Array) -> Array:
 
 
 def answer_fn(config: M.MemoryConfig) -> Callable:
-    """(params, keys (k, n), values (k, m), queries (..., n)) -> latents (..., m).
+    """(params, keys (P, n), values (P, m), queries (..., n), valid (P,) | None) -> latents (..., m).
 
     ``params`` may hold "log_scale" (log d, or log t for cosine; the config's value otherwise) and
-    "A", "B" (the key transform); ACQUIRE stores the k transformed pairs, USE answers."""
+    "A", "B" (the key transform); ACQUIRE stores the transformed pairs, USE answers."""
+    method = trials.MemoryMethod(config)
 
-    def answer(params: dict, keys: Array, values: Array, queries: Array) -> Array:
-        return trials.memory_answer(config, transform(params, keys), values, transform(params, queries),
-                                    log_scale=params.get("log_scale"))
+    def answer(params: dict, keys: Array, values: Array, queries: Array, valid: Array | None = None) -> Array:
+        return method(transform(params, keys), values, transform(params, queries), valid,
+                      log_scale=params.get("log_scale"))
 
     return answer
 
 
-class Split(NamedTuple):
-    """A pool on the device and its games."""
-
-    features: Array  # (B, L, K, n)
-    latents: Array  # (K, m)
-    poses: Array  # (K, 10)
-    condition: Array  # (G,)
-    teach: Array  # (G, P)
-    test: Array  # (G, T)
-
-
-def split_of(pool: trials.FeaturePool, games: trials.Games) -> Split:
-    return Split(jnp.asarray(pool.features), jnp.asarray(pool.latents), jnp.asarray(pool.poses),
-                 jnp.asarray(games.condition), jnp.asarray(games.teach), jnp.asarray(games.test))
-
-
 def game_loss(answer: Callable, generator: Callable, error: Callable) -> Callable:
-    """(params, features, latents, poses, cond, teach, test) -> () loss of one game: teach the
-    pairs at level `same`, answer the test poses at every level."""
+    """(params, pool, cond, teach, test) -> () loss of one game (:func:`oneshot.game.play`)."""
 
-    def loss(params, features, latents, poses, cond, teach, test):
-        f = features[cond]  # (L, K, n)
-        latent = answer(params, f[0, teach], latents[teach], f[:, test])  # (L, T, m)
-        return jnp.mean(error(generator(latent), poses[test][None]))
+    def loss(params, pool: trials.FeaturePool, cond, teach, test):
+        latent = play(pool.features[cond], pool.latents, teach, test, functools.partial(answer, params))
+        return jnp.mean(error(generator(latent), pool.poses[test][None]))
 
     return loss
 
 
 def batch_loss(one: Callable) -> Callable:
-    """(params, features, latents, poses, conds (G,), teach (G, P), test (G, T)) -> () mean."""
+    """(params, pool, conds (G,), teach (G, P), test (G, T)) -> () mean of ``one`` over games."""
 
-    def loss(params, features, latents, poses, cond, teach, test):
-        per = jax.vmap(one, in_axes=(None, None, None, None, 0, 0, 0))(
-            params, features, latents, poses, cond, teach, test)
+    def loss(params, pool, cond, teach, test):
+        per = jax.vmap(one, in_axes=(None, None, 0, 0, 0))(params, pool, cond, teach, test)
         return jnp.mean(per)
 
     return loss
 
 
 def per_game_nmae(answer: Callable, generator: Callable) -> Callable:
-    """Jittable (params, split) -> (L, G) NMAE per level and game (the metric, not smoothed)."""
+    """Jittable (params, games) -> (L, G) NMAE per level and game (the metric, not smoothed)."""
 
-    def one(params, features, latents, poses, cond, teach, test):
-        f = features[cond]
-        latent = answer(params, f[0, teach], latents[teach], f[:, test])
-        return nmae(generator(latent), poses[test][None]).mean(-1)  # (L,)
+    def one(params, pool, cond, teach, test):
+        latent = play(pool.features[cond], pool.latents, teach, test, functools.partial(answer, params))
+        return nmae(generator(latent), pool.poses[test][None]).mean(-1)  # (L,)
 
-    def fn(params, s: Split):
-        per = jax.vmap(one, in_axes=(None, None, None, None, 0, 0, 0))(params, *s)
+    def fn(params, g: trials.Games):
+        per = jax.vmap(one, in_axes=(None, None, 0, 0, 0))(params, g.pool, g.condition, g.teach, g.test)
         return per.T
 
     return fn
 
 
-def fit(loss: Callable, params0: dict, data: Split, draws: trials.Games, steps: int, batch: int,
+def on_device(games: trials.Games) -> trials.Games:
+    """The games and their pool as device arrays."""
+    return jax.tree.map(jnp.asarray, games)
+
+
+def fit(loss: Callable, params0: dict, draws: trials.Games, steps: int, batch: int,
         optimizer: optax.GradientTransformation, penalty: Callable | None = None,
         devices: int | None = None) -> dict:
     """Adam (or any Optax optimizer) on a game loss, one run per seed, all seeds vmapped under one
@@ -168,8 +155,8 @@ def fit(loss: Callable, params0: dict, data: Split, draws: trials.Games, steps: 
     Args:
       loss: the batch loss (see ``batch_loss``).
       params0: initial params with a leading seed axis S on every leaf.
-      data: the training pool (its own games are not used).
-      draws: S * steps * batch training games (seed-major), each step's batch disjoint in draw.
+      draws: S * steps * batch training games (seed-major) on the training pool, each step's batch
+        disjoint in draw.
       steps, batch: optimisation steps and games per step.
       optimizer: the Optax transformation.
       penalty: params -> () added to the loss (e.g. a pull towards the start).
@@ -182,12 +169,13 @@ def fit(loss: Callable, params0: dict, data: Split, draws: trials.Games, steps: 
     """
     s = jax.tree.leaves(params0)[0].shape[0]
     shape = (s, steps, batch)
+    data = jax.tree.map(jnp.asarray, draws.pool)
     cond = jnp.asarray(draws.condition).reshape(shape)
     teach = jnp.asarray(draws.teach).reshape(shape + (-1,))
     test = jnp.asarray(draws.test).reshape(shape + (-1,))
 
     def objective(p, d, c, te, ts):
-        value = loss(p, d.features, d.latents, d.poses, c, te, ts)
+        value = loss(p, d, c, te, ts)
         return value + (penalty(p) if penalty is not None else 0.0), value
 
     def one_seed(d, p0, conds, teaches, tests):
@@ -293,10 +281,10 @@ def influence(config: M.MemoryConfig, generator: Callable, error: Callable, keys
 def query_jacobian(config: M.MemoryConfig, generator: Callable, keys: Array, values: Array, query: Array) -> Array:
     """(10, n) d pose / d query of the answered pose G(A(q, K, V)) at one query (n,)."""
     mem = M.of_pairs(config, keys, values)
-    return jax.jacrev(lambda q: losses.answer(mem, generator, q))(query)
+    return jax.jacrev(lambda q: generator(recall(mem, q)))(query)
 
 
-def influence_check(config: M.MemoryConfig, generator: Callable, error: Callable, data: Split,
+def influence_check(config: M.MemoryConfig, generator: Callable, error: Callable, data: trials.Games,
                     chunk: int = 8) -> dict:
     """Over many games: does removing the pair with the most harmful gradient lower the held-out
     loss more often than removing a random pair?
@@ -308,10 +296,11 @@ def influence_check(config: M.MemoryConfig, generator: Callable, error: Callable
     change of L when pair i is removed), and the summary.
     """
 
+    pool = data.pool
+
     def one(cond, teach, test):
-        f = data.features[cond]
-        r = influence(config, generator, error, f[0, teach], data.latents[teach], f[:, test],
-                      data.poses[test][None])
+        keys, values, queries = game_arrays(pool.features[cond], pool.latents, teach, test)
+        r = influence(config, generator, error, keys, values, queries, pool.poses[test][None])
         return {k: r[k] for k in ("loss", "bias", "removed")}
 
     fn = jax.jit(jax.vmap(one))
@@ -390,16 +379,53 @@ class GradientsConfig:
 
 def run(out_dir: str | Path = "runs/gradients", cfg: GradientsConfig = GradientsConfig(), progress: bool = True,
         log=print) -> dict:
-    """The study on the embedded defaults; writes ``gradients.json`` and PNG figures into ``out_dir``."""
-    from eval import demo as D
-    from eval.game import PoolSpec, ensure_dataset, ensure_generator, pool_conditions
+    """The study on the embedded defaults; writes ``gradients.json`` and PNG figures into ``out_dir``.
+
+    Stages: the demo's defaults and pools; the paper's and the default's (head, memory) studies;
+    the influence check on held-out games; the figures and the JSON."""
     from oneshot import io
-    from oneshot.extractor import load_extractor
     from robots.scene import World, WorldConfig
 
     error_fn(cfg.loss)
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
+    with World(WorldConfig()) as world:
+        data = _study_data(cfg, world, progress, log)
+        data.timings["data_s"] = time.perf_counter() - t0
+        log(f"pools ready ({data.timings['data_s']:.1f} s): training {data.train_spec}, evaluation "
+            f"{data.test_spec}")
+        results = _run_studies(cfg, data, log)
+        check, held = _run_influence(cfg, data, results, log)
+        figs = _figures(results, check, held, data, world, out_dir)
+    results["timings"] = {**data.timings, "total_s": time.perf_counter() - t0}
+    io.write_json(out_dir / "gradients.json", _jsonable(results))
+    log(f"wrote {out_dir / 'gradients.json'}, " + ", ".join(str(f) for f in figs))
+    return results
+
+
+@dataclasses.dataclass
+class _StudyData:
+    """What the study works on: the demo's settings and G, pools, the studied (head, memory) pairs
+    and the games drawn for training, selection and evaluation."""
+
+    dcfg: object
+    generator: object
+    train_spec: object
+    test_spec: object
+    train_pools: dict
+    test_pools: dict
+    studies: dict
+    draws: trials.Games  # training games (on the training pool's CLS head)
+    sel_games: trials.Games  # selection games, training conditions
+    eval_games: trials.Games  # the demo's held-out games
+    timings: dict
+
+
+def _study_data(cfg: GradientsConfig, world, progress: bool, log) -> _StudyData:
+    from eval import demo as D
+    from eval.game import PoolSpec, ensure_dataset, ensure_generator
+    from oneshot.extractor import load_extractor
+
     dcfg = D.DemoConfig.quick() if cfg.quick else D.DemoConfig()
     dataset_path, _ = ensure_dataset(progress, dcfg.dataset_step_mm, dcfg.dataset_samples)
     generator, _ = ensure_generator(dataset_path, progress, log=lambda s: None)
@@ -407,66 +433,75 @@ def run(out_dir: str | Path = "runs/gradients", cfg: GradientsConfig = Gradients
     train_spec = PoolSpec(cfg.train_poses, "train", cfg.train_conditions, seed=dcfg.seed)
     test_spec = PoolSpec(dcfg.test_poses, "test", dcfg.test_conditions, seed=dcfg.seed + 100)
     demo_train_spec = PoolSpec(dcfg.train_poses, "train", dcfg.train_conditions, seed=dcfg.seed)
-    with World(WorldConfig()) as world:
-        train_pools, _, _ = D.load_pools(train_spec, world, extractor, generator, progress, 0)
-        test_pools, _, _ = D.load_pools(test_spec, world, extractor, generator, progress, dcfg.picture_poses)
-        demo_train, _, _ = D.load_pools(demo_train_spec, world, extractor, generator, progress, 0)
-        timings = {"data_s": time.perf_counter() - t0}
-        log(f"pools ready ({timings['data_s']:.1f} s): training {train_spec}, evaluation {test_spec}")
+    train_pools, _, _ = D.load_pools(train_spec, world, extractor, generator, progress, 0)
+    test_pools, _, _ = D.load_pools(test_spec, world, extractor, generator, progress, dcfg.picture_poses)
+    demo_train, _, _ = D.load_pools(demo_train_spec, world, extractor, generator, progress, 0)
+    head, name, _ = D.choose_default(demo_train, dcfg, generator)
+    n_default = test_pools[head].features.shape[-1]
+    studies = {"paper": ("cls", trials.paper_config(test_pools["cls"].features.shape[-1])),
+               "default": (head, trials.candidate_configs(n_default)[name])}
+    log(f"studies: paper = cls keys, dot, d = n^(1/3); default = {head} keys, {name}")
+    k, n_tests = dcfg.teach, dcfg.tests
+    train_k = min(k, cfg.train_poses - n_tests)
+    return _StudyData(
+        dcfg, generator, train_spec, test_spec, train_pools, test_pools, studies,
+        draws=trials.draw_games(train_pools["cls"], cfg.seeds * cfg.steps * cfg.batch, train_k, n_tests,
+                                seed=dcfg.seed + 21),
+        sel_games=trials.draw_games(train_pools["cls"], 48, train_k, n_tests, seed=dcfg.seed + 31),
+        eval_games=trials.draw_games(test_pools["cls"], dcfg.test_games, k, n_tests, seed=dcfg.seed + 11),
+        timings={})
 
-        head, name, _ = D.choose_default(demo_train, dcfg, generator)
-        n_default = test_pools[head].features.shape[-1]
-        studies = {"paper": ("cls", trials.paper_config(test_pools["cls"].features.shape[-1])),
-                   "default": (head, trials.candidate_configs(n_default)[name])}
-        log(f"studies: paper = cls keys, dot, d = n^(1/3); default = {head} keys, {name}")
-        k, n_tests = dcfg.teach, dcfg.tests
-        eval_games = trials.draw_games(test_pools["cls"], dcfg.test_games, k, n_tests, seed=dcfg.seed + 11)
-        train_k = min(k, cfg.train_poses - n_tests)
-        draws = trials.draw_games(train_pools["cls"], cfg.seeds * cfg.steps * cfg.batch, train_k, n_tests,
-                                  seed=dcfg.seed + 21)
-        sel_games = trials.draw_games(train_pools["cls"], 48, train_k, n_tests, seed=dcfg.seed + 31)
-        results = {"config": dataclasses.asdict(cfg), "demo_config": dataclasses.asdict(dcfg),
-                   "levels": list(test_pools["cls"].levels), "taught_pairs": k, "train_taught_pairs": train_k,
-                   "studies": {}}
-        error = error_fn(cfg.loss)
-        for sname, (h, mcfg) in studies.items():
-            t = time.perf_counter()
-            train = split_of(train_pools[h], draws)
-            held = split_of(test_pools[h], eval_games)
-            sel = split_of(train_pools[h], sel_games)
-            r = {"head": h, "memory": mcfg.to_dict()}
-            r["temperature"] = temperature_study(mcfg, generator, error, train, held, sel, draws, cfg)
-            r["projection"] = projection_study(mcfg, generator, error, train, held, sel, draws, cfg,
-                                               np.asarray(train_pools[h].features), log)
-            results["studies"][sname] = r
-            log(f"{sname}: {time.perf_counter() - t:.1f} s")
-            _log_study(sname, r, log)
+
+def _run_studies(cfg: GradientsConfig, data: _StudyData, log) -> dict:
+    """The temperature and key-space studies of each (head, memory) pair."""
+    results = {"config": dataclasses.asdict(cfg), "demo_config": dataclasses.asdict(data.dcfg),
+               "levels": list(data.test_pools["cls"].levels), "taught_pairs": data.dcfg.teach,
+               "train_taught_pairs": int(data.draws.teach.shape[1]), "studies": {}}
+    error = error_fn(cfg.loss)
+    for sname, (h, mcfg) in data.studies.items():
         t = time.perf_counter()
-        h, mcfg = studies["default"]
-        infl_games = trials.draw_games(test_pools[h], cfg.influence_games, k, n_tests, seed=dcfg.seed + 41)
-        held = split_of(test_pools[h], infl_games)
-        check = influence_check(mcfg, generator, error, held)
-        results["influence"] = {"study": "default", **check["summary"]}
-        jac = _jacobians(mcfg, generator, held, games=min(8, cfg.influence_games))
-        results["query_jacobian"] = jac
-        log(f"influence over {cfg.influence_games} held-out games ({time.perf_counter() - t:.1f} s): "
-            f"removing the most harmful pair lowers L in {100 * check['summary']['p_lower_removing_most_harmful']:.0f}% "
-            f"of games, a random pair in {100 * check['summary']['p_lower_removing_random']:.0f}%")
-        from eval import figures_gradients as F
-
-        figs = [F.temperature_figure(results, out_dir / "temperature.png"),
-                F.projection_figure(results, out_dir / "projection.png")]
-        g = 0
-        conds = pool_conditions(test_spec)
-        cond = conds[int(infl_games.condition[g])][0]
-        teach = infl_games.teach[g]
-        images = world.render(test_pools[h].poses[teach], cond, takes=np.zeros(len(teach), int))
-        figs.append(F.influence_figure(images, check["bias"][g], check["delta"][g], check["summary"],
-                                       out_dir / "influence.png"))
-    results["timings"] = {**timings, "total_s": time.perf_counter() - t0}
-    io.write_json(out_dir / "gradients.json", _jsonable(results))
-    log(f"wrote {out_dir / 'gradients.json'}, " + ", ".join(str(f) for f in figs))
+        train = on_device(data.draws.on(data.train_pools[h]))
+        held = on_device(data.eval_games.on(data.test_pools[h]))
+        sel = on_device(data.sel_games.on(data.train_pools[h]))
+        r = {"head": h, "memory": mcfg.to_dict()}
+        r["temperature"] = temperature_study(mcfg, data.generator, error, train, held, sel, cfg)
+        r["projection"] = projection_study(mcfg, data.generator, error, train, held, sel, cfg,
+                                           np.asarray(data.train_pools[h].features), log)
+        results["studies"][sname] = r
+        log(f"{sname}: {time.perf_counter() - t:.1f} s")
+        _log_study(sname, r, log)
     return results
+
+
+def _run_influence(cfg: GradientsConfig, data: _StudyData, results: dict, log):
+    """Which taught pairs help and which hurt, on held-out games of the default."""
+    t = time.perf_counter()
+    h, mcfg = data.studies["default"]
+    dcfg = data.dcfg
+    infl = trials.draw_games(data.test_pools[h], cfg.influence_games, dcfg.teach, dcfg.tests, seed=dcfg.seed + 41)
+    held = on_device(infl)
+    check = influence_check(mcfg, data.generator, error_fn(cfg.loss), held)
+    results["influence"] = {"study": "default", **check["summary"]}
+    results["query_jacobian"] = _jacobians(mcfg, data.generator, held, games=min(8, cfg.influence_games))
+    log(f"influence over {cfg.influence_games} held-out games ({time.perf_counter() - t:.1f} s): "
+        f"removing the most harmful pair lowers L in {100 * check['summary']['p_lower_removing_most_harmful']:.0f}% "
+        f"of games, a random pair in {100 * check['summary']['p_lower_removing_random']:.0f}%")
+    return check, infl
+
+
+def _figures(results: dict, check: dict, infl: trials.Games, data: _StudyData, world, out_dir: Path) -> list:
+    from eval import figures_gradients as F
+    from eval.game import pool_conditions
+
+    figs = [F.temperature_figure(results, out_dir / "temperature.png"),
+            F.projection_figure(results, out_dir / "projection.png")]
+    g = 0
+    cond = pool_conditions(data.test_spec)[int(infl.condition[g])][0]
+    teach = infl.teach[g]
+    images = world.render(infl.pool.poses[teach], cond, takes=np.zeros(len(teach), int))
+    figs.append(F.influence_figure(images, check["bias"][g], check["delta"][g], check["summary"],
+                                   out_dir / "influence.png"))
+    return figs
 
 
 def _jsonable(x):
@@ -510,8 +545,9 @@ def _paired(a: np.ndarray, b: np.ndarray, levels) -> dict:
     return _level_table(a - b, levels)
 
 
-def temperature_study(mcfg, generator, error, train: Split, held: Split, sel: Split, draws, cfg) -> dict:
-    levels = ("same", "mild", "strong")[: held.features.shape[1]]
+def temperature_study(mcfg, generator, error, train: trials.Games, held: trials.Games, sel: trials.Games,
+                      cfg) -> dict:
+    levels = held.pool.levels
     answer = answer_fn(mcfg)
     per_game = jax.jit(per_game_nmae(answer, generator))
     grid = _scale_grid(mcfg, cfg.sweep_points)
@@ -528,7 +564,7 @@ def temperature_study(mcfg, generator, error, train: Split, held: Split, sel: Sp
     out["fixed"] = {nm: _level_table(v, levels) for nm, v in fixed.items()}
     for loss_name in LOSSES if not cfg.quick else (cfg.loss,):
         one = game_loss(answer, generator, error_fn(loss_name))
-        fitted = fit(batch_loss(one), {"log_scale": jnp.asarray(starts, jnp.float32)}, train, draws, cfg.steps,
+        fitted = fit(batch_loss(one), {"log_scale": jnp.asarray(starts, jnp.float32)}, train, cfg.steps,
                      cfg.batch, optax.adam(cfg.lr_scale), devices=cfg.devices)
         learned = np.asarray(fitted["params"]["log_scale"])
         per_seed = np.stack([np.asarray(per_game({"log_scale": jnp.float32(v)}, held)) for v in learned])  # (S, L, G)
@@ -544,9 +580,9 @@ def temperature_study(mcfg, generator, error, train: Split, held: Split, sel: Sp
     return out
 
 
-def projection_study(mcfg, generator, error, train: Split, held: Split, sel: Split, draws, cfg,
+def projection_study(mcfg, generator, error, train: trials.Games, held: trials.Games, sel: trials.Games, cfg,
                      train_features: np.ndarray, log) -> dict:
-    levels = ("same", "mild", "strong")[: held.features.shape[1]]
+    levels = held.pool.levels
     answer = answer_fn(mcfg)
     per_game = jax.jit(per_game_nmae(answer, generator))
     u, var = within_pose_directions(train_features)
@@ -567,7 +603,7 @@ def projection_study(mcfg, generator, error, train: Split, held: Split, sel: Spl
         return cfg.penalty * sum(jnp.sum((p[k] - p0[k]) ** 2) for k in ("A", "B"))
 
     one = game_loss(answer, generator, error)
-    fitted = fit(batch_loss(one), params0, train, draws, cfg.steps, cfg.batch, optax.adam(cfg.lr_proj), penalty_fn,
+    fitted = fit(batch_loss(one), params0, train, cfg.steps, cfg.batch, optax.adam(cfg.lr_proj), penalty_fn,
                  devices=cfg.devices)
     per_seed = np.stack([np.asarray(per_game(jax.tree.map(lambda x: x[s], fitted["params"]), held))
                          for s in range(cfg.seeds)])
@@ -587,7 +623,7 @@ def projection_study(mcfg, generator, error, train: Split, held: Split, sel: Spl
     }
 
 
-def select_rank(per_game: Callable, features: np.ndarray, sel: Split, ranks) -> tuple[dict, str]:
+def select_rank(per_game: Callable, features: np.ndarray, sel: trials.Games, ranks) -> tuple[dict, str]:
     """Mean NMAE of games under training conditions for each number r of removed directions.
 
     With several training conditions the directions are estimated without the condition a game is
@@ -611,15 +647,14 @@ def select_rank(per_game: Callable, features: np.ndarray, sel: Split, ranks) -> 
     return scores, how
 
 
-def _jacobians(mcfg, generator, held: Split, games: int) -> dict:
+def _jacobians(mcfg, generator, held: trials.Games, games: int) -> dict:
     """Size of d pose / d query at the held-out queries of a few games (level `same`)."""
     norms, tops, rel = [], [], []
     fn = jax.jit(functools.partial(query_jacobian, mcfg, generator))
     for g in range(games):
-        f = held.features[held.condition[g]]
-        keys, vals = f[0, held.teach[g]], held.latents[held.teach[g]]
-        for j in np.asarray(held.test[g])[:4]:
-            q = f[0, j]
+        keys, vals, queries = game_arrays(held.pool.features[held.condition[g]], held.pool.latents,
+                                          held.teach[g], held.test[g][:4])
+        for q in queries[0]:
             jac = np.asarray(fn(keys, vals, q))
             sv = np.linalg.svd(jac, compute_uv=False)
             norms.append(np.linalg.norm(jac))

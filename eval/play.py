@@ -344,7 +344,7 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
     Args:
       spec: the session's settings.
       out: output folder.
-      generator: ``eval.game.Generator`` (``.g`` is G, ``.latent_dim`` m).
+      generator: ``eval.game.VAEGenerator`` (``.g`` is G, ``.latent_dim`` m).
       extractor: F for one image (default: ``oneshot.extractor.load_extractor()``).
       camera_fn: wraps the scene's frame callable (tests make a source that dies).
 
@@ -396,7 +396,7 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
     Args:
       camera: what ``oneshot.agents.camera.open_source`` accepts (webcam index, video, folder).
       robot: a backend (``robots.icub.yarp.ICubSim``, ``robots.icub.sim.SimICub``); closed at the end.
-      generator: ``eval.game.Generator``.
+      generator: ``eval.game.VAEGenerator``.
       out: output folder (``memory.npz``, ``log.jsonl``, ``summary.json``).
       audio: what ``oneshot.agents.whistle.open_audio`` accepts (``"mic"``, a WAV file, an AudioSource).
       extractor: F for one image (default ``load_extractor()``).

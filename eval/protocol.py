@@ -11,6 +11,7 @@ not now); poses implicitly learned (operational before they were taught).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import jax
@@ -20,6 +21,16 @@ import numpy as np
 from eval import trials
 from eval.metrics import OPERATIONAL_NMAE, nmae
 from oneshot import io
+from oneshot.game import game_arrays
+
+
+@functools.partial(jax.jit, static_argnames=("method",))
+def _step(features, latents, method, count):
+    """After teaching step ``count``: poses 0..count-1 taught by their image 0 (level 0), every
+    pose answered on its other images (levels 1..I-1). One compiled program for every step."""
+    order = jnp.arange(features.shape[1])
+    keys, values, queries = game_arrays(features, latents, order, order)
+    return method(keys, values, queries[1:], order < count)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,12 +75,11 @@ def run_protocol(features: np.ndarray, latents: np.ndarray, poses: np.ndarray, m
        the same shape, "operational_per_step", "forgotten_per_step", "implicit_per_step"}.
     """
     p = features.shape[0]
-    q = jnp.asarray(features[:, 1:])  # (P, I-1, n)
+    f = jnp.asarray(np.swapaxes(features, 0, 1))  # (I, P, n): image i of every pose is level i
     errors = np.zeros((p, p))
     for step in range(p):
-        keys = jnp.asarray(features[: step + 1, 0])
-        vals = jnp.asarray(latents[: step + 1])
-        answer = generator(method(keys, vals, q))  # (P, I-1, 10)
+        latent = _step(f, jnp.asarray(latents), method, jnp.int32(step + 1))  # (I-1, P, m)
+        answer = generator(jnp.swapaxes(latent, 0, 1))  # (P, I-1, 10)
         errors[step] = np.asarray(nmae(answer, jnp.asarray(poses)[:, None])).mean(-1)
     ok = errors <= threshold
     forgotten = np.array([int(np.sum(ok[:s].any(0) & ~ok[s])) for s in range(p)])

@@ -2,8 +2,8 @@
 devices (or hosts).
 
 The games' index arrays (condition, teach, test) are split over the devices with ``NamedSharding``;
-the feature pool, latents and poses are replicated. :func:`eval.trials._answers_fn` (vmapped over
-games, jitted once per number of taught pairs) and :func:`eval.trials._metrics_fn` then run
+the feature pool, latents and poses are replicated. :func:`eval.trials.answers` (vmapped over
+games, jitted once per method) and :func:`eval.trials.score` then run
 unchanged: XLA partitions the vmapped batch, every device plays its own games, and the per-game
 results are gathered to the host. A game's answer does not depend on the others, so the results
 equal :func:`eval.trials.evaluate` on one device.
@@ -24,14 +24,14 @@ from oneshot.sharding import gather, make_mesh, place
 GAMES = "games"
 
 
-def evaluate(pool: trials.FeaturePool, games: trials.Games, methods: Mapping[str, trials.Method],
+def evaluate(games: trials.Games, methods: Mapping[str, trials.Method],
              counts: Sequence[int], generator: Callable[[Array], Array],
              oracle: Callable[[Array], Array] | None = None, batch_games: int | None = None,
              taught: bool = True, devices: int | Sequence[jax.Device] | None = None) -> dict:
     """:func:`eval.trials.evaluate` with the games split over ``devices``.
 
     Args:
-      pool, games, methods, counts, generator, oracle, taught: as for :func:`eval.trials.evaluate`.
+      games, methods, counts, generator, oracle, taught: as for :func:`eval.trials.evaluate`.
       batch_games: games per jitted call over all devices together (all when None); rounded up
         to a multiple of the device count D.
       devices: D (the first D of ``jax.devices()``), a device list, or None for every device.
@@ -40,7 +40,7 @@ def evaluate(pool: trials.FeaturePool, games: trials.Games, methods: Mapping[str
       The same dictionary as :func:`eval.trials.evaluate`: {"novel"/"taught": {method: {metric:
       (len(counts), L, G)}}}, NumPy on every process.
     """
-    return trials.evaluate(pool, games, methods, counts, generator, oracle, batch_games, taught,
+    return trials.evaluate(games, methods, counts, generator, oracle, batch_games, taught,
                            placement=_GamesSplit(make_mesh(devices, GAMES)))
 
 

@@ -6,7 +6,9 @@ seen through the robot's eye under B base conditions and, for each, L levels of 
 `mild`, `strong`). A game is a draw from the pool: one base condition (the room and person of
 that game), P poses to teach (ACQUIRE, at level `same`), T other poses to test (USE, at every
 level). Every game's ACQUIRE and USE then run together: ``vmap`` over games, ``jit`` once per
-number of taught pairs.
+method. The number of taught pairs is traced data: a game that teaches k of its P pairs gives the
+method all P with the first k marked valid, so a learning curve over any list of counts compiles
+each method once. One game is :func:`oneshot.game.play`; this module runs many.
 
 Methods compared on the same pairs (each a pure function of the taught keys, values and queries):
 the memory under any ``MemoryConfig`` (the paper's raw dot product with d = n^(1/3), √n, cosine,
@@ -18,6 +20,8 @@ G(E(p*)) — the best the generator allows.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 from typing import Callable, Mapping, Sequence
 
 import jax
@@ -29,42 +33,65 @@ from jax import Array
 from eval.metrics import pose_metrics
 from oneshot import memory as M
 from oneshot.errors import InputError
-
-LEVELS = ("same", "mild", "strong")
-Method = Callable[[Array, Array, Array], Array]
-"""(keys (k, n), values (k, m), queries (..., n)) -> latents (..., m)."""
+from oneshot.game import Method, game_arrays, play, recall
+from robots.examiner.conditions import LEVELS
 
 
-@dataclasses.dataclass
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["features", "latents", "poses"],
+                   meta_fields=["levels"])
+@dataclasses.dataclass(frozen=True)
 class FeaturePool:
-    """Features of K poses under B base conditions x L levels, and the poses' latents."""
+    """Features of K poses under B base conditions x L levels, and the poses' latents.
+
+    A pytree (its arrays are leaves, ``levels`` is static), so a pool passes through ``jit``. NumPy
+    arrays are checked when the pool is made; device arrays and tracers are taken as they are.
+    """
 
     features: np.ndarray  # (B, L, K, n) float32
     latents: np.ndarray  # (K, m) v: the robot showed G(v)
-    poses: np.ndarray  # (K, 10) degrees, G(v)
+    poses: np.ndarray  # (K, J) degrees, G(v)
     levels: tuple[str, ...] = LEVELS
 
     def __post_init__(self):
-        f = np.asarray(self.features)
-        if f.ndim != 4:
-            raise InputError(f"feature pool: features must be (B, L, K, n), got shape {f.shape}")
-        b, l, k, n = f.shape
-        if len(self.levels) != l:
-            raise InputError(f"feature pool: {l} levels in features but {len(self.levels)} names")
-        if np.shape(self.latents)[0] != k or np.shape(self.poses) != (k, 10):
-            raise InputError(f"feature pool: latents {np.shape(self.latents)} / poses "
-                             f"{np.shape(self.poses)} do not match K = {k} poses")
-        if not np.all(np.isfinite(f)):
-            raise InputError("feature pool: features contain NaN or inf")
+        if isinstance(self.features, np.ndarray):
+            _check_pool(self.features, self.latents, self.poses, self.levels)
 
 
+def _check_pool(f: np.ndarray, latents, poses, levels) -> None:
+    if f.ndim != 4:
+        raise InputError(f"feature pool: features must be (B, L, K, n), got shape {f.shape}")
+    _, n_levels, k, _ = f.shape
+    if len(levels) != n_levels:
+        raise InputError(f"feature pool: {n_levels} levels in features but {len(levels)} names")
+    if np.shape(latents)[0] != k or np.ndim(poses) != 2 or np.shape(poses)[0] != k:
+        raise InputError(f"feature pool: latents {np.shape(latents)} / poses {np.shape(poses)} do "
+                         f"not match K = {k} poses")
+    if not np.all(np.isfinite(f)):
+        raise InputError("feature pool: features contain NaN or inf")
+
+
+@functools.partial(jax.tree_util.register_dataclass,
+                   data_fields=["pool", "condition", "teach", "test"], meta_fields=[])
 @dataclasses.dataclass(frozen=True)
 class Games:
-    """Which pool entries each game uses."""
+    """Games drawn from a pool, and the pool: one pytree (``jax.tree.map(jnp.asarray, games)``
+    puts all of it on the device)."""
 
+    pool: FeaturePool
     condition: np.ndarray  # (G,) base condition index
     teach: np.ndarray  # (G, P) pool pose indices taught, in teaching order
     test: np.ndarray  # (G, T) pool pose indices tested, never taught in that game
+
+    def __len__(self) -> int:
+        return int(np.shape(self.condition)[0])
+
+    def rows(self, start: int, stop: int) -> "Games":
+        """Games start..stop-1 on the same pool."""
+        return Games(self.pool, self.condition[start:stop], self.teach[start:stop], self.test[start:stop])
+
+    def on(self, pool: FeaturePool) -> "Games":
+        """The same games on another pool of the same poses and conditions (another feature head)."""
+        return Games(pool, self.condition, self.teach, self.test)
 
 
 def draw_games(pool: FeaturePool, n_games: int, n_teach: int, n_test: int, seed: int = 0) -> Games:
@@ -76,67 +103,90 @@ def draw_games(pool: FeaturePool, n_games: int, n_teach: int, n_test: int, seed:
         raise InputError("games, taught pairs and test poses must all be > 0")
     rng = np.random.default_rng(seed)
     perm = np.argsort(rng.random((n_games, k)), axis=1)
-    return Games(condition=rng.integers(0, b, n_games), teach=perm[:, :n_teach],
+    return Games(pool, condition=rng.integers(0, b, n_games), teach=perm[:, :n_teach],
                  test=perm[:, n_teach:n_teach + n_test])
 
 
-def memory_answer(config: M.MemoryConfig, keys: Array, values: Array, queries: Array,
-                  log_scale: Array | None = None) -> Array:
-    """ACQUIRE the k pairs (keys (k, n), values (k, m)), then USE on the queries (..., n); with
-    query centring the queries are observed first. ``log_scale`` overrides the config's d (or t)."""
-    mem = M.of_pairs(config, keys, values)
-    if config.center_queries:
-        mem = M.observe(mem, queries.reshape(-1, queries.shape[-1]))
-    return M.use(mem, queries, log_scale=log_scale)
+# ---------------------------------------------------------------------------------------------
+# methods: (keys (P, n), values (P, m), queries (..., n), valid (P,) or None) -> latents (..., m)
 
 
-def memory_method(config: M.MemoryConfig) -> Method:
-    """The attention memory as a method: ACQUIRE the k pairs, then USE on the queries."""
+@dataclasses.dataclass(frozen=True)
+class MemoryMethod:
+    """The attention memory as a method: ACQUIRE the valid pairs, then USE on the queries (a
+    memory that centres queries observes them first). Hashable, so ``jit`` compiles it once."""
 
-    def method(keys: Array, values: Array, queries: Array) -> Array:
-        return memory_answer(config, keys, values, queries)
+    config: M.MemoryConfig
 
-    return method
-
-
-def nearest_neighbour(keys: Array, values: Array, queries: Array) -> Array:
-    """The value of the most similar key by the paper's dot product (argmax instead of softmax)."""
-    return values[jnp.argmax(queries @ keys.T, axis=-1)]
+    def __call__(self, keys: Array, values: Array, queries: Array, valid: Array | None = None,
+                 log_scale: Array | None = None) -> Array:
+        return recall(M.of_pairs(self.config, keys, values, valid), queries, log_scale=log_scale)
 
 
-def mean_latent(keys: Array, values: Array, queries: Array) -> Array:
-    return jnp.broadcast_to(values.mean(0), queries.shape[:-1] + values.shape[-1:])
+def memory_method(config: M.MemoryConfig) -> MemoryMethod:
+    return MemoryMethod(config)
 
 
-def mlp_method(hidden: int = 64, steps: int = 300, lr: float = 3e-3, seed: int = 0) -> Method:
-    """A small MLP (standardised features -> hidden -> latent) trained with Adam on the taught
-    pairs: the gradual learner. Full-batch steps in ``lax.scan``."""
-    opt = optax.adam(lr)
+def _all_valid(keys: Array, valid: Array | None) -> Array:
+    return jnp.ones(keys.shape[0], bool) if valid is None else valid
 
-    def method(keys: Array, values: Array, queries: Array) -> Array:
-        mu, sd = keys.mean(0), keys.std(0) + 1e-3
+
+def nearest_neighbour(keys: Array, values: Array, queries: Array, valid: Array | None = None) -> Array:
+    """The value of the most similar valid key by the paper's dot product (argmax, not softmax)."""
+    scores = jnp.where(_all_valid(keys, valid), queries @ keys.T, -jnp.inf)
+    return values[jnp.argmax(scores, axis=-1)]
+
+
+def mean_latent(keys: Array, values: Array, queries: Array, valid: Array | None = None) -> Array:
+    """The mean of the valid taught latents, for every query."""
+    w = _all_valid(keys, valid).astype(values.dtype)
+    mean = (w @ values) / jnp.sum(w)
+    return jnp.broadcast_to(mean, queries.shape[:-1] + values.shape[-1:])
+
+
+@dataclasses.dataclass(frozen=True)
+class MLP:
+    """A small MLP (standardised features -> hidden -> latent) trained with Adam on the valid
+    taught pairs: the gradual learner. Full-batch steps in ``lax.scan``; invalid pairs carry zero
+    weight in the standardisation and the loss."""
+
+    hidden: int = 64
+    steps: int = 300
+    lr: float = 3e-3
+    seed: int = 0
+
+    def __call__(self, keys: Array, values: Array, queries: Array, valid: Array | None = None) -> Array:
+        w = _all_valid(keys, valid).astype(keys.dtype)[:, None]
+        count = jnp.sum(w)
+        mu = jnp.sum(w * keys, 0) / count
+        sd = jnp.sqrt(jnp.sum(w * (keys - mu) ** 2, 0) / count) + 1e-3
         x = (keys - mu) / sd
-        n, m = keys.shape[-1], values.shape[-1]
-        k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
-        params = {"w1": jax.random.normal(k1, (n, hidden)) / jnp.sqrt(n), "b1": jnp.zeros(hidden),
-                  "w2": jax.random.normal(k2, (hidden, m)) / jnp.sqrt(hidden), "b2": jnp.zeros(m)}
-
-        def f(p, x):
-            return jnp.tanh(x @ p["w1"] + p["b1"]) @ p["w2"] + p["b2"]
+        params = self._init(keys.shape[-1], values.shape[-1])
+        opt = optax.adam(self.lr)
 
         def loss(p):
-            return jnp.mean((f(p, x) - values) ** 2)
+            return jnp.sum(w * (self._f(p, x) - values) ** 2) / (count * values.shape[-1])
 
         def step(carry, _):
             p, s = carry
-            g = jax.grad(loss)(p)
-            u, s = opt.update(g, s, p)
+            u, s = opt.update(jax.grad(loss)(p), s, p)
             return (optax.apply_updates(p, u), s), None
 
-        (params, _), _ = jax.lax.scan(step, (params, opt.init(params)), None, length=steps)
-        return f(params, (queries - mu) / sd)
+        (params, _), _ = jax.lax.scan(step, (params, opt.init(params)), None, length=self.steps)
+        return self._f(params, (queries - mu) / sd)
 
-    return method
+    def _init(self, n: int, m: int) -> dict:
+        k1, k2 = jax.random.split(jax.random.PRNGKey(self.seed))
+        return {"w1": jax.random.normal(k1, (n, self.hidden)) / jnp.sqrt(n), "b1": jnp.zeros(self.hidden),
+                "w2": jax.random.normal(k2, (self.hidden, m)) / jnp.sqrt(self.hidden), "b2": jnp.zeros(m)}
+
+    @staticmethod
+    def _f(p: dict, x: Array) -> Array:
+        return jnp.tanh(x @ p["w1"] + p["b1"]) @ p["w2"] + p["b2"]
+
+
+def mlp_method(hidden: int = 64, steps: int = 300, lr: float = 3e-3, seed: int = 0) -> MLP:
+    return MLP(hidden, steps, lr, seed)
 
 
 def paper_config(key_dim: int = 384, value_dim: int = 2) -> M.MemoryConfig:
@@ -168,22 +218,64 @@ def candidate_configs(key_dim: int = 384, value_dim: int = 2) -> dict[str, M.Mem
     return out
 
 
-def _gather(pool_features: Array, cond: Array, idx: Array, level: int | None) -> Array:
-    f = pool_features[cond]  # (L, K, n)
-    return f[:, idx] if level is None else f[level, idx]
+# ---------------------------------------------------------------------------------------------
+# many games
 
 
-def evaluate(pool: FeaturePool, games: Games, methods: Mapping[str, Method], counts: Sequence[int],
+def compiled_form(method: Method) -> tuple[Method, Array | None]:
+    """(the method that is compiled, its traced numbers): memory option sets that differ only in
+    d (dot) or t (cosine) share one program, the log of that number passed as data. The memory
+    stores log d as the same float (``memory.init``), so the answers are the same numbers."""
+    if not isinstance(method, MemoryMethod):
+        return method, None
+    cfg = method.config
+    log_scale = jnp.asarray(math.log(cfg.initial_scale), cfg.dtype)
+    return MemoryMethod(dataclasses.replace(cfg, scale=1.0, temperature=1.0)), log_scale
+
+
+@functools.partial(jax.jit, static_argnames=("method", "taught"))
+def answers(games: Games, method: Method, count: Array, taught: bool = True,
+            log_scale: Array | None = None) -> tuple[Array, Array]:
+    """Every game, vmapped: the answered latents of the novel (G, L, T, m) and, when ``taught``,
+    the taught poses seen again (G, L, P, m; only the first ``count`` were taught) after teaching
+    the first ``count`` pairs. Compiled once per method, game batch shape and ``taught``; the
+    count and a memory's ``log_scale`` (see :func:`compiled_form`) are data."""
+    pool = games.pool
+    if log_scale is not None:
+        method = functools.partial(method, log_scale=log_scale)
+
+    def one(cond, teach, test):
+        f = pool.features[cond]
+        novel = play(f, pool.latents, teach, test, method, count)
+        again = play(f, pool.latents, teach, teach, method, count) if taught else jnp.zeros(())
+        return novel, again
+
+    return jax.vmap(one)(games.condition, games.teach, games.test)
+
+
+@functools.partial(jax.jit, static_argnames=("generator",))
+def score(latents: Array, target: Array, generator: Callable[[Array], Array],
+          mask: Array | None = None) -> dict:
+    """Answered latents (G, L, T, m) and true poses (G, T, J) -> per-game metrics (L, G): the mean
+    over the T test poses, or over those with ``mask`` (T,) True."""
+    m = pose_metrics(generator(latents), target[:, None])
+    if mask is None:
+        return jax.tree.map(lambda x: x.mean(-1).T, m)
+    w = mask.astype(latents.dtype)
+    return jax.tree.map(lambda x: (jnp.sum(x * w, -1) / jnp.sum(w)).T, m)
+
+
+def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
              generator: Callable[[Array], Array], oracle: Callable[[Array], Array] | None = None,
              batch_games: int | None = None, taught: bool = True, placement=None) -> dict:
     """Run every game with every method at every number of taught pairs.
 
     Args:
-      pool, games: the feature pool and the games drawn from it.
+      games: the games and their pool.
       methods: name -> method.
-      counts: numbers of taught pairs (the first k of each game's teaching order).
-      generator: G, latent (..., m) -> pose (..., 10) degrees.
-      oracle: pose (..., 10) -> pose (..., 10), e.g. G(E(p)); reported as the method "oracle".
+      counts: numbers of taught pairs (the first k of each game's teaching order; k <= P).
+      generator: G, latent (..., m) -> pose (..., J) degrees.
+      oracle: pose (..., J) -> pose (..., J), e.g. G(E(p)); reported as the method "oracle".
       batch_games: games per jitted call (all at once when None).
       taught: also test the taught poses again at every level (the one-shot and forgetting
         checks; k more queries per level and game).
@@ -194,40 +286,47 @@ def evaluate(pool: FeaturePool, games: Games, methods: Mapping[str, Method], cou
       {"novel": {method: {metric: (len(counts), L, G) per-game means over test poses}},
        "taught": same layout, for the taught poses seen again at each level (when ``taught``)}.
     """
+    p = int(np.shape(games.teach)[1])
+    if any(not 1 <= int(k) <= p for k in counts):
+        raise InputError(f"pair counts must be 1..{p} (the games teach {p} pairs), got {list(counts)}")
     where = placement or _OneDevice()
-    feats, latents, poses = where.arrays(pool)
-    n_games = len(games.condition)
-    batch = where.batch(batch_games or n_games)
-    score = _metrics_fn(generator)
+    pool = FeaturePool(*where.arrays(games.pool), levels=games.pool.levels)
     out = {"novel": {}, "taught": {}}
     for name, method in methods.items():
-        per_count = {"novel": [], "taught": []}
-        for k in counts:
-            fn = _answers_fn(method, int(k), taught)
-            chunks = {"novel": [], "taught": []}
-            for s in range(0, n_games, batch):
-                e = min(s + batch, n_games)
-                cond, teach, test = (where.games(a[s:e], batch)
-                                     for a in (games.condition, games.teach, games.test))
-                v_novel, v_taught = fn(feats, latents, cond, teach, test)
-                chunks["novel"].append(where.results(score(v_novel, poses[test]), e - s))
-                if taught:
-                    chunks["taught"].append(
-                        where.results(score(v_taught, poses[teach[:, :int(k)]]), e - s))
-            for part in chunks:
-                if chunks[part]:
-                    per_count[part].append({m: np.concatenate([c[m] for c in chunks[part]], -1)
-                                            for m in chunks[part][0]})
-        for part in per_count:
-            if per_count[part]:
-                out[part][name] = {m: np.stack([c[m] for c in per_count[part]])
-                                   for m in per_count[part][0]}
+        per_count = [_evaluate_count(games, pool, method, int(k), generator, taught, where, batch_games)
+                     for k in counts]
+        for part in out:
+            if per_count[0][part]:
+                out[part][name] = {m: np.stack([c[part][m] for c in per_count]) for m in per_count[0][part]}
     if oracle is not None:
-        test_poses = jnp.asarray(pool.poses)[jnp.asarray(games.test)]  # (G, T, 10)
-        m = jax.tree.map(np.asarray, pose_metrics(oracle(test_poses), test_poses))
-        shape = (len(counts), len(pool.levels), n_games)
-        out["novel"]["oracle"] = {k: np.broadcast_to(v.mean(-1), shape) for k, v in m.items()}
+        out["novel"]["oracle"] = _oracle(games, oracle, len(counts))
     return out
+
+
+def _evaluate_count(games: Games, pool: FeaturePool, method: Method, k: int, generator, taught: bool,
+                    where, batch_games: int | None) -> dict:
+    """{"novel"/"taught": {metric: (L, G)}} of every game at k taught pairs, in batches."""
+    n_games = len(games)
+    batch = where.batch(batch_games or n_games)
+    mask = jnp.arange(np.shape(games.teach)[1]) < k
+    args = _args(method, k, taught)
+    chunks = {"novel": [], "taught": []}
+    for s in range(0, n_games, batch):
+        e = min(s + batch, n_games)
+        cond, teach, test = (where.games(a[s:e], batch) for a in (games.condition, games.teach, games.test))
+        v_novel, v_taught = answers(Games(pool, cond, teach, test), *args)
+        chunks["novel"].append(where.results(score(v_novel, pool.poses[test], generator), e - s))
+        if taught:
+            chunks["taught"].append(where.results(score(v_taught, pool.poses[teach], generator, mask), e - s))
+    return {part: ({m: np.concatenate([c[m] for c in cs], -1) for m in cs[0]} if cs else {})
+            for part, cs in chunks.items()}
+
+
+def _oracle(games: Games, oracle: Callable[[Array], Array], n_counts: int) -> dict:
+    test_poses = jnp.asarray(games.pool.poses)[jnp.asarray(games.test)]  # (G, T, J)
+    m = jax.tree.map(np.asarray, pose_metrics(oracle(test_poses), test_poses))
+    shape = (n_counts, len(games.pool.levels), len(games))
+    return {k: np.broadcast_to(v.mean(-1), shape) for k, v in m.items()}
 
 
 class _OneDevice:
@@ -246,75 +345,41 @@ class _OneDevice:
         return jax.tree.map(np.asarray, metrics)
 
 
-_CACHE: dict = {}
+def _args(method: Method, k: int, taught: bool) -> tuple:
+    """The arguments of :func:`answers` after the games, for ``method`` at k taught pairs."""
+    compiled, log_scale = compiled_form(method)
+    return compiled, jnp.int32(k), taught, log_scale
 
 
-def _answers_fn(method: Method, k: int, taught: bool = True):
-    """Jitted, vmapped over games: the answered latents of the novel (G, L, T, m) and taught
-    (G, L, k, m) test images after teaching the first k pairs."""
-    key = ("answers", method, k, taught)
-    if key not in _CACHE:
-        def one(feats, latents, cond, teach, test):
-            keys = feats[cond, 0][teach[:k]]
-            vals = latents[teach[:k]]
-            novel = method(keys, vals, feats[cond][:, test])
-            again = method(keys, vals, feats[cond][:, teach[:k]]) if taught else jnp.zeros(())
-            return novel, again
-
-        _CACHE[key] = jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0)))
-    return _CACHE[key]
-
-
-def _metrics_fn(generator: Callable):
-    """Jitted: answered latents (G, L, T, m) and true poses (G, T, 10) -> per-game metrics (L, G)."""
-    key = ("metrics", generator)
-    if key not in _CACHE:
-        def score(latents, target):
-            m = pose_metrics(generator(latents), target[:, None])
-            return jax.tree.map(lambda x: x.mean(-1).T, m)
-
-        _CACHE[key] = jax.jit(score)
-    return _CACHE[key]
-
-
-def evaluate_one_by_one(pool: FeaturePool, games: Games, method: Method, k: int,
-                        generator: Callable[[Array], Array]) -> dict:
+def evaluate_one_by_one(games: Games, method: Method, k: int, generator: Callable[[Array], Array]) -> dict:
     """The same games in a Python loop, one jitted game at a time (the reference and baseline)."""
-    fn, score = _answers_fn(method, int(k), False), _metrics_fn(generator)
-    feats = jnp.asarray(pool.features)
-    latents, poses = jnp.asarray(pool.latents), jnp.asarray(pool.poses)
+    pool = jax.tree.map(jnp.asarray, games.pool)
     rows = []
-    for g in range(len(games.condition)):
-        test = jnp.asarray(games.test[g:g + 1])
-        v, _ = fn(feats, latents, jnp.asarray(games.condition[g:g + 1]),
-                  jnp.asarray(games.teach[g:g + 1]), test)
-        rows.append(jax.tree.map(np.asarray, score(v, poses[test])))
+    for g in range(len(games)):
+        one = jax.tree.map(jnp.asarray, games.rows(g, g + 1))
+        one = Games(pool, one.condition, one.teach, one.test)
+        v, _ = answers(one, *_args(method, k, False))
+        rows.append(jax.tree.map(np.asarray, score(v, pool.poses[one.test], generator)))
     return {m: np.concatenate([r[m] for r in rows], -1) for m in rows[0]}
 
 
-def play_stepwise(pool: FeaturePool, games: Games, config: M.MemoryConfig, k: int,
-                  generator: Callable[[Array], Array]) -> dict:
+def play_stepwise(games: Games, config: M.MemoryConfig, k: int, generator: Callable[[Array], Array]) -> dict:
     """The same games as the live system plays them: a Python loop over games, each pair stored by
     the jitted ACQUIRE step and each test image answered by the jitted USE step."""
     from oneshot.game import make_steps
 
     steps = make_steps(generator, with_weights=False)
     cfg = dataclasses.replace(config, capacity=k)
+    pool = games.pool
     rows = []
-    for g in range(len(games.condition)):
-        f = pool.features[games.condition[g]]
+    for g in range(len(games)):
+        keys, values, queries = game_arrays(pool.features[games.condition[g]], pool.latents,
+                                            games.teach[g, :k], games.test[g])
         mem = M.init(cfg)
-        for j in games.teach[g, :k]:
-            mem = steps.acquire(mem, jnp.asarray(pool.latents[j]), jnp.asarray(f[0, j]))
-        answers = np.stack([[np.asarray(steps.use(mem, jnp.asarray(f[l, j])).pose)
-                             for j in games.test[g]] for l in range(f.shape[0])])
-        m = pose_metrics(jnp.asarray(answers), jnp.asarray(pool.poses[games.test[g]])[None])
+        for key, value in zip(keys, values):
+            mem = steps.acquire(mem, jnp.asarray(key), jnp.asarray(value))
+        answers_ = np.stack([[np.asarray(steps.use(mem, jnp.asarray(q)).pose) for q in level]
+                             for level in queries])
+        m = pose_metrics(jnp.asarray(answers_), jnp.asarray(pool.poses[games.test[g]])[None])
         rows.append({name: np.asarray(v).mean(-1) for name, v in m.items()})
     return {name: np.stack([r[name] for r in rows], -1) for name in rows[0]}
-
-
-def select_default(results: dict, count_index: int = -1, metric: str = "nmae") -> str:
-    """The method with the lowest mean ``metric`` over levels and games at one count."""
-    scores = {name: float(np.mean(r[metric][count_index])) for name, r in results["novel"].items()
-              if name != "oracle"}
-    return min(scores, key=scores.get)

@@ -1,4 +1,4 @@
-"""The imitation game's two steps (paper §3), pure and jittable, written against the generator G.
+"""The imitation game, pure and jittable, written against the generator G.
 
 ACQUIRE: the robot shows G(v) for a latent v, the person copies it, and the pair
 (k = F(image of the copy), v) enters the memory. USE: for a new image, q = F(image); the robot
@@ -6,8 +6,18 @@ acts G(A(q, K, V)).
 
 The feature extractor F (an ONNX model) runs outside ``jit``: the steps take its output. The
 generator G is any JAX function latent (..., m) -> pose (..., p), e.g. the VAE decoder with its
-parameters closed over. The same steps serve vectorised simulated trials (``jax.vmap`` over
-memories and features), the offline protocol and the live system.
+parameters closed over.
+
+Two views of the same game live here:
+
+* the live system's steps, one pair or one image at a time (:func:`acquire_step`, :func:`use_step`,
+  :func:`make_steps`);
+* a whole game at once (:func:`play`): the features of one room and person under L levels of
+  change, the pairs taught at level 0, the test images answered at every level. Simulated trials,
+  the offline protocol, the gradient study and the demo's picture all call :func:`play`, so the
+  gather "teach at level 0, test at every level" is written once, in :func:`game_arrays`.
+
+Both views USE through :func:`recall`: a memory that centres queries observes them first.
 """
 
 from __future__ import annotations
@@ -16,11 +26,18 @@ import dataclasses
 from typing import Callable, NamedTuple
 
 import jax
+import jax.numpy as jnp
 from jax import Array
 
 from oneshot import memory as M
 
 Generator = Callable[[Array], Array]
+"""G: latent (..., m) -> pose (..., p)."""
+
+Method = Callable[..., Array]
+"""A way to answer a game: (keys (P, n), values (P, m), queries (..., n), valid (P,) bool or None)
+-> latents (..., m). ``valid`` marks the taught pairs among the P given (None: all), so one compiled
+program serves every number of taught pairs."""
 
 
 class UseResult(NamedTuple):
@@ -36,17 +53,59 @@ class UseResult(NamedTuple):
 class Steps(NamedTuple):
     """Jitted ACQUIRE and USE steps bound to one generator (see :func:`make_steps`)."""
 
-    acquire: Callable[[M.Memory, Array, Array], M.Memory]
+    acquire: Callable[[M.Memory, Array, Array], M.Memory]  # (memory, features, latent)
     use: Callable[[M.Memory, Array], UseResult]
 
 
-def acquire_step(memory: M.Memory, latent: Array, features: Array) -> M.Memory:
-    """ACQUIRE: store the pair (k = features of the person's copy of G(v), v).
+def recall(memory: M.Memory, queries: Array, log_scale: Array | None = None,
+           slot_bias: Array | None = None) -> Array:
+    """USE on queries (..., n) -> latents (..., m); a memory that centres queries observes them
+    first (all of them, as one batch), so the answer adapts to the room the queries come from."""
+    if memory.config.center_queries:
+        memory = M.observe(memory, queries.reshape(-1, queries.shape[-1]))
+    return M.use(memory, queries, log_scale=log_scale, slot_bias=slot_bias)
+
+
+def game_arrays(features: Array, latents: Array, teach: Array, test: Array) -> tuple[Array, Array, Array]:
+    """The arrays of one game: the pairs taught at level 0 and the test queries at every level.
+
+    Args:
+      features: (L, K, n) F of K poses under one base condition (a room and a person) and its L
+        levels of change, level 0 unchanged.
+      latents: (K, m) v of each pose (the robot showed G(v)).
+      teach: (P,) indices of the taught poses, in teaching order.
+      test: (T,) indices of the test poses.
+
+    Returns:
+      (keys (P, n), values (P, m), queries (L, T, n)).
+    """
+    return features[0, teach], latents[teach], features[:, test]
+
+
+def play(features: Array, latents: Array, teach: Array, test: Array, method: Method,
+         count: Array | int | None = None) -> Array:
+    """One game: teach the first ``count`` of ``teach`` (all when None) at level 0, then answer
+    every test pose at every level.
+
+    ``count`` may be traced: the P taught slots are always given to ``method``, with the first
+    ``count`` marked valid, so one compiled program plays every number of taught pairs.
+
+    Returns:
+      (L, T, m) the answered latents.
+    """
+    keys, values, queries = game_arrays(features, latents, teach, test)
+    valid = None if count is None else jnp.arange(teach.shape[-1]) < count
+    return method(keys, values, queries, valid)
+
+
+def acquire_step(memory: M.Memory, features: Array, latent: Array) -> M.Memory:
+    """ACQUIRE: store the pair (k = features of the person's copy of G(v), v), key first as in
+    :func:`oneshot.memory.acquire`.
 
     Args:
       memory: the memory.
-      latent: (m,) v, the latent whose pose G(v) the robot showed.
       features: (n,) k = F(image of the person copying it).
+      latent: (m,) v, the latent whose pose G(v) the robot showed.
 
     Returns:
       The new memory (the pair may be refused by the full policy, the novelty gate, or a NaN or
@@ -93,7 +152,7 @@ def make_steps(generator: Generator, *, with_weights: bool = True, donate: bool 
         memory passed in must not be used afterwards; use the one returned).
 
     Returns:
-      :class:`Steps` with ``acquire(memory, latent, features)`` and ``use(memory, features)``.
+      :class:`Steps` with ``acquire(memory, features, latent)`` and ``use(memory, features)``.
     """
     acquire = jax.jit(acquire_step, donate_argnums=(0,) if donate else ())
 

@@ -17,9 +17,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from oneshot import memory as M
-
-Generator = Callable[[Array], Array]
-"""G: latent (..., m) -> pose (..., J)."""
+from oneshot.game import Generator, recall
 
 
 def smooth_abs(x: Array, eps: float) -> Array:
@@ -57,18 +55,15 @@ def point_error(points: Callable[[Array], Array], pose: Array, target: Array, ep
     return unit * jnp.mean(dist.reshape(dist.shape[:lead] + (-1,)), axis=-1)
 
 
-def answer(memory: M.Memory, generator: Generator, query: Array, log_scale: Array | None = None,
-           slot_bias: Array | None = None) -> Array:
-    """(..., J) the pose G(A(q, K, V)) the memory answers for queries (..., n)."""
-    return generator(M.use(memory, query, log_scale=log_scale, slot_bias=slot_bias))
-
-
 def imitation_loss(memory: M.Memory, generator: Generator, error: Callable[[Array, Array], Array],
                    queries: Array, targets: Array, log_scale: Array | None = None,
                    slot_bias: Array | None = None) -> Array:
     """() mean error of the answered poses for queries (..., n) against target poses (..., J).
 
     ``error`` is e.g. ``functools.partial(joint_error, ranges=...)`` or a bound ``point_error``.
-    Gradients flow to the memory's keys and values, the queries, ``log_scale`` and ``slot_bias``.
+    The memory answers as USE does (:func:`oneshot.game.recall`: centred queries are observed
+    first). Gradients flow to the memory's keys and values, the queries, ``log_scale`` and
+    ``slot_bias``.
     """
-    return jnp.mean(error(answer(memory, generator, queries, log_scale, slot_bias), targets))
+    pose = generator(recall(memory, queries, log_scale=log_scale, slot_bias=slot_bias))
+    return jnp.mean(error(pose, targets))

@@ -50,7 +50,7 @@ def main(argv=None) -> int:
     method = {"paper": trials.memory_method(trials.paper_config())}
     rows, results = [], {}
     for d in counts:
-        run = lambda: sharded.evaluate(pool, games, method, [args.pairs], generator, taught=False,
+        run = lambda: sharded.evaluate(games, method, [args.pairs], generator, taught=False,
                                        batch_games=args.batch_games, devices=d)
         t0 = time.perf_counter()
         results[d] = run()["novel"]["paper"]["nmae"]

@@ -55,18 +55,18 @@ def main(argv=None) -> int:
     rows = []
 
     loop_games = trials.draw_games(pool, args.loop_games, args.pairs, args.tests, seed=1)
-    first = trials.Games(loop_games.condition[:1], loop_games.teach[:1], loop_games.test[:1])
+    first = loop_games.rows(0, 1)
     config = trials.paper_config()
-    trials.play_stepwise(pool, first, config, args.pairs, generator)
+    trials.play_stepwise(first, config, args.pairs, generator)
     t0 = time.perf_counter()
-    step_ref = trials.play_stepwise(pool, loop_games, config, args.pairs, generator)
+    step_ref = trials.play_stepwise(loop_games, config, args.pairs, generator)
     loop_rate = args.loop_games / (time.perf_counter() - t0)
     rows.append({"method": "loop over games, jitted ACQUIRE/USE per pair and image", "games":
                  args.loop_games, "compile_s": 0.0, "run_s": args.loop_games / loop_rate,
                  "games_per_s": loop_rate, "ratio": 1.0})
-    trials.evaluate_one_by_one(pool, first, method, args.pairs, generator)
+    trials.evaluate_one_by_one(first, method, args.pairs, generator)
     t0 = time.perf_counter()
-    ref = trials.evaluate_one_by_one(pool, loop_games, method, args.pairs, generator)
+    ref = trials.evaluate_one_by_one(loop_games, method, args.pairs, generator)
     game_rate = args.loop_games / (time.perf_counter() - t0)
     rows.append({"method": "loop over games, one jitted game per call", "games": args.loop_games,
                  "compile_s": 0.0, "run_s": args.loop_games / game_rate, "games_per_s": game_rate,
@@ -76,18 +76,17 @@ def main(argv=None) -> int:
         g = trials.draw_games(pool, n, args.pairs, args.tests, seed=2)
         batch = min(n, args.batch_games)
         t0 = time.perf_counter()
-        trials.evaluate(pool, trials.Games(g.condition[:batch], g.teach[:batch], g.test[:batch]),
-                        {"paper": method}, [args.pairs], generator, taught=False)
+        trials.evaluate(g.rows(0, batch), {"paper": method}, [args.pairs], generator, taught=False)
         first = time.perf_counter() - t0
         t0 = time.perf_counter()
-        trials.evaluate(pool, g, {"paper": method}, [args.pairs], generator, batch_games=batch,
+        trials.evaluate(g, {"paper": method}, [args.pairs], generator, batch_games=batch,
                         taught=False)
         run = time.perf_counter() - t0
         rows.append({"method": f"jit+vmap ({batch} games per call)", "games": n,
                      "compile_s": max(first - run * batch / n, 0.0), "run_s": run,
                      "games_per_s": n / run, "ratio": n / run / loop_rate})
     # The vectorised games equal the loop's.
-    vec = trials.evaluate(pool, loop_games, {"paper": method}, [args.pairs], generator, taught=False)
+    vec = trials.evaluate(loop_games, {"paper": method}, [args.pairs], generator, taught=False)
     diff = float(max(np.max(np.abs(vec["novel"]["paper"]["nmae"][0] - ref["nmae"])),
                      np.max(np.abs(vec["novel"]["paper"]["nmae"][0] - step_ref["nmae"]))))
     print(f"{args.pairs} pairs per game, {args.tests} test poses x 3 levels, n = 384, on "

@@ -53,7 +53,7 @@ def test_empty_then_one_pair_one_shot():
     np.testing.assert_allclose(out.pose, toy_generator_np([0.1, -0.2]), rtol=1e-5, atol=1e-4)
     assert np.all(out.weights == 0) and np.all(np.isfinite(out.pose))
 
-    mem = steps.acquire(mem, latents[0], feats[0, 0])
+    mem = steps.acquire(mem, feats[0, 0], latents[0])
     out = steps.use(mem, feats[1, 2])             # any image: one pair answers with its latent
     assert not bool(out.empty)
     np.testing.assert_array_equal(out.latent, latents[0])
@@ -73,7 +73,7 @@ def test_jitted_steps_match_numpy_and_compile_once_as_the_memory_fills():
     mem = M.init(16, 384, 2)
     for i in range(12):
         old = mem
-        mem = steps.acquire(mem, latents[i], feats[0, i])
+        mem = steps.acquire(mem, feats[0, i], latents[i])
         assert old.keys.is_deleted()              # donated: updated in place
         out = steps.use(mem, feats[1])
         assert out.memory is mem and not mem.keys.is_deleted()
@@ -95,7 +95,7 @@ def test_more_pairs_make_the_whole_map_better():
             pose = np.asarray(steps.use(mem, feats[1]).pose)   # other images of all 30 poses
             errors[taught] = float(np.sqrt(np.mean((pose - target) ** 2)))
         if taught < 30:
-            mem = steps.acquire(mem, latents[taught], feats[0, taught])
+            mem = steps.acquire(mem, feats[0, taught], latents[taught])
     assert errors[1] > errors[10] > errors[20] > errors[30]
     assert errors[30] < 0.3 * errors[0] and errors[30] < 0.25 * errors[1]
 
@@ -127,7 +127,7 @@ def test_vmap_over_games_equals_separate_games():
     def play(k, v, q):
         mem = M.init(4, n, 2)
         for i in range(3):
-            mem = game.acquire_step(mem, v[i], k[i])
+            mem = game.acquire_step(mem, k[i], v[i])
         return game.use_step(mem, q, toy_generator)
 
     batched = jax.jit(jax.vmap(play))(keys, vals, queries)

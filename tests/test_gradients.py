@@ -83,14 +83,15 @@ def test_check_grads_learned_temperature_and_projection_losses(decoder64):
     with jax.enable_x64(True):
         latents = jnp.asarray(rng.normal(size=(12, 2)))
         poses = decoder64(jnp.asarray(rng.normal(size=(12, 2))))
-        data = GR.Split(jnp.asarray(feats), latents, poses, *(jnp.asarray(a) for a in (g.condition, g.teach, g.test)))
+        data = GR.on_device(g.on(trials.FeaturePool(jnp.asarray(feats), latents, poses)))
+        args = (data.pool, data.condition, data.teach, data.test)
         for mcfg in (M.MemoryConfig(1, 10, 2, dtype="float64", scale=2.0),
                      M.MemoryConfig(1, 10, 2, dtype="float64", similarity="cosine", temperature=0.3)):
             one = GR.game_loss(GR.answer_fn(mcfg), decoder64, GR.icub_joint_error)
             loss = GR.batch_loss(one)
 
             def temp(ls):
-                return loss({"log_scale": ls}, *data)
+                return loss({"log_scale": ls}, *args)
 
             check_grads(jax.jit(temp), (jnp.asarray(0.4),), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-5,
                         eps=1e-6)
@@ -98,7 +99,7 @@ def test_check_grads_learned_temperature_and_projection_losses(decoder64):
             p = {k: jnp.asarray(v, jnp.float64) + 0.05 * rng.normal(size=v.shape) for k, v in p.items()}
 
             def proj(a, bm):
-                return loss({"A": a, "B": bm}, *data)
+                return loss({"A": a, "B": bm}, *args)
 
             check_grads(jax.jit(proj), (p["A"], p["B"]), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-5,
                         eps=1e-6)
@@ -189,20 +190,20 @@ def test_fit_learns_the_temperature_and_seeds_are_independent(decoder32):
     pool = trials.FeaturePool(feats, latents, poses, levels=("same", "mild"))
     steps, batch = 40, 4
     draws = trials.draw_games(pool, 3 * steps * batch, 14, 8, seed=1)
-    data = GR.split_of(pool, draws)
+    data = GR.on_device(draws)
+    args = (data.pool, data.condition, data.teach, data.test)
     loss = GR.batch_loss(GR.game_loss(GR.answer_fn(M.MemoryConfig(1, n, 2, scale=60.0)), decoder32,
                                       GR.icub_joint_error))
-    sweep = {d: float(jax.jit(loss)({"log_scale": jnp.log(float(d))}, *data)) for d in (1, 10, 100, 300)}
+    sweep = {d: float(jax.jit(loss)({"log_scale": jnp.log(float(d))}, *args)) for d in (1, 10, 100, 300)}
     assert sweep[10] < sweep[1] and sweep[10] < 0.7 * sweep[100] < sweep[300]
     starts = jnp.log(jnp.asarray([100.0, 30.0, 300.0]))
-    out = GR.fit(loss, {"log_scale": starts}, data, draws, steps, batch, optax.adam(0.1))
+    out = GR.fit(loss, {"log_scale": starts}, draws, steps, batch, optax.adam(0.1))
     curve = np.asarray(out["loss"])
     assert np.all(curve[:, -5:].mean(1) < 0.9 * curve[:, :5].mean(1))
     learned = np.exp(np.asarray(out["params"]["log_scale"]))
     assert np.all((learned > 2.0) & (learned < 30.0)), learned
     part = slice(steps * batch, 2 * steps * batch)
-    alone = GR.fit(loss, {"log_scale": starts[1:2]}, data,
-                   trials.Games(draws.condition[part], draws.teach[part], draws.test[part]), steps, batch,
+    alone = GR.fit(loss, {"log_scale": starts[1:2]}, draws.rows(part.start, part.stop), steps, batch,
                    optax.adam(0.1))
     np.testing.assert_allclose(np.asarray(alone["loss"][0]), curve[1], rtol=1e-4, atol=1e-6)
 

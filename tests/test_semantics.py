@@ -14,6 +14,7 @@ from __future__ import annotations
 from pathlib import Path
 from types import SimpleNamespace
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -59,7 +60,7 @@ def test_fit_draws_and_every_study_split_are_disjoint_games():
     pool = _pool(np.random.default_rng(1), b=2, k=12)
     seeds, steps, batch, teach, test = 2, 3, 4, 7, 5
     draws = trials.draw_games(pool, seeds * steps * batch, teach, test, seed=9)
-    data = GR.split_of(pool, draws)
+    data = GR.on_device(draws)
     t = np.asarray(data.teach).reshape(seeds, steps, batch, teach)
     s = np.asarray(data.test).reshape(seeds, steps, batch, test)
     for a, b in zip(t.reshape(-1, teach), s.reshape(-1, test)):
@@ -76,19 +77,23 @@ def test_protocol_queries_never_use_the_taught_image():
     latents = rng.normal(size=(p, 2)).astype(np.float32)
     seen = []
 
-    def recorder(keys, values, queries):
-        seen.append((np.asarray(keys), np.asarray(values), np.asarray(queries)))
+    def record(*arrays):
+        seen.append(tuple(np.asarray(x) for x in arrays))
+
+    def recorder(keys, values, queries, valid):  # runs under jit: the arrays reach it by callback
+        jax.debug.callback(record, keys, values, queries, valid)
         return jnp.zeros(queries.shape[:-1] + (2,))
 
     protocol.run_protocol(feats, latents, np.zeros((p, 10), np.float32), recorder,
                           lambda v: jnp.zeros(v.shape[:-1] + (10,)))
     assert len(seen) == p
-    for step, (keys, values, queries) in enumerate(seen):
-        np.testing.assert_array_equal(keys, feats[: step + 1, 0])
-        np.testing.assert_array_equal(values, latents[: step + 1])
-        np.testing.assert_array_equal(queries, feats[:, 1:])
+    for step, (keys, values, queries, valid) in enumerate(seen):
+        np.testing.assert_array_equal(valid, np.arange(p) <= step)
+        np.testing.assert_array_equal(keys[valid], feats[: step + 1, 0])
+        np.testing.assert_array_equal(values[valid], latents[: step + 1])
+        np.testing.assert_array_equal(queries, np.swapaxes(feats[:, 1:], 0, 1))
         q = queries.reshape(-1, n)
-        assert not any(np.any(np.all(q == k, axis=-1)) for k in keys)  # no taught image is a query
+        assert not any(np.any(np.all(q == k, axis=-1)) for k in feats[:, 0])  # no taught image is a query
 
 
 def test_demo_picture_shows_poses_taught_nothing_about(monkeypatch, tmp_path):
@@ -103,7 +108,7 @@ def test_demo_picture_shows_poses_taught_nothing_about(monkeypatch, tmp_path):
     taught = []
 
     def recording_method(config):
-        def method(keys, values, queries):
+        def method(keys, values, queries, valid=None):
             taught.append(np.asarray(keys))
             return jnp.zeros(queries.shape[:-1] + (2,))
         return method
@@ -157,8 +162,9 @@ class _Recorder:
         images = np.zeros((spec.n_conditions, 3, keep, 4, 4, 3), np.uint8)
         return out, images, {"render_s": 0.0, "features_s": 0.0, "cached": True}
 
-    def evaluate(self, pool, games, methods, counts, generator, oracle=None, batch_games=None, taught=True,
+    def evaluate(self, games, methods, counts, generator, oracle=None, batch_games=None, taught=True,
                  placement=None):
+        pool = games.pool
         self.evaluations.append((self.spec_of[id(pool)], games, tuple(methods), self.phase))
         shape = (len(counts), len(pool.levels), len(games.condition))
         names = sorted(methods)
@@ -171,10 +177,10 @@ class _Recorder:
         return out
 
     def spec_of_split(self, split):
-        """The pool (spec, head, pool) whose arrays equal those of a ``gradients.Split``."""
+        """The pool (spec, head, pool) whose arrays equal those of games on the device."""
         hits = [(spec, head, pool) for spec, head, pool in self.pools
-                if pool.features.shape == split.features.shape
-                and np.array_equal(pool.features, np.asarray(split.features))]
+                if pool.features.shape == split.pool.features.shape
+                and np.array_equal(pool.features, np.asarray(split.pool.features))]
         assert len(hits) == 1
         return hits[0]
 
@@ -278,17 +284,17 @@ def test_gradient_study_selects_and_fits_on_training_conditions_only(monkeypatch
     calls = []
     level = {"mean": 0.1, "ci95": 0.0}
 
-    def temperature_study(mcfg, generator, error, train, held, sel, draws, cfg):
-        calls.append(("temperature", train, held, sel, draws, None))
+    def temperature_study(mcfg, generator, error, train, held, sel, cfg):
+        calls.append(("temperature", train, held, sel, None))
         return {"losses": {cfg.loss: {"learned_scale": [1.0], "held_out": {"all": level},
                                       "held_out_minus_fixed": {"all": level}}}}
 
-    def projection_study(mcfg, generator, error, train, held, sel, draws, cfg, train_features, log):
-        calls.append(("projection", train, held, sel, draws, train_features))
+    def projection_study(mcfg, generator, error, train, held, sel, cfg, train_features, log):
+        calls.append(("projection", train, held, sel, train_features))
         return {part: {"same": level, "all": level} for part in ("raw", "nuisance", "learned")}
 
     def influence_check(config, generator, error, data, chunk=8):
-        calls.append(("influence", None, data, None, None, None))
+        calls.append(("influence", None, data, None, None))
         g, p = np.asarray(data.teach).shape
         return {"bias": np.zeros((g, p)), "delta": np.zeros((g, p)),
                 "summary": {"p_lower_removing_most_harmful": 0.5, "p_lower_removing_random": 0.5}}
@@ -303,15 +309,15 @@ def test_gradient_study_selects_and_fits_on_training_conditions_only(monkeypatch
 
     studies = [c for c in calls if c[0] in ("temperature", "projection")]
     assert len(studies) == 4  # paper and default, two studies each
-    for kind, train, held, sel, draws, train_features in studies:
+    for kind, train, held, sel, train_features in studies:
         for split, want in ((train, "train"), (sel, "train"), (held, "test")):
             spec, _, _ = rec.spec_of_split(split)
             assert spec.split == want, (kind, want, spec)
             games = SimpleNamespace(condition=np.asarray(split.condition))
             assert all(c.split == want for c in _conditions_of(spec, games)), (kind, want)
-        # the fitting games (draws) are indexed into the training pool
+        # the fitting games are indexed into the training pool
         spec, _, pool = rec.spec_of_split(train)
-        assert np.asarray(draws.condition).max() < spec.n_conditions
+        assert np.asarray(train.condition).max() < spec.n_conditions
         if train_features is not None:  # the within-pose directions come from the training pool
             np.testing.assert_array_equal(train_features, pool.features)
     # the demo's default, which the study reuses, was chosen on training pools only

@@ -103,8 +103,8 @@ CHILD = textwrap.dedent(r'''
     pool, gen = synthetic_pool(30, n_conditions=2)
     games = trials.draw_games(pool, 10, 6, 4, seed=3)
     methods = {"paper": trials.memory_method(trials.paper_config())}
-    one = trials.evaluate(pool, games, methods, [6], gen, oracle=lambda p: p)
-    four = sharded.evaluate(pool, games, methods, [6], gen, oracle=lambda p: p, devices=4, batch_games=6)
+    one = trials.evaluate(games, methods, [6], gen, oracle=lambda p: p)
+    four = sharded.evaluate(games, methods, [6], gen, oracle=lambda p: p, devices=4, batch_games=6)
     diffs = {}
     for part in one:
         for meth in one[part]:
@@ -120,19 +120,17 @@ CHILD = textwrap.dedent(r'''
     from eval import gradients as GR
     steps, batch = 6, 3
     draws = trials.draw_games(pool, 4 * steps * batch, 6, 4, seed=5)
-    data = GR.split_of(pool, draws)
     loss = GR.batch_loss(GR.game_loss(GR.answer_fn(dataclasses.replace(trials.paper_config(), scale=3.0)), gen,
                                       GR.icub_joint_error))
     starts = {"log_scale": jnp.log(jnp.asarray([1.0, 3.0, 10.0, 30.0], jnp.float32))}
-    a = GR.fit(loss, starts, data, draws, steps, batch, optax.adam(0.1))
-    b = GR.fit(loss, starts, data, draws, steps, batch, optax.adam(0.1), devices=4)
+    a = GR.fit(loss, starts, draws, steps, batch, optax.adam(0.1))
+    b = GR.fit(loss, starts, draws, steps, batch, optax.adam(0.1), devices=4)
     out["fit_seeds_max_diff"] = float(max(np.max(np.abs(np.asarray(a[k]["log_scale"] if k != "loss" else a[k])
                                                           - np.asarray(b[k]["log_scale"] if k != "loss" else b[k])))
                                           for k in ("params", "loss")))
     out["fit_loss_moved"] = float(np.max(np.abs(np.diff(np.asarray(a["loss"]), axis=1))))
     try:
-        GR.fit(loss, {"log_scale": starts["log_scale"][:3]}, data, trials.Games(draws.condition[:54],
-               draws.teach[:54], draws.test[:54]), steps, batch, optax.adam(0.1), devices=4)
+        GR.fit(loss, {"log_scale": starts["log_scale"][:3]}, draws.rows(0, 54), steps, batch, optax.adam(0.1), devices=4)
         out["fit_uneven_error"] = ""
     except Exception as e:
         out["fit_uneven_error"] = str(e)

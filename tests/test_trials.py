@@ -60,11 +60,12 @@ def test_vectorised_games_equal_games_one_by_one(setup):
         with jax.enable_x64(dtype == np.float64):
             p = trials.FeaturePool(pool.features.astype(dtype), pool.latents.astype(dtype), pool.poses.astype(dtype))
             config = dataclasses.replace(trials.paper_config(), dtype=np.dtype(dtype).name)
-            vec = trials.evaluate(p, games, {"paper": trials.memory_method(config)}, [k], generator,
+            g = games.on(p)
+            vec = trials.evaluate(g, {"paper": trials.memory_method(config)}, [k], generator,
                                   taught=False)["novel"]["paper"]
-            others = {"one by one": trials.evaluate_one_by_one(p, games, trials.memory_method(config), k, generator)}
+            others = {"one by one": trials.evaluate_one_by_one(g, trials.memory_method(config), k, generator)}
             if dtype == np.float64:  # the stepwise loop is slow: once, where the check is sharp
-                others["stepwise"] = trials.play_stepwise(p, games, config, k, generator)
+                others["stepwise"] = trials.play_stepwise(g, config, k, generator)
             rtol = 2 * _rounding_bound(pool, games, k, float(np.finfo(dtype).eps))
             for name in ("nmae", "wrist_mm", "elbow_mm"):
                 assert vec[name].dtype == dtype
@@ -77,7 +78,7 @@ def test_learning_curve_improves_and_taught_poses_are_recalled(setup):
     pool, generator, games = setup
     methods = {"nearest": trials.nearest_neighbour,
                "centred_cosine": trials.memory_method(trials.candidate_configs()["centred_cosine_t0.02"])}
-    out = trials.evaluate(pool, games, methods, [1, 30], generator)
+    out = trials.evaluate(games, methods, [1, 30], generator)
     curve = out["novel"]["centred_cosine"]["nmae"].mean(axis=(1, 2))
     assert curve[-1] < 0.4 * curve[0], curve
     # The attention beats the raw nearest neighbour once it has pairs.
@@ -92,7 +93,7 @@ def test_learning_curve_improves_and_taught_poses_are_recalled(setup):
 
 def test_mlp_baseline_learns_its_pairs(setup):
     pool, generator, games = setup
-    out = trials.evaluate(pool, games, {"mlp": trials.mlp_method(steps=200)}, [30], generator)
+    out = trials.evaluate(games, {"mlp": trials.mlp_method(steps=200)}, [30], generator)
     assert out["taught"]["mlp"]["nmae"][0, 0].mean() < 0.5 * out["novel"]["mlp"]["nmae"][0, 0].mean() + 0.01
 
 
