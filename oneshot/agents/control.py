@@ -156,7 +156,7 @@ class ControlAgent(Agent):
         # ACQUIRE says whether it stored the pair by ``written`` growing (``count`` stays put when
         # a full ring memory overwrites its oldest pair).
         before = int(self.memory.written)
-        self.memory = self.steps.acquire(self.memory, jnp.asarray(self.shown), jnp.asarray(feats.q))
+        self.memory = self.steps.acquire(self.memory, jnp.asarray(feats.q), jnp.asarray(self.shown))
         if int(self.memory.written) > before:
             self.pairs += 1
             self.write("stored", Stored(feats.q, self.shown, feats.frame_index, int(self.memory.count), self.board.clock()))
