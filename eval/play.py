@@ -381,7 +381,7 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
             PerceptionAgent(extractor),
             WhistleAgent(audio),
             control,
-            ActionAgent(g, SimICub(spec.speed_deg_s), settle_deg=1.0),
+            ActionAgent(g, SimICub(spec.speed_deg_s), rest_pose=rest_pose(), settle_deg=1.0),
             ExaminerAgent(scene, audio, spec, use_poses),
             recorder,
         ]
@@ -407,6 +407,7 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
     """
     from eval.game import prior_latents
     from oneshot.agents.camera import open_source
+    from robots.icub.sim import rest_pose
 
     out = Path(out)
     try:
@@ -424,7 +425,7 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
                                prior_latents(256, generator.latent_dim, seed))
         recorder = RecorderAgent(generator.g, None, 0.0, None)
         agents = [CameraAgent(source), PerceptionAgent(extractor), WhistleAgent(audio), control,
-                  ActionAgent(generator.g, robot), recorder]
+                  ActionAgent(generator.g, robot, rest_pose=rest_pose()), recorder]
         return run_system(agents, control, recorder, out, seconds, log)
     finally:
         robot.close()

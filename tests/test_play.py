@@ -93,11 +93,11 @@ def test_control_stores_only_on_short_whistles_and_loses_none():
 
 
 def test_empty_memory_in_use_rests_and_says_so():
-    from oneshot.agents.action import REST_POSE_DEG, ActionAgent
-    from robots.icub.sim import SimICub
+    from oneshot.agents.action import ActionAgent
+    from robots.icub.sim import SimICub, rest_pose
 
     control = ControlAgent(make_steps(_linear_g), M.init(8, 4, 2), mode=USE)
-    action = ActionAgent(_linear_g, SimICub(), period=0.02)
+    action = ActionAgent(_linear_g, SimICub(), rest_pose=rest_pose(), period=0.02)
     board = Blackboard()
     board.add(control)
     board.add(action)
@@ -109,8 +109,8 @@ def test_empty_memory_in_use_rests_and_says_so():
     assert not board.errors and control.answers == 1
     assert board.read("act").latent is None
     assert "empty" in board.read("status").message
-    np.testing.assert_allclose(board.read("robot").target, REST_POSE_DEG)
-    np.testing.assert_allclose(board.read("robot").pose, REST_POSE_DEG, atol=0.5)
+    np.testing.assert_allclose(board.read("robot").target, rest_pose())
+    np.testing.assert_allclose(board.read("robot").pose, rest_pose(), atol=0.5)
 
 
 def _lines(out):

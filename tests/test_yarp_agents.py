@@ -17,11 +17,12 @@ from helpers import wait_until as _wait_until
 
 def test_action_agent_blocked_on_a_silent_robot_stops_at_once():
     from oneshot.agents.action import ActionAgent
+    from robots.icub.sim import rest_pose
 
     with FakeYarp() as server:
         # A 3 s reply deadline, so that only interrupt() can end the wait within the 1 s stop below.
         robot = yarp.ICubSim(f"yarp://127.0.0.1:{server.port}", timeout=3.0)
-        action = ActionAgent(lambda v: v, robot, period=0.02)
+        action = ActionAgent(lambda v: v, robot, rest_pose=rest_pose(), period=0.02)
         board = Blackboard()
         board.add(action)
         try:

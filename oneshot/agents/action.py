@@ -9,8 +9,9 @@ the MuJoCo iCub (``robots.icub.sim.SimICub``) or iCubSim / a real iCub over YARP
 
 The agent wakes on every ``act`` (coalescing: the newest act wins) and every ``period`` seconds, when
 it steps a simulated backend (by the wall time elapsed, times ``speedup``) and writes ``robot``
-(``RobotState``). An act without a latent sends the rest pose. Each command's latency from the
-camera frame it answers to the joint command is kept in ``latencies``.
+(``RobotState``). An act without a latent sends the rest pose, which the caller passes (the robot's
+own fact: ``robots.icub.sim.rest_pose()`` for the iCub). Each command's latency from the camera frame
+it answers to the joint command is kept in ``latencies``.
 """
 
 from __future__ import annotations
@@ -24,11 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from oneshot.agents.base import Agent, Wake
-
-REST_POSE_DEG = np.array([-25.0, 26.5, 0.0, 50.0, 0.0] * 2)
-"""The robot's rest, both arms' joints 0-4 [deg]: iCub_SIM's home with the shoulder roll at 26.5
-instead of 20 deg, the nearest round pose within iKin's coupled shoulder limits (the home breaks the
-torso-clearance limit q1 >= 26.42 - 0.0427 q2), so the backends send it unchanged."""
+from oneshot.errors import InputError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +53,8 @@ class ActionAgent(Agent):
     Args:
       generator: G, latent (m,) -> pose (10,) [deg] (JAX; jitted here).
       robot: the backend (see the module docstring).
+      rest_pose: the pose [deg] sent for an act without a latent, and the target before any act
+        (for the iCub ``robots.icub.sim.rest_pose()``, a pose within its limits).
       period: seconds between backend ticks (simulation steps, ``robot`` updates).
       speedup: simulated seconds per wall second for a backend with ``advance``.
       settle_deg: tolerance of ``RobotState.settled`` [deg].
@@ -63,16 +62,21 @@ class ActionAgent(Agent):
       stops_system: ask the system to stop when the robot fails (e.g. the YARP server went away).
     """
 
-    def __init__(self, generator: Callable, robot, *, period: float = 0.02, speedup: float = 1.0,
-                 settle_deg: float = 1.0, name: str = "action", input: str = "act", output: str = "robot",
-                 stops_system: bool = True, rest_pose: np.ndarray = REST_POSE_DEG):
+    def __init__(self, generator: Callable, robot, *, rest_pose: np.ndarray, period: float = 0.02,
+                 speedup: float = 1.0, settle_deg: float = 1.0, name: str = "action", input: str = "act",
+                 output: str = "robot", stops_system: bool = True):
+        rest = np.asarray(rest_pose, np.float64)
+        if rest.ndim != 1 or rest.size == 0:
+            raise InputError(f"rest_pose: expected a 1-d pose in degrees, got shape {rest.shape}")
+        if not np.all(np.isfinite(rest)):
+            raise InputError(f"rest_pose: expected finite degrees, got {rest.tolist()}")
         super().__init__(name, triggers=(input,), period=period, stops_system=stops_system)
         self.g = jax.jit(generator)
         self.robot = robot
         self.speedup = speedup
         self.settle_deg = settle_deg
         self.input, self.output = input, output
-        self.rest_pose = np.asarray(rest_pose, np.float64)
+        self.rest_pose = rest
         self.target = self.rest_pose.copy()
         self.act_index = -1
         self.commands = 0
