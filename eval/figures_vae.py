@@ -1,9 +1,13 @@
 """Figures of the VAE generator: the training curve (paper's Fig. 4), poses decoded over a latent grid
-(Fig. 5) and the wrist position of each arm over the latent plane (Fig. 6).
+(Fig. 5) and the wrist position of each arm over the latent plane (Fig. 6); and the latent-size table.
 
 Fig. 5 draws each pose with a ``PoseDrawer``, ``draw(ax, pose_deg)``: by default a front-view stick
 figure from the DH kinematics; ``image_drawer(render)`` turns any renderer ``pose_deg -> image`` (the
 MuJoCo scene, say) into a drawer, so the figure code stays the same.
+
+``train_vae_report`` is what ``oneshot train-vae`` hands to ``train.vae.run_train_vae`` as its
+``report``: it writes the figures (``write_figures``, Fig. 5 rendered by the MuJoCo iCub) and logs the
+latent-size table (``format_table``).
 """
 
 from __future__ import annotations
@@ -11,7 +15,7 @@ from __future__ import annotations
 import functools
 import os
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -154,7 +158,7 @@ def plot_pose_grid(
     for k, ax in enumerate(np.asarray(axes).ravel()):
         draw(ax, poses[k])
         ax.set_title(f"({z[k, 0]:.1f}, {z[k, 1] if latent_dim > 1 else 0:.1f})", fontsize=7)
-    fig.suptitle("poses decoded over the latent grid (front view)")
+    fig.suptitle("poses decoded over the latent grid (front view: the robot's right arm on the viewer's left)")
     return save_figure(fig, path)
 
 
@@ -182,3 +186,90 @@ def plot_wrist_over_latent(latents: np.ndarray, points_m: np.ndarray, path: str 
                 ax.set_ylabel("latent 1")
     fig.suptitle("wrist position over the latent plane (test set, posterior means)")
     return save_figure(fig, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# A training run's figures and table
+
+
+FIGURE_FILES = ("vae_training_curve.png", "vae_pose_grid.png", "vae_wrist_over_latent.png")
+"""The PNG figures ``write_figures`` writes."""
+
+LATENT_TABLE_COLUMNS = ("latent_dim", "test_rmse_deg", "prior_within_limits_and_coupled", "train_seconds")
+"""The columns of the latent-size table ``train_vae_report`` logs."""
+
+
+def write_figures(figures_dir: str | os.PathLike, cfg, params, history: Mapping[str, np.ndarray], test_ds,
+                  pose_drawer: PoseDrawer | None = None) -> list[Path]:
+    """Write the training curve (Fig. 4), the decoded pose grid (Fig. 5) and the wrist over the latent
+    plane (Fig. 6) as PNG files; returns their paths.
+
+    Args:
+      cfg, params: the model (``oneshot.vae.VAEConfig``) and its trained parameters.
+      history: the per-epoch history of the training (``train.vae.TrainResult.history``).
+      test_ds: the held-out poses (``train.poses.PoseDataset``), encoded for Fig. 6.
+      pose_drawer: how Fig. 5 draws a pose, ``draw(ax, pose_deg)`` (default: a stick figure from the
+        kinematics; ``image_drawer(render)`` adapts a robot renderer).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from oneshot import vae
+    from train.vae_metrics import reconstruct
+
+    d = Path(figures_dir)
+    G = jax.jit(vae.make_generator(cfg, params))
+    mu, _ = jax.jit(lambda p, x: reconstruct(cfg, p, x))(params, jnp.asarray(test_ds.joints_deg))
+    pts = test_ds.points_m if test_ds.points_m is not None else pose_points_np(test_ds.joints_deg)
+    curve, grid, wrist = FIGURE_FILES
+    return [
+        plot_training_curve(history, d / curve),
+        plot_pose_grid(lambda z: np.asarray(G(z)), d / grid, cfg.latent_dim, draw=pose_drawer or draw_stick_figure),
+        plot_wrist_over_latent(np.asarray(mu), pts, d / wrist),
+    ]
+
+
+def format_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:
+    """A plain-text table of dict rows (floats with 4 significant digits)."""
+
+    def fmt(v):
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    cells = [[fmt(r[c]) for c in columns] for r in rows]
+    widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(columns)]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(columns, widths))]
+    lines += ["  ".join(v.rjust(w) for v, w in zip(row, widths)) for row in cells]
+    return "\n".join(lines)
+
+
+def train_vae_report(figures_dir: str | os.PathLike | None = None, log: Callable[[str], None] = print) -> Callable:
+    """The ``report`` of ``train.vae.run_train_vae`` behind ``oneshot train-vae``.
+
+    The figures folder is checked here, before any training. The report writes the figures into
+    ``figures_dir`` (when given), Fig. 5 rendered by the MuJoCo iCub from the front, and logs the
+    latent-size table when the run made one.
+
+    Returns:
+      ``report(run: train.vae.TrainRun) -> None``.
+    """
+    from oneshot.io import check_output_dir
+
+    if figures_dir is not None:
+        check_output_dir(figures_dir, "figures folder", FIGURE_FILES)
+
+    def report(run) -> None:
+        if figures_dir is not None:
+            from robots.icub.model import PoseRenderer
+
+            robot = PoseRenderer(camera="front", width=200, height=200)
+            try:
+                drawer = image_drawer(lambda pose: robot(pose, bgr=False))
+                paths = write_figures(figures_dir, run.cfg, run.params, run.history, run.test_ds, pose_drawer=drawer)
+            finally:
+                robot.close()
+            for p in paths:
+                log(f"train-vae: wrote {p}")
+        if run.latent_rows:
+            log(format_table(run.latent_rows, LATENT_TABLE_COLUMNS))
+
+    return report

@@ -51,6 +51,7 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from pathlib import Path
 
+    from eval import figures_vae as FV
     from oneshot.errors import InputError
     from oneshot.io import check_output_dir
     from train import vae as T
@@ -60,7 +61,7 @@ def run(args) -> int:
                          "make one with `oneshot dataset`)")
     check_output_dir(args.out, "--out", T.CHECKPOINT_FILES)
     if args.figures is not None:
-        check_output_dir(args.figures, "--figures", T.FIGURE_FILES)
+        check_output_dir(args.figures, "--figures", FV.FIGURE_FILES)
 
     cfg = T.default_model_config(args.latent_dim, args.widths, args.widths)
     tcfg = T.TrainConfig(
@@ -77,9 +78,9 @@ def run(args) -> int:
         args.out,
         cfg,
         tcfg,
-        figures_dir=args.figures,
         latent_sizes=args.latent_sizes,
         onnx=not args.no_onnx,
         progress=not args.quiet,
+        report=FV.train_vae_report(args.figures),
     )
     return 0

@@ -30,6 +30,7 @@ from robots.icub import ik
 from robots.icub.kinematics import arm_points, pose_points
 
 KIND_NAMES = ("left", "right", "symmetric", "different")
+"""Sample kinds of the pose dataset: one arm moves (left / right), both mirrored, both independent."""
 FIGURE_FILE = "fig2_reachable.png"
 FORMAT_VERSION = 2
 
