@@ -29,6 +29,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import traverse_util
 from jax import Array
 
 from oneshot.errors import InputError
@@ -315,30 +316,15 @@ def batch_loss(
 
 
 def flatten_params(params: Params) -> dict[str, np.ndarray]:
-    """Pytree of dicts -> {"encoder/Dense_0/kernel": array, ...} (NumPy)."""
-    out: dict[str, np.ndarray] = {}
-
-    def walk(prefix: str, node: Any) -> None:
-        if isinstance(node, Mapping):
-            for k in sorted(node):
-                walk(f"{prefix}/{k}" if prefix else str(k), node[k])
-        else:
-            out[prefix] = np.asarray(node)
-
-    walk("", params)
-    return out
+    """Pytree of dicts -> {"encoder/Dense_0/kernel": array, ...} (NumPy), in the sorted order of the
+    key paths, whatever the dicts' own order: the order of the arrays in ``params.npz``."""
+    flat = traverse_util.flatten_dict(params)
+    return {"/".join(map(str, path)): np.asarray(flat[path]) for path in sorted(flat)}
 
 
 def unflatten_params(flat: Mapping[str, Any]) -> Params:
     """Inverse of ``flatten_params``; leaves become float32 ``jax.Array``s."""
-    tree: Params = {}
-    for key, value in flat.items():
-        node = tree
-        *parents, leaf = key.split("/")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = jnp.asarray(value, jnp.float32)
-    return tree
+    return traverse_util.unflatten_dict({tuple(k.split("/")): jnp.asarray(v, jnp.float32) for k, v in flat.items()})
 
 
 def param_shapes(cfg: VAEConfig) -> dict[str, tuple[int, ...]]:

@@ -290,6 +290,41 @@ def test_checkpoint_bad_params_are_input_errors(trained, tmp_path):
         vae.load_checkpoint(d)
 
 
+def test_params_file_layout_is_fixed_member_for_member(tmp_path):
+    """``params.npz`` holds one ``<key path>.npy`` member per parameter, in the sorted order of the key
+    paths (Dense_10 before Dense_2), each member exactly the parameter's ``.npy`` bytes; a file laid
+    out so by NumPy alone loads to the same parameters."""
+    import io
+    import zipfile
+
+    cfg = vae.VAEConfig(limits_deg=((-1.0, 1.0),) * 3, latent_dim=2, encoder_widths=(4,), decoder_widths=(5,) * 10)
+    params = jax.device_get(vae.init_params(cfg, jax.random.key(3)))
+    paths = sorted((part, layer, leaf) for part in params for layer in params[part] for leaf in params[part][layer])
+    assert ("decoder", "Dense_10", "bias") in paths and len(paths) == 2 * (2 + 11)
+    vae.save_checkpoint(tmp_path / "a", cfg, params)
+
+    def npy(array):
+        buf = io.BytesIO()
+        np.lib.format.write_array(buf, np.asanyarray(array), allow_pickle=False)
+        return buf.getvalue()
+
+    with zipfile.ZipFile(tmp_path / "a" / vae.PARAMS_FILE) as z:
+        members = [(i.filename, z.read(i.filename)) for i in z.infolist()]
+    assert members == [("/".join(p) + ".npy", npy(params[p[0]][p[1]][p[2]])) for p in paths]
+    # Sorted level by level, whatever the dicts' own order ("a" before "a-b", though "a-b/y" < "a/x").
+    one = np.ones(1, np.float32)
+    assert list(vae.flatten_params({"a-b": {"y": one}, "a": {"x": one, "Dense_2": one, "Dense_10": one}})) == [
+        "a/Dense_10", "a/Dense_2", "a/x", "a-b/y"]
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / vae.CONFIG_FILE).write_bytes((tmp_path / "a" / vae.CONFIG_FILE).read_bytes())
+    np.savez(tmp_path / "b" / vae.PARAMS_FILE, **{"/".join(p): params[p[0]][p[1]][p[2]] for p in reversed(paths)})
+    _, loaded = vae.load_checkpoint(tmp_path / "b")
+    assert jax.tree_util.tree_structure(loaded) == jax.tree_util.tree_structure(params)
+    for p in paths:
+        got = loaded[p[0]][p[1]][p[2]]
+        assert got.dtype == jnp.float32 and np.array_equal(np.asarray(got), params[p[0]][p[1]][p[2]])
+
+
 # ---------------------------------------------------------------------------------------------
 # ONNX export
 
