@@ -1,0 +1,76 @@
+"""JAX's persistent compilation cache in the project's cache folder, on by default.
+
+A second run of the same program loads its compiled executables from disk instead of compiling
+them again. The folder's name is a digest of everything a compiled executable depends on that JAX's
+own cache key might not cover on every platform: the JAX and jaxlib versions, the backend, and the
+host CPU (model and instruction-set flags; an executable compiled for AVX-512 must never run on a
+CPU without it). Another JAX or another CPU therefore gets a folder of its own.
+
+``ONESHOT_COMPILATION_CACHE=0`` turns the cache off. An unreadable or foreign entry is a cache miss:
+JAX warns and compiles anew (it never raises unless ``JAX_RAISE_PERSISTENT_CACHE_ERRORS`` is set).
+
+The cache must be switched on before the first JAX computation of the process (JAX initialises it
+then), so the CLI calls :func:`enable` first thing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+from pathlib import Path
+
+ENV = "ONESHOT_COMPILATION_CACHE"
+"""Environment variable: "0" turns the persistent compilation cache off."""
+
+
+def host_signature() -> str:
+    """What a CPU executable depends on: the CPU model and its instruction-set flags."""
+    model, flags = platform.processor() or platform.machine(), ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key == "model name" and model in ("", platform.machine(), platform.processor()):
+                    model = value.strip()
+                elif key in ("flags", "Features") and not flags:
+                    flags = " ".join(sorted(value.split()))
+    except OSError:
+        pass
+    return f"{platform.machine()}|{model}|{flags}"
+
+
+def cache_key() -> str:
+    """The digest naming this JAX + backend + host's cache folder."""
+    import jax
+    import jaxlib
+
+    text = "|".join([jax.__version__, jaxlib.__version__, jax.default_backend(), host_signature()])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def enabled() -> bool:
+    return os.environ.get(ENV, "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+def enable(folder: str | os.PathLike | None = None) -> Path | None:
+    """Switch JAX's persistent compilation cache on (in ``folder``, default the project's cache:
+    ``<cache>/jax/<cache_key()>``), caching every executable whatever its size or compile time.
+
+    Returns the folder, or None when ``ONESHOT_COMPILATION_CACHE=0`` turns the cache off.
+    """
+    import jax
+
+    if not enabled():
+        return None
+    if folder is None:
+        from oneshot.paths import cache_dir
+
+        folder = cache_dir("jax", cache_key())
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return folder
