@@ -7,10 +7,16 @@ from pathlib import Path
 import numpy as np
 
 from eval.figures import _plt
+from eval.metrics import OPERATIONAL_NMAE
 from oneshot import io
 
 _LEVELS = ("same", "mild", "strong")
 _LOSS_COLOURS = {"joint": "tab:green", "cartesian": "tab:orange"}
+
+
+def _legend_right(ax) -> None:
+    """The axes' legend outside it, to its right: it hides no line, star or bar."""
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
 
 
 def temperature_figure(results: dict, path: str | Path) -> Path:
@@ -18,7 +24,7 @@ def temperature_figure(results: dict, path: str | Path) -> Path:
     learning trajectories of the scale over the optimisation steps."""
     plt = _plt()
     studies = results["studies"]
-    fig, axes = plt.subplots(2, len(studies), figsize=(6.2 * len(studies), 8.2), squeeze=False)
+    fig, axes = plt.subplots(2, len(studies), figsize=(6.2 * len(studies), 8.2), squeeze=False, layout="constrained")
     for col, (name, st) in enumerate(studies.items()):
         t = st["temperature"]
         cosine = st["memory"]["similarity"] == "cosine"
@@ -37,7 +43,7 @@ def temperature_figure(results: dict, path: str | Path) -> Path:
         ax.set_ylabel("NMAE (%), mean of levels")
         ax.set_title(f"{name}: {st['head']} keys, {st['memory']['similarity']}")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        _legend_right(ax)
         ax = axes[1, col]
         for loss_name, lr in t["losses"].items():
             traj = np.asarray(lr["trajectory_scale"])  # (S, steps)
@@ -50,8 +56,7 @@ def temperature_figure(results: dict, path: str | Path) -> Path:
         ax.set_ylabel(f"{sym}")
         ax.set_title("learning the scale, one line per seed (start)")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
+        _legend_right(ax)
     return io.save_figure(fig, path)
 
 
@@ -60,7 +65,7 @@ def projection_figure(results: dict, path: str | Path) -> Path:
     transform (95% CI over the evaluation games), and the training loss."""
     plt = _plt()
     studies = results["studies"]
-    fig, axes = plt.subplots(2, len(studies), figsize=(6.2 * len(studies), 8), squeeze=False)
+    fig, axes = plt.subplots(2, len(studies), figsize=(6.2 * len(studies), 8), squeeze=False, layout="constrained")
     parts = (("raw", "raw keys"), ("nuisance", "I - U_r U_r^T"), ("learned", "learned T"))
     for col, (name, st) in enumerate(studies.items()):
         p = st["projection"]
@@ -74,10 +79,10 @@ def projection_figure(results: dict, path: str | Path) -> Path:
                 label = f"I - U_r U_r^T (r = {p['rank_chosen']})"
             ax.bar(x + (i - 1) * 0.27, m, 0.27, yerr=e, capsize=3, label=label)
         ax.set_xticks(x, levels)
-        ax.axhline(5.0, color="k", lw=0.8, ls=":")
+        ax.axhline(100 * OPERATIONAL_NMAE, color="k", lw=0.8, ls=":", label=f"operational {100 * OPERATIONAL_NMAE:g}%")
         ax.set_ylabel("held-out NMAE (%)")
         ax.set_title(f"{name}: {st['head']} keys, {st['memory']['similarity']}")
-        ax.legend(fontsize=8)
+        _legend_right(ax)
         ax = axes[1, col]
         loss = np.asarray(p["train_loss"])
         for s in range(loss.shape[0]):
@@ -87,7 +92,6 @@ def projection_figure(results: dict, path: str | Path) -> Path:
         ax.set_title(f"learning the rank-{p['learned_rank']} key transform from {p.get('learned_from', 'identity')}, "
                      "one line per seed", fontsize=10)
         ax.grid(alpha=0.3)
-    fig.tight_layout()
     return io.save_figure(fig, path)
 
 

@@ -81,29 +81,40 @@ def run_protocol(features: np.ndarray, latents: np.ndarray, poses: np.ndarray, m
 
 
 def figure(results: dict[str, dict], path: str | Path, threshold: float = OPERATIONAL_NMAE) -> Path:
-    """The step x pose matrix of each method (green: operational; the taught pose outlined)."""
+    """The step x pose matrix of each method: operational cells blue, the others orange (Okabe and
+    Ito's colour-blind-safe pair, also apart in lightness), each cell's NMAE written in it, the pose
+    taught at each step outlined."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch, Rectangle
 
-    fig, axes = plt.subplots(1, len(results), figsize=(4.5 * len(results), 4.4), squeeze=False)
+    not_ok, ok_colour = "#E69F00", "#0072B2"
+    fig, axes = plt.subplots(1, len(results), figsize=(4.5 * len(results), 4.4), squeeze=False,
+                             layout="constrained")
     for ax, (name, r) in zip(axes[0], results.items()):
-        err = r["nmae"] * 100
+        err, ok = np.asarray(r["nmae"]) * 100, np.asarray(r["operational"], bool)
         p = err.shape[0]
-        ax.imshow(r["operational"], cmap="RdYlGn", vmin=-0.3, vmax=1.3)
+        ax.imshow(ok.astype(int), cmap=ListedColormap([not_ok, ok_colour]), vmin=0, vmax=1)
         for s in range(p):
             for j in range(p):
-                ax.text(j, s, f"{err[s, j]:.0f}", ha="center", va="center", fontsize=6)
-            ax.add_patch(plt.Rectangle((s - 0.5, s - 0.5), 1, 1, fill=False, lw=1.5))
+                ax.text(j, s, f"{err[s, j]:.0f}", ha="center", va="center", fontsize=6,
+                        color="white" if ok[s, j] else "black")
+            ax.add_patch(Rectangle((s - 0.5, s - 0.5), 1, 1, fill=False, lw=2))
         ax.set_xlabel("pose")
         ax.set_ylabel("after teaching step")
         ax.set_xticks(range(p))
         ax.set_yticks(range(p))
         ax.set_title(f"{name}\n{int(r['operational_per_step'][-1])}/{p} operational at the end, "
                      f"{r['forgotten_by_end']} forgotten, {r['implicitly_learned']} learned "
-                     f"implicitly\n(NMAE % shown; green: ≤ {100 * threshold:g}%)", fontsize=8)
-    fig.suptitle("Offline one-shot protocol (paper's Fig. 8), simulated examiner", y=1.06)
+                     f"implicitly\n(NMAE % in each cell)", fontsize=8)
+    fig.legend(handles=[Patch(color=ok_colour, label=f"operational (NMAE \u2264 {100 * threshold:g}%)"),
+                        Patch(color=not_ok, label="not operational"),
+                        Patch(fill=False, edgecolor="k", lw=2, label="the pose taught at this step")],
+               loc="outside lower center", ncol=3, fontsize=8)
+    fig.suptitle("Offline one-shot protocol (paper's Fig. 8), simulated examiner")
     return io.save_figure(fig, path)
 
 

@@ -51,9 +51,10 @@ def expected_size(figsize_in: tuple[float, float], dpi: float = 120.0, tight: bo
 
 def background(img: np.ndarray) -> np.ndarray:
     """The most common colour (3,) of the image."""
-    flat = img.reshape(-1, 3)
-    colours, counts = np.unique(flat, axis=0, return_counts=True)
-    return colours[np.argmax(counts)]
+    flat = img.reshape(-1, 3).astype(np.int32)
+    packed = (flat[:, 0] << 16) | (flat[:, 1] << 8) | flat[:, 2]  # one integer per colour
+    top = int(np.argmax(np.bincount(packed, minlength=1 << 24)))
+    return np.array([top >> 16, (top >> 8) & 255, top & 255], dtype=img.dtype)
 
 
 def ink(img: np.ndarray, bg: np.ndarray | None = None) -> np.ndarray:
@@ -180,3 +181,161 @@ def check_panels(panels: list[np.ndarray], *, count: int | None = None, min_dist
     want = len(panels) if min_distinct is None else min_distinct
     got = distinct_panels(panels, min_changed)
     assert got >= want, f"{name}: only {got} of {len(panels)} panels differ from each other (expected {want})"
+
+
+# Layout checks on a matplotlib figure (a ``Figure`` object, drawn before it is measured): what a
+# reader cannot see because something lies on it. All boxes are in display pixels.
+
+OVERLAP_PX = 1.0
+"""Two boxes overlap when they share more than this many pixels both across and up (anti-aliased
+edges that touch do not count)."""
+
+
+def captured_figures(monkeypatch, write: bool = True) -> list:
+    """Every matplotlib figure the project saves from now on; the list fills as figures are saved.
+    ``oneshot.io.save_figure`` still writes each one, or with ``write=False`` only returns its path
+    (drawing a figure is what takes the time; the layout checks draw it themselves)."""
+    from pathlib import Path
+
+    from oneshot import io
+
+    figs, save = [], io.save_figure
+
+    def keep(fig, path, *a, **k):
+        figs.append(fig)
+        return save(fig, path, *a, **k) if write else Path(path)
+
+    monkeypatch.setattr(io, "save_figure", keep)
+    return figs
+
+
+def _renderer(fig):
+    """Draw ``fig`` with Agg, the renderer its PNG was saved with (a closed figure has lost its
+    canvas: give it an Agg one), unless it is drawn and unchanged since; return the renderer."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    if not isinstance(fig.canvas, FigureCanvasAgg):
+        FigureCanvasAgg(fig)
+        fig.stale = True
+    if fig.stale:
+        fig.canvas.draw()
+    return fig.canvas.get_renderer()
+
+
+def _overlap(a, b) -> bool:
+    return (min(a.x1, b.x1) - max(a.x0, b.x0) > OVERLAP_PX
+            and min(a.y1, b.y1) - max(a.y0, b.y0) > OVERLAP_PX)
+
+
+def legends(fig) -> list:
+    """The figure's legends and its axes' legends."""
+    return list(fig.legends) + [ax.get_legend() for ax in fig.axes if ax.get_legend() is not None]
+
+
+def _shown_ticks(axis, minor: bool) -> list:
+    """The major (or minor) ticks of ``axis`` inside its view interval, in order of location (the
+    locator's ticks just outside it are not drawn)."""
+    locs = axis.get_minorticklocs() if minor else axis.get_majorticklocs()
+    ticks = (axis.get_minor_ticks if minor else axis.get_major_ticks)(len(locs))
+    lo, hi = sorted(axis.get_view_interval())
+    slack = 1e-9 * (hi - lo)
+    inside = sorted((loc, i) for i, loc in enumerate(locs) if lo - slack <= loc <= hi + slack)
+    return [ticks[i] for _, i in inside]
+
+
+def tick_labels(ax, which: str = "x", minor: bool = False) -> list[str]:
+    """The non-empty tick labels of ``ax``'s x (or y) axis as drawn, left to right (bottom to top)."""
+    _renderer(ax.figure)
+    axis = ax.xaxis if which == "x" else ax.yaxis
+    return [t.label1.get_text() for t in _shown_ticks(axis, minor) if t.label1.get_visible() and t.label1.get_text()]
+
+
+def texts(fig) -> list[tuple[str, object]]:
+    """(text, box) of every visible, non-empty text the figure draws: titles, axis labels, tick
+    labels inside the view, legend entries, annotations."""
+    import matplotlib.text as mtext
+
+    r = _renderer(fig)
+    axis_owned, shown = set(), []
+    for ax in fig.axes:
+        for axis in (ax.xaxis, ax.yaxis):
+            axis_owned |= {id(t) for t in axis.findobj(mtext.Text)}
+            shown += [axis.label, axis.get_offset_text()]
+            for tick in _shown_ticks(axis, False) + _shown_ticks(axis, True):
+                shown += [tick.label1, tick.label2]
+    shown += [t for t in fig.findobj(mtext.Text) if id(t) not in axis_owned]
+    out, seen = [], set()
+    for t in shown:
+        if id(t) in seen or not t.get_visible() or not t.get_text().strip():
+            continue
+        seen.add(id(t))
+        out.append((t.get_text(), t.get_window_extent(r)))
+    return out
+
+
+def overlapping_texts(fig) -> list[tuple[str, str]]:
+    """The pairs of texts of the figure that overlap each other."""
+    items = texts(fig)
+    return [(a, b) for i, (a, ba) in enumerate(items) for b, bb in items[i + 1:] if _overlap(ba, bb)]
+
+
+def hidden_by_legends(fig) -> list[str]:
+    """What a legend covers: the data lines, markers, scatter points and bars of every axes that
+    pass under a legend's box (widened by half the line width and the marker size). Returns
+    descriptions (the artist's label, or its kind and axes title)."""
+    from matplotlib.transforms import Bbox
+
+    r = _renderer(fig)
+    hits = []
+    for lg in legends(fig):
+        box = lg.get_window_extent(r)
+        for ax in fig.axes:
+            clip = Bbox.intersection(box, ax.bbox)
+            if clip is None or clip.width <= 0 or clip.height <= 0:
+                continue
+            name = f"in '{ax.get_title()}'"
+            for line in ax.lines:
+                if line.get_visible() and _line_under(line, clip, fig.dpi):
+                    hits.append(f"line {line.get_label()!r} {name}")
+            for coll in ax.collections:
+                if coll.get_visible() and _collection_under(coll, clip, fig.dpi):
+                    hits.append(f"{type(coll).__name__} {coll.get_label()!r} {name}")
+            for patch in ax.patches:
+                if patch.get_visible() and _overlap(patch.get_window_extent(r), clip):
+                    hits.append(f"patch {patch.get_label()!r} {name}")
+    return hits
+
+
+def _collection_under(coll, box, dpi: float) -> bool:
+    """Scatter points (their marker size) and line segments (error bars) under ``box``; filled
+    bands (``fill_between``'s intervals) may pass under a legend."""
+    from matplotlib.collections import LineCollection, PathCollection
+    from matplotlib.transforms import Bbox
+
+    if isinstance(coll, PathCollection):
+        offsets = coll.get_offset_transform().transform(coll.get_offsets())
+        pad = float(np.sqrt(np.max(coll.get_sizes(), initial=1.0))) * dpi / 72 / 2
+        return bool(len(offsets)) and _any_inside(offsets, box, pad)
+    if isinstance(coll, LineCollection):
+        pad = float(np.max(coll.get_linewidths(), initial=1.0)) * dpi / 72 / 2
+        wide = Bbox.from_extents(box.x0 - pad, box.y0 - pad, box.x1 + pad, box.y1 + pad)
+        tr = coll.get_transform()
+        return any(tr.transform_path(p).intersects_bbox(wide, filled=False) for p in coll.get_paths())
+    return False
+
+
+def _any_inside(xy: np.ndarray, box, pad: float) -> bool:
+    x, y = xy[:, 0], xy[:, 1]
+    return bool(np.any((x >= box.x0 - pad) & (x <= box.x1 + pad) & (y >= box.y0 - pad) & (y <= box.y1 + pad)))
+
+
+def _line_under(line, box, dpi: float) -> bool:
+    from matplotlib.transforms import Bbox
+
+    path = line.get_transform().transform_path(line.get_path())
+    marked = line.get_marker() not in (None, "None", "", " ")
+    pad = (line.get_linewidth() + (line.get_markersize() if marked else 0)) * dpi / 72 / 2
+    wide = Bbox.from_extents(box.x0 - pad, box.y0 - pad, box.x1 + pad, box.y1 + pad)
+    if line.get_linestyle() in ("None", "", " ", "none"):  # markers only
+        return _any_inside(path.vertices, wide, 0.0)
+    return bool(path.intersects_bbox(wide, filled=False))

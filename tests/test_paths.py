@@ -35,28 +35,31 @@ def test_second_process_waits_and_reuses(tmp_path):
     assert target.read_text() == "made"
 
 
-def _hold(target, held, log):
+def _hold(target, held, ready, log):
     with build_lock(target):
         held.set()
+        ready.wait(60)  # the other process is about to ask for its lock: hold it from now on
         time.sleep(HOLD_S)
         log.put(("released", time.time()))
 
 
-def _take(target, log):
+def _take(target, ready, log):
+    ready.set()
     asked = time.time()
     with build_lock(target):
         log.put(("acquired", time.time()))
     log.put(("asked", asked))
 
 
-def _race(tmp_path, first, second):
-    """The time the second process asked for its lock, got it, and the first let go of its own."""
+def _race(first, second):
+    """When the second process asked for the lock of ``second``, when it got it, and when the first
+    let go of the lock of ``first``, which it held for ``HOLD_S`` after the second asked."""
     ctx = mp.get_context("spawn")
-    held, log = ctx.Event(), ctx.Queue()
-    holder = ctx.Process(target=_hold, args=(first, held, log))
+    held, ready, log = ctx.Event(), ctx.Event(), ctx.Queue()
+    holder = ctx.Process(target=_hold, args=(first, held, ready, log))
     holder.start()
     assert held.wait(60), "the first process never took the lock"
-    taker = ctx.Process(target=_take, args=(second, log))
+    taker = ctx.Process(target=_take, args=(second, ready, log))
     taker.start()
     for p in (holder, taker):
         p.join(60)
@@ -67,7 +70,7 @@ def _race(tmp_path, first, second):
 def test_two_processes_never_hold_the_same_lock_at_once(tmp_path, monkeypatch):
     monkeypatch.setenv("ONESHOT_CACHE", str(tmp_path / "cache"))
     target = tmp_path / "out" / "d.npz"
-    t = _race(tmp_path, target, target)
+    t = _race(target, target)
     # The second got the lock only after the first let go (the first stamps just before it does).
     assert t["acquired"] >= t["released"]
     assert t["acquired"] - t["asked"] > 0.5 * HOLD_S
@@ -75,7 +78,7 @@ def test_two_processes_never_hold_the_same_lock_at_once(tmp_path, monkeypatch):
 
 def test_locks_of_different_targets_do_not_wait_for_each_other(tmp_path, monkeypatch):
     monkeypatch.setenv("ONESHOT_CACHE", str(tmp_path / "cache"))
-    t = _race(tmp_path, tmp_path / "out" / "d.npz", tmp_path / "out" / "e.npz")
+    t = _race(tmp_path / "out" / "d.npz", tmp_path / "out" / "e.npz")
     assert t["acquired"] < t["released"]
 
 

@@ -276,7 +276,7 @@ def figure_reachable(data: dict, path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 3, figsize=(13, 8))
+    fig, axes = plt.subplots(2, 3, figsize=(13, 8), layout="constrained")  # no label over another
     views = (("x", "y", 0, 1), ("x", "z", 0, 2), ("y", "z", 1, 2))
     colors = {"right": "tab:red", "left": "tab:blue"}
     for row, (point, k) in enumerate((("elbow", 1), ("wrist", 2))):
@@ -290,7 +290,7 @@ def figure_reachable(data: dict, path: str | Path) -> Path:
             ax.set_ylabel(f"{b} [mm]")
             ax.set_aspect("equal", adjustable="datalim")
             ax.set_title(f"{point}: {a}-{b}")
-            if col == 0:
-                ax.legend(markerscale=20, loc="upper right", fontsize=8)
+    # one legend below the panels, where it hides no point
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside lower center", ncol=2, markerscale=20)
     fig.suptitle("Coordinates reachable by the elbow and the wrist (iCub root frame; x backward)")
     return io.save_figure(fig, path)

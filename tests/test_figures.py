@@ -1,0 +1,197 @@
+"""What a reader of the figures sees: the README's method names, the pair counts as written numbers,
+legends that hide no data, labels that do not lie on each other, colours that stay apart for a
+colour-blind reader. Each figure is drawn from synthetic results and measured on its matplotlib
+objects (``tests.figcheck``'s layout checks), which are first shown to find what they look for."""
+
+import re
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from matplotlib.colors import to_rgb  # noqa: E402
+
+from eval import figures as EF  # noqa: E402
+from eval import figures_gradients as FG  # noqa: E402
+from eval import protocol as P  # noqa: E402
+from eval.metrics import OPERATIONAL_NMAE  # noqa: E402
+from tests import figcheck  # noqa: E402
+from train import dataset as D  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO_METHODS = ["paper", "default", "nearest", "sqrt_n", "cosine", "mlp", "mean", "oracle"]
+COUNTS = [1, 2, 5, 10, 20, 40]
+LEVELS = ["same", "mild", "strong"]
+OPERATIONAL_LABEL = f"operational {100 * OPERATIONAL_NMAE:g}%"
+
+
+def _legend_texts(fig) -> list[str]:
+    return [t.get_text() for lg in figcheck.legends(fig) for t in lg.get_texts()]
+
+
+def _curves(rng) -> dict:
+    """NMAE arrays (counts, levels, games) for the demo's methods; some lines end high at the most
+    pairs, where a legend in the corner of the last panel would lie over them."""
+    novel = {}
+    for i, name in enumerate(DEMO_METHODS):
+        base = np.linspace(0.02, 0.16, len(DEMO_METHODS))[i] * np.ones((len(COUNTS), len(LEVELS), 1))
+        if i % 2:
+            base = base * np.linspace(0.5, 1.2, len(COUNTS))[:, None, None]
+        novel[name] = {"nmae": base + 0.01 * rng.standard_normal((len(COUNTS), len(LEVELS), 6))}
+    return {"novel": novel}
+
+
+# The checks themselves -------------------------------------------------------------------------
+
+def test_layout_checks_find_a_hidden_line_overlapping_texts_and_power_tick_labels():
+    fig, ax = plt.subplots(figsize=(4, 3))
+    ax.plot([0, 1], [0.95, 0.95], label="under the legend")
+    ax.plot([0, 1], [0.0, 0.05], label="clear")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.legend(loc="upper right")
+    assert figcheck.hidden_by_legends(fig) == ["line 'under the legend' in ''"]
+    ax.text(0.2, 0.5, "one")
+    ax.text(0.2, 0.5, "two")
+    assert ("one", "two") in figcheck.overlapping_texts(fig)
+    ax.set_xscale("log")
+    ax.set_xlim(1, 40)
+    assert figcheck.tick_labels(ax) != [str(c) for c in COUNTS]  # matplotlib writes 10^0, 10^1
+    plt.close(fig)
+
+
+# Learning curves ----------------------------------------------------------------------------
+
+def test_learning_curves_name_methods_as_the_readme_count_pairs_plainly_and_hide_no_line(tmp_path, monkeypatch):
+    figs = figcheck.captured_figures(monkeypatch, write=False)
+    EF.learning_curves(_curves(np.random.default_rng(0)), COUNTS, LEVELS, tmp_path / "curve.png",
+                       methods=DEMO_METHODS)
+    (fig,) = figs
+    assert _legend_texts(fig) == [EF.METHOD_LABELS[m] for m in DEMO_METHODS] + [OPERATIONAL_LABEL]
+    for ax in fig.axes:
+        assert figcheck.tick_labels(ax) == [str(c) for c in COUNTS], ax.get_title()
+        assert figcheck.tick_labels(ax, minor=True) == []
+    assert figcheck.hidden_by_legends(fig) == []
+    assert figcheck.overlapping_texts(fig) == []
+
+
+def test_learning_curves_take_display_names_over_the_defaults(tmp_path, monkeypatch):
+    figs = figcheck.captured_figures(monkeypatch, write=False)
+    results = _curves(np.random.default_rng(1))
+    results["novel"]["a_new_rule"] = results["novel"].pop("mlp")
+    EF.learning_curves(results, COUNTS, LEVELS, tmp_path / "curve.png", metric="nmae",
+                       methods=["default", "a_new_rule"], labels={"default": "default (cosine, t = 0.01)"})
+    assert _legend_texts(figs[0]) == ["default (cosine, t = 0.01)", "a_new_rule", OPERATIONAL_LABEL]
+
+
+def test_method_labels_are_the_names_of_the_readme_results_table():
+    readme = (ROOT / "README.md").read_text()
+    header = readme.index("| method | NMAE same |")
+    table = readme[header:].split("\n\n")[0].splitlines()[2:]  # the rows under the header
+    names = [re.sub(r"\*\*", "", row.split("|")[1].strip()) for row in table]
+    assert len(names) == len(EF.METHOD_LABELS), names
+    for key, label in EF.METHOD_LABELS.items():
+        if key == "default":  # which rule is the default is chosen at run time, on training games
+            assert label.startswith("default") and any(n.startswith("default") for n in names)
+        else:
+            assert label in names, (key, label, names)
+
+
+# Figure 2: reachable coordinates ----------------------------------------------------------
+
+def test_reachable_figure_has_no_label_over_another_and_its_legend_hides_no_point(tmp_path, monkeypatch):
+    rng = np.random.default_rng(2)
+
+    def arm(sign):  # (N, 3 points: shoulder, elbow, wrist, 3) in metres over the real figure's extents
+        n = 3000
+        u = rng.uniform
+        elbow = np.column_stack([u(-0.2, 0, n), sign * u(0.12, 0.28, n), u(0.02, 0.22, n)])
+        wrist = np.column_stack([u(-0.6, 0, n), sign * u(0.0, 0.4, n), u(-0.1, 0.34, n)])
+        return np.stack([np.zeros_like(elbow), elbow, wrist], axis=1)
+
+    figs = figcheck.captured_figures(monkeypatch, write=False)
+    D.figure_reachable({"reach_right_points_m": arm(1), "reach_left_points_m": arm(-1)}, tmp_path / D.FIGURE_FILE)
+    (fig,) = figs
+    assert figcheck.overlapping_texts(fig) == []
+    assert figcheck.hidden_by_legends(fig) == []
+    assert _legend_texts(fig) == ["right (3000)", "left (3000)"]
+
+
+# The protocol matrix ------------------------------------------------------------------------
+
+def _luminance(rgb) -> float:
+    """WCAG relative luminance of an sRGB colour (0..1 channels)."""
+    c = np.asarray(rgb, float)
+    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return float(lin @ [0.2126, 0.7152, 0.0722])
+
+
+def _contrast(a, b) -> float:
+    la, lb = sorted((_luminance(a), _luminance(b)), reverse=True)
+    return (la + 0.05) / (lb + 0.05)
+
+
+def test_protocol_matrix_colours_stay_apart_without_hue_and_its_numbers_are_readable(tmp_path, monkeypatch):
+    rng = np.random.default_rng(3)
+    p = 10
+    err = rng.uniform(0.0, 0.2, (p, p))
+    ok = err <= OPERATIONAL_NMAE
+    result = {"nmae": err, "operational": ok, "operational_per_step": ok.sum(1), "forgotten_by_end": 1,
+              "implicitly_learned": 2}
+    figs = figcheck.captured_figures(monkeypatch, write=False)
+    P.figure({"paper: CLS, dot, d = n^(1/3)": result, "default": result}, tmp_path / "protocol.png")
+    (fig,) = figs
+    ax = fig.axes[0]
+    image = ax.images[0]
+    cell = image.cmap(image.norm(ok.astype(int)))[..., :3]  # (p, p, 3) the colour of each cell
+    ok_rgb, not_rgb = cell[ok][0], cell[~ok][0]
+    # Told apart by lightness alone (what every kind of colour blindness keeps): the red-green ends
+    # of RdYlGn that the matrix used before differ by a contrast of about 1.2.
+    assert _contrast(ok_rgb, not_rgb) >= 2.0
+    # each NMAE is written in a colour that reads on its cell (WCAG's 4.5:1 for text)
+    for t in ax.texts:
+        j, s = (round(v) for v in t.get_position())
+        assert _contrast(to_rgb(t.get_color()), cell[s, j]) >= 4.5, (s, j, t.get_text())
+    legend = _legend_texts(fig)
+    assert legend[0] == f"operational (NMAE \u2264 {100 * OPERATIONAL_NMAE:g}%)" and "not operational" in legend
+    assert figcheck.overlapping_texts(fig) == []
+
+
+# The gradient study ---------------------------------------------------------------------------
+
+def _study(rng, cosine: bool) -> dict:
+    grid = np.geomspace(1e-3, 1.0, 25) if cosine else np.geomspace(0.3, 300, 25)
+    bowl = 0.05 + 0.05 * (np.log(grid / grid[8]) / 4) ** 2  # high at both ends: lines in every corner
+    losses = {name: {"learned_scale": grid[8] * (1 + 0.1 * rng.random(4)), "held_out": {"all": {"mean": 0.05}},
+                     "trajectory_scale": grid[8] * np.exp(rng.standard_normal((4, 150)).cumsum(1) * 0.02)}
+              for name in ("joint", "cartesian")}
+    refs = {"fixed t (default)": 0.01} if cosine else {"n^(1/3) (paper)": 7.27, "sqrt(n)": 19.6}
+    part = {lvl: {"mean": 0.03 + 0.02 * i, "ci95": 0.005} for i, lvl in enumerate(LEVELS)}
+    return {"head": "pool4_relative" if cosine else "cls", "memory": {"similarity": "cosine" if cosine else "dot"},
+            "temperature": {"grid": grid, "held_out_sweep_nmae": bowl, "train_sweep_nmae": bowl + 0.01,
+                            "references": refs, "losses": losses},
+            "projection": {"raw": part, "nuisance": part, "learned": part, "rank_chosen": 2,
+                           "train_loss": rng.random((4, 150)), "learned_rank": 16}}
+
+
+def test_gradient_figures_legends_hide_nothing_and_name_the_operational_line(tmp_path, monkeypatch):
+    rng = np.random.default_rng(4)
+    results = {"studies": {"paper": _study(rng, False), "default": _study(rng, True)}}
+    figs = figcheck.captured_figures(monkeypatch, write=False)
+    FG.temperature_figure(results, tmp_path / "temperature.png")
+    FG.projection_figure(results, tmp_path / "projection.png")
+    temperature, projection = figs
+    for fig in figs:
+        assert figcheck.hidden_by_legends(fig) == []
+        assert figcheck.overlapping_texts(fig) == []
+    for ax in projection.axes[:2]:
+        assert OPERATIONAL_LABEL in [t.get_text() for t in ax.get_legend().get_texts()]
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    yield
+    plt.close("all")
