@@ -360,8 +360,6 @@ class World:
         self.config = config
         self._workers = [_Worker() for _ in range(config.threads)]
         self._lock = threading.Lock()
-        self._record: list | None = None
-        """Test-only: when a list, each drawn item appends (index, examiner qpos [rad]) to it."""
 
     def close(self) -> None:
         for w in self._workers:
@@ -423,18 +421,9 @@ class World:
     def empty(self, conditions: Sequence[Condition]) -> np.ndarray:
         """(B, height, width, 3) BGR eye images of the scene with nobody in it, one per condition:
         what the robot sees when the examiner is out of view."""
-        return self._empty(conditions)
-
-    def _empty(self, conditions: Sequence[Condition]) -> np.ndarray:
-        """Eye images of the scene with no examiner (for tests and diagnostics)."""
         rest = np.broadcast_to(C.REST_DEG, (len(conditions), 2, C.N_ARM))
         cfg = self.config
         return self._draw(cfg.width, cfg.height, cfg.camera, list(conditions), rest, None)
-
-    def _examiner_joints(self, robot_poses_deg, takes=None) -> np.ndarray:
-        """Test-only: the examiner's (B, 2, 5) hinge angles [deg] that ``render`` would use."""
-        poses, _, takes = self._inputs(robot_poses_deg, Condition(), takes)
-        return self._examiner(poses, takes)
 
     def _inputs(self, robot_poses_deg, conditions, takes):
         poses = np.asarray(robot_poses_deg, dtype=np.float64)
@@ -472,7 +461,7 @@ class World:
         out = np.empty((n, height, width, 3), np.uint8)
         if n == 0:
             return out
-        cfg, record = self.config, self._record
+        cfg = self.config
 
         def job(indices):
             def run(canvases):
@@ -485,8 +474,6 @@ class World:
                     set_pose(cv.model, cv.data, cv.index, robot_arms[b],
                              None if examiner is None else examiner[b])
                     cv.draw(camera, cfg.shadows, cfg.reflections, out[b])
-                    if record is not None:
-                        record.append((int(b), cv.data.qpos[cv.index.ex_qpos].copy()))
             return run
 
         with self._lock:

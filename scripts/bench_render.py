@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 
 from oneshot import io  # noqa: E402
 from robots import scene  # noqa: E402
-from robots.examiner.conditions import sample_conditions  # noqa: E402
+from robots.examiner.conditions import Condition, sample_conditions  # noqa: E402
 from robots.icub import constants as C  # noqa: E402
 from scripts.benchutil import machine, print_table  # noqa: E402
 
@@ -81,12 +81,13 @@ def main(argv=None) -> int:
     poses = scene.demo_poses(args.batch * 2, seed=0)
     conditions = sample_conditions("train", args.batch * 2, seed=0)
     with scene.World(scene.WorldConfig(threads=1)) as w:
-        examiner = w._examiner_joints(poses)
-        w._examiner_joints(poses)
+        checked, _, takes = w._inputs(poses, Condition(), None)  # the examiner's solve alone, as render runs it
+        examiner = w._examiner(checked, takes)
+        w._examiner(checked, takes)
         t0 = time.perf_counter()
         reps = 20
         for _ in range(reps):
-            w._examiner_joints(poses)
+            w._examiner(checked, takes)
         solve_fps = reps * len(poses) / (time.perf_counter() - t0)
 
     rows = [{"method": "MuJoCo defaults (MSAA 4, 1280x960 buffer, 28x16 tessellation)", "threads": 1,

@@ -1,7 +1,10 @@
-"""Small helpers shared by the tests of the live system (agents on a blackboard)."""
+"""Small helpers shared by the tests: the live system (agents on a blackboard), VAE checkpoints in
+float64, and what the world's renderer gives the examiner."""
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
 
 import jax.numpy as jnp
@@ -33,3 +36,36 @@ def checkpoint_f64(folder):
         params = {k: np.asarray(f[k], np.float64) for k in f.files}
     lim = np.asarray(cfg["limits_deg"], np.float64)
     return cfg, params, lim.mean(1), (lim[:, 1] - lim[:, 0]) / 2
+
+
+def examiner_joints(world, robot_poses_deg, takes=None):
+    """The examiner's (B, 2, 5) hinge angles [deg] that ``world.render`` draws for these poses and
+    takes (the same inputs checks and the same solve as ``render``)."""
+    from robots.examiner.conditions import Condition
+
+    poses, _, takes = world._inputs(robot_poses_deg, Condition(), takes)
+    return world._examiner(poses, takes)
+
+
+@contextlib.contextmanager
+def recorded_examiner():
+    """While open, every picture any ``World`` draws with the examiner in it appends (the hinge
+    angles [deg] it posed the examiner with, the examiner's joint state ``qpos`` [rad] the renderer
+    then drew) to the yielded list, from whichever render thread drew it (in no fixed order)."""
+    import numpy as np
+
+    from robots import scene
+
+    record, lock, pose = [], threading.Lock(), scene.set_pose
+
+    def recording(model, data, index, robot_arms_deg, examiner_deg):
+        pose(model, data, index, robot_arms_deg, examiner_deg)
+        if examiner_deg is not None:
+            with lock:
+                record.append((np.array(examiner_deg), data.qpos[index.ex_qpos].copy()))
+
+    scene.set_pose = recording
+    try:
+        yield record
+    finally:
+        scene.set_pose = pose

@@ -153,20 +153,6 @@ def test_arm_points_equal_the_ikin_chain(side):
     assert np.max(np.abs(got32 - ref)) <= tol32, np.max(np.abs(got32 - ref))
 
 
-def test_dh_transform_is_the_standard_dh_link():
-    """``kinematics.dh_transform`` (radians, any units of length) is Rz(theta) Tz(d) Tx(a) Rx(alpha)."""
-    from robots.icub.kinematics import dh_transform
-
-    rng = np.random.default_rng(12)
-    a, d = rng.uniform(-200, 200, (2, 4, 5))  # a (4, 5) batch
-    alpha, theta = rng.uniform(-180, 180, (2, 4, 5))
-    ref = np.stack([_link(*x) for x in zip(a.ravel(), d.ravel(), alpha.ravel(), theta.ravel())]).reshape(4, 5, 4, 4)
-    with jax.enable_x64(True):
-        got = np.asarray(dh_transform(*(jnp.asarray(x) for x in (np.deg2rad(theta), d, a, np.deg2rad(alpha)))))
-    assert got.shape == (4, 5, 4, 4)
-    np.testing.assert_allclose(got, ref, rtol=0, atol=8 * F64 * 400)  # lengths up to 200 + 200
-
-
 def test_pose_points_read_the_ten_numbers_right_arm_first():
     """The paper's pose: right arm joints 0-4, then left arm joints 0-4; the wrists (joints 5, 6)
     at iCub_SIM's home, 0 deg. ``pose_points`` gives (right, left) x (shoulder, elbow, wrist, hand)."""

@@ -20,6 +20,7 @@ from robots.examiner.imitate import targets_batch
 from robots.icub import constants as C
 from scripts.cli import main
 from tests import figcheck
+from tests.helpers import examiner_joints, recorded_examiner
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 POSES = scene.CANONICAL_POSES[:4]
@@ -58,7 +59,7 @@ def test_examiner_copies_in_its_own_frame_on_mujoco(world):
     rng = np.random.default_rng(0)
     p = rng.uniform(C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1], (400, 10))
     poses = p[C.within_limits(p[:, :5]) & C.within_limits(p[:, 5:])][:8]
-    hinges = quiet._examiner_joints(poses)
+    hinges = examiner_joints(quiet, poses)
     quiet.close()
     cond = _still(stature_m=1.9, lateral_m=0.3, distance_m=1.7)
     model = copy.copy(scene.world_model())
@@ -91,7 +92,7 @@ def _reachable(h):
 
 def _silhouette(world, cond, pose):
     img = world.render(pose[None], cond)[0]
-    empty = world._empty([cond])[0]
+    empty = world.empty([cond])[0]
     mask = np.any(np.abs(img.astype(int) - empty.astype(int)) > 12, axis=-1)
     return img, empty, mask
 
@@ -132,7 +133,7 @@ def _examiner_box(cond, pose, world):
     data = mujoco.MjData(model)
     scene.apply_condition(model, index, cond)
     scene.set_pose(model, data, index, np.broadcast_to(C.REST_DEG, (2, 7)),
-                   world._examiner_joints(pose[None])[0])
+                   examiner_joints(world, pose[None])[0])
     cam = model.camera(world.config.camera).id
     pos, rot = data.cam_xpos[cam], data.cam_xmat[cam].reshape(3, 3)
     corners = []
@@ -153,7 +154,7 @@ def test_every_randomised_condition_renders_with_the_examiner_visible(world):
     conds = base + [K.perturb(c, lvl, 2) for c, lvl in zip(base[:4], ("mild", "strong", "mild", "strong"))]
     pose = np.tile(POSES[1], (len(conds), 1))
     imgs = world.render(pose, conds)
-    empty = world._empty(conds)
+    empty = world.empty(conds)
     assert imgs.shape == (len(conds), 240, 320, 3) and imgs.dtype == np.uint8
     vv, uu = np.mgrid[0:240, 0:320] + 0.5
     for img, emp, cond in zip(imgs, empty, conds):
@@ -181,22 +182,32 @@ def test_images_are_deterministic_for_a_seed_and_thread_count(world):
     assert np.mean(np.any(a != d, axis=-1)) > 0.002  # another seed: the examiner's copy differs
 
 
+def _drawn_per_pose(record, joints):
+    """The examiner joint state the renderer drew for each pose, in pose order: each recorded
+    picture is matched to its pose by the hinge angles it was posed with (``joints``, (B, 2, 5))."""
+    drawn = {}
+    for hinges, qpos in record:
+        match = [i for i in range(len(joints)) if np.array_equal(hinges, joints[i])]
+        assert len(match) == 1, f"a picture posed the examiner with joints of no pose: {hinges}"
+        assert match[0] not in drawn, f"pose {match[0]} drawn twice"
+        drawn[match[0]] = qpos
+    assert sorted(drawn) == list(range(len(joints))), sorted(drawn)
+    return [drawn[i] for i in range(len(joints))]
+
+
 def test_conditions_change_pixels_not_the_pose(world):
     a, b = K.sample_conditions("train", 2, seed=4)
-    world._record = []
-    try:
+    joints, joints_take = examiner_joints(world, POSES), examiner_joints(world, POSES, takes=[1, 1, 1, 1])
+    with recorded_examiner() as record:
         img_a = world.render(POSES, a)
-        rec_a = sorted(world._record, key=lambda r: r[0])
-        world._record = []
+    rec_a = _drawn_per_pose(record, joints)
+    with recorded_examiner() as record:
         img_b = world.render(POSES, b)
-        rec_b = sorted(world._record, key=lambda r: r[0])
-        world._record = []
+    rec_b = _drawn_per_pose(record, joints)
+    with recorded_examiner() as record:
         world.render(POSES, a, takes=[1, 1, 1, 1])
-        rec_take = sorted(world._record, key=lambda r: r[0])
-    finally:
-        world._record = None
-    assert [r[0] for r in rec_a] == [0, 1, 2, 3]
-    for (_, qa), (_, qb), (_, qt) in zip(rec_a, rec_b, rec_take):
+    rec_take = _drawn_per_pose(record, joints_take)
+    for qa, qb, qt in zip(rec_a, rec_b, rec_take):
         np.testing.assert_array_equal(qa, qb)  # the joint state the renderer used
         assert np.abs(qa - qt).max() > np.deg2rad(0.5)  # another take is another attempt
     assert np.mean(np.any(img_a != img_b, axis=-1)) > 0.5

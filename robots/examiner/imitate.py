@@ -173,23 +173,6 @@ def perturb(q_deg: Array, key: Array, noise_deg: Array) -> Array:
     return clamp(q_deg + jax.random.normal(key, q_deg.shape, q_deg.dtype) * noise_deg)
 
 
-def imitate(pose_deg: Array, key: Array, noise_deg: Array, anatomical: bool | Array = False) -> Array:
-    """What the examiner does when shown one robot pose: exact copy + imprecision, within human ranges.
-
-    Args:
-      pose_deg: (10,) robot pose [deg].
-      key: a PRNG key for the imprecision.
-      noise_deg: () standard deviation of each anatomical coordinate's error [deg].
-      anatomical: False for the mirrored copy, True for the same arm (may be traced).
-
-    Returns:
-      (2, 5) hinge angles of the examiner's arms (right, left) x ``constants.ARM_JOINTS`` [deg], as
-      the MJCF model takes them.
-    """
-    q, _ = solve(pose_deg, anatomical)
-    return hinges(perturb(q, key, noise_deg))
-
-
 def hinges(q_deg: Array) -> Array:
     """Both arms' anatomical coordinates (2, 5) -> hinge angles (2, 5) [deg]."""
     return jnp.stack([to_hinges(q_deg[i]) for i in range(len(E.SIDES))])
@@ -211,11 +194,6 @@ def _targets_batch(poses_deg, anatomical):
     return jax.vmap(examiner_targets, in_axes=(0, None))(poses_deg, anatomical)
 
 
-@jax.jit
-def _imitate_batch(poses_deg, keys, noise_deg, anatomical):
-    return jax.vmap(imitate, in_axes=(0, 0, None, None))(poses_deg, keys, noise_deg, anatomical)
-
-
 def solve_batch(poses_deg: Array, mode: str = "mirror") -> tuple[Array, Array]:
     """``solve`` over a batch (jitted; both modes share one compilation).
 
@@ -232,11 +210,6 @@ def solve_batch(poses_deg: Array, mode: str = "mirror") -> tuple[Array, Array]:
 def targets_batch(poses_deg: Array, mode: str = "mirror") -> Array:
     """``examiner_targets`` over a batch: (B, 10) -> (B, 2, 3, 3)."""
     return _targets_batch(jnp.asarray(poses_deg, jnp.float32), _anatomical(mode))
-
-
-def imitate_batch(poses_deg: Array, keys: Array, noise_deg, mode: str = "mirror") -> Array:
-    """``imitate`` over a batch: (B, 10) poses, (B,) keys -> (B, 2, 5) examiner hinge angles [deg]."""
-    return _imitate_batch(jnp.asarray(poses_deg, jnp.float32), keys, jnp.float32(noise_deg), _anatomical(mode))
 
 
 @jax.jit

@@ -1,13 +1,11 @@
 """Forward kinematics of the examiner's arms in JAX (the model the MJCF body implements).
 
-Pure functions of one arm's 5 joint angles; batch them with ``jax.vmap`` (or use the
-``*_batch`` wrappers, which take any leading shape). Frames and vectors are in the examiner's frame
-(x forward, y left, z up); ``side`` is static.
+Pure functions of one arm's 5 joint angles; batch them with ``jax.vmap``. Frames and vectors are
+in the examiner's frame (x forward, y left, z up); ``side`` is static.
 """
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -88,14 +86,6 @@ def arm_points(q_deg: Array, side: str, stature_m: float = E.NOMINAL_STATURE_M) 
     e = s + E.UPPER_ARM * stature_m * v[0]
     w = e + E.FOREARM * stature_m * v[1]
     return jnp.stack([s, e, w, w + E.HAND * stature_m * v[1]])
-
-
-def arm_vectors_batch(q_deg: Array, side: str) -> Array:
-    """``arm_vectors`` over any leading shape: (..., 5) -> (..., 3, 3)."""
-    q_deg = jnp.asarray(q_deg)
-    flat = q_deg.reshape(-1, E.N_JOINTS)
-    out = jax.vmap(lambda q: arm_vectors(q, side))(flat)
-    return out.reshape(q_deg.shape[:-1] + (3, 3))
 
 
 def swing(u: Array) -> Array:

@@ -19,24 +19,6 @@ def _check_side(side: str) -> None:
         raise ValueError(f"side must be 'left' or 'right', got {side!r}")
 
 
-def dh_transform(theta: Array, d: Array, a: Array, alpha: Array) -> Array:
-    """Standard DH link transform Rz(theta) Tz(d) Tx(a) Rx(alpha); angles in radians.
-
-    Broadcasts over leading dimensions; returns (..., 4, 4).
-    """
-    ct, st = jnp.cos(theta), jnp.sin(theta)
-    ca, sa = jnp.cos(alpha), jnp.sin(alpha)
-    zero, one = jnp.zeros_like(ct), jnp.ones_like(ct)
-    d, a, ca, sa = (jnp.broadcast_to(x, ct.shape) for x in (d, a, ca, sa))
-    rows = [
-        [ct, -st * ca, st * sa, a * ct],
-        [st, ct * ca, -ct * sa, a * st],
-        [zero, sa, ca, d],
-        [zero, zero, zero, one],
-    ]
-    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
-
-
 def _chain(q_deg: Array, side: str, n_links: int = 10) -> list[tuple[list[list[Array]], list[Array]]]:
     """The first ``n_links`` frames root <- frame i as (rotation rows, translation) of arrays.
 
