@@ -1,8 +1,8 @@
 """USE: the memory's answer A(q, K, V) = softmax(s(q, K) / d) V (:func:`use`), and the same answer
 with its attention weights (:func:`attend`).
 
-Both evaluate one fold (:mod:`oneshot.memory.fold`); :func:`attend` adds the weights, computed from
-the fold's maximum logit and softmax sum, so its answer is :func:`use`'s XLA answer itself. On the
+Both evaluate one fold (:mod:`oneshot.memory.fold`); :func:`attend` adds the weights, formed from
+the logits that fold saw and its maximum and softmax sum, so its answer is :func:`use`'s XLA answer. On the
 CPU, :func:`use` of a few float32 queries runs the fused kernel instead (:mod:`oneshot.memory.kernel`).
 """
 
@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from oneshot.errors import InputError
-from oneshot.memory.fold import (_as_softmax, _check_bias, _finish, _key_centre, _logits, _nonempty,
+from oneshot.memory.fold import (_as_softmax, _check_bias, _finish, _nonempty,
                                  _prepare_queries, _scan_keys, _top_weights, _TopK)
 from oneshot.memory.kernel import _kernel_answer, _kernel_refusal
 from oneshot.memory.state import Memory, _check_last, _neg, is_empty
@@ -64,7 +64,7 @@ def use(memory: Memory, query: Array, log_scale: Array | None = None, slot_bias:
     if implementation != "xla" and not why_not:
         value = _kernel_answer(memory, q, log_scale)
     else:
-        value = _finish(cfg, _fold(memory, q, log_scale, bias)[1], memory.values.dtype)
+        value = _finish(cfg, _fold(memory, q, log_scale, bias), memory.values.dtype)
     return value.reshape(batch + (cfg.value_dim,))
 
 
@@ -88,9 +88,9 @@ def attend(memory: Memory, query: Array, log_scale: Array | None = None, slot_bi
     cfg = memory.config
     q, batch = _flat_queries(memory, query)
     bias = _check_bias(cfg, slot_bias, q.dtype)
-    qp, state = _fold(memory, q, log_scale, bias)
+    state, logits = _fold(memory, q, log_scale, bias, keep_logits=True)
     value = _finish(cfg, state, memory.values.dtype)
-    weights = _weights(memory, qp, bias, state)
+    weights = _weights(memory, state, logits)
     return Attention(
         value=value.reshape(batch + (cfg.value_dim,)),
         weights=weights.reshape(batch + (cfg.capacity,)),
@@ -98,18 +98,16 @@ def attend(memory: Memory, query: Array, log_scale: Array | None = None, slot_bi
     )
 
 
-def _weights(memory: Memory, qp: Array, bias: Array | None, state) -> Array:
-    """(B, C) softmax weights of prepared queries from the folded state: exp(logit - max) / sum,
-    zero on slots that take no part (not valid, or not among the top k)."""
-    cfg = memory.config
+def _weights(memory: Memory, state, logits: Array | None) -> Array:
+    """(B, C) softmax weights from the folded state and the (B, C) logits it folded (unused with top-k):
+    exp(logit - max) / sum, zero on slots that take no part (not valid, or not among the top k)."""
     total = _as_softmax(state)
     den = jnp.where(_nonempty(total.s), total.s, 1.0)[:, None]
     if isinstance(state, _TopK):
         p, _ = _top_weights(state)
         rows = jnp.arange(p.shape[0])[:, None]
         # slots not valid carry weight 0 (and may repeat), so adding is safe
-        return jnp.zeros((p.shape[0], cfg.capacity), p.dtype).at[rows, state.slots].add(p / den)
-    logits = _logits(cfg, qp, memory.keys, _key_centre(memory), bias)
+        return jnp.zeros((p.shape[0], memory.config.capacity), p.dtype).at[rows, state.slots].add(p / den)
     safe = jnp.where(memory.valid, logits, _neg(logits.dtype))
     return jnp.where(memory.valid, jnp.exp(safe - total.mx[:, None]), 0.0) / den
 
@@ -121,8 +119,7 @@ def _flat_queries(memory: Memory, query: Array) -> tuple[Array, tuple[int, ...]]
     return q.reshape(-1, cfg.key_dim).astype(memory.keys.dtype), q.shape[:-1]
 
 
-def _fold(memory: Memory, q: Array, log_scale: Array | None, bias: Array | None):
-    """The prepared (B, n) queries and their folded state: the one XLA evaluation that
-    :func:`use` finishes into answers and :func:`attend` also turns into weights."""
-    qp = _prepare_queries(memory, q, log_scale)
-    return qp, _scan_keys(memory, qp, bias)
+def _fold(memory: Memory, q: Array, log_scale: Array | None, bias: Array | None, keep_logits: bool = False):
+    """The folded state of (B, n) queries (with the logits folded, if asked): the one XLA evaluation
+    that :func:`use` finishes into answers and :func:`attend` also turns into weights."""
+    return _scan_keys(memory, _prepare_queries(memory, q, log_scale), bias, keep_logits)

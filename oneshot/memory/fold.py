@@ -96,11 +96,13 @@ def _check_bias(cfg: MemoryConfig, bias: Array | None, dtype) -> Array | None:
     return bias.astype(dtype)
 
 
-def _scan_keys(memory: Memory, qp: Array, bias: Array | None = None):
+def _scan_keys(memory: Memory, qp: Array, bias: Array | None = None, keep_logits: bool = False):
     """Fold blocks of the memory's keys into an online-softmax (or top-k) state; one block when small.
 
-    ``bias`` (C,) is added to the logits of each slot (None: no bias)."""
-    return _scan(memory.config, memory.keys, memory.values, memory.valid, _key_centre(memory), qp, bias)
+    ``bias`` (C,) is added to the logits of each slot (None: no bias). With ``keep_logits`` it
+    returns (state, the (B, C) logits it folded), from which :func:`attend` forms its weights."""
+    return _scan(memory.config, memory.keys, memory.values, memory.valid, _key_centre(memory), qp, bias,
+                 keep_logits)
 
 
 def _initial_state(cfg: MemoryConfig, b: int, dt):
@@ -113,12 +115,14 @@ def _initial_state(cfg: MemoryConfig, b: int, dt):
 
 
 def _scan(cfg: MemoryConfig, all_keys: Array, all_values: Array, all_valid: Array, centre: Array | None,
-          qp: Array, bias: Array | None = None):
+          qp: Array, bias: Array | None = None, keep_logits: bool = False):
     """:func:`_scan_keys` on the arrays it reads (keys (C, n), values (C, m), valid (C,), centre)."""
-    chunk = _chunk_size(cfg, qp.shape[0])
+    b = qp.shape[0]
+    chunk = _chunk_size(cfg, b)
     n_full, rem = divmod(cfg.capacity, chunk)
-    state = _initial_state(cfg, qp.shape[0], qp.dtype)
+    state = _initial_state(cfg, b, qp.dtype)
     fold = _fold_softmax if cfg.top_k is None else _fold_topk
+    logits = []
 
     def block(start, size):
         keys = lax.dynamic_slice_in_dim(all_keys, start, size)
@@ -128,22 +132,29 @@ def _scan(cfg: MemoryConfig, all_keys: Array, all_values: Array, all_valid: Arra
         return keys, values, valid, b, start
 
     if n_full == 1 and rem == 0:
-        return fold(cfg, centre, state, qp, all_keys, all_values, all_valid, bias, 0)
-    if n_full > 0:
-        def body(st, i):
-            return fold(cfg, centre, st, qp, *block(i * chunk, chunk)), None
+        state, lg = fold(cfg, centre, state, qp, all_keys, all_values, all_valid, bias, 0)
+        logits.append(lg)
+    else:
+        if n_full > 0:
+            def body(st, i):
+                st, lg = fold(cfg, centre, st, qp, *block(i * chunk, chunk))
+                return st, (lg if keep_logits else None)
 
-        state, _ = lax.scan(body, state, jnp.arange(n_full, dtype=jnp.int32))
-    if rem:
-        start = n_full * chunk
-        state = fold(cfg, centre, state, qp, all_keys[start:], all_values[start:], all_valid[start:],
-                     None if bias is None else bias[start:], start)
-    return state
+            state, ys = lax.scan(body, state, jnp.arange(n_full, dtype=jnp.int32))
+            if keep_logits:
+                logits.append(jnp.moveaxis(ys, 0, 1).reshape(b, n_full * chunk))
+        if rem:
+            start = n_full * chunk
+            state, lg = fold(cfg, centre, state, qp, all_keys[start:], all_values[start:], all_valid[start:],
+                             None if bias is None else bias[start:], start)
+            logits.append(lg)
+    return (state, jnp.concatenate(logits, axis=1)) if keep_logits else state
 
 
 def _fold_softmax(cfg: MemoryConfig, centre: Array | None, st: _Softmax, qp: Array, keys: Array, values: Array,
-                  valid: Array, bias: Array | None, start) -> _Softmax:
-    """Merge one block of keys (its first slot ``start``, unused here) into the online softmax."""
+                  valid: Array, bias: Array | None, start) -> tuple[_Softmax, Array]:
+    """Merge one block of keys (its first slot ``start``, unused here) into the online softmax;
+    also the block's (B, c) logits."""
     logits = _logits(cfg, qp, keys, centre, bias)
     neg = _neg(logits.dtype)
     safe = jnp.where(valid, logits, neg)
@@ -152,12 +163,13 @@ def _fold_softmax(cfg: MemoryConfig, centre: Array | None, st: _Softmax, qp: Arr
     alpha = jnp.exp(st.mx - mx)
     s = st.s * alpha + jnp.sum(p, axis=-1)
     acc = st.acc * alpha[:, None] + _dot(cfg, p, values)
-    return _Softmax(mx, s, acc)
+    return _Softmax(mx, s, acc), logits
 
 
 def _fold_topk(cfg: MemoryConfig, centre: Array | None, st: _TopK, qp: Array, keys: Array, values: Array,
-               valid: Array, bias: Array | None, start) -> _TopK:
-    """Merge one block of keys, whose first slot is ``start``, into the running top-k."""
+               valid: Array, bias: Array | None, start) -> tuple[_TopK, Array]:
+    """Merge one block of keys, whose first slot is ``start``, into the running top-k; also the
+    block's (B, c) logits."""
     logits = _logits(cfg, qp, keys, centre, bias)
     neg = _neg(logits.dtype)
     safe = jnp.where(valid, logits, neg)
@@ -174,7 +186,7 @@ def _fold_topk(cfg: MemoryConfig, centre: Array | None, st: _TopK, qp: Array, ke
         jnp.take_along_axis(cand_values, pick[:, :, None], axis=1),
         jnp.take_along_axis(cand_valid, pick, axis=1),
         jnp.take_along_axis(cand_slots, pick, axis=1),
-    )
+    ), logits
 
 
 def _top_weights(state: _TopK) -> tuple[Array, Array]:
