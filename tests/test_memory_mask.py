@@ -33,6 +33,8 @@ def build_and_use(config, keys, values, valid, seen, q):
 
 
 built = jax.jit(build_and_use, static_argnums=0)
+of_pairs = jax.jit(M.of_pairs, static_argnums=0)
+use = jax.jit(M.use)
 
 
 def masks(rng, k):
@@ -124,7 +126,7 @@ def test_one_compiled_program_serves_every_mask(options):
     for mask in masks(rng, k):
         out = f(keys, values, mask, seen, q)
         ref = built(cfg, keys[mask], values[mask], None, seen, q)[1]
-        mem = M.of_pairs(cfg, keys, values, mask)
+        mem = of_pairs(cfg, keys, values, mask)
         assert np.max(np.abs(np.asarray(out) - np.asarray(ref))) <= answer_bound(mem, keys[mask], values[mask], q, np.float32)
     assert traces == [(k,)]
     assert f._cache_size() == 1
@@ -167,7 +169,7 @@ def test_acquire_many_with_a_mask_is_acquire_many_of_the_valid_pairs(options):
                     assert np.all(np.abs(a - b) <= 4 * np.finfo(np.float64).eps * (k + 4) * scale), name
                 else:
                     np.testing.assert_array_equal(a, b, err_msg=name)
-            np.testing.assert_allclose(M.use(masked, q), M.use(sub, q), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(use(masked, q), use(sub, q), rtol=1e-12, atol=1e-12)
 
 
 def test_a_masked_memory_saves_and_loads(tmp_path):
@@ -176,7 +178,7 @@ def test_a_masked_memory_saves_and_loads(tmp_path):
     keys, values, _, q = data(rng, 9, np.float32)
     mask = np.array([1, 0, 1, 1, 0, 0, 1, 0, 1], bool)
     for options in ({"full": "ring", "center_keys": True}, {"center_queries": True}):
-        mem = M.of_pairs(M.MemoryConfig(capacity=1, key_dim=N, value_dim=M_DIM, **options), keys, values, mask)
+        mem = of_pairs(M.MemoryConfig(capacity=1, key_dim=N, value_dim=M_DIM, **options), keys, values, mask)
         back = M.load(M.save(tmp_path / "m.npz", mem), expect=mem.config)
         for name in M._DATA_FIELDS:
             np.testing.assert_array_equal(np.asarray(getattr(back, name)), np.asarray(getattr(mem, name)))
