@@ -9,8 +9,8 @@ import numpy as np
 from eval.figures import _plt
 from eval.metrics import OPERATIONAL_NMAE
 from oneshot import io
+from robots.examiner.conditions import LEVELS
 
-_LEVELS = ("same", "mild", "strong")
 _LOSS_COLOURS = {"joint": "tab:green", "cartesian": "tab:orange"}
 
 
@@ -70,7 +70,7 @@ def projection_figure(results: dict, path: str | Path) -> Path:
     for col, (name, st) in enumerate(studies.items()):
         p = st["projection"]
         ax = axes[0, col]
-        levels = [lvl for lvl in _LEVELS if lvl in p["raw"]]
+        levels = [lvl for lvl in LEVELS if lvl in p["raw"]]
         x = np.arange(len(levels))
         for i, (key, label) in enumerate(parts):
             m = [100 * p[key][lvl]["mean"] for lvl in levels]
