@@ -25,6 +25,8 @@ from eval.game import PoolSpec, build_pools, ensure_dataset, ensure_generator, p
 from eval.metrics import OPERATIONAL_NMAE, mean_ci
 from oneshot import io
 from oneshot.paths import build_lock, cache_dir
+from oneshot.provenance import run_info
+from train.dataset import DatasetConfig
 
 OUTPUT_FILES = ("metrics.json", "learning_curve.png", "game.png")
 """What ``run`` writes into its output folder."""
@@ -36,6 +38,25 @@ image's mean patch token (spatial, and less dominated by clothing and background
 
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
+    """The demo's games and the embedded default dataset it plays on.
+
+    Attributes:
+      train_poses: poses in the training-condition pool (the default is chosen on its games).
+      test_poses: poses in the held-out pool (test conditions).
+      train_conditions: base conditions of the training pool.
+      test_conditions: held-out base conditions of the test pool.
+      teach: pairs taught in a held-out game (the largest pair count).
+      tests: novel test poses per game.
+      train_games: games under training conditions that choose the default.
+      test_games: held-out games measured.
+      counts: taught-pair counts of the learning curve (those above teach are dropped).
+      picture_poses: held-out poses pictured in game.png.
+      seed: seeds pools, conditions and games.
+      dataset_step_mm: grid step of the natural-pose dataset [mm].
+      dataset_samples: poses in the natural-pose dataset.
+      devices: split the games over this many devices (none: one device).
+    """
+
     train_poses: int = 48
     test_poses: int = 64
     train_conditions: int = 1
@@ -47,15 +68,16 @@ class DemoConfig:
     counts: tuple[int, ...] = (1, 2, 5, 10, 20, 40)
     picture_poses: int = 3
     seed: int = 0
-    dataset_step_mm: float = 10.0
-    dataset_samples: int = 60_000
+    dataset_step_mm: float = DatasetConfig.step_mm
+    dataset_samples: int = DatasetConfig.samples
     devices: int | None = None  # games split over this many devices (eval.sharded); None: one device
 
     @classmethod
     def quick(cls) -> "DemoConfig":
-        """A small game on a coarse dataset (about a minute and a half on 2 cores): for tests."""
+        """A small game on the quick dataset (about a minute and a half on 2 cores): for tests."""
+        data = DatasetConfig.quick()
         return cls(train_poses=16, test_poses=20, teach=10, tests=6, train_games=4, test_games=6,
-                   counts=(1, 5, 10), picture_poses=2, dataset_step_mm=30.0, dataset_samples=6000)
+                   counts=(1, 5, 10), picture_poses=2, dataset_step_mm=data.step_mm, dataset_samples=data.samples)
 
 
 def load_pools(spec, world, extractor, generator, progress, keep):
@@ -176,6 +198,7 @@ def run(out_dir: str | Path = "runs/demo", cfg: DemoConfig = DemoConfig(), progr
         "operational_nmae": OPERATIONAL_NMAE, "levels": list(cls.levels), "counts": counts,
         "summary": summary, "timings": {**timings, "total_s": time.perf_counter() - t0},
     }
+    metrics["run"] = run_info(cfg)
     io.write_json(out_dir / "metrics.json", metrics)
     log(f"wrote {out_dir / 'metrics.json'}, {curve}, {sheet}")
     return metrics

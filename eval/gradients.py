@@ -53,6 +53,7 @@ from eval.metrics import POSE_RANGE_DEG, mean_ci, nmae
 from oneshot import losses
 from oneshot import memory as M
 from oneshot.errors import InputError
+from oneshot.provenance import run_info
 from robots.icub.kinematics import pose_points
 
 LOSSES = ("joint", "cartesian")
@@ -362,7 +363,27 @@ def _influence_summary(delta: np.ndarray, d_worst: np.ndarray, bias: np.ndarray)
 
 @dataclasses.dataclass(frozen=True)
 class GradientsConfig:
-    """The gradient study's sizes. Evaluation games, generator and test pool are the demo's."""
+    """The gradient study's sizes. Evaluation games, generator and test pool are the demo's.
+
+    Attributes:
+      train_poses: poses in the study's own training-condition pool.
+      train_conditions: base conditions of that pool.
+      steps: Adam steps of each learned quantity.
+      batch: training games per step.
+      seeds: runs vmapped at once.
+      lr_scale: Adam step size of the learned temperature (its log).
+      lr_proj: Adam step size of the learned key transform.
+      rank: q, the rank of the learned part of the key transform.
+      ranks: ranks r of the closed-form nuisance map tried (chosen on training games).
+      penalty: weight of ||A - A0||^2 + ||B - B0||^2.
+      learn_from: start of the learned transform: identity or nuisance (the closed form).
+      devices: split the seeds over this many devices (the seed count must be a multiple of it;
+        none: the default device).
+      sweep_points: temperatures of the swept curve.
+      influence_games: held-out games of the influence check.
+      loss: the error the key transform is trained on (the temperature is learned on both).
+      quick: use the quick demo's dataset and pools (set by the quick preset).
+    """
 
     train_poses: int = 64
     train_conditions: int = 3
@@ -374,16 +395,17 @@ class GradientsConfig:
     rank: int = 16  # q, the rank of the learned part of the key transform
     ranks: tuple[int, ...] = (0, 1, 2, 4, 8, 16, 32, 64)  # r of the closed-form map, chosen on training games
     penalty: float = 1e-3  # weight of ||A - A0||^2 + ||B - B0||^2
-    learn_from: str = "identity"  # start of the learned transform: "identity" or "nuisance" (the closed form)
+    learn_from: str = dataclasses.field(default="identity", metadata={"choices": ("identity", "nuisance")})
     devices: int | None = None  # split the seeds over this many devices (None: the default device)
     sweep_points: int = 25
     influence_games: int = 200
-    loss: str = "joint"
-    quick: bool = False
+    loss: str = dataclasses.field(default="joint", metadata={"choices": ("joint", "cartesian")})
+    quick: bool = dataclasses.field(default=False, metadata={"cli": False})
 
     @classmethod
     def small(cls) -> "GradientsConfig":
-        """A version that fits in a test (reuses the quick demo's pools)."""
+        """The quick preset (``--quick``; named small because a field is named quick): a version
+        that fits in a test (reuses the quick demo's pools)."""
         return cls(train_poses=16, train_conditions=1, steps=25, batch=4, seeds=2, ranks=(0, 2, 4), rank=4,
                    sweep_points=5, influence_games=8, quick=True)
 
@@ -464,6 +486,7 @@ def run(out_dir: str | Path = "runs/gradients", cfg: GradientsConfig = Gradients
         figs.append(F.influence_figure(images, check["bias"][g], check["delta"][g], check["summary"],
                                        out_dir / "influence.png"))
     results["timings"] = {**timings, "total_s": time.perf_counter() - t0}
+    results["run"] = run_info(cfg)
     io.write_json(out_dir / "gradients.json", _jsonable(results))
     log(f"wrote {out_dir / 'gradients.json'}, " + ", ".join(str(f) for f in figs))
     return results

@@ -36,6 +36,7 @@ from oneshot.blackboard import Blackboard
 from oneshot.game import make_steps
 from oneshot.errors import InputError
 from oneshot.io import atomic_path, keep_previous, write_json
+from oneshot.provenance import run_info
 
 DEFAULT_CAPACITY = 64
 """Memory capacity of a session that does not ask for more (a simulated one sizes it to its pairs)."""
@@ -329,6 +330,7 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
         summary["gif"] = None if gif is None else str(gif)
         uses = [l["nmae"] for l in recorder.lines if l["event"] == "use" and l.get("nmae") is not None]
         summary["use_nmae_mean"] = float(np.mean(uses)) if uses else None
+    summary["run"] = run_info()  # settings: the command adds its own (scripts/cmd_play.py)
     write_json(out / "summary.json", summary)
     log(f"play: {control.pairs} pairs stored, {control.answers} USE answers; memory saved to {memory_path}")
     if pairs_requested is not None and control.pairs < pairs_requested:

@@ -20,15 +20,26 @@ import numpy as np
 from eval import trials
 from eval.metrics import OPERATIONAL_NMAE, nmae
 from oneshot import io
+from oneshot.provenance import run_info
 
 
 @dataclasses.dataclass(frozen=True)
 class ProtocolConfig:
+    """The protocol's sizes.
+
+    Attributes:
+      poses: examiner poses taught, one a step.
+      images_per_pose: images of each pose (the first is taught, the others test it).
+      threshold: a pose is operational when its mean NMAE over its test images is at most this.
+      seed: seeds the poses and the conditions.
+      split: the condition split the images are taken under (train or test).
+    """
+
     poses: int = 10
-    images_per_pose: int = 4
+    images_per_pose: int = dataclasses.field(default=4, metadata={"flag": "--images"})
     threshold: float = OPERATIONAL_NMAE
     seed: int = 5
-    split: str = "test"
+    split: str = dataclasses.field(default="test", metadata={"choices": ("train", "test")})
 
 
 def protocol_features(cfg: ProtocolConfig, world, extractor, generator, head=0):
@@ -132,7 +143,8 @@ def run(out_dir: str | Path = "runs/protocol", cfg: ProtocolConfig = ProtocolCon
         f2, latents, poses, trials.memory_method(default), generator, cfg.threshold)
     fig = figure(results, out_dir / "protocol.png", cfg.threshold)
     summary = {name: {k: np.asarray(v).tolist() for k, v in r.items()} for name, r in results.items()}
-    io.write_json(out_dir / "protocol.json", {"config": dataclasses.asdict(cfg), "results": summary})
+    io.write_json(out_dir / "protocol.json", {"config": dataclasses.asdict(cfg), "results": summary,
+                                              "run": run_info(cfg)})
     for name, r in results.items():
         log(f"{name}: operational per step {r['operational_per_step'].tolist()}; forgotten by the "
             f"end {r['forgotten_by_end']}; learned implicitly {r['implicitly_learned']}")

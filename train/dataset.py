@@ -25,6 +25,7 @@ import numpy as np
 from oneshot import io
 from oneshot.errors import InputError
 from oneshot.paths import cache_dir
+from oneshot.provenance import run_info
 from robots.icub import constants as C
 from robots.icub import ik
 from robots.icub.kinematics import arm_points, pose_points
@@ -36,12 +37,25 @@ FORMAT_VERSION = 2
 
 @dataclasses.dataclass(frozen=True)
 class DatasetConfig:
-    """Settings of the dataset; the file stores them and a rerun with equal settings reuses it."""
+    """Settings of the dataset; the file stores them and a rerun with equal settings reuses it.
+
+    Attributes:
+      step_mm: grid step of the wrist targets [mm].
+      x_mm: MIN,MAX of the grid along x in the right arm's root frame [mm].
+      y_mm: MIN,MAX of the grid along y [mm] (mirrored for the left arm).
+      z_mm: MIN,MAX of the grid along z [mm].
+      samples: poses drawn (the paper: 60,000).
+      seed: seeds the sample kinds and the poses drawn.
+      tol_mm: a target is reachable when IK puts the wrist within this distance of it [mm].
+      collision_filter: remove poses whose arm touches the body, redraw arm-arm contacts.
+      ik_iterations: FABRIK iterations per target.
+      chunk: targets per IK call (one compilation for all chunks).
+    """
 
     step_mm: float = 10.0
-    x_mm: tuple[float, float] = (-300.0, 200.0)
-    y_mm: tuple[float, float] = (-60.0, 400.0)
-    z_mm: tuple[float, float] = (-110.0, 470.0)
+    x_mm: tuple[float, float] = dataclasses.field(default=(-300.0, 200.0), metadata={"metavar": "MIN,MAX"})
+    y_mm: tuple[float, float] = dataclasses.field(default=(-60.0, 400.0), metadata={"metavar": "MIN,MAX"})
+    z_mm: tuple[float, float] = dataclasses.field(default=(-110.0, 470.0), metadata={"metavar": "MIN,MAX"})
     samples: int = 60_000
     seed: int = 0
     tol_mm: float = 1.0
@@ -57,6 +71,11 @@ class DatasetConfig:
             object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
         for name in ("samples", "seed", "ik_iterations", "chunk"):
             object.__setattr__(self, name, int(getattr(self, name)))
+
+    @classmethod
+    def quick(cls) -> "DatasetConfig":
+        """A coarse grid and a tenth of the samples: the dataset of quick runs and tests."""
+        return cls(step_mm=30.0, samples=6000)
 
     def validate(self) -> "DatasetConfig":
         if not np.isfinite(self.step_mm) or self.step_mm <= 0:
@@ -207,7 +226,8 @@ def build(config: DatasetConfig, progress: bool = True) -> dict:
     joints = np.concatenate([right[:, :5], left[:, :5]], axis=1)
     points = np.asarray(pose_points(joints), np.float64)
     meta = {"config": config.to_json(), "counts": counts, "redrawn_arm_arm_collisions": redrawn,
-            "format_version": FORMAT_VERSION, "build_seconds": time.perf_counter() - t0}
+            "format_version": FORMAT_VERSION, "build_seconds": time.perf_counter() - t0,
+            "run": run_info(config)}
     out = {
         "joints_deg": joints.astype(np.float32),
         "kind": kinds,

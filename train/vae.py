@@ -24,6 +24,7 @@ from jax.flatten_util import ravel_pytree
 from oneshot import vae
 from oneshot.errors import InputError
 from oneshot.io import read_npz, write_npz
+from oneshot.provenance import run_info
 from robots.icub import constants as C
 from robots.icub.kinematics import pose_points
 
@@ -58,7 +59,7 @@ class TrainConfig:
 
     epochs: int = 10
     batch_size: int = 32
-    learning_rate: float = 0.005
+    learning_rate: float = dataclasses.field(default=0.005, metadata={"flag": "--lr"})
     recon_weight: float = 100.0
     kl_weight: float = 1.0
     constraint_weight: float = 10.0
@@ -699,6 +700,7 @@ def run_train_vae(
         "history": {k: v.tolist() for k, v in res.history.items()},
         "device": jax.devices()[0].device_kind,
     }
+    metrics["run"] = run_info(tcfg, cfg)
     data_info = {"n_samples": len(ds), "kind_names": list(ds.kind_names)}
     if not isinstance(data, PoseDataset):
         data_info["path"] = str(Path(data).resolve())
