@@ -4,33 +4,23 @@ from __future__ import annotations
 
 import argparse
 
-
-def _range(text: str) -> tuple[float, float]:
-    try:
-        lo, hi = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected MIN,MAX in mm, got {text!r}") from None
-    return lo, hi
+from scripts import settings
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from train.dataset import DatasetConfig
 
-    d = DatasetConfig()
     p = sub.add_parser("dataset", help="build the natural-pose dataset (IK over the reachable grid)",
                        description="IK over the paper's grid, collision filters, N samples of four "
                                    "kinds; reuses an existing file made with the same settings.")
-    p.add_argument("--out", default=None, help="output .npz (default: in the cache folder)")
-    p.add_argument("--figures", default=None, help="folder for the Figure 2 PNG")
-    p.add_argument("--samples", type=int, default=d.samples)
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--step-mm", type=float, default=d.step_mm)
-    p.add_argument("--x-mm", type=_range, default=d.x_mm, metavar="MIN,MAX")
-    p.add_argument("--y-mm", type=_range, default=d.y_mm, metavar="MIN,MAX")
-    p.add_argument("--z-mm", type=_range, default=d.z_mm, metavar="MIN,MAX")
-    p.add_argument("--tol-mm", type=float, default=d.tol_mm)
-    p.add_argument("--no-collision-filter", action="store_true")
-    p.add_argument("--force", action="store_true", help="rebuild even if the file exists")
+    p.add_argument("--out", default=None,
+                   help="output .npz (default: in the cache folder, named after the settings)")
+    p.add_argument("--figures", default=None, help="folder for the Figure 2 PNG (default: none, no figure)")
+    settings.add_quick(p, "the coarse dataset of quick runs and tests")
+    settings.add_config(p, DatasetConfig)
+    settings.add_fields(p, DatasetConfig)
+    p.add_argument("--force", action="store_true",
+                   help="rebuild even if the file exists (default: off, reuse a file with equal settings)")
     p.set_defaults(func=run)
 
 
@@ -44,9 +34,7 @@ def run(args: argparse.Namespace) -> int:
         check_output_file(args.out, "--out")
     if args.figures:
         check_output_dir(args.figures, "--figures", (FIGURE_FILE,))
-    config = DatasetConfig(step_mm=args.step_mm, x_mm=args.x_mm, y_mm=args.y_mm, z_mm=args.z_mm,
-                           samples=args.samples, seed=args.seed, tol_mm=args.tol_mm,
-                           collision_filter=not args.no_collision_filter).validate()
+    config = settings.from_args(DatasetConfig, args).validate()
     path, data, built = ensure(config, args.out, force=args.force)
     info = meta(data)
     print(f"{'built' if built else 'reused'} {path}: {len(data['joints_deg'])} samples")

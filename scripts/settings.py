@@ -6,7 +6,8 @@ defaults are the ``full`` preset; a ``quick()`` classmethod (``small()`` where a
 
 - ``int``, ``float``, ``str``: ``--name VALUE``; ``X | None`` also takes ``none`` (except for ``str``);
 - ``bool``: ``--name`` / ``--no-name``;
-- ``tuple[X, ...]`` and ``tuple[X, X]``: values separated by commas or spaces (``--counts 1,5,10``).
+- ``tuple[X, ...]`` and ``tuple[X, X]``: values separated by spaces or commas (``--counts 1 5 10``,
+  ``--counts 1,5,10``; a negative first value: ``--x-mm=-300,200`` or ``--x-mm -300 200``).
 
 The option is ``--`` plus the field name with ``-`` for ``_``, unless the field's metadata says
 ``flag``; its help is the metadata's ``help`` or the field's entry in the class docstring's
@@ -37,6 +38,10 @@ from oneshot.errors import InputError
 
 GIVEN = "_settings_given"
 """Attribute of the parsed namespace: the dests of the generated options given explicitly."""
+
+CLASSES = "_settings_classes"
+"""Attribute of the parsed namespace: the settings classes of the command (``add_config``); the
+fields of a plain settings file are shared out among them."""
 
 
 # -- types ---------------------------------------------------------------------------------------
@@ -107,9 +112,10 @@ def _from_text(tp, tokens):
     shape = _tuple_shape(inner)
     if shape:
         elem, n = shape
+        tokens = [tokens] if isinstance(tokens, str) else tokens
         parts = [p for t in tokens for p in t.split(",") if p.strip()]
         if n is not None and len(parts) != n:
-            raise ValueError(f"expected {n} values (e.g. {','.join(['1'] * n)}), got {' '.join(tokens)!r}")
+            raise ValueError(f"expected {n} values, got {len(parts)} ({' '.join(tokens)!r})")
         if not parts:
             raise ValueError("expected at least one value")
         return tuple(_from_text(elem, p) for p in parts)
@@ -129,7 +135,8 @@ def render(value) -> str:
     if value is None:
         return "none"
     if isinstance(value, float):
-        return f"{value:g}"
+        short = f"{value:g}"
+        return short if float(short) == value else repr(value)
     return str(value)
 
 
@@ -162,7 +169,8 @@ def docstring_attributes(cls) -> dict[str, str]:
 
 
 def field_help(cls, f: dataclasses.Field) -> str | None:
-    return f.metadata.get("help") or docstring_attributes(cls).get(f.name)
+    text = f.metadata.get("help") or docstring_attributes(cls).get(f.name)
+    return text.replace("``", "") if text else text
 
 
 def cli_fields(cls) -> list[dataclasses.Field]:
@@ -247,11 +255,11 @@ def add_fields(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = ())
             parser.add_argument(name, "--no-" + name[2:], nargs=0, action=_Setting, **kwargs)
             continue
         shape = _tuple_shape(inner)
-        if shape:
-            n = shape[1]
-            kwargs.update(nargs="+", metavar=f.metadata.get("metavar", ",".join(["V"] * n) if n else "V[,V...]"))
-        elif "metavar" in f.metadata:
-            kwargs["metavar"] = f.metadata["metavar"]
+        if shape:  # usage "A [B ...]": argparse's form of nargs="+" with a pair of names
+            metavar = f.metadata.get("metavar", "N" if shape[0] in (int, float) else "V")
+            kwargs.update(nargs="+", metavar=(metavar, metavar) if isinstance(metavar, str) else tuple(metavar))
+        elif "metavar" in f.metadata or "choices" not in f.metadata:
+            kwargs["metavar"] = f.metadata.get("metavar", {int: "N", float: "X"}.get(inner, "S"))
         if "choices" in f.metadata:
             kwargs["choices"] = tuple(f.metadata["choices"])
         parser.add_argument(name, action=_Setting, **kwargs)
@@ -260,6 +268,7 @@ def add_fields(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = ())
 def add_config(parser: argparse.ArgumentParser, *classes) -> None:
     """``--config FILE``: start from the settings recorded in a run's JSON (or a settings JSON)."""
     names = ", ".join(c.__name__ for c in classes)
+    parser.set_defaults(**{CLASSES: classes})
     parser.add_argument("--config", default=None, metavar="FILE.json",
                         help=f"re-run with the {names} settings of this file: the \"run\" block of a "
                              "metrics JSON a run wrote, or a JSON object of settings fields; options "
@@ -271,14 +280,27 @@ def add_quick(parser: argparse.ArgumentParser, what: str) -> None:
                         help=f"the quick preset: {what} (default: off, the full preset)")
 
 
-def from_args(cls, args: argparse.Namespace):
-    """Settings of ``cls``: preset (``--quick``), then ``--config FILE``, then explicit options."""
-    base = preset(cls, "quick" if getattr(args, "quick", False) and has_quick(cls) else "full")
-    if getattr(args, "config", None):
-        base = load_settings(cls, args.config, base)
+def from_args(cls, args: argparse.Namespace, base=None):
+    """Settings of ``cls``: preset (``--quick``), then ``--config FILE``, then explicit options;
+    a ``base`` given stands for the first two."""
+    if base is None:
+        base = preset(cls, "quick" if getattr(args, "quick", False) and has_quick(cls) else "full")
+        if getattr(args, "config", None):
+            base = load_settings(cls, args.config, base, getattr(args, CLASSES, ()))
     given = getattr(args, GIVEN, set())
     changes = {f.name: getattr(args, f.name) for f in cli_fields(cls) if f.name in given}
     return dataclasses.replace(base, **changes)
+
+
+def require_positive(cfg, *names: str) -> None:
+    """InputError naming the option when one of the integer fields ``names`` of ``cfg`` is < 1
+    (None, where the field allows it, passes)."""
+    by_name = {f.name: f for f in dataclasses.fields(cfg)}
+    for name in names:
+        value = getattr(cfg, name)
+        values = value if isinstance(value, tuple) else (value,)
+        if any(v is not None and v < 1 for v in values):
+            raise InputError(f"{flag(by_name[name])} must be >= 1, got {render(value)}")
 
 
 # -- settings files ------------------------------------------------------------------------------
@@ -326,12 +348,19 @@ def from_dict(cls, values: dict, source: str, base=None):
         raise InputError(f"{source}: {e}") from None
 
 
-def load_settings(cls, path: str | Path, base=None):
+def load_settings(cls, path: str | Path, base=None, siblings: tuple = ()):
     """The ``cls`` settings of a file: its run block's section for ``cls`` or, for a plain settings
-    JSON, the whole object; fields it does not give stay as in ``base``."""
+    JSON, the whole object (less the fields of the ``siblings``, the command's other settings
+    classes); fields it does not give stay as in ``base``."""
     sections = read_sections(path)
     if None in sections:
-        return from_dict(cls, sections[None], str(path), base)
+        values = dict(sections[None])
+        own = {f.name for f in dataclasses.fields(cls)}
+        for other in siblings:
+            for f in dataclasses.fields(other):
+                if f.name not in own:
+                    values.pop(f.name, None)
+        return from_dict(cls, values, str(path), base)
     if cls.__name__ not in sections:
         have = ", ".join(k for k in sections if k) or "none"
         raise InputError(f"{path}: its run block holds no {cls.__name__} settings (it holds: {have})")

@@ -53,9 +53,9 @@ class DatasetConfig:
     """
 
     step_mm: float = 10.0
-    x_mm: tuple[float, float] = dataclasses.field(default=(-300.0, 200.0), metadata={"metavar": "MIN,MAX"})
-    y_mm: tuple[float, float] = dataclasses.field(default=(-60.0, 400.0), metadata={"metavar": "MIN,MAX"})
-    z_mm: tuple[float, float] = dataclasses.field(default=(-110.0, 470.0), metadata={"metavar": "MIN,MAX"})
+    x_mm: tuple[float, float] = dataclasses.field(default=(-300.0, 200.0), metadata={"metavar": ("MIN", "MAX")})
+    y_mm: tuple[float, float] = dataclasses.field(default=(-60.0, 400.0), metadata={"metavar": ("MIN", "MAX")})
+    z_mm: tuple[float, float] = dataclasses.field(default=(-110.0, 470.0), metadata={"metavar": ("MIN", "MAX")})
     samples: int = 60_000
     seed: int = 0
     tol_mm: float = 1.0
