@@ -1,14 +1,16 @@
 """The ``oneshot`` command: one subcommand per capability, each a thin module in ``scripts/``.
 
 A subcommand module defines ``add_parser(subparsers)``, which registers its arguments and sets
-``func`` to a callable taking the parsed namespace. Heavy imports stay inside that callable so that
-``oneshot --help`` is instant.
+``func`` to a callable taking the parsed namespace. A run's options are generated from its settings
+dataclass (``scripts.settings``), so building the parser imports the modules that define them (JAX
+among them); the work's own imports stay inside ``func``.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import signal
 import sys
 import threading
@@ -52,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     # memory, temporary files are removed); only SIGKILL leaves no chance to
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _terminate)
+    # Headless rendering unless the user chose otherwise: set before the parser's imports, since
+    # mujoco picks its OpenGL backend once, when it is first imported
+    os.environ.setdefault("MUJOCO_GL", "egl")
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -3,6 +3,37 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+
+from oneshot.extractor import ExtractorConfig
+from scripts import settings
+
+
+@dataclasses.dataclass(frozen=True)
+class FeaturesConfig:
+    """The extractor F that ``oneshot features`` runs (the fields of ``ExtractorConfig`` it offers).
+
+    Attributes:
+      model: registry name (dinov2-s14, dino-vits8) or a path to an ONNX image model.
+      pool: 0: the CLS token (the paper); G: patch tokens mean-pooled onto a GxG grid.
+      relative: with --pool G >= 2: every cell minus the image's mean patch token.
+      input_size: input side in pixels for a model by path (none: the registry's or the graph's).
+      output_name: graph output to read for a model by path (none: the registry's or the first).
+      batch_size: images per onnxruntime call.
+      threads: onnxruntime threads (0: all cores).
+    """
+
+    model: str = dataclasses.field(default=ExtractorConfig.model,
+                                   metadata={"flag": "--extractor", "metavar": "NAME|PATH"})
+    pool: int = dataclasses.field(default=ExtractorConfig.pool, metadata={"metavar": "G"})
+    relative: bool = ExtractorConfig.relative
+    input_size: int | None = dataclasses.field(default=ExtractorConfig.input_size, metadata={"metavar": "S"})
+    output_name: str | None = dataclasses.field(default=ExtractorConfig.output_name, metadata={"metavar": "NAME"})
+    batch_size: int = ExtractorConfig.batch_size
+    threads: int = ExtractorConfig.threads
+
+    def extractor_config(self) -> ExtractorConfig:
+        return ExtractorConfig(**dataclasses.asdict(self))
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -15,25 +46,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         ),
     )
     p.add_argument("images", nargs="*", metavar="IMAGE", help="image files (anything cv2.imread reads)")
-    p.add_argument(
-        "--extractor", default="dinov2-s14", metavar="NAME|PATH",
-        help="registry name (dinov2-s14, dino-vits8) or a path to an ONNX image model (default dinov2-s14)",
-    )
-    p.add_argument("--pool", type=int, default=0, metavar="G",
-                   help="0: the CLS token (the paper); G: patch tokens mean-pooled onto a GxG grid")
-    p.add_argument("--relative", action="store_true",
-                   help="with --pool G >= 2: every cell minus the image's mean patch token")
-    p.add_argument("--input-size", type=int, default=None, metavar="S", help="input side in pixels for a model by path")
-    p.add_argument("--output-name", default=None, metavar="NAME", help="graph output to read for a model by path")
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: all cores)")
-    p.add_argument("--out", default=None, metavar="F.npz", help="save features here instead of printing them")
-    p.add_argument("--no-cache", action="store_true", help="do not read or write the on-disk feature cache")
-    p.add_argument("--models", action="store_true", help="list the named extractors and exit")
+    settings.add_config(p, FeaturesConfig)
+    settings.add_fields(p, FeaturesConfig)
+    p.add_argument("--out", default=None, metavar="F.npz",
+                   help="save features here instead of printing them (default: none, print them)")
+    p.add_argument("--no-cache", action="store_true",
+                   help="do not read or write the on-disk feature cache (default: off, use the cache)")
+    p.add_argument("--models", action="store_true", help="list the named extractors and exit (default: off)")
     p.add_argument("--download", default=None, metavar="NAME",
-                   help="fetch a named model's published weights into the cache (needs internet), then exit")
-    p.add_argument("--url", default=None, help="with --download: fetch from this address instead of the registry's")
-    p.add_argument("--sha256", default=None, help="with --download: the expected SHA-256 of the file")
+                   help="fetch a named model's published weights into the cache (needs internet), then exit "
+                        "(default: none)")
+    p.add_argument("--url", default=None,
+                   help="with --download: fetch from this address (default: none, the registry's)")
+    p.add_argument("--sha256", default=None,
+                   help="with --download: the expected SHA-256 of the file (default: none, the registry's)")
     p.set_defaults(func=run)
     return p
 
@@ -44,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from oneshot.errors import InputError
-    from oneshot.extractor import REGISTRY, ExtractorConfig, check_image, download, load_extractor, registry_table
+    from oneshot.extractor import REGISTRY, check_image, download, load_extractor, registry_table
     from oneshot.features_cache import FeatureCache
     from oneshot.io import write_npz
     from oneshot.paths import cache_dir
@@ -66,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
             print(spec.notes)
         return 0
     if not args.images:
-        raise InputError("features: give at least one IMAGE file (or --models / --download NAME)")
+        raise InputError("give at least one IMAGE file (or --models / --download NAME)")
     if args.out:
         from oneshot.io import check_output_file
 
@@ -84,25 +110,22 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"{path}: not an image OpenCV can read; expected a PNG/JPEG colour image")
         images.append(check_image(image, str(path)))  # its size, before the model loads
 
-    config = ExtractorConfig(
-        model=args.extractor, pool=args.pool, relative=args.relative, input_size=args.input_size, output_name=args.output_name,
-        batch_size=args.batch_size, threads=args.threads,
-    )
-    extractor = load_extractor(config)
+    cfg = settings.from_args(FeaturesConfig, args)
+    extractor = load_extractor(cfg.extractor_config())
     cache = None if args.no_cache else FeatureCache(cache_dir("features"))
     features = extractor(images, cache=cache)
     finite = np.all(np.isfinite(features.reshape(len(images), -1)), axis=1)
     if not finite.all():
         bad = [name for name, ok in zip(args.images, finite) if not ok]
         more = f" (and {len(bad) - 1} more image(s))" if len(bad) > 1 else ""
-        raise InputError(f"{bad[0]}: the extractor {args.extractor} gives non-finite features (NaN or inf) for "
+        raise InputError(f"{bad[0]}: the extractor {cfg.model} gives non-finite features (NaN or inf) for "
                          f"this image{more}; expected finite numbers, nothing written")
 
     if args.out:
         write_npz(args.out, features=features, paths=np.array([str(p) for p in args.images]),
-                  extractor=np.array(extractor.identity), pool=np.array(args.pool),
-                  relative=np.array(args.relative))
-        head = f"pool {args.pool}{' relative' if args.relative else ''}" if args.pool else "CLS token"
+                  extractor=np.array(extractor.identity), pool=np.array(cfg.pool),
+                  relative=np.array(cfg.relative))
+        head = f"pool {cfg.pool}{' relative' if cfg.relative else ''}" if cfg.pool else "CLS token"
         print(f"{args.out}: features {features.shape} from {extractor.config.model} ({head})")
     else:
         np.set_printoptions(precision=4, suppress=True, linewidth=120)

@@ -3,6 +3,52 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import inspect
+
+from eval.play import PlaySpec, run_live
+from scripts import settings
+from train.dataset import DatasetConfig
+
+LIVE_SECONDS = inspect.signature(run_live).parameters["seconds"].default
+"""How long a live session lasts when ``--seconds`` is not given [s] (``eval.play.run_live``'s)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PlayConfig:
+    """The settings of ``oneshot play``: the session's source, its sizes and the dataset of G.
+
+    Attributes:
+      sim: scripted session in simulation (headless); give it or --camera.
+      camera: webcam index, video file or folder of images (a real set-up); none: --sim.
+      robot: yarp://HOST:PORT (iCubSim or an iCub) or 'sim' (MuJoCo).
+      audio: whistles from 'mic', 'mic:DEVICE' or a WAV file (real set-up).
+      pairs: pairs taught in the simulated session.
+      use_poses: new poses shown in USE (simulated session).
+      extractor: F: the ONNX DINOv2 (dino) or 'pixels', a downsampled image (fast smoke runs).
+      seed: seeds the latents shown, the new poses and the condition.
+      dataset_step_mm: grid step of the natural-pose dataset G is trained on [mm].
+      dataset_samples: poses in that dataset.
+    """
+
+    sim: bool = False
+    camera: str | None = dataclasses.field(default=None, metadata={"metavar": "SOURCE"})
+    robot: str = dataclasses.field(default="sim", metadata={"metavar": "yarp://HOST:PORT|sim"})
+    audio: str = dataclasses.field(default="mic", metadata={"metavar": "mic|mic:DEVICE|FILE.wav"})
+    seconds: float | None = dataclasses.field(default=None, metadata={"help": (
+        f"end the session after this long [s] (none: {PlaySpec.seconds:g} simulated, {LIVE_SECONDS:g} live)")})
+    pairs: int = PlaySpec.pairs
+    use_poses: int = PlaySpec.use_poses
+    extractor: str = dataclasses.field(default="dino", metadata={"choices": ("dino", "pixels")})
+    seed: int = PlaySpec.seed
+    dataset_step_mm: float = DatasetConfig.step_mm
+    dataset_samples: int = DatasetConfig.samples
+
+    @classmethod
+    def quick(cls) -> "PlayConfig":
+        """The quick dataset and its VAE (a fast first run)."""
+        data = DatasetConfig.quick()
+        return cls(dataset_step_mm=data.step_mm, dataset_samples=data.samples)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -11,61 +57,57 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Run the live blackboard system. --sim plays a scripted headless session against the "
                     "simulated examiner (ACQUIRE N pairs, long whistle, USE on new poses) and writes a log, "
                     "an animated GIF and the memory; --camera/--robot drive a real set-up.")
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--sim", action="store_true", help="scripted session in simulation (headless)")
-    src.add_argument("--camera", help="webcam index, video file or folder of images")
-    p.add_argument("--robot", default="sim", help="yarp://HOST:PORT (iCubSim or an iCub) or 'sim' (MuJoCo; default)")
-    p.add_argument("--audio", default="mic", help="whistles from 'mic', 'mic:DEVICE' or a WAV file (real set-up)")
-    p.add_argument("--seconds", type=float, default=None, help="end the session after this long (default: sim 120, live 600)")
-    p.add_argument("--pairs", type=int, default=5, help="pairs taught in the simulated session (default 5)")
-    p.add_argument("--use-poses", type=int, default=4, help="new poses shown in USE (simulated; default 4)")
-    p.add_argument("--extractor", default="dino", choices=["dino", "pixels"],
-                   help="F: the ONNX DINOv2 (default) or 'pixels', a downsampled image (fast smoke runs)")
-    p.add_argument("--quick", action="store_true", help="the coarse dataset and VAE (fast first run)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="runs/play", help="output folder (default runs/play)")
+    settings.add_quick(p, "the coarse dataset and its VAE (fast first run)")
+    settings.add_config(p, PlayConfig)
+    settings.add_fields(p, PlayConfig)
+    p.add_argument("--out", default="runs/play", help="output folder (default: %(default)s)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import os
 
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless unless the user chose otherwise
 
     from eval.game import ensure_dataset, ensure_generator
-    from eval.play import OUTPUT_FILES, PlaySpec, pixel_features, run_live, run_sim
+    from eval.play import OUTPUT_FILES, pixel_features, run_sim
     from oneshot.errors import InputError
     from oneshot.io import check_output_dir
+    from oneshot.provenance import stamp
 
-    if not 1 <= args.pairs <= 1000:
-        raise InputError(f"--pairs {args.pairs}: expected 1..1000")
-    if args.seconds is not None and not args.seconds > 0:
-        raise InputError(f"--seconds {args.seconds}: expected > 0")
-    if not args.sim and args.robot != "sim" and not args.robot.startswith("yarp://"):
-        raise InputError(f"--robot {args.robot!r}: expected yarp://HOST:PORT or 'sim'")
+    cfg = settings.from_args(PlayConfig, args)
+    if cfg.sim == (cfg.camera is not None):
+        raise InputError("give one of --sim (a scripted simulated session) or --camera SOURCE (a real set-up)")
+    if not 1 <= cfg.pairs <= 1000:
+        raise InputError(f"--pairs {cfg.pairs}: expected 1..1000")
+    if cfg.seconds is not None and not cfg.seconds > 0:
+        raise InputError(f"--seconds {cfg.seconds}: expected > 0")
+    if not cfg.sim and cfg.robot != "sim" and not cfg.robot.startswith("yarp://"):
+        raise InputError(f"--robot {cfg.robot!r}: expected yarp://HOST:PORT or 'sim'")
     out = check_output_dir(args.out, "--out", OUTPUT_FILES)
     spec = None
-    if args.sim:  # the memory is sized to the pairs asked for (PlaySpec refuses less)
-        spec = PlaySpec(pairs=args.pairs, use_poses=args.use_poses, seed=args.seed, seconds=args.seconds or 120.0)
+    if cfg.sim:  # the memory is sized to the pairs asked for (PlaySpec refuses less)
+        spec = PlaySpec(pairs=cfg.pairs, use_poses=cfg.use_poses, seed=cfg.seed,
+                        seconds=cfg.seconds or PlaySpec.seconds)
     if (out / "memory.npz").is_file():
         print(f"play: {out / 'memory.npz'} from an earlier session will be kept (moved to memory.N.npz)")
-    step, samples = (30.0, 6000) if args.quick else (10.0, 60_000)
-    dataset, _ = ensure_dataset(progress=False, step_mm=step, samples=samples)
+    dataset, _ = ensure_dataset(progress=False, step_mm=cfg.dataset_step_mm, samples=cfg.dataset_samples)
     generator, _ = ensure_generator(dataset, progress=False)
-    extractor = pixel_features if args.extractor == "pixels" else None
+    extractor = pixel_features if cfg.extractor == "pixels" else None
     if spec is not None:
         summary = run_sim(spec, out, generator, extractor)
     else:
-        if args.robot == "sim":
+        if cfg.robot == "sim":
             from robots.icub.sim import SimICub
 
             robot = SimICub()
         else:
             from robots.icub.yarp import ICubSim
 
-            robot = ICubSim(args.robot)
-        summary = run_live(args.camera, robot, generator, out, audio=args.audio, extractor=extractor,
-                           seconds=args.seconds or 600.0, seed=args.seed)
+            robot = ICubSim(cfg.robot)
+        summary = run_live(cfg.camera, robot, generator, out, audio=cfg.audio, extractor=extractor,
+                           seconds=cfg.seconds or LIVE_SECONDS, seed=cfg.seed)
+    stamp(out / "summary.json", cfg)
     refused = f", {summary['refused']} whistles refused" if summary.get("refused") else ""
     print(f"play: wrote {out} ({summary['pairs']} pairs{refused}, {summary['answers']} answers)")
     if summary.get("previous_memory"):

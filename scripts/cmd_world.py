@@ -3,6 +3,31 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+
+from robots.examiner.imitate import MODES, ImitationConfig
+from scripts import settings
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactSheetConfig:
+    """The sheet ``oneshot world`` draws.
+
+    Attributes:
+      poses: number of poses (rows), 1..64.
+      conditions: number of conditions (columns), 1..8.
+      split: the condition split.
+      seed: seeds the poses and the conditions.
+      mode: how the examiner copies.
+      noise: examiner imprecision, the standard deviation of each joint [deg], 0..45.
+    """
+
+    poses: int = 6
+    conditions: int = 3
+    split: str = dataclasses.field(default="train", metadata={"choices": ("train", "test")})
+    seed: int = 0
+    mode: str = dataclasses.field(default=ImitationConfig.mode, metadata={"choices": MODES})
+    noise: float = ImitationConfig.noise_deg
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -10,14 +35,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "world", help="contact sheet: robot poses and the simulated examiner copying them",
         description="Render the robot's poses (from behind) next to what its left eye sees of the "
                     "simulated examiner copying them, under several random conditions.")
-    p.add_argument("--poses", type=int, default=6, help="number of poses (rows; default 6)")
-    p.add_argument("--conditions", type=int, default=3, help="number of conditions (columns; default 3)")
-    p.add_argument("--split", default="train", choices=["train", "test"], help="condition split")
-    p.add_argument("--seed", type=int, default=0, help="seed of the poses and conditions")
-    p.add_argument("--mode", default="mirror", choices=["mirror", "anatomical"],
-                   help="how the examiner copies (default mirror)")
-    p.add_argument("--noise", type=float, default=None, help="examiner imprecision [deg] (default 3)")
-    p.add_argument("--out", default="runs/world", help="output folder (default runs/world)")
+    settings.add_config(p, ContactSheetConfig)
+    settings.add_fields(p, ContactSheetConfig)
+    p.add_argument("--out", default="runs/world", help="output folder (default: %(default)s)")
     p.set_defaults(func=run)
 
 
@@ -28,29 +48,30 @@ def run(args: argparse.Namespace) -> int:
 
     from oneshot import io
     from oneshot.errors import InputError
+    from oneshot.provenance import run_info
     from robots.examiner.conditions import sample_conditions
-    from robots.examiner.imitate import DEFAULT_NOISE_DEG, ImitationConfig
     from robots.scene import World, WorldConfig, contact_sheet, demo_poses
 
-    if not 1 <= args.poses <= 64:
-        raise InputError(f"--poses {args.poses}: expected 1..64")
-    if not 1 <= args.conditions <= 8:
-        raise InputError(f"--conditions {args.conditions}: expected 1..8")
-    noise = DEFAULT_NOISE_DEG if args.noise is None else args.noise
-    if not 0 <= noise <= 45:
-        raise InputError(f"--noise {noise}: expected 0..45 degrees")
+    cfg = settings.from_args(ContactSheetConfig, args)
+    if not 1 <= cfg.poses <= 64:
+        raise InputError(f"--poses {cfg.poses}: expected 1..64")
+    if not 1 <= cfg.conditions <= 8:
+        raise InputError(f"--conditions {cfg.conditions}: expected 1..8")
+    if not 0 <= cfg.noise <= 45:
+        raise InputError(f"--noise {cfg.noise}: expected 0..45 degrees")
     out = io.check_output_dir(args.out, "--out", ("contact_sheet.png", "contact_sheet.json"))
-    poses = demo_poses(args.poses, args.seed)
-    conditions = sample_conditions(args.split, args.conditions, args.seed)
-    config = WorldConfig(imitation=ImitationConfig(mode=args.mode, noise_deg=noise))
+    poses = demo_poses(cfg.poses, cfg.seed)
+    conditions = sample_conditions(cfg.split, cfg.conditions, cfg.seed)
+    config = WorldConfig(imitation=ImitationConfig(mode=cfg.mode, noise_deg=cfg.noise))
     with World(config) as world:
         sheet = contact_sheet(world, poses, conditions)
     png = io.write_png(out / "contact_sheet.png", sheet)
     meta = io.write_json(out / "contact_sheet.json", {
         "poses_deg": poses, "conditions": [c.to_dict() for c in conditions],
-        "mode": args.mode, "noise_deg": noise, "seed": args.seed, "split": args.split,
+        "mode": cfg.mode, "noise_deg": cfg.noise, "seed": cfg.seed, "split": cfg.split,
         "columns": ["robot from behind"] + [f"left eye, condition {j}" for j in range(len(conditions))],
+        "run": run_info(cfg),
     })
     print(f"wrote {png} ({sheet.shape[1]}x{sheet.shape[0]}: {len(poses)} poses x "
-          f"{len(conditions)} {args.split} conditions, {args.mode} copy, noise {noise:g} deg) and {meta}")
+          f"{len(conditions)} {cfg.split} conditions, {cfg.mode} copy, noise {cfg.noise:g} deg) and {meta}")
     return 0

@@ -259,7 +259,7 @@ def add_fields(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = ())
             metavar = f.metadata.get("metavar", "N" if shape[0] in (int, float) else "V")
             kwargs.update(nargs="+", metavar=(metavar, metavar) if isinstance(metavar, str) else tuple(metavar))
         elif "metavar" in f.metadata or "choices" not in f.metadata:
-            kwargs["metavar"] = f.metadata.get("metavar", {int: "N", float: "X"}.get(inner, "S"))
+            kwargs["metavar"] = f.metadata.get("metavar", {int: "N", float: "X"}.get(inner, f.name.upper()))
         if "choices" in f.metadata:
             kwargs["choices"] = tuple(f.metadata["choices"])
         parser.add_argument(name, action=_Setting, **kwargs)
