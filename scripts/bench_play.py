@@ -26,8 +26,10 @@ def main(argv=None) -> int:
     from eval.game import ensure_dataset, ensure_generator
     from eval.play import PlaySpec, pixel_features, run_sim
     from oneshot.io import write_json
+    from train.dataset import DatasetConfig
 
-    path, _ = ensure_dataset(progress=False, step_mm=30.0, samples=6000)
+    quick = DatasetConfig.quick()
+    path, _ = ensure_dataset(progress=False, step_mm=quick.step_mm, samples=quick.samples)
     g, _ = ensure_generator(path, progress=False)
     spec = PlaySpec(pairs=args.pairs, use_poses=args.use_poses, hold_s=1.5, seconds=90, gif_fps=0.0)
     results = {}

@@ -68,16 +68,16 @@ def _tuple_shape(tp) -> tuple[Any, int | None] | None:
 
 
 _NAMES = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+_PLURALS = {bool: "true/false values", int: "integers", float: "numbers", str: "strings"}
 
 
 def type_name(tp) -> str:
+    """What a JSON value of type ``tp`` must be, in words ("a list of 2 numbers or null")."""
     inner, none = _optional(tp)
     shape = _tuple_shape(inner)
     if shape:
         elem, n = shape
-        name = f"a list of {n or 'any number of'} {_NAMES.get(elem, str(elem)).split(' ', 1)[-1]}s"
-        name = name.replace("numbers", "values").replace("any number of", "") if elem is float else name
-        name = re.sub(" +", " ", name)
+        name = f"a list of {f'{n} ' if n else ''}{_PLURALS.get(elem, type_name(elem))}"
     else:
         name = _NAMES.get(inner, getattr(inner, "__name__", str(inner)))
     return f"{name} or null" if none else name

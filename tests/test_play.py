@@ -19,8 +19,10 @@ from helpers import linear_g as _linear_g, wait_until as _wait
 @pytest.fixture(scope="module")
 def generator():
     from eval.game import ensure_dataset, ensure_generator
+    from train.dataset import DatasetConfig
 
-    path, _ = ensure_dataset(progress=False, step_mm=30.0, samples=6000)
+    quick = DatasetConfig.quick()
+    path, _ = ensure_dataset(progress=False, step_mm=quick.step_mm, samples=quick.samples)
     g, _ = ensure_generator(path, progress=False)
     return g
 
