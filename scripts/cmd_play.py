@@ -107,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
             robot = ICubSim(cfg.robot)
         summary = run_live(cfg.camera, robot, generator, out, audio=cfg.audio, extractor=extractor,
                            seconds=cfg.seconds or LIVE_SECONDS, seed=cfg.seed)
-    stamp(out / "summary.json", cfg)
+    if (out / "summary.json").is_file():  # the session's summary: its settings beside the provenance
+        stamp(out / "summary.json", cfg)
     refused = f", {summary['refused']} whistles refused" if summary.get("refused") else ""
     print(f"play: wrote {out} ({summary['pairs']} pairs{refused}, {summary['answers']} answers)")
     if summary.get("previous_memory"):
