@@ -28,6 +28,7 @@ from jax.flatten_util import ravel_pytree
 
 from oneshot import vae
 from oneshot.errors import InputError
+from oneshot.provenance import run_info
 from robots.icub import constants as C
 from train.dataset import KIND_NAMES  # noqa: F401 (re-exported)
 from train.poses import PoseDataset, load_pose_dataset, split_dataset
@@ -62,7 +63,7 @@ class TrainConfig:
 
     epochs: int = 10
     batch_size: int = 32
-    learning_rate: float = 0.005
+    learning_rate: float = dataclasses.field(default=0.005, metadata={"flag": "--lr"})
     recon_weight: float = 100.0
     kl_weight: float = 1.0
     constraint_weight: float = 10.0
@@ -480,6 +481,7 @@ def _run_metrics(res: TrainResult, n_train: int, test_ds: PoseDataset) -> dict[s
         **evaluate(res.cfg, res.tcfg, res.params, test_ds, seed=res.tcfg.seed),
         "history": {k: v.tolist() for k, v in res.history.items()},
         "device": jax.devices()[0].device_kind,
+        "run": run_info(res.tcfg, res.cfg),
     }
 
 
