@@ -57,6 +57,11 @@ def main(argv: list[str] | None = None) -> int:
     # Headless rendering unless the user chose otherwise: set before the parser's imports, since
     # mujoco picks its OpenGL backend once, when it is first imported
     os.environ.setdefault("MUJOCO_GL", "egl")
+    # compiled programs persist between runs (ONESHOT_COMPILATION_CACHE=0 turns it off); switched on
+    # before any JAX computation, which is when JAX reads the setting
+    from oneshot import compilation
+
+    compilation.enable()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
