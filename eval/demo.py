@@ -24,6 +24,7 @@ from eval import trials
 from eval.game import PoolSpec, build_pools, ensure_dataset, ensure_generator, pool_cache_key
 from eval.metrics import OPERATIONAL_NMAE, mean_ci
 from oneshot import io
+from oneshot.compilation import CompileCounter
 from oneshot.paths import build_lock, cache_dir
 from oneshot.provenance import run_info
 from train.dataset import DatasetConfig
@@ -142,13 +143,17 @@ def run(out_dir: str | Path = "runs/demo", cfg: DemoConfig = DemoConfig(), progr
     generator, extractor = _models(cfg, progress, timings, log)
     (train_pools, test_pools, images) = _pools(cfg, extractor, generator, progress, timings, log)
     t = time.perf_counter()
-    head, name, scores = choose_default(train_pools, cfg, generator)
-    default_cfg = trials.candidate_configs(test_pools[head].features.shape[-1])[name]
-    log(f"default chosen on training conditions: {head} keys, {name}")
-    results, counts = _held_out_games(cfg, test_pools, head, default_cfg, generator)
+    with CompileCounter() as compiles:
+        head, name, scores = choose_default(train_pools, cfg, generator)
+        default_cfg = trials.candidate_configs(test_pools[head].features.shape[-1])[name]
+        log(f"default chosen on training conditions: {head} keys, {name}")
+        results, counts = _held_out_games(cfg, test_pools, head, default_cfg, generator)
     timings["memory_games_s"] = time.perf_counter() - t
+    timings["memory_games_compilations"] = {"requested": compiles.requested, "compiled": compiles.compiled,
+                                            "cache_hits": compiles.cache_hits, "seconds": compiles.seconds}
     log(f"games: {timings['memory_games_s']:.1f} s (selection on training conditions, then "
-        f"{cfg.test_games} held-out games x {len(counts)} pair counts x 8 methods, compiles included)")
+        f"{cfg.test_games} held-out games x {len(counts)} pair counts x 8 methods; "
+        f"{compiles.describe()})")
     levels = test_pools["cls"].levels
     summary = _summary(results, counts, levels)
     _print_table(summary, counts[-1], levels, log)

@@ -74,3 +74,49 @@ def enable(folder: str | os.PathLike | None = None) -> Path | None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return folder
+
+
+class CompileCounter:
+    """Counts the XLA compilations inside a ``with`` block (JAX's monitoring events): how many
+    programs were asked for, how many came from the persistent cache, and the seconds spent.
+
+    ``compiled`` is ``requested - cache_hits``: the programs XLA really compiled.
+    """
+
+    _BACKEND = "/jax/core/compile/backend_compile_duration"
+    _HIT = "/jax/compilation_cache/cache_hits"
+
+    def __init__(self):
+        self.requested = 0
+        self.cache_hits = 0
+        self.seconds = 0.0
+
+    @property
+    def compiled(self) -> int:
+        return self.requested - self.cache_hits
+
+    def _duration(self, event: str, seconds: float, **kwargs) -> None:
+        if event == self._BACKEND:
+            self.requested += 1
+            self.seconds += seconds
+
+    def _event(self, event: str, **kwargs) -> None:
+        if event == self._HIT:
+            self.cache_hits += 1
+
+    def __enter__(self) -> "CompileCounter":
+        import jax
+
+        jax.monitoring.register_event_duration_secs_listener(self._duration)
+        jax.monitoring.register_event_listener(self._event)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import jax
+
+        jax.monitoring.unregister_event_duration_listener(self._duration)
+        jax.monitoring.unregister_event_listener(self._event)
+
+    def describe(self) -> str:
+        return (f"{self.requested} programs ({self.compiled} compiled, {self.cache_hits} from the "
+                f"persistent cache; {self.seconds:.1f} s)")

@@ -19,7 +19,10 @@ from oneshot import compilation
 events = []
 jax.monitoring.register_event_listener(lambda name, **kw: events.append(name))
 folder = compilation.enable(sys.argv[1] if len(sys.argv) > 1 else None)
-y = jax.jit(lambda x: jnp.sin(x) @ x.T + 3.0)(jnp.ones((8, 8)))
+x = jnp.ones((8, 8))
+with compilation.CompileCounter() as counter:
+    y = jax.jit(lambda x: jnp.sin(x) @ x.T + 3.0)(x)
+print("COUNTER", counter.requested, counter.compiled, counter.cache_hits)
 print("RESULT", float(y.sum()), sum(e.endswith("cache_hits") for e in events),
       sum(e.endswith("cache_misses") for e in events), folder)
 """
@@ -34,20 +37,23 @@ def _probe(tmp_path: Path, *args: str, env: dict | None = None) -> tuple[float, 
     assert r.returncode == 0, r.stderr[-2000:]
     line = next(x for x in r.stdout.splitlines() if x.startswith("RESULT"))
     _, value, hits, misses, folder = line.split(maxsplit=4)
-    return float(value), int(hits), int(misses), folder, r.stderr
+    counter = next(x for x in r.stdout.splitlines() if x.startswith("COUNTER")).split()[1:]
+    return float(value), int(hits), int(misses), folder, r.stderr, tuple(int(c) for c in counter)
 
 
 def test_second_process_hits_and_a_corrupt_entry_is_a_warning(tmp_path):
     folder = tmp_path / "cache"
-    value, hits, misses, _, _ = _probe(tmp_path, str(folder))
+    value, hits, misses, _, _, counted = _probe(tmp_path, str(folder))
     assert hits == 0 and misses >= 1
+    assert counted == (1, 1, 0)  # the one jitted function inside the counter: compiled
     entries = sorted(p for p in folder.iterdir() if p.is_file())
     assert entries  # every executable is written, however small
-    again, hits2, misses2, _, _ = _probe(tmp_path, str(folder))
+    again, hits2, misses2, _, _, counted = _probe(tmp_path, str(folder))
     assert again == value and hits2 == misses and misses2 == 0
+    assert counted == (1, 0, 1)  # ... and loaded from the cache the second time
     for p in entries:  # corrupt or foreign entries: the same names, other bytes
         p.write_bytes(b"not an executable")
-    third, hits3, misses3, _, err = _probe(tmp_path, str(folder))
+    third, hits3, misses3, _, err, _ = _probe(tmp_path, str(folder))
     assert third == value and hits3 == 0 and misses3 == misses
     assert "persistent compilation cache" in err.lower()
 
