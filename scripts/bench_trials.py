@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -40,6 +41,32 @@ def synthetic_pool(n_poses: int, n_conditions: int = 4, key_dim: int = 384, seed
     return trials.FeaturePool(feats.astype(np.float32), latents, poses), generator
 
 
+def learning_curve_compiles(pool, generator, args) -> list[dict]:
+    """Compile time of ``trials.evaluate`` over 1 pair count and over 10, each from empty caches
+    (``jax.clear_caches``), with the programs counted: the ratio is compile(10 counts) / compile(1)."""
+    from oneshot.compilation import CompileCounter
+
+    games = trials.draw_games(pool, args.curve_games, args.pairs, args.tests, seed=3)
+    methods = {"paper": trials.memory_method(trials.paper_config()), **trials.baseline_methods()}
+    methods["mlp"] = trials.mlp_method(steps=50)  # its compile, not 300 steps of running, is measured
+    counts = sorted({max(1, round(args.pairs * f)) for f in np.linspace(0.1, 1.0, 10)})
+    rows = []
+    for what, cs in (("1 count", [args.pairs]), (f"{len(counts)} counts", counts)):
+        jax.clear_caches()
+        with CompileCounter() as c:
+            t0 = time.perf_counter()
+            trials.evaluate(games, methods, cs, generator, taught=False)
+            first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        trials.evaluate(games, methods, cs, generator, taught=False)
+        run = time.perf_counter() - t0
+        rows.append({"what": what, "counts": cs, "methods": len(methods), "programs_compiled": c.compiled,
+                     "compile_s": c.seconds, "first_call_s": first, "run_s": run})
+    for r in rows:
+        r["ratio"] = r["compile_s"] / rows[0]["compile_s"]
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--games", default="1,10,100,1000,10000")
@@ -47,6 +74,7 @@ def main(argv=None) -> int:
     ap.add_argument("--tests", type=int, default=20)
     ap.add_argument("--loop-games", type=int, default=50)
     ap.add_argument("--batch-games", type=int, default=2000, help="games per jitted call")
+    ap.add_argument("--curve-games", type=int, default=100, help="games of the learning-curve compile rows")
     ap.add_argument("--out", default="runs/bench/trials.json")
     args = ap.parse_args(argv)
     games_list = [int(g) for g in args.games.split(",")]
@@ -93,7 +121,12 @@ def main(argv=None) -> int:
           f"{machine()['device']}")
     print_table(rows, ["method", "games", "compile_s", "run_s", "games_per_s", "ratio"])
     print(f"max |NMAE(vectorised) - NMAE(loops)| over {args.loop_games} games: {diff:.2e}")
+    curve = learning_curve_compiles(pool, generator, args)
+    print(f"\nlearning curves: compilation of {args.curve_games} games x {args.pairs} pairs, one count against "
+          f"{len(curve[1]['counts'])} counts (one program per method: the count is traced data)")
+    print_table(curve, ["what", "methods", "programs_compiled", "compile_s", "run_s", "ratio"])
     io.write_json(args.out, {"benchmark": "trials", "machine": machine(), "rows": rows,
+                             "learning_curve_rows": curve,
                              "pairs": args.pairs, "tests": args.tests, "max_abs_diff": diff})
     print(f"wrote {args.out}")
     return 0
