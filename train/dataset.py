@@ -173,12 +173,28 @@ def solve_reachable(config: DatasetConfig, side: str, progress: bool = True) -> 
 
 
 def build(config: DatasetConfig, progress: bool = True) -> dict:
-    """Build the dataset in memory: the arrays of the .npz file (see ``save``)."""
+    """Build the dataset in memory: the arrays of the .npz file (see ``save``).
+
+    Stages: the reachable set of each arm (IK over the grid, poses touching the body removed); the
+    samples of the four kinds drawn from those sets (arm-arm contacts drawn again); the arrays."""
     from robots.icub.collision import CollisionChecker
 
     config.validate()
     t0 = time.perf_counter()
     checker = CollisionChecker() if config.collision_filter else None
+    reach, counts = _reachable_sets(config, checker, progress)
+    kinds, right, left, redrawn = _draw_samples(config, reach, checker)
+    joints = np.concatenate([right[:, :5], left[:, :5]], axis=1)
+    points = np.asarray(pose_points(joints), np.float64)
+    meta = {"config": config.to_json(), "counts": counts, "redrawn_arm_arm_collisions": redrawn,
+            "format_version": FORMAT_VERSION, "build_seconds": time.perf_counter() - t0,
+            "run": run_info(config)}
+    return _sample_arrays(config, joints, kinds, points, meta) | _reach_arrays(reach)
+
+
+def _reachable_sets(config: DatasetConfig, checker, progress: bool) -> tuple[dict, dict]:
+    """Per arm: the IK solutions kept (``solve_reachable``) less those touching the torso or head,
+    and the counts of each filter; InputError if an arm keeps none."""
     reach, counts = {}, {}
     for side in C.SIDES:
         r = solve_reachable(config, side, progress)
@@ -193,25 +209,19 @@ def build(config: DatasetConfig, progress: bool = True) -> dict:
     for side in C.SIDES:
         if counts[side]["reachable"] == 0:
             raise InputError(f"no reachable target for the {side} arm: the grid misses the arm's workspace")
+    return reach, counts
 
+
+def _draw_samples(config: DatasetConfig, reach: dict, checker) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """(kinds (N,) int8, right (N, 7), left (N, 7) [deg], redraws per kind): a kind per sample, then
+    its poses; samples whose arms touch are drawn again, up to 100 times (RuntimeError beyond)."""
     rng = np.random.default_rng(config.seed)
     kinds = rng.integers(0, len(KIND_NAMES), size=config.samples).astype(np.int8)
     right = np.broadcast_to(C.IDLE_DEG, (config.samples, 7)).copy()
     left = right.copy()
     redrawn = {k: 0 for k in KIND_NAMES}
-
-    def draw(rows: np.ndarray) -> None:
-        k = kinds[rows]
-        ri = rng.integers(0, len(reach["right"]["q7"]), size=len(rows))
-        li = rng.integers(0, len(reach["left"]["q7"]), size=len(rows))
-        r_pose, l_pose = reach["right"]["q7"][ri], reach["left"]["q7"][li]
-        right[rows] = np.where((k == 1)[:, None] | (k == 3)[:, None], r_pose, C.IDLE_DEG)
-        right[rows] = np.where((k == 2)[:, None], r_pose, right[rows])
-        left[rows] = np.where((k == 0)[:, None] | (k == 3)[:, None], l_pose, C.IDLE_DEG)
-        left[rows] = np.where((k == 2)[:, None], r_pose, left[rows])  # symmetric: equal angles
-
     rows = np.arange(config.samples)
-    draw(rows)
+    _draw_poses(rng, reach, kinds, rows, right, left)
     for _ in range(100):
         if checker is None or not len(rows):
             break
@@ -220,16 +230,30 @@ def build(config: DatasetConfig, progress: bool = True) -> dict:
         for k in kinds[rows]:
             redrawn[KIND_NAMES[k]] += 1
         if len(rows):
-            draw(rows)
+            _draw_poses(rng, reach, kinds, rows, right, left)
     if checker is not None and len(rows):
         raise RuntimeError(f"{len(rows)} samples still collide after 100 redraws")
+    return kinds, right, left, redrawn
 
-    joints = np.concatenate([right[:, :5], left[:, :5]], axis=1)
-    points = np.asarray(pose_points(joints), np.float64)
-    meta = {"config": config.to_json(), "counts": counts, "redrawn_arm_arm_collisions": redrawn,
-            "format_version": FORMAT_VERSION, "build_seconds": time.perf_counter() - t0,
-            "run": run_info(config)}
-    out = {
+
+def _draw_poses(rng: np.random.Generator, reach: dict, kinds: np.ndarray, rows: np.ndarray, right: np.ndarray,
+                left: np.ndarray) -> None:
+    """Fill ``right[rows]`` and ``left[rows]`` in place: a reachable pose for each moving arm of the
+    rows' kinds (symmetric: the left arm takes the right arm's angles), the idle pose otherwise."""
+    k = kinds[rows]
+    ri = rng.integers(0, len(reach["right"]["q7"]), size=len(rows))
+    li = rng.integers(0, len(reach["left"]["q7"]), size=len(rows))
+    r_pose, l_pose = reach["right"]["q7"][ri], reach["left"]["q7"][li]
+    right[rows] = np.where((k == 1)[:, None] | (k == 3)[:, None], r_pose, C.IDLE_DEG)
+    right[rows] = np.where((k == 2)[:, None], r_pose, right[rows])
+    left[rows] = np.where((k == 0)[:, None] | (k == 3)[:, None], l_pose, C.IDLE_DEG)
+    left[rows] = np.where((k == 2)[:, None], r_pose, left[rows])  # symmetric: equal angles
+
+
+def _sample_arrays(config: DatasetConfig, joints: np.ndarray, kinds: np.ndarray, points: np.ndarray,
+                   meta: dict) -> dict:
+    """The samples' arrays of the file, with the metadata as JSON."""
+    return {
         "joints_deg": joints.astype(np.float32),
         "kind": kinds,
         "kind_names": np.array(KIND_NAMES),
@@ -238,6 +262,11 @@ def build(config: DatasetConfig, progress: bool = True) -> dict:
         "meta_json": np.array(json.dumps(meta)),
         "seed": np.array(config.seed),
     }
+
+
+def _reach_arrays(reach: dict) -> dict:
+    """The reachable sets' arrays of the file: joints, targets, IK errors and arm points per arm."""
+    out = {}
     for side in C.SIDES:
         r = reach[side]
         out[f"reach_{side}_joints_deg"] = r["q7"][:, :5].astype(np.float32)
