@@ -31,323 +31,38 @@ Parts:
    pair i is b_i -> -inf, so the pair with the largest dL/db_i is predicted the most harmful),
    dL/dk_i and dL/dv_i, and the Jacobian of the answered pose with respect to the query; checked
    by removing pairs for real.
+
+This module is the study (its settings, driver and the two learning studies); the libraries it
+uses live beside it and their names are importable from here too: ``eval.differentiable`` (the
+game as a differentiable function, the errors, ``fit``), ``eval.key_space`` (T, its closed form,
+the choice of r) and ``eval.influence`` (per-pair influence, its check, the query Jacobian).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from pathlib import Path
-from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax import Array, lax
 
 from eval import trials
-from eval.metrics import POSE_RANGE_DEG, mean_ci, nmae
-from oneshot import losses
+from eval.differentiable import LOSSES, answer_fn, batch_loss, error_fn, fit, game_loss, on_device, per_game_nmae
+from eval.differentiable import ERRORS, icub_cartesian_error, icub_joint_error  # noqa: F401 (re-exported)
+from eval.influence import influence, query_jacobian  # noqa: F401 (re-exported)
+# ``run`` looks the influence check and the Jacobian sizes up in this module (tests replace them here)
+from eval.influence import influence_check
+from eval.influence import query_jacobian_sizes as _jacobians
+from eval.key_space import nuisance_params, select_rank, within_pose_directions
+from eval.key_space import transform  # noqa: F401 (re-exported)
+from eval.metrics import mean_ci
 from oneshot import memory as M
 from oneshot.errors import InputError
-from oneshot.game import game_arrays, play, recall
 from oneshot.provenance import run_info
-from robots.icub.kinematics import pose_points
-
-LOSSES = ("joint", "cartesian")
-
-
-def icub_joint_error(pose: Array, target: Array, eps: float = 0.01) -> Array:
-    """(...,) NMAE of iCub poses (..., 10) [deg], smooth within ``eps`` degrees of 0."""
-    return losses.joint_error(pose, target, POSE_RANGE_DEG, eps)
-
-
-def _elbow_wrist(pose: Array) -> Array:
-    return pose_points(pose)[..., 1:3, :]  # (..., 2 arms, elbow + wrist, 3)
-
-
-def icub_cartesian_error(pose: Array, target: Array, eps: float = 1e-5) -> Array:
-    """(...,) mean elbow and wrist distance of both arms [mm], through the JAX kinematics."""
-    return losses.point_error(_elbow_wrist, pose, target, eps=eps, unit=1000.0)
-
-
-ERRORS: dict[str, Callable[[Array, Array], Array]] = {"joint": icub_joint_error, "cartesian": icub_cartesian_error}
-
-
-def error_fn(name: str) -> Callable[[Array, Array], Array]:
-    if name not in ERRORS:
-        raise InputError(f"loss must be one of {LOSSES}, got {name!r}")
-    return ERRORS[name]
-
-
-# ---------------------------------------------------------------------------------------------
-# the differentiable game
-
-
-def transform(params: dict, x: Array) -> Array:
-    """T(x) = x + (x A) B^T when ``params`` has "A" and "B" (n, q); x unchanged otherwise."""
-    if "A" not in params:
-        return x
-    return x + (x @ params["A"]) @ params["B"].T
-
-
-def answer_fn(config: M.MemoryConfig) -> Callable:
-    """(params, keys (P, n), values (P, m), queries (..., n), valid (P,) | None) -> latents (..., m).
-
-    ``params`` may hold "log_scale" (log d, or log t for cosine; the config's value otherwise) and
-    "A", "B" (the key transform); ACQUIRE stores the transformed pairs, USE answers."""
-    method = trials.MemoryMethod(config)
-
-    def answer(params: dict, keys: Array, values: Array, queries: Array, valid: Array | None = None) -> Array:
-        return method(transform(params, keys), values, transform(params, queries), valid,
-                      log_scale=params.get("log_scale"))
-
-    return answer
-
-
-def game_loss(answer: Callable, generator: Callable, error: Callable) -> Callable:
-    """(params, pool, cond, teach, test) -> () loss of one game (:func:`oneshot.game.play`)."""
-
-    def loss(params, pool: trials.FeaturePool, cond, teach, test):
-        latent = play(pool.features[cond], pool.latents, teach, test, functools.partial(answer, params))
-        return jnp.mean(error(generator(latent), pool.poses[test][None]))
-
-    return loss
-
-
-def batch_loss(one: Callable) -> Callable:
-    """(params, pool, conds (G,), teach (G, P), test (G, T)) -> () mean of ``one`` over games."""
-
-    def loss(params, pool, cond, teach, test):
-        per = jax.vmap(one, in_axes=(None, None, 0, 0, 0))(params, pool, cond, teach, test)
-        return jnp.mean(per)
-
-    return loss
-
-
-def per_game_nmae(answer: Callable, generator: Callable) -> Callable:
-    """Jittable (params, games) -> (L, G) NMAE per level and game (the metric, not smoothed)."""
-
-    def one(params, pool, cond, teach, test):
-        latent = play(pool.features[cond], pool.latents, teach, test, functools.partial(answer, params))
-        return nmae(generator(latent), pool.poses[test][None]).mean(-1)  # (L,)
-
-    def fn(params, g: trials.Games):
-        per = jax.vmap(one, in_axes=(None, None, 0, 0, 0))(params, g.pool, g.condition, g.teach, g.test)
-        return per.T
-
-    return fn
-
-
-def on_device(games: trials.Games) -> trials.Games:
-    """The games and their pool as device arrays."""
-    return jax.tree.map(jnp.asarray, games)
-
-
-def fit(loss: Callable, params0: dict, draws: trials.Games, steps: int, batch: int,
-        optimizer: optax.GradientTransformation, penalty: Callable | None = None,
-        devices: int | None = None) -> dict:
-    """Adam (or any Optax optimizer) on a game loss, one run per seed, all seeds vmapped under one
-    ``jit`` and the steps in ``lax.scan``.
-
-    Args:
-      loss: the batch loss (see ``batch_loss``).
-      params0: initial params with a leading seed axis S on every leaf.
-      draws: S * steps * batch training games (seed-major) on the training pool, each step's batch
-        disjoint in draw.
-      steps, batch: optimisation steps and games per step.
-      optimizer: the Optax transformation.
-      penalty: params -> () added to the loss (e.g. a pull towards the start).
-      devices: split the seeds over this many devices (a ``seeds`` mesh axis; S must be a multiple
-        of it); the pool is replicated. None: the default device.
-
-    Returns:
-      {"params": final (S, ...), "loss": (S, steps) training loss per step (penalty excluded),
-       "trajectory": params per step (S, steps, ...)}.
-    """
-    s = jax.tree.leaves(params0)[0].shape[0]
-    shape = (s, steps, batch)
-    data = jax.tree.map(jnp.asarray, draws.pool)
-    cond = jnp.asarray(draws.condition).reshape(shape)
-    teach = jnp.asarray(draws.teach).reshape(shape + (-1,))
-    test = jnp.asarray(draws.test).reshape(shape + (-1,))
-
-    def objective(p, d, c, te, ts):
-        value = loss(p, d, c, te, ts)
-        return value + (penalty(p) if penalty is not None else 0.0), value
-
-    def one_seed(d, p0, conds, teaches, tests):
-        def step(carry, xs):
-            p, st = carry
-            (_, value), g = jax.value_and_grad(objective, has_aux=True)(p, d, *xs)
-            updates, st = optimizer.update(g, st, p)
-            p = optax.apply_updates(p, updates)
-            return (p, st), (value, p)
-
-        (p, _), (values, traj) = lax.scan(step, (p0, optimizer.init(p0)), (conds, teaches, tests))
-        return p, values, traj
-
-    if devices is not None:
-        from jax.sharding import NamedSharding, PartitionSpec
-
-        from oneshot import sharding as S
-
-        mesh = S.make_mesh(devices, axis="seeds")
-        if s % mesh.size:
-            raise InputError(f"{s} seeds cannot be split evenly over {mesh.size} devices")
-        split, whole = NamedSharding(mesh, PartitionSpec("seeds")), NamedSharding(mesh, PartitionSpec())
-        params0, cond, teach, test = jax.tree.map(lambda x: S.place(np.asarray(x), split), (params0, cond, teach, test))
-        data = jax.tree.map(lambda x: S.place(np.asarray(x), whole), data)
-    p, values, traj = jax.jit(jax.vmap(one_seed, in_axes=(None, 0, 0, 0, 0)))(data, params0, cond, teach, test)
-    if devices is not None:
-        p, values, traj = jax.tree.map(lambda x: jnp.asarray(S.gather(x)), (p, values, traj))
-    return {"params": p, "loss": values, "trajectory": traj}
-
-
-# ---------------------------------------------------------------------------------------------
-# the key space
-
-
-def within_pose_directions(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Principal directions of how features of one pose move when only the conditions change.
-
-    Args:
-      features: (B, L, K, n) a pool's features (K poses, each seen under B x L conditions).
-
-    Returns:
-      (U (n, R) orthonormal columns, variances (R,)), most variance first; R <= B L K.
-    """
-    f = np.asarray(features, np.float64)
-    b, l, k, n = f.shape
-    resid = (f - f.mean(axis=(0, 1), keepdims=True)).transpose(2, 0, 1, 3).reshape(k * b * l, n)
-    _, sv, vt = np.linalg.svd(resid, full_matrices=False)
-    return vt.T.astype(np.float32), (sv**2 / max(k * (b * l - 1), 1)).astype(np.float32)
-
-
-def nuisance_params(u: np.ndarray, r: int, q: int, seed: int = 0, noise: float = 1e-3) -> dict:
-    """A, B (n, q) with T = I - U_r U_r^T (the first r columns); in the other q - r columns A is
-    ``noise`` small (a start for learning; 0 gives exactly I - U_r U_r^T)."""
-    n = u.shape[0]
-    q = max(q, r, 1)
-    rng = np.random.default_rng(seed)
-    basis = np.zeros((n, q), np.float32)
-    m = min(q, u.shape[1])
-    basis[:, :m] = u[:, :m]
-    if m < q:
-        basis[:, m:] = rng.normal(size=(n, q - m)).astype(np.float32) / math.sqrt(n)
-    a = np.zeros((n, q), np.float32)
-    a[:, :r] = -basis[:, :r]
-    a[:, r:] = noise * rng.normal(size=(n, q - r)).astype(np.float32) / math.sqrt(n)
-    return {"A": jnp.asarray(a), "B": jnp.asarray(basis)}
-
-
-# ---------------------------------------------------------------------------------------------
-# influence
-
-
-def influence(config: M.MemoryConfig, generator: Callable, error: Callable, keys: Array, values: Array,
-              queries: Array, targets: Array) -> dict:
-    """Which stored pairs help and which hurt one game's held-out loss.
-
-    Args:
-      config: the memory config (capacity is set to the number of pairs).
-      keys (P, n), values (P, m): the taught pairs; queries (..., n), targets (..., 10).
-
-    Returns:
-      {"loss": (), "bias": (P,) dL/db_i (> 0: weighting pair i down, or removing it, lowers L),
-       "keys": (P, n) dL/dk_i, "values": (P, m) dL/dv_i,
-       "removed": (P,) the loss with pair i really removed}.
-    """
-    p = keys.shape[0]
-
-    def loss(bias, k, v):
-        mem = M.of_pairs(config, k, v)
-        return losses.imitation_loss(mem, generator, error, queries, targets, slot_bias=bias)
-
-    value, (g_b, g_k, g_v) = jax.value_and_grad(loss, argnums=(0, 1, 2))(jnp.zeros(p, keys.dtype), keys, values)
-
-    def without(i):
-        j = jnp.arange(p - 1)
-        idx = jnp.where(j < i, j, j + 1)
-        mem = M.of_pairs(config, keys[idx], values[idx])
-        return losses.imitation_loss(mem, generator, error, queries, targets)
-
-    removed = jax.vmap(without)(jnp.arange(p)) if p > 1 else jnp.full((1,), jnp.nan)
-    return {"loss": value, "bias": g_b, "keys": g_k, "values": g_v, "removed": removed}
-
-
-def query_jacobian(config: M.MemoryConfig, generator: Callable, keys: Array, values: Array, query: Array) -> Array:
-    """(10, n) d pose / d query of the answered pose G(A(q, K, V)) at one query (n,)."""
-    mem = M.of_pairs(config, keys, values)
-    return jax.jacrev(lambda q: generator(recall(mem, q)))(query)
-
-
-def influence_check(config: M.MemoryConfig, generator: Callable, error: Callable, data: trials.Games,
-                    chunk: int = 8) -> dict:
-    """Over many games: does removing the pair with the most harmful gradient lower the held-out
-    loss more often than removing a random pair?
-
-    Games run ``chunk`` at a time (vmapped under one ``jit``), which bounds the memory the
-    removals take (P memories of P - 1 pairs per game).
-
-    Returns per-game arrays: "loss" (G,), "bias" (G, P), "removed" (G, P), "delta" (G, P) (the
-    change of L when pair i is removed), and the summary.
-    """
-
-    pool = data.pool
-
-    def one(cond, teach, test):
-        keys, values, queries = game_arrays(pool.features[cond], pool.latents, teach, test)
-        r = influence(config, generator, error, keys, values, queries, pool.poses[test][None])
-        return {k: r[k] for k in ("loss", "bias", "removed")}
-
-    fn = jax.jit(jax.vmap(one))
-    g = int(data.condition.shape[0])
-    parts = []
-    for s in range(0, g, chunk):
-        idx = np.minimum(np.arange(s, s + chunk), g - 1)  # the last chunk repeats a game (same shape)
-        res = fn(data.condition[idx], data.teach[idx], data.test[idx])
-        parts.append(jax.tree.map(lambda x: np.asarray(x)[: min(chunk, g - s)], res))
-    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    base = out["loss"][:, None]
-    delta = out["removed"] - base  # (G, P) change of L when pair i is removed
-    worst = np.argmax(out["bias"], axis=1)
-    d_worst = delta[np.arange(len(worst)), worst]
-    return out | {"delta": delta, "summary": _influence_summary(delta, d_worst, out["bias"])}
-
-
-def _rank_correlation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(G,) Spearman correlation of each row of a with the same row of b (continuous values)."""
-    ra = np.argsort(np.argsort(a, axis=1), axis=1).astype(float)
-    rb = np.argsort(np.argsort(b, axis=1), axis=1).astype(float)
-    ra -= ra.mean(1, keepdims=True)
-    rb -= rb.mean(1, keepdims=True)
-    den = np.sqrt((ra**2).sum(1) * (rb**2).sum(1))
-    return np.where(den > 0, (ra * rb).sum(1) / np.where(den > 0, den, 1.0), np.nan)
-
-
-def _influence_summary(delta: np.ndarray, d_worst: np.ndarray, bias: np.ndarray) -> dict:
-    lower_worst = (d_worst < 0).astype(float)
-    lower_random = (delta < 0).mean(axis=1)
-    # first order, removing pair i changes L by about -dL/db_i (times a factor of order one)
-    rho = _rank_correlation(-bias, delta)
-    best = delta.min(axis=1)
-    return {
-        "games": int(len(delta)),
-        "p_lower_removing_most_harmful": float(lower_worst.mean()),
-        "p_lower_removing_random": float(lower_random.mean()),
-        "mean_delta_most_harmful": mean_ci(d_worst)[0].item(), "ci95_delta_most_harmful": mean_ci(d_worst)[1].item(),
-        "mean_delta_random": float(delta.mean()), "ci95_delta_random": mean_ci(delta.mean(axis=1))[1].item(),
-        "mean_delta_best_single_removal": float(best.mean()),
-        "spearman_predicted_vs_actual": float(np.nanmean(rho)),
-    }
-
-
-# ---------------------------------------------------------------------------------------------
-# the study
 
 
 @dataclasses.dataclass(frozen=True)
@@ -644,48 +359,6 @@ def projection_study(mcfg, generator, error, train: trials.Games, held: trials.G
         "train_loss": np.asarray(fitted["loss"]),
         "seed_spread_nmae": float(np.std(per_seed.mean(axis=(1, 2)))),
     }
-
-
-def select_rank(per_game: Callable, features: np.ndarray, sel: trials.Games, ranks) -> tuple[dict, str]:
-    """Mean NMAE of games under training conditions for each number r of removed directions.
-
-    With several training conditions the directions are estimated without the condition a game is
-    played in (leave one condition out), so the choice is not fitted to its own games; with one
-    condition they come from the same condition (said in the returned text)."""
-    b = features.shape[0]
-    q = max(ranks)
-    conds = np.asarray(sel.condition)
-    folds = range(b) if b > 1 else [None]
-    per_r = {r: np.zeros(len(conds)) for r in ranks}
-    for c in folds:
-        u, _ = within_pose_directions(features if c is None else np.delete(features, c, axis=0))
-        mask = np.ones(len(conds), bool) if c is None else conds == c
-        for r in ranks:
-            if r > u.shape[1]:
-                continue
-            scores = np.asarray(per_game(nuisance_params(u, r, q, noise=0.0), sel)).mean(0)  # (G,)
-            per_r[r][mask] = scores[mask]
-    scores = {r: float(v.mean()) for r, v in per_r.items() if np.all(v > 0)}
-    how = "leaving each training condition out" if b > 1 else "on the one training condition (in sample)"
-    return scores, how
-
-
-def _jacobians(mcfg, generator, held: trials.Games, games: int) -> dict:
-    """Size of d pose / d query at the held-out queries of a few games (level `same`)."""
-    norms, tops, rel = [], [], []
-    fn = jax.jit(functools.partial(query_jacobian, mcfg, generator))
-    for g in range(games):
-        keys, vals, queries = game_arrays(held.pool.features[held.condition[g]], held.pool.latents,
-                                          held.teach[g], held.test[g][:4])
-        for q in queries[0]:
-            jac = np.asarray(fn(keys, vals, q))
-            sv = np.linalg.svd(jac, compute_uv=False)
-            norms.append(np.linalg.norm(jac))
-            tops.append(sv[:3])
-            # degrees the pose moves for a feature change of 1% of the query's norm, along the worst direction
-            rel.append(sv[0] * 0.01 * float(np.linalg.norm(q)))
-    return {"frobenius_deg_per_unit": float(np.mean(norms)), "top_singular_values": np.mean(tops, 0),
-            "deg_per_1pct_query_change_worst_direction": float(np.mean(rel)), "queries": len(norms)}
 
 
 def _log_study(name: str, r: dict, log) -> None:
