@@ -11,6 +11,10 @@ pose the examiner was copying), ``play.gif`` (robot eye view | robot pose), ``me
 (``oneshot.memory.save``, also when a source dies; an earlier session's ``memory.npz`` there is
 kept as ``memory.1.npz``, ``memory.2.npz``, ...) and ``summary.json``. The memory holds at least
 ``pairs`` pairs (``PlaySpec.capacity``); a whistle that stores no pair is always said.
+
+One concept: a session of the live system (its agents, the scripted examiner, the records it writes).
+It stays one file because ``run_sim`` and ``run_live`` build the same agents around different sources
+(the simulated scene and examiner; a camera, audio and a robot) and share ``run_system`` and the recorder.
 """
 
 from __future__ import annotations

@@ -14,6 +14,10 @@ plain pytree ``{"encoder": ..., "decoder": ...}`` of Flax ``Dense`` parameters.
 
 Checkpoints are a folder: ``params.npz`` (the flattened pytree), ``config.json`` (enough to rebuild
 the model) and, written by training, ``metrics.json``. ``load_generator`` turns one into G.
+
+One concept: the generator G (its network, ELBO, checkpoint folder and ONNX decoder). It stays one file
+because the checkpoint and the ONNX graph both follow the network's exact layers (``Dense_i`` names,
+tanh onto each joint's range), so a change to the network changes all three together.
 """
 
 from __future__ import annotations

@@ -10,6 +10,10 @@ serves every condition.
 ``World.render`` is the only way the robot's perception gets anything of the examiner: it returns
 images from the robot's eye, nothing else; the examiner's joints are computed inside each call and
 dropped. Images are deterministic functions of (pose, condition, take, config).
+
+One concept: the simulated world, composed, conditioned and rendered (``contact_sheet`` is its picture
+of poses under conditions). It stays one file because composition, ``apply_condition``, ``set_pose``
+and the renderer share the compiled model's name index (``_Index``).
 """
 
 from __future__ import annotations

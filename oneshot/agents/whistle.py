@@ -23,6 +23,10 @@ speech has many harmonics of similar strength, smeared by vibrato.
 Audio comes from a WAV file (``WavSource``, any PCM or float format, resampled to 44.1 kHz), a
 simulated stream (``SimulatedAudio``: noise plus whistles on demand, for the simulated examiner), or a
 microphone through the optional package ``sounddevice`` (``MicrophoneSource``).
+
+One concept: the whistle channel, from audio samples to whistle events on the blackboard. It stays one
+file because the sources deliver what the detector reads (44.1 kHz mono float samples, WAV files
+resampled to it) and the simulated whistles are timed against its short / long rule.
 """
 
 from __future__ import annotations

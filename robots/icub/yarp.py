@@ -43,6 +43,10 @@ Robot safety. Every motion command that reaches the robot (``ICubSim.send_pose``
   poses are convex, so every step between legal poses is legal; should the arm start outside the
   limits (iCub_SIM's home breaks iKin's torso-clearance limit by 6.4 deg), the first step is moved
   onto the nearest legal pose, so what is sent is always legal.
+
+One concept: the YARP client, from the wire protocol to the iCubSim arms. It stays one file because
+its guarantees (bounded waits, reconnection, the joint, rate and speed limits on every motion command)
+are kept by ``Connection``, ``RpcPort`` and ``ArmPart`` together, on every path a command takes.
 """
 
 from __future__ import annotations
