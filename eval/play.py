@@ -280,6 +280,21 @@ def _save_memory(out: Path, memory) -> tuple[Path, Path | None]:
     return M.save(path, memory), previous
 
 
+def _log_session_end(board: Blackboard, control: ControlAgent, previous, capacity: int, log) -> None:
+    """Say why the session stopped, its errors, where the previous memory went, refused whistles."""
+    for r in board.stop_reasons:
+        log(f"play: stopped: {r}")
+    for e in board.errors:
+        log(f"play: error in {e.agent} ({e.where}): {e.error}")
+    if previous is not None:
+        log(f"play: kept the previous session's memory as {previous} (not overwritten)")
+    full = int(control.memory.count) >= capacity
+    if control.refused:
+        log(f"play: {control.refused} short whistle(s) stored no pair (the memory holds "
+            f"{int(control.memory.count)} of {capacity} pairs{', full' if full else ''}; a whistle is also "
+            "refused before the first features, on features that are not finite, or for a pair not novel enough)")
+
+
 def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAgent | None, out: Path,
                seconds: float, log=print, pairs_requested: int | None = None) -> dict:
     """Run agents on a blackboard until one asks to stop or ``seconds`` pass; save everything.
@@ -307,18 +322,8 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
         wall = time.monotonic() - t0
         memory_path, previous = _save_memory(out, control.memory)
     reasons = board.stop_reasons
-    for r in reasons:
-        log(f"play: stopped: {r}")
-    for e in board.errors:
-        log(f"play: error in {e.agent} ({e.where}): {e.error}")
-    if previous is not None:
-        log(f"play: kept the previous session's memory as {previous} (not overwritten)")
     capacity = int(control.memory.config.capacity)
-    full = int(control.memory.count) >= capacity
-    if control.refused:
-        log(f"play: {control.refused} short whistle(s) stored no pair (the memory holds "
-            f"{int(control.memory.count)} of {capacity} pairs{', full' if full else ''}; a whistle is also "
-            "refused before the first features, on features that are not finite, or for a pair not novel enough)")
+    _log_session_end(board, control, previous, capacity, log)
     action = next((a for a in agents if isinstance(a, ActionAgent)), None)
     summary = {
         "wall_s": wall, "stop_reasons": reasons, "errors": [e.error for e in board.errors], "stuck": stuck,
