@@ -115,11 +115,28 @@ def pose_coupled_margins(pose_deg: Array) -> Array:
     return m.reshape(m.shape[:-2] + (-1,))
 
 
+def _draws(cfg: vae.VAEConfig, tcfg: TrainConfig, n_train: int, n_test: int, key: Array) -> tuple[Array, Array]:
+    """The random numbers of a training run, in the layout the compiled program reads them from.
+
+    Returns:
+      order (epochs, n_train) int32: a fresh permutation of the training poses per epoch;
+      normal (epochs * (n_batches * batch_size + n_test) * latent_dim + n_init_noise,): standard
+        normals laid out as [training steps' noise, epoch by epoch and batch by batch | each epoch's
+        test-loss noise | the initial parameters' noise].
+    """
+    n_batches = n_train // tcfg.batch_size
+    n_order = tcfg.epochs * n_train
+    n_eps = tcfg.epochs * (n_batches * tcfg.batch_size + n_test) * cfg.latent_dim
+    bits = jax.random.bits(key, (n_order + n_eps + vae.n_init_noise(cfg),))
+    order = jnp.argsort(bits[:n_order].reshape(tcfg.epochs, n_train), axis=-1)
+    return order.astype(jnp.int32), _normal_from_bits(bits[n_order:])
+
+
 def training_randomness(
     cfg: vae.VAEConfig, tcfg: TrainConfig, n_train: int, n_test: int, key: Array
 ) -> tuple[Array, Array, Array, vae.Params]:
-    """Every random number a training run uses, drawn in one call (which keeps the compiled program
-    small): the shuffles, the reparameterisation noise and the initial parameters.
+    """Every random number a training run uses, drawn in one call: the shuffles, the
+    reparameterisation noise and the initial parameters (the very numbers ``make_train`` uses).
 
     Returns:
       order (epochs, n_batches * batch_size) int32: the training poses of each epoch's batches, in order;
@@ -129,14 +146,12 @@ def training_randomness(
     """
     bs = tcfg.batch_size
     n_batches = n_train // bs
-    n_order, n_eps = tcfg.epochs * n_train, tcfg.epochs * (n_batches * bs + n_test) * cfg.latent_dim
-    bits = jax.random.bits(key, (n_order + n_eps + vae.n_init_noise(cfg),))
-    order = jnp.argsort(bits[:n_order].reshape(tcfg.epochs, n_train), axis=-1)[:, : n_batches * bs]
-    normal = _normal_from_bits(bits[n_order:])
-    eps = normal[: tcfg.epochs * n_batches * bs * cfg.latent_dim]
-    eps = eps.reshape(tcfg.epochs, n_batches, bs, cfg.latent_dim)
-    eps_test = normal[eps.size : n_eps].reshape(tcfg.epochs, n_test, cfg.latent_dim)
-    return order.astype(jnp.int32), eps, eps_test, vae.params_from_normal(cfg, normal[n_eps:])
+    order, normal = _draws(cfg, tcfg, n_train, n_test, key)
+    n_step = tcfg.epochs * n_batches * bs * cfg.latent_dim
+    n_eps = n_step + tcfg.epochs * n_test * cfg.latent_dim
+    eps = normal[:n_step].reshape(tcfg.epochs, n_batches, bs, cfg.latent_dim)
+    eps_test = normal[n_step:n_eps].reshape(tcfg.epochs, n_test, cfg.latent_dim)
+    return order[:, : n_batches * bs], eps, eps_test, vae.params_from_normal(cfg, normal[n_eps:])
 
 
 def training_loss(
@@ -212,25 +227,41 @@ def make_train(
     def train(key, x_train_deg, x_test_deg):
         x_train = vae.to_unit(cfg, x_train_deg)
         x_test = vae.to_unit(cfg, x_test_deg)
-        order, eps, eps_test, params0 = training_randomness(cfg, tcfg, n_train, x_test.shape[0], key)
-        flat, unravel = ravel_pytree(params0)
-        opt_state = tx.init(flat)
-        epoch = _epoch_fn(cfg, tcfg, tx, unravel, x_train, x_test, progress, margin_fn)
-        xs = (jnp.arange(tcfg.epochs), order, eps, eps_test)
-        (flat, _), hist = jax.lax.scan(epoch, (flat, opt_state), xs)
-        names = ("train_loss", "test_loss", "test_mse", "test_kl", "test_violation")
-        return unravel(flat), dict(zip(names, hist))
+        n_test = x_test.shape[0]
+        order, normal = _draws(cfg, tcfg, n_train, n_test, key)
+        n_eps = tcfg.epochs * (n_batches * tcfg.batch_size + n_test) * cfg.latent_dim
+        flat, unravel = ravel_pytree(vae.params_from_normal(cfg, normal[n_eps:]))
+        adam0 = tx.init(flat)
+        state = jnp.stack([flat, *(optax.tree_utils.tree_get(adam0, k) for k in ("mu", "nu"))])
+        epoch = _epoch_fn(cfg, tcfg, tx, adam0, unravel, (x_train, x_test), (order, normal), progress, margin_fn)
+        # The per-step losses buffer is filled once, not once per epoch: each epoch overwrites all of it.
+        losses = jnp.zeros(n_batches, jnp.float32)
+        hist = jnp.zeros((len(HISTORY_NAMES), tcfg.epochs), jnp.float32)
+        state, _, hist = jax.lax.fori_loop(0, tcfg.epochs, epoch, (state, losses, hist))
+        return unravel(state[0]), dict(zip(HISTORY_NAMES, hist))
 
     return train
 
 
-def _epoch_fn(cfg, tcfg, tx, unravel, x_train, x_test, progress, margin_fn) -> Callable:
-    """One epoch of ``make_train``'s program, for ``lax.scan`` over epochs.
+HISTORY_NAMES = ("train_loss", "test_loss", "test_mse", "test_kl", "test_violation")
+"""The per-epoch measures ``make_train``'s training function returns, in this order."""
 
-    ``epoch((flat params, Adam state), (i, order (n_batches * batch_size,), eps (n_batches, batch_size,
-    latent_dim), eps_test (n_test, latent_dim)))`` runs the epoch's Adam steps over its batches, then
-    measures the test set; it returns the new carry and (mean train loss, test ELBO, MSE, KL, violation).
+
+def _epoch_fn(cfg, tcfg, tx, adam0, unravel, data, draws, progress, margin_fn) -> Callable:
+    """One epoch of ``make_train``'s program, for ``lax.fori_loop`` over the epochs.
+
+    ``epoch(i, (state, hist))`` runs epoch i's Adam steps over its batches, then measures the test set
+    and writes (mean train loss, test ELBO, MSE, KL, violation) into column i of ``hist``. ``state``
+    stacks the flat parameters and Adam's two moments, (3, n_params): one array that each step
+    rewrites in one pass; Adam's step count is the global step number, and ``adam0`` (the initial
+    Adam state) gives its structure. ``data`` is (x_train, x_test) in unit space and ``draws`` the
+    (order, normal) of ``_draws``: each step reads its poses and noise straight from them (a gather
+    and a dynamic slice), so the program holds one copy of the random numbers.
     """
+    (x_train, x_test), (order, normal) = data, draws
+    bs, latent, n_test = tcfg.batch_size, cfg.latent_dim, x_test.shape[0]
+    n_batches = x_train.shape[0] // bs
+    test_offset = tcfg.epochs * n_batches * bs * latent
 
     def loss_fn(params, x, eps):
         loss, (elbo, mse, kl, _) = training_loss(cfg, tcfg, params, x, eps, margin_fn)
@@ -240,21 +271,26 @@ def _epoch_fn(cfg, tcfg, tx, unravel, x_train, x_test, progress, margin_fn) -> C
     test_tcfg = dataclasses.replace(tcfg, constraint_weight=1.0)
     grad_fn = jax.value_and_grad(lambda f, x, e: loss_fn(unravel(f), x, e), has_aux=True)
 
-    def step(carry, batch):
-        flat, opt_state = carry
-        (loss, _), grads = grad_fn(flat, *batch)
-        updates, opt_state = tx.update(grads, opt_state, flat)
-        return (optax.apply_updates(flat, updates), opt_state), loss
+    def epoch(i, carry):
+        def step(b, carry):
+            state, losses = carry
+            x = jax.lax.dynamic_slice_in_dim(xs, b * bs, bs)
+            e = jax.lax.dynamic_slice_in_dim(normal, (i * n_batches + b) * (bs * latent), bs * latent)
+            (loss, _), grads = grad_fn(state[0], x, e.reshape(bs, latent))
+            adam = optax.tree_utils.tree_set(adam0, count=i * n_batches + b, mu=state[1], nu=state[2])
+            updates, adam = tx.update(grads, adam, state[0])
+            mu, nu = (optax.tree_utils.tree_get(adam, k) for k in ("mu", "nu"))
+            return jnp.stack([optax.apply_updates(state[0], updates), mu, nu]), jax.lax.dynamic_update_index_in_dim(losses, loss, b, 0)
 
-    def epoch(carry, xs):
-        i, idx, e, e_test = xs
-        xb = x_train[idx].reshape(e.shape[0], e.shape[1], cfg.n_joints)
-        carry, losses = jax.lax.scan(step, carry, (xb, e))
-        _, test = training_loss(cfg, test_tcfg, unravel(carry[0]), x_test, e_test, margin_fn)
+        state, losses, hist = carry
+        xs = x_train[jax.lax.dynamic_index_in_dim(order, i, keepdims=False)[: n_batches * bs]]
+        state, losses = jax.lax.fori_loop(0, n_batches, step, (state, losses))
+        e_test = jax.lax.dynamic_slice_in_dim(normal, test_offset + i * (n_test * latent), n_test * latent)
+        _, test = training_loss(cfg, test_tcfg, unravel(state[0]), x_test, e_test.reshape(n_test, latent), margin_fn)
         train_loss = jnp.mean(losses)
         if progress is not None:
             jax.debug.callback(progress, i, train_loss, test[0])
-        return carry, (train_loss, *test)
+        return state, losses, jax.lax.dynamic_update_index_in_dim(hist, jnp.stack([train_loss, *test]), i, 1)
 
     return epoch
 
