@@ -163,8 +163,24 @@ def _flax_init(cfg: VAEConfig, key: Array) -> Params:
 
 
 def param_template(cfg: VAEConfig) -> Params:
-    """The parameter pytree's structure as ``jax.ShapeDtypeStruct`` leaves (nothing is computed)."""
-    return jax.eval_shape(lambda: _flax_init(cfg, jax.random.key(0)))
+    """The parameter pytree's structure as ``jax.ShapeDtypeStruct`` leaves: Flax ``Dense`` layers
+    ``Dense_i`` with a (fan_in, fan_out) kernel and a (fan_out,) bias, float32 (what ``_flax_init``
+    makes; written out rather than traced through Flax, which took 30-140 ms a call)."""
+
+    def mlp(n_in: int, widths: tuple[int, ...], n_out: int) -> dict[str, Any]:
+        sizes = (n_in, *widths, n_out)
+        return {
+            f"Dense_{i}": {
+                "bias": jax.ShapeDtypeStruct((sizes[i + 1],), jnp.float32),
+                "kernel": jax.ShapeDtypeStruct((sizes[i], sizes[i + 1]), jnp.float32),
+            }
+            for i in range(len(sizes) - 1)
+        }
+
+    return {
+        "encoder": mlp(cfg.n_joints, cfg.encoder_widths, 2 * cfg.latent_dim),
+        "decoder": mlp(cfg.latent_dim, cfg.decoder_widths, cfg.n_joints),
+    }
 
 
 def n_init_noise(cfg: VAEConfig) -> int:

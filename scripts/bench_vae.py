@@ -2,11 +2,18 @@
 against the same model, loss, optimiser, initial parameters, batches and noise in a plain PyTorch CPU
 loop, in one run. Prints a table, writes JSON, and checks the two agree step for step.
 
-    python scripts/bench_vae.py [--data POSES.npz] [--epochs 10] [--json runs/bench/vae.json]
+    python scripts/bench_vae.py [--data POSES.npz] [--epochs 10] [--repeats 5] [--compilation-cache DIR]
+                                [--json runs/bench/vae.json]
 
 Needs the optional ``bench`` extra (torch). Without ``--data`` it uses the synthetic stand-in of the
-pose dataset (60,000 poses). Times are wall-clock seconds; JAX's compilation is timed apart from its
-run; the ratios are PyTorch time / JAX time.
+pose dataset (60,000 poses). Times are wall-clock seconds; JAX's compilation (tracing, lowering and
+XLA's compile: everything before the first run) is timed apart from its run, and the run is the
+median of ``--repeats`` runs; the ratios are PyTorch time / JAX time.
+
+``--compilation-cache DIR`` switches JAX's persistent compilation cache on in DIR
+(``oneshot.compilation.enable``) before the first JAX computation. The table says whether DIR held
+a compiled program when the run started: run twice into the same DIR and the first run's
+compilation is the cold figure, the second's the warm one (loading the executable from disk).
 """
 
 from __future__ import annotations
@@ -109,20 +116,33 @@ def torch_train(cfg, tcfg, x_train_deg, x_test_deg, order, eps, eps_test, params
     return {"encoder": back(enc), "decoder": back(dec)}, np.array(test_losses), seconds
 
 
-def jax_train(cfg, tcfg, x_train, x_test, key):
-    """This project's training: (params, history, lower+compile seconds, first run seconds, second run seconds)."""
+def jax_train(cfg, tcfg, x_train, x_test, key, repeats=1):
+    """This project's training: (params, history, seconds to trace + lower + compile, seconds of each
+    of ``repeats`` runs of the compiled program; the first run's results are returned)."""
     import jax
 
     from train import vae as T
 
     t0 = time.perf_counter()
     compiled = T.compile_train(T.make_train(cfg, tcfg, len(x_train)), key, x_train, x_test)
-    t1 = time.perf_counter()
-    params, hist = jax.block_until_ready(compiled(key, x_train, x_test))
-    t2 = time.perf_counter()
-    jax.block_until_ready(compiled(key, x_train, x_test))
-    t3 = time.perf_counter()
-    return params, {k: np.asarray(v) for k, v in hist.items()}, t1 - t0, t2 - t1, t3 - t2
+    compile_seconds = time.perf_counter() - t0
+    runs, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = jax.block_until_ready(compiled(key, x_train, x_test))
+        runs.append(time.perf_counter() - t0)
+        if out is None:
+            out = res
+    params, hist = out
+    return params, {k: np.asarray(v) for k, v in hist.items()}, compile_seconds, runs
+
+
+def cache_state(folder) -> str:
+    """"off" without a cache folder, else "warm" when it holds any file (an earlier run's executables), else "cold"."""
+    if folder is None:
+        return "off"
+    path = Path(folder)
+    return "warm" if path.is_dir() and any(p.is_file() for p in path.rglob("*")) else "cold"
 
 
 def parity(cfg, tcfg, x_train, x_test, key, n_steps=20):
@@ -153,8 +173,21 @@ def main(argv=None) -> int:
     ap.add_argument("--torch-threads", type=int, default=1,
                     help="torch intra-op threads (default 1: with 2 threads on a busy 2-core machine its "
                     "OpenMP workers slowed this tiny model's loop by up to 50x)")
+    ap.add_argument("--repeats", type=int, default=5, help="runs of the compiled JAX program (median reported)")
+    ap.add_argument("--compilation-cache", default=None, metavar="DIR",
+                    help="switch JAX's persistent compilation cache on in DIR (default: off, every run compiles)")
     ap.add_argument("--json", default="runs/bench/vae.json", help="where to write the results")
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error(f"--repeats {args.repeats}: must be at least 1")
+
+    # Before the first JAX computation, which is when JAX reads the cache settings.
+    cache = cache_state(args.compilation_cache)
+    if args.compilation_cache is not None:
+        from oneshot import compilation
+
+        if compilation.enable(args.compilation_cache) is None:
+            cache = f"off ({compilation.ENV}=0)"
 
     import jax
     import torch
@@ -175,9 +208,11 @@ def main(argv=None) -> int:
     print(f"workload: {tcfg.epochs} epochs x {len(train_ds)} poses, batch {tcfg.batch_size} = {n_steps} Adam steps; "
           f"test set {len(test_ds)}; data {'synthetic' if not args.data else args.data}", flush=True)
 
-    params, hist, j_compile, j_run, j_run2 = jax_train(cfg, tcfg, x_train, x_test, key)
+    params, hist, j_compile, j_runs = jax_train(cfg, tcfg, x_train, x_test, key, args.repeats)
+    j_run = float(np.median(j_runs))
     j_total = j_compile + j_run
-    print(f"jax: compile {j_compile:.2f} s, run {j_run:.2f} s (again {j_run2:.2f} s)", flush=True)
+    print(f"jax: compile {j_compile:.2f} s (compilation cache {cache}), run {j_run:.2f} s "
+          f"(median of {len(j_runs)}: {', '.join(f'{r:.2f}' for r in j_runs)})", flush=True)
 
     order, eps, eps_test, params0 = jax.device_get(
         jax.jit(lambda k: T.training_randomness(cfg, tcfg, len(train_ds), len(test_ds), k))(key)
@@ -189,18 +224,18 @@ def main(argv=None) -> int:
 
     par = parity(cfg, tcfg, x_train, x_test, key)
     rows = [
-        ("jax (this project)", j_compile, j_run, j_total, n_steps / j_run, float(hist["test_loss"][-1])),
+        (f"jax (this project), cache {cache.split()[0]}", j_compile, j_run, j_total, n_steps / j_run, float(hist["test_loss"][-1])),
         (f"pytorch {torch.__version__} loop", 0.0, t_total, t_total, n_steps / t_total, float(t_losses[-1])),
     ]
     print()
-    print(f"{'implementation':26s} {'compile s':>9s} {'run s':>8s} {'total s':>8s} {'steps/s':>9s} {'test loss':>9s}")
+    print(f"{'implementation':30s} {'compile s':>9s} {'run s':>8s} {'total s':>8s} {'steps/s':>9s} {'test loss':>9s}")
     for name, c, r, tot, sps, tl in rows:
-        print(f"{name:26s} {c:9.2f} {r:8.2f} {tot:8.2f} {sps:9.0f} {tl:9.4f}")
+        print(f"{name:30s} {c:9.3f} {r:8.3f} {tot:8.3f} {sps:9.0f} {tl:9.4f}")
     ratio_total, ratio_run = t_total / j_total, t_total / j_run
     print(f"\nspeed-up (torch / jax): {ratio_total:.1f}x including compilation, {ratio_run:.1f}x run only")
     print(f"parity over {par['steps']} steps from the same start: max |param diff| {par['max_param_diff']:.2e}, "
           f"test loss jax {par['jax_test_loss']:.6f} torch {par['torch_test_loss']:.6f}")
-    goals = {"jax_total_under_3s": j_total < 3.0, "at_least_20x_including_compile": ratio_total >= 20.0,
+    goals = {"jax_total_at_most_1s": j_total <= 1.0, "at_least_20x_including_compile": ratio_total >= 20.0,
              "at_least_20x_run_only": ratio_run >= 20.0}
     print("goals: " + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in goals.items()))
 
@@ -210,7 +245,8 @@ def main(argv=None) -> int:
         "machine": {"cpus": len(os.sched_getaffinity(0)), "loadavg_at_end": os.getloadavg(), "platform": platform.platform(),
                     "jax": jax.__version__, "jax_device": jax.devices()[0].device_kind, "torch": torch.__version__,
                     "torch_threads": torch.get_num_threads()},
-        "jax": {"compile_seconds": j_compile, "run_seconds": j_run, "second_run_seconds": j_run2, "total_seconds": j_total,
+        "jax": {"compile_seconds": j_compile, "run_seconds": j_run, "run_seconds_each": j_runs, "total_seconds": j_total,
+                "compilation_cache": {"dir": args.compilation_cache, "state": cache},
                 "final_test_loss": float(hist["test_loss"][-1])},
         "torch": {"seconds": t_total, "measured_epochs": t_epochs, "measured_seconds": t_seconds, "final_test_loss": float(t_losses[-1])},
         "speedup_including_compile": ratio_total,

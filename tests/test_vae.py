@@ -163,6 +163,67 @@ def test_training_randomness_shuffles_and_draws_standard_normals(cfg):
     assert np.all(np.asarray(params0["decoder"]["Dense_1"]["bias"]) == 0)
 
 
+def _reference_train(cfg, tcfg, n_train):
+    """The training ``make_train`` compiles, written plainly: the randomness of
+    ``training_randomness`` pre-sliced per epoch and batch, ``lax.scan`` over epochs and batches,
+    optax's Adam state carried as optax makes it, the history stacked by the scans."""
+    import optax
+    from jax.flatten_util import ravel_pytree
+
+    tx = optax.adam(tcfg.learning_rate)
+    test_tcfg = dataclasses.replace(tcfg, constraint_weight=1.0)
+
+    def train(key, x_train_deg, x_test_deg):
+        x_train, x_test = vae.to_unit(cfg, x_train_deg), vae.to_unit(cfg, x_test_deg)
+        order, eps, eps_test, params0 = T.training_randomness(cfg, tcfg, n_train, x_test.shape[0], key)
+        flat, unravel = ravel_pytree(params0)
+        loss = lambda f, x, e: T.training_loss(cfg, tcfg, unravel(f), x, e)[0]
+
+        def step(carry, batch):
+            flat, opt = carry
+            value, g = jax.value_and_grad(loss)(flat, *batch)
+            updates, opt = tx.update(g, opt, flat)
+            return (optax.apply_updates(flat, updates), opt), value
+
+        def epoch(carry, xs):
+            idx, e, e_test = xs
+            xb = x_train[idx].reshape(e.shape[0], e.shape[1], cfg.n_joints)
+            carry, losses = jax.lax.scan(step, carry, (xb, e))
+            _, test = T.training_loss(cfg, test_tcfg, unravel(carry[0]), x_test, e_test)
+            return carry, (jnp.mean(losses), *test)
+
+        (flat, _), hist = jax.lax.scan(epoch, (flat, tx.init(flat)), (order, eps, eps_test))
+        return unravel(flat), dict(zip(T.HISTORY_NAMES, hist))
+
+    return train
+
+
+def test_compiled_training_equals_the_plain_program_bit_for_bit(cfg):
+    """``make_train`` reads its poses and noise in place from one draw, carries the parameters and
+    Adam's moments as one stacked array and counts Adam's steps by the loop (all to compile fewer,
+    smaller kernels): the same float32 operations in the same order as the plain program, so the
+    trained parameters and every history entry are equal bit for bit, not merely close."""
+    tcfg = T.TrainConfig(epochs=3, batch_size=32)
+    ds = T.synthetic_pose_dataset(1200, seed=6)
+    x_train, x_test = jnp.asarray(ds.joints_deg[:1000]), jnp.asarray(ds.joints_deg[1000:])  # 31 batches
+    key = jax.random.key(7)
+    got = T.compile_train(T.make_train(cfg, tcfg, 1000), key, x_train, x_test)(key, x_train, x_test)
+    ref = jax.jit(_reference_train(cfg, tcfg, 1000))(key, x_train, x_test)
+    assert jax.tree.structure(got) == jax.tree.structure(ref)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree.leaves(ref)):
+        assert a.shape == b.shape and a.dtype == b.dtype, path
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path))
+    assert float(got[1]["train_loss"][0]) > float(got[1]["train_loss"][-1])  # it trained
+
+
+@pytest.mark.parametrize("enc,dec,latent", [((6,), (6,), 2), ((8, 5), (4,), 3), ((), (7, 7, 2), 4)])
+def test_param_template_is_the_flax_models_structure(enc, dec, latent):
+    c = T.default_model_config(latent, enc, dec)
+    flax_shapes = jax.eval_shape(lambda: vae._flax_init(c, jax.random.key(0)))
+    assert jax.tree.structure(vae.param_template(c)) == jax.tree.structure(flax_shapes)
+    assert jax.tree.leaves(vae.param_template(c)) == jax.tree.leaves(flax_shapes)
+
+
 # ---------------------------------------------------------------------------------------------
 # Decoding inside the limits
 
