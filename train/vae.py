@@ -1,9 +1,17 @@
 """Training the VAE generator (``oneshot.vae``) on the natural-pose dataset, on the CPU in seconds.
 
-The whole training is one jitted function (``make_train``): ``lax.scan`` over epochs, and inside each
-epoch a reshuffle (``jax.random.permutation``) and ``lax.scan`` over the batches, with the test loss
-evaluated at the end of every epoch. Progress is shown per epoch through ``jax.debug.callback`` (so the
-run stays a single compiled call with no per-step or per-epoch Python dispatch).
+The whole training is one jitted function (``make_train``): every random number drawn up front
+(``_draws``: one permutation of the training poses per epoch, one flat vector of standard normals),
+then ``lax.fori_loop`` over epochs and, inside each, over the batches, with the test loss evaluated
+at the end of every epoch. Progress is shown per epoch through ``jax.debug.callback`` (so the run
+stays a single compiled call with no per-step or per-epoch Python dispatch).
+
+Most of the time to first result is XLA compiling this program on the CPU (LLVM, kernel by kernel),
+so the program is written to compile few, small kernels without changing a bit of the result: the
+steps read their noise in place from the one normal vector (no per-epoch copies, each of which
+carried its own inlined erf_inv), the parameters and Adam's two moments are one stacked carry that
+each step rewrites in one fused pass, and Adam's step count is the loop's. ``compile_train`` names
+the compiler options; ``oneshot.compilation`` keeps the compiled program across processes.
 
 One concept, training the VAE, from the hyper-parameters and the loss to the compiled program and the
 run that writes a checkpoint. The pose dataset lives in ``train.poses`` and the test-set measures in
