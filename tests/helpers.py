@@ -69,3 +69,16 @@ def recorded_examiner():
         yield record
     finally:
         scene.set_pose = pose
+
+
+def cli_error(capsys, argv) -> str:
+    """Run the CLI on ``argv``: it must exit with code 2 and print exactly one line on stderr,
+    which is returned."""
+    from scripts.cli import main
+
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2, (argv, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    return lines[0]

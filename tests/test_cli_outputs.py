@@ -3,7 +3,7 @@ exit code 2 at once, not a traceback after minutes (``demo --out FILE`` used to 
 
 import pytest
 
-from scripts.cli import main
+from helpers import cli_error
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
@@ -29,13 +29,7 @@ def no_work(monkeypatch):
         monkeypatch.setattr(module, name, _no_work)
 
 
-def _error(capsys, argv):
-    rc = main(argv)
-    err = capsys.readouterr().err
-    assert rc == 2, (argv, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    return lines[0]
+_error = cli_error
 
 
 @pytest.mark.parametrize("command", ["demo", "trials", "gradients", "protocol", "world", "play"])

@@ -20,6 +20,7 @@ from eval.gradients import GradientsConfig
 from eval.protocol import ProtocolConfig
 from oneshot import provenance
 from scripts import settings
+from helpers import cli_error
 from scripts.cli import build_parser, main
 from scripts.cmd_features import FeaturesConfig
 from scripts.cmd_play import PlayConfig
@@ -207,13 +208,7 @@ def test_config_file_then_explicit_options(tmp_path, no_work):
     assert got == dataclasses.replace(DemoConfig.quick(), teach=7)
 
 
-def _error(capsys, argv):
-    rc = main(argv)
-    err = capsys.readouterr().err
-    assert rc == 2, (argv, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    return lines[0]
+_error = cli_error
 
 
 @pytest.mark.parametrize("content, message", [
