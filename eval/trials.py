@@ -356,8 +356,7 @@ def evaluate_one_by_one(games: Games, method: Method, k: int, generator: Callabl
     pool = jax.tree.map(jnp.asarray, games.pool)
     rows = []
     for g in range(len(games)):
-        one = jax.tree.map(jnp.asarray, games.rows(g, g + 1))
-        one = Games(pool, one.condition, one.teach, one.test)
+        one = Games(pool, *(jnp.asarray(a[g:g + 1]) for a in (games.condition, games.teach, games.test)))
         v, _ = answers(one, *_args(method, k, False))
         rows.append(jax.tree.map(np.asarray, score(v, pool.poses[one.test], generator)))
     return {m: np.concatenate([r[m] for r in rows], -1) for m in rows[0]}
