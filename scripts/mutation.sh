@@ -32,7 +32,7 @@ case "$work" in "$repo"|"$repo"/*) echo "MUTATION_DIR must lie outside the repos
 tests_for() {
   case "$1" in
     robots/icub/kinematics.py)
-      echo "tests/test_facts.py -k 'ikin or dh_tables or dh_transform or pose_points'"
+      echo "tests/test_facts.py -k 'ikin or dh_tables or pose_points'"
       echo "tests/test_icub_kinematics.py -k 'numpy_dh or known_point or batch_shape or jacobian or elbow_wrist'" ;;
     eval/metrics.py)
       echo "tests/test_trials.py -k metrics_against_numpy"
@@ -48,7 +48,7 @@ modules=("$@")
 [ ${#modules[@]} -gt 0 ] || modules=(robots/icub/kinematics.py eval/metrics.py oneshot/vae.py)
 for m in "${modules[@]}"; do
   case "$m" in
-    oneshot/memory.py|oneshot/extractor.py|oneshot/io.py|oneshot/blackboard.py|robots/icub/yarp.py)
+    oneshot/memory/*|oneshot/extractor/*|oneshot/io.py|oneshot/blackboard.py|robots/icub/yarp.py)
       echo "refusing to mutate $m: being edited by others (see the header of this script)" >&2; exit 2 ;;
   esac
   [ -f "$repo/$m" ] || { echo "no such module: $m" >&2; exit 2; }
