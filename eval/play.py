@@ -189,7 +189,8 @@ class RecorderAgent(Agent):
 
     def __init__(self, generator, frame_pose: Callable[[int], np.ndarray] | None, gif_fps: float,
                  pose_renderer: Callable | None):
-        super().__init__("recorder", events=("stored", "act"), period=1.0 / gif_fps if gif_fps else 3600.0)
+        super().__init__("recorder", events=("stored", "act"), period=1.0 / gif_fps if gif_fps else 3600.0,
+                         drain=True)
         self.g = jax.jit(generator)
         self.frame_pose = frame_pose
         self.lines: list[dict] = []

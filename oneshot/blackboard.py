@@ -279,7 +279,7 @@ class Blackboard:
             return list(self._reasons)
 
     def stop(self, timeout: float = 5.0) -> list[str]:
-        """Stop every agent and join its thread.
+        """Stop every agent and join its thread: first the agents that do not drain, then those that do.
 
         Args:
           timeout: seconds to wait for all threads together.
@@ -292,16 +292,18 @@ class Blackboard:
             self._stopped = True
             agents = list(self._agents)
         self._stop_requested.set()
-        for agent in agents:
-            agent._request_stop()
         deadline = time.monotonic() + timeout
         current = threading.current_thread()
         stuck = []
-        for agent in agents:
-            if agent._thread is current:
-                continue
-            if not agent._join(max(0.0, deadline - time.monotonic())):
-                stuck.append(agent.name)
+        # Producers first, then the draining consumers, which then see every event written before.
+        for phase in ([a for a in agents if not a.drain], [a for a in agents if a.drain]):
+            for agent in phase:
+                agent._request_stop()
+            for agent in phase:
+                if agent._thread is current:
+                    continue
+                if not agent._join(max(0.0, deadline - time.monotonic())):
+                    stuck.append(agent.name)
         for name in stuck:
             log.error("agent %s did not stop within %.1f s", name, timeout)
         return stuck

@@ -370,6 +370,29 @@ def test_stop_joins_every_thread_quickly():
     assert {a.name: a.end_reason for a in bb.agents} == dict.fromkeys(["sleeper", "spinner", "waiter", "timer"], "stopped")
 
 
+def test_a_draining_consumer_records_every_event_written_before_the_stop():
+    # A producer writes faster than a slow consumer steps, so events are still queued when the
+    # stop comes; the consumer, made with drain=True, is stopped after the producer has ended and
+    # steps once more on that backlog: it records every write, in order.
+    bb = Blackboard()
+    written, seen = [], []
+
+    def produce(agent, wake):
+        written.append(len(written))
+        agent.write("tick", written[-1])
+
+    def consume(agent, wake):
+        seen.extend(e.value for e in wake.events)
+        time.sleep(0.02)
+
+    recorder = bb.add(FunctionAgent("recorder", consume, events=("tick",), drain=True))
+    bb.add(FunctionAgent("producer", produce, period=0.001))
+    with bb:
+        assert _wait_until(lambda: len(written) > 50)
+    assert len(written) > 50 and seen == written
+    assert recorder.end_reason == "stopped" and recorder.stats()["steps"] >= 2
+
+
 def test_stop_reports_a_stuck_agent():
     bb = Blackboard()
     release = threading.Event()

@@ -16,6 +16,9 @@ any other exception is reported on the blackboard (``Blackboard.errors``, block 
 until ``max_errors`` steps in a row have failed.
 An agent made with ``stops_system=True`` asks the whole system to stop when it ends, giving its
 reason (``Blackboard.stop_reasons``): a camera whose video has ended, a robot that went away.
+An agent made with ``drain=True`` (a recorder, a logger: a consumer at the end of the pipeline) is
+stopped last, after every other agent's thread has ended, and its queued events are handed to one
+final step before it ends, so nothing written before the stop is lost from its record.
 
 Stopping is bounded: ``Blackboard.stop()`` asks each agent to stop, calls its ``interrupt()`` (which a
 subclass overrides to unblock its I/O: the action agent interrupts its robot, the camera agent its
@@ -69,11 +72,13 @@ class Agent:
       stops_system: when it ends (source finished, error), ask the blackboard's driver to stop.
       on_error: ``"stop"`` ends this agent after an exception in ``step``; ``"continue"`` goes on.
       max_errors: with ``on_error="continue"``, end after this many failed steps in a row.
+      drain: stop after every agent that does not drain, and step once more on the events still
+        queued when the stop comes (module docstring).
     """
 
     def __init__(self, name: str, *, triggers: Iterable[str] = (), events: Iterable[str] = (),
                  period: float | None = None, stops_system: bool = False, on_error: str = "stop",
-                 max_errors: int = 10):
+                 max_errors: int = 10, drain: bool = False):
         if on_error not in ("stop", "continue"):
             raise ValueError(f"agent {name}: on_error must be 'stop' or 'continue', got {on_error!r}")
         if period is not None and not (period > 0 and math.isfinite(period)):
@@ -85,6 +90,7 @@ class Agent:
         self.stops_system = stops_system
         self.on_error = on_error
         self.max_errors = max_errors
+        self.drain = drain
         self.board: Blackboard | None = None
         self.end_reason: str | None = None
         self._cv = threading.Condition(threading.Lock())
@@ -200,7 +206,12 @@ class Agent:
         with self._cv:
             while True:
                 if self._stop.is_set():
-                    return None, next_due
+                    if not (self.drain and self._queue):
+                        return None, next_due
+                    events = tuple(self._queue)  # the drain: one last step on what is queued
+                    self._queue.clear()
+                    self._pending, self._notifications = set(), 0
+                    return Wake(events=events), next_due
                 now = time.monotonic()
                 timer = next_due is not None and now >= next_due
                 if self._pending or self._queue or timer or free_running:
