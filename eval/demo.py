@@ -1,113 +1,38 @@
 """``oneshot demo``: the imitation game end to end on the embedded defaults, measured.
 
+It is the benchmark (``eval.benchmark``, ``eval.benchmark_run``) on fewer conditions, with a
+picture of the game:
+
 1. The natural-pose dataset and the VAE generator G (built once, then reused from the cache).
 2. The offline DINOv2 extractor F and the simulated world (an examiner who copies the robot).
-3. Feature pools: poses G(v), v from the prior, copied by the examiner and seen by the robot under
-   base conditions and their `same` / `mild` / `strong` variants (cached by content).
-4. The project's default (a memory option set and a feature head) is chosen on games under
-   TRAINING conditions only, then frozen.
-5. Held-out games under TEST conditions: ACQUIRE k pairs, USE on novel poses; the paper's rule, the
-   default, the baselines and the oracle on the same pairs; learning curves over k.
-Writes metrics JSON, the learning curve and a picture of the game into the output folder.
+3. Feature pools of three disjoint sets of people x rooms: selection and validation conditions
+   (training palette) and held-out test conditions, each base condition under every level of
+   change (cached by content).
+4. The project's default (a memory option set and a feature head) is chosen on selection
+   conditions, the gradual MLP's settings on validation conditions; both are then frozen.
+5. Held-out games under test conditions: ACQUIRE k pairs, USE on novel poses, ``shown`` (G(v)) and
+   ``natural`` (held-out dataset poses) apart; the paper's rule, the default, the baselines and the
+   oracle on the same pairs; NMAE8 with 95% cluster-bootstrap intervals over the test conditions.
+Writes ``metrics.json``, the per-condition scatter, the learning curves and a picture of the game.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import time
 from pathlib import Path
 
 import numpy as np
 
-from eval import trials
-from eval.game import PoolSpec, build_pools, ensure_dataset, ensure_generator, pool_cache_key
-from eval.metrics import OPERATIONAL_NMAE, mean_ci
+from eval import benchmark_run, trials
+from eval.benchmark import DemoSpec
 from oneshot import io
-from oneshot.compilation import CompileCounter
-from oneshot.paths import build_lock, cache_dir
-from oneshot.provenance import run_info
-from train.dataset import DatasetConfig
+from oneshot.errors import InputError
 
-OUTPUT_FILES = ("metrics.json", "learning_curve.png", "game.png")
+OUTPUT_FILES = ("metrics.json", "per_condition.png", "learning_curves.png", "game.png")
 """What ``run`` writes into its output folder."""
 
-HEADS = {"cls": 0, "pool4_relative": (4, True)}
-"""Feature heads compared: the paper's CLS token, and patch tokens pooled on a 4x4 grid minus the
-image's mean patch token (spatial, and less dominated by clothing and background colour)."""
 
-
-@dataclasses.dataclass(frozen=True)
-class DemoConfig:
-    """The demo's games and the embedded default dataset it plays on.
-
-    Attributes:
-      train_poses: poses in the training-condition pool (the default is chosen on its games).
-      test_poses: poses in the held-out pool (test conditions).
-      train_conditions: base conditions of the training pool.
-      test_conditions: held-out base conditions of the test pool.
-      teach: pairs taught in a held-out game (the largest pair count).
-      tests: novel test poses per game.
-      train_games: games under training conditions that choose the default.
-      test_games: held-out games measured.
-      counts: taught-pair counts of the learning curve (those above teach are dropped).
-      picture_poses: held-out poses pictured in game.png.
-      seed: seeds pools, conditions and games.
-      dataset_step_mm: grid step of the natural-pose dataset [mm].
-      dataset_samples: poses in the natural-pose dataset.
-      devices: split the games over this many devices (none: one device).
-    """
-
-    train_poses: int = 48
-    test_poses: int = 64
-    train_conditions: int = 1
-    test_conditions: int = 2
-    teach: int = 40
-    tests: int = 20
-    train_games: int = 16
-    test_games: int = 48
-    counts: tuple[int, ...] = (1, 2, 5, 10, 20, 40)
-    picture_poses: int = 3
-    seed: int = 0
-    dataset_step_mm: float = DatasetConfig.step_mm
-    dataset_samples: int = DatasetConfig.samples
-    devices: int | None = None  # games split over this many devices (eval.sharded); None: one device
-
-    @classmethod
-    def quick(cls) -> "DemoConfig":
-        """A small game on the quick dataset (about a minute and a half on 2 cores): for tests."""
-        data = DatasetConfig.quick()
-        return cls(train_poses=16, test_poses=20, teach=10, tests=6, train_games=4, test_games=6,
-                   counts=(1, 5, 10), picture_poses=2, dataset_step_mm=data.step_mm, dataset_samples=data.samples)
-
-
-def load_pools(spec, world, extractor, generator, progress, keep):
-    """The feature pools of ``spec`` for every head in ``HEADS``, from the cache or built (then
-    cached): ({head: FeaturePool}, kept images, {"render_s", "features_s", "cached"})."""
-    key = pool_cache_key(spec, extractor.identity, generator.folder, world.config)
-    path = cache_dir("pools") / f"pool-{key}.npz"
-    with build_lock(path):
-        return _load_or_build_pools(path, spec, world, extractor, generator, progress, keep)
-
-
-def _load_or_build_pools(path, spec, world, extractor, generator, progress, keep):
-    if path.exists():
-        try:
-            with np.load(path, allow_pickle=False) as f:
-                pools = {name: trials.FeaturePool(f[f"features_{name}"], f["latents"], f["poses"],
-                                                  spec.levels) for name in HEADS}
-                return pools, f["images"], {"render_s": 0.0, "features_s": 0.0, "cached": True}
-        except Exception as e:  # a corrupt cache file is said and rebuilt, never trusted
-            print(f"feature pool cache {path} is unreadable ({type(e).__name__}); rebuilding it")
-            path.unlink(missing_ok=True)
-    pools, images, _, seconds = build_pools(spec, world, extractor, generator, HEADS, progress, keep)
-    first = next(iter(pools.values()))
-    io.write_npz(path, latents=first.latents, poses=first.poses, images=images,
-                 **{f"features_{n}": p.features for n, p in pools.items()})
-    return pools, images, {**seconds, "cached": False}
-
-
-def _evaluate(cfg: DemoConfig):
+def _evaluate(cfg: DemoSpec):
     """trials.evaluate, or its version sharded over ``cfg.devices`` devices."""
     if cfg.devices is None:
         return trials.evaluate
@@ -116,181 +41,54 @@ def _evaluate(cfg: DemoConfig):
     return functools.partial(sharded.evaluate, devices=cfg.devices)
 
 
-def choose_default(pools: dict, cfg: DemoConfig, generator) -> tuple[str, str, dict]:
-    """The project's default (feature head, memory option set), chosen on TRAINING-condition games:
-    (head, config name in ``trials.candidate_configs``, {head/name: mean NMAE})."""
-    scores = {}
-    for head, pool in pools.items():
-        n = pool.features.shape[-1]
-        teach = min(cfg.teach, pool.features.shape[2] - cfg.tests)
-        games = trials.draw_games(pool, cfg.train_games, teach, cfg.tests, seed=cfg.seed + 7)
-        methods = {name: trials.memory_method(c) for name, c in trials.candidate_configs(n).items()}
-        out = _evaluate(cfg)(games, methods, [teach], generator, taught=False)
-        for name, r in out["novel"].items():
-            scores[f"{head}/{name}"] = float(np.mean(r["nmae"]))
-    best = min(scores, key=scores.get)
-    head, name = best.split("/")
-    return head, name, scores
+def check(cfg: DemoSpec) -> DemoSpec:
+    """The benchmark spec's checks, and the demo's own (InputError naming the field)."""
+    cfg.validate()
+    if not 1 <= cfg.picture_poses <= cfg.shown_tests:
+        raise InputError(f"demo: picture_poses = {cfg.picture_poses}, expected 1..shown_tests ({cfg.shown_tests})")
+    if cfg.devices is not None and cfg.devices < 1:
+        raise InputError(f"demo: devices = {cfg.devices}, expected >= 1 or none")
+    return cfg
 
 
-def run(out_dir: str | Path = "runs/demo", cfg: DemoConfig = DemoConfig(), progress: bool = True,
-        log=print) -> dict:
-    """The demo's stages: G and F, the feature pools, the default chosen on training conditions,
-    the held-out games, then the table, the figures and the metrics JSON."""
+def run(out_dir: str | Path = "runs/demo", cfg: DemoSpec = DemoSpec(), progress: bool = True, log=print) -> dict:
+    """The demo (module docstring): measure, then write the metrics JSON and the figures."""
     out_dir = io.check_output_dir(out_dir, "output folder", OUTPUT_FILES)  # before minutes of work
-    t0 = time.perf_counter()
-    timings = {}
-    generator, extractor = _models(cfg, progress, timings, log)
-    (train_pools, test_pools, images) = _pools(cfg, extractor, generator, progress, timings, log)
-    t = time.perf_counter()
-    with CompileCounter() as compiles:
-        head, name, scores = choose_default(train_pools, cfg, generator)
-        default_cfg = trials.candidate_configs(test_pools[head].features.shape[-1])[name]
-        log(f"default chosen on training conditions: {head} keys, {name}")
-        results, counts = _held_out_games(cfg, test_pools, head, default_cfg, generator)
-    timings["memory_games_s"] = time.perf_counter() - t
-    timings["memory_games_compilations"] = {"requested": compiles.requested, "compiled": compiles.compiled,
-                                            "cache_hits": compiles.cache_hits, "seconds": compiles.seconds}
-    log(f"games: {timings['memory_games_s']:.1f} s (selection on training conditions, then "
-        f"{cfg.test_games} held-out games x {len(counts)} pair counts x 8 methods; "
-        f"{compiles.describe()})")
-    levels = test_pools["cls"].levels
-    summary = _summary(results, counts, levels)
-    _print_table(summary, counts[-1], levels, log)
-    figures = _figures(results, counts, levels, images, test_pools, head, default_cfg, generator, cfg, out_dir)
-    metrics = {
-        "config": dataclasses.asdict(cfg), "default": {"head": head, "memory": name,
-                                                       "train_scores_nmae": scores},
-        "operational_nmae": OPERATIONAL_NMAE, "levels": list(levels), "counts": counts,
-        "summary": summary, "timings": {**timings, "total_s": time.perf_counter() - t0},
-    }
-    metrics["run"] = run_info(cfg)
-    io.write_json(out_dir / "metrics.json", metrics)
+    m = benchmark_run.measure(check(cfg), progress, log, _evaluate(cfg), keep_images=cfg.picture_poses)
+    figures = benchmark_run.write_figures(m, out_dir)
+    figures.append(_picture(m, cfg, out_dir / "game.png"))
+    io.write_json(out_dir / "metrics.json", m.metrics)
     log(f"wrote {out_dir / 'metrics.json'}, " + ", ".join(str(f) for f in figures))
-    return metrics
+    return m.metrics
 
 
-def _models(cfg: DemoConfig, progress: bool, timings: dict, log):
-    """The embedded dataset and G (built once, then cached) and the offline F."""
-    from oneshot.extractor import load_extractor
-
-    t0 = time.perf_counter()
-    dataset_path, built = ensure_dataset(progress, cfg.dataset_step_mm, cfg.dataset_samples)
-    timings["dataset_s"] = time.perf_counter() - t0
-    log(f"dataset: {'built' if built else 'reused'} {dataset_path}")
-    t = time.perf_counter()
-    generator, built = ensure_generator(dataset_path, progress, log=lambda s: None)
-    timings["generator_s"] = time.perf_counter() - t
-    log(f"generator: {'trained' if built else 'reused'} {generator.folder}")
-    extractor = load_extractor()
-    log(f"extractor: {extractor.describe().get('name', 'dinov2-s14')} ({extractor.identity[:12]})")
-    return generator, extractor
-
-
-def _pools(cfg: DemoConfig, extractor, generator, progress: bool, timings: dict, log):
-    """The training-condition and test-condition feature pools of every head (cached by content)."""
-    from robots.scene import World, WorldConfig
-
-    t = time.perf_counter()
-    with World(WorldConfig()) as world:
-        train_spec = PoolSpec(cfg.train_poses, "train", cfg.train_conditions, seed=cfg.seed)
-        test_spec = PoolSpec(cfg.test_poses, "test", cfg.test_conditions, seed=cfg.seed + 100)
-        train_pools, _, ta = load_pools(train_spec, world, extractor, generator, progress, 0)
-        test_pools, images, tb = load_pools(test_spec, world, extractor, generator, progress,
-                                             cfg.picture_poses)
-    timings["render_and_features_s"] = time.perf_counter() - t
-    timings["render_s"] = ta["render_s"] + tb["render_s"]
-    timings["features_s"] = ta["features_s"] + tb["features_s"]
-    log(f"feature pools: {'reused from the cache' if ta['cached'] and tb['cached'] else 'built'} "
-        f"({timings['render_and_features_s']:.1f} s: render {timings['render_s']:.1f} s, "
-        f"F {timings['features_s']:.1f} s)")
-    return train_pools, test_pools, images
-
-
-def _held_out_games(cfg: DemoConfig, test_pools: dict, head: str, default_cfg, generator):
-    """The paper's rule, the baselines and the oracle on CLS keys, and the default on its head,
-    all on the same held-out games, at every pair count."""
-    cls = test_pools["cls"]
-    games = trials.draw_games(cls, cfg.test_games, cfg.teach, cfg.tests, seed=cfg.seed + 11)
-    counts = [k for k in cfg.counts if k <= cfg.teach]
-    evaluate = _evaluate(cfg)
-    results = evaluate(games, {"paper": trials.memory_method(trials.paper_config()),
-                               **trials.baseline_methods()}, counts, generator, oracle=generator.oracle)
-    chosen = evaluate(games.on(test_pools[head]), {"default": trials.memory_method(default_cfg)},
-                      counts, generator)
-    for part in ("novel", "taught"):
-        results[part] = {"default": chosen[part]["default"], **results[part]}
-    return results, counts
-
-
-def _figures(results, counts, levels, images, test_pools, head, default_cfg, generator, cfg, out_dir):
-    from eval.figures import learning_curves
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    curve = learning_curves(results, counts, levels, out_dir / "learning_curve.png",
-                            title="NMAE on novel held-out poses, held-out conditions (95% CI over games)",
-                            methods=["paper", "default", "nearest", "sqrt_n", "cosine", "mlp", "mean", "oracle"])
-    sheet = _picture(images, test_pools, head, default_cfg, generator, cfg, out_dir / "game.png")
-    return [curve, sheet]
-
-
-def _summary(results: dict, counts, levels) -> dict:
-    out = {}
-    for part, by_method in results.items():
-        out[part] = {}
-        for method, m in by_method.items():
-            out[part][method] = {}
-            for metric, v in m.items():
-                mean, half = mean_ci(v, axis=-1)
-                out[part][method][metric] = {lvl: {"mean": mean[:, li].tolist(), "ci95": half[:, li].tolist()}
-                                             for li, lvl in enumerate(levels)}
-    return out
-
-
-def _print_table(summary: dict, k: int, levels, log) -> None:
-    head = f"{'method':10s} " + " ".join(f"{'NMAE ' + lvl:>15s}" for lvl in levels) + \
-        f" {'wrist mm (' + levels[-1] + ')':>18s} {'operational':>12s}"
-    log(f"\nheld-out games, {k} taught pairs; NMAE over 10 joints (anchor 5.0%), 95% CI over games")
-    log(head)
-    log("-" * len(head))
-    for method, m in summary["novel"].items():
-        cells = [f"{100 * m['nmae'][lvl]['mean'][-1]:6.2f} ± {100 * m['nmae'][lvl]['ci95'][-1]:4.2f}%"
-                 for lvl in levels]
-        wrist = m["wrist_mm"][levels[-1]]["mean"][-1]
-        op = np.mean([m["operational"][lvl]["mean"][-1] for lvl in levels])
-        log(f"{method:10s} " + " ".join(f"{c:>15s}" for c in cells) + f" {wrist:18.1f} {100 * op:11.1f}%")
-    taught = summary["taught"].get("default")
-    if taught:
-        log("taught poses seen again (default): NMAE " + ", ".join(
-            f"{lvl} {100 * taught['nmae'][lvl]['mean'][-1]:.2f}%" for lvl in levels))
-
-
-def _picture(images, pools, head, default_cfg, generator, cfg, path):
-    """What the robot saw | the pose it answered | the true pose, for a few held-out poses taught
-    nothing about: a game that teaches the poses after the pictured ones."""
+def _picture(m: "benchmark_run.Measured", cfg: DemoSpec, path: Path) -> Path:
+    """What the robot saw | the pose it answered | the true pose, for a few held-out shown poses of
+    the first test condition, after teaching every teach candidate, at every tested level."""
     import jax.numpy as jnp
 
+    from eval.figures import game_sheet
     from eval.metrics import nmae
+    from oneshot.game import play
     from robots.icub.model import PoseRenderer
 
-    from oneshot.game import play
-
-    pool = pools[head]
-    n_pic = cfg.picture_poses
-    teach = np.arange(n_pic, n_pic + cfg.teach)
+    pool = m.pools[m.head]
+    shown = pool.section("shown")
+    tests = shown.indices[:cfg.picture_poses]
+    latents = play(jnp.asarray(pool.features[0]), jnp.asarray(pool.latents), pool.section("teach").indices,
+                   tests, trials.memory_method(m.config))  # (L, n_pic, m)
     seen, answered, true, labels = [], [], [], []
     robot = PoseRenderer(camera="front", width=320, height=240)
-    latents = play(jnp.asarray(pool.features[0]), jnp.asarray(pool.latents), teach, np.arange(n_pic),
-                   trials.memory_method(default_cfg))  # (L, n_pic, m)
-    for li, level in enumerate(pool.levels):
-        poses = np.asarray(generator(latents[li]))
-        for j in range(n_pic):
-            seen.append(images[0, li, j])
-            answered.append(robot(poses[j]))
-            true.append(robot(pool.poses[j]))
-            err = float(nmae(jnp.asarray(poses[j]), jnp.asarray(pool.poses[j])))
-            labels.append(f"{level}: NMAE {100 * err:.1f}%")
-    robot.close()
-    from eval.figures import game_sheet
-
+    try:
+        for level in shown.levels:
+            li = pool.levels.index(level)
+            poses = np.asarray(m.generator(latents[li]))
+            for j, k in enumerate(tests):
+                seen.append(m.images[li, j])
+                answered.append(robot(poses[j]))
+                true.append(robot(pool.poses[k]))
+                err = float(nmae(jnp.asarray(poses[j]), jnp.asarray(pool.poses[k])))
+                labels.append(f"{level}: NMAE8 {100 * err:.1f}%")
+    finally:
+        robot.close()
     return game_sheet(np.stack(seen), np.stack(answered), np.stack(true), labels, path)

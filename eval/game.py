@@ -19,8 +19,13 @@ import numpy as np
 from eval.trials import FeaturePool
 from oneshot import vae
 from oneshot.errors import InputError
+from oneshot import io
 from oneshot.paths import build_lock, cache_dir
 from robots.examiner.conditions import LEVELS
+
+HEADS = {"cls": 0, "pool4_relative": (4, True)}
+"""Feature heads: the paper's CLS token, and patch tokens pooled on a 4x4 grid minus the image's
+mean patch token (spatial, and less dominated by clothing and background colour)."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -38,10 +43,14 @@ class VAEGenerator:
     def __call__(self, latent):
         return self.g(latent)
 
+    def encode_mean(self, pose_deg):
+        """E(p): the encoder's mean latent of poses (..., J) [deg]."""
+        mu, _ = vae.encode(self.cfg, self.params, vae.to_unit(self.cfg, pose_deg))
+        return mu
+
     def oracle(self, pose_deg):
         """G(E(p)): the pose the generator gives for the encoder's mean latent of p."""
-        mu, _ = vae.encode(self.cfg, self.params, vae.to_unit(self.cfg, pose_deg))
-        return self.g(mu)
+        return self.g(self.encode_mean(pose_deg))
 
     @property
     def latent_dim(self) -> int:
@@ -56,20 +65,47 @@ def ensure_dataset(progress: bool = True, step_mm: float = 10.0, samples: int = 
     return path, built
 
 
-def ensure_generator(dataset_path: Path, progress: bool = True, log=print) -> tuple[VAEGenerator, bool]:
-    """The embedded default VAE, trained once on the default dataset and cached beside it."""
+EMBEDDED_MODELS = Path(__file__).resolve().parent.parent / "train" / "embedded"
+"""The project's trained default VAEs (a few kB each), one per default dataset: float32 training
+on another CPU sums in another order and ends at another generator (enough, in the first round,
+to flip the chosen default), so the embedded generator is the checkpoint trained here once, the
+same everywhere. ``oneshot train-vae`` retrains; each folder's ``metrics.json`` says where it was
+trained and how well it does."""
+
+
+def generator_digest(dataset_path: Path) -> str:
+    """Names the default VAE of a dataset: its file name (its settings' digest) and the training settings."""
     from train import vae as train_vae
 
-    digest = hashlib.sha256(f"{dataset_path.name}|{train_vae.TrainConfig()}".encode()).hexdigest()[:12]
-    folder = cache_dir("models") / f"vae-{digest}"
+    return hashlib.sha256(f"{dataset_path.name}|{train_vae.TrainConfig()}".encode()).hexdigest()[:12]
+
+
+def ensure_generator(dataset_path: Path, progress: bool = True, log=print) -> tuple[VAEGenerator, bool]:
+    """The default VAE of a dataset: from the cache, else the embedded checkpoint (copied into the
+    cache), else trained once and cached. Returns (G, whether it was trained now)."""
+    import os
+    import shutil
+
+    from train import vae as train_vae
+
+    name = f"vae-{generator_digest(dataset_path)}"
+    folder = cache_dir("models") / name
     built = False
     with build_lock(folder):
         try:
             cfg, params = vae.load_checkpoint(folder)
         except InputError:
-            train_vae.run_train_vae(dataset_path, folder, progress=progress, log=log)
+            if (EMBEDDED_MODELS / name / vae.PARAMS_FILE).exists():
+                log(f"generator: the embedded {name} (train/embedded)")
+                tmp = folder.with_name(f".{name}.{os.getpid()}.tmp")
+                shutil.rmtree(tmp, ignore_errors=True)
+                shutil.copytree(EMBEDDED_MODELS / name, tmp)
+                shutil.rmtree(folder, ignore_errors=True)  # an unreadable one, never trusted
+                os.replace(tmp, folder)  # whole, or not at all
+            else:
+                train_vae.run_train_vae(dataset_path, folder, progress=progress, log=log)
+                built = True
             cfg, params = vae.load_checkpoint(folder)
-            built = True
     return VAEGenerator(cfg, params, folder), built
 
 
@@ -202,3 +238,27 @@ def pool_cache_key(spec: PoolSpec, extractor_identity: str, generator_folder: Pa
                        "generator": generator_folder.name, "world": repr(world_config),
                        "world_code": world_code_digest()}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def load_pools(spec: PoolSpec, world, extractor, generator: VAEGenerator, progress: bool = True, keep: int = 0):
+    """The pools of ``spec`` (every pose at every level) for every head in ``HEADS``, from the cache
+    or built (then cached): ({head: FeaturePool}, kept images, {"render_s", "features_s", "cached"}).
+    A corrupt cache file is said and rebuilt, never trusted. (The benchmark's pools, which render
+    each pose only where it is used, are ``eval.benchmark.load_pool``.)"""
+    key = pool_cache_key(spec, extractor.identity, generator.folder, world.config)
+    path = cache_dir("pools") / f"pool-{key}.npz"
+    with build_lock(path):
+        if path.exists():
+            try:
+                with np.load(path, allow_pickle=False) as f:
+                    pools = {name: FeaturePool(f[f"features_{name}"], f["latents"], f["poses"], spec.levels)
+                             for name in HEADS}
+                    return pools, f["images"], {"render_s": 0.0, "features_s": 0.0, "cached": True}
+            except Exception as e:  # noqa: BLE001 - any unreadable cache is rebuilt
+                print(f"feature pool cache {path} is unreadable ({type(e).__name__}); rebuilding it")
+                path.unlink(missing_ok=True)
+        pools, images, _, seconds = build_pools(spec, world, extractor, generator, HEADS, progress, keep)
+        first = next(iter(pools.values()))
+        io.write_npz(path, latents=first.latents, poses=first.poses, images=images,
+                     **{f"features_{n}": p.features for n, p in pools.items()})
+    return pools, images, {**seconds, "cached": False}

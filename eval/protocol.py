@@ -142,7 +142,7 @@ def figure(results: dict[str, dict], path: str | Path, threshold: float = OPERAT
 def run(out_dir: str | Path = "runs/protocol", cfg: ProtocolConfig = ProtocolConfig(),
         progress: bool = True, log=print) -> dict:
     """The protocol on the embedded defaults: the paper's rule and the demo's default option set."""
-    from eval.demo import HEADS
+    from eval.game import HEADS
     from eval.game import ensure_dataset, ensure_generator
     from oneshot.extractor import load_extractor
     from robots.scene import World, WorldConfig

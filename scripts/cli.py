@@ -21,6 +21,7 @@ from oneshot.errors import InputError
 # Module names under scripts/, in the order ``oneshot --help`` lists them.
 COMMANDS = [
     "cmd_demo",
+    "cmd_benchmark",
     "cmd_trials",
     "cmd_gradients",
     "cmd_protocol",

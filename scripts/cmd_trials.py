@@ -10,22 +10,23 @@ from scripts import settings
 
 @dataclasses.dataclass(frozen=True)
 class TrialsConfig:
-    """The sizes of ``oneshot trials``, played by the demo's driver (``demo_config``).
+    """The sizes of ``oneshot trials``: the benchmark's machinery (``eval.benchmark.DemoSpec``) with
+    other numbers of held-out conditions, games and taught pairs (``demo_config``).
 
     Attributes:
-      games: held-out games.
+      games: held-out games, shared equally among the conditions (a multiple of ``conditions``).
       pairs: taught-pair counts of the learning curves, e.g. 1,5,20 (sorted, repeats dropped).
-      tests: novel test poses per game.
-      conditions: held-out base conditions.
+      tests: novel test poses per game (of each kind, shown and natural).
+      conditions: held-out base conditions (people x rooms), at least 2.
       seed: seeds pools, conditions and games.
       devices: split the games over this many devices (all hosts' devices in a multi-host run;
         none: one device).
     """
 
-    games: int = 48
-    pairs: tuple[int, ...] = dataclasses.field(default=(1, 2, 5, 10, 20, 40), metadata={"metavar": "K"})
-    tests: int = 20
-    conditions: int = 2
+    games: int = 64
+    pairs: tuple[int, ...] = dataclasses.field(default=(1, 2, 5, 10, 20, 30), metadata={"metavar": "K"})
+    tests: int = 6
+    conditions: int = 8
     seed: int = 0
     devices: int | None = None
 
@@ -34,14 +35,17 @@ class TrialsConfig:
         settings.require_positive(self, "games", "pairs", "tests", "conditions", "devices")
 
     def demo_config(self):
-        """The ``DemoConfig`` these trials play: a held-out pool large enough for every game, a
-        training pool of at least 48 poses."""
-        from eval.demo import DemoConfig
+        """The ``DemoSpec`` these trials play (the demo's other settings)."""
+        from eval.benchmark import DemoSpec
+        from oneshot.errors import InputError
 
-        teach = max(self.pairs)
-        return DemoConfig(test_poses=teach + self.tests + 4, test_conditions=self.conditions, teach=teach,
-                          tests=self.tests, test_games=self.games, counts=self.pairs, seed=self.seed,
-                          train_poses=max(48, min(teach, 40) + 8), devices=self.devices)
+        if self.games % self.conditions:
+            raise InputError(f"--games ({self.games}) must be a multiple of --conditions ({self.conditions}): "
+                             "every held-out condition plays as many games")
+        return DemoSpec(test_conditions=self.conditions, teach_poses=max(self.pairs), counts=self.pairs,
+                        tests_per_game=self.tests, shown_tests=max(6, self.tests), natural_tests=max(6, self.tests),
+                        games_per_condition=self.games // self.conditions, seed=self.seed,
+                        devices=self.devices).validate()
 
 
 def check_devices(devices: int | None) -> None:
@@ -75,5 +79,5 @@ def run(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out, "--out", OUTPUT_FILES)
     check_devices(cfg.devices)
     run_demo(out, cfg.demo_config())
-    stamp(out / "metrics.json", cfg)  # beside the DemoConfig the demo's driver records
+    stamp(out / "metrics.json", cfg)  # beside the DemoSpec the demo's driver records
     return 0

@@ -1,0 +1,320 @@
+"""The benchmark's frozen specification, its three sets of conditions, and its feature pools.
+
+``oneshot benchmark`` is the one place held-out results come from. Its specification is versioned
+and frozen: a :class:`BenchmarkSpec` (presets ``full``, ``demo``, ``quick``) and :data:`VERSION`
+fix every number, and the spec's digest names its pools and its results.
+
+The independent units are people x rooms, the base conditions. Three disjoint sets of them, each
+used for one thing only:
+
+- ``selection`` (training palette): choosing options, e.g. the default memory and feature head;
+- ``validation`` (training palette, other draws): fitting learned parts and their settings, e.g.
+  the gradual MLP's;
+- ``test`` (the held-out palette: colours, skin tones, hair colours and backdrop patterns never
+  seen in training): reporting. Code that selects or fits refuses a test pool
+  (``eval.trials.refuse_test``).
+
+A pool renders each pose only where it is used (``eval.trials.Section``): the candidates to teach
+at ``same`` (and, on test conditions, at ``retake``: the same condition, the examiner's next
+attempt, for the one-shot check on a taught pose's other image), and the test poses at every level
+of change. Test poses come in two kinds, reported apart: ``shown``, G(v) with v from the prior (what
+ACQUIRE sees), and ``natural``, poses of the natural-pose dataset's held-out part, which the VAE never
+trained on (what a person shows at USE time; there the oracle G(E(p)) is a real bound).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from eval.game import HEADS, _render_and_extract, prior_latents, world_code_digest
+from eval.trials import FeaturePool, Games, Section
+from oneshot import io
+from oneshot.errors import InputError
+from oneshot.paths import build_lock, cache_dir
+from robots.examiner.conditions import LEVELS, perturb, sample_conditions
+
+VERSION = "1"
+"""The benchmark's version: it changes whenever what a spec means changes (levels, pose kinds,
+condition draws), so results of two versions are never compared as if they were one."""
+
+RETAKE = "retake"
+"""A pool level that is not a change of condition: the base condition, the examiner's next take."""
+
+ROLE_SEEDS = {"selection": 1000, "validation": 2000, "test": 3000}
+"""Base-condition draws are seeded by role (and the spec's seed), so the three sets never share one."""
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchmarkSpec:
+    """Everything that fixes the benchmark's numbers.
+
+    Attributes:
+      name: the preset's name ("full", "demo", "quick" or a user's).
+      selection_conditions: base conditions for choosing options (training palette).
+      validation_conditions: base conditions for fitting learned parts (training palette).
+      test_conditions: held-out base conditions for reporting.
+      teach_poses: candidates to teach per test game (the largest pair count).
+      select_teach_poses: candidates to teach per selection or validation game.
+      shown_tests: shown test poses in a pool (G(v), v from the prior).
+      natural_tests: natural test poses in a test pool (the dataset's held-out part).
+      tests_per_game: test poses per game, drawn from a pool's test poses of one kind.
+      games_per_condition: test games per base condition.
+      select_games_per_condition: selection and validation games per base condition.
+      mlp_games_per_condition: of those, and of the test games, the ones the gradual MLP plays (its
+        Adam steps on 6144 pooled features cost seconds a game on 2 cores); its interval is still
+        clustered over every base condition.
+      counts: taught-pair counts of the learning curves (each at most ``teach_poses``).
+      levels: levels of change tested.
+      seed: seeds conditions, poses and games.
+      dataset_quick: play on the quick natural-pose dataset (and its VAE), not the embedded one.
+    """
+
+    name: str = "full"
+    selection_conditions: int = 4
+    validation_conditions: int = 4
+    test_conditions: int = 16
+    teach_poses: int = 100
+    select_teach_poses: int = 40
+    shown_tests: int = 12
+    natural_tests: int = 12
+    tests_per_game: int = 8
+    games_per_condition: int = 8
+    select_games_per_condition: int = 16
+    mlp_games_per_condition: int = 2
+    counts: tuple[int, ...] = (1, 2, 5, 10, 20, 50, 100)
+    levels: tuple[str, ...] = LEVELS
+    seed: int = 0
+    dataset_quick: bool = False
+
+    @classmethod
+    def full(cls) -> "BenchmarkSpec":
+        """The full run: 16 held-out people x rooms, 100 pairs."""
+        return cls()
+
+    @classmethod
+    def demo(cls) -> "DemoSpec":
+        """``oneshot demo``'s games (:class:`DemoSpec`)."""
+        return DemoSpec()
+
+    @classmethod
+    def quick(cls) -> "BenchmarkSpec":
+        """A small run on the quick dataset for the test suite (about a minute on 2 cores)."""
+        return cls(name="quick", selection_conditions=2, validation_conditions=2, test_conditions=3,
+                   teach_poses=6, select_teach_poses=6, shown_tests=3, natural_tests=3, tests_per_game=3,
+                   games_per_condition=2, select_games_per_condition=4, mlp_games_per_condition=1, counts=(1, 3, 6),
+                   dataset_quick=True)
+
+    def validate(self) -> "BenchmarkSpec":
+        """Check that the spec can be met; InputError naming the first field that cannot."""
+        for f in ("selection_conditions", "validation_conditions", "test_conditions", "teach_poses",
+                  "select_teach_poses", "shown_tests", "natural_tests", "tests_per_game",
+                  "games_per_condition", "select_games_per_condition", "mlp_games_per_condition"):
+            v = getattr(self, f)
+            if not (isinstance(v, int) and v >= 1):
+                raise InputError(f"benchmark spec {self.name!r}: {f} = {v!r}, expected an integer >= 1")
+        if self.mlp_games_per_condition > min(self.games_per_condition, self.select_games_per_condition):
+            raise InputError(f"benchmark spec {self.name!r}: mlp_games_per_condition = {self.mlp_games_per_condition}, "
+                             "expected <= games_per_condition and select_games_per_condition")
+        if min(self.selection_conditions, self.validation_conditions, self.test_conditions) < 2:
+            raise InputError(f"benchmark spec {self.name!r}: every set needs >= 2 base conditions (the "
+                             "intervals resample them)")
+        if self.tests_per_game > min(self.shown_tests, self.natural_tests):
+            raise InputError(f"benchmark spec {self.name!r}: tests_per_game = {self.tests_per_game}, expected "
+                             f"<= shown_tests and natural_tests ({self.shown_tests}, {self.natural_tests})")
+        if not self.counts or any(not 1 <= k <= self.teach_poses for k in self.counts):
+            raise InputError(f"benchmark spec {self.name!r}: counts = {list(self.counts)}, expected "
+                             f"pair counts in 1..teach_poses ({self.teach_poses})")
+        unknown = [lv for lv in self.levels if lv not in LEVELS]
+        if unknown or not self.levels or self.levels[0] != "same":
+            raise InputError(f"benchmark spec {self.name!r}: levels = {list(self.levels)}, expected "
+                             f"'same' first, then some of {list(LEVELS[1:])}")
+        return self
+
+    def to_json(self) -> dict:
+        return {"version": VERSION, **dataclasses.asdict(self)}
+
+    def digest(self) -> str:
+        """12 hex digits naming this version and spec (its pools, its results)."""
+        return hashlib.sha256(json.dumps(self.to_json(), sort_keys=True).encode()).hexdigest()[:12]
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoSpec(BenchmarkSpec):
+    """``oneshot demo``: the benchmark's machinery on fewer conditions (8 held-out people x rooms, 30
+    pairs; minutes on 2 cores), and a picture of the game.
+
+    Attributes:
+      picture_poses: held-out shown poses pictured in game.png (what the robot saw, its answer, the truth).
+      devices: split the games over this many devices (``eval.sharded``; none: one device).
+    """
+
+    name: str = "demo"
+    validation_conditions: int = 2
+    test_conditions: int = 8
+    teach_poses: int = 30
+    select_teach_poses: int = 20
+    shown_tests: int = 6
+    natural_tests: int = 6
+    tests_per_game: int = 6
+    counts: tuple[int, ...] = (1, 2, 5, 10, 20, 30)
+    picture_poses: int = 3
+    devices: int | None = None
+
+
+def base_conditions(spec: BenchmarkSpec, role: str) -> list:
+    """The base conditions (people x rooms) of one role: a pure function of the spec's seed."""
+    if role not in ROLE_SEEDS:
+        raise InputError(f"benchmark role {role!r}: expected one of {list(ROLE_SEEDS)}")
+    n = getattr(spec, f"{role}_conditions")
+    return sample_conditions("test" if role == "test" else "train", n, seed=ROLE_SEEDS[role] + spec.seed)
+
+
+def pool_levels(spec: BenchmarkSpec) -> tuple[str, ...]:
+    """The levels a pool holds: ``same``, ``retake``, then the spec's levels of change."""
+    return ("same", RETAKE) + tuple(spec.levels[1:])
+
+
+def level_conditions(spec: BenchmarkSpec, base, b: int) -> dict:
+    """{pool level: condition} for base condition ``b`` (``same`` and ``retake``: the base itself)."""
+    rng = np.random.default_rng([spec.seed, 7, b])
+    return {lv: base if lv in ("same", RETAKE) else perturb(base, lv, rng) for lv in pool_levels(spec)}
+
+
+def pool_plan(spec: BenchmarkSpec, role: str) -> list[Section]:
+    """The sections of a pool of ``role``: teach candidates, shown tests, and (test) natural tests."""
+    tested = tuple(lv for lv in pool_levels(spec) if lv != RETAKE)
+    if role == "test":
+        sizes = [("teach", spec.teach_poses, ("same", RETAKE)), ("shown", spec.shown_tests, tested),
+                 ("natural", spec.natural_tests, tested)]
+    else:
+        sizes = [("teach", spec.select_teach_poses, ("same",)), ("shown", spec.shown_tests, tested)]
+    out, start = [], 0
+    for name, n, levels in sizes:
+        out.append(Section(name, start, start + n, levels))
+        start += n
+    return out
+
+
+def pool_poses(spec: BenchmarkSpec, role: str, generator, natural: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(latents (K, m), poses (K, 10) deg) of a pool of ``role``: G(v) with v from the prior for the
+    teach and shown sections; for the natural section, held-out dataset poses p and their E(p)."""
+    plan = pool_plan(spec, role)
+    n_prior = sum(s.stop - s.start for s in plan if s.name != "natural")
+    latents = prior_latents(n_prior, generator.latent_dim, ROLE_SEEDS[role] + spec.seed)
+    poses = np.asarray(jax.jit(generator.g)(jnp.asarray(latents)), np.float32)
+    if role != "test":
+        return latents, poses
+    k = spec.natural_tests
+    if len(natural) < k:
+        raise InputError(f"benchmark spec {spec.name!r}: natural_tests = {k}, but the dataset's held-out "
+                         f"part has {len(natural)} poses")
+    pick = np.sort(np.random.default_rng([spec.seed, 11]).choice(len(natural), k, replace=False))
+    p = np.asarray(natural[pick], np.float32)
+    mu = np.asarray(generator.encode_mean(jnp.asarray(p)), np.float32)
+    return np.concatenate([latents, mu]), np.concatenate([poses, p])
+
+
+def build_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natural: np.ndarray,
+               progress: bool = True, keep_images: int = 0) -> tuple[dict, np.ndarray, dict]:
+    """Render and extract the pools (one per head in :data:`HEADS`) of one role.
+
+    Returns:
+      ({head: FeaturePool}, kept images (L, keep, H, W, 3) BGR of the first shown test poses under
+      the first base condition, {"render_s", "features_s"}).
+    """
+    from tqdm import tqdm
+
+    plan, levels = pool_plan(spec, role), pool_levels(spec)
+    latents, poses = pool_poses(spec, role, generator, natural)
+    bases = base_conditions(spec, role)
+    feats = {h: None for h in HEADS}
+    kept = np.zeros((len(levels), keep_images, world.config.height, world.config.width, 3), np.uint8)
+    seconds = {"render_s": 0.0, "features_s": 0.0}
+    total = len(bases) * sum((s.stop - s.start) * len(s.levels) for s in plan)
+    with tqdm(total=total, desc=f"render + features ({role} conditions)", unit="image",
+              disable=not progress, leave=False) as bar:
+        for b, base in enumerate(bases):
+            conds = level_conditions(spec, base, b)
+            for sec in plan:
+                for lv in sec.levels:
+                    li = levels.index(lv)
+                    keep = kept[li] if (b == 0 and sec.name == "shown") else kept[li, :0]
+                    out = _render_and_extract(world, extractor, poses[sec.start:sec.stop], conds[lv], li,
+                                              HEADS, f"{role} condition {b}, level {lv}, {sec.name} poses",
+                                              keep, seconds, bar)
+                    for h, x in out.items():
+                        if feats[h] is None:
+                            feats[h] = np.full((len(bases), len(levels), len(poses), x.shape[-1]), np.nan,
+                                               np.float32)
+                        feats[h][b, li, sec.start:sec.stop] = x
+    pools = {h: FeaturePool(f, latents, poses, levels, tuple(plan), role) for h, f in feats.items()}
+    return pools, kept, seconds
+
+
+def _cache_path(spec: BenchmarkSpec, role: str, extractor, generator, world, natural: np.ndarray) -> Path:
+    """Named by what fixes the pool's content only (not the games, counts or name of the spec)."""
+    what = {"version": VERSION, "seed": spec.seed, "conditions": getattr(spec, f"{role}_conditions"),
+            "levels": list(pool_levels(spec)), "plan": [dataclasses.astuple(s) for s in pool_plan(spec, role)]}
+    text = json.dumps({"pool": what, "role": role, "extractor": extractor.identity,
+                       "generator": generator.folder.name, "world": repr(world.config),
+                       "world_code": world_code_digest(), "heads": repr(HEADS),
+                       "natural": hashlib.sha256(np.ascontiguousarray(natural).tobytes()).hexdigest()},
+                      sort_keys=True)
+    return cache_dir("pools") / f"bench-{role}-{hashlib.sha256(text.encode()).hexdigest()[:16]}.npz"
+
+
+def load_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natural: np.ndarray,
+              progress: bool = True, keep_images: int = 0, log=print) -> tuple[dict, np.ndarray, dict]:
+    """:func:`build_pool`, cached by content: a cached pool is reused; a corrupt one is said and
+    rebuilt, never trusted. The third item gains "cached"."""
+    path = _cache_path(spec, role, extractor, generator, world, natural)
+    with build_lock(path):
+        if path.exists():
+            try:
+                return (*_read_pool(path, spec, role), {"render_s": 0.0, "features_s": 0.0, "cached": True})
+            except Exception as e:  # noqa: BLE001 - any unreadable cache is rebuilt
+                log(f"benchmark pool cache {path} is unreadable ({type(e).__name__}: {e}); rebuilding it")
+                path.unlink(missing_ok=True)
+        pools, kept, seconds = build_pool(spec, role, world, extractor, generator, natural, progress, keep_images)
+        first = next(iter(pools.values()))
+        io.write_npz(path, latents=first.latents, poses=first.poses, images=kept,
+                     **{f"features_{h}": p.features for h, p in pools.items()})
+    return pools, kept, {**seconds, "cached": False}
+
+
+def _read_pool(path: Path, spec: BenchmarkSpec, role: str) -> tuple[dict, np.ndarray]:
+    plan, levels = tuple(pool_plan(spec, role)), pool_levels(spec)
+    with np.load(path, allow_pickle=False) as f:
+        pools = {h: FeaturePool(f[f"features_{h}"], f["latents"], f["poses"], levels, plan, role) for h in HEADS}
+        return pools, f["images"]
+
+
+def draw_games(pool: FeaturePool, kind: str, teach: int, tests: int, per_condition: int, seed: int) -> Games:
+    """Games stratified over base conditions: ``per_condition`` games in each, each teaching a random
+    order of ``teach`` of the pool's teach candidates and testing ``tests`` of its ``kind`` poses."""
+    t_sec, q_sec = pool.section("teach"), pool.section(kind)
+    if teach > t_sec.stop - t_sec.start or tests > q_sec.stop - q_sec.start:
+        raise InputError(f"a game needs {teach} taught and {tests} {kind} test poses; the pool has "
+                         f"{t_sec.stop - t_sec.start} and {q_sec.stop - q_sec.start}")
+    b = int(np.shape(pool.features)[0])
+    rng = np.random.default_rng([seed, 13])
+    n = b * per_condition
+
+    def pick(sec, k):
+        return sec.start + np.argsort(rng.random((n, sec.stop - sec.start)), axis=1)[:, :k]
+
+    return Games(pool, condition=np.repeat(np.arange(b), per_condition), teach=pick(t_sec, teach),
+                 test=pick(q_sec, tests))
+
+
+def first_games(games: Games, per_condition: int, of: int) -> Games:
+    """The first ``per_condition`` of the ``of`` games of each condition (games of :func:`draw_games`)."""
+    keep = np.flatnonzero(np.arange(len(games)) % of < per_condition)
+    return Games(games.pool, games.condition[keep], games.teach[keep], games.test[keep])

@@ -1,0 +1,240 @@
+"""``oneshot benchmark``: build (or reuse) the three pools, choose on selection and validation
+conditions, then report on the held-out test conditions with clustered intervals.
+
+Stages: the natural-pose dataset, G and F; the pools of every role (``eval.benchmark``); the
+default memory and head chosen on selection conditions and the MLP's settings on validation
+conditions (``eval.selection``); then every method on every feature head on the same test games,
+for ``shown`` and ``natural`` test poses apart; the summary (NMAE8 with 95% cluster-bootstrap
+intervals over base conditions, the spread between them, NMAE10 named, per-joint errors, elbow and
+wrist error in mm, the operational fraction), the taught poses seen again on another take, and the
+figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from eval import benchmark as B
+from eval import trials
+from eval.metrics import OPERATIONAL_NMAE
+from eval.selection import select_default, validate_mlp
+from eval.stats import cluster_bootstrap
+from oneshot import io
+from oneshot.compilation import CompileCounter
+from oneshot.provenance import run_info
+
+OUTPUT_FILES = ("benchmark.json", "per_condition.png", "learning_curves.png")
+"""What :func:`run` writes into its output folder."""
+
+SCALAR_METRICS = ("nmae8", "nmae10", "elbow_mm", "wrist_mm", "operational")
+CURVE_METHODS = ("paper", "default", "nearest", "sqrt_n", "cosine", "mean")
+"""Methods run at every pair count; the MLP runs at the largest only (its 100s of Adam steps per
+game and count are most of a run's time), the oracle needs no pairs."""
+
+
+def _models(spec: B.BenchmarkSpec, progress: bool, log):
+    """G, F, and the natural-pose dataset's held-out poses (N, 10) [deg]."""
+    from eval.game import ensure_dataset, ensure_generator
+    from oneshot.extractor import load_extractor
+    from train.dataset import DatasetConfig
+    from train.poses import load_pose_dataset, split_dataset
+    from train.vae import TrainConfig
+
+    data = DatasetConfig.quick() if spec.dataset_quick else DatasetConfig()
+    path, built = ensure_dataset(progress, data.step_mm, data.samples)
+    log(f"dataset: {'built' if built else 'reused'} {path}")
+    generator, built = ensure_generator(path, progress, log=lambda s: None)
+    log(f"generator: {'trained' if built else 'reused'} {generator.folder}")
+    tcfg = TrainConfig()
+    _, held_out = split_dataset(load_pose_dataset(path), tcfg.test_fraction, tcfg.seed)
+    extractor = load_extractor()
+    return generator, extractor, held_out.joints_deg
+
+
+def _pools(spec: B.BenchmarkSpec, extractor, generator, natural, progress: bool, log, keep: int = 0):
+    """{role: {head: FeaturePool}}, the kept test images, seconds spent."""
+    from robots.scene import World, WorldConfig
+
+    pools, seconds, images = {}, {"render_s": 0.0, "features_s": 0.0}, None
+    with World(WorldConfig()) as world:
+        for role in ("selection", "validation", "test"):
+            pools[role], kept, s = B.load_pool(spec, role, world, extractor, generator, natural, progress,
+                                               keep if role == "test" else 0, log)
+            images = kept if role == "test" else images
+            for k in seconds:
+                seconds[k] += s[k]
+            log(f"pool {role}: {'reused' if s['cached'] else 'built'} ({len(B.base_conditions(spec, role))} "
+                f"base conditions)")
+    return pools, images, seconds
+
+
+def head_methods(n: int, default_config, mlp: trials.MLP) -> tuple[dict, dict]:
+    """(methods at every count, methods at the largest count) for a head of n features."""
+    base = trials.paper_config(n)
+    curve = {
+        "paper": trials.memory_method(base),
+        "default": trials.memory_method(dataclasses.replace(default_config, key_dim=n)),
+        "nearest": trials.nearest_neighbour,
+        "sqrt_n": trials.memory_method(dataclasses.replace(base, scale="sqrt")),
+        "cosine": trials.memory_method(dataclasses.replace(base, similarity="cosine", temperature=0.05)),
+        "mean": trials.mean_latent,
+    }
+    return curve, {"mlp": mlp}
+
+
+def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_config, mlps: dict,
+                 evaluate: Callable = trials.evaluate) -> dict:
+    """{kind: {"clusters": (G,), "heads": {head: {"novel"/"taught": {method: {metric: (C, L, G)}}}},
+    "oracle": {metric: (1, L, G)}, "mlp_clusters": (G_mlp,)}} on the same test games for every head
+    and method (the MLP on the first ``mlp_games_per_condition`` of each condition's games)."""
+    out = {}
+    for kind in ("shown", "natural"):
+        first = next(iter(pools.values()))
+        games = B.draw_games(first, kind, spec.teach_poses, spec.tests_per_game, spec.games_per_condition,
+                             spec.seed + 17)
+        heads = {}
+        for head, pool in pools.items():
+            curve, top = head_methods(int(np.shape(pool.features)[-1]), default_config, mlps[head][0])
+            g = games.on(pool)
+            res = evaluate(g, curve, list(spec.counts), generator, taught=kind == "shown")
+            few = B.first_games(g, spec.mlp_games_per_condition, spec.games_per_condition)
+            last = evaluate(few, top, [spec.counts[-1]], generator, taught=False)
+            res["novel"].update(last["novel"])
+            heads[head] = res
+        oracle = evaluate(games, {}, [spec.counts[-1]], generator, oracle=generator.oracle, taught=False)
+        out[kind] = {"clusters": np.asarray(games.condition), "heads": heads, "oracle": oracle["novel"]["oracle"],
+                     "mlp_clusters": np.asarray(B.first_games(games, spec.mlp_games_per_condition,
+                                                              spec.games_per_condition).condition)}
+    return out
+
+
+def _interval(values: np.ndarray, clusters: np.ndarray, seed: int) -> dict:
+    r = cluster_bootstrap(values, clusters, seed=seed)
+    return {"mean": np.asarray(r.mean).tolist(), "lo": np.asarray(r.lo).tolist(),
+            "hi": np.asarray(r.hi).tolist(), "between_sd": np.asarray(r.between_sd).tolist()}
+
+
+def summarise_method(r: dict, clusters: np.ndarray, levels: tuple, tested: tuple, seed: int) -> dict:
+    """{metric: {level: {mean, lo, hi, between_sd} lists over counts}, "joint_err": {level: (10,)
+    at the largest count}, "per_condition": {level: cluster means at the largest count}}."""
+    out = {}
+    for metric in SCALAR_METRICS:
+        v = np.asarray(r[metric])
+        out[metric] = {lv: _interval(v[:, levels.index(lv)], clusters, seed) for lv in tested}
+    if "joint_err" in r:
+        j = np.asarray(r["joint_err"])  # (C, L, J, G)
+        out["joint_err"] = {lv: j[-1, levels.index(lv)].mean(-1).tolist() for lv in tested}
+    n8 = np.asarray(r["nmae8"])[-1]
+    out["per_condition"] = {lv: [float(n8[levels.index(lv), clusters == c].mean()) for c in np.unique(clusters)]
+                            for lv in tested}
+    return out
+
+
+def summarise(results: dict, pools: dict, seed: int) -> dict:
+    """The JSON-ready summary of :func:`held_out_results`."""
+    first = next(iter(pools.values()))
+    levels = first.levels
+    out = {}
+    for kind, res in results.items():
+        tested = first.section(kind).levels
+        c = res["clusters"]
+        out[kind] = {"levels": list(tested), "conditions": int(len(np.unique(c))), "games": int(len(c)),
+                     "oracle": summarise_method(res["oracle"], c, levels, tested, seed), "heads": {}}
+        for head, r in res["heads"].items():
+            novel = {m: summarise_method(v, res["mlp_clusters"] if m == "mlp" else c, levels, tested, seed)
+                     for m, v in r["novel"].items()}
+            taught = {m: summarise_method(v, c, levels, (B.RETAKE,), seed) for m, v in r["taught"].items()}
+            out[kind]["heads"][head] = {"novel": novel, "taught_retake": taught}
+    return out
+
+
+def _cell(s: dict, level: str, i: int = -1) -> str:
+    return f"{100 * s[level]['mean'][i]:5.2f} [{100 * s[level]['lo'][i]:5.2f}, {100 * s[level]['hi'][i]:5.2f}]"
+
+
+def print_table(summary: dict, spec: B.BenchmarkSpec, head: str, log) -> None:
+    """NMAE8 mean [95% cluster interval] per level at the largest count, per kind of test pose."""
+    for kind, s in summary.items():
+        levels = s["levels"]
+        log(f"\n{kind} test poses: {s['conditions']} held-out base conditions, {s['games']} games, "
+            f"{spec.counts[-1]} taught pairs (MLP: {spec.counts[-1]}); NMAE8 % mean [95% cluster-bootstrap "
+            f"interval]; operational = NMAE8 <= {100 * OPERATIONAL_NMAE:g}%")
+        header = f"{'method':28s} " + " ".join(f"{lv:>22s}" for lv in levels) + f" {'operational':>11s}"
+        log(header)
+        log("-" * len(header))
+        rows = [(f"{h}/{m}", r) for h, hs in s["heads"].items() for m, r in hs["novel"].items()]
+        rows.append(("oracle G(E(p))", s["oracle"]))
+        for name, r in rows:
+            op = np.mean([r["operational"][lv]["mean"][-1] for lv in levels])
+            mark = " *" if name == f"{head}/default" else "  "
+            log(f"{name + mark:28s} " + " ".join(f"{_cell(r['nmae8'], lv):>22s}" for lv in levels)
+                + f" {100 * op:10.1f}%")
+
+
+@dataclasses.dataclass
+class Measured:
+    """What :func:`measure` found: the metrics (JSON-ready), the summary's head, the test pools, the
+    kept test images, the default's memory config and G (for pictures of the game)."""
+
+    metrics: dict
+    head: str
+    pools: dict
+    images: np.ndarray | None
+    config: object
+    generator: object
+
+
+def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: Callable = trials.evaluate,
+            keep_images: int = 0) -> Measured:
+    """The benchmark's stages (module docstring), printing its table; nothing is written."""
+    spec.validate()
+    t0 = time.perf_counter()
+    generator, extractor, natural = _models(spec, progress, log)
+    pools, images, seconds = _pools(spec, extractor, generator, natural, progress, log, keep_images)
+    t = time.perf_counter()
+    with CompileCounter() as compiles:
+        head, config, choice = select_default(pools["selection"], spec, generator, evaluate)
+        log(f"default chosen on {choice.conditions} selection conditions x {choice.games // choice.conditions} "
+            f"games: {choice.chosen} (best {choice.best}; {len(choice.ties)} within its interval)")
+        mlps = validate_mlp(pools["validation"], spec, generator, evaluate=evaluate)
+        log("MLP settings chosen on validation conditions: " + ", ".join(f"{h} {c.chosen}" for h, (_, c) in mlps.items()))
+        results = held_out_results(pools["test"], spec, generator, config, mlps, evaluate)
+    games_s = time.perf_counter() - t
+    log(f"games: {games_s:.1f} s ({compiles.describe()})")
+    summary = summarise(results, pools["test"], spec.seed)
+    print_table(summary, spec, head, log)
+    metrics = {
+        "benchmark": spec.to_json(), "digest": spec.digest(),
+        "default": {"head": head, "memory": choice.chosen.split("/", 1)[1], "selection": choice.to_json()},
+        "mlp": {h: {"settings": dataclasses.asdict(m), "validation": c.to_json()} for h, (m, c) in mlps.items()},
+        "operational_nmae8": OPERATIONAL_NMAE, "counts": list(spec.counts), "test": summary,
+        "timings": {**seconds, "games_s": games_s, "compiled": compiles.compiled, "total_s": time.perf_counter() - t0},
+        "run": run_info(spec),
+    }
+    return Measured(metrics, head, pools["test"], images, config, generator)
+
+
+def write_figures(m: Measured, out_dir: Path) -> list[Path]:
+    """The per-condition scatter and the learning curves of a measured benchmark."""
+    from eval.figures_benchmark import learning_curves, per_condition
+
+    summary = m.metrics["test"]
+    return [per_condition(summary, m.head, out_dir / "per_condition.png"),
+            learning_curves(summary, m.metrics["counts"], m.head, out_dir / "learning_curves.png")]
+
+
+def run(spec: B.BenchmarkSpec, out_dir: str | Path = "runs/benchmark", progress: bool = True, log=print,
+        evaluate: Callable = trials.evaluate) -> dict:
+    """The whole benchmark; writes ``OUTPUT_FILES`` into ``out_dir`` and returns the metrics."""
+    spec.validate()
+    out_dir = io.check_output_dir(out_dir, "--out", OUTPUT_FILES)  # before minutes of work
+    m = measure(spec, progress, log, evaluate)
+    figures = write_figures(m, out_dir)
+    io.write_json(out_dir / "benchmark.json", m.metrics)
+    log(f"wrote {out_dir / 'benchmark.json'}, " + ", ".join(str(f) for f in figures))
+    return m.metrics

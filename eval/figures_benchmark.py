@@ -1,0 +1,103 @@
+"""The benchmark's figures, drawn from its summary (``eval.benchmark_run.summarise``): each test
+condition's NMAE8 per level, and learning curves with 95% cluster-bootstrap bands."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from eval.metrics import OPERATIONAL_NMAE
+from oneshot import io
+
+ROWS = (("default", "default (chosen on selection conditions)"), ("paper", "paper's rule (dot, d = n^(1/3))"),
+        ("mlp", "MLP (settings chosen on validation conditions)"), ("nearest", "nearest neighbour"),
+        ("mean", "mean taught latent"))
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _rows(kind_summary: dict, head: str) -> list[tuple[str, dict]]:
+    """(label, method summary) of the default's head, the paper's rule on CLS keys, and the oracle."""
+    heads = kind_summary["heads"]
+    out = []
+    for name, label in ROWS:
+        h = "cls" if name == "paper" else head
+        if name in heads.get(h, {}).get("novel", {}):
+            out.append((f"{label}, {h} keys", heads[h]["novel"][name]))
+    out.append(("oracle G(E(p))", kind_summary["oracle"]))
+    return out
+
+
+def per_condition(summary: dict, head: str, path: str | Path) -> Path:
+    """One dot per held-out test condition (person x room) per level and method, at the largest pair
+    count, with the mean and its 95% cluster interval as a bar; one panel per kind of test pose."""
+    plt = _plt()
+    kinds = list(summary)
+    fig, axes = plt.subplots(1, len(kinds), figsize=(7 * len(kinds), 4.6), sharey=True, squeeze=False,
+                             layout="constrained")
+    for ax, kind in zip(axes[0], kinds):
+        s = summary[kind]
+        levels, rows = s["levels"], _rows(s, head)
+        width = 0.8 / len(rows)
+        for r, (label, m) in enumerate(rows):
+            for li, lv in enumerate(levels):
+                x = li - 0.4 + width * (r + 0.5)
+                dots = 100 * np.asarray(m["per_condition"][lv])
+                ax.scatter(np.full(len(dots), x), dots, s=9, alpha=0.6, color=f"C{r}",
+                           label=label if li == 0 else None)
+                iv = m["nmae8"][lv]
+                ax.errorbar(x, 100 * iv["mean"][-1], yerr=[[100 * (iv["mean"][-1] - iv["lo"][-1])],
+                                                          [100 * (iv["hi"][-1] - iv["mean"][-1])]],
+                            fmt="_", color="k", ms=10, capsize=2, lw=1)
+        ax.axhline(100 * OPERATIONAL_NMAE, color="k", lw=0.8, ls=":")
+        ax.set_xticks(range(len(levels)), levels)
+        ax.set_title(f"{kind} test poses: {s['conditions']} held-out conditions")
+        ax.grid(alpha=0.3, axis="y")
+    axes[0, 0].set_ylabel("NMAE8 per test condition [%]")
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside right upper", fontsize=8)
+    fig.suptitle("Each dot: one held-out person x room; bars: mean and 95% cluster-bootstrap interval; "
+                 f"dotted: operational {100 * OPERATIONAL_NMAE:g}%", fontsize=10)
+    return io.save_figure(fig, path)
+
+
+def learning_curves(summary: dict, counts: Sequence[int], head: str, path: str | Path) -> Path:
+    """NMAE8 on novel shown poses against taught pairs, one panel per level, 95% cluster bands; a
+    last panel: taught poses seen again on another take of the same condition (never the taught image)."""
+    from eval.figures import pair_count_axis
+
+    plt = _plt()
+    s = summary["shown"]
+    levels = s["levels"]
+    fig, axes = plt.subplots(1, len(levels) + 1, figsize=(3.6 * (len(levels) + 1), 3.8), sharey=True,
+                             squeeze=False, layout="constrained")
+    panels = [(lv, [(label, m["nmae8"][lv]) for label, m in _rows(s, head)
+                    if len(m["nmae8"][lv]["mean"]) == len(counts)]) for lv in levels]
+    taught = s["heads"][head]["taught_retake"]
+    panels.append(("taught poses, another take", [(f"{n}, {head} keys", taught[n]["nmae8"]["retake"])
+                                                  for n in ("default", "nearest", "mean") if n in taught]))
+    for ax, (title, lines) in zip(axes[0], panels):
+        for r, (label, iv) in enumerate(lines):
+            ax.plot(counts, 100 * np.asarray(iv["mean"]), marker="o", ms=3, label=label)
+            ax.fill_between(counts, 100 * np.asarray(iv["lo"]), 100 * np.asarray(iv["hi"]), alpha=0.15)
+        ax.axhline(100 * OPERATIONAL_NMAE, color="k", lw=0.8, ls=":")
+        pair_count_axis(ax, counts)
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("NMAE8 [%]")
+    handles = {}
+    for ax in axes[0]:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    fig.legend(list(handles.values()), list(handles), loc="outside right upper", fontsize=8)
+    fig.suptitle(f"Held-out conditions ({s['conditions']}), shown poses: NMAE8 with 95% cluster-bootstrap "
+                 "bands", fontsize=10)
+    return io.save_figure(fig, path)

@@ -1,0 +1,145 @@
+"""Choosing, sealed: the default memory and feature head on selection conditions, the gradual MLP's
+settings on validation conditions, never anything on test conditions.
+
+Every choice is made by code, by one rule, on games stratified over base conditions:
+
+- the score of a candidate in a game is its NMAE8 on the game's novel shown poses, averaged over
+  every level of change, after teaching all the game's pairs;
+- the best candidate has the lowest mean score; a candidate *ties* with it when the 95% cluster
+  bootstrap interval (over base conditions, then games) of their paired score difference reaches 0;
+- among the best and its ties the simplest is taken (:func:`complexity`: fewest departures from
+  the paper's rule, then the lower mean score), and the margin to the best other candidate is
+  reported with its interval.
+
+Both entry points call ``eval.trials.refuse_test``: a test pool raises InputError.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Mapping
+
+import numpy as np
+
+from eval import benchmark as B
+from eval import trials
+from eval.stats import cluster_bootstrap
+from oneshot import memory as M
+
+MLP_GRID = tuple(trials.MLP(hidden=h, steps=s, lr=lr) for h in (32, 64) for s in (100, 300)
+                 for lr in (1e-3, 1e-2))
+"""The gradual MLP's candidate settings (8, a budget like the 10 memory option sets per head)."""
+
+
+def complexity(head: str, config: M.MemoryConfig | None = None, mlp: trials.MLP | None = None) -> tuple:
+    """How far a candidate departs from the simplest choice (smaller is simpler)."""
+    if mlp is not None:
+        return (mlp.steps, mlp.hidden)
+    paper = trials.paper_config(config.key_dim, config.value_dim)
+    departures = (int(head != "cls") + int(config.similarity != paper.similarity)
+                  + int(config.center_keys) + int(config.center_queries))
+    return (departures,)
+
+
+@dataclasses.dataclass(frozen=True)
+class Choice:
+    """What a selection chose, and the evidence.
+
+    Attributes:
+      chosen: the candidate's name.
+      best: the lowest-scoring candidate's name (differs from ``chosen`` when a simpler one tied).
+      ties: the candidates whose difference from the best is within its interval.
+      scores: {name: {"mean", "lo", "hi"}} per candidate, NMAE8.
+      margin: {"mean", "lo", "hi"} of (runner-up - chosen): the runner-up is the best candidate
+        that is neither the chosen one nor a tie of it; NaN when every candidate tied.
+      games: games per candidate; conditions: base conditions.
+    """
+
+    chosen: str
+    best: str
+    ties: tuple[str, ...]
+    scores: dict
+    margin: dict
+    games: int
+    conditions: int
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _game_scores(pool, methods: Mapping, teach: int, spec: B.BenchmarkSpec, generator,
+                 evaluate: Callable, per_condition: int | None = None) -> tuple[dict, np.ndarray]:
+    """({name: (G,) per-game NMAE8 over the tested levels}, clusters (G,)) on ``pool``'s shown poses,
+    in the first ``per_condition`` selection games of each condition (all when None)."""
+    games = B.draw_games(pool, "shown", teach, spec.tests_per_game, spec.select_games_per_condition,
+                         spec.seed + 5)
+    if per_condition is not None:
+        games = B.first_games(games, per_condition, spec.select_games_per_condition)
+    out = evaluate(games, methods, [teach], generator, taught=False)
+    tested = [pool.levels.index(lv) for lv in pool.section("shown").levels]
+    return {n: np.asarray(r["nmae8"])[0, tested].mean(0) for n, r in out["novel"].items()}, games.condition
+
+
+def _interval(values: np.ndarray, clusters: np.ndarray, seed: int) -> dict:
+    r = cluster_bootstrap(values, clusters, seed=seed)
+    return {"mean": float(r.mean), "lo": float(r.lo), "hi": float(r.hi)}
+
+
+def choose(scores: dict, clusters: np.ndarray, rank: Callable[[str], tuple], seed: int = 0) -> Choice:
+    """The rule of the module docstring on per-game scores {name: (G,)} of the same games."""
+    stats = {n: _interval(v, clusters, seed) for n, v in scores.items()}
+    best = min(stats, key=lambda n: stats[n]["mean"])
+    ties = tuple(n for n in scores if n != best
+                 and _interval(scores[n] - scores[best], clusters, seed)["lo"] <= 0.0)
+    chosen = min((best,) + ties, key=lambda n: (rank(n), stats[n]["mean"]))
+    others = [n for n in scores if n != chosen and n not in ties and n != best]
+    if others:
+        runner = min(others, key=lambda n: stats[n]["mean"])
+        margin = {"runner_up": runner, **_interval(scores[runner] - scores[chosen], clusters, seed)}
+    else:
+        margin = {"runner_up": None, "mean": float("nan"), "lo": float("nan"), "hi": float("nan")}
+    return Choice(chosen, best, ties, stats, margin, int(len(clusters)), int(len(np.unique(clusters))))
+
+
+def select_default(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec, generator,
+                   evaluate: Callable = trials.evaluate) -> tuple[str, M.MemoryConfig, Choice]:
+    """The project's default (feature head, memory option set) on selection conditions.
+
+    Args:
+      pools: {head: pool} of selection (or validation) conditions; a test pool raises InputError.
+      spec: the benchmark spec (games, pairs, seed).
+      generator: G.
+      evaluate: ``eval.trials.evaluate`` or a sharded version of it.
+
+    Returns:
+      (head, its memory config, the :class:`Choice` over every head x option set).
+    """
+    for pool in pools.values():
+        trials.refuse_test(pool, "select_default")
+    scores, configs, clusters = {}, {}, None
+    for head, pool in pools.items():
+        teach = pool.section("teach").stop - pool.section("teach").start
+        cands = trials.candidate_configs(int(np.shape(pool.features)[-1]))
+        per_game, clusters = _game_scores(pool, {n: trials.memory_method(c) for n, c in cands.items()},
+                                          teach, spec, generator, evaluate)
+        for n, v in per_game.items():
+            scores[f"{head}/{n}"], configs[f"{head}/{n}"] = v, (head, cands[n])
+    choice = choose(scores, clusters, lambda n: complexity(*configs[n]), spec.seed)
+    head, config = configs[choice.chosen]
+    return head, config, choice
+
+
+def validate_mlp(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec, generator,
+                 grid=MLP_GRID, evaluate: Callable = trials.evaluate) -> dict[str, tuple[trials.MLP, Choice]]:
+    """The gradual MLP's settings per head, chosen on validation conditions from ``grid``:
+    {head: (MLP, Choice)}. A test pool raises InputError."""
+    out = {}
+    for head, pool in pools.items():
+        trials.refuse_test(pool, "validate_mlp")
+        teach = pool.section("teach").stop - pool.section("teach").start
+        named = {f"mlp_h{m.hidden}_s{m.steps}_lr{m.lr:g}": m for m in grid}
+        scores, clusters = _game_scores(pool, named, teach, spec, generator, evaluate,
+                                        spec.mlp_games_per_condition)
+        choice = choose(scores, clusters, lambda n: complexity("cls", mlp=named[n]), spec.seed)
+        out[head] = (named[choice.chosen], choice)
+    return out

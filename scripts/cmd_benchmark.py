@@ -1,0 +1,35 @@
+"""``oneshot benchmark``: the one place held-out results come from (``eval.benchmark``)."""
+
+from __future__ import annotations
+
+import argparse
+
+from scripts import settings
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from eval.benchmark import BenchmarkSpec
+
+    p = sub.add_parser("benchmark", help="the frozen benchmark: choose on selection conditions, report on "
+                                         "held-out test conditions with clustered intervals",
+                       description="Builds (or reuses) the selection, validation and test pools, chooses the "
+                                   "default on selection conditions and the MLP's settings on validation "
+                                   "conditions, then reports every method on every feature head on held-out "
+                                   "people x rooms: NMAE8 with 95% cluster-bootstrap intervals.")
+    p.add_argument("--out", default="runs/benchmark", help="output folder (default: %(default)s)")
+    settings.add_quick(p, "3 test conditions on the quick dataset (for tests)")
+    settings.add_config(p, BenchmarkSpec)
+    settings.add_fields(p, BenchmarkSpec)
+    p.add_argument("--quiet", action="store_true", help="no progress bars (default: off)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from eval.benchmark import BenchmarkSpec
+    from eval.benchmark_run import OUTPUT_FILES, run as run_benchmark
+    from oneshot.io import check_output_dir
+
+    spec = settings.from_args(BenchmarkSpec, args).validate()
+    check_output_dir(args.out, "--out", OUTPUT_FILES)
+    run_benchmark(spec, args.out, progress=not args.quiet)
+    return 0

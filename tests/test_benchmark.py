@@ -1,0 +1,168 @@
+"""The benchmark's machinery on synthetic pools (no rendering, no F): the spec's checks, the three
+disjoint condition sets, sectioned pools, stratified games, the sealed selection and its rule, and the
+report's clustered summary. ``test_cli_outputs`` runs the real thing end to end (``--quick``)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from eval import benchmark as B
+from eval import selection as S
+from eval import trials
+from eval.benchmark_run import summarise, held_out_results
+from oneshot.errors import InputError
+
+SPEC = B.BenchmarkSpec.quick()
+
+
+class LinearG:
+    """A stand-in G: latent (..., 2) -> 10 joint angles inside iCub's limits, and its exact oracle."""
+
+    latent_dim = 2
+
+    def __init__(self):
+        from robots.icub import constants as C
+
+        lim = np.asarray(C.POSE_LIMITS_DEG, np.float32)
+        self.mid, self.half = (lim[:, 0] + lim[:, 1]) / 2, (lim[:, 1] - lim[:, 0]) / 2
+        self.a = np.random.default_rng(0).normal(size=(2, 10)).astype(np.float32) * 0.3
+
+    def __call__(self, v):
+        return jnp.asarray(self.mid) + jnp.asarray(self.half) * jnp.tanh(v @ jnp.asarray(self.a))
+
+    g = property(lambda self: self)
+
+    def oracle(self, pose):
+        return pose
+
+
+def synthetic_pool(spec: B.BenchmarkSpec, role: str, n: int = 16, noise: float = 0.05, seed: int = 0):
+    """Features linear in the latent plus a per-condition offset and per-level noise, NaN where the
+    pool renders nothing (as a real benchmark pool)."""
+    rng = np.random.default_rng(seed)
+    plan, levels = B.pool_plan(spec, role), B.pool_levels(spec)
+    k = plan[-1].stop
+    latents = rng.normal(size=(k, 2)).astype(np.float32)
+    w = rng.normal(size=(2, n))
+    b = getattr(spec, f"{role}_conditions")
+    f = latents @ w + rng.normal(size=(b, 1, 1, n)) * 0.3 + rng.normal(size=(b, len(levels), k, n)) * noise
+    pool = trials.FeaturePool(f.astype(np.float32), latents, np.asarray(LinearG()(latents)), levels)
+    rendered = trials._rendered(levels, tuple(plan), k)
+    f = np.where(rendered[None, :, :, None], pool.features, np.nan).astype(np.float32)
+    return trials.FeaturePool(f, latents, pool.poses, levels, tuple(plan), role)
+
+
+def test_spec_refuses_what_cannot_be_met_with_one_line_errors():
+    for change, field in [({"test_conditions": 0}, "test_conditions"), ({"selection_conditions": 1}, ">= 2"),
+                          ({"tests_per_game": 4}, "tests_per_game"), ({"counts": (1, 7)}, "counts"),
+                          ({"levels": ("same", "windy")}, "levels"), ({"teach_poses": 0}, "teach_poses")]:
+        with pytest.raises(InputError, match=field) as e:
+            dataclasses.replace(SPEC, **change).validate()
+        assert "\n" not in str(e.value)
+    for preset in (B.BenchmarkSpec.full(), B.BenchmarkSpec.demo(), SPEC):
+        preset.validate()
+    full, demo = B.BenchmarkSpec.full(), B.BenchmarkSpec.demo()
+    assert full.test_conditions >= 16 and demo.test_conditions >= 8 and full.selection_conditions >= 4
+    assert full.selection_conditions * full.select_games_per_condition >= 64
+    assert demo.selection_conditions * demo.select_games_per_condition >= 64
+    assert len({p.digest() for p in (full, demo, SPEC)}) == 3 and full.digest() == B.BenchmarkSpec().digest()
+
+
+def test_three_condition_sets_are_disjoint_and_only_test_is_held_out():
+    spec = B.BenchmarkSpec.full()
+    sets = {role: B.base_conditions(spec, role) for role in B.ROLE_SEEDS}
+    assert [len(sets[r]) for r in ("selection", "validation", "test")] == [4, 4, 16]
+    assert {c.split for r in ("selection", "validation") for c in sets[r]} == {"train"}
+    assert {c.split for c in sets["test"]} == {"test"}
+    everything = [c for cs in sets.values() for c in cs]
+    assert len(set(everything)) == len(everything)  # no base condition in two sets
+    assert B.base_conditions(spec, "test") == sets["test"]  # a pure function of the spec
+    with pytest.raises(InputError, match="role"):
+        B.base_conditions(spec, "train")
+
+
+def test_pool_levels_change_the_condition_except_same_and_retake():
+    base = B.base_conditions(SPEC, "test")[0]
+    conds = B.level_conditions(SPEC, base, 0)
+    assert list(conds) == ["same", "retake", *SPEC.levels[1:]]
+    assert conds["same"] == conds["retake"] == base
+    assert all(conds[lv] != base for lv in SPEC.levels[1:])
+
+
+def test_sectioned_pool_allows_nan_only_where_nothing_was_rendered():
+    pool = synthetic_pool(SPEC, "test")
+    r = pool.rendered()
+    teach = pool.section("teach")
+    assert r[:, teach.indices].sum(0).tolist() == [2] * len(teach.indices)  # same and retake
+    assert np.all(r[pool.levels.index("retake"), pool.section("shown").indices] == 0)
+    bad = pool.features.copy()
+    bad[0, 0, 0, 0] = np.nan  # a rendered teach feature
+    with pytest.raises(InputError, match="NaN"):
+        trials.FeaturePool(bad, pool.latents, pool.poses, pool.levels, pool.sections, "test")
+    with pytest.raises(InputError, match="role"):
+        trials.FeaturePool(pool.features, pool.latents, pool.poses, pool.levels, pool.sections, "tset")
+    with pytest.raises(InputError, match="no section 'natural'"):
+        synthetic_pool(SPEC, "selection").section("natural")
+
+
+def test_games_are_stratified_over_conditions_and_never_test_a_taught_pose():
+    pool = synthetic_pool(SPEC, "test")
+    for kind in ("shown", "natural"):
+        g = B.draw_games(pool, kind, 6, 3, per_condition=5, seed=1)
+        assert np.bincount(g.condition).tolist() == [5] * SPEC.test_conditions
+        assert np.isin(g.teach, pool.section("teach").indices).all()
+        assert np.isin(g.test, pool.section(kind).indices).all()
+        assert len({tuple(t) for t in g.teach}) > 1  # games differ
+    with pytest.raises(InputError, match="7 taught"):
+        B.draw_games(pool, "shown", 7, 3, 1, 0)
+
+
+def test_selection_and_fitting_refuse_test_conditions():
+    g = LinearG()
+    test_pools = {"cls": synthetic_pool(SPEC, "test")}
+    with pytest.raises(InputError, match="select_default: refuses a pool of test conditions"):
+        S.select_default(test_pools, SPEC, g)
+    with pytest.raises(InputError, match="validate_mlp: refuses"):
+        S.validate_mlp(test_pools, SPEC, g, grid=S.MLP_GRID[:1])
+
+
+def test_choice_rule_takes_the_simpler_of_tied_candidates_and_the_best_when_separated():
+    rng = np.random.default_rng(0)
+    clusters = np.repeat(np.arange(8), 8)
+    common = rng.normal(size=64) * 0.01
+    simple, fancy = 0.10 + common + rng.normal(size=64) * 5e-3, 0.0995 + common + rng.normal(size=64) * 5e-3
+    rank = {"simple": (0,), "fancy": (2,), "bad": (0,)}.get
+    c = S.choose({"simple": simple, "fancy": fancy, "bad": simple + 0.05}, clusters, rank)
+    assert c.best == "fancy" and c.ties == ("simple",) and c.chosen == "simple"
+    assert c.margin["runner_up"] == "bad" and c.margin["lo"] > 0.04
+    c = S.choose({"simple": simple, "fancy": simple - 0.02}, clusters, rank)
+    assert c.chosen == c.best == "fancy" and not c.ties and c.margin["lo"] > 0.015
+
+
+def test_report_on_synthetic_pools_is_finite_clustered_and_learns():
+    g = LinearG()
+    spec = dataclasses.replace(SPEC, select_games_per_condition=8)
+    sel = {"cls": synthetic_pool(spec, "selection", seed=1)}
+    head, config, choice = S.select_default(sel, spec, g)
+    assert head == "cls" and choice.games == 16 and choice.conditions == 2
+    mlps = S.validate_mlp({"cls": synthetic_pool(spec, "validation", seed=2)}, spec, g, grid=S.MLP_GRID[:2])
+    pools = {"cls": synthetic_pool(spec, "test", seed=3)}
+    summary = summarise(held_out_results(pools, spec, g, config, mlps), pools, seed=0)
+    for kind in ("shown", "natural"):
+        s = summary[kind]
+        assert s["levels"] == ["same", *spec.levels[1:]] and s["conditions"] == 3
+        novel = s["heads"]["cls"]["novel"]
+        d, mean = novel["default"]["nmae8"], novel["mean"]["nmae8"]
+        for lv in s["levels"]:
+            assert np.all(np.isfinite(d[lv]["mean"])) and d[lv]["lo"][-1] <= d[lv]["mean"][-1] <= d[lv]["hi"][-1]
+            assert d[lv]["mean"][-1] < 0.7 * mean[lv]["mean"][-1]  # features carry the pose
+        assert len(novel["mlp"]["nmae8"]["same"]["mean"]) == 1 and novel["mlp"]["per_condition"]["same"] and len(d["same"]["mean"]) == len(spec.counts)
+        assert len(novel["default"]["per_condition"]["mild"]) == 3
+        assert s["oracle"]["nmae8"]["same"]["mean"][-1] == 0.0
+    taught = summary["shown"]["heads"]["cls"]["taught_retake"]["default"]["nmae8"]["retake"]
+    assert np.all(np.isfinite(taught["mean"]))
+    assert "taught_retake" in summary["natural"]["heads"]["cls"] and not summary["natural"]["heads"]["cls"]["taught_retake"]
