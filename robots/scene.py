@@ -1,11 +1,14 @@
 """The simulated world: the iCub, an examiner facing it, floor, backdrop and a key light; ``World`` renders it.
 
 The world model is composed with ``mujoco.MjSpec``: the iCub (``robots/icub/icub.xml``, names kept),
-a stage (prefix ``stage/``: floor, backdrop, key light, third-person cameras) and the examiner
-(``robots/examiner/examiner.xml``, prefix ``examiner/``). It is compiled once; a ``Condition`` is
-applied by editing model fields (body, geom and site positions and sizes for stature and build,
-material colours, the backdrop's material, the light, the eye camera's pose), so one compiled model
-serves every condition.
+a stage (prefix ``stage/``: floor, backdrop with one material per pattern of ``BACKDROPS``, key
+light, third-person cameras), the examiner (``robots/examiner/examiner.xml``, prefix ``examiner/``)
+and a second copy of that person, the bystander (prefix ``bystander/``). It is compiled once; a
+``Condition`` is applied by editing model fields (body, geom and site positions and sizes for
+stature and build, material colours, the backdrop's material, the light, the eye camera's pose,
+the bystander's place and the orientations of its arm bodies), so one compiled model serves every
+condition. A person out of the picture (the bystander of a condition without one; both people in
+``World.empty``) stands 50 m below the floor, beyond the eye's far clipping plane: it draws nothing.
 
 ``World.render`` is the only way the robot's perception gets anything of the examiner: it returns
 images from the robot's eye, nothing else; the examiner's joints are computed inside each call and
@@ -60,11 +63,38 @@ _SIDE_CAM = ((-1.1, -3.1, 1.25), (-1.1, 0.0, 0.9))
 _BEHIND_CAM = ((0.95, 0.0, 1.3), (0.0, 0.0, 0.82))
 
 
+def _stripes(height: int, width: int) -> np.ndarray:
+    """Grey levels (height, width) of the ``stripes`` texture: vertical bands of three widths."""
+    u = np.arange(height) / height
+    bands = (np.floor(u * 8) % 2 == 0) | ((u * 8) % 1 < 0.12)
+    return np.broadcast_to(np.where(bands, 1.0, 0.62)[:, None], (height, width))
+
+
+def _gradient(height: int, width: int) -> np.ndarray:
+    """Grey levels (height, width) of the ``gradient`` texture: light at the top, dark at the floor."""
+    return np.broadcast_to(np.linspace(1.0, 0.4, width)[None, :], (height, width))
+
+
+PAINTED = {"stripes": _stripes, "gradient": _gradient}
+"""Backdrop textures MuJoCo has no builtin for: name -> grey levels, written into ``tex_data``."""
+
+
+def _paint(model: mujoco.MjModel) -> None:
+    for name, grey in PAINTED.items():
+        t = model.texture(f"stage/{name}").id
+        h, w, nc = model.tex_height[t], model.tex_width[t], model.tex_nchannel[t]
+        img = np.repeat(np.round(255 * grey(h, w))[..., None], nc, -1).astype(np.uint8)
+        model.tex_data[model.tex_adr[t]: model.tex_adr[t] + h * w * nc] = img.ravel()
+
+
 def _stage_xml() -> str:
     textures = {"checker": 'builtin="checker" rgb1="1 1 1" rgb2="0.72 0.72 0.72"',
                 "grid": 'builtin="flat" mark="edge" rgb1="1 1 1" markrgb="0.5 0.5 0.5"',
-                "dots": 'builtin="flat" mark="random" random="0.03" rgb1="1 1 1" markrgb="0.45 0.45 0.45"'}
-    repeat = {"checker": "3 8", "grid": "5 12", "dots": "1.5 4"}
+                "dots": 'builtin="flat" mark="random" random="0.03" rgb1="1 1 1" markrgb="0.45 0.45 0.45"',
+                "blocks": 'builtin="checker" rgb1="1 1 1" rgb2="0.6 0.6 0.6"',
+                **{n: 'builtin="flat" rgb1="1 1 1"' for n in PAINTED}}
+    repeat = {"checker": "3 8", "grid": "5 12", "dots": "1.5 4", "blocks": "1 2.4", "stripes": "1 3",
+              "gradient": "1 1"}
     tex = "\n".join(f'    <texture name="{n}" type="2d" {a} width="256" height="256"/>' for n, a in textures.items())
     mats = "\n".join(f'    <material name="backdrop_{n}" texture="{n}" texrepeat="{repeat[n]}" specular="0"/>'
                      for n in textures)
@@ -92,13 +122,15 @@ def _stage_xml() -> str:
 
 @functools.cache
 def world_model() -> mujoco.MjModel:
-    """The compiled world (iCub + stage + examiner at 2 m). Cached: copy it before editing."""
+    """The compiled world (iCub + stage + examiner at 2 m + bystander). Cached: copy it before editing."""
     spec = mujoco.MjSpec.from_file(str(ICUB_XML))
     spec.modelname = "world"
     spec.attach(mujoco.MjSpec.from_string(_stage_xml()), frame=spec.worldbody.add_frame(), prefix="stage/")
-    spec.attach(mujoco.MjSpec.from_file(str(examiner_mjcf.XML_PATH)),
-                frame=spec.worldbody.add_frame(pos=[-2.0, 0.0, 0.0]), prefix="examiner/")
+    for prefix, pos in (("examiner/", [-2.0, 0.0, 0.0]), ("bystander/", [-2.6, 0.7, 0.0])):
+        spec.attach(mujoco.MjSpec.from_file(str(examiner_mjcf.XML_PATH)),
+                    frame=spec.worldbody.add_frame(pos=pos), prefix=prefix)
     model = spec.compile()
+    _paint(model)
     model.stat.extent = 2.0
     model.stat.center[:] = (-1.0, 0.0, 0.9)
     model.vis.map.znear = 0.005
@@ -111,22 +143,50 @@ def world_model() -> mujoco.MjModel:
 
 
 @dataclasses.dataclass(frozen=True)
+class _Person:
+    """Static addresses of one person's (examiner's or bystander's) fields in the world model, and
+    the nominal values a stature and build scale."""
+
+    qpos: np.ndarray
+    """(2, 5) qpos addresses of the arm hinges, right arm first."""
+    root: int
+    bodies: np.ndarray
+    body_pos: np.ndarray
+    body_quat: np.ndarray
+    geoms: np.ndarray
+    geom_pos: np.ndarray
+    geom_size: np.ndarray
+    geom_rbound: np.ndarray
+    girth: np.ndarray
+    sites: np.ndarray
+    site_pos: np.ndarray
+    mats: dict
+    sleeves: np.ndarray
+
+    @classmethod
+    def of(cls, m: mujoco.MjModel, prefix: str) -> "_Person":
+        qpos = np.array([[m.joint(f"{prefix}{s}_{j}").qposadr[0] for j in E.ARM_JOINTS] for s in E.SIDES])
+        root = m.body(f"{prefix}body").id
+        bodies = np.array([m.body(f"{prefix}{s}_{b}").id for s in E.SIDES for b in ("upper_arm", "forearm", "hand")])
+        geoms = np.array([m.geom(f"{prefix}{g.name}").id for g in examiner_mjcf.GEOMS])
+        sites = np.array([i for i in range(m.nsite) if m.site_bodyid[i] in set(bodies) | {root}])
+        return cls(
+            qpos=qpos, root=root, bodies=bodies, body_pos=m.body_pos[bodies].copy(), body_quat=m.body_quat[bodies].copy(),
+            geoms=geoms, geom_pos=m.geom_pos[geoms].copy(), geom_size=m.geom_size[geoms].copy(),
+            geom_rbound=m.geom_rbound[geoms].copy(),
+            girth=np.stack([examiner_mjcf.GIRTH[g.name] for g in examiner_mjcf.GEOMS]),
+            sites=sites, site_pos=m.site_pos[sites].copy(),
+            mats={n: m.material(f"{prefix}{n}").id for n in ("skin", "hair", "shirt", "trousers")},
+            sleeves=np.array([m.geom(f"{prefix}{g}").id for g in examiner_mjcf.SLEEVE_GEOMS]),
+        )
+
+
+@dataclasses.dataclass(frozen=True)
 class _Index:
     """Static addresses of everything a condition or a pose edits in the world model."""
 
-    ex_qpos: np.ndarray
-    ex_root: int
-    ex_bodies: np.ndarray
-    ex_body_pos: np.ndarray
-    ex_geoms: np.ndarray
-    ex_geom_pos: np.ndarray
-    ex_geom_size: np.ndarray
-    ex_geom_rbound: np.ndarray
-    ex_girth: np.ndarray
-    ex_sites: np.ndarray
-    ex_site_pos: np.ndarray
-    mats: dict
-    sleeves: np.ndarray
+    examiner: _Person
+    bystander: _Person
     backdrop: int
     backdrop_mats: dict
     floor_mat: int
@@ -138,27 +198,30 @@ class _Index:
 
     @classmethod
     def of(cls, m: mujoco.MjModel) -> "_Index":
-        ex = "examiner/"
-        ex_qpos = np.array([[m.joint(f"{ex}{s}_{j}").qposadr[0] for j in E.ARM_JOINTS] for s in E.SIDES])
-        root = m.body(f"{ex}body").id
-        bodies = np.array([m.body(f"{ex}{s}_{b}").id for s in E.SIDES for b in ("upper_arm", "forearm", "hand")])
-        geoms = np.array([m.geom(f"{ex}{g.name}").id for g in examiner_mjcf.GEOMS])
-        sites = np.array([i for i in range(m.nsite) if m.site_bodyid[i] in set(bodies) | {root}])
         eyes = np.array([m.camera(c).id for c in EYE_CAMERAS])
         return cls(
-            ex_qpos=ex_qpos, ex_root=root, ex_bodies=bodies, ex_body_pos=m.body_pos[bodies].copy(),
-            ex_geoms=geoms, ex_geom_pos=m.geom_pos[geoms].copy(), ex_geom_size=m.geom_size[geoms].copy(),
-            ex_geom_rbound=m.geom_rbound[geoms].copy(),
-            ex_girth=np.stack([examiner_mjcf.GIRTH[g.name] for g in examiner_mjcf.GEOMS]),
-            ex_sites=sites, ex_site_pos=m.site_pos[sites].copy(),
-            mats={n: m.material(f"{ex}{n}").id for n in ("skin", "hair", "shirt", "trousers")},
-            sleeves=np.array([m.geom(f"{ex}{g}").id for g in examiner_mjcf.SLEEVE_GEOMS]),
+            examiner=_Person.of(m, "examiner/"), bystander=_Person.of(m, "bystander/"),
             backdrop=m.geom("stage/backdrop").id,
             backdrop_mats={b: m.material(f"stage/backdrop_{b}").id for b in BACKDROPS},
             floor_mat=m.material("stage/floor").id, light=m.light("stage/key").id,
             eye_cams=eyes, eye_pos=m.cam_pos[eyes].copy(), eye_quat=m.cam_quat[eyes].copy(),
             robot=ArmIndex.of(m),
         )
+
+    @property
+    def ex_qpos(self) -> np.ndarray:
+        """(2, 5) qpos addresses of the examiner's arm hinges."""
+        return self.examiner.qpos
+
+    @property
+    def ex_root(self) -> int:
+        """Body id of the examiner's root."""
+        return self.examiner.root
+
+    @property
+    def ex_geoms(self) -> np.ndarray:
+        """Geom ids of the examiner."""
+        return self.examiner.geoms
 
 
 def _quat_z(angle: float) -> np.ndarray:
@@ -179,12 +242,73 @@ def examiner_yaw(condition: Condition) -> float:
     return float(np.arctan2(-condition.lateral_m, condition.distance_m))
 
 
+def bystander_place(condition: Condition) -> tuple[np.ndarray, float]:
+    """Where the bystander stands: its feet (3,) in the world frame [m] and its heading [rad] about
+    world z (facing the robot's torso axis, turned by ``bystander_yaw_deg``)."""
+    c = condition
+    x, y = -(c.distance_m + c.bystander_behind_m), c.lateral_m + c.bystander_beside_m
+    return np.array([x, y, 0.0]), float(np.arctan2(-y, -x) + np.deg2rad(c.bystander_yaw_deg))
+
+
 def light_direction(condition: Condition) -> np.ndarray:
     """(3,) unit direction the key light travels in, in the world frame."""
     az, el = np.deg2rad(condition.light_azimuth_deg), np.deg2rad(condition.light_elevation_deg)
     yaw = examiner_yaw(condition)
     source = np.array([np.cos(el) * np.cos(az + yaw), np.cos(el) * np.sin(az + yaw), np.sin(el)])
     return -source
+
+
+HIDDEN_Z = -50.0
+"""Height [m] a person out of the picture is put at: under the floor, beyond the eye's far plane."""
+
+
+def _dress(model: mujoco.MjModel, p: _Person, stature_m: float, build: float, colours: dict,
+           sleeves: str) -> None:
+    """Scale one person to a stature and build, and colour its materials (name -> RGB)."""
+    s = stature_m / E.NOMINAL_STATURE_M
+    model.body_pos[p.bodies] = p.body_pos * s
+    model.geom_pos[p.geoms] = p.geom_pos * s
+    model.geom_size[p.geoms] = p.geom_size * s * (1.0 + p.girth * (build - 1.0))
+    model.geom_rbound[p.geoms] = p.geom_rbound * s * max(1.0, build)
+    model.site_pos[p.sites] = p.site_pos * s
+    for name, rgb in colours.items():
+        model.mat_rgba[p.mats[name]] = (*rgb, 1.0)
+    model.geom_matid[p.sleeves] = p.mats["shirt" if sleeves == "long" else "skin"]
+
+
+def _arm_quats(arms_deg) -> np.ndarray:
+    """(6, 4) orientations of the upper arm, forearm and hand bodies (right arm, then left) relative
+    to their parents that hold 10 hinge angles [deg] with every joint at 0: the joints' rotations,
+    in MuJoCo's order, baked into the bodies' frames."""
+    q = np.deg2rad(np.reshape(arms_deg, (len(E.SIDES), E.N_JOINTS)))
+    out = []
+    for s, side in enumerate(E.SIDES):
+        rot = []
+        for j in range(E.N_JOINTS):
+            r = np.zeros(4)
+            mujoco.mju_axisAngle2Quat(r, E.AXES[side][j], q[s, j])
+            rot.append(r)
+        upper = rot[0].copy()
+        for r in rot[1:3]:
+            mujoco.mju_mulQuat(upper, upper.copy(), r)
+        out += [upper, rot[3], rot[4]]
+    return np.stack(out)
+
+
+def _apply_bystander(model: mujoco.MjModel, p: _Person, c: Condition) -> None:
+    """Place, dress and pose the bystander (its fixed arm angles in its arm bodies' orientations,
+    so ``set_pose`` never needs them), or hide it when the condition has none."""
+    if not c.bystander:
+        model.body_pos[p.root] = (0.0, 0.0, HIDDEN_Z)
+        model.body_quat[p.bodies] = p.body_quat
+        return
+    pos, yaw = bystander_place(c)
+    model.body_pos[p.root] = pos
+    model.body_quat[p.root] = _quat_z(yaw)
+    _dress(model, p, c.bystander_stature_m, c.bystander_build,
+           {n: getattr(c, f"bystander_{n}_rgb") for n in ("skin", "hair", "shirt", "trousers")},
+           c.bystander_sleeves)
+    model.body_quat[p.bodies] = _arm_quats(c.bystander_arms_deg)
 
 
 def apply_condition(model: mujoco.MjModel, index: _Index, condition: Condition,
@@ -194,24 +318,19 @@ def apply_condition(model: mujoco.MjModel, index: _Index, condition: Condition,
     ``gaze_pitch_deg`` tilts both eye cameras up about their own horizontal axis (a fixed head
     pitch of the robot), before the condition's jitter."""
     c = condition
-    s = c.stature_m / E.NOMINAL_STATURE_M
-    model.body_pos[index.ex_root] = (-c.distance_m, c.lateral_m, 0.0)
-    model.body_quat[index.ex_root] = _quat_z(examiner_yaw(c))
-    model.body_pos[index.ex_bodies] = index.ex_body_pos * s
-    model.geom_pos[index.ex_geoms] = index.ex_geom_pos * s
-    model.geom_size[index.ex_geoms] = index.ex_geom_size * s * (1.0 + index.ex_girth * (c.build - 1.0))
-    model.geom_rbound[index.ex_geoms] = index.ex_geom_rbound * s * max(1.0, c.build)
-    model.site_pos[index.ex_sites] = index.ex_site_pos * s
-    for name in ("skin", "hair", "shirt", "trousers"):
-        model.mat_rgba[index.mats[name]] = (*getattr(c, f"{name}_rgb"), 1.0)
-    model.geom_matid[index.sleeves] = index.mats["shirt" if c.sleeves == "long" else "skin"]
+    ex = index.examiner
+    model.body_pos[ex.root] = (-c.distance_m, c.lateral_m, 0.0)
+    model.body_quat[ex.root] = _quat_z(examiner_yaw(c))
+    _dress(model, ex, c.stature_m, c.build,
+           {n: getattr(c, f"{n}_rgb") for n in ("skin", "hair", "shirt", "trousers")}, c.sleeves)
+    _apply_bystander(model, index.bystander, c)
     mat = index.backdrop_mats[c.backdrop]
     model.geom_matid[index.backdrop] = mat
     model.mat_rgba[mat] = (*c.backdrop_rgb, 1.0)
     model.mat_rgba[index.floor_mat] = (*c.floor_rgb, 1.0)
     d = light_direction(c)
     model.light_dir[index.light] = d
-    model.light_pos[index.light] = model.body_pos[index.ex_root] - 4.0 * d
+    model.light_pos[index.light] = model.body_pos[ex.root] - 4.0 * d
     model.light_diffuse[index.light] = c.light_intensity
     model.vis.headlight.ambient[:] = c.ambient
     t = c.camera_tilt_deg
@@ -226,14 +345,15 @@ def apply_condition(model: mujoco.MjModel, index: _Index, condition: Condition,
 def set_pose(model: mujoco.MjModel, data: mujoco.MjData, index: _Index, robot_arms_deg: np.ndarray,
              examiner_deg: np.ndarray | None) -> None:
     """Pose the robot ((2, 7) right, left [deg]) and the examiner ((2, 5) hinge angles [deg], or None
-    to take it out of the picture), then compute positions for rendering."""
+    to take it and the bystander out of the picture), then compute positions for rendering. The
+    bystander's joints stay at 0: ``apply_condition`` posed its arm bodies."""
     data.qpos[:] = 0.0
     for s, side in enumerate(C.SIDES):
         data.qpos[index.robot.qpos[side]] = np.deg2rad(robot_arms_deg[s])
     if examiner_deg is None:
-        model.body_pos[index.ex_root, 2] = -50.0
+        model.body_pos[[index.examiner.root, index.bystander.root], 2] = HIDDEN_Z
     else:
-        data.qpos[index.ex_qpos] = np.deg2rad(examiner_deg)
+        data.qpos[index.examiner.qpos] = np.deg2rad(examiner_deg)
     mujoco.mj_kinematics(model, data)
     mujoco.mj_camlight(model, data)
 
@@ -519,12 +639,13 @@ def demo_poses(n: int, seed: int = 0) -> np.ndarray:
     return np.stack(out)
 
 
-def _label(image: np.ndarray, text: str) -> np.ndarray:
+def _label(image: np.ndarray, text: str, scale: float = 0.42) -> np.ndarray:
     import cv2
 
     image = image.copy()
-    for colour, thick in (((0, 0, 0), 3), ((255, 255, 255), 1)):
-        cv2.putText(image, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.42, colour, thick, cv2.LINE_AA)
+    y = 6 + round(24 * scale)
+    for colour, thick in (((0, 0, 0), 3 + round(2 * scale)), ((255, 255, 255), 1 + round(scale))):
+        cv2.putText(image, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thick, cv2.LINE_AA)
     return image
 
 
@@ -552,3 +673,29 @@ def contact_sheet(world: World, poses_deg: np.ndarray, conditions: Sequence[Cond
         tiles += [_label(eye[i * k + j], f"eye, {conditions[j].split} condition {j}") for j in range(k)]
         rows.append(np.concatenate(tiles, axis=1))
     return np.concatenate(rows, axis=0)
+
+
+def condition_sheet(world: World, pose_deg: np.ndarray, rows: Sequence[Sequence[Condition]],
+                    labels: Sequence[Sequence[str]]) -> np.ndarray:
+    """A grid of what the robot's eye sees of the examiner copying one pose under many conditions,
+    e.g. a row per base condition and a column per level of change.
+
+    Args:
+      world: the renderer.
+      pose_deg: (10,) the robot's pose [deg].
+      rows: R rows of C conditions each.
+      labels: R rows of C labels, written on the tiles.
+
+    Returns:
+      (R * h, C * w, 3) uint8 BGR image, h x w the world's eye image size.
+    """
+    flat = [c for row in rows for c in row]
+    shape = [len(row) for row in rows]
+    if not flat or len(set(shape)) != 1 or [len(row) for row in labels] != shape:
+        raise InputError(f"condition sheet: expected rows of equal length and a label per condition, got "
+                         f"{shape} conditions and {[len(row) for row in labels]} labels")
+    eye = world.render(np.tile(np.asarray(pose_deg, float), (len(flat), 1)), flat)
+    scale = max(0.42, world.config.width / 560)
+    tiles = [_label(img, text, scale) for img, text in zip(eye, (t for row in labels for t in row))]
+    k = shape[0]
+    return np.concatenate([np.concatenate(tiles[i * k:(i + 1) * k], axis=1) for i in range(len(rows))], axis=0)
