@@ -15,8 +15,9 @@ images from the robot's eye, nothing else; the examiner's joints are computed in
 dropped. Images are deterministic functions of (pose, condition, take, config).
 
 One concept: the simulated world, composed, conditioned and rendered (``contact_sheet`` is its picture
-of poses under conditions). It stays one file because composition, ``apply_condition``, ``set_pose``
-and the renderer share the compiled model's name index (``_Index``).
+of poses under conditions, ``condition_sheet`` its picture of one pose under a grid of conditions).
+It stays one file because composition, ``apply_condition``, ``set_pose`` and the renderer share the
+compiled model's name index (``_Index``).
 """
 
 from __future__ import annotations
@@ -644,7 +645,7 @@ def _label(image: np.ndarray, text: str, scale: float = 0.42) -> np.ndarray:
 
     image = image.copy()
     y = 6 + round(24 * scale)
-    for colour, thick in (((0, 0, 0), 3 + round(2 * scale)), ((255, 255, 255), 1 + round(scale))):
+    for colour, thick in (((0, 0, 0), max(3, round(6 * scale))), ((255, 255, 255), max(1, round(2 * scale)))):
         cv2.putText(image, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thick, cv2.LINE_AA)
     return image
 

@@ -244,7 +244,7 @@ def test_conditions_are_seeded_and_the_splits_have_disjoint_palettes():
     assert a != K.sample_conditions("train", 40, seed=6)
     b = K.sample_conditions("test", 40, seed=5)
     for cond, parity in [(c, 0) for c in a] + [(c, 1) for c in b]:
-        for field in ("shirt_rgb", "trousers_rgb", "backdrop_rgb"):
+        for field in ("shirt_rgb", "trousers_rgb", "backdrop_rgb", "floor_rgb"):
             rgb = getattr(cond, field)
             if max(rgb) - min(rgb) > 0.02:  # hue is meaningful
                 assert _hue_bin(rgb) % 2 == parity, (field, rgb)
@@ -254,7 +254,8 @@ def test_conditions_are_seeded_and_the_splits_have_disjoint_palettes():
     for c in a + b:
         assert space.distance_m[0] <= c.distance_m <= space.distance_m[1]
         assert all(abs(x) <= space.camera_tilt_deg for x in c.camera_tilt_deg)
-    assert {c.backdrop for c in a} == set(K.BACKDROPS)
+    assert {c.backdrop for c in a} == set(K.SPLIT_BACKDROPS["train"])
+    assert {c.backdrop for c in b} == set(K.SPLIT_BACKDROPS["test"])
 
 
 def test_levels_change_what_they_name():

@@ -8,6 +8,7 @@ import dataclasses
 import pathlib
 import warnings
 
+import cv2
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -151,7 +152,8 @@ def _examiner_box(cond, pose, world):
 
 def test_every_randomised_condition_renders_with_the_examiner_visible(world):
     base = K.sample_conditions("train", 3, seed=1) + K.sample_conditions("test", 3, seed=1)
-    conds = base + [K.perturb(c, lvl, 2) for c, lvl in zip(base[:4], ("mild", "strong", "mild", "strong"))]
+    levels = ("mild", "strong", "stranger", "mild", "strong", "stranger")
+    conds = base + [K.perturb(c, lvl, 2) for c, lvl in zip(base, levels)]
     pose = np.tile(POSES[1], (len(conds), 1))
     imgs = world.render(pose, conds)
     empty = world.empty(conds)
@@ -167,6 +169,69 @@ def test_every_randomised_condition_renders_with_the_examiner_visible(world):
         assert not np.any(changed & ~inside)  # nothing changes outside the examiner's region
         assert changed[inside].mean() > 0.1, cond  # and it is really there, in view (T-pose box)
         assert (min(u1, 320) - max(u0, 0)) * (min(v1, 240) - max(v0, 0)) > 0.1 * 320 * 240
+
+
+def _eye_pixel(cond, point, world):
+    """(u, v) pixel where the eye camera, under ``cond``, sees the world ``point`` (3,) [m]."""
+    model = copy.copy(scene.world_model())
+    index = scene._Index.of(model)
+    data = mujoco.MjData(model)
+    scene.apply_condition(model, index, cond)
+    scene.set_pose(model, data, index, np.broadcast_to(C.REST_DEG, (2, 7)), np.zeros((2, E.N_JOINTS)))
+    cam = model.camera(world.config.camera).id
+    p = (np.asarray(point) - data.cam_xpos[cam]) @ data.cam_xmat[cam].reshape(3, 3)
+    return C.CAMERA_CX + C.CAMERA_FX * p[0] / -p[2], C.CAMERA_CY - C.CAMERA_FY * p[1] / -p[2]
+
+
+def test_a_crowd_shows_a_bystander_beside_the_examiner_who_hides_none_of_it(world):
+    """Each crowd variant against the same condition without its bystander: every pixel of the
+    examiner is the same (the bystander stands behind it), a real share of the picture away from
+    them changes, around the pixel where the pinhole camera puts the bystander's hips and on its
+    side of the examiner; and the room with nobody stays empty of both people."""
+    rng = np.random.default_rng(8)
+    bases = K.sample_conditions("train", 3, seed=7) + K.sample_conditions("test", 3, seed=7)
+    crowd = [K.perturb(c, "crowd", rng) for c in bases]
+    alone = [dataclasses.replace(c, bystander=False) for c in crowd]
+    pose = np.tile(POSES[1], (len(crowd), 1))
+    seen, unseen = world.render(pose, crowd), world.render(pose, alone)
+    empty = world.empty(alone)
+    np.testing.assert_array_equal(world.empty(crowd), empty)
+    for c, a, b, e in zip(crowd, seen, unseen, empty):
+        examiner = np.any(b != e, axis=-1)
+        changed = np.any(a != b, axis=-1)
+        assert examiner.mean() > 0.05  # the examiner is there
+        np.testing.assert_array_equal(a[examiner], b[examiner])  # and none of it is hidden
+        assert changed.mean() > 0.02, c  # the bystander is (all of ``changed`` lies off the examiner)
+        near = cv2.dilate(examiner.astype(np.uint8), np.ones((11, 11), np.uint8)) > 0
+        assert (changed & ~near).mean() > 0.015, c  # and mostly over 5 px away from it
+        feet, _ = scene.bystander_place(c)
+        u, v = _eye_pixel(c, feet + (0.0, 0.0, 0.6 * c.bystander_stature_m), world)
+        assert changed[round(v) - 2: round(v) + 3, round(u) - 2: round(u) + 3].all(), (c, u, v)
+        cols = np.nonzero(changed.any(axis=0))[0].mean() - np.nonzero(examiner.any(axis=0))[0].mean()
+        assert np.sign(cols) == np.sign(c.bystander_beside_m)  # image right = the robot's right
+
+
+def test_the_absent_bystander_changes_no_pixel():
+    """Drawn with the bystander's geoms in a hidden group or hidden under the floor (as every
+    condition without one is): the same picture; with a bystander, the group switch shows it."""
+    cv = scene._Canvas(160, 120, 0)
+    try:
+        base = K.sample_conditions("test", 1, seed=9)[0]
+        crowd = K.perturb(base, "crowd", 9)
+        out = []
+        for cond in (base, crowd):
+            for grouped in (False, True):
+                cv.model.geom_group[cv.index.bystander.geoms] = 5 if grouped else 1
+                cv.option.geomgroup[5] = 0
+                scene.apply_condition(cv.model, cv.index, cond)
+                scene.set_pose(cv.model, cv.data, cv.index, np.broadcast_to(C.REST_DEG, (2, 7)),
+                               np.zeros((2, E.N_JOINTS)))
+                out.append(np.empty((120, 160, 3), np.uint8))
+                cv.draw("left_eye", False, False, out[-1])
+    finally:
+        cv.close()
+    np.testing.assert_array_equal(out[0], out[1])
+    assert np.mean(np.any(out[2] != out[3], axis=-1)) > 0.02
 
 
 def test_images_are_deterministic_for_a_seed_and_thread_count(world):
@@ -272,5 +337,16 @@ def test_cli_writes_a_contact_sheet(tmp_path, capsys):
     meta = json.loads((tmp_path / "contact_sheet.json").read_text())
     assert len(meta["conditions"]) == 2 and len(meta["poses_deg"]) == 2
     assert K.Condition.from_dict(meta["conditions"][0]) == K.sample_conditions("train", 1, 0)[0]
+    # The levels sheet: a row per base condition (the contact sheet's first ones), a column per level.
+    levels = figcheck.check_figure(tmp_path / "levels_sheet.png", size=((2 * 240, 2 * 240), (5 * 320, 5 * 320)),
+                                   min_hues=2)
+    figcheck.check_panels(figcheck.grid(levels, 2, 5), count=10, name="levels sheet")
+    grid = [[K.Condition.from_dict(d) for d in row] for row in meta["levels_sheet"]["conditions"]]
+    assert meta["levels_sheet"]["levels"] == list(K.LEVELS) and len(grid) == 2
+    assert [row[0] for row in grid] == K.sample_conditions("train", 2, 0)
+    assert [c.bystander for c in grid[0]] == [False, False, False, False, True]
+    assert grid[0][3].skin_rgb != grid[0][0].skin_rgb  # the stranger
     assert main(["world", "--poses", "0", "--out", str(tmp_path)]) == 2
     assert "--poses 0" in capsys.readouterr().err
+    assert main(["world", "--level-rows", "9", "--out", str(tmp_path)]) == 2
+    assert "--level-rows 9: expected 1..8" in capsys.readouterr().err
