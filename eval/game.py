@@ -117,7 +117,9 @@ class PoolSpec:
     split: str  # "train" or "test": the condition split the base conditions come from
     n_conditions: int
     seed: int = 0
-    levels: tuple[str, ...] = LEVELS
+    levels: tuple[str, ...] = LEVELS[:3]
+    """``same``, ``mild``, ``strong`` (the gradient study's pools); the benchmark's pools
+    (``eval.benchmark``) hold every level, ``stranger`` and ``crowd`` too."""
 
 
 def prior_latents(n: int, latent_dim: int, seed: int) -> np.ndarray:

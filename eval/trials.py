@@ -75,11 +75,13 @@ class FeaturePool:
     features: np.ndarray  # (B, L, K, n) float32
     latents: np.ndarray  # (K, m) v: the robot showed G(v)
     poses: np.ndarray  # (K, J) degrees, G(v)
-    levels: tuple[str, ...] = LEVELS
+    levels: tuple[str, ...] | None = None
     sections: tuple[Section, ...] = ()
     role: str = ""
 
     def __post_init__(self):
+        if self.levels is None:  # the first L levels of change, in their order
+            object.__setattr__(self, "levels", LEVELS[:int(np.shape(self.features)[1])])
         if isinstance(self.features, np.ndarray):
             _check_pool(self.features, self.latents, self.poses, self.levels, self.sections, self.role)
 
