@@ -22,7 +22,8 @@ import numpy as np
 
 from eval import trials
 from eval.game import PoolSpec, build_pools, ensure_dataset, ensure_generator, pool_cache_key
-from eval.metrics import OPERATIONAL_NMAE, mean_ci
+from eval.metrics import OPERATIONAL_NMAE
+from eval.stats import summarise
 from oneshot import io
 from oneshot.compilation import CompileCounter
 from oneshot.paths import build_lock, cache_dir
@@ -118,7 +119,7 @@ def _evaluate(cfg: DemoConfig):
 
 def choose_default(pools: dict, cfg: DemoConfig, generator) -> tuple[str, str, dict]:
     """The project's default (feature head, memory option set), chosen on TRAINING-condition games:
-    (head, config name in ``trials.candidate_configs``, {head/name: mean NMAE})."""
+    (head, config name in ``trials.candidate_configs``, {head/name: mean NMAE8})."""
     scores = {}
     for head, pool in pools.items():
         n = pool.features.shape[-1]
@@ -127,7 +128,7 @@ def choose_default(pools: dict, cfg: DemoConfig, generator) -> tuple[str, str, d
         methods = {name: trials.memory_method(c) for name, c in trials.candidate_configs(n).items()}
         out = _evaluate(cfg)(games, methods, [teach], generator, taught=False)
         for name, r in out["novel"].items():
-            scores[f"{head}/{name}"] = float(np.mean(r["nmae"]))
+            scores[f"{head}/{name}"] = float(np.mean(r["nmae8"]))
     best = min(scores, key=scores.get)
     head, name = best.split("/")
     return head, name, scores
@@ -147,7 +148,7 @@ def run(out_dir: str | Path = "runs/demo", cfg: DemoConfig = DemoConfig(), progr
         head, name, scores = choose_default(train_pools, cfg, generator)
         default_cfg = trials.candidate_configs(test_pools[head].features.shape[-1])[name]
         log(f"default chosen on training conditions: {head} keys, {name}")
-        results, counts = _held_out_games(cfg, test_pools, head, default_cfg, generator)
+        results, counts, clusters = _held_out_games(cfg, test_pools, head, default_cfg, generator)
     timings["memory_games_s"] = time.perf_counter() - t
     timings["memory_games_compilations"] = {"requested": compiles.requested, "compiled": compiles.compiled,
                                             "cache_hits": compiles.cache_hits, "seconds": compiles.seconds}
@@ -155,12 +156,13 @@ def run(out_dir: str | Path = "runs/demo", cfg: DemoConfig = DemoConfig(), progr
         f"{cfg.test_games} held-out games x {len(counts)} pair counts x 8 methods; "
         f"{compiles.describe()})")
     levels = test_pools["cls"].levels
-    summary = _summary(results, counts, levels)
+    summary = _summary(results, counts, levels, clusters)
     _print_table(summary, counts[-1], levels, log)
-    figures = _figures(results, counts, levels, images, test_pools, head, default_cfg, generator, cfg, out_dir)
+    figures = _figures(results, counts, levels, clusters, images, test_pools, head, default_cfg, generator, cfg,
+                       out_dir)
     metrics = {
         "config": dataclasses.asdict(cfg), "default": {"head": head, "memory": name,
-                                                       "train_scores_nmae": scores},
+                                                       "train_scores_nmae8": scores},
         "operational_nmae": OPERATIONAL_NMAE, "levels": list(levels), "counts": counts,
         "summary": summary, "timings": {**timings, "total_s": time.perf_counter() - t0},
     }
@@ -209,7 +211,8 @@ def _pools(cfg: DemoConfig, extractor, generator, progress: bool, timings: dict,
 
 def _held_out_games(cfg: DemoConfig, test_pools: dict, head: str, default_cfg, generator):
     """The paper's rule, the baselines and the oracle on CLS keys, and the default on its head,
-    all on the same held-out games, at every pair count."""
+    all on the same held-out games, at every pair count: (results, counts, each game's base
+    condition (G,), the cluster of its interval)."""
     cls = test_pools["cls"]
     games = trials.draw_games(cls, cfg.test_games, cfg.teach, cfg.tests, seed=cfg.seed + 11)
     counts = [k for k in cfg.counts if k <= cfg.teach]
@@ -220,49 +223,55 @@ def _held_out_games(cfg: DemoConfig, test_pools: dict, head: str, default_cfg, g
                       counts, generator)
     for part in ("novel", "taught"):
         results[part] = {"default": chosen[part]["default"], **results[part]}
-    return results, counts
+    return results, counts, np.asarray(games.condition)
 
 
-def _figures(results, counts, levels, images, test_pools, head, default_cfg, generator, cfg, out_dir):
+def _figures(results, counts, levels, clusters, images, test_pools, head, default_cfg, generator, cfg, out_dir):
     from eval.figures import learning_curves
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    curve = learning_curves(results, counts, levels, out_dir / "learning_curve.png",
-                            title="NMAE on novel held-out poses, held-out conditions (95% CI over games)",
+    curve = learning_curves(results, counts, levels, out_dir / "learning_curve.png", clusters=clusters,
+                            title="NMAE8 on novel held-out poses, held-out conditions "
+                                  "(95% cluster-bootstrap interval over base conditions)",
                             methods=["paper", "default", "nearest", "sqrt_n", "cosine", "mlp", "mean", "oracle"])
     sheet = _picture(images, test_pools, head, default_cfg, generator, cfg, out_dir / "game.png")
     return [curve, sheet]
 
 
-def _summary(results: dict, counts, levels) -> dict:
-    out = {}
-    for part, by_method in results.items():
-        out[part] = {}
-        for method, m in by_method.items():
-            out[part][method] = {}
-            for metric, v in m.items():
-                mean, half = mean_ci(v, axis=-1)
-                out[part][method][metric] = {lvl: {"mean": mean[:, li].tolist(), "ci95": half[:, li].tolist()}
-                                             for li, lvl in enumerate(levels)}
-    return out
+def _summary(results: dict, counts, levels, clusters) -> dict:
+    """{part: {method: {metric: {level: {"mean", "lo", "hi", "between_sd" (lists over counts),
+    "n_clusters", "n_games"}}}}}: the mean over base conditions of each condition's mean over its
+    games, and its 95% two-stage cluster-bootstrap interval (``eval.stats.summarise``; the
+    conditions, person x room, are the independent units, so the interval is wide with few)."""
+    return {part: {method: summarise(m, clusters, levels, counts) for method, m in by_method.items()}
+            for part, by_method in results.items()}
+
+
+def _cell(c: dict, i: int = -1) -> str:
+    """'mean [lo, hi]' in percent, at count index i."""
+    interval = "[n/a]" if c["lo"] is None else f"[{100 * c['lo'][i]:5.2f}, {100 * c['hi'][i]:5.2f}]"
+    return f"{100 * c['mean'][i]:5.2f} {interval}"
 
 
 def _print_table(summary: dict, k: int, levels, log) -> None:
-    head = f"{'method':10s} " + " ".join(f"{'NMAE ' + lvl:>15s}" for lvl in levels) + \
+    """The held-out table at k taught pairs: NMAE8 mean [95% interval] per level, wrist error and
+    operational poses."""
+    first = next(iter(summary["novel"].values()))["nmae8"][levels[0]]
+    head = f"{'method':10s} " + " ".join(f"{'NMAE8 % ' + lvl:>20s}" for lvl in levels) + \
         f" {'wrist mm (' + levels[-1] + ')':>18s} {'operational':>12s}"
-    log(f"\nheld-out games, {k} taught pairs; NMAE over 10 joints (anchor 5.0%), 95% CI over games")
+    log(f"\nheld-out games, {k} taught pairs; NMAE8 (8 moving joints; anchor 5.0%), mean [95% interval] over "
+        f"{first['n_clusters']} base conditions x {first['n_games']} games (two-stage cluster bootstrap)")
     log(head)
     log("-" * len(head))
     for method, m in summary["novel"].items():
-        cells = [f"{100 * m['nmae'][lvl]['mean'][-1]:6.2f} ± {100 * m['nmae'][lvl]['ci95'][-1]:4.2f}%"
-                 for lvl in levels]
+        cells = [_cell(m["nmae8"][lvl]) for lvl in levels]
         wrist = m["wrist_mm"][levels[-1]]["mean"][-1]
         op = np.mean([m["operational"][lvl]["mean"][-1] for lvl in levels])
-        log(f"{method:10s} " + " ".join(f"{c:>15s}" for c in cells) + f" {wrist:18.1f} {100 * op:11.1f}%")
+        log(f"{method:10s} " + " ".join(f"{c:>20s}" for c in cells) + f" {wrist:18.1f} {100 * op:11.1f}%")
     taught = summary["taught"].get("default")
     if taught:
-        log("taught poses seen again (default): NMAE " + ", ".join(
-            f"{lvl} {100 * taught['nmae'][lvl]['mean'][-1]:.2f}%" for lvl in levels))
+        log("taught poses seen again (default): NMAE8 " + ", ".join(
+            f"{lvl} {100 * taught['nmae8'][lvl]['mean'][-1]:.2f}%" for lvl in levels))
 
 
 def _picture(images, pools, head, default_cfg, generator, cfg, path):
@@ -289,7 +298,7 @@ def _picture(images, pools, head, default_cfg, generator, cfg, path):
             answered.append(robot(poses[j]))
             true.append(robot(pool.poses[j]))
             err = float(nmae(jnp.asarray(poses[j]), jnp.asarray(pool.poses[j])))
-            labels.append(f"{level}: NMAE {100 * err:.1f}%")
+            labels.append(f"{level}: NMAE8 {100 * err:.1f}%")
     robot.close()
     from eval.figures import game_sheet
 

@@ -8,6 +8,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from eval.metrics import OPERATIONAL_NMAE, mean_ci
+from eval.stats import cluster_bootstrap
 from oneshot import io
 
 
@@ -46,39 +47,63 @@ def pair_count_axis(ax, counts: Sequence[int]) -> None:
     ax.set_xlabel("taught pairs")
 
 
+METRIC_LABELS = {"nmae8": "NMAE8 (8 moving joints)", "nmae10": "NMAE10 (all 10 joints)",
+                 "elbow_mm": "elbow error", "wrist_mm": "wrist error", "operational": "operational poses"}
+"""Axis names of the metrics of ``eval.metrics.pose_metrics``."""
+
+
 def learning_curves(results: dict, counts: Sequence[int], levels: Sequence[str], path: str | Path,
-                    metric: str = "nmae", title: str = "", methods: Sequence[str] | None = None,
-                    labels: Mapping[str, str] | None = None) -> Path:
-    """NMAE (or another metric) on novel held-out poses against the number of taught pairs, one
-    panel per condition level, with 95% intervals over games; one legend, right of the panels.
+                    metric: str = "nmae8", title: str = "", methods: Sequence[str] | None = None,
+                    labels: Mapping[str, str] | None = None, clusters=None) -> Path:
+    """NMAE8 (or another metric) on novel held-out poses against the number of taught pairs, one
+    panel per condition level, with 95% intervals; one legend, right of the panels.
 
     Args:
+      results: ``eval.trials.evaluate``'s result ({"novel": {method: {metric: (counts, L, G)}}}).
+      metric: a scalar metric of ``eval.metrics.pose_metrics`` (default the headline NMAE8).
       labels: display names of methods, over ``METHOD_LABELS`` (a method without one shows its key).
+      clusters: (G,) each game's base condition: the band is then the mean over conditions and
+        its two-stage cluster-bootstrap interval (``eval.stats.cluster_bootstrap``; no band with a
+        single condition). None: the mean over games and the normal interval that treats games
+        as independent (``eval.metrics.mean_ci``).
     """
     plt = _plt()
     names = list(methods or results["novel"])
     shown = {**METHOD_LABELS, **(labels or {})}
-    scale = 100.0 if metric.startswith("nmae") or metric == "operational" else 1.0
+    percent = metric.startswith("nmae") or metric == "operational"
+    scale = 100.0 if percent else 1.0
     fig, axes = plt.subplots(1, len(levels), figsize=(5 * len(levels), 4), sharey=True, squeeze=False,
                              layout="constrained")
     for li, level in enumerate(levels):
         ax = axes[0, li]
         for name in names:
-            v = results["novel"][name][metric][:, li]  # (counts, games)
-            mean, half = mean_ci(v, axis=1)
+            mean, lo, hi = _band(results["novel"][name][metric][:, li], clusters)  # (counts, games)
             style = "--" if name in ("oracle", "mean") else "-"
             ax.plot(counts, mean * scale, style, marker="o", ms=3, label=shown.get(name, name))
-            ax.fill_between(counts, (mean - half) * scale, (mean + half) * scale, alpha=0.15)
-        if metric == "nmae":
+            if lo is not None:
+                ax.fill_between(counts, lo * scale, hi * scale, alpha=0.15)
+        if metric == "nmae8":  # operational is defined on NMAE8
             ax.axhline(OPERATIONAL_NMAE * 100, color="k", lw=0.8, ls=":",
                        label=f"operational {OPERATIONAL_NMAE * 100:g}%")
         pair_count_axis(ax, counts)
         ax.set_title(f"{level}")
         ax.grid(alpha=0.3)
-    axes[0, 0].set_ylabel(f"{metric} {'[%]' if metric.startswith('nmae') else ''}")
+    unit = " [%]" if percent else " [mm]" if metric.endswith("_mm") else ""
+    axes[0, 0].set_ylabel(f"{METRIC_LABELS.get(metric, metric)}{unit}")
     fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside right upper", fontsize=8)
-    fig.suptitle(title or f"{metric} on novel poses against taught pairs")
+    fig.suptitle(title or f"{METRIC_LABELS.get(metric, metric)} on novel poses against taught pairs")
     return io.save_figure(fig, path)
+
+
+def _band(v: np.ndarray, clusters) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """(mean, lo, hi) over the last axis (games) of v (counts, games): clustered when ``clusters``."""
+    if clusters is None:
+        mean, half = mean_ci(v, axis=-1)
+        return mean, mean - half, mean + half
+    if len(np.unique(clusters)) < 2:
+        return np.asarray(v, np.float64).mean(-1), None, None
+    ci = cluster_bootstrap(v, clusters)
+    return ci.mean, ci.lo, ci.hi
 
 
 def game_sheet(seen_bgr: np.ndarray, answered_bgr: np.ndarray, true_bgr: np.ndarray,

@@ -3,9 +3,10 @@
 Ten examiner poses; a few images of each under varying conditions (the same person and room, with
 `mild` changes: light, small offsets, camera jitter, a new attempt at the pose). Teach one image at a
 time (pose i's first image at step i) and, after each step, test all ten poses on their OTHER
-images. A pose is operational at a step when its mean NMAE over its test images is at most the
-threshold. Reported per step: operational poses; poses forgotten (operational at an earlier step,
-not now); poses implicitly learned (operational before they were taught).
+images. A pose is operational at a step when its mean NMAE8 (``eval.metrics.nmae``, the 8 moving
+joints) over its test images is at most the threshold. Reported per step: operational poses; poses
+forgotten (operational at an earlier step, not now); poses implicitly learned (operational before
+they were taught).
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ class ProtocolConfig:
     Attributes:
       poses: examiner poses taught, one a step.
       images_per_pose: images of each pose (the first is taught, the others test it).
-      threshold: a pose is operational when its mean NMAE over its test images is at most this.
+      threshold: a pose is operational when its mean NMAE8 over its test images is at most this.
       seed: seeds the poses and the conditions.
       split: the condition split the images are taken under (train or test).
     """
@@ -82,7 +83,7 @@ def run_protocol(features: np.ndarray, latents: np.ndarray, poses: np.ndarray, m
       method: the memory (or a baseline) as a ``trials.Method``.
 
     Returns:
-      {"nmae": (P steps, P poses) mean NMAE of each pose after each step, "operational": bool of
+      {"nmae8": (P steps, P poses) mean NMAE8 of each pose after each step, "operational": bool of
        the same shape, "operational_per_step", "forgotten_per_step", "implicit_per_step"}.
     """
     p = features.shape[0]
@@ -95,7 +96,7 @@ def run_protocol(features: np.ndarray, latents: np.ndarray, poses: np.ndarray, m
     ok = errors <= threshold
     forgotten = np.array([int(np.sum(ok[:s].any(0) & ~ok[s])) for s in range(p)])
     implicit = np.array([int(np.sum(ok[s, s + 1:])) for s in range(p)])
-    return {"nmae": errors, "operational": ok, "operational_per_step": ok.sum(1),
+    return {"nmae8": errors, "operational": ok, "operational_per_step": ok.sum(1),
             "forgotten_per_step": forgotten, "implicit_per_step": implicit,
             "forgotten_by_end": int(np.sum(ok.any(0) & ~ok[-1])),
             "implicitly_learned": int(sum(ok[:j, j].any() for j in range(p)))}
@@ -103,7 +104,7 @@ def run_protocol(features: np.ndarray, latents: np.ndarray, poses: np.ndarray, m
 
 def figure(results: dict[str, dict], path: str | Path, threshold: float = OPERATIONAL_NMAE) -> Path:
     """The step x pose matrix of each method: operational cells blue, the others orange (Okabe and
-    Ito's colour-blind-safe pair, also apart in lightness), each cell's NMAE written in it, the pose
+    Ito's colour-blind-safe pair, also apart in lightness), each cell's NMAE8 written in it, the pose
     taught at each step outlined."""
     import matplotlib
 
@@ -116,7 +117,7 @@ def figure(results: dict[str, dict], path: str | Path, threshold: float = OPERAT
     fig, axes = plt.subplots(1, len(results), figsize=(4.5 * len(results), 4.4), squeeze=False,
                              layout="constrained")
     for ax, (name, r) in zip(axes[0], results.items()):
-        err, ok = np.asarray(r["nmae"]) * 100, np.asarray(r["operational"], bool)
+        err, ok = np.asarray(r["nmae8"]) * 100, np.asarray(r["operational"], bool)
         p = err.shape[0]
         ax.imshow(ok.astype(int), cmap=ListedColormap([not_ok, ok_colour]), vmin=0, vmax=1)
         for s in range(p):
@@ -130,8 +131,8 @@ def figure(results: dict[str, dict], path: str | Path, threshold: float = OPERAT
         ax.set_yticks(range(p))
         ax.set_title(f"{name}\n{int(r['operational_per_step'][-1])}/{p} operational at the end, "
                      f"{r['forgotten_by_end']} forgotten, {r['implicitly_learned']} learned "
-                     f"implicitly\n(NMAE % in each cell)", fontsize=8)
-    fig.legend(handles=[Patch(color=ok_colour, label=f"operational (NMAE \u2264 {100 * threshold:g}%)"),
+                     f"implicitly\n(NMAE8 % in each cell)", fontsize=8)
+    fig.legend(handles=[Patch(color=ok_colour, label=f"operational (NMAE8 \u2264 {100 * threshold:g}%)"),
                         Patch(color=not_ok, label="not operational"),
                         Patch(fill=False, edgecolor="k", lw=2, label="the pose taught at this step")],
                loc="outside lower center", ncol=3, fontsize=8)

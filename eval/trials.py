@@ -256,13 +256,18 @@ def answers(games: Games, method: Method, count: Array, taught: bool = True,
 @functools.partial(jax.jit, static_argnames=("generator",))
 def score(latents: Array, target: Array, generator: Callable[[Array], Array],
           mask: Array | None = None) -> dict:
-    """Answered latents (G, L, T, m) and true poses (G, T, J) -> per-game metrics (L, G): the mean
-    over the T test poses, or over those with ``mask`` (T,) True."""
-    m = pose_metrics(generator(latents), target[:, None])
+    """Answered latents (G, L, T, m) and true poses (G, T, J) -> per-game metrics, games last: the
+    mean over the T test poses, or over those with ``mask`` (T,) True. A scalar metric of
+    ``eval.metrics.pose_metrics`` gives (L, G); "joint_err" (one value per pose number) gives
+    (L, J, G), so that every metric keeps the games on its last axis (batches of games are joined,
+    padded games dropped and intervals taken along it)."""
+    m = pose_metrics(generator(latents), target[:, None])  # (G, L, T) or (G, L, T, J)
     if mask is None:
-        return jax.tree.map(lambda x: x.mean(-1).T, m)
-    w = mask.astype(latents.dtype)
-    return jax.tree.map(lambda x: (jnp.sum(x * w, -1) / jnp.sum(w)).T, m)
+        per_game = jax.tree.map(lambda x: x.mean(2), m)
+    else:
+        w = mask.astype(latents.dtype)
+        per_game = jax.tree.map(lambda x: jnp.sum(x * w.reshape((-1,) + (1,) * (x.ndim - 3)), 2) / jnp.sum(w), m)
+    return jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), per_game)
 
 
 def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
@@ -324,9 +329,9 @@ def _evaluate_count(games: Games, pool: FeaturePool, method: Method, k: int, gen
 
 def _oracle(games: Games, oracle: Callable[[Array], Array], n_counts: int) -> dict:
     test_poses = jnp.asarray(games.pool.poses)[jnp.asarray(games.test)]  # (G, T, J)
-    m = jax.tree.map(np.asarray, pose_metrics(oracle(test_poses), test_poses))
-    shape = (n_counts, len(games.pool.levels), len(games))
-    return {k: np.broadcast_to(v.mean(-1), shape) for k, v in m.items()}
+    m = jax.tree.map(lambda x: np.moveaxis(np.asarray(x).mean(1), 0, -1),  # (G,) or (J, G)
+                     pose_metrics(oracle(test_poses), test_poses))
+    return {k: np.broadcast_to(v, (n_counts, len(games.pool.levels)) + v.shape) for k, v in m.items()}
 
 
 class _OneDevice:
@@ -380,5 +385,5 @@ def play_stepwise(games: Games, config: M.MemoryConfig, k: int, generator: Calla
         answers_ = np.stack([[np.asarray(steps.use(mem, jnp.asarray(q)).pose) for q in level]
                              for level in queries])
         m = pose_metrics(jnp.asarray(answers_), jnp.asarray(pool.poses[games.test[g]])[None])
-        rows.append({name: np.asarray(v).mean(-1) for name, v in m.items()})
+        rows.append({name: np.asarray(v).mean(1) for name, v in m.items()})  # mean over tests
     return {name: np.stack([r[name] for r in rows], -1) for name in rows[0]}

@@ -33,14 +33,14 @@ def _legend_texts(fig) -> list[str]:
 
 
 def _curves(rng) -> dict:
-    """NMAE arrays (counts, levels, games) for the demo's methods; some lines end high at the most
+    """NMAE8 arrays (counts, levels, games) for the demo's methods; some lines end high at the most
     pairs, where a legend in the corner of the last panel would lie over them."""
     novel = {}
     for i, name in enumerate(DEMO_METHODS):
         base = np.linspace(0.02, 0.16, len(DEMO_METHODS))[i] * np.ones((len(COUNTS), len(LEVELS), 1))
         if i % 2:
             base = base * np.linspace(0.5, 1.2, len(COUNTS))[:, None, None]
-        novel[name] = {"nmae": base + 0.01 * rng.standard_normal((len(COUNTS), len(LEVELS), 6))}
+        novel[name] = {"nmae8": base + 0.01 * rng.standard_normal((len(COUNTS), len(LEVELS), 6))}
     return {"novel": novel}
 
 
@@ -82,9 +82,31 @@ def test_learning_curves_take_display_names_over_the_defaults(tmp_path, monkeypa
     figs = figcheck.captured_figures(monkeypatch, write=False)
     results = _curves(np.random.default_rng(1))
     results["novel"]["a_new_rule"] = results["novel"].pop("mlp")
-    EF.learning_curves(results, COUNTS, LEVELS, tmp_path / "curve.png", metric="nmae",
+    EF.learning_curves(results, COUNTS, LEVELS, tmp_path / "curve.png", metric="nmae8",
                        methods=["default", "a_new_rule"], labels={"default": "default (cosine, t = 0.01)"})
     assert _legend_texts(figs[0]) == ["default (cosine, t = 0.01)", "a_new_rule", OPERATIONAL_LABEL]
+
+
+def test_learning_curves_band_is_the_cluster_bootstrap_interval_and_the_axis_says_nmae8(tmp_path, monkeypatch):
+    from eval.stats import cluster_bootstrap
+
+    figs = figcheck.captured_figures(monkeypatch, write=False)
+    results = _curves(np.random.default_rng(5))
+    clusters = np.array([0, 0, 0, 1, 1, 1])
+    EF.learning_curves(results, COUNTS, LEVELS, tmp_path / "curve.png", methods=["paper"], clusters=clusters)
+    EF.learning_curves(results, COUNTS, LEVELS, tmp_path / "one.png", methods=["paper"], clusters=np.zeros(6, int))
+    fig, single = figs
+    ax = fig.axes[1]
+    assert fig.axes[0].get_ylabel() == "NMAE8 (8 moving joints) [%]"
+    ci = cluster_bootstrap(results["novel"]["paper"]["nmae8"][:, 1], clusters)
+    (band,) = ax.collections
+    xy = band.get_paths()[0].vertices
+    for c, lo, hi in zip(COUNTS, ci.lo, ci.hi):
+        ys = xy[np.isclose(xy[:, 0], c), 1]
+        # float64 percentages of values about 0.1: a few roundings
+        np.testing.assert_allclose([ys.min(), ys.max()], [100 * lo, 100 * hi], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ax.lines[0].get_ydata(), 100 * ci.mean, rtol=0, atol=1e-12)
+    assert len(single.axes[1].collections) == 0  # one condition: no band
 
 
 def test_method_labels_are_the_names_of_the_readme_results_table():
@@ -139,7 +161,7 @@ def test_protocol_matrix_colours_stay_apart_without_hue_and_its_numbers_are_read
     p = 10
     err = rng.uniform(0.0, 0.2, (p, p))
     ok = err <= OPERATIONAL_NMAE
-    result = {"nmae": err, "operational": ok, "operational_per_step": ok.sum(1), "forgotten_by_end": 1,
+    result = {"nmae8": err, "operational": ok, "operational_per_step": ok.sum(1), "forgotten_by_end": 1,
               "implicitly_learned": 2}
     figs = figcheck.captured_figures(monkeypatch, write=False)
     P.figure({"paper: CLS, dot, d = n^(1/3)": result, "default": result}, tmp_path / "protocol.png")
@@ -151,12 +173,12 @@ def test_protocol_matrix_colours_stay_apart_without_hue_and_its_numbers_are_read
     # Told apart by lightness alone (what every kind of colour blindness keeps): the red-green ends
     # of RdYlGn that the matrix used before differ by a contrast of about 1.2.
     assert _contrast(ok_rgb, not_rgb) >= 2.0
-    # each NMAE is written in a colour that reads on its cell (WCAG's 4.5:1 for text)
+    # each NMAE8 is written in a colour that reads on its cell (WCAG's 4.5:1 for text)
     for t in ax.texts:
         j, s = (round(v) for v in t.get_position())
         assert _contrast(to_rgb(t.get_color()), cell[s, j]) >= 4.5, (s, j, t.get_text())
     legend = _legend_texts(fig)
-    assert legend[0] == f"operational (NMAE \u2264 {100 * OPERATIONAL_NMAE:g}%)" and "not operational" in legend
+    assert legend[0] == f"operational (NMAE8 \u2264 {100 * OPERATIONAL_NMAE:g}%)" and "not operational" in legend
     assert figcheck.overlapping_texts(fig) == []
 
 

@@ -14,7 +14,7 @@ def test_protocol_counts_operational_forgotten_and_implicit():
     method = trials.memory_method(trials.candidate_configs()["centred_cosine_t0.02"])
     r = protocol.run_protocol(feats, pool.latents, pool.poses, method, generator, threshold=0.05)
     p = 6
-    assert r["nmae"].shape == (p, p) and r["operational"].shape == (p, p)
+    assert r["nmae8"].shape == (p, p) and r["operational"].shape == (p, p)
     ok = r["operational"]
     # Taught poses are imitated right after their one example ...
     assert np.mean([ok[s, s] for s in range(p)]) >= 0.6  # measured 0.7 on this synthetic pool
@@ -28,8 +28,9 @@ def test_protocol_counts_operational_forgotten_and_implicit():
     ans = np.asarray(generator(method(keys, vals, jnp.asarray(feats[:, 1:]))))
     from eval.metrics import POSE_RANGE_DEG
 
-    ref = (np.abs(ans - pool.poses[:, None]) / POSE_RANGE_DEG).mean(-1).mean(-1)
-    np.testing.assert_allclose(r["nmae"][3], ref, rtol=1e-4)
+    moving = [0, 1, 2, 3, 5, 6, 7, 8]  # NMAE8: all but the prosups
+    ref = (np.abs(ans - pool.poses[:, None]) / POSE_RANGE_DEG)[..., moving].mean(-1).mean(-1)
+    np.testing.assert_allclose(r["nmae8"][3], ref, rtol=1e-4)
 
 
 def test_protocol_summary_counts():
