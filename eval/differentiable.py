@@ -5,7 +5,7 @@ game,
 
     L = mean over held-out test images q of  err(G(A(T(q), T(K), V)), p*)
 
-(``err`` in joint space, NMAE-like, or Cartesian, elbow and wrist in mm) is differentiable with
+(``err`` in joint space, NMAE8 smoothed, or Cartesian, elbow and wrist in mm) is differentiable with
 respect to the temperature log d and the key transform T (``eval.key_space``). ``answer_fn``,
 ``game_loss`` and ``batch_loss`` build L from the parameters; ``fit`` runs an Optax optimizer on
 it, several seeds vmapped under one ``jit`` and the steps in ``lax.scan``.
@@ -24,7 +24,7 @@ from jax import Array, lax
 
 from eval import trials
 from eval.key_space import transform
-from eval.metrics import POSE_RANGE_DEG, nmae
+from eval.metrics import MOVING_JOINTS, POSE_RANGE_DEG, nmae, select_joints
 from oneshot import losses
 from oneshot import memory as M
 from oneshot.errors import InputError
@@ -35,8 +35,10 @@ LOSSES = ("joint", "cartesian")
 
 
 def icub_joint_error(pose: Array, target: Array, eps: float = 0.01) -> Array:
-    """(...,) NMAE of iCub poses (..., 10) [deg], smooth within ``eps`` degrees of 0."""
-    return losses.joint_error(pose, target, POSE_RANGE_DEG, eps)
+    """(...,) NMAE8 of iCub poses (..., 10) [deg] (the headline metric, over the 8 moving joints),
+    smooth within ``eps`` degrees of 0."""
+    return losses.joint_error(select_joints(pose, MOVING_JOINTS), select_joints(target, MOVING_JOINTS),
+                              POSE_RANGE_DEG[MOVING_JOINTS], eps)
 
 
 def _elbow_wrist(pose: Array) -> Array:
@@ -92,7 +94,7 @@ def batch_loss(one: Callable) -> Callable:
 
 
 def per_game_nmae(answer: Callable, generator: Callable) -> Callable:
-    """Jittable (params, games) -> (L, G) NMAE per level and game (the metric, not smoothed)."""
+    """Jittable (params, games) -> (L, G) NMAE8 per level and game (the metric, not smoothed)."""
 
     def one(params, pool, cond, teach, test):
         latent = play(pool.features[cond], pool.latents, teach, test, functools.partial(answer, params))

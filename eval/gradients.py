@@ -5,7 +5,7 @@ generator G and the forward kinematics are all JAX, so the imitation error of a 
 
     L = mean over held-out test images q of  err(G(A(T(q), T(K), V)), p*)
 
-(``err`` in joint space, NMAE-like, or Cartesian, elbow and wrist in mm) can be differentiated with
+(``err`` in joint space, NMAE8 smoothed, or Cartesian, elbow and wrist in mm) can be differentiated with
 respect to the temperature log d, a key transform T, the stored keys and values and the query.
 
 The study (``run``) uses the demo's embedded defaults and feature pools:
@@ -16,9 +16,12 @@ The study (``run``) uses the demo's embedded defaults and feature pools:
 * evaluation games are exactly the demo's held-out games (TEST conditions, novel poses), so the
   numbers compare with the demo's table; ACQUIRE and USE stay one-shot at game time.
 
+Every NMAE it reports (the ``*_nmae`` fields of its JSON and the held-out level tables) is NMAE8,
+the mean over the 8 moving joints (``eval.metrics.nmae``), and the "joint" loss is NMAE8 smoothed.
+
 Parts:
 
-1. Temperature: a sweep of held-out NMAE against d (dot) or t (cosine), and log d learned with
+1. Temperature: a sweep of held-out NMAE8 against d (dot) or t (cosine), and log d learned with
    Adam on training games, several initial values (seeds) vmapped under one ``jit``, the training
    loop in ``lax.scan``.
 2. Key space: a linear map T(x) = x + (x A) B^T of rank q. The closed form removes the directions
@@ -365,10 +368,10 @@ def _log_study(name: str, r: dict, log) -> None:
     t = r["temperature"]
     for loss_name, lr in t["losses"].items():
         d = lr["held_out_minus_fixed"]["all"]
-        log(f"  temperature ({loss_name} loss): learned {', '.join(f'{v:.3g}' for v in lr['learned_scale'])} -> held-out NMAE "
+        log(f"  temperature ({loss_name} loss): learned {', '.join(f'{v:.3g}' for v in lr['learned_scale'])} -> held-out NMAE8 "
             f"{100 * lr['held_out']['all']['mean']:.2f}% ({100 * d['mean']:+.2f} ± {100 * d['ci95']:.2f} vs fixed)")
     p = r["projection"]
     for part in ("raw", "nuisance", "learned"):
-        log(f"  keys {part:9s}: held-out NMAE " + ", ".join(
+        log(f"  keys {part:9s}: held-out NMAE8 " + ", ".join(
             f"{lvl} {100 * p[part][lvl]['mean']:.2f} ± {100 * p[part][lvl]['ci95']:.2f}%" for lvl in ("same", "mild", "strong")
             if lvl in p[part]))

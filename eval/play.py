@@ -6,7 +6,7 @@ camera frame of that copy has been through F; after ``pairs`` pairs a long whist
 and the examiner shows ``use_poses`` new poses for ``hold_s`` each, while the robot answers every
 frame. The camera renders the examiner through ``robots.scene.World`` in the pose the script sets.
 
-Written to ``out``: ``log.jsonl`` (every stored pair and every USE answer, with its NMAE against the
+Written to ``out``: ``log.jsonl`` (every stored pair and every USE answer, with its NMAE8 against the
 pose the examiner was copying), ``play.gif`` (robot eye view | robot pose), ``memory.npz``
 (``oneshot.memory.save``, also when a source dies; an earlier session's ``memory.npz`` there is
 kept as ``memory.1.npz``, ``memory.2.npz``, ...) and ``summary.json``. The memory holds at least
@@ -97,7 +97,8 @@ def pixel_features(image: np.ndarray) -> np.ndarray:
 
 
 def pose_nmae(pose: np.ndarray, target: np.ndarray) -> float:
-    """NMAE of one pose (10,) against a target (10,) [deg] (``eval.metrics.nmae``)."""
+    """NMAE8 of one pose (10,) against a target (10,) [deg]: ``eval.metrics.nmae`` over the 8
+    moving joints."""
     from eval.metrics import nmae
 
     return float(nmae(jnp.asarray(pose, jnp.float32), jnp.asarray(target, jnp.float32)))
@@ -219,7 +220,7 @@ class RecorderAgent(Agent):
             if self.frame_pose is not None and line["frame"] >= 0:
                 target = self.frame_pose(line["frame"])
                 line["examiner_pose"] = target.tolist()
-                line["nmae"] = None if line["pose"] is None else pose_nmae(np.asarray(line["pose"]), target)
+                line["nmae8"] = None if line["pose"] is None else pose_nmae(np.asarray(line["pose"]), target)
             self.lines.append(line)
         if wake.timer and self.take_gif:
             self._gif_frame()
@@ -338,8 +339,8 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
         write_jsonl(out / "log.jsonl", recorder.lines)
         gif = write_gif(out / "play.gif", recorder.gif, 1.0 / recorder.period if recorder.take_gif else 1.0)
         summary["gif"] = None if gif is None else str(gif)
-        uses = [l["nmae"] for l in recorder.lines if l["event"] == "use" and l.get("nmae") is not None]
-        summary["use_nmae_mean"] = float(np.mean(uses)) if uses else None
+        uses = [l["nmae8"] for l in recorder.lines if l["event"] == "use" and l.get("nmae8") is not None]
+        summary["use_nmae8_mean"] = float(np.mean(uses)) if uses else None
     summary["run"] = run_info()  # settings: the command adds its own (scripts/cmd_play.py)
     write_json(out / "summary.json", summary)
     log(f"play: {control.pairs} pairs stored, {control.answers} USE answers; memory saved to {memory_path}")

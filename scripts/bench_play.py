@@ -41,7 +41,7 @@ def main(argv=None) -> int:
                          "latency_p95_ms": float(np.percentile(lat, 95) * 1e3), "commands": len(lat),
                          "steps_per_s": {a: v["steps_per_s"] for a, v in s["agents"].items()},
                          "mean_step_ms": {a: (v["mean_step_s"] or 0) * 1e3 for a, v in s["agents"].items()},
-                         "pairs": s["pairs"], "answers": s["answers"], "use_nmae_mean": s.get("use_nmae_mean")}
+                         "pairs": s["pairs"], "answers": s["answers"], "use_nmae8_mean": s.get("use_nmae8_mean")}
     agents = list(next(iter(results.values()))["steps_per_s"])
     print(f"{'F':<20}{'lat med ms':>11}{'lat p95 ms':>11}" + "".join(f"{a[:10]:>12}" for a in agents))
     for name, r in results.items():

@@ -53,7 +53,7 @@ def main(argv=None) -> int:
         run = lambda: sharded.evaluate(games, method, [args.pairs], generator, taught=False,
                                        batch_games=args.batch_games, devices=d)
         t0 = time.perf_counter()
-        results[d] = run()["novel"]["paper"]["nmae"]
+        results[d] = run()["novel"]["paper"]["nmae8"]
         first = time.perf_counter() - t0
         best = min(_timed(run) for _ in range(args.repeats))
         rows.append({"what": "games", "devices": d, "size": args.games, "compile_s": max(first - best, 0.0),
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
           f"use: one memory of {args.capacity} pairs, n = {n}, {args.queries} queries (rate = queries/s); "
           f"on {total} x {info['device']}")
     print_table(rows, ["what", "devices", "size", "compile_s", "run_s", "rate", "speedup", "efficiency"])
-    print(f"max |NMAE(D devices) - NMAE(1)|: {agree:.2e}; max |USE(D) - USE(1)|: {use_agree:.2e}; "
+    print(f"max |NMAE8(D devices) - NMAE8(1)|: {agree:.2e}; max |USE(D) - USE(1)|: {use_agree:.2e}; "
           f"USE reads >= {nbytes / 1e9:.2f} GB per call")
     if jax.process_index() == 0:
         io.write_json(args.out, {"benchmark": "sharding", "machine": info, "device_count": total,

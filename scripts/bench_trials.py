@@ -115,12 +115,12 @@ def main(argv=None) -> int:
                      "games_per_s": n / run, "ratio": n / run / loop_rate})
     # The vectorised games equal the loop's.
     vec = trials.evaluate(loop_games, {"paper": method}, [args.pairs], generator, taught=False)
-    diff = float(max(np.max(np.abs(vec["novel"]["paper"]["nmae"][0] - ref["nmae"])),
-                     np.max(np.abs(vec["novel"]["paper"]["nmae"][0] - step_ref["nmae"]))))
+    diff = float(max(np.max(np.abs(vec["novel"]["paper"]["nmae8"][0] - ref["nmae8"])),
+                     np.max(np.abs(vec["novel"]["paper"]["nmae8"][0] - step_ref["nmae8"]))))
     print(f"{args.pairs} pairs per game, {args.tests} test poses x 3 levels, n = 384, on "
           f"{machine()['device']}")
     print_table(rows, ["method", "games", "compile_s", "run_s", "games_per_s", "ratio"])
-    print(f"max |NMAE(vectorised) - NMAE(loops)| over {args.loop_games} games: {diff:.2e}")
+    print(f"max |NMAE8(vectorised) - NMAE8(loops)| over {args.loop_games} games: {diff:.2e}")
     curve = learning_curve_compiles(pool, generator, args)
     print(f"\nlearning curves: compilation of {args.curve_games} games x {args.pairs} pairs, one count against "
           f"{len(curve[1]['counts'])} counts (one program per method: the count is traced data)")

@@ -1,9 +1,9 @@
 """``oneshot gradients --quick`` end to end: it runs the study and what it measures holds up.
 
-The held-out NMAE it reports for raw keys is recomputed here in float64 NumPy, from the very pools,
+The held-out NMAE8 it reports for raw keys is recomputed here in float64 NumPy, from the very pools,
 games and generator the study used (the demo's held-out games: ``eval.gradients`` documents that
 its evaluation games are exactly those): the memory's rule written out (dot product over d, or
-cosine over t on centred keys), the VAE decoder re-implemented from its checkpoint, NMAE against
+cosine over t on centred keys), the VAE decoder re-implemented from its checkpoint, NMAE8 against
 the true poses over iCub_SIM's joint ranges. The default, chosen on training conditions, must also
 beat answering the mean taught latent on the same held-out games.
 """
@@ -117,6 +117,7 @@ def _reference(r):
     games = trials.draw_games(pools["cls"], dcfg.test_games, k, dcfg.tests, seed=dcfg.seed + 11)
     g, jacobian, fan_in = _decoder(generator.folder)
     span = C.POSE_LIMITS_DEG[:, 1] - C.POSE_LIMITS_DEG[:, 0]  # iCub_SIM ranges of the 10 joints
+    moving = [0, 1, 2, 3, 5, 6, 7, 8]  # NMAE8, the reported metric: all but the prosups
     n_levels = pools["cls"].features.shape[1]
 
     def per_level(pool, answer_fn):
@@ -124,12 +125,12 @@ def _reference(r):
         nm, tol = np.zeros((n_levels, len(games.condition))), np.zeros((n_levels, len(games.condition)))
         for i, (c, teach, test) in enumerate(zip(games.condition, games.teach, games.test)):
             a, da = answer_fn(feats[c, 0, teach], lat[teach], feats[c][:, test])
-            nm[:, i] = (np.abs(g(a) - poses[test][None]) / span).mean(-1).mean(-1)
+            nm[:, i] = (np.abs(g(a) - poses[test][None]) / span)[..., moving].mean(-1).mean(-1)
             dpose = np.einsum("...jm,...m->...j", np.abs(jacobian(a)), da)
-            tol[:, i] = (dpose / span).mean(-1).mean(-1)
+            tol[:, i] = (dpose / span)[..., moving].mean(-1).mean(-1)
         # G's own float32 roundings (fan-in summed over layers, poses < 180 deg), and the float32
         # means over tests x joints x games of values <= 1
-        reductions = dcfg.tests * 10 * len(games.condition)
+        reductions = dcfg.tests * len(moving) * len(games.condition)
         extra = LAMBDA * np.sqrt(fan_in) * F32 * 180.0 / span.min() + reductions * F32
         return nm.mean(1), tol.mean(1) + extra
 

@@ -19,13 +19,13 @@ def test_demo_quick_end_to_end(tmp_path):
     novel = metrics["summary"]["novel"]
     for method in ("paper", "default", "nearest", "sqrt_n", "cosine", "mlp", "mean", "oracle"):
         assert method in novel
-    last = {m: np.mean([novel[m]["nmae"][lvl]["mean"][-1] for lvl in metrics["levels"]]) for m in novel}
+    last = {m: np.mean([novel[m]["nmae8"][lvl]["mean"][-1] for lvl in metrics["levels"]]) for m in novel}
     # The game is measured, not assumed: the oracle bounds every method from below, and the default,
     # chosen on training conditions, beats answering the mean pose on held-out conditions.
     assert all(last["oracle"] <= v + 1e-9 for v in last.values())
     assert last["default"] < last["mean"]
     # Learning: more taught pairs, lower error, for the default.
-    curve = np.mean([novel["default"]["nmae"][lvl]["mean"] for lvl in metrics["levels"]], axis=0)
+    curve = np.mean([novel["default"]["nmae8"][lvl]["mean"] for lvl in metrics["levels"]], axis=0)
     assert curve[-1] < curve[0]
     # The learning curve: one panel per level (figsize 15 x 4 in at 120 dpi), 8 methods in the
     # default colour cycle: at least blue, green, purple, pink and red/orange are distinct hues.

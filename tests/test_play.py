@@ -158,7 +158,7 @@ def test_play_sim_end_to_end_matches_the_offline_memory(tmp_path, generator):
             v = np.asarray(M.attend(ref, jnp.asarray(feats(l["examiner_pose"]))).value)
             np.testing.assert_allclose(l["latent"], v, rtol=1e-5, atol=1e-6)
             pose = np.asarray(g(jnp.asarray(v)))
-            assert l["nmae"] == pytest.approx(pose_nmae(pose, np.asarray(l["examiner_pose"])), abs=1e-6)
+            assert l["nmae8"] == pytest.approx(pose_nmae(pose, np.asarray(l["examiner_pose"])), abs=1e-6)
     assert int(mem.count) == 3
     assert (out / "play.gif").stat().st_size > 1000
     assert all(0 <= x < 1.0 for x in s["latency_s"])

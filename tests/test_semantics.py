@@ -169,7 +169,7 @@ class _Recorder:
         shape = (len(counts), len(pool.levels), len(games.condition))
         names = sorted(methods)
         res = {name: {m: np.full(shape, 0.1 + 0.01 * names.index(name))
-                      for m in ("nmae", "nmae_arm_points", "elbow_mm", "wrist_mm", "operational")}
+                      for m in ("nmae8", "nmae10", "elbow_mm", "wrist_mm", "operational")}
                for name in names}
         out = {"novel": dict(res), "taught": dict(res) if taught else {}}
         if oracle is not None:
@@ -334,10 +334,10 @@ def test_gradient_study_selects_and_fits_on_training_conditions_only(monkeypatch
 
 
 def test_arm_point_nmae_leaves_out_the_forearm_rotation_and_ci_is_the_normal_95_interval():
-    """``nmae_arm_points`` averages the pose numbers that move the elbow or wrist: all but the
-    prosup of each arm (numbers 4 and 9, which only turn the hands); turning the prosups changes
-    NMAE, not the arm-point NMAE nor the elbow and wrist errors. ``mean_ci`` is the mean and
-    1.96 sample standard deviations (n - 1) over sqrt(n)."""
+    """NMAE8 (``nmae8``, the headline) averages the pose numbers that move the elbow or wrist: all
+    but the prosup of each arm (numbers 4 and 9, which only turn the hands); turning the prosups
+    changes NMAE10, not NMAE8 nor the elbow and wrist errors. ``mean_ci`` is the mean and 1.96
+    sample standard deviations (n - 1) over sqrt(n)."""
     from eval import metrics
     from robots.icub import constants as C
 
@@ -348,16 +348,16 @@ def test_arm_point_nmae_leaves_out_the_forearm_rotation_and_ci_is_the_normal_95_
     moving = [0, 1, 2, 3, 5, 6, 7, 8]
     ref = np.mean(np.abs(a - b)[:, moving] / (hi - lo)[moving], axis=-1)
     # float32: 10 terms <= 1 per pose
-    np.testing.assert_allclose(m["nmae_arm_points"], ref, rtol=0, atol=10 * np.finfo(np.float32).eps)
+    np.testing.assert_allclose(m["nmae8"], ref, rtol=0, atol=10 * np.finfo(np.float32).eps)
     turned = a.copy()
     turned[:, [4, 9]] = rng.uniform(lo[[4, 9]], hi[[4, 9]], (40, 2))
     t = {k: np.asarray(v) for k, v in metrics.pose_metrics(jnp.asarray(turned), jnp.asarray(b)).items()}
-    np.testing.assert_allclose(t["nmae_arm_points"], m["nmae_arm_points"], rtol=0, atol=10 * np.finfo(np.float32).eps)
+    np.testing.assert_allclose(t["nmae8"], m["nmae8"], rtol=0, atol=10 * np.finfo(np.float32).eps)
     # two float32 chains of 10 links (a few roundings each) over a 710 mm reach
     tol_mm = 2 * 8 * 10 * np.finfo(np.float32).eps * 710.0
     np.testing.assert_allclose(t["elbow_mm"], m["elbow_mm"], rtol=0, atol=tol_mm)
     np.testing.assert_allclose(t["wrist_mm"], m["wrist_mm"], rtol=0, atol=tol_mm)
-    assert np.all(np.abs(t["nmae"] - m["nmae"]) > 0)
+    assert np.all(np.abs(t["nmae10"] - m["nmae10"]) > 0)
 
     mean, half = metrics.mean_ci([1.0, 2.0, 3.0, 4.0])
     assert mean == 2.5 and np.isclose(half, 1.96 * np.sqrt(5.0 / 3.0) / 2.0, rtol=1e-15, atol=0)

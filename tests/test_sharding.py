@@ -113,7 +113,7 @@ CHILD = textwrap.dedent(r'''
                 assert a.shape == b.shape, (part, meth, metric, a.shape, b.shape)
                 diffs[f"{part}/{meth}/{metric}"] = float(np.max(np.abs(a - b) / (1.0 + np.abs(a))))
     out["trials"] = diffs
-    out["trials_nmae_mean"] = float(one["novel"]["paper"]["nmae"].mean())
+    out["trials_nmae8_mean"] = float(one["novel"]["paper"]["nmae8"].mean())
 
     # the gradient study's seeds split over the 4 devices: the same training as on one device
     import optax
@@ -171,7 +171,7 @@ def test_sharded_trials_equal_one_device(child):
     assert len(child["trials"]) >= 10
     for name, diff in child["trials"].items():
         assert diff < 1e-6, (name, diff)
-    assert 0.0 < child["trials_nmae_mean"] < 1.0
+    assert 0.0 < child["trials_nmae8_mean"] < 1.0
 
 
 def test_gradient_seeds_split_over_devices_equal_one_device(child):

@@ -26,14 +26,17 @@ def test_metrics_against_numpy():
     lo, hi = C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1]
     a, b = rng.uniform(lo, hi, (50, 10)), rng.uniform(lo, hi, (50, 10))
     m = metrics.pose_metrics(jnp.asarray(a), jnp.asarray(b))
-    ref = np.mean(np.abs(a - b) / (hi - lo), axis=-1)
-    np.testing.assert_allclose(np.asarray(m["nmae"]), ref, rtol=1e-5)
+    per_joint = np.abs(a - b) / (hi - lo)
+    ref = per_joint[:, [0, 1, 2, 3, 5, 6, 7, 8]].mean(-1)  # NMAE8: all but the prosups
+    np.testing.assert_allclose(np.asarray(m["nmae8"]), ref, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(m["nmae10"]), per_joint.mean(-1), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(m["joint_err"]), per_joint, rtol=0, atol=2 * np.finfo(np.float32).eps)  # values <= 1
     pa, pb = np.asarray(pose_points(a)), np.asarray(pose_points(b))
     wrist = np.linalg.norm(pa[:, :, 2] - pb[:, :, 2], axis=-1).mean(-1) * 1000
     np.testing.assert_allclose(np.asarray(m["wrist_mm"]), wrist, rtol=1e-4, atol=1e-3)
     np.testing.assert_array_equal(np.asarray(m["operational"]), (ref <= 0.05).astype(np.float32))
     same = metrics.pose_metrics(jnp.asarray(a), jnp.asarray(a))
-    assert float(same["nmae"].max()) == 0.0 and float(same["wrist_mm"].max()) < 1e-3
+    assert float(same["nmae8"].max()) == 0.0 and float(same["wrist_mm"].max()) < 1e-3
 
 
 def _rounding_bound(pool, games, k, eps):
@@ -67,11 +70,35 @@ def test_vectorised_games_equal_games_one_by_one(setup):
             if dtype == np.float64:  # the stepwise loop is slow: once, where the check is sharp
                 others["stepwise"] = trials.play_stepwise(g, config, k, generator)
             rtol = 2 * _rounding_bound(pool, games, k, float(np.finfo(dtype).eps))
-            for name in ("nmae", "wrist_mm", "elbow_mm"):
+            for name in ("nmae8", "nmae10", "joint_err", "wrist_mm", "elbow_mm"):
                 assert vec[name].dtype == dtype
                 for how, other in others.items():
                     np.testing.assert_allclose(vec[name][0], other[name], rtol=rtol, err_msg=f"{dtype.__name__} {name} {how}")
     assert rtol < 1e-9  # float64: a discriminating check (a different game differs by ~1e-1)
+
+
+def test_per_joint_error_keeps_the_games_last_in_batches_oracle_and_taught(setup):
+    """"joint_err" is (counts, L, 10, G): batches of games join on the games axis, the taught
+    poses' masked mean and the oracle's broadcast keep it, and its moving joints average to NMAE8."""
+    pool, generator, games = setup
+    method = {"paper": trials.memory_method(trials.paper_config())}
+    oracle = lambda p: p + 1.0  # noqa: E731 (1 degree off on every joint)
+    whole = trials.evaluate(games, method, [1, 30], generator, oracle=oracle)
+    batched = trials.evaluate(games, method, [1, 30], generator, oracle=oracle, batch_games=4)
+    moving = list(metrics.MOVING_JOINTS)
+    n_levels = len(pool.levels)
+    for part, name in (("novel", "paper"), ("taught", "paper"), ("novel", "oracle")):
+        r, b = whole[part][name], batched[part][name]
+        assert r["joint_err"].shape == (2, n_levels, 10, len(games)) and r["nmae8"].shape == (2, n_levels, len(games))
+        # float32 means of 8 (or 10) errors <= 1 over at most 30 poses, in another order
+        tol = 4 * 40 * np.finfo(np.float32).eps
+        np.testing.assert_allclose(r["joint_err"][:, :, moving].mean(2), r["nmae8"], rtol=0, atol=tol)
+        np.testing.assert_allclose(r["joint_err"].mean(2), r["nmae10"], rtol=0, atol=tol)
+        for m in r:
+            np.testing.assert_allclose(b[m], r[m], rtol=0, atol=tol * (1000 if m.endswith("_mm") else 1))
+    assert whole["novel"]["paper"]["joint_err"].std(-1).max() > 1e-3  # the games differ: a swap would show
+    np.testing.assert_allclose(whole["novel"]["oracle"]["joint_err"][1, 2, :, 0], 1.0 / metrics.POSE_RANGE_DEG,
+                               rtol=4 * np.finfo(np.float32).eps * 180)  # 1 degree in float32 poses < 180
 
 
 def test_learning_curve_improves_and_taught_poses_are_recalled(setup):
@@ -79,22 +106,22 @@ def test_learning_curve_improves_and_taught_poses_are_recalled(setup):
     methods = {"nearest": trials.nearest_neighbour,
                "centred_cosine": trials.memory_method(trials.candidate_configs()["centred_cosine_t0.02"])}
     out = trials.evaluate(games, methods, [1, 30], generator)
-    curve = out["novel"]["centred_cosine"]["nmae"].mean(axis=(1, 2))
+    curve = out["novel"]["centred_cosine"]["nmae8"].mean(axis=(1, 2))
     assert curve[-1] < 0.4 * curve[0], curve
     # The attention beats the raw nearest neighbour once it has pairs.
-    cc = out["novel"]["centred_cosine"]["nmae"][-1].mean()
-    assert cc < out["novel"]["nearest"]["nmae"][-1].mean()
+    cc = out["novel"]["centred_cosine"]["nmae8"][-1].mean()
+    assert cc < out["novel"]["nearest"]["nmae8"][-1].mean()
     # One-shot: a taught pose seen again in the same condition is answered with its own pose, and
     # none is forgotten as more are taught. (The raw dot product's argmax is not self-retrieving:
     # a key of larger norm can win, so "nearest" misses some of its own pairs.)
-    assert out["taught"]["centred_cosine"]["nmae"][:, 0].max() < 1e-3
-    assert out["taught"]["nearest"]["nmae"][0, 0].max() < 1e-6
+    assert out["taught"]["centred_cosine"]["nmae8"][:, 0].max() < 1e-3
+    assert out["taught"]["nearest"]["nmae8"][0, 0].max() < 1e-6
 
 
 def test_mlp_baseline_learns_its_pairs(setup):
     pool, generator, games = setup
     out = trials.evaluate(games, {"mlp": trials.mlp_method(steps=200)}, [30], generator)
-    assert out["taught"]["mlp"]["nmae"][0, 0].mean() < 0.5 * out["novel"]["mlp"]["nmae"][0, 0].mean() + 0.01
+    assert out["taught"]["mlp"]["nmae8"][0, 0].mean() < 0.5 * out["novel"]["mlp"]["nmae8"][0, 0].mean() + 0.01
 
 
 def test_bad_pools_and_games_are_clear_errors(setup):

@@ -112,7 +112,7 @@ def test_a_learning_curve_over_ten_counts_compiles_each_method_once():
     assert after_one - before == len(ms)  # one program per method ...
     assert trials.answers._cache_size() == after_one  # ... and none more for ten counts
     for name in ms:
-        np.testing.assert_array_equal(ten["novel"][name]["nmae"][-1], one["novel"][name]["nmae"][0])
+        np.testing.assert_array_equal(ten["novel"][name]["nmae8"][-1], one["novel"][name]["nmae8"][0])
 
 
 def test_memory_options_that_differ_only_in_d_or_t_share_one_program():
@@ -124,7 +124,7 @@ def test_memory_options_that_differ_only_in_d_or_t_share_one_program():
     before = trials.answers._cache_size()
     out = trials.evaluate(games, candidates, [P], _generator, taught=False)
     assert trials.answers._cache_size() - before == 2  # cosine, dot
-    scores = {name: float(r["nmae"].mean()) for name, r in out["novel"].items()}
+    scores = {name: float(r["nmae8"].mean()) for name, r in out["novel"].items()}
     assert len(set(scores.values())) == len(scores)  # the numbers did reach the program
     # and each equals its own program compiled with the number in the config
     for name, method in candidates.items():
