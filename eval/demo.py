@@ -259,8 +259,10 @@ def _print_table(summary: dict, k: int, levels, log) -> None:
     first = next(iter(summary["novel"].values()))["nmae8"][levels[0]]
     head = f"{'method':10s} " + " ".join(f"{'NMAE8 % ' + lvl:>20s}" for lvl in levels) + \
         f" {'wrist mm (' + levels[-1] + ')':>18s} {'operational':>12s}"
+    c = first["n_clusters"]
+    how = "two-stage cluster bootstrap" if c > 1 else "no interval with one condition"
     log(f"\nheld-out games, {k} taught pairs; NMAE8 (8 moving joints; anchor 5.0%), mean [95% interval] over "
-        f"{first['n_clusters']} base conditions x {first['n_games']} games (two-stage cluster bootstrap)")
+        f"{c} base condition{'s' if c != 1 else ''} x {first['n_games']} games ({how})")
     log(head)
     log("-" * len(head))
     for method, m in summary["novel"].items():

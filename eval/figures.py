@@ -112,7 +112,7 @@ def game_sheet(seen_bgr: np.ndarray, answered_bgr: np.ndarray, true_bgr: np.ndar
 
     Args:
       seen_bgr, answered_bgr, true_bgr: (R, H, W, 3) uint8 BGR images (any sizes per column).
-      labels: R row captions (e.g. the pose's NMAE).
+      labels: R row captions (e.g. the pose's NMAE8).
     """
     plt = _plt()
     rows = len(seen_bgr)

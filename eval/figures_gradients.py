@@ -40,7 +40,7 @@ def temperature_figure(results: dict, path: str | Path) -> Path:
             ax.plot(learned, np.full_like(learned, 100 * lr["held_out"]["all"]["mean"]), "*", ms=12,
                     color=_LOSS_COLOURS[loss_name], label=f"learned ({loss_name} loss): {np.median(learned):.3g}")
         ax.set_xlabel(f"{sym} ({'cosine / t' if cosine else 'q.k / d'})")
-        ax.set_ylabel("NMAE (%), mean of levels")
+        ax.set_ylabel("NMAE8 (%), mean of levels")
         ax.set_title(f"{name}: {st['head']} keys, {st['memory']['similarity']}")
         ax.grid(alpha=0.3)
         _legend_right(ax)
@@ -80,7 +80,7 @@ def projection_figure(results: dict, path: str | Path) -> Path:
             ax.bar(x + (i - 1) * 0.27, m, 0.27, yerr=e, capsize=3, label=label)
         ax.set_xticks(x, levels)
         ax.axhline(100 * OPERATIONAL_NMAE, color="k", lw=0.8, ls=":", label=f"operational {100 * OPERATIONAL_NMAE:g}%")
-        ax.set_ylabel("held-out NMAE (%)")
+        ax.set_ylabel("held-out NMAE8 (%)")
         ax.set_title(f"{name}: {st['head']} keys, {st['memory']['similarity']}")
         _legend_right(ax)
         ax = axes[1, col]
@@ -116,7 +116,7 @@ def influence_figure(images: np.ndarray, bias_grad: np.ndarray, delta: np.ndarra
     ax.axhline(0, color="k", lw=0.6)
     ax.axvline(0, color="k", lw=0.6)
     ax.set_xlabel("predicted: -dL/db_i (first order, removing pair i)")
-    ax.set_ylabel("real change of held-out NMAE on removal (points)")
+    ax.set_ylabel("real change of held-out NMAE8 on removal (points)")
     ax.set_title(f"this game; over {summary['games']} games removing the most harmful pair lowers L in "
                  f"{100 * summary['p_lower_removing_most_harmful']:.0f}% of games, a random pair in "
                  f"{100 * summary['p_lower_removing_random']:.0f}%; rank corr. {summary['spearman_predicted_vs_actual']:.2f}",
