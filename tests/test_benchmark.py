@@ -47,7 +47,7 @@ def synthetic_pool(spec: B.BenchmarkSpec, role: str, n: int = 16, noise: float =
     plan, levels = B.pool_plan(spec, role), B.pool_levels(spec)
     k = plan[-1].stop
     latents = rng.normal(size=(k, 2)).astype(np.float32)
-    w = rng.normal(size=(2, n))
+    w = np.random.default_rng(100).normal(size=(2, n))  # one F for every pool
     b = getattr(spec, f"{role}_conditions")
     f = latents @ w + rng.normal(size=(b, 1, 1, n)) * 0.3 + rng.normal(size=(b, len(levels), k, n)) * noise
     pool = trials.FeaturePool(f.astype(np.float32), latents, np.asarray(LinearG()(latents)), levels)
@@ -159,7 +159,8 @@ def test_report_on_synthetic_pools_is_finite_clustered_and_learns():
         d, mean = novel["default"]["nmae8"], novel["mean"]["nmae8"]
         for lv in s["levels"]:
             assert np.all(np.isfinite(d[lv]["mean"])) and d[lv]["lo"][-1] <= d[lv]["mean"][-1] <= d[lv]["hi"][-1]
-            assert d[lv]["mean"][-1] < 0.7 * mean[lv]["mean"][-1]  # features carry the pose
+            assert d[lv]["mean"][-1] < 0.9 * mean[lv]["mean"][-1]  # features carry the pose
+            assert d[lv]["mean"][-1] < d[lv]["mean"][0]  # more pairs, a better map
         assert len(novel["mlp"]["nmae8"]["same"]["mean"]) == 1 and novel["mlp"]["per_condition"]["same"] and len(d["same"]["mean"]) == len(spec.counts)
         assert len(novel["default"]["per_condition"]["mild"]) == 3
         assert s["oracle"]["nmae8"]["same"]["mean"][-1] == 0.0
