@@ -13,6 +13,9 @@ condition. A person out of the picture (the bystander of a condition without one
 ``World.render`` is the only way the robot's perception gets anything of the examiner: it returns
 images from the robot's eye, nothing else; the examiner's joints are computed inside each call and
 dropped. Images are deterministic functions of (pose, condition, take, config).
+``World.hand_pixels`` and ``World.hands_in_view`` say, without rendering, where the examiner's
+hands fall in those images and whether they are in the frame: they measure the world (how often a
+raised hand leaves the picture) and are not for the robot's perception.
 
 One concept: the simulated world, composed, conditioned and rendered (``contact_sheet`` is its picture
 of poses under conditions, ``condition_sheet`` its picture of one pose under a grid of conditions).
@@ -359,6 +362,53 @@ def set_pose(model: mujoco.MjModel, data: mujoco.MjData, index: _Index, robot_ar
     mujoco.mj_camlight(model, data)
 
 
+HAND_SITES = tuple(f"examiner/{side}_hand" for side in E.SIDES)
+"""What counts as the examiner's hand (right, then left: the examiner's own sides): the
+``{side}_hand`` site of ``examiner.xml``, the far end of the hand's ellipsoid (the fingertips of
+the open hand), the point of the arm farthest from the shoulder."""
+
+
+def eye_pixels(model: mujoco.MjModel, data: mujoco.MjData, camera: int, points, width: int,
+               height: int) -> np.ndarray:
+    """Where a camera of the posed world puts world points, in an image of ``width`` x ``height``.
+
+    The pinhole MuJoCo renders through: the camera's pose ``cam_xpos``/``cam_xmat`` (as
+    ``mj_kinematics`` and ``mj_camlight`` left them in ``data``: x right, y up, looking along -z),
+    its vertical field of view ``cam_fovy`` over the image height and square pixels, so the image's
+    aspect sets the horizontal one (the eye cameras have no sensor size, so MuJoCo ignores intrinsics).
+
+    Args:
+      model, data: the world model and its posed data.
+      camera: the camera's id.
+      points: (N, 3) world points [m].
+      width, height: the image size [px].
+
+    Returns:
+      (N, 3) float64 (u, v, depth): u, v [px] from the image's top-left corner (pixel row i,
+      column j covers v in [i, i + 1), u in [j, j + 1)); depth [m] along the optical axis, <= 0
+      behind the camera (u, v are then NaN).
+    """
+    p = (np.asarray(points, np.float64).reshape(-1, 3) - data.cam_xpos[camera]) @ data.cam_xmat[camera].reshape(3, 3)
+    depth = -p[:, 2]
+    f = 0.5 * height / np.tan(np.deg2rad(model.cam_fovy[camera]) / 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ahead = np.where(depth > 0, depth, np.nan)
+        u = 0.5 * width + f * p[:, 0] / ahead
+        v = 0.5 * height - f * p[:, 1] / ahead
+    return np.stack([u, v, depth], -1)
+
+
+def in_frame(model: mujoco.MjModel, uvd: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Whether (..., 3) ``eye_pixels`` answers fall inside the image and between the camera's near
+    and far clipping planes: (...) bool. Only the frame is tested: a point hidden behind something
+    else in view counts as in view."""
+    scale = model.stat.extent
+    u, v, d = uvd[..., 0], uvd[..., 1], uvd[..., 2]
+    with np.errstate(invalid="ignore"):
+        return ((d > model.vis.map.znear * scale) & (d < model.vis.map.zfar * scale)
+                & (u >= 0) & (u < width) & (v >= 0) & (v < height))
+
+
 @dataclasses.dataclass(frozen=True)
 class WorldConfig:
     """Static settings of the world and its renderer."""
@@ -513,11 +563,57 @@ class World:
           (B, height, width, 3) uint8 images in BGR order from ``config.camera``. The robot's own
           arms are at its rest pose in these images (it holds still while looking).
         """
-        poses, conds, takes = self._inputs(robot_poses_deg, conditions, takes)
-        examiner = self._examiner(poses, takes)
+        poses, conds, examiner = self._copies(robot_poses_deg, conditions, takes)
         rest = np.broadcast_to(C.REST_DEG, (len(poses), 2, C.N_ARM))
         cfg = self.config
         return self._draw(cfg.width, cfg.height, cfg.camera, conds, rest, examiner)
+
+    def hand_pixels(self, robot_poses_deg, conditions: Condition | Sequence[Condition],
+                    takes=None) -> np.ndarray:
+        """Where the eye camera puts the examiner's hands in each image ``render`` draws with the
+        same arguments (the same examiner joints: the same code path, noise and takes), without
+        rendering.
+
+        Args:
+          robot_poses_deg, conditions, takes: as in ``render``.
+
+        Returns:
+          (B, 2, 3) float64 ``eye_pixels`` answers (u [px], v [px], depth [m]) of the right and
+          left hand's point (``HAND_SITES``: the fingertips), for ``config``'s camera and image size.
+        """
+        poses, conds, examiner = self._copies(robot_poses_deg, conditions, takes)
+        out = np.empty((len(poses), len(E.SIDES), 3))
+        if not len(poses):
+            return out
+        cfg = self.config
+        model = copy.copy(world_model())  # a fresh copy each call: nothing of the examiner is kept
+        index, data = _Index.of(model), mujoco.MjData(model)
+        cam, sites = model.camera(cfg.camera).id, [model.site(s).id for s in HAND_SITES]
+        rest = np.broadcast_to(C.REST_DEG, (2, C.N_ARM))
+        for b in range(len(poses)):
+            apply_condition(model, index, conds[b], cfg.gaze_pitch_deg)
+            set_pose(model, data, index, rest, examiner[b])
+            out[b] = eye_pixels(model, data, cam, data.site_xpos[sites], cfg.width, cfg.height)
+        return out
+
+    def hands_in_view(self, robot_poses_deg, conditions: Condition | Sequence[Condition],
+                      takes=None) -> np.ndarray:
+        """Whether each image ``render`` draws with the same arguments has the examiner's right and
+        left hand in its frame.
+
+        "The hand" is its fingertip point (``HAND_SITES``), projected as ``hand_pixels`` does (the
+        camera's pose, fovy and the image aspect); it is in view when it lies inside the image and
+        in front of the camera (``in_frame``). Only the frame is tested: a hand hidden behind the
+        examiner's body, or the bystander, still counts as in view.
+
+        Args:
+          robot_poses_deg, conditions, takes: as in ``render``.
+
+        Returns:
+          (B, 2) bool: right hand, left hand (the examiner's own sides).
+        """
+        uvd = self.hand_pixels(robot_poses_deg, conditions, takes)
+        return in_frame(world_model(), uvd, self.config.width, self.config.height)
 
     def third_person(self, robot_poses_deg, conditions: Condition | Sequence[Condition], takes=None,
                      camera: str = "side", width: int = 640, height: int = 480,
@@ -565,6 +661,13 @@ class World:
         if takes.shape != (n,) or not np.issubdtype(takes.dtype, np.integer) or np.any(takes < 0):
             raise InputError(f"takes: expected {n} integers >= 0")
         return poses, conds, takes.astype(np.uint32)
+
+    def _copies(self, robot_poses_deg, conditions, takes):
+        """Checked inputs and the examiner's (B, 2, 5) hinge angles [deg] for them: the one path by
+        which ``render`` and ``hand_pixels`` get the examiner's joints. Returns (poses, conditions,
+        hinges)."""
+        poses, conds, takes = self._inputs(robot_poses_deg, conditions, takes)
+        return poses, conds, self._examiner(poses, takes)
 
     def _examiner(self, poses: np.ndarray, takes: np.ndarray) -> np.ndarray:
         n = len(poses)
@@ -623,6 +726,29 @@ CANONICAL_POSES = np.array(
     dtype=float,
 )
 """Poses that are easy to judge by eye (rows of the paper's 10 numbers, degrees)."""
+
+
+def out_of_view_fraction(world: World, poses_deg, conditions: Sequence[Condition], takes=None) -> float:
+    """The share of images with at least one of the examiner's hands out of the frame
+    (``World.hands_in_view``), over every pose shown under every condition.
+
+    Args:
+      world: the world.
+      poses_deg: (P, 10) robot poses [deg].
+      conditions: K conditions.
+      takes: (P,) takes of the poses, default 0 (the same under every condition).
+
+    Returns:
+      The fraction of the P * K images, in [0, 1].
+    """
+    poses = np.asarray(poses_deg, np.float64)
+    k = len(conditions)
+    if poses.ndim != 2 or not len(poses) or not k:
+        raise InputError(f"out of view: expected (P >= 1, 10) poses and >= 1 condition, got {poses.shape} "
+                         f"and {k}")
+    t = None if takes is None else np.repeat(np.asarray(takes), k)
+    seen = world.hands_in_view(np.repeat(poses, k, axis=0), [c for _ in poses for c in conditions], t)
+    return float(np.mean(~seen.all(axis=1)))
 
 
 def demo_poses(n: int, seed: int = 0) -> np.ndarray:

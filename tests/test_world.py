@@ -350,3 +350,165 @@ def test_cli_writes_a_contact_sheet(tmp_path, capsys):
     assert "--poses 0" in capsys.readouterr().err
     assert main(["world", "--level-rows", "9", "--out", str(tmp_path)]) == 2
     assert "--level-rows 9: expected 1..8" in capsys.readouterr().err
+
+
+# --- Hands in view: where the examiner's fingertips fall in the eye image, without rendering. ---
+
+RAISED = np.array([0, 160, 0, 15.5, 0] * 2, float)  # both arms up high, out to the sides
+LOWERED = np.array([0, 30, 0, 15.5, 0] * 2, float)  # both arms down, a little away from the body
+REACHING = np.array([-95, 60, 0, 15.5, 0] * 2, float)  # both arms up in front: one hand just in view
+
+
+def _posed(world, cond, hinges):
+    """A fresh world model under ``cond`` with the examiner posed at ``hinges`` (2, 5) [deg]:
+    (model, data, eye camera id)."""
+    model = copy.copy(scene.world_model())
+    index = scene._Index.of(model)
+    data = mujoco.MjData(model)
+    scene.apply_condition(model, index, cond, world.config.gaze_pitch_deg)
+    scene.set_pose(model, data, index, np.broadcast_to(C.REST_DEG, (2, 7)), hinges)
+    return model, data, model.camera(world.config.camera).id
+
+
+def _near(mask, u, v, r):
+    """Whether ``mask`` has a True pixel whose centre lies within ``r`` px of (u, v)."""
+    vv, uu = np.nonzero(mask)
+    return bool(np.any(np.hypot(uu + 0.5 - u, vv + 0.5 - v) <= r))
+
+
+def test_hands_in_view_agree_with_the_image(world):
+    """At the space's closest distance and tallest stature, raised hands leave the frame and
+    lowered ones stay in; reaching up in front at the defaults keeps one hand just in and puts the
+    other just out. In the image, an in-view fingertip's pixel lies on the examiner's silhouette
+    (within 2 px: rasterisation covers pixel centres inside the edge, 1 px, and the tessellated
+    ellipsoid keeps its tip as a vertex) and nothing of the examiner lies 6 px beyond it along the
+    hand; an out-of-view hand's arm leaves the picture where the line wrist -> fingertip crosses
+    the border, within the hand's projected half-width + 2 px."""
+    space = K.DEFAULT_SPACE
+    close = _still(distance_m=space.distance_m[0], stature_m=space.stature_m[1])
+    poses = np.stack([RAISED, LOWERED, REACHING])
+    conds = [close, close, K.Condition()]
+    seen = world.hands_in_view(poses, conds)
+    np.testing.assert_array_equal(seen, [[False, False], [True, True], [True, False]])
+    uvd = world.hand_pixels(poses, conds)
+    assert np.all(uvd[..., 2] > 1.0)  # all in front of the eye, a metre or more away
+    changed = np.any(world.render(poses, conds) != world.empty(conds), axis=-1)
+    hinges = examiner_joints(world, poses)
+    for b, cond in enumerate(conds):
+        model, data, cam = _posed(world, cond, hinges[b])
+        for h, side in enumerate(E.SIDES):
+            u, v, d = uvd[b, h]
+            wu, wv, _ = scene.eye_pixels(model, data, cam, data.site(f"examiner/{side}_wrist").xpos, 320, 240)[0]
+            along = np.array([u - wu, v - wv]) / np.hypot(u - wu, v - wv)
+            if seen[b, h]:
+                assert _near(changed[b], u, v, 2.0), (b, side, u, v)
+                assert not _near(changed[b], u + 6 * along[0], v + 6 * along[1], 2.0), (b, side)
+                continue
+            assert v < 0  # above the picture
+            if 0 <= wv < 240 and 0 <= wu < 320:  # the wrist is in: find where the hand leaves
+                t = -wv / along[1]
+                half = C.CAMERA_FY * model.geom_size[model.geom(f"examiner/{side}_hand").id].max() / d
+                assert _near(changed[b, :1], wu + t * along[0], 0.5, half + 2.0), (b, side)
+            else:  # the arm leaves through the top on the hand's side of the body
+                cols = np.nonzero(changed[b, 0])[0]
+                assert np.any(np.sign(cols + 0.5 - 160) == np.sign(u - 160)), (b, side)
+    assert not seen[2, 1] and 0 <= _wrist_row(world, conds[2], hinges[2], "left") < 240  # the exit case ran
+
+
+def _wrist_row(world, cond, hinges, side):
+    model, data, cam = _posed(world, cond, hinges)
+    return scene.eye_pixels(model, data, cam, data.site(f"examiner/{side}_wrist").xpos, 320, 240)[0, 1]
+
+
+def test_eye_pixels_match_mujocos_own_camera_and_the_frustum_edges(world):
+    """Against MuJoCo's visualiser camera (``mjv_updateScene``: its position, forward and up, and
+    its frustum, widened to the image's aspect as the renderer does): the same pixels for the hands
+    and for random points in front, in a 200 x 100 image of a tilted gaze under a jittered
+    condition, within 64 float32 eps x the image width (the visualiser's camera is float32). And on
+    known points: the optical axis hits the image centre, the frustum's edges its borders, a point
+    behind the camera is out of the frame."""
+    cond = K.perturb(K.sample_conditions("test", 1, seed=11)[0], "mild", 11)
+    model, data, cam = _posed(world, cond, np.zeros((2, E.N_JOINTS)))
+    width, height = 200, 100
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([data.site_xpos[[model.site(s).id for s in scene.HAND_SITES]],
+                          data.cam_xpos[cam] + rng.uniform((-4, -1, -1), (-1, 1, 1), (16, 3))])
+    got = scene.eye_pixels(model, data, cam, pts, width, height)
+    vcam = mujoco.MjvCamera()
+    vcam.type, vcam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, cam
+    scn = mujoco.MjvScene(model, maxgeom=1000)
+    mujoco.mjv_updateScene(model, data, mujoco.MjvOption(), None, vcam, mujoco.mjtCatBit.mjCAT_ALL, scn)
+    gl = mujoco.mjv_averageCamera(scn.camera[0], scn.camera[1])  # the mono view of the stereo pair
+    assert gl.frustum_width == 0 and gl.frustum_center == 0  # widened by the viewport's aspect
+    fwd, up = np.asarray(gl.forward, float), np.asarray(gl.up, float)
+    rel = pts - np.asarray(gl.pos, float)
+    depth = rel @ fwd
+    x, y = gl.frustum_near * (rel @ np.cross(fwd, up)) / depth, gl.frustum_near * (rel @ up) / depth
+    half = 0.5 * width / height * (gl.frustum_top - gl.frustum_bottom)
+    want = np.stack([(x + half) / (2 * half) * width,
+                     (gl.frustum_top - y) / (gl.frustum_top - gl.frustum_bottom) * height, depth], -1)
+    np.testing.assert_allclose(got, want, rtol=0, atol=64 * np.finfo(np.float32).eps * width)
+    # Known points, from the camera's own axes (columns of cam_xmat: right, up, backward).
+    rot, pos = data.cam_xmat[cam].reshape(3, 3), data.cam_xpos[cam]
+    t = np.tan(np.deg2rad(model.cam_fovy[cam]) / 2)
+    known = {(0.0, 0.0): (width / 2, height / 2), (0.0, t): (width / 2, 0.0),
+             (t * width / height, -t): (width, height), (-t * width / height, 0.0): (0.0, height / 2)}
+    for (a, b), uv in known.items():
+        p = pos + 2.5 * (a * rot[:, 0] + b * rot[:, 1] - rot[:, 2])
+        np.testing.assert_allclose(scene.eye_pixels(model, data, cam, p, width, height)[0],
+                                   (*uv, 2.5), rtol=0, atol=64 * np.finfo(float).eps * width)
+    inside = scene.eye_pixels(model, data, cam, pos + 2.5 * (0.99 * t * rot[:, 1] - rot[:, 2]), width, height)
+    behind = scene.eye_pixels(model, data, cam, pos + 2.5 * rot[:, 2], width, height)
+    assert scene.in_frame(model, inside, width, height).all()
+    assert np.isnan(behind[0, :2]).all() and not scene.in_frame(model, behind, width, height).any()
+    edge = scene.eye_pixels(model, data, cam, pos + 2.5 * (1.01 * t * rot[:, 1] - rot[:, 2]), width, height)
+    assert not scene.in_frame(model, edge, width, height).any()
+
+
+def test_hands_in_view_shapes_and_takes_change_only_the_noise(world):
+    """(B, 2) bool and (B, 2, 3) float64, also for B = 0; the examiner joints are the very ones
+    ``render`` draws (recorded from both); takes: default = take 0, another take moves the hands,
+    and without noise no take changes anything."""
+    poses = np.stack([RAISED, LOWERED, REACHING, POSES[0]])
+    conds = K.sample_conditions("test", 4, seed=12)
+    seen, uvd = world.hands_in_view(poses, conds), world.hand_pixels(poses, conds)
+    assert seen.shape == (4, 2) and seen.dtype == bool and uvd.shape == (4, 2, 3) and uvd.dtype == np.float64
+    assert world.hands_in_view(np.zeros((0, 10)), []).shape == (0, 2)
+    np.testing.assert_array_equal(seen, scene.in_frame(scene.world_model(), uvd, 320, 240))
+    with recorded_examiner() as drawn:
+        world.render(poses, conds, takes=[0, 1, 2, 3])
+    with recorded_examiner() as measured:
+        world.hands_in_view(poses, conds, takes=[0, 1, 2, 3])
+    assert sorted(h.tobytes() for h, _ in drawn) == sorted(h.tobytes() for h, _ in measured)
+    np.testing.assert_array_equal(uvd, world.hand_pixels(poses, conds, takes=[0, 0, 0, 0]))
+    other = world.hand_pixels(poses, conds, takes=[1, 1, 1, 1])
+    assert np.abs(other - uvd)[..., :2].max() > 0.5  # another attempt
+    for b, cond in enumerate(conds):  # a function of the examiner's joints of that take, nothing else
+        model, data, cam = _posed(world, cond, examiner_joints(world, poses[b:b + 1], takes=[1])[0])
+        sites = [model.site(s).id for s in scene.HAND_SITES]
+        np.testing.assert_array_equal(other[b], scene.eye_pixels(model, data, cam, data.site_xpos[sites], 320, 240))
+    quiet = scene.World(scene.WorldConfig(threads=1, imitation=dataclasses.replace(world.config.imitation,
+                                                                                    noise_deg=0.0)))
+    try:
+        still = [quiet.hand_pixels(poses, conds, takes=[t] * 4) for t in (0, 5)]
+    finally:
+        quiet.close()
+    np.testing.assert_array_equal(still[0], still[1])
+    assert np.abs(still[0] - uvd)[..., :2].max() > 0.5  # the noise was really on in ``world``
+
+
+def test_out_of_view_fraction_counts_every_pose_under_every_condition(world):
+    """Raised and lowered arms at the closest distance: half the images; with the reaching pose
+    (one hand out) under the defaults too, every pose under every condition counted as the
+    per-image answers say."""
+    space = K.DEFAULT_SPACE
+    close = _still(distance_m=space.distance_m[0], stature_m=space.stature_m[1])
+    assert scene.out_of_view_fraction(world, np.stack([RAISED, LOWERED]), [close]) == 0.5
+    poses, conds = np.stack([RAISED, LOWERED, REACHING]), [close, K.Condition()]
+    want = np.mean([not world.hands_in_view(p[None], c).all() for p in poses for c in conds])
+    assert scene.out_of_view_fraction(world, poses, conds) == want
+    assert 0.5 <= want < 1.0  # lowered hands stay in view even at the defaults
+    from oneshot.errors import InputError
+
+    with pytest.raises(InputError, match="out of view"):
+        scene.out_of_view_fraction(world, poses, [])
