@@ -1,6 +1,7 @@
 """The world and its renderer: the examiner is in view where a pinhole camera says, copies the
 robot (measured in its own frame on MuJoCo), every condition renders, images are deterministic,
-conditions change pixels and never the pose, and perception can only get images."""
+conditions change pixels and never the pose, perception can only get images, and the examiner's
+hands are in the frame where the image and MuJoCo's own camera say."""
 
 import ast
 import copy
@@ -495,6 +496,12 @@ def test_hands_in_view_shapes_and_takes_change_only_the_noise(world):
         quiet.close()
     np.testing.assert_array_equal(still[0], still[1])
     assert np.abs(still[0] - uvd)[..., :2].max() > 0.5  # the noise was really on in ``world``
+    with scene.World(scene.WorldConfig(threads=1, gaze_pitch_deg=8.0)) as tilted:  # the gaze counts
+        up = tilted.hand_pixels(poses[:1], conds[0])[0]
+    model, data, cam = _posed(tilted, conds[0], examiner_joints(world, poses[:1])[0])
+    np.testing.assert_array_equal(up, scene.eye_pixels(model, data, cam, data.site_xpos[sites], 320, 240))
+    # Tilting up by 8 deg moves a point at elevation a down by fy (tan a - tan(a - 8 deg)) >= fy 2 tan 4 deg.
+    assert np.all(up[:, 1] - uvd[0, :, 1] > C.CAMERA_FY * 2 * np.tan(np.deg2rad(4.0)))
 
 
 def test_out_of_view_fraction_counts_every_pose_under_every_condition(world):
