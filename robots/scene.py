@@ -399,9 +399,18 @@ def eye_pixels(model: mujoco.MjModel, data: mujoco.MjData, camera: int, points, 
 
 
 def in_frame(model: mujoco.MjModel, uvd: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Whether (..., 3) ``eye_pixels`` answers fall inside the image and between the camera's near
-    and far clipping planes: (...) bool. Only the frame is tested: a point hidden behind something
-    else in view counts as in view."""
+    """Whether points fall inside the image and between the camera's near and far clipping planes.
+
+    Only the frame is tested: a point hidden behind something else in view counts as in view.
+
+    Args:
+      model: the world model (its clipping planes, in units of ``stat.extent``).
+      uvd: (..., 3) ``eye_pixels`` answers.
+      width, height: the image size [px] they were computed for.
+
+    Returns:
+      (...) bool.
+    """
     scale = model.stat.extent
     u, v, d = uvd[..., 0], uvd[..., 1], uvd[..., 2]
     with np.errstate(invalid="ignore"):
