@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval.game import HEADS, _render_and_extract, prior_latents, world_code_digest
-from eval.trials import FeaturePool, Games, Section
+from eval.pools import FeaturePool, Games, Section
 from oneshot import io
 from oneshot.errors import InputError
 from oneshot.paths import build_lock, cache_dir
@@ -265,7 +265,8 @@ def _cache_path(spec: BenchmarkSpec, role: str, extractor, generator, world, nat
     text = json.dumps({"pool": what, "role": role, "extractor": extractor.identity,
                        "generator": generator.folder.name, "world": repr(world.config),
                        "world_code": world_code_digest(), "heads": repr(HEADS),
-                       "natural": hashlib.sha256(np.ascontiguousarray(natural).tobytes()).hexdigest()},
+                       "natural": hashlib.sha256(np.ascontiguousarray(natural).tobytes()).hexdigest()
+                       if role == "test" else None},  # only a test pool holds natural poses
                       sort_keys=True)
     return cache_dir("pools") / f"bench-{role}-{hashlib.sha256(text.encode()).hexdigest()[:16]}.npz"
 

@@ -88,10 +88,11 @@ def head_methods(n: int, default_config, mlp: trials.MLP) -> tuple[dict, dict]:
 
 
 def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_config, mlps: dict,
-                 evaluate: Callable = trials.evaluate) -> dict:
+                 evaluate: Callable | None = None) -> dict:
     """{kind: {"clusters": (G,), "heads": {head: {"novel"/"taught": {method: {metric: (C, L, G)}}}},
     "oracle": {metric: (1, L, G)}, "mlp_clusters": (G_mlp,)}} on the same test games for every head
     and method (the MLP on the first ``mlp_games_per_condition`` of each condition's games)."""
+    evaluate = evaluate or trials.evaluate
     out = {}
     for kind in ("shown", "natural"):
         first = next(iter(pools.values()))
@@ -189,7 +190,7 @@ class Measured:
     generator: object
 
 
-def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: Callable = trials.evaluate,
+def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: Callable | None = None,
             keep_images: int = 0) -> Measured:
     """The benchmark's stages (module docstring), printing its table; nothing is written."""
     spec.validate()
@@ -229,7 +230,7 @@ def write_figures(m: Measured, out_dir: Path) -> list[Path]:
 
 
 def run(spec: B.BenchmarkSpec, out_dir: str | Path = "runs/benchmark", progress: bool = True, log=print,
-        evaluate: Callable = trials.evaluate) -> dict:
+        evaluate: Callable | None = None) -> dict:
     """The whole benchmark; writes ``OUTPUT_FILES`` into ``out_dir`` and returns the metrics."""
     spec.validate()
     out_dir = io.check_output_dir(out_dir, "--out", OUTPUT_FILES)  # before minutes of work

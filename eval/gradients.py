@@ -35,7 +35,7 @@ Parts:
    dL/dk_i and dL/dv_i, and the Jacobian of the answered pose with respect to the query; checked
    by removing pairs for real.
 
-This module is the study (its settings, driver and the two learning studies); the libraries it
+One concept: the gradient study (its settings, driver and the two learning studies); the libraries it
 uses live beside it and their names are importable from here too: ``eval.differentiable`` (the
 game as a differentiable function, the errors, ``fit``), ``eval.key_space`` (T, its closed form,
 the choice of r) and ``eval.influence`` (per-pair influence, its check, the query Jacobian).
@@ -162,26 +162,66 @@ class _StudyData:
     timings: dict
 
 
-def _study_data(cfg: GradientsConfig, world, progress: bool, log) -> _StudyData:
-    from eval import demo as D
-    from eval.game import PoolSpec, ensure_dataset, ensure_generator
-    from oneshot.extractor import load_extractor
+@dataclasses.dataclass(frozen=True)
+class StudyGames:
+    """The games the study evaluates on (its held-out pool, 3 levels: same, mild, strong), and the
+    dataset it plays on. Not the benchmark's: the study needs every pose at every level, and its
+    numbers compare methods within the study, not with the benchmark's table.
 
-    dcfg = D.DemoConfig.quick() if cfg.quick else D.DemoConfig()
-    dataset_path, _ = ensure_dataset(progress, dcfg.dataset_step_mm, dcfg.dataset_samples)
+    Attributes:
+      test_poses: poses in the held-out pool.
+      test_conditions: held-out base conditions.
+      teach: pairs taught in a held-out game.
+      tests: novel test poses per game.
+      test_games: held-out games.
+      seed: seeds pools, conditions and games.
+      dataset_quick: the quick dataset (and its VAE).
+    """
+
+    test_poses: int = 64
+    test_conditions: int = 2
+    teach: int = 40
+    tests: int = 20
+    test_games: int = 48
+    seed: int = 0
+    dataset_quick: bool = False
+
+    @classmethod
+    def quick(cls) -> "StudyGames":
+        return cls(test_poses=20, teach=10, tests=6, test_games=6, dataset_quick=True)
+
+
+def _default_choice(dcfg: StudyGames, world, extractor, generator, progress: bool):
+    """(head, memory config) of the project's default: the benchmark's choice on the selection
+    conditions of the demo's spec (its quick preset for a quick study)."""
+    from eval.benchmark import DemoSpec, load_pool
+    from eval.selection import select_default
+
+    spec = DemoSpec.quick() if dcfg.dataset_quick else DemoSpec()
+    pools, _, _ = load_pool(spec, "selection", world, extractor, generator, np.zeros((0, 10)), progress)
+    head, config, _ = select_default(pools, spec, generator)
+    return head, config
+
+
+def _study_data(cfg: GradientsConfig, world, progress: bool, log) -> _StudyData:
+    from eval.game import PoolSpec, ensure_dataset, ensure_generator, load_pools
+    from oneshot.extractor import load_extractor
+    from train.dataset import DatasetConfig
+
+    dcfg = StudyGames.quick() if cfg.quick else StudyGames()
+    data = DatasetConfig.quick() if dcfg.dataset_quick else DatasetConfig()
+    dataset_path, _ = ensure_dataset(progress, data.step_mm, data.samples)
     generator, _ = ensure_generator(dataset_path, progress, log=lambda s: None)
     extractor = load_extractor()
     train_spec = PoolSpec(cfg.train_poses, "train", cfg.train_conditions, seed=dcfg.seed)
     test_spec = PoolSpec(dcfg.test_poses, "test", dcfg.test_conditions, seed=dcfg.seed + 100)
-    demo_train_spec = PoolSpec(dcfg.train_poses, "train", dcfg.train_conditions, seed=dcfg.seed)
-    train_pools, _, _ = D.load_pools(train_spec, world, extractor, generator, progress, 0)
-    test_pools, _, _ = D.load_pools(test_spec, world, extractor, generator, progress, dcfg.picture_poses)
-    demo_train, _, _ = D.load_pools(demo_train_spec, world, extractor, generator, progress, 0)
-    head, name, _ = D.choose_default(demo_train, dcfg, generator)
+    train_pools, _, _ = load_pools(train_spec, world, extractor, generator, progress, 0)
+    test_pools, _, _ = load_pools(test_spec, world, extractor, generator, progress, 0)
+    head, default_config = _default_choice(dcfg, world, extractor, generator, progress)
     n_default = test_pools[head].features.shape[-1]
     studies = {"paper": ("cls", trials.paper_config(test_pools["cls"].features.shape[-1])),
-               "default": (head, trials.candidate_configs(n_default)[name])}
-    log(f"studies: paper = cls keys, dot, d = n^(1/3); default = {head} keys, {name}")
+               "default": (head, dataclasses.replace(default_config, key_dim=n_default))}
+    log(f"studies: paper = cls keys, dot, d = n^(1/3); default = {head} keys, {default_config}")
     k, n_tests = dcfg.teach, dcfg.tests
     train_k = min(k, cfg.train_poses - n_tests)
     return _StudyData(

@@ -68,14 +68,14 @@ class Choice:
 
 
 def _game_scores(pool, methods: Mapping, teach: int, spec: B.BenchmarkSpec, generator,
-                 evaluate: Callable, per_condition: int | None = None) -> tuple[dict, np.ndarray]:
+                 evaluate: Callable | None, per_condition: int | None = None) -> tuple[dict, np.ndarray]:
     """({name: (G,) per-game NMAE8 over the tested levels}, clusters (G,)) on ``pool``'s shown poses,
     in the first ``per_condition`` selection games of each condition (all when None)."""
     games = B.draw_games(pool, "shown", teach, spec.tests_per_game, spec.select_games_per_condition,
                          spec.seed + 5)
     if per_condition is not None:
         games = B.first_games(games, per_condition, spec.select_games_per_condition)
-    out = evaluate(games, methods, [teach], generator, taught=False)
+    out = (evaluate or trials.evaluate)(games, methods, [teach], generator, taught=False)
     tested = [pool.levels.index(lv) for lv in pool.section("shown").levels]
     return {n: np.asarray(r["nmae8"])[0, tested].mean(0) for n, r in out["novel"].items()}, games.condition
 
@@ -102,14 +102,14 @@ def choose(scores: dict, clusters: np.ndarray, rank: Callable[[str], tuple], see
 
 
 def select_default(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec, generator,
-                   evaluate: Callable = trials.evaluate) -> tuple[str, M.MemoryConfig, Choice]:
+                   evaluate: Callable | None = None) -> tuple[str, M.MemoryConfig, Choice]:
     """The project's default (feature head, memory option set) on selection conditions.
 
     Args:
       pools: {head: pool} of selection (or validation) conditions; a test pool raises InputError.
       spec: the benchmark spec (games, pairs, seed).
       generator: G.
-      evaluate: ``eval.trials.evaluate`` or a sharded version of it.
+      evaluate: ``eval.trials.evaluate`` (None, looked up at the call) or a sharded version of it.
 
     Returns:
       (head, its memory config, the :class:`Choice` over every head x option set).
@@ -130,7 +130,7 @@ def select_default(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpe
 
 
 def validate_mlp(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec, generator,
-                 grid=MLP_GRID, evaluate: Callable = trials.evaluate) -> dict[str, tuple[trials.MLP, Choice]]:
+                 grid=MLP_GRID, evaluate: Callable | None = None) -> dict[str, tuple[trials.MLP, Choice]]:
     """The gradual MLP's settings per head, chosen on validation conditions from ``grid``:
     {head: (MLP, Choice)}. A test pool raises InputError."""
     out = {}

@@ -169,7 +169,13 @@ def docstring_attributes(cls) -> dict[str, str]:
 
 
 def field_help(cls, f: dataclasses.Field) -> str | None:
-    text = f.metadata.get("help") or docstring_attributes(cls).get(f.name)
+    """The field's help: its metadata's, else its entry in the docstring of ``cls`` or of the first
+    base class that documents it (a preset subclass documents only its own new fields)."""
+    text = f.metadata.get("help")
+    for klass in cls.__mro__:
+        if text:
+            break
+        text = docstring_attributes(klass).get(f.name) if klass.__doc__ else None
     return text.replace("``", "") if text else text
 
 

@@ -97,14 +97,16 @@ def test_protocol_queries_never_use_the_taught_image():
 
 
 def test_demo_picture_shows_poses_taught_nothing_about(monkeypatch, tmp_path):
-    """The demo's game picture answers poses 0 .. n_pic-1 after teaching the poses after them."""
-    from eval import demo
+    """The demo's game picture answers the first shown test poses after teaching every teach
+    candidate of the same test condition: no pictured image is a taught key."""
+    from eval import benchmark as B
+    from eval import benchmark_run, demo
     import eval.figures
     import robots.icub.model
+    from test_benchmark import synthetic_pool
 
-    rng = np.random.default_rng(3)
-    pool = _pool(rng, b=1, k=14)
-    cfg = demo.DemoConfig.quick()  # 2 pictured poses, 10 taught
+    cfg = B.DemoSpec.quick()
+    pool = synthetic_pool(cfg, "test", n=6, seed=3)
     taught = []
 
     def recording_method(config):
@@ -126,32 +128,33 @@ def test_demo_picture_shows_poses_taught_nothing_about(monkeypatch, tmp_path):
     monkeypatch.setattr(trials, "memory_method", recording_method)
     monkeypatch.setattr(robots.icub.model, "PoseRenderer", Robot)
     monkeypatch.setattr(eval.figures, "game_sheet", lambda *a: tmp_path / "game.png")
-    images = np.zeros((1, 3, cfg.picture_poses, 4, 4, 3), np.uint8)
-    demo._picture(images, {"h": pool}, "h", None, lambda v: jnp.zeros(v.shape[:-1] + (10,)), cfg, tmp_path / "g.png")
+    images = np.zeros((len(pool.levels), cfg.picture_poses, 4, 4, 3), np.uint8)
+    m = benchmark_run.Measured({}, "h", {"h": pool}, images, None, lambda v: jnp.zeros(v.shape[:-1] + (10,)))
+    demo._picture(m, cfg, tmp_path / "g.png")
     assert taught
-    pictured = pool.features[0, :, : cfg.picture_poses].reshape(-1, pool.features.shape[-1])
+    shown = pool.section("shown").indices[:cfg.picture_poses]
+    pictured = pool.features[0][:, shown][np.isfinite(pool.features[0][:, shown, 0])]
     for keys in taught:
-        assert len(keys) == cfg.teach
+        assert len(keys) == cfg.teach_poses
         assert not any(np.any(np.all(pictured == k, axis=-1)) for k in keys)
 
 
 # ---------------------------------------------------------------------------------------------
-# Selection sees training conditions only
+# Selection sees selection conditions, fitting validation conditions, the report test conditions
 
 
 class _Recorder:
-    """Stand-ins for the slow parts of ``demo.run`` / ``gradients.run``: pools made here and
-    remembered with the ``PoolSpec`` they were asked for; ``trials.evaluate`` calls recorded."""
+    """Stand-ins for the slow parts of ``benchmark_run.measure`` / ``gradients.run``: pools made
+    here and remembered with what they were asked for; ``trials.evaluate`` calls recorded."""
 
     def __init__(self, rng, n=6):
         self.rng, self.n = rng, n
-        self.spec_of = {}  # id(pool) -> PoolSpec
+        self.spec_of = {}  # id(pool) -> PoolSpec (the gradient study's pools)
         self.pools = []  # (spec, head, pool)
-        self.evaluations = []  # (spec, games, method names, phase)
-        self.phase = "run"
+        self.evaluations = []  # (role or split, games, method names)
 
     def load_pools(self, spec, world, extractor, generator, progress, keep):
-        from eval.demo import HEADS
+        from eval.game import HEADS
 
         out = {}
         for head in HEADS:
@@ -162,16 +165,26 @@ class _Recorder:
         images = np.zeros((spec.n_conditions, 3, keep, 4, 4, 3), np.uint8)
         return out, images, {"render_s": 0.0, "features_s": 0.0, "cached": True}
 
+    def load_bench_pool(self, spec, role, world, extractor, generator, natural, progress=True, keep_images=0,
+                        log=print):
+        from eval.game import HEADS
+        from test_benchmark import synthetic_pool
+
+        pools = {h: synthetic_pool(spec, role, n=self.n, seed=i) for i, h in enumerate(HEADS)}
+        images = np.zeros((len(next(iter(pools.values())).levels), keep_images, 4, 4, 3), np.uint8)
+        return pools, images, {"render_s": 0.0, "features_s": 0.0, "cached": True}
+
     def evaluate(self, games, methods, counts, generator, oracle=None, batch_games=None, taught=True,
                  placement=None):
         pool = games.pool
-        self.evaluations.append((self.spec_of[id(pool)], games, tuple(methods), self.phase))
+        where = pool.role or self.spec_of[id(pool)].split
+        self.evaluations.append((where, games, tuple(methods)))
         shape = (len(counts), len(pool.levels), len(games.condition))
-        names = sorted(methods)
+        names = sorted(methods) or ["oracle"]
         res = {name: {m: np.full(shape, 0.1 + 0.01 * names.index(name))
                       for m in ("nmae8", "nmae10", "elbow_mm", "wrist_mm", "operational")}
                for name in names}
-        out = {"novel": dict(res), "taught": dict(res) if taught else {}}
+        out = {"novel": {n: res[n] for n in methods}, "taught": {n: res[n] for n in methods} if taught else {}}
         if oracle is not None:
             out["novel"]["oracle"] = res[names[0]]
         return out
@@ -191,26 +204,27 @@ def _conditions_of(spec, games):
     return [conds[int(c)][0] for c in np.asarray(games.condition)]
 
 
+class _Generator:
+    folder = Path("vae-fake")
+    latent_dim = 2
+
+    def __call__(self, v):
+        return jnp.zeros(v.shape[:-1] + (10,))
+
+    g = __call__
+
+    def oracle(self, pose):
+        return pose
+
+
 def _fake_environment(monkeypatch, rec):
-    """Everything slow replaced: dataset, generator, extractor, the world, the pools."""
+    """Everything slow replaced: dataset, generator, extractor, the world, the pools, evaluate."""
     import oneshot.extractor
     import robots.scene
-    from eval import demo
+    from eval import benchmark as B
     import eval.game
 
-    class Generator:
-        folder = Path("vae-fake")
-        latent_dim = 2
-
-        def __call__(self, v):
-            return jnp.zeros(v.shape[:-1] + (10,))
-
-        g = __call__
-
-        def oracle(self, pose):
-            return pose
-
-    generator = Generator()
+    generator = _Generator()
 
     class World:
         def __init__(self, config=None):
@@ -225,52 +239,35 @@ def _fake_environment(monkeypatch, rec):
         def render(self, poses, cond, takes=None):
             return np.zeros((len(poses), 4, 4, 3), np.uint8)
 
-    for mod in (demo, eval.game):
-        monkeypatch.setattr(mod, "ensure_dataset", lambda *a, **k: (Path("poses.npz"), False))
-        monkeypatch.setattr(mod, "ensure_generator", lambda *a, **k: (generator, False))
+    monkeypatch.setattr(eval.game, "ensure_dataset", lambda *a, **k: (Path("poses.npz"), False))
+    monkeypatch.setattr(eval.game, "ensure_generator", lambda *a, **k: (generator, False))
     monkeypatch.setattr(oneshot.extractor, "load_extractor",
                         lambda *a, **k: SimpleNamespace(identity="fake-F", describe=lambda: {"name": "fake"}))
     monkeypatch.setattr(robots.scene, "World", World)
-    monkeypatch.setattr(demo, "load_pools", rec.load_pools)
+    monkeypatch.setattr(eval.game, "load_pools", rec.load_pools)
+    monkeypatch.setattr(B, "load_pool", rec.load_bench_pool)
     monkeypatch.setattr(trials, "evaluate", rec.evaluate)
-    real_choose = demo.choose_default
-
-    def choose(pools, cfg, generator):
-        for pool in pools.values():
-            assert rec.spec_of[id(pool)].split == "train", rec.spec_of[id(pool)]
-        rec.phase = "selection"
-        try:
-            return real_choose(pools, cfg, generator)
-        finally:
-            rec.phase = "run"
-
-    monkeypatch.setattr(demo, "choose_default", choose)
     return generator
 
 
-def test_demo_chooses_its_default_on_training_conditions_only(monkeypatch, tmp_path):
-    from eval import demo
-    import eval.figures
+def test_benchmark_chooses_on_selection_fits_on_validation_and_reports_on_test(monkeypatch, tmp_path):
+    from eval import benchmark as B
+    from eval import benchmark_run, selection
 
     rec = _Recorder(np.random.default_rng(4))
-    _fake_environment(monkeypatch, rec)
-    monkeypatch.setattr(eval.figures, "learning_curves", lambda *a, **k: tmp_path / "curve.png")
-    monkeypatch.setattr(demo, "_picture", lambda *a, **k: tmp_path / "game.png")
-    cfg = demo.DemoConfig.quick()
-    metrics = demo.run(tmp_path / "demo", cfg, progress=False, log=lambda s: None)
+    generator = _fake_environment(monkeypatch, rec)
+    monkeypatch.setattr(benchmark_run, "_models", lambda *a: (generator, None, np.zeros((8, 10))))
+    m = benchmark_run.measure(B.BenchmarkSpec.quick(), progress=False, log=lambda s: None, evaluate=rec.evaluate)
     candidates = set(trials.candidate_configs())
-    selection = [e for e in rec.evaluations if e[3] == "selection"]
-    held_out = [e for e in rec.evaluations if e[3] == "run"]
-    assert len(selection) == len(demo.HEADS) and held_out
-    for spec, games, methods, _ in selection:
-        assert set(methods) == candidates
-        assert spec.split == "train"
-        assert all(c.split == "train" for c in _conditions_of(spec, games))
-    for spec, games, methods, _ in held_out:  # the candidates never meet a held-out game
-        assert spec.split == "test" and not set(methods) & candidates
-        assert all(c.split == "test" for c in _conditions_of(spec, games))
-    assert all(s.split == "train" for s in rec.spec_of.values() if s.n_poses == cfg.train_poses)
-    assert metrics["default"]["memory"] in candidates
+    grid = {f"mlp_h{g.hidden}_s{g.steps}_lr{g.lr:g}" for g in selection.MLP_GRID}
+    by_role = {role: [set(e[2]) for e in rec.evaluations if e[0] == role] for role in ("selection", "validation", "test")}
+    assert len(rec.evaluations) == sum(map(len, by_role.values()))  # every evaluation has a benchmark role
+    assert by_role["selection"] and all(ms == candidates for ms in by_role["selection"])
+    assert by_role["validation"] and all(ms == grid for ms in by_role["validation"])
+    assert by_role["test"] and not set().union(*by_role["test"]) & (candidates | grid)
+    for role, games, _ in rec.evaluations:  # the games' conditions are the pool's, one set per role
+        assert np.asarray(games.condition).max() < len(B.base_conditions(B.BenchmarkSpec.quick(), role))
+    assert m.metrics["default"]["memory"] in candidates and m.pools["cls"].role == "test"
 
 
 def test_gradient_study_selects_and_fits_on_training_conditions_only(monkeypatch, tmp_path):
@@ -320,9 +317,10 @@ def test_gradient_study_selects_and_fits_on_training_conditions_only(monkeypatch
         assert np.asarray(train.condition).max() < spec.n_conditions
         if train_features is not None:  # the within-pose directions come from the training pool
             np.testing.assert_array_equal(train_features, pool.features)
-    # the demo's default, which the study reuses, was chosen on training pools only
-    selection = [e for e in rec.evaluations if e[3] == "selection"]
-    assert selection and all(spec.split == "train" for spec, *_ in selection)
+    # the default, which the study reuses, was chosen by the benchmark on selection conditions only
+    candidates = set(trials.candidate_configs())
+    chosen_on = {e[0] for e in rec.evaluations if set(e[2]) == candidates}
+    assert chosen_on == {"selection"}
     assert [c for c in calls if c[0] == "influence"]
     for call in calls:
         if call[0] == "influence":  # the influence check measures held-out games

@@ -15,7 +15,7 @@ import sys
 import numpy as np
 import pytest
 
-from eval.demo import DemoConfig
+from eval.benchmark import BenchmarkSpec, DemoSpec
 from eval.gradients import GradientsConfig
 from eval.protocol import ProtocolConfig
 from oneshot import provenance
@@ -35,7 +35,7 @@ ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
 # command -> (its settings classes, the arguments it requires)
 RUNS = {
-    "demo": ((DemoConfig,), []), "trials": ((TrialsConfig,), []), "gradients": ((GradientsConfig,), []),
+    "demo": ((DemoSpec,), []), "benchmark": ((BenchmarkSpec,), []), "trials": ((TrialsConfig,), []), "gradients": ((GradientsConfig,), []),
     "protocol": ((ProtocolConfig,), []), "robot": ((RobotRenderConfig,), []),
     "dataset": ((DatasetConfig,), []), "features": ((FeaturesConfig,), []),
     "train-vae": ((ModelSettings, TrainConfig), ["--data", "d.npz", "--out", "o"]),
@@ -99,7 +99,7 @@ def test_the_options_default_to_the_dataclass_and_quick_to_its_preset(command):
 
 def test_today_s_defaults_are_kept():
     """The values the hand-written options had before they were generated."""
-    assert TrialsConfig().demo_config() == DemoConfig()  # trials' 48 games x (1..40 pairs) is the demo
+    assert TrialsConfig().demo_config() == DemoSpec()  # trials' 64 games x (1..30 pairs) is the demo
     assert TrainConfig() == TrainConfig(epochs=10, batch_size=32, learning_rate=0.005, recon_weight=100.0,
                                         kl_weight=1.0, constraint_weight=10.0, seed=0)
     assert ModelSettings() == ModelSettings(latent_dim=2, widths=(6,))
@@ -114,20 +114,18 @@ def test_today_s_defaults_are_kept():
 def test_the_quick_dataset_is_defined_once():
     q = DatasetConfig.quick()
     assert (q.step_mm, q.samples) == (30.0, 6000)
-    assert (DemoConfig.quick().dataset_step_mm, DemoConfig.quick().dataset_samples) == (q.step_mm, q.samples)
     assert (PlayConfig.quick().dataset_step_mm, PlayConfig.quick().dataset_samples) == (q.step_mm, q.samples)
-    assert (DemoConfig().dataset_step_mm, DemoConfig().dataset_samples) == (DatasetConfig().step_mm,
-                                                                          DatasetConfig().samples)
+    assert DemoSpec.quick().dataset_quick and not DemoSpec().dataset_quick  # the benchmark plays DatasetConfig.quick()
     for path in ["eval/demo.py", "scripts/cmd_play.py", "scripts/bench_play.py", "tests/test_play.py"]:
         assert not re.search(r"30\.0\s*,\s*6000|samples\s*=\s*6000", (ROOT / path).read_text()), path
 
 
 def test_option_values_are_parsed_by_the_field_types(capsys):
     parser = build_parser()
-    a = parser.parse_args(["demo", "--counts", "1,5", "10", "--devices", "2", "--dataset-step-mm", "20"])
-    cfg = settings.from_args(DemoConfig, a)
-    assert (cfg.counts, cfg.devices, cfg.dataset_step_mm) == ((1, 5, 10), 2, 20.0)
-    assert settings.from_args(DemoConfig, parser.parse_args(["demo", "--devices", "none"])).devices is None
+    a = parser.parse_args(["demo", "--counts", "1,5", "10", "--devices", "2", "--dataset-quick"])
+    cfg = settings.from_args(DemoSpec, a)
+    assert (cfg.counts, cfg.devices, cfg.dataset_quick) == ((1, 5, 10), 2, True)
+    assert settings.from_args(DemoSpec, parser.parse_args(["demo", "--devices", "none"])).devices is None
     d = settings.from_args(DatasetConfig, parser.parse_args(["dataset", "--x-mm=-250,150", "--y-mm", "-10", "20",
                                                              "--no-collision-filter"]))
     assert (d.x_mm, d.y_mm, d.collision_filter) == ((-250.0, 150.0), (-10.0, 20.0), False)
@@ -135,7 +133,7 @@ def test_option_values_are_parsed_by_the_field_types(capsys):
     assert t.pairs == (1, 5, 20)
     assert settings.from_args(TrainConfig, parser.parse_args(["train-vae", "--data", "d", "--out", "o",
                                                               "--lr", "0.01"])).learning_rate == 0.01
-    for argv, message in [(["demo", "--teach", "ten"], "argument --teach: expected an integer, got 'ten'"),
+    for argv, message in [(["demo", "--teach-poses", "ten"], "argument --teach-poses: expected an integer, got 'ten'"),
                           (["dataset", "--x-mm", "1,2,3"], "argument --x-mm: expected 2 values, got 3"),
                           (["gradients", "--loss", "l1"], "argument --loss: invalid choice: 'l1'")]:
         with pytest.raises(SystemExit) as e:
@@ -172,13 +170,15 @@ def _variant(cls):
             changes[f.name] = v / 2 if v else 0.5  # within a fraction's (0, 1) too
         elif tp is str:
             changes[f.name] = (v or "x") + "y"
+        elif isinstance(v[0], str):  # a tuple of names: one fewer
+            changes[f.name] = tuple(v)[:-1]
         else:  # a tuple: one more element
             changes[f.name] = tuple(v) + (type(v[0])(max(v) + 1),) if settings._tuple_shape(tp)[1] is None \
                 else tuple(type(x)(x + 1) for x in v)
     return cls(**changes)
 
 
-@pytest.mark.parametrize("cls", [DemoConfig, GradientsConfig, ProtocolConfig, DatasetConfig, TrainConfig,
+@pytest.mark.parametrize("cls", [DemoSpec, GradientsConfig, ProtocolConfig, DatasetConfig, TrainConfig,
                                  TrialsConfig, PlayConfig, ContactSheetConfig, RobotRenderConfig, FeaturesConfig,
                                  ModelSettings])
 def test_settings_round_trip_through_a_metrics_json(cls, tmp_path):
@@ -193,35 +193,35 @@ def test_settings_round_trip_through_a_metrics_json(cls, tmp_path):
 
 
 def test_config_file_then_explicit_options(tmp_path, no_work):
-    cfg = dataclasses.replace(DemoConfig.quick(), seed=3, counts=(1, 2))
+    cfg = dataclasses.replace(DemoSpec.quick(), seed=3, counts=(1, 2))
     path = tmp_path / "metrics.json"
     path.write_text(json.dumps({"run": provenance.run_info(cfg)}))
     parser = build_parser()
-    assert settings.from_args(DemoConfig, parser.parse_args(["demo", "--config", str(path)])) == cfg
+    assert settings.from_args(DemoSpec, parser.parse_args(["demo", "--config", str(path)])) == cfg
     # an option given explicitly overrides the file, even when it repeats the default; a default never does
-    over = settings.from_args(DemoConfig, parser.parse_args(["demo", "--config", str(path), "--seed", "0"]))
+    over = settings.from_args(DemoSpec, parser.parse_args(["demo", "--config", str(path), "--seed", "0"]))
     assert over == dataclasses.replace(cfg, seed=0)
     # a partial plain settings file: the rest is the preset
     part = tmp_path / "part.json"
-    part.write_text(json.dumps({"teach": 7}))
-    got = settings.from_args(DemoConfig, parser.parse_args(["demo", "--quick", "--config", str(part)]))
-    assert got == dataclasses.replace(DemoConfig.quick(), teach=7)
+    part.write_text(json.dumps({"teach_poses": 7}))
+    got = settings.from_args(DemoSpec, parser.parse_args(["demo", "--quick", "--config", str(part)]))
+    assert got == dataclasses.replace(DemoSpec.quick(), teach_poses=7)
 
 
 _error = cli_error
 
 
 @pytest.mark.parametrize("content, message", [
-    ({"run": {"settings": {"DemoConfig": {"seed": 1, "sed": 2}}}},
-     "{f}: DemoConfig: unknown field 'sed' of DemoConfig; expected one of train_poses, "),
-    ({"sed": 2}, "{f}: unknown field 'sed' of DemoConfig; expected one of train_poses, "),
-    ({"teach": "ten"}, "{f}: field 'teach' = 'ten': expected an integer"),
-    ({"teach": True}, "{f}: field 'teach' = True: expected an integer"),
+    ({"run": {"settings": {"DemoSpec": {"seed": 1, "sed": 2}}}},
+     "{f}: DemoSpec: unknown field 'sed' of DemoSpec; expected one of name, "),
+    ({"sed": 2}, "{f}: unknown field 'sed' of DemoSpec; expected one of name, "),
+    ({"teach_poses": "ten"}, "{f}: field 'teach_poses' = 'ten': expected an integer"),
+    ({"teach_poses": True}, "{f}: field 'teach_poses' = True: expected an integer"),
     ({"counts": [1, "5"]}, "{f}: field 'counts'[1] = '5': expected an integer"),
     ({"counts": 5}, "{f}: field 'counts' = 5: expected a list of integers"),
     ({"devices": "two"}, "{f}: field 'devices' = 'two': expected an integer or null"),
-    ({"dataset_step_mm": "10"}, "{f}: field 'dataset_step_mm' = '10': expected a number"),
-    ({"run": {"settings": {"GradientsConfig": {}}}}, "{f}: its run block holds no DemoConfig settings (it holds: "
+    ({"dataset_quick": "yes"}, "{f}: field 'dataset_quick' = 'yes': expected true or false"),
+    ({"run": {"settings": {"GradientsConfig": {}}}}, "{f}: its run block holds no DemoSpec settings (it holds: "
                                                       "GradientsConfig)"),
     ([1, 2], "{f}: expected a JSON object of settings, got a list"),
 ])
@@ -298,14 +298,14 @@ def test_train_vae_reruns_from_its_metrics_json(tmp_path, capsys):
 
 def test_stamp_adds_a_section_and_keeps_the_rest(tmp_path):
     path = tmp_path / "metrics.json"
-    demo = DemoConfig.quick()
+    demo = DemoSpec.quick()
     path.write_text(json.dumps({"summary": 1, "run": provenance.run_info(demo)}))
     trials = TrialsConfig(games=3, pairs=(1, 2))
     provenance.stamp(path, trials)
     data = json.loads(path.read_text())
-    assert data["summary"] == 1 and set(data["run"]["settings"]) == {"DemoConfig", "TrialsConfig"}
+    assert data["summary"] == 1 and set(data["run"]["settings"]) == {"DemoSpec", "TrialsConfig"}
     assert settings.load_settings(TrialsConfig, path) == trials
-    assert settings.load_settings(DemoConfig, path) == demo
+    assert settings.load_settings(DemoSpec, path) == demo
     bare = tmp_path / "bare.json"
     bare.write_text("{}")
     provenance.stamp(bare, trials)  # a file with no run block gets a whole one

@@ -1,0 +1,154 @@
+"""Feature pools and the games drawn from them: the data every vectorised game runs on.
+
+A ``FeaturePool`` holds F of K robot poses under B base conditions (people x rooms) and L levels of
+change, and the poses' latents; ``Section`` says which poses were rendered at which levels (a
+benchmark pool renders each pose only where it is used) and ``role`` seals test conditions
+(``refuse_test``). ``Games`` are draws from a pool: a base condition, the poses taught in order and
+the poses tested. Both are pytrees, so they pass through ``jit``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import numpy as np
+
+from oneshot.errors import InputError
+from robots.examiner.conditions import LEVELS
+
+
+@dataclasses.dataclass(frozen=True)
+class Section:
+    """Poses ``start..stop-1`` of a pool, rendered only at the pool levels ``levels``.
+
+    A benchmark pool renders what each pose is for and nothing more: the candidates to teach at
+    ``same`` (plus another take and ``mild``, for the one-shot check), the test poses at every level
+    of change. Features of a (level, pose) that was not rendered are NaN and never used."""
+
+    name: str
+    start: int
+    stop: int
+    levels: tuple[str, ...]
+
+    @property
+    def indices(self) -> np.ndarray:
+        return np.arange(self.start, self.stop)
+
+
+ROLES = ("selection", "validation", "test", "")
+"""What a pool's base conditions are for: choosing options, fitting learned parts, reporting; ""
+for a pool made outside the benchmark (its conditions' split says where they come from)."""
+
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["features", "latents", "poses"],
+                   meta_fields=["levels", "sections", "role"])
+@dataclasses.dataclass(frozen=True)
+class FeaturePool:
+    """Features of K poses under B base conditions x L levels, and the poses' latents.
+
+    A pytree (its arrays are leaves, ``levels``, ``sections`` and ``role`` are static), so a pool
+    passes through ``jit``. NumPy arrays are checked when the pool is made; device arrays and
+    tracers are taken as they are. Without ``sections`` every pose is rendered at every level.
+    ``role`` seals the test conditions: code that selects or fits calls :func:`refuse_test`.
+    """
+
+    features: np.ndarray  # (B, L, K, n) float32
+    latents: np.ndarray  # (K, m) v: the robot showed G(v)
+    poses: np.ndarray  # (K, J) degrees, G(v)
+    levels: tuple[str, ...] | None = None
+    sections: tuple[Section, ...] = ()
+    role: str = ""
+
+    def __post_init__(self):
+        if self.levels is None:  # the first L levels of change, in their order
+            object.__setattr__(self, "levels", LEVELS[:int(np.shape(self.features)[1])])
+        if isinstance(self.features, np.ndarray):
+            _check_pool(self.features, self.latents, self.poses, self.levels, self.sections, self.role)
+
+    def section(self, name: str) -> Section:
+        """The section called ``name`` (InputError naming the pool's sections when there is none)."""
+        for sec in self.sections:
+            if sec.name == name:
+                return sec
+        raise InputError(f"feature pool: no section {name!r}; it has {[s.name for s in self.sections]}")
+
+    def rendered(self) -> np.ndarray:
+        """(L, K) bool: which (level, pose) features exist."""
+        return _rendered(self.levels, self.sections, int(np.shape(self.features)[2]))
+
+
+def _rendered(levels: tuple[str, ...], sections: tuple[Section, ...], k: int) -> np.ndarray:
+    if not sections:
+        return np.ones((len(levels), k), bool)
+    out = np.zeros((len(levels), k), bool)
+    for sec in sections:
+        out[np.ix_([levels.index(lv) for lv in sec.levels], sec.indices)] = True
+    return out
+
+
+def _check_pool(f: np.ndarray, latents, poses, levels, sections, role) -> None:
+    if f.ndim != 4:
+        raise InputError(f"feature pool: features must be (B, L, K, n), got shape {f.shape}")
+    _, n_levels, k, _ = f.shape
+    if len(levels) != n_levels:
+        raise InputError(f"feature pool: {n_levels} levels in features but {len(levels)} names")
+    if np.shape(latents)[0] != k or np.ndim(poses) != 2 or np.shape(poses)[0] != k:
+        raise InputError(f"feature pool: latents {np.shape(latents)} / poses {np.shape(poses)} do "
+                         f"not match K = {k} poses")
+    if role not in ROLES:
+        raise InputError(f"feature pool: role {role!r}: expected one of {ROLES}")
+    stops = [0] + [s.stop for s in sections]
+    if sections and ([s.start for s in sections] != stops[:-1] or stops[-1] != k
+                     or any(s.stop <= s.start or not set(s.levels) <= set(levels) for s in sections)):
+        raise InputError(f"feature pool: sections {[(s.name, s.start, s.stop) for s in sections]} must "
+                         f"cover poses 0..{k} in order, each at some of the levels {levels}")
+    if not np.all(np.isfinite(f[:, _rendered(levels, sections, k)])):
+        raise InputError("feature pool: features contain NaN or inf")
+
+
+def refuse_test(pool: "FeaturePool | Games", who: str) -> None:
+    """Raise InputError when ``pool`` (or the games' pool) holds test conditions: ``who`` selects or
+    fits something, and nothing is selected or fitted on the test split."""
+    pool = pool.pool if isinstance(pool, Games) else pool
+    if pool.role == "test":
+        raise InputError(f"{who}: refuses a pool of test conditions (role 'test'); select and fit on "
+                         "'selection' or 'validation' conditions, report on 'test'")
+
+
+@functools.partial(jax.tree_util.register_dataclass,
+                   data_fields=["pool", "condition", "teach", "test"], meta_fields=[])
+@dataclasses.dataclass(frozen=True)
+class Games:
+    """Games drawn from a pool, and the pool: one pytree (``jax.tree.map(jnp.asarray, games)``
+    puts all of it on the device)."""
+
+    pool: FeaturePool
+    condition: np.ndarray  # (G,) base condition index
+    teach: np.ndarray  # (G, P) pool pose indices taught, in teaching order
+    test: np.ndarray  # (G, T) pool pose indices tested, never taught in that game
+
+    def __len__(self) -> int:
+        return int(np.shape(self.condition)[0])
+
+    def rows(self, start: int, stop: int) -> "Games":
+        """Games start..stop-1 on the same pool."""
+        return Games(self.pool, self.condition[start:stop], self.teach[start:stop], self.test[start:stop])
+
+    def on(self, pool: FeaturePool) -> "Games":
+        """The same games on another pool of the same poses and conditions (another feature head)."""
+        return Games(pool, self.condition, self.teach, self.test)
+
+
+def draw_games(pool: FeaturePool, n_games: int, n_teach: int, n_test: int, seed: int = 0) -> Games:
+    """Draw games from a pool: disjoint teach and test poses per game."""
+    b, _, k, _ = pool.features.shape
+    if n_teach + n_test > k:
+        raise InputError(f"a game needs {n_teach} + {n_test} poses but the pool has {k}")
+    if n_games <= 0 or n_teach <= 0 or n_test <= 0:
+        raise InputError("games, taught pairs and test poses must all be > 0")
+    rng = np.random.default_rng(seed)
+    perm = np.argsort(rng.random((n_games, k)), axis=1)
+    return Games(pool, condition=rng.integers(0, b, n_games), teach=perm[:, :n_teach],
+                 test=perm[:, n_teach:n_teach + n_test])
