@@ -102,7 +102,8 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
         for head, pool in pools.items():
             curve, top = head_methods(int(np.shape(pool.features)[-1]), default_config, mlps[head][0])
             g = games.on(pool)
-            res = evaluate(g, curve, list(spec.counts), generator, taught=kind == "shown")
+            # the taught poses seen again are measured in every game (one program for both kinds)
+            res = evaluate(g, curve, list(spec.counts), generator, taught=True)
             few = B.first_games(g, spec.mlp_games_per_condition, spec.games_per_condition)
             last = evaluate(few, top, [spec.counts[-1]], generator, taught=False)
             res["novel"].update(last["novel"])

@@ -85,14 +85,17 @@ class MLP:
     lr: float = 3e-3
     seed: int = 0
 
-    def __call__(self, keys: Array, values: Array, queries: Array, valid: Array | None = None) -> Array:
+    def __call__(self, keys: Array, values: Array, queries: Array, valid: Array | None = None,
+                 log_scale: Array | None = None) -> Array:
+        """Train on the valid pairs, answer the queries; ``log_scale``, when given, is the log of the
+        learning rate as data (``compiled_form``: settings that differ only in it share a program)."""
         w = _all_valid(keys, valid).astype(keys.dtype)[:, None]
         count = jnp.sum(w)
         mu = jnp.sum(w * keys, 0) / count
         sd = jnp.sqrt(jnp.sum(w * (keys - mu) ** 2, 0) / count) + 1e-3
         x = (keys - mu) / sd
         params = self._init(keys.shape[-1], values.shape[-1])
-        opt = optax.adam(self.lr)
+        opt = optax.adam(self.lr if log_scale is None else jnp.exp(log_scale))
 
         def loss(p):
             return jnp.sum(w * (self._f(p, x) - values) ** 2) / (count * values.shape[-1])
@@ -154,8 +157,11 @@ def candidate_configs(key_dim: int = 384, value_dim: int = 2) -> dict[str, M.Mem
 
 def compiled_form(method: Method) -> tuple[Method, Array | None]:
     """(the method that is compiled, its traced numbers): memory option sets that differ only in
-    d (dot) or t (cosine) share one program, the log of that number passed as data. The memory
+    d (dot) or t (cosine), and MLPs that differ only in their learning rate, share one program, the
+    log of that number passed as data. The memory
     stores log d as the same float (``memory.init``), so the answers are the same numbers."""
+    if isinstance(method, MLP):
+        return dataclasses.replace(method, lr=1.0), jnp.asarray(math.log(method.lr), jnp.float32)
     if not isinstance(method, MemoryMethod):
         return method, None
     cfg = method.config
@@ -183,21 +189,47 @@ def answers(games: Games, method: Method, count: Array, taught: bool = True,
     return jax.vmap(one)(games.condition, games.teach, games.test)
 
 
+SCORE_BUCKET = 1024
+"""Poses are scored in padded blocks of a power of two times this many, so that one compiled
+scoring program (G, the VAE decoder and the kinematics: seconds to compile) serves every game
+batch, level count and number of test poses."""
+
+
 @functools.partial(jax.jit, static_argnames=("generator",))
+def pose_scores(latents: Array, target: Array, generator: Callable[[Array], Array]) -> dict:
+    """Per-pose metrics (``eval.metrics.pose_metrics``) of answered latents (N, m) against true
+    poses (N, J)."""
+    return pose_metrics(generator(latents), target)
+
+
+def _bucket(n: int) -> int:
+    return SCORE_BUCKET * 2 ** max(0, math.ceil(math.log2(max(n, 1) / SCORE_BUCKET)))
+
+
 def score(latents: Array, target: Array, generator: Callable[[Array], Array],
           mask: Array | None = None) -> dict:
     """Answered latents (G, L, T, m) and true poses (G, T, J) -> per-game metrics, games last: the
     mean over the T test poses, or over those with ``mask`` (T,) True. A scalar metric of
     ``eval.metrics.pose_metrics`` gives (L, G); "joint_err" (one value per pose number) gives
     (L, J, G), so that every metric keeps the games on its last axis (batches of games are joined,
-    padded games dropped and intervals taken along it)."""
-    m = pose_metrics(generator(latents), target[:, None])  # (G, L, T) or (G, L, T, J)
-    if mask is None:
-        per_game = jax.tree.map(lambda x: x.mean(2), m)
-    else:
-        w = mask.astype(latents.dtype)
-        per_game = jax.tree.map(lambda x: jnp.sum(x * w.reshape((-1,) + (1,) * (x.ndim - 3)), 2) / jnp.sum(w), m)
-    return jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), per_game)
+    padded games dropped and intervals taken along it). The poses are scored by
+    :func:`pose_scores` in padded blocks (:data:`SCORE_BUCKET`); the means are summed in float64 and
+    given in the poses' dtype."""
+    g, n_levels, t, m = latents.shape
+    target = jnp.broadcast_to(jnp.asarray(target)[:, None], (g, n_levels, t, target.shape[-1]))
+    n = g * n_levels * t
+    pad = _bucket(n) - n
+    flat = jnp.pad(jnp.reshape(latents, (n, m)), ((0, pad), (0, 0)))
+    goal = jnp.pad(jnp.reshape(target, (n, -1)), ((0, pad), (0, 0)))
+    w = np.ones(t) if mask is None else np.asarray(mask, np.float64)
+
+    def per_game(x):
+        x = np.asarray(x[:n])
+        y = x.astype(np.float64).reshape((g, n_levels, t) + x.shape[1:])
+        mean = np.tensordot(y, w, axes=([2], [0])) if y.ndim == 3 else np.einsum("gltj,t->glj", y, w)
+        return np.moveaxis(mean / w.sum(), 0, -1).astype(x.dtype)  # in the dtype of the games
+
+    return {k: per_game(v) for k, v in pose_scores(flat, goal, generator).items()}
 
 
 def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
@@ -266,7 +298,9 @@ def _oracle(games: Games, oracle: Callable[[Array], Array], n_counts: int) -> di
 
 
 class _OneDevice:
-    """The default placement of ``evaluate``: every array on the default device."""
+    """The default placement of ``evaluate``: every array on the default device, the games padded
+    (with copies of the last) to a power of two, at least 8, so that batches of other sizes
+    (selection, validation, test games) share compiled programs; padded games are dropped."""
 
     def arrays(self, pool: FeaturePool) -> tuple[Array, Array, Array]:
         return jnp.asarray(pool.features), jnp.asarray(pool.latents), jnp.asarray(pool.poses)
@@ -275,10 +309,12 @@ class _OneDevice:
         return size
 
     def games(self, rows: np.ndarray, batch: int) -> Array:
-        return jnp.asarray(rows)
+        rows = np.asarray(rows)
+        size = max(8, 2 ** math.ceil(math.log2(max(len(rows), 1))))
+        return jnp.asarray(np.concatenate([rows, np.repeat(rows[-1:], size - len(rows), axis=0)]))
 
     def results(self, metrics: dict, n: int) -> dict:
-        return jax.tree.map(np.asarray, metrics)
+        return jax.tree.map(lambda x: np.asarray(x)[..., :n], metrics)
 
 
 def _args(method: Method, k: int, taught: bool) -> tuple:

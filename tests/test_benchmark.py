@@ -166,4 +166,51 @@ def test_report_on_synthetic_pools_is_finite_clustered_and_learns():
         assert s["oracle"]["nmae8"]["same"]["mean"][-1] == 0.0
     taught = summary["shown"]["heads"]["cls"]["taught_retake"]["default"]["nmae8"]["retake"]
     assert np.all(np.isfinite(taught["mean"]))
-    assert "taught_retake" in summary["natural"]["heads"]["cls"] and not summary["natural"]["heads"]["cls"]["taught_retake"]
+    again = summary["natural"]["heads"]["cls"]["taught_retake"]["default"]["nmae8"]["retake"]
+    assert np.all(np.isfinite(again["mean"]))  # the natural games' taught poses, seen again too
+
+
+def test_cli_refuses_a_spec_that_cannot_be_met_before_any_work(capsys, monkeypatch):
+    from helpers import cli_error
+
+    from eval import benchmark_run
+
+    monkeypatch.setattr(benchmark_run, "measure", lambda *a, **k: pytest.fail("started work on a bad spec"))
+    for argv, message in [(["--test-conditions", "0"], "test_conditions = 0, expected an integer >= 1"),
+                          (["--levels", "same", "windy"], "levels = ['same', 'windy'], expected 'same' first"),
+                          (["--quick", "--tests-per-game", "5"], "tests_per_game = 5, expected <= shown_tests"),
+                          (["--quick", "--counts", "1", "60"], "counts = [1, 60], expected pair counts in 1..teach_poses")]:
+        line = cli_error(capsys, ["benchmark", *argv])
+        assert line.startswith("oneshot benchmark: error: benchmark spec ") and message in line, line
+
+
+def test_a_corrupt_cached_pool_is_said_and_rebuilt(tmp_path, monkeypatch):
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from robots.scene import WorldConfig
+
+    monkeypatch.setenv("ONESHOT_CACHE", str(tmp_path))
+    world = SimpleNamespace(config=WorldConfig(threads=1))
+    extractor, generator = SimpleNamespace(identity="fake-F"), SimpleNamespace(folder=Path("vae-fake"))
+    built = []
+
+    def fake_build(spec, role, *a, **k):
+        built.append(role)
+        return {h: synthetic_pool(spec, role, seed=i) for i, h in enumerate(B.HEADS)}, np.zeros((6, 0, 2, 2, 3), np.uint8), \
+            {"render_s": 0.0, "features_s": 0.0}
+
+    monkeypatch.setattr(B, "build_pool", fake_build)
+    natural = np.zeros((8, 10), np.float32)
+    path = B._cache_path(SPEC, "test", extractor, generator, world, natural)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"not an npz")
+    said = []
+    pools, _, info = B.load_pool(SPEC, "test", world, extractor, generator, natural, False, log=said.append)
+    assert built == ["test"] and not info["cached"] and "unreadable" in said[0] and str(path) in said[0]
+    again, _, info = B.load_pool(SPEC, "test", world, extractor, generator, natural, False, log=said.append)
+    assert built == ["test"] and info["cached"] and again["cls"].sections == pools["cls"].sections
+    np.testing.assert_array_equal(again["cls"].features, pools["cls"].features)
+    # a spec that changes only the games (not what a pool holds) reuses the same pool
+    assert B._cache_path(dataclasses.replace(SPEC, counts=(1, 2), games_per_condition=3), "test", extractor,
+                         generator, world, natural) == path

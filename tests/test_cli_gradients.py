@@ -92,15 +92,17 @@ def _attend(mcfg, keys, values, queries):
 
 def _reference(r):
     """(per study: NumPy raw-key NMAE (L,) and its float32 tolerance (L,)), mean-guess NMAE (L,)."""
-    from eval import demo as D
     from eval import trials
-    from eval.game import PoolSpec, ensure_dataset, ensure_generator
+    from eval.game import PoolSpec, ensure_dataset, ensure_generator, load_pools
+    from eval.gradients import StudyGames
+    from train.dataset import DatasetConfig
     from oneshot.extractor import load_extractor
     from robots.icub import constants as C
     from robots.scene import WorldConfig
 
-    dcfg = D.DemoConfig(**r["demo_config"])
-    path, built = ensure_dataset(False, dcfg.dataset_step_mm, dcfg.dataset_samples)
+    dcfg = StudyGames(**r["demo_config"])
+    data = DatasetConfig.quick() if dcfg.dataset_quick else DatasetConfig()
+    path, built = ensure_dataset(False, data.step_mm, data.samples)
     generator, trained = ensure_generator(path, False, log=lambda s: None)
     assert not built and not trained  # the study's own, from the cache
     spec = PoolSpec(dcfg.test_poses, "test", dcfg.test_conditions, seed=dcfg.seed + 100)
@@ -111,7 +113,7 @@ def _reference(r):
         def render(self, *a, **k):
             raise AssertionError("the study's test pool is not in the cache")
 
-    pools, _, info = D.load_pools(spec, NoWorld(), load_extractor(), generator, False, dcfg.picture_poses)
+    pools, _, info = load_pools(spec, NoWorld(), load_extractor(), generator, False, 0)
     assert info["cached"]
     k = r["taught_pairs"]
     games = trials.draw_games(pools["cls"], dcfg.test_games, k, dcfg.tests, seed=dcfg.seed + 11)

@@ -15,6 +15,7 @@ def _no_work(*a, **k):
 @pytest.fixture
 def no_work(monkeypatch):
     """Every long piece of work a command starts, replaced by a failure."""
+    import eval.benchmark_run
     import eval.demo
     import eval.game
     import eval.gradients
@@ -23,7 +24,7 @@ def no_work(monkeypatch):
     import train.dataset
     import train.vae
 
-    for module, name in [(eval.demo, "run"), (eval.gradients, "run"), (eval.protocol, "run"),
+    for module, name in [(eval.demo, "run"), (eval.benchmark_run, "measure"), (eval.gradients, "run"), (eval.protocol, "run"),
                          (eval.game, "ensure_dataset"), (robots.scene, "demo_poses"),
                          (train.dataset, "build"), (train.dataset, "ensure"), (train.vae, "train_vae")]:
         monkeypatch.setattr(module, name, _no_work)
@@ -32,7 +33,7 @@ def no_work(monkeypatch):
 _error = cli_error
 
 
-@pytest.mark.parametrize("command", ["demo", "trials", "gradients", "protocol", "world", "play"])
+@pytest.mark.parametrize("command", ["demo", "benchmark", "trials", "gradients", "protocol", "world", "play"])
 def test_out_that_is_a_file(command, tmp_path, capsys, no_work):
     afile = tmp_path / "results"
     afile.write_text("not a folder")
@@ -42,7 +43,8 @@ def test_out_that_is_a_file(command, tmp_path, capsys, no_work):
                    "to write results into"
 
 
-@pytest.mark.parametrize("command, inside", [("demo", "metrics.json"), ("gradients", "gradients.json"),
+@pytest.mark.parametrize("command, inside", [("demo", "metrics.json"), ("benchmark", "benchmark.json"),
+                                              ("gradients", "gradients.json"),
                                               ("protocol", "protocol.json"), ("world", "contact_sheet.png"),
                                               ("play", "memory.npz")])
 def test_a_result_file_that_is_a_folder(command, inside, tmp_path, capsys, no_work):
@@ -52,7 +54,7 @@ def test_a_result_file_that_is_a_folder(command, inside, tmp_path, capsys, no_wo
     assert f"{tmp_path / 'out' / inside} is a folder, expected a file there" in line
 
 
-@pytest.mark.parametrize("command", ["demo", "world", "play"])
+@pytest.mark.parametrize("command", ["demo", "benchmark", "world", "play"])
 def test_out_that_cannot_be_written(command, capsys, no_work):
     extra = ["--sim"] if command == "play" else []
     line = _error(capsys, [command, *extra, "--out", "/proc/oneshot-out"])

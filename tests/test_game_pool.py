@@ -67,7 +67,7 @@ def test_corrupt_pool_cache_is_said_and_rebuilt(tmp_path, monkeypatch, capsys):
     from pathlib import Path
     from types import SimpleNamespace
 
-    from eval import demo, trials
+    from eval import trials
 
     monkeypatch.setenv("ONESHOT_CACHE", str(tmp_path))
     spec = game.PoolSpec(n_poses=3, split="test", n_conditions=1)
@@ -82,15 +82,15 @@ def test_corrupt_pool_cache_is_said_and_rebuilt(tmp_path, monkeypatch, capsys):
                                        np.zeros((3, 10), np.float32)) for n in heads}
         return pools, np.zeros((1, 3, keep, 2, 2, 3), np.uint8), None, {"render_s": 0.0, "features_s": 0.0}
 
-    monkeypatch.setattr(demo, "build_pools", fake_build)
+    monkeypatch.setattr(game, "build_pools", fake_build)
     key = game.pool_cache_key(spec, "fake-F", Path("vae-fake"), world.config)
     path = tmp_path / "pools" / f"pool-{key}.npz"
     path.parent.mkdir(parents=True)
     path.write_bytes(b"this is not an npz file")
-    pools, _, info = demo.load_pools(spec, world, extractor, generator, False, 0)
+    pools, _, info = game.load_pools(spec, world, extractor, generator, False, 0)
     assert calls == [1] and not info["cached"]
     assert "unreadable" in capsys.readouterr().out
     # The rebuilt file is whole and is reused next time.
-    pools2, _, info2 = demo.load_pools(spec, world, extractor, generator, False, 0)
+    pools2, _, info2 = game.load_pools(spec, world, extractor, generator, False, 0)
     assert calls == [1] and info2["cached"]
     np.testing.assert_array_equal(pools2["cls"].features, pools["cls"].features)
