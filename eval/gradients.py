@@ -191,18 +191,6 @@ class StudyGames:
         return cls(test_poses=20, teach=10, tests=6, test_games=6, dataset_quick=True)
 
 
-def _default_choice(dcfg: StudyGames, world, extractor, generator, progress: bool):
-    """(head, memory config) of the project's default: the benchmark's choice on the selection
-    conditions of the demo's spec (its quick preset for a quick study)."""
-    from eval.benchmark import DemoSpec, load_pool
-    from eval.selection import select_default
-
-    spec = DemoSpec.quick() if dcfg.dataset_quick else DemoSpec()
-    pools, _, _ = load_pool(spec, "selection", world, extractor, generator, np.zeros((0, 10)), progress)
-    head, config, _ = select_default(pools, spec, generator)
-    return head, config
-
-
 def _study_data(cfg: GradientsConfig, world, progress: bool, log) -> _StudyData:
     from eval.game import PoolSpec, ensure_dataset, ensure_generator, load_pools
     from oneshot.extractor import load_extractor
@@ -217,7 +205,9 @@ def _study_data(cfg: GradientsConfig, world, progress: bool, log) -> _StudyData:
     test_spec = PoolSpec(dcfg.test_poses, "test", dcfg.test_conditions, seed=dcfg.seed + 100)
     train_pools, _, _ = load_pools(train_spec, world, extractor, generator, progress, 0)
     test_pools, _, _ = load_pools(test_spec, world, extractor, generator, progress, 0)
-    head, default_config = _default_choice(dcfg, world, extractor, generator, progress)
+    from eval.selection import project_default
+
+    head, default_config = project_default(world, extractor, generator, dcfg.dataset_quick, progress)
     n_default = test_pools[head].features.shape[-1]
     studies = {"paper": ("cls", trials.paper_config(test_pools["cls"].features.shape[-1])),
                "default": (head, dataclasses.replace(default_config, key_dim=n_default))}

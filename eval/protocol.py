@@ -143,8 +143,8 @@ def figure(results: dict[str, dict], path: str | Path, threshold: float = OPERAT
 def run(out_dir: str | Path = "runs/protocol", cfg: ProtocolConfig = ProtocolConfig(),
         progress: bool = True, log=print) -> dict:
     """The protocol on the embedded defaults: the paper's rule and the demo's default option set."""
-    from eval.game import HEADS
-    from eval.game import ensure_dataset, ensure_generator
+    from eval.game import HEADS, ensure_dataset, ensure_generator
+    from eval.selection import project_default
     from oneshot.extractor import load_extractor
     from robots.scene import World, WorldConfig
 
@@ -152,16 +152,16 @@ def run(out_dir: str | Path = "runs/protocol", cfg: ProtocolConfig = ProtocolCon
     path, _ = ensure_dataset(progress)
     generator, _ = ensure_generator(path, progress, log=lambda s: None)
     extractor = load_extractor()
-    results, feats = {}, {}
+    results = {}
     with World(WorldConfig()) as world:
-        for name, head in (("paper", HEADS["cls"]), ("pool4_relative", HEADS["pool4_relative"])):
-            feats[name] = protocol_features(cfg, world, extractor, generator, head)
-    f, latents, poses, _ = feats["paper"]
+        feats = {head: protocol_features(cfg, world, extractor, generator, spec) for head, spec in HEADS.items()}
+        head, default = project_default(world, extractor, generator, progress=progress)
+    f, latents, poses, _ = feats["cls"]
     results["paper: CLS, dot, d = n^(1/3)"] = run_protocol(
         f, latents, poses, trials.memory_method(trials.paper_config()), generator, cfg.threshold)
-    f2 = feats["pool4_relative"][0]
-    default = dataclasses.replace(trials.candidate_configs(f2.shape[-1])["cosine_t0.01"])
-    results["default: pooled-relative, cosine 0.01"] = run_protocol(
+    f2 = feats[head][0]
+    default = dataclasses.replace(default, key_dim=f2.shape[-1])
+    results[f"default: {head} keys, {_describe(default)}"] = run_protocol(
         f2, latents, poses, trials.memory_method(default), generator, cfg.threshold)
     fig = figure(results, out_dir / "protocol.png", cfg.threshold)
     summary = {name: {k: np.asarray(v).tolist() for k, v in r.items()} for name, r in results.items()}
@@ -172,3 +172,9 @@ def run(out_dir: str | Path = "runs/protocol", cfg: ProtocolConfig = ProtocolCon
             f"end {r['forgotten_by_end']}; learned implicitly {r['implicitly_learned']}")
     log(f"wrote {fig} and {out_dir / 'protocol.json'}")
     return summary
+
+
+def _describe(config) -> str:
+    """The option set in words: similarity, d or t, centring."""
+    sim = f"cosine, t = {config.temperature:g}" if config.similarity == "cosine" else f"dot, d = {config.scale}"
+    return sim + (", centred keys" if config.center_keys else "") + (", centred queries" if config.center_queries else "")

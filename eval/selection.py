@@ -143,3 +143,14 @@ def validate_mlp(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec,
         choice = choose(scores, clusters, lambda n: complexity("cls", mlp=named[n]), spec.seed)
         out[head] = (named[choice.chosen], choice)
     return out
+
+
+def project_default(world, extractor, generator, quick: bool = False, progress: bool = True):
+    """(head, memory config) of the project's default, as ``oneshot demo`` chooses it: on the
+    selection conditions of ``eval.benchmark.DemoSpec`` (its quick preset when ``quick``), whose
+    pool is shared with the demo's cache. For the studies that reuse the default (gradients,
+    protocol)."""
+    spec = B.DemoSpec.quick() if quick else B.DemoSpec()
+    pools, _, _ = B.load_pool(spec, "selection", world, extractor, generator, np.zeros((0, 10)), progress)
+    head, config, _ = select_default(pools, spec, generator)
+    return head, config

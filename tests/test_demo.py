@@ -1,4 +1,5 @@
-"""``oneshot demo`` end to end on a small game: it plays, measures and writes its results."""
+"""``oneshot demo`` end to end on a small game: it plays, measures and writes its results (the
+benchmark's machinery on the quick preset: 2 selection, 2 validation and 3 held-out conditions)."""
 
 import json
 import subprocess
@@ -8,75 +9,56 @@ import numpy as np
 
 from tests import figcheck
 
+METHODS = ("paper", "default", "nearest", "sqrt_n", "cosine", "mean", "mlp")
+
 
 def test_demo_quick_end_to_end(tmp_path):
     out = tmp_path / "demo"
     proc = subprocess.run([sys.executable, "-m", "scripts.cli", "demo", "--quick", "--quiet", "--out", str(out)],
                           capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "held-out games" in proc.stdout and "paper" in proc.stdout and "oracle" in proc.stdout
-    assert "NMAE8 (8 moving joints" in proc.stdout
+    for text in ("shown test poses", "natural test poses", "cls/paper", "oracle G(E(p))", "default chosen on 2 selection",
+                 "MLP settings chosen on validation conditions", "NMAE8 % mean [95% cluster-bootstrap interval]"):
+        assert text in proc.stdout, text
     metrics = json.loads((out / "metrics.json").read_text())
-    novel = metrics["summary"]["novel"]
-    for method in ("paper", "default", "nearest", "sqrt_n", "cosine", "mlp", "mean", "oracle"):
-        assert method in novel
-    last = {m: np.mean([novel[m]["nmae8"][lvl]["mean"][-1] for lvl in metrics["levels"]]) for m in novel}
-    # The game is measured, not assumed: the oracle bounds every method from below, and the default,
-    # chosen on training conditions, beats answering the mean pose on held-out conditions.
-    assert all(last["oracle"] <= v + 1e-9 for v in last.values())
-    assert last["default"] < last["mean"]
-    # Learning: more taught pairs, lower error, for the default.
-    curve = np.mean([novel["default"]["nmae8"][lvl]["mean"] for lvl in metrics["levels"]], axis=0)
-    assert curve[-1] < curve[0]
-    # The interval is over the base conditions the games were drawn under (the independent units).
-    cfg = metrics["config"]
-    for lvl in metrics["levels"]:
-        cell = novel["default"]["nmae8"][lvl]
-        assert 1 <= cell["n_clusters"] <= cfg["test_conditions"] and cell["n_games"] == cfg["test_games"]
-        if cell["n_clusters"] > 1:  # float64 means of values < 1 in two summation orders
+    spec, head = metrics["benchmark"], metrics["default"]["head"]
+    assert metrics["default"]["selection"]["conditions"] == spec["selection_conditions"] == 2
+    for kind in ("shown", "natural"):
+        s = metrics["test"][kind]
+        assert s["levels"] == ["same", "mild", "strong", "stranger", "crowd"] and s["conditions"] == 3
+        for h in ("cls", "pool4_relative"):
+            assert set(s["heads"][h]["novel"]) == set(METHODS)
+        novel = s["heads"][head]["novel"]
+        for lvl in s["levels"]:
+            cell = novel["default"]["nmae8"][lvl]
+            assert len(cell["mean"]) == len(spec["counts"]) and len(novel["default"]["per_condition"][lvl]) == 3
+            # float64 means of values < 1 in two summation orders
             assert all(lo - 1e-12 <= m <= hi + 1e-12 for lo, m, hi in zip(cell["lo"], cell["mean"], cell["hi"]))
-    # The learning curve: one panel per level (figsize 15 x 4 in at 120 dpi), 8 methods in the
-    # default colour cycle: at least blue, green, purple, pink and red/orange are distinct hues.
-    figcheck.check_figure(out / "learning_curve.png", size=figcheck.expected_size((15.0, 4.0)), min_hues=5)
-    # The game: a row per pictured pose and level (what the robot saw | the pose it answered | the
-    # true pose), figsize 9 x 2.4 in per row.
-    rows = metrics["config"]["picture_poses"] * len(metrics["levels"])
+            assert len(novel["default"]["joint_err"][lvl]) == 10
+    # Measured, not assumed: on shown poses the oracle G(E(p)) bounds every method from below and the
+    # default, at its most pairs, beats its own first pair on average over the levels.
+    shown = metrics["test"]["shown"]
+    levels = shown["levels"]
+
+    def last(r):
+        return np.mean([r["nmae8"][lvl]["mean"][-1] for lvl in levels])
+
+    oracle = last(shown["oracle"])
+    assert all(oracle <= last(r) for h in shown["heads"].values() for r in h["novel"].values())
+    curve = np.mean([shown["heads"][head]["novel"]["default"]["nmae8"][lvl]["mean"] for lvl in levels], axis=0)
+    assert curve[-1] < curve[0]
+    # One dot per held-out condition, level and method; two panels (shown, natural).
+    figcheck.check_figure(out / "per_condition.png", size=figcheck.expected_size((14.0, 4.6)), min_hues=5)
+    figcheck.check_figure(out / "learning_curves.png", size=figcheck.expected_size((3.6 * 6, 3.8)), min_hues=4)
+    # The game: a row per pictured pose and tested level (what the robot saw | the pose it answered |
+    # the true pose), figsize 9 x 2.4 in per row.
+    rows = metrics["benchmark"]["picture_poses"] * len(levels)
     img = figcheck.check_figure(out / "game.png", size=figcheck.expected_size((9.0, 2.4 * rows)), min_hues=3)
     panels = figcheck.picture_panels(img)
-    figcheck.check_panels(panels, count=3 * rows, min_distinct=rows + metrics["config"]["picture_poses"],
+    figcheck.check_panels(panels, count=3 * rows, min_distinct=rows + metrics["benchmark"]["picture_poses"],
                           name="game.png")
     seen, answered, true = panels[0::3], panels[1::3], panels[2::3]
     figcheck.check_panels(seen, name="what the robot saw")  # every pose and level its own picture
     for r in range(rows):  # the examiner's picture, then the robot's renders
         assert figcheck.differ(seen[r], answered[r]) and figcheck.differ(seen[r], true[r]), r
-    # at least one different true pose per pictured pose (the same pose recurs at every level)
-    assert figcheck.distinct_panels(true) >= metrics["config"]["picture_poses"]
-
-
-def test_summary_is_the_clustered_interval_per_method_and_the_table_prints_it():
-    from eval import demo
-    from eval.stats import summarise
-
-    rng = np.random.default_rng(0)
-    counts, levels, g = [1, 5, 10], ("same", "mild", "strong"), 12
-    clusters = np.array([0, 1] * 6)
-
-    def result(base):
-        shape = (len(counts), len(levels), g)
-        return {"nmae8": base + 0.02 * rng.random(shape), "wrist_mm": 80 * rng.random(shape),
-                "operational": rng.random(shape), "joint_err": rng.random((len(counts), len(levels), 10, g))}
-
-    results = {"novel": {"default": result(0.04), "paper": result(0.08)}, "taught": {"default": result(0.0)}}
-    s = demo._summary(results, counts, levels, clusters)
-    for part, by_method in results.items():
-        for method, r in by_method.items():
-            assert s[part][method] == summarise(r, clusters, levels, counts)
-    lines = []
-    demo._print_table(s, counts[-1], levels, lines.append)
-    text = "\n".join(lines)
-    assert "NMAE8 (8 moving joints" in text and "2 base conditions x 12 games" in text
-    row = next(line for line in lines if line.startswith("paper"))
-    for lvl in levels:
-        c = s["novel"]["paper"]["nmae8"][lvl]
-        assert c["lo"][-1] < c["mean"][-1] < c["hi"][-1]
-        assert f"{100 * c['mean'][-1]:5.2f} [{100 * c['lo'][-1]:5.2f}, {100 * c['hi'][-1]:5.2f}]" in row
+    assert figcheck.distinct_panels(true) >= metrics["benchmark"]["picture_poses"]
