@@ -25,15 +25,24 @@ def _plt():
     return plt
 
 
-def _rows(kind_summary: dict, head: str) -> list[tuple[str, dict]]:
-    """(label, method summary) of the default's head, the paper's rule on CLS keys, and the oracle."""
+COLOURS = {name: f"C{i}" for i, (name, _) in enumerate(ROWS + (("oracle", ""),))}
+"""One colour per method in every panel and figure."""
+
+
+def _label(name: str, head: str) -> str:
+    h = "cls" if name == "paper" else head
+    return dict(ROWS)[name] + f", {h} keys"
+
+
+def _rows(kind_summary: dict, head: str) -> list[tuple[str, str, dict]]:
+    """(method, label, method summary) of the default's head, the paper's rule on CLS keys, and the oracle."""
     heads = kind_summary["heads"]
     out = []
-    for name, label in ROWS:
+    for name, _ in ROWS:
         h = "cls" if name == "paper" else head
         if name in heads.get(h, {}).get("novel", {}):
-            out.append((f"{label}, {h} keys", heads[h]["novel"][name]))
-    out.append(("oracle G(E(p))", kind_summary["oracle"]))
+            out.append((name, _label(name, head), heads[h]["novel"][name]))
+    out.append(("oracle", "oracle G(E(p))", kind_summary["oracle"]))
     return out
 
 
@@ -48,11 +57,11 @@ def per_condition(summary: dict, head: str, path: str | Path) -> Path:
         s = summary[kind]
         levels, rows = s["levels"], _rows(s, head)
         width = 0.8 / len(rows)
-        for r, (label, m) in enumerate(rows):
+        for r, (name, label, m) in enumerate(rows):
             for li, lv in enumerate(levels):
                 x = li - 0.4 + width * (r + 0.5)
                 dots = 100 * np.asarray(m["per_condition"][lv])
-                ax.scatter(np.full(len(dots), x), dots, s=9, alpha=0.6, color=f"C{r}",
+                ax.scatter(np.full(len(dots), x), dots, s=22, alpha=0.9, color=COLOURS[name],
                            label=label if li == 0 else None)
                 iv = m["nmae8"][lv]
                 ax.errorbar(x, 100 * iv["mean"][-1], yerr=[[100 * (iv["mean"][-1] - iv["lo"][-1])],
@@ -63,7 +72,7 @@ def per_condition(summary: dict, head: str, path: str | Path) -> Path:
         ax.set_title(f"{kind} test poses: {s['conditions']} held-out conditions")
         ax.grid(alpha=0.3, axis="y")
     axes[0, 0].set_ylabel("NMAE8 per test condition [%]")
-    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside right upper", fontsize=8)
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside lower center", ncol=3, fontsize=8)
     fig.suptitle("Each dot: one held-out person x room; bars: mean and 95% cluster-bootstrap interval; "
                  f"dotted: operational {100 * OPERATIONAL_NMAE:g}%", fontsize=10)
     return io.save_figure(fig, path)
@@ -79,15 +88,16 @@ def learning_curves(summary: dict, counts: Sequence[int], head: str, path: str |
     levels = s["levels"]
     fig, axes = plt.subplots(1, len(levels) + 1, figsize=(3.6 * (len(levels) + 1), 3.8), sharey=True,
                              squeeze=False, layout="constrained")
-    panels = [(lv, [(label, m["nmae8"][lv]) for label, m in _rows(s, head)
+    panels = [(lv, [(name, label, m["nmae8"][lv]) for name, label, m in _rows(s, head)
                     if len(m["nmae8"][lv]["mean"]) == len(counts)]) for lv in levels]
     taught = s["heads"][head]["taught_retake"]
-    panels.append(("taught poses, another take", [(f"{n}, {head} keys", taught[n]["nmae8"]["retake"])
+    panels.append(("taught poses, another take", [(n, _label(n, head), taught[n]["nmae8"]["retake"])
                                                   for n in ("default", "nearest", "mean") if n in taught]))
     for ax, (title, lines) in zip(axes[0], panels):
-        for r, (label, iv) in enumerate(lines):
-            ax.plot(counts, 100 * np.asarray(iv["mean"]), marker="o", ms=3, label=label)
-            ax.fill_between(counts, 100 * np.asarray(iv["lo"]), 100 * np.asarray(iv["hi"]), alpha=0.15)
+        for name, label, iv in lines:
+            c = COLOURS[name]
+            ax.plot(counts, 100 * np.asarray(iv["mean"]), marker="o", ms=3, label=label, color=c)
+            ax.fill_between(counts, 100 * np.asarray(iv["lo"]), 100 * np.asarray(iv["hi"]), alpha=0.15, color=c)
         ax.axhline(100 * OPERATIONAL_NMAE, color="k", lw=0.8, ls=":")
         pair_count_axis(ax, counts)
         ax.set_title(title, fontsize=10)
@@ -97,7 +107,7 @@ def learning_curves(summary: dict, counts: Sequence[int], head: str, path: str |
     for ax in axes[0]:
         for h, lab in zip(*ax.get_legend_handles_labels()):
             handles.setdefault(lab, h)
-    fig.legend(list(handles.values()), list(handles), loc="outside right upper", fontsize=8)
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncol=5, fontsize=8)
     fig.suptitle(f"Held-out conditions ({s['conditions']}), shown poses: NMAE8 with 95% cluster-bootstrap "
                  "bands", fontsize=10)
     return io.save_figure(fig, path)

@@ -33,7 +33,7 @@ def temperature_figure(results: dict, path: str | Path) -> Path:
         grid = np.asarray(t["grid"])
         ax.semilogx(grid, 100 * np.asarray(t["held_out_sweep_nmae"]), "-o", ms=3, label="held-out games (test conditions)")
         ax.semilogx(grid, 100 * np.asarray(t["train_sweep_nmae"]), "--", color="0.5", label="training games")
-        for (ref_name, v), c in zip(t["references"].items(), ("tab:red", "tab:purple")):
+        for (ref_name, v), c in zip(t["references"].items(), ("tab:red", "tab:purple", "tab:brown")):
             ax.axvline(v, color=c, ls=":", label=f"{ref_name} = {v:.3g}")
         for loss_name, lr in t["losses"].items():
             learned = np.asarray(lr["learned_scale"])
@@ -50,7 +50,7 @@ def temperature_figure(results: dict, path: str | Path) -> Path:
             for s in range(traj.shape[0]):
                 ax.semilogy(traj[s], color=_LOSS_COLOURS[loss_name], alpha=0.8,
                             label=f"{loss_name} loss" if s == 0 else None)
-        for (ref_name, v), c in zip(t["references"].items(), ("tab:red", "tab:purple")):
+        for (ref_name, v), c in zip(t["references"].items(), ("tab:red", "tab:purple", "tab:brown")):
             ax.axhline(v, color=c, ls=":", label=ref_name)
         ax.set_xlabel("Adam step (training games)")
         ax.set_ylabel(f"{sym}")

@@ -294,10 +294,17 @@ def _scale_grid(mcfg: M.MemoryConfig, points: int) -> np.ndarray:
 
 
 def _reference_scales(mcfg: M.MemoryConfig) -> dict[str, float]:
+    """The fixed values the learned one is compared with: the option set's own d or t first, then
+    (dot) the paper's n^(1/3) and sqrt(n) where they differ from it."""
     n = mcfg.key_dim
     if mcfg.similarity == "cosine":
         return {"fixed t (default)": float(mcfg.temperature)}
-    return {"n^(1/3) (paper)": n ** (1 / 3), "sqrt(n)": n**0.5}
+    own = float(mcfg.initial_scale)
+    out = {"fixed d (this option set)": own}
+    for name, d in (("n^(1/3) (paper)", n ** (1 / 3)), ("sqrt(n)", n**0.5)):
+        if not math.isclose(d, own, rel_tol=1e-9):
+            out[name] = d
+    return out
 
 
 def _level_table(per_game: np.ndarray, levels) -> dict:

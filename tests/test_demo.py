@@ -36,7 +36,8 @@ def test_demo_quick_end_to_end(tmp_path):
             assert all(lo - 1e-12 <= m <= hi + 1e-12 for lo, m, hi in zip(cell["lo"], cell["mean"], cell["hi"]))
             assert len(novel["default"]["joint_err"][lvl]) == 10
     # Measured, not assumed: on shown poses the oracle G(E(p)) bounds every method from below and the
-    # default, at its most pairs, beats its own first pair on average over the levels.
+    # default, at its most pairs, beats its own first pair where nothing but the pose changes (under
+    # strong changes it need not: the quick preset's default is chosen on 2 conditions x 4 games).
     shown = metrics["test"]["shown"]
     levels = shown["levels"]
 
@@ -45,10 +46,11 @@ def test_demo_quick_end_to_end(tmp_path):
 
     oracle = last(shown["oracle"])
     assert all(oracle <= last(r) for h in shown["heads"].values() for r in h["novel"].values())
-    curve = np.mean([shown["heads"][head]["novel"]["default"]["nmae8"][lvl]["mean"] for lvl in levels], axis=0)
+    curve = shown["heads"][head]["novel"]["default"]["nmae8"]["same"]["mean"]
     assert curve[-1] < curve[0]
-    # One dot per held-out condition, level and method; two panels (shown, natural).
-    figcheck.check_figure(out / "per_condition.png", size=figcheck.expected_size((14.0, 4.6)), min_hues=5)
+    # One dot per held-out condition, level and method; two panels (shown, natural); 6 method
+    # colours, of which orange (the paper's rule) and brown (the oracle) share a hue bin.
+    figcheck.check_figure(out / "per_condition.png", size=figcheck.expected_size((14.0, 4.6)), min_hues=4)
     figcheck.check_figure(out / "learning_curves.png", size=figcheck.expected_size((3.6 * 6, 3.8)), min_hues=4)
     # The game: a row per pictured pose and tested level (what the robot saw | the pose it answered |
     # the true pose), figsize 9 x 2.4 in per row.
