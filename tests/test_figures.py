@@ -3,7 +3,6 @@ legends that hide no data, labels that do not lie on each other, colours that st
 colour-blind reader. Each figure is drawn from synthetic results and measured on its matplotlib
 objects (``tests.figcheck``'s layout checks), which are first shown to find what they look for."""
 
-import re
 from pathlib import Path
 
 import matplotlib
@@ -14,7 +13,6 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from matplotlib.colors import to_rgb  # noqa: E402
 
-from eval import figures as EF  # noqa: E402
 from eval import figures_gradients as FG  # noqa: E402
 from eval import protocol as P  # noqa: E402
 from eval.metrics import OPERATIONAL_NMAE  # noqa: E402
@@ -22,7 +20,6 @@ from tests import figcheck  # noqa: E402
 from train import dataset as D  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-DEMO_METHODS = ["paper", "default", "nearest", "sqrt_n", "cosine", "mlp", "mean", "oracle"]
 COUNTS = [1, 2, 5, 10, 20, 40]
 LEVELS = ["same", "mild", "strong"]
 OPERATIONAL_LABEL = f"operational {100 * OPERATIONAL_NMAE:g}%"
@@ -30,18 +27,6 @@ OPERATIONAL_LABEL = f"operational {100 * OPERATIONAL_NMAE:g}%"
 
 def _legend_texts(fig) -> list[str]:
     return [t.get_text() for lg in figcheck.legends(fig) for t in lg.get_texts()]
-
-
-def _curves(rng) -> dict:
-    """NMAE8 arrays (counts, levels, games) for the demo's methods; some lines end high at the most
-    pairs, where a legend in the corner of the last panel would lie over them."""
-    novel = {}
-    for i, name in enumerate(DEMO_METHODS):
-        base = np.linspace(0.02, 0.16, len(DEMO_METHODS))[i] * np.ones((len(COUNTS), len(LEVELS), 1))
-        if i % 2:
-            base = base * np.linspace(0.5, 1.2, len(COUNTS))[:, None, None]
-        novel[name] = {"nmae8": base + 0.01 * rng.standard_normal((len(COUNTS), len(LEVELS), 6))}
-    return {"novel": novel}
 
 
 # The checks themselves -------------------------------------------------------------------------
@@ -63,63 +48,63 @@ def test_layout_checks_find_a_hidden_line_overlapping_texts_and_power_tick_label
     plt.close(fig)
 
 
-# Learning curves ----------------------------------------------------------------------------
+# The benchmark's figures --------------------------------------------------------------------
 
-def test_learning_curves_name_methods_as_the_readme_count_pairs_plainly_and_hide_no_line(tmp_path, monkeypatch):
+BENCH_LEVELS = ["same", "mild", "strong", "stranger", "crowd"]
+
+
+def _summary(rng, conditions=4) -> dict:
+    """A benchmark summary (``eval.benchmark_run.summarise``'s layout) with made-up numbers: some
+    curves end high at the most pairs, where a legend in a panel's corner would lie over them."""
+    def method(base, counts=len(COUNTS), rising=False):
+        mean = base * (np.linspace(1.4, 0.6, counts) if not rising else np.linspace(0.6, 1.4, counts))
+        iv = {"mean": mean.tolist(), "lo": (mean * 0.9).tolist(), "hi": (mean * 1.1).tolist(),
+              "between_sd": (mean * 0.05).tolist()}
+        return {"nmae8": {lv: iv for lv in BENCH_LEVELS + ["retake"]},
+                "per_condition": {lv: (base * (1 + 0.2 * rng.standard_normal(conditions))).tolist() for lv in BENCH_LEVELS}}
+
+    def kind():
+        heads = {h: {"novel": {m: method(0.02 + 0.02 * i, rising=bool(i % 2)) for i, m in enumerate(
+            ["default", "paper", "nearest", "mean"])} | {"mlp": method(0.05, counts=1)},
+            "taught_retake": {m: method(0.03 + 0.01 * i, rising=True) for i, m in enumerate(["default", "nearest", "mean"])}}
+            for h in ("cls", "pool4_relative")}
+        return {"levels": BENCH_LEVELS, "conditions": conditions, "games": 4 * conditions, "heads": heads,
+                "oracle": method(0.01, counts=1)}
+
+    return {"shown": kind(), "natural": kind()}
+
+
+def test_benchmark_learning_curves_count_pairs_plainly_draw_the_cluster_band_and_hide_no_line(tmp_path, monkeypatch):
+    from eval import figures_benchmark as FB
+
     figs = figcheck.captured_figures(monkeypatch, write=False)
-    EF.learning_curves(_curves(np.random.default_rng(0)), COUNTS, LEVELS, tmp_path / "curve.png",
-                       methods=DEMO_METHODS)
+    s = _summary(np.random.default_rng(0))
+    FB.learning_curves(s, COUNTS, "pool4_relative", tmp_path / "curves.png")
     (fig,) = figs
-    assert _legend_texts(fig) == [EF.METHOD_LABELS[m] for m in DEMO_METHODS] + [OPERATIONAL_LABEL]
-    for ax in fig.axes:
+    names = ["default", "paper", "nearest", "mean"]
+    assert _legend_texts(fig) == [FB._label(n, "pool4_relative") for n in names]  # the MLP (1 count) has no curve
+    for ax in fig.axes[:len(BENCH_LEVELS) + 1]:
         assert figcheck.tick_labels(ax) == [str(c) for c in COUNTS], ax.get_title()
-        assert figcheck.tick_labels(ax, minor=True) == []
-    assert figcheck.hidden_by_legends(fig) == []
-    assert figcheck.overlapping_texts(fig) == []
+    # the band of the default in the first panel is its interval's lo..hi
+    band = fig.axes[0].collections[0].get_paths()[0].vertices
+    iv = s["shown"]["heads"]["pool4_relative"]["novel"]["default"]["nmae8"]["same"]
+    np.testing.assert_allclose([band[:, 1].min(), band[:, 1].max()], [100 * min(iv["lo"]), 100 * max(iv["hi"])],
+                               rtol=0, atol=1e-12)
+    assert [ax.get_title() for ax in fig.axes[:6]] == BENCH_LEVELS + ["taught poses, another take"]
+    assert figcheck.hidden_by_legends(fig) == [] and figcheck.overlapping_texts(fig) == []
 
 
-def test_learning_curves_take_display_names_over_the_defaults(tmp_path, monkeypatch):
-    figs = figcheck.captured_figures(monkeypatch, write=False)
-    results = _curves(np.random.default_rng(1))
-    results["novel"]["a_new_rule"] = results["novel"].pop("mlp")
-    EF.learning_curves(results, COUNTS, LEVELS, tmp_path / "curve.png", metric="nmae8",
-                       methods=["default", "a_new_rule"], labels={"default": "default (cosine, t = 0.01)"})
-    assert _legend_texts(figs[0]) == ["default (cosine, t = 0.01)", "a_new_rule", OPERATIONAL_LABEL]
-
-
-def test_learning_curves_band_is_the_cluster_bootstrap_interval_and_the_axis_says_nmae8(tmp_path, monkeypatch):
-    from eval.stats import cluster_bootstrap
+def test_benchmark_per_condition_shows_every_condition_and_hides_nothing(tmp_path, monkeypatch):
+    from eval import figures_benchmark as FB
 
     figs = figcheck.captured_figures(monkeypatch, write=False)
-    results = _curves(np.random.default_rng(5))
-    clusters = np.array([0, 0, 0, 1, 1, 1])
-    EF.learning_curves(results, COUNTS, LEVELS, tmp_path / "curve.png", methods=["paper"], clusters=clusters)
-    EF.learning_curves(results, COUNTS, LEVELS, tmp_path / "one.png", methods=["paper"], clusters=np.zeros(6, int))
-    fig, single = figs
-    ax = fig.axes[1]
-    assert fig.axes[0].get_ylabel() == "NMAE8 (8 moving joints) [%]"
-    ci = cluster_bootstrap(results["novel"]["paper"]["nmae8"][:, 1], clusters)
-    (band,) = ax.collections
-    xy = band.get_paths()[0].vertices
-    for c, lo, hi in zip(COUNTS, ci.lo, ci.hi):
-        ys = xy[np.isclose(xy[:, 0], c), 1]
-        # float64 percentages of values about 0.1: a few roundings
-        np.testing.assert_allclose([ys.min(), ys.max()], [100 * lo, 100 * hi], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(ax.lines[0].get_ydata(), 100 * ci.mean, rtol=0, atol=1e-12)
-    assert len(single.axes[1].collections) == 0  # one condition: no band
-
-
-def test_method_labels_are_the_names_of_the_readme_results_table():
-    readme = (ROOT / "README.md").read_text()
-    header = readme.index("| method | NMAE same |")
-    table = readme[header:].split("\n\n")[0].splitlines()[2:]  # the rows under the header
-    names = [re.sub(r"\*\*", "", row.split("|")[1].strip()) for row in table]
-    assert len(names) == len(EF.METHOD_LABELS), names
-    for key, label in EF.METHOD_LABELS.items():
-        if key == "default":  # which rule is the default is chosen at run time, on training games
-            assert label.startswith("default") and any(n.startswith("default") for n in names)
-        else:
-            assert label in names, (key, label, names)
+    FB.per_condition(_summary(np.random.default_rng(1), conditions=5), "pool4_relative", tmp_path / "pc.png")
+    (fig,) = figs
+    ax = fig.axes[0]
+    dots = [c for c in ax.collections if len(c.get_offsets()) == 5]  # one dot per held-out condition
+    assert len(dots) == len(BENCH_LEVELS) * (len(FB.ROWS) + 1)  # every method and the oracle, every level
+    assert len({tuple(np.round(to_rgb(c.get_facecolor()[0]), 3)) for c in dots}) == len(FB.ROWS) + 1
+    assert figcheck.hidden_by_legends(fig) == [] and figcheck.overlapping_texts(fig) == []
 
 
 # Figure 2: reachable coordinates ----------------------------------------------------------
