@@ -3,7 +3,7 @@
 ``run_info(*settings)`` is the block every driver writes into its metrics JSON under ``"run"``;
 ``stamp(path, *settings)`` adds settings sections to the block of a JSON file already written (a
 command whose settings are not the driver's: ``oneshot trials`` runs the demo's driver).
-Settings are recorded by their class name, ``{"DemoConfig": {...}}``, so that ``--config FILE``
+Settings are recorded by their class name, ``{"DemoSpec": {...}}``, so that ``--config FILE``
 finds the section of the dataclass it fills (``scripts.settings.load_settings``).
 
 Nothing here fails a run: a missing package is ``None``, code outside a git checkout (or no ``git``

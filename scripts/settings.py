@@ -1,6 +1,6 @@
 """Command-line options generated from a run's settings dataclass, so a default is typed only once.
 
-A run's settings are one frozen dataclass (``DemoConfig``, ``TrainConfig``, ...). Its field
+A run's settings are one frozen dataclass (``DemoSpec``, ``TrainConfig``, ...). Its field
 defaults are the ``full`` preset; a ``quick()`` classmethod (``small()`` where a field is named
 ``quick``), where there is one, is the ``quick`` preset (``--quick``). For every field, ``add_fields`` adds one option:
 
