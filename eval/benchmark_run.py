@@ -48,8 +48,9 @@ def _models(spec: B.BenchmarkSpec, progress: bool, log):
     data = DatasetConfig.quick() if spec.dataset_quick else DatasetConfig()
     path, built = ensure_dataset(progress, data.step_mm, data.samples)
     log(f"dataset: {'built' if built else 'reused'} {path}")
-    generator, built = ensure_generator(path, progress, log=lambda s: None)
-    log(f"generator: {'trained' if built else 'reused'} {generator.folder}")
+    said = []
+    generator, built = ensure_generator(path, progress, log=said.append)
+    log(said[0] if said and not built else f"generator: {'trained' if built else 'reused'} {generator.folder}")
     tcfg = TrainConfig()
     _, held_out = split_dataset(load_pose_dataset(path), tcfg.test_fraction, tcfg.seed)
     extractor = load_extractor()
