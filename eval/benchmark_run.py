@@ -23,7 +23,7 @@ from eval import benchmark as B
 from eval import trials
 from eval.metrics import OPERATIONAL_NMAE
 from eval.selection import select_default, validate_mlp
-from eval.stats import cluster_bootstrap
+from eval.stats import summarise as summarise_result
 from oneshot import io
 from oneshot.compilation import CompileCounter
 from oneshot.provenance import run_info
@@ -116,19 +116,12 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
     return out
 
 
-def _interval(values: np.ndarray, clusters: np.ndarray, seed: int) -> dict:
-    r = cluster_bootstrap(values, clusters, seed=seed)
-    return {"mean": np.asarray(r.mean).tolist(), "lo": np.asarray(r.lo).tolist(),
-            "hi": np.asarray(r.hi).tolist(), "between_sd": np.asarray(r.between_sd).tolist()}
-
-
 def summarise_method(r: dict, clusters: np.ndarray, levels: tuple, tested: tuple, seed: int) -> dict:
     """{metric: {level: {mean, lo, hi, between_sd} lists over counts}, "joint_err": {level: (10,)
     at the largest count}, "per_condition": {level: cluster means at the largest count}}."""
-    out = {}
-    for metric in SCALAR_METRICS:
-        v = np.asarray(r[metric])
-        out[metric] = {lv: _interval(v[:, levels.index(lv)], clusters, seed) for lv in tested}
+    idx = [levels.index(lv) for lv in tested]
+    out = summarise_result({m: np.asarray(r[m])[:, idx] for m in SCALAR_METRICS}, clusters, tested,
+                           range(np.shape(r["nmae8"])[0]), seed=seed)
     if "joint_err" in r:
         j = np.asarray(r["joint_err"])  # (C, L, J, G)
         out["joint_err"] = {lv: j[-1, levels.index(lv)].mean(-1).tolist() for lv in tested}
