@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval.game import HEADS, _render_and_extract, prior_latents, world_code_digest
+from eval.views import CROP_HEADS, describe, split_views
 from eval.pools import FeaturePool, Games, Section
 from oneshot import io
 from oneshot.errors import InputError
@@ -46,6 +47,11 @@ condition draws), so results of two versions are never compared as if they were 
 
 RETAKE = "retake"
 """A pool level that is not a change of condition: the base condition, the examiner's next take."""
+
+POOL_HEADS = {**HEADS, **CROP_HEADS}
+"""The heads of a benchmark pool: of the whole eye image (``eval.game.HEADS``) and of the examiner's
+crop (``eval.views.CROP_HEADS``). Each view is cached apart, so adding a head of one view keeps the
+other's features."""
 
 ROLE_SEEDS = {"selection": 1000, "validation": 2000, "test": 3000}
 """Base-condition draws are seeded by role (and the spec's seed), so the three sets never share one."""
@@ -222,8 +228,8 @@ def pool_poses(spec: BenchmarkSpec, role: str, generator, natural: np.ndarray) -
 
 
 def build_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natural: np.ndarray,
-               progress: bool = True, keep_images: int = 0) -> tuple[dict, np.ndarray, dict]:
-    """Render and extract the pools (one per head in :data:`HEADS`) of one role.
+               progress: bool = True, keep_images: int = 0, heads: dict = HEADS) -> tuple[dict, np.ndarray, dict]:
+    """Render and extract the pools (one per head in ``heads``) of one role.
 
     Returns:
       ({head: FeaturePool}, kept images (L, keep, H, W, 3) BGR of the first shown test poses under
@@ -234,7 +240,7 @@ def build_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natu
     plan, levels = pool_plan(spec, role), pool_levels(spec)
     latents, poses = pool_poses(spec, role, generator, natural)
     bases = base_conditions(spec, role)
-    feats = {h: None for h in HEADS}
+    feats = {h: None for h in heads}
     kept = np.zeros((len(levels), keep_images, world.config.height, world.config.width, 3), np.uint8)
     seconds = {"render_s": 0.0, "features_s": 0.0}
     total = len(bases) * sum((s.stop - s.start) * len(s.levels) for s in plan)
@@ -247,7 +253,7 @@ def build_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natu
                     li = levels.index(lv)
                     keep = kept[li] if (b == 0 and sec.name == "shown") else kept[li, :0]
                     out = _render_and_extract(world, extractor, poses[sec.start:sec.stop], conds[lv], li,
-                                              HEADS, f"{role} condition {b}, level {lv}, {sec.name} poses",
+                                              heads, f"{role} condition {b}, level {lv}, {sec.name} poses",
                                               keep, seconds, bar)
                     for h, x in out.items():
                         if feats[h] is None:
@@ -258,13 +264,14 @@ def build_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natu
     return pools, kept, seconds
 
 
-def _cache_path(spec: BenchmarkSpec, role: str, extractor, generator, world, natural: np.ndarray) -> Path:
+def _cache_path(spec: BenchmarkSpec, role: str, extractor, generator, world, natural: np.ndarray,
+                heads: dict = HEADS) -> Path:
     """Named by what fixes the pool's content only (not the games, counts or name of the spec)."""
     what = {"version": VERSION, "seed": spec.seed, "conditions": getattr(spec, f"{role}_conditions"),
             "levels": list(pool_levels(spec)), "plan": [dataclasses.astuple(s) for s in pool_plan(spec, role)]}
     text = json.dumps({"pool": what, "role": role, "extractor": extractor.identity,
                        "generator": generator.folder.name, "world": repr(world.config),
-                       "world_code": world_code_digest(), "heads": repr(HEADS),
+                       "world_code": world_code_digest(), "heads": describe(heads),
                        "natural": hashlib.sha256(np.ascontiguousarray(natural).tobytes()).hexdigest()
                        if role == "test" else None},  # only a test pool holds natural poses
                       sort_keys=True)
@@ -272,28 +279,43 @@ def _cache_path(spec: BenchmarkSpec, role: str, extractor, generator, world, nat
 
 
 def load_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natural: np.ndarray,
-              progress: bool = True, keep_images: int = 0, log=print) -> tuple[dict, np.ndarray, dict]:
-    """:func:`build_pool`, cached by content: a cached pool is reused; a corrupt one is said and
-    rebuilt, never trusted. The third item gains "cached"."""
-    path = _cache_path(spec, role, extractor, generator, world, natural)
+              progress: bool = True, keep_images: int = 0, log=print,
+              heads: dict = POOL_HEADS) -> tuple[dict, np.ndarray, dict]:
+    """:func:`build_pool`, cached by content, each view's heads in a file of their own: a cached
+    pool is reused; a corrupt one is said and rebuilt, never trusted. The third item gains
+    "cached" (every view was cached)."""
+    pools, kept, seconds, cached = {}, None, {"render_s": 0.0, "features_s": 0.0}, True
+    for view, vheads in split_views(heads).items():
+        p, k, s = _load_view(spec, role, world, extractor, generator, natural, progress,
+                             keep_images if kept is None else 0, log, vheads)
+        pools.update(p)
+        kept = k if kept is None else kept
+        cached = cached and s.pop("cached")
+        seconds = {n: seconds[n] + s[n] for n in seconds}
+    return {h: pools[h] for h in heads}, kept, {**seconds, "cached": cached}
+
+
+def _load_view(spec, role, world, extractor, generator, natural, progress, keep_images, log, heads):
+    path = _cache_path(spec, role, extractor, generator, world, natural, heads)
     with build_lock(path):
         if path.exists():
             try:
-                return (*_read_pool(path, spec, role), {"render_s": 0.0, "features_s": 0.0, "cached": True})
+                return (*_read_pool(path, spec, role, heads), {"render_s": 0.0, "features_s": 0.0, "cached": True})
             except Exception as e:  # noqa: BLE001 - any unreadable cache is rebuilt
                 log(f"benchmark pool cache {path} is unreadable ({type(e).__name__}: {e}); rebuilding it")
                 path.unlink(missing_ok=True)
-        pools, kept, seconds = build_pool(spec, role, world, extractor, generator, natural, progress, keep_images)
+        pools, kept, seconds = build_pool(spec, role, world, extractor, generator, natural, progress, keep_images,
+                                          heads=heads)
         first = next(iter(pools.values()))
         io.write_npz(path, latents=first.latents, poses=first.poses, images=kept,
                      **{f"features_{h}": p.features for h, p in pools.items()})
     return pools, kept, {**seconds, "cached": False}
 
 
-def _read_pool(path: Path, spec: BenchmarkSpec, role: str) -> tuple[dict, np.ndarray]:
+def _read_pool(path: Path, spec: BenchmarkSpec, role: str, heads: dict = HEADS) -> tuple[dict, np.ndarray]:
     plan, levels = tuple(pool_plan(spec, role)), pool_levels(spec)
     with np.load(path, allow_pickle=False) as f:
-        pools = {h: FeaturePool(f[f"features_{h}"], f["latents"], f["poses"], levels, plan, role) for h in HEADS}
+        pools = {h: FeaturePool(f[f"features_{h}"], f["latents"], f["poses"], levels, plan, role) for h in heads}
         return pools, f["images"]
 
 

@@ -137,15 +137,16 @@ def pool_conditions(spec: PoolSpec) -> list[list]:
 
 
 def build_pools(spec: PoolSpec, world, extractor, generator: VAEGenerator,
-                heads: dict[str, tuple[int, bool]], progress: bool = True, keep_images: int = 0):
-    """Render and extract one pool per feature head from a single pass of the ViT.
+                heads: dict, progress: bool = True, keep_images: int = 0):
+    """Render and extract one pool per feature head, from one pass of the ViT per view.
 
     Args:
       spec: pool settings.
       world: a ``robots.scene.World`` (renders what the robot's eye sees of the examiner).
       extractor: a ``oneshot.extractor.Extractor``.
       generator: G (the robot shows G(v)).
-      heads: name -> (pool grid, relative) of ``Extractor.heads`` (0 = the CLS token).
+      heads: name -> (pool grid, relative) of ``Extractor.heads`` (0 = the CLS token), or an
+        ``eval.views.CropHead`` (a head on the examiner's crop).
       keep_images: keep the images of the first ``keep_images`` poses (for pictures of the game).
 
     Returns:
@@ -188,8 +189,11 @@ def _render_and_extract(world, extractor, poses, condition, take: int, heads: di
     first ``len(kept)`` images are copied into ``kept``."""
     import time
 
+    from eval import views
+
     chunks = {name: [] for name in heads}
-    empty = world.empty([condition])[0].astype(np.int16)
+    background = world.empty([condition])[0]
+    empty = background.astype(np.int16)
     for s in range(0, len(poses), _RENDER_BATCH):
         p = poses[s:s + _RENDER_BATCH]
         t0 = time.perf_counter()
@@ -197,10 +201,10 @@ def _render_and_extract(world, extractor, poses, condition, take: int, heads: di
         seconds["render_s"] += time.perf_counter() - t0
         _check_in_view(images, empty, f"{where}, poses {s}..{s + len(p) - 1}")
         t0 = time.perf_counter()
-        out = extractor.heads(list(images), list(heads.values()))
+        out = views.features(extractor, images, background, heads, f"{where}, pose")
         seconds["features_s"] += time.perf_counter() - t0
-        for name, hspec in heads.items():
-            chunks[name].append(np.asarray(out[hspec], np.float32))
+        for name in heads:
+            chunks[name].append(out[name])
         if s < len(kept):
             n = min(len(kept) - s, len(p))
             kept[s:s + n] = images[:n]
@@ -235,31 +239,53 @@ def world_code_digest() -> str:
 
 
 def pool_cache_key(spec: PoolSpec, extractor_identity: str, generator_folder: Path,
-                   world_config) -> str:
-    text = json.dumps({"spec": dataclasses.asdict(spec), "extractor": extractor_identity,
-                       "generator": generator_folder.name, "world": repr(world_config),
-                       "world_code": world_code_digest()}, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+                   world_config, heads: dict | None = None) -> str:
+    """Names a pool by what fixes its content; ``heads`` enters only when it is not :data:`HEADS`
+    (so that the whole image's pools keep their names as crop heads are added beside them)."""
+    what = {"spec": dataclasses.asdict(spec), "extractor": extractor_identity,
+            "generator": generator_folder.name, "world": repr(world_config), "world_code": world_code_digest()}
+    if heads is not None and heads != HEADS:
+        from eval.views import describe
+
+        what["heads"] = describe(heads)
+    return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def load_pools(spec: PoolSpec, world, extractor, generator: VAEGenerator, progress: bool = True, keep: int = 0):
-    """The pools of ``spec`` (every pose at every level) for every head in ``HEADS``, from the cache
-    or built (then cached): ({head: FeaturePool}, kept images, {"render_s", "features_s", "cached"}).
+def load_pools(spec: PoolSpec, world, extractor, generator: VAEGenerator, progress: bool = True, keep: int = 0,
+               heads: dict | None = None):
+    """The pools of ``spec`` (every pose at every level) for every head in ``heads`` (default: those
+    of :data:`HEADS` and the crop heads of ``eval.views``), each view from its own cache file or
+    built (then cached): ({head: FeaturePool}, kept images, {"render_s", "features_s", "cached"}).
     A corrupt cache file is said and rebuilt, never trusted. (The benchmark's pools, which render
     each pose only where it is used, are ``eval.benchmark.load_pool``.)"""
-    key = pool_cache_key(spec, extractor.identity, generator.folder, world.config)
+    from eval.views import CROP_HEADS, split_views
+
+    heads = {**HEADS, **CROP_HEADS} if heads is None else heads
+    pools, images, seconds, cached = {}, None, {"render_s": 0.0, "features_s": 0.0}, True
+    for vheads in split_views(heads).values():
+        p, im, s = _load_view_pools(spec, world, extractor, generator, progress, keep if images is None else 0,
+                                    vheads)
+        pools.update(p)
+        images = im if images is None else images
+        cached = cached and s.pop("cached")
+        seconds = {n: seconds[n] + s[n] for n in seconds}
+    return {h: pools[h] for h in heads}, images, {**seconds, "cached": cached}
+
+
+def _load_view_pools(spec: PoolSpec, world, extractor, generator, progress: bool, keep: int, heads: dict):
+    key = pool_cache_key(spec, extractor.identity, generator.folder, world.config, heads)
     path = cache_dir("pools") / f"pool-{key}.npz"
     with build_lock(path):
         if path.exists():
             try:
                 with np.load(path, allow_pickle=False) as f:
                     pools = {name: FeaturePool(f[f"features_{name}"], f["latents"], f["poses"], spec.levels)
-                             for name in HEADS}
+                             for name in heads}
                     return pools, f["images"], {"render_s": 0.0, "features_s": 0.0, "cached": True}
             except Exception as e:  # noqa: BLE001 - any unreadable cache is rebuilt
                 print(f"feature pool cache {path} is unreadable ({type(e).__name__}); rebuilding it")
                 path.unlink(missing_ok=True)
-        pools, images, _, seconds = build_pools(spec, world, extractor, generator, HEADS, progress, keep)
+        pools, images, _, seconds = build_pools(spec, world, extractor, generator, heads, progress, keep)
         first = next(iter(pools.values()))
         io.write_npz(path, latents=first.latents, poses=first.poses, images=images,
                      **{f"features_{n}": p.features for n, p in pools.items()})

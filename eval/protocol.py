@@ -55,7 +55,10 @@ class ProtocolConfig:
 
 
 def protocol_features(cfg: ProtocolConfig, world, extractor, generator, head=0):
-    """(poses, images, n) features, the (poses, 10) poses, (poses, images) images of the protocol."""
+    """(poses, images, n) features, the (poses, 10) poses, (poses, images) images of the protocol;
+    ``head`` is a head of the whole image or an ``eval.views.CropHead``."""
+    from eval import views
+
     from robots.examiner.conditions import perturb, sample_conditions
 
     from eval.game import prior_latents
@@ -69,7 +72,7 @@ def protocol_features(cfg: ProtocolConfig, world, extractor, generator, head=0):
     for i, c in enumerate(conds):
         img = world.render(poses, c, takes=np.full(cfg.poses, i))
         images.append(img)
-        feats.append(np.asarray(extractor.heads(list(img), [head])[head], np.float32))
+        feats.append(views.features(extractor, img, world.empty([c])[0], {"h": head}, "protocol image")["h"])
     return np.stack(feats, 1), latents, poses, np.stack(images, 1)
 
 
@@ -143,7 +146,8 @@ def figure(results: dict[str, dict], path: str | Path, threshold: float = OPERAT
 def run(out_dir: str | Path = "runs/protocol", cfg: ProtocolConfig = ProtocolConfig(),
         progress: bool = True, log=print) -> dict:
     """The protocol on the embedded defaults: the paper's rule and the demo's default option set."""
-    from eval.game import HEADS, ensure_dataset, ensure_generator
+    from eval.benchmark import POOL_HEADS
+    from eval.game import ensure_dataset, ensure_generator
     from eval.selection import project_default
     from oneshot.extractor import load_extractor
     from robots.scene import World, WorldConfig
@@ -154,8 +158,8 @@ def run(out_dir: str | Path = "runs/protocol", cfg: ProtocolConfig = ProtocolCon
     extractor = load_extractor()
     results = {}
     with World(WorldConfig()) as world:
-        feats = {head: protocol_features(cfg, world, extractor, generator, spec) for head, spec in HEADS.items()}
         head, default = project_default(world, extractor, generator, progress=progress)
+        feats = {h: protocol_features(cfg, world, extractor, generator, POOL_HEADS[h]) for h in dict.fromkeys(("cls", head))}
     f, latents, poses, _ = feats["cls"]
     results["paper: CLS, dot, d = n^(1/3)"] = run_protocol(
         f, latents, poses, trials.memory_method(trials.paper_config()), generator, cfg.threshold)

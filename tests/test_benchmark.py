@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from eval import benchmark as B
+from eval.views import split_views
 from eval import selection as S
 from eval import trials
 from eval.benchmark_run import summarise, held_out_results
@@ -195,9 +196,9 @@ def test_a_corrupt_cached_pool_is_said_and_rebuilt(tmp_path, monkeypatch):
     extractor, generator = SimpleNamespace(identity="fake-F"), SimpleNamespace(folder=Path("vae-fake"))
     built = []
 
-    def fake_build(spec, role, *a, **k):
+    def fake_build(spec, role, *a, heads=B.HEADS, **k):
         built.append(role)
-        return {h: synthetic_pool(spec, role, seed=i) for i, h in enumerate(B.HEADS)}, np.zeros((6, 0, 2, 2, 3), np.uint8), \
+        return {h: synthetic_pool(spec, role, seed=i) for i, h in enumerate(heads)}, np.zeros((6, 0, 2, 2, 3), np.uint8), \
             {"render_s": 0.0, "features_s": 0.0}
 
     monkeypatch.setattr(B, "build_pool", fake_build)
@@ -207,9 +208,10 @@ def test_a_corrupt_cached_pool_is_said_and_rebuilt(tmp_path, monkeypatch):
     path.write_bytes(b"not an npz")
     said = []
     pools, _, info = B.load_pool(SPEC, "test", world, extractor, generator, natural, False, log=said.append)
-    assert built == ["test"] and not info["cached"] and "unreadable" in said[0] and str(path) in said[0]
+    views = len(split_views(B.POOL_HEADS))  # each view's heads are built and cached apart
+    assert built == ["test"] * views and not info["cached"] and "unreadable" in said[0] and str(path) in said[0]
     again, _, info = B.load_pool(SPEC, "test", world, extractor, generator, natural, False, log=said.append)
-    assert built == ["test"] and info["cached"] and again["cls"].sections == pools["cls"].sections
+    assert built == ["test"] * views and info["cached"] and set(again) == set(B.POOL_HEADS) and again["cls"].sections == pools["cls"].sections
     np.testing.assert_array_equal(again["cls"].features, pools["cls"].features)
     # a spec that changes only the games (not what a pool holds) reuses the same pool
     assert B._cache_path(dataclasses.replace(SPEC, counts=(1, 2), games_per_condition=3), "test", extractor,

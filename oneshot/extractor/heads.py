@@ -71,3 +71,46 @@ def head(output: np.ndarray, pool: int, relative: bool = False) -> np.ndarray:
     if relative:
         pooled = pooled - tokens.mean(axis=1, keepdims=True)
     return pooled.reshape(output.shape[0], -1)
+
+
+def patch_weights(masks: np.ndarray, side: int) -> np.ndarray:
+    """Each patch's share of a mask: (B, S, S) masks in [0, 1] at the model's input size onto the
+    side x side patch grid, by area averaging. Returns (B, side*side) float32, row-major."""
+    import cv2
+
+    masks = np.asarray(masks, np.float32)
+    if masks.ndim != 3 or masks.shape[1] != masks.shape[2]:
+        raise InputError(f"masks: expected (B, S, S) at the model's input size, got shape {masks.shape}")
+    return np.stack([cv2.resize(m, (side, side), interpolation=cv2.INTER_AREA).ravel() for m in masks])
+
+
+def masked_head(output: np.ndarray, weights: np.ndarray, pool: int, relative: bool = False) -> np.ndarray:
+    """Patch tokens pooled onto a g x g grid over a mask only: cell c is sum_p P[c,p] w_p t_p /
+    sum_p P[c,p] w_p (P of :func:`pool_matrix`, w the patches' mask shares), 0 where the cell holds
+    none of the mask; with ``relative`` each occupied cell minus the mask's mean token.
+
+    Args:
+      output: (B, 1 + side*side, n) tokens (CLS first).
+      weights: (B, side*side) patch weights in [0, 1] (:func:`patch_weights`).
+      pool: g >= 1.
+      relative: subtract the mask-weighted mean patch token from every occupied cell.
+
+    Returns:
+      (B, g*g*n) float32, cell-major.
+    """
+    if output.ndim != 3:
+        raise InputError(f"model output of shape {output.shape}: a masked head needs (batch, tokens, n)")
+    side = math.isqrt(output.shape[1] - 1)
+    if side * side != output.shape[1] - 1 or np.shape(weights) != (output.shape[0], side * side):
+        raise InputError(f"masked head: weights of shape {np.shape(weights)}; expected ({output.shape[0]}, "
+                         f"{side * side}) for {output.shape[1]} tokens")
+    tokens = output[:, 1:].astype(np.float64)
+    w = np.asarray(weights, np.float64)
+    p = pool_matrix(side, pool).astype(np.float64)
+    mass = np.einsum("cp,bp->bc", p, w)
+    pooled = np.einsum("cp,bp,bpn->bcn", p, w, tokens) / np.maximum(mass, 1e-12)[..., None]
+    if relative:
+        mean = np.einsum("bp,bpn->bn", w, tokens) / np.maximum(w.sum(-1), 1e-12)[:, None]
+        pooled = pooled - mean[:, None]
+    pooled = np.where(mass[..., None] > 1e-6, pooled, 0.0)
+    return pooled.reshape(output.shape[0], -1).astype(np.float32)

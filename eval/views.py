@@ -1,0 +1,101 @@
+"""What F looks at: the whole eye image (the paper's view), or the examiner's crop found against the
+picture of the empty room (``oneshot.person``), and the feature heads on each.
+
+A head of the whole image is a pool grid g (0 = the CLS token) or (g, relative), as
+``Extractor.heads`` takes it. A head of the crop is a :class:`CropHead`: the same heads on F's
+tokens of the crop, or (``masked``) the patch tokens pooled over the examiner's mask only, on a grid
+fixed to the crop (``oneshot.extractor.heads.masked_head``). Every head of a view comes from one
+run of F on that view; the two views cost one run each.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from oneshot.extractor.heads import head, masked_head, patch_weights
+from oneshot.person import CropConfig, person_crops
+
+
+@dataclasses.dataclass(frozen=True)
+class CropHead:
+    """A head on F's tokens of the examiner's crop: pool grid g (0 = CLS), ``relative`` (minus the
+    mean patch token, over the mask when ``masked``), ``masked`` (pooled over the mask only)."""
+
+    pool: int
+    relative: bool = False
+    masked: bool = False
+
+
+CROP = CropConfig()
+"""The crop of every crop head: the examiner (the largest figure that differs from the empty room),
+its bounding box grown by 8% and made square, background and bystanders blanked to the ImageNet
+mean colour. Kept after a probe on validation conditions (README, "Invariant keys"): the torso
+anchor, the parting of touching people and grey levels were measured there and dropped."""
+
+CROP_HEADS = {"crop_pool4_relative": CropHead(4, True)}
+"""Heads of the crop view. The same probe measured the crop's CLS token, a 2x2 and an 8x8 grid and
+pooling over the mask only: none did better than the 4x4 relative grid, and 8x8 costs 4x the key
+size."""
+
+
+def is_crop(spec) -> bool:
+    return isinstance(spec, CropHead)
+
+
+def split_views(heads: dict) -> dict[str, dict]:
+    """{"full": heads of the whole image, "crop": crop heads} (views without heads left out)."""
+    out = {"full": {n: s for n, s in heads.items() if not is_crop(s)},
+           "crop": {n: s for n, s in heads.items() if is_crop(s)}}
+    return {v: h for v, h in out.items() if h}
+
+
+def crop_features(extractor, images, empty: np.ndarray, heads: dict, crop: CropConfig = CROP,
+                  where: str = "image") -> dict[str, np.ndarray]:
+    """{name: (N, n) float32} of crop heads, from one run of F on the examiner's crops.
+
+    Args:
+      extractor: F (``oneshot.extractor.Extractor``).
+      images: (N, H, W, 3) uint8 BGR eye images.
+      empty: (H, W, 3) uint8, the same view with nobody in it.
+      heads: {name: CropHead}.
+      crop: how the examiner is found and cropped.
+      where: names the images in errors.
+
+    Raises:
+      InputError: nobody in view in some image, or a background of another size.
+    """
+    crops = person_crops(images, empty, crop, where)
+    tokens = extractor.tokens(np.stack([c.image for c in crops]))
+    weights = None
+    out = {}
+    for name, spec in heads.items():
+        if spec.masked:
+            if weights is None:
+                side = math.isqrt(tokens.shape[1] - 1)
+                weights = patch_weights(np.stack([c.mask for c in crops]), side)
+            out[name] = masked_head(tokens, weights, spec.pool, spec.relative)
+        else:
+            out[name] = head(tokens, spec.pool, spec.relative)
+    return out
+
+
+def features(extractor, images, empty: np.ndarray, heads: dict, where: str = "image") -> dict[str, np.ndarray]:
+    """{name: (N, n) float32} of any heads: the whole-image ones from one run of F on the images,
+    the crop ones from one run on the crops."""
+    views = split_views(heads)
+    out = {}
+    if "full" in views:
+        got = extractor.heads(list(images), list(views["full"].values()))
+        out.update({n: np.asarray(got[s], np.float32) for n, s in views["full"].items()})
+    if "crop" in views:
+        out.update(crop_features(extractor, images, empty, views["crop"], CROP, where))
+    return {n: out[n] for n in heads}
+
+
+def describe(heads: dict) -> str:
+    """Stable text naming heads and, where any is a crop head, the crop (for cache keys)."""
+    text = repr(heads)
+    return text + (" " + CROP.describe() if any(is_crop(s) for s in heads.values()) else "")

@@ -1,0 +1,248 @@
+"""Look at the room first: the person's mask from the difference with the empty scene, and a tight,
+square, scale-normalised crop of them for F.
+
+At the start of a session the robot takes a picture of the room with nobody in it (the
+*background*). In every later image, the pixels that differ from it by more than a threshold are
+the people in view. A closing joins one figure's parts (a thin forearm, the gap at a bent elbow)
+and the connected figures are found; the **largest** figure is the examiner (the one who stands
+in front of the robot to copy it; a bystander beside or behind is smaller in the image). Its
+bounding box, grown by a margin on every side and made square about its centre, is resampled to
+F's input size, so that F sees the person at one scale wherever they stand and however far away.
+With ``blank`` the pixels outside the examiner's mask are set to the ImageNet mean colour, which
+F's normalisation maps to zero: the room, and any bystander standing apart, leave the crop.
+
+Options measured and not taken by default (README, "Invariant keys"): parting touching people
+(``split``), a square fixed to the torso instead of the box (``anchor="torso"``), grey levels
+(``gray``).
+
+Everything here is robot-agnostic: images in, images and masks out (OpenCV does the morphology,
+the labelling and the resampling). The cost is bounded by the input image and the crop's size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+from oneshot.errors import InputError
+
+IMAGENET_MEAN_BGR = (104, 116, 124)
+"""The ImageNet mean colour (0.485, 0.456, 0.406) x 255 as BGR uint8: zero after F's normalisation."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CropConfig:
+    """How the person is found and cropped.
+
+    Attributes:
+      threshold: a pixel is changed when some channel differs from the background by more than this
+        (0..255).
+      close: side [px] of the closing that joins one figure's parts before the figures are labelled.
+      margin: the box grows by this fraction of its longer side on every side.
+      size: the crop's side [px] (F's input size).
+      blank: set the pixels outside the examiner's mask to ``fill``.
+      fill: BGR colour of blanked and out-of-image pixels.
+      min_fraction: an image whose examiner covers less than this fraction of its pixels has
+        nobody in view (ACQUIRE refuses it).
+      split: the depth, as a fraction of the figure's greatest, that parts two touching people
+        (:func:`split_figure`); 0 keeps touching people as one figure.
+      gray: give F the crop in grey levels (the same grey in every channel), dropping the colours
+        of clothes, skin and hair.
+      anchor: "torso" (:func:`torso_box`: the crop is fixed to the body, its side ``torso_sides``
+        torso widths, whatever the arms do and also when the legs leave the frame) or "box" (the
+        figure's bounding box grown by ``margin``, :func:`square_box`).
+      torso_sides: the side of a torso-anchored crop in torso widths.
+    """
+
+    threshold: int = 24
+    close: int = 7
+    margin: float = 0.08
+    size: int = 224
+    blank: bool = True
+    fill: tuple[int, int, int] = IMAGENET_MEAN_BGR
+    min_fraction: float = 0.01
+    split: float = 0.0
+    gray: bool = False
+    anchor: str = "box"
+    torso_sides: float = 5.0
+
+    def __post_init__(self):
+        if not 0 <= self.threshold < 255:
+            raise InputError(f"crop threshold {self.threshold}: expected an integer in 0..254")
+        if self.close < 1 or self.size < 16 or not 0.0 <= self.margin <= 1.0:
+            raise InputError(f"crop settings close={self.close}, size={self.size}, margin={self.margin}: "
+                             "expected close >= 1, size >= 16 and margin in 0..1")
+        if self.anchor not in ("torso", "box") or not 1.0 <= self.torso_sides <= 20.0:
+            raise InputError(f"crop anchor {self.anchor!r}, torso_sides {self.torso_sides}: expected "
+                             "'torso' or 'box', and 1..20 torso widths")
+        if not 0.0 < self.min_fraction < 1.0:
+            raise InputError(f"crop min_fraction {self.min_fraction}: expected a fraction in (0, 1)")
+
+    def describe(self) -> str:
+        """A short stable text of the settings (names caches of cropped features)."""
+        return (f"crop(t{self.threshold},c{self.close},m{self.margin:g},s{self.size},"
+                f"{'blank' if self.blank else 'keep'},{'-'.join(map(str, self.fill))},f{self.min_fraction:g},"
+                f"p{self.split:g}{',gray' if self.gray else ''},{self.anchor}{self.torso_sides:g})")
+
+
+@dataclasses.dataclass(frozen=True)
+class PersonCrop:
+    """One image's crop: ``image`` (S, S, 3) uint8 BGR, ``mask`` (S, S) float32 in [0, 1] (the
+    examiner's mask resampled like the image), ``box`` (x0, y0, side) in the source image [px] and
+    ``figures``, how many figures were in view."""
+
+    image: np.ndarray
+    mask: np.ndarray
+    box: tuple[float, float, float]
+    figures: int
+
+
+def check_background(background: object, image: np.ndarray, where: str = "background") -> np.ndarray:
+    """The background picture as (H, W, 3) uint8, the image's size; InputError otherwise."""
+    if not isinstance(background, np.ndarray) or background.dtype != np.uint8 or background.ndim != 3 \
+            or background.shape[2] != 3:
+        got = background.shape if isinstance(background, np.ndarray) else type(background).__name__
+        raise InputError(f"{where}: got {got}; expected an (H, W, 3) uint8 picture of the empty room")
+    if background.shape != image.shape:
+        raise InputError(f"{where}: size {background.shape[1]}x{background.shape[0]} differs from the "
+                         f"image's {image.shape[1]}x{image.shape[0]}; take it with the same camera and size")
+    return background
+
+
+def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = CropConfig(),
+                where: str = "image") -> tuple[np.ndarray, int]:
+    """The examiner's mask: the largest figure that differs from the empty room.
+
+    Args:
+      image: (H, W, 3) uint8, what the robot sees.
+      background: (H, W, 3) uint8, the same view with nobody in it.
+      config: the crop's settings.
+      where: names the image in errors.
+
+    Returns:
+      ((H, W) bool mask of the largest figure, the number of figures in view).
+
+    Raises:
+      InputError: the background is not a picture of the image's size, or nobody is in view.
+    """
+    check_background(background, image)
+    changed = (np.abs(image.astype(np.int16) - background.astype(np.int16)).max(axis=-1)
+               > config.threshold).astype(np.uint8)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.close, config.close))
+    closed = cv2.morphologyEx(changed, cv2.MORPH_CLOSE, kernel)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    need = config.min_fraction * image.shape[0] * image.shape[1]
+    if n < 2 or areas.max() < need:
+        biggest = 0.0 if n < 2 else 100.0 * areas.max() / (image.shape[0] * image.shape[1])
+        raise InputError(f"{where}: nobody in view (the largest figure that differs from the empty room "
+                         f"covers {biggest:.2f}% of the image; expected >= {100 * config.min_fraction:g}%)")
+    figures = int(np.sum(areas >= need))
+    mask = labels == 1 + int(np.argmax(areas))
+    if config.split > 0:
+        mask, parted = split_figure(mask, config.split)
+        figures += parted
+    return mask, figures
+
+
+def split_figure(mask: np.ndarray, split: float) -> tuple[np.ndarray, int]:
+    """The front person of a figure in which people touch or overlap (a bystander beside and
+    behind the examiner), and how many others were parted from them.
+
+    The pixels at least ``split`` x the figure's greatest depth inside it (its distance transform)
+    are the bodies' cores: arms, neck and legs are thinner than that and drop out, each torso and
+    head stays. The largest core is the examiner's body. Cores whose columns overlap its
+    columns are the same person (head above, legs below); any other core is another person. Every
+    pixel of the figure goes to its nearest core, and the examiner keeps the pixels nearest to
+    theirs. A figure with one person is returned unchanged.
+
+    Returns:
+      ((H, W) bool mask of the front person, the number of people parted from them).
+    """
+    dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+    core = (dist >= split * dist.max()).astype(np.uint8)
+    n, seeds, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
+    if n <= 2:
+        return mask, 0
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    big = int(np.argmax(areas))
+    x0 = stats[1:, cv2.CC_STAT_LEFT]
+    x1 = x0 + stats[1:, cv2.CC_STAT_WIDTH]
+    same = (x0 < x1[big]) & (x1 > x0[big])  # columns overlap the body's columns
+    others = (~same) & (areas >= 0.1 * areas[big])
+    if not others.any():
+        return mask, 0
+    # every pixel's nearest core: distances to the zero pixels of (not core) label each pixel with
+    # the core it is nearest to; map the transform's labels back to the cores
+    _, nearest = cv2.distanceTransformWithLabels((core == 0).astype(np.uint8), cv2.DIST_L2, 5,
+                                                 labelType=cv2.DIST_LABEL_CCOMP)
+    mine = np.zeros(int(nearest.max()) + 1, bool)
+    o0, o1 = x0[others], x1[others]
+    theirs = ((x0[:, None] < o1[None]) & (x1[:, None] > o0[None])).any(axis=1)
+    for k in np.flatnonzero(same | ((areas < 0.1 * areas[big]) & ~theirs)):  # the examiner's cores, specks
+        mine[np.unique(nearest[seeds == k + 1])] = True
+    return mask & mine[nearest], int(others.sum())
+
+
+def square_box(mask: np.ndarray, margin: float) -> tuple[float, float, float]:
+    """(x0, y0, side) [px]: the mask's bounding box grown by ``margin`` x its longer side on every
+    side and made square about its centre (it may reach beyond the image)."""
+    ys, xs = np.nonzero(mask)
+    x_lo, x_hi, y_lo, y_hi = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    side = max(x_hi - x_lo, y_hi - y_lo) * (1.0 + 2.0 * margin)
+    return (float((x_lo + x_hi) / 2 - side / 2), float((y_lo + y_hi) / 2 - side / 2), float(side))
+
+
+def torso_box(mask: np.ndarray, config: CropConfig) -> tuple[float, float, float]:
+    """(x0, y0, side) [px] of a square fixed to the person's torso.
+
+    The torso is the thickest part of a person: the largest disc inside the mask (the maximum m of
+    its distance transform) lies in the chest, whatever the arms do, and also when the legs leave
+    the frame. The torso's width is w = 2 m, its centre the centroid of the pixels at least 0.85 m
+    deep. The square has side ``torso_sides`` x w and is centred half a torso width above that
+    centre, so raised and lowered arms both fit.
+    """
+    dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+    depth = float(dist.max())
+    ys, xs = np.nonzero(dist >= 0.85 * depth)
+    w = 2.0 * depth
+    cx, cy = float(xs.mean()), float(ys.mean()) - 0.5 * w
+    side = config.torso_sides * w
+    return (cx - side / 2, cy - side / 2, side)
+
+
+def person_crop(image: np.ndarray, background: np.ndarray, config: CropConfig = CropConfig(),
+                where: str = "image") -> PersonCrop:
+    """The examiner's square crop at ``config.size`` (see the module docstring).
+
+    Raises:
+      InputError: as :func:`person_mask`.
+    """
+    mask, figures = person_mask(image, background, config, where)
+    x0, y0, side = torso_box(mask, config) if config.anchor == "torso" else square_box(mask, config.margin)
+    s = config.size / side
+    warp = np.array([[s, 0.0, -x0 * s], [0.0, s, -y0 * s]], np.float64)
+    source = image
+    if config.gray:
+        source = np.repeat(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)[..., None], 3, axis=-1)
+    if config.blank:
+        source = np.where(mask[..., None], source, np.asarray(config.fill, np.uint8))
+    crop = cv2.warpAffine(source, warp, (config.size, config.size), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=tuple(int(c) for c in config.fill))
+    m = cv2.warpAffine(mask.astype(np.float32), warp, (config.size, config.size), flags=cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return PersonCrop(crop, np.clip(m, 0.0, 1.0), (x0, y0, side), figures)
+
+
+def person_crops(images, backgrounds, config: CropConfig = CropConfig(),
+                 where: str = "image") -> list[PersonCrop]:
+    """:func:`person_crop` of each image, with one background for all or one each."""
+    images = list(images)
+    if isinstance(backgrounds, np.ndarray) and backgrounds.ndim == 3:
+        backgrounds = [backgrounds] * len(images)
+    backgrounds = list(backgrounds)
+    if len(backgrounds) != len(images):
+        raise InputError(f"backgrounds: got {len(backgrounds)} for {len(images)} images; expected one, or one each")
+    return [person_crop(im, bg, config, f"{where} {i}") for i, (im, bg) in enumerate(zip(images, backgrounds))]

@@ -1,0 +1,113 @@
+"""The probe that chose the crop view's settings, on validation conditions only (training palette).
+
+    python -m scripts.probe_crops [--conditions 4] [--out runs/probe_crops.json]
+
+For each crop setting (``oneshot.person.CropConfig``) and head on the crop, it renders the
+benchmark's validation conditions (30 taught poses at ``same``, 8 shown test poses at every level),
+plays 8 games per condition with every cosine memory option set at 30 pairs, and prints the best
+option set's NMAE8 per level next to the whole image's heads. Nothing here touches a test pool.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from oneshot.person import CropConfig
+
+SETTINGS = {
+    "whole image": None,
+    "box": CropConfig(),
+    "box, people parted": CropConfig(split=0.4),
+    "torso anchor, people parted": CropConfig(anchor="torso", split=0.4),
+    "torso anchor, grey, parted": CropConfig(anchor="torso", split=0.4, gray=True),
+}
+HEADS = {"cls": (0, False, False), "pool4_relative": (4, True, False), "pool8_relative": (8, True, False),
+         "mask4_relative": (4, True, True)}
+
+
+def _features(extractor, images, empty, crop) -> dict:
+    from eval.views import CropHead, crop_features
+
+    if crop is None:
+        got = extractor.heads(list(images), [(0, False), (4, True)])
+        return {"cls": got[(0, False)], "pool4_relative": got[(4, True)]}
+    heads = {n: CropHead(g, rel, masked) for n, (g, rel, masked) in HEADS.items()}
+    return crop_features(extractor, images, empty, heads, crop)
+
+
+def render_pools(spec, generator, extractor, natural, progress=print) -> dict:
+    """{(setting, head): FeaturePool} on the spec's validation conditions."""
+    from eval import benchmark as B
+    from eval.pools import FeaturePool
+    from robots.scene import World, WorldConfig
+
+    role = "validation"
+    plan, levels = B.pool_plan(spec, role), B.pool_levels(spec)
+    latents, poses = B.pool_poses(spec, role, generator, natural)
+    bases = B.base_conditions(spec, role)
+    feats, t0 = {}, time.perf_counter()
+    with World(WorldConfig()) as world:
+        for b, base in enumerate(bases):
+            conds = B.level_conditions(spec, base, b)
+            for sec in plan:
+                for lv in sec.levels:
+                    li = levels.index(lv)
+                    images = world.render(poses[sec.start:sec.stop], conds[lv], takes=np.full(sec.stop - sec.start, li))
+                    empty = world.empty([conds[lv]])[0]
+                    for setting, crop in SETTINGS.items():
+                        for h, f in _features(extractor, images, empty, crop).items():
+                            arr = feats.setdefault((setting, h), np.full((len(bases), len(levels), len(poses),
+                                                                          f.shape[-1]), np.nan, np.float32))
+                            arr[b, li, sec.start:sec.stop] = f
+            progress(f"validation condition {b + 1}/{len(bases)} rendered ({time.perf_counter() - t0:.0f} s)")
+    return {k: FeaturePool(f, latents, poses, levels, tuple(plan), role) for k, f in feats.items()}
+
+
+def score(pools: dict, spec, generator) -> dict:
+    """{(setting, head): (best option set, NMAE8 per tested level)} at 30 pairs."""
+    from eval import benchmark as B
+    from eval import trials
+
+    out = {}
+    for key, pool in pools.items():
+        trials.refuse_test(pool, "probe_crops")
+        games = B.draw_games(pool, "shown", spec.select_teach_poses, spec.tests_per_game, 8, spec.seed + 5)
+        cands = {n: c for n, c in trials.candidate_configs(int(np.shape(pool.features)[-1])).items() if "cosine" in n}
+        res = trials.evaluate(games, {n: trials.memory_method(c) for n, c in cands.items()},
+                              [spec.select_teach_poses], generator, taught=False)
+        tested = [pool.levels.index(lv) for lv in pool.section("shown").levels]
+        per = {n: np.asarray(r["nmae8"])[0][tested].mean(-1) for n, r in res["novel"].items()}
+        best = min(per, key=lambda n: per[n].mean())
+        out[key] = (best, per[best])
+    return out
+
+
+def main(argv=None) -> None:
+    from eval import benchmark as B
+    from eval.benchmark_run import _models
+    from oneshot import io
+
+    p = argparse.ArgumentParser(prog="python -m scripts.probe_crops", description=__doc__.splitlines()[0])
+    p.add_argument("--conditions", type=int, default=4, help="validation conditions (default 4)")
+    p.add_argument("--out", default="runs/probe_crops.json", help="JSON of the table (default runs/probe_crops.json)")
+    a = p.parse_args(argv)
+    out = io.check_output_file(a.out, "--out")  # before minutes of rendering
+    spec = B.BenchmarkSpec(name="probe", validation_conditions=a.conditions, select_teach_poses=30, shown_tests=8,
+                           tests_per_game=8, select_games_per_condition=8).validate()
+    generator, extractor, natural = _models(spec, False, print)
+    table = score(render_pools(spec, generator, extractor, natural), spec, generator)
+    levels = [lv for lv in B.pool_levels(spec) if lv != B.RETAKE]
+    print(f"\nNMAE8 % at 30 pairs, {a.conditions} validation conditions x 8 games, best cosine option set per row")
+    print(f"{'setting / head':46s} {'memory':22s} " + " ".join(f"{lv:>8s}" for lv in levels) + "     mean")
+    for (setting, h), (best, v) in table.items():
+        print(f"{setting + ' / ' + h:46s} {best:22s} " + " ".join(f"{100 * x:8.2f}" for x in v) + f" {100 * v.mean():8.2f}")
+    io.write_json(out, {"levels": levels, "conditions": a.conditions,
+                        "rows": [{"setting": s, "head": h, "memory": b, "nmae8": v.tolist()}
+                                 for (s, h), (b, v) in table.items()]})
+
+
+if __name__ == "__main__":
+    main()

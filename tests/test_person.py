@@ -1,0 +1,141 @@
+"""The examiner's crop against the empty room (oneshot.person) and the heads on it (eval.views,
+oneshot.extractor.heads.masked_head), each against a small reference built by hand."""
+
+import numpy as np
+import pytest
+
+from oneshot.errors import InputError
+from oneshot.extractor.heads import head, masked_head, patch_weights
+from oneshot.person import IMAGENET_MEAN_BGR, CropConfig, person_crop, person_mask, square_box, torso_box
+
+
+def _room(h=120, w=160):
+    rng = np.random.default_rng(0)
+    return rng.integers(0, 60, (h, w, 3)).astype(np.uint8)  # a textured dark room
+
+
+def _with_box(room, y0, y1, x0, x1, colour=(200, 180, 40)):
+    img = room.copy()
+    img[y0:y1, x0:x1] = colour
+    return img
+
+
+def test_a_synthetic_figure_gives_the_expected_square_crop():
+    room = _room()
+    img = _with_box(room, 30, 90, 70, 100)  # 60 tall, 30 wide
+    mask, figures = person_mask(img, room)
+    assert figures == 1 and mask.sum() == 60 * 30
+    x0, y0, side = square_box(mask, 0.1)
+    assert side == pytest.approx(60 * 1.2) and x0 + side / 2 == pytest.approx(85) and y0 + side / 2 == pytest.approx(60)
+    crop = person_crop(img, room, CropConfig(size=72, margin=0.1, anchor="box"))  # 1 source px = 1 crop px
+    # the figure fills rows 6..65 and columns 21..50 of the crop; everything else is blanked
+    inside = crop.image[8:64, 23:49]
+    assert np.all(inside == (200, 180, 40))
+    assert np.all(crop.image[:4] == IMAGENET_MEAN_BGR) and np.all(crop.image[:, :19] == IMAGENET_MEAN_BGR)
+    assert crop.mask[8:64, 23:49].min() == 1.0 and crop.mask[:4].max() == 0.0
+    assert crop.mask.sum() == pytest.approx(60 * 30, rel=0.02)
+
+
+def test_the_largest_figure_is_the_examiner_and_a_bystander_is_blanked():
+    room = _room()
+    img = _with_box(_with_box(room, 20, 100, 20, 60), 50, 80, 120, 140, colour=(20, 200, 200))
+    mask, figures = person_mask(img, room)
+    assert figures == 2 and mask[60, 40] and not mask[60, 130]
+    keep = person_crop(img, room, CropConfig(blank=False, size=64, anchor="box"))
+    blank = person_crop(img, room, CropConfig(size=64, anchor="box"))
+    assert not np.any(np.all(blank.image == (20, 200, 200), axis=-1))  # the bystander is gone
+    assert keep.box == blank.box
+
+
+def test_nobody_in_view_or_a_wrong_background_is_refused_in_one_line():
+    room = _room()
+    with pytest.raises(InputError, match="nobody in view"):
+        person_mask(room, room)
+    with pytest.raises(InputError, match="nobody in view"):
+        person_mask(_with_box(room, 10, 12, 10, 12), room)  # 4 pixels: noise, not a person
+    with pytest.raises(InputError, match="differs from the image's"):
+        person_mask(room, room[:60])
+    with pytest.raises(InputError, match="empty room"):
+        person_mask(room, room.astype(np.float32))
+    with pytest.raises(InputError, match="threshold"):
+        CropConfig(threshold=300)
+
+
+def test_masked_head_equals_a_hand_computed_weighted_pool_and_the_plain_head_with_a_full_mask():
+    rng = np.random.default_rng(1)
+    tokens = rng.normal(size=(2, 1 + 16, 3)).astype(np.float32)  # a 4 x 4 patch grid
+    full = np.ones((2, 16), np.float32)
+    np.testing.assert_allclose(masked_head(tokens, full, 2, True), head(tokens, 2, True), rtol=0, atol=1e-6)
+    w = np.zeros((2, 16), np.float32)
+    w[:, [0, 1, 4]] = [1.0, 0.5, 0.25]  # three patches of the top-left cell, nothing elsewhere
+    got = masked_head(tokens, w, 2, False).reshape(2, 4, 3)
+    ref = (1.0 * tokens[:, 1] + 0.5 * tokens[:, 2] + 0.25 * tokens[:, 5]) / 1.75
+    np.testing.assert_allclose(got[:, 0], ref, rtol=1e-6)
+    assert np.all(got[:, 1:] == 0.0)  # cells holding none of the mask
+    rel = masked_head(tokens, w, 2, True).reshape(2, 4, 3)
+    np.testing.assert_allclose(rel[:, 0], 0.0, atol=1e-6)  # one occupied cell: itself is the mean
+
+
+def test_patch_weights_average_the_mask_over_each_patch():
+    m = np.zeros((1, 8, 8), np.float32)
+    m[0, :4, :4] = 1.0
+    m[0, 4:, 4:6] = 1.0
+    np.testing.assert_allclose(patch_weights(m, 2), [[1.0, 0.0, 0.0, 0.5]])
+
+
+def _body(img, cx, top, height, colour):
+    """A stick person: head, torso, legs and two arms out sideways, ``height`` px tall."""
+    w = height // 5
+    img[top:top + w, cx - w // 3:cx + w // 3] = colour  # head
+    img[top + w:top + 3 * w, cx - w // 2:cx + w // 2] = colour  # torso
+    img[top + 3 * w:top + height, cx - w // 2:cx - w // 6] = colour  # legs
+    img[top + 3 * w:top + height, cx + w // 6:cx + w // 2] = colour
+    img[top + w + 2:top + w + 5, cx - 2 * w:cx + 2 * w] = colour  # arms, 3 px thick
+    return img
+
+
+def test_touching_people_are_parted_and_the_front_one_is_kept():
+    room = _room(160, 200)
+    alone = _body(room.copy(), 70, 20, 120, (200, 180, 40))
+    both = _body(alone.copy(), 140, 26, 90, (40, 200, 200))  # smaller, farther; its arm touches
+    lone_mask, _ = person_mask(alone, room, CropConfig(split=0.0))
+    assert person_mask(both, room, CropConfig(split=0.0))[1] == 1  # one figure without the split
+    mask, figures = person_mask(both, room, CropConfig(split=0.4))
+    assert figures == 2
+    # the examiner's body is kept whole (head, torso, legs) and nothing of the bystander's body
+    body = lone_mask.copy()
+    body[:, 70 + 12:] = False  # left of the examiner's right shoulder: the arm may be cut between them
+    assert np.all(mask[body])
+    assert not mask[:, 120:].any()
+    assert mask.sum() >= 0.9 * lone_mask.sum()
+    # a single person is never cut
+    assert np.array_equal(person_mask(alone, room, CropConfig(split=0.4))[0], lone_mask)
+
+
+def test_the_grey_crop_drops_colour_only():
+    room = _room()
+    img = _with_box(room, 30, 90, 70, 100, colour=(10, 200, 90))
+    grey = person_crop(img, room, CropConfig(gray=True, size=72, margin=0.1, anchor="box")).image
+    colour = person_crop(img, room, CropConfig(size=72, margin=0.1, anchor="box")).image
+    assert np.all(grey[20, 30] == grey[20, 30, 0]) and not np.all(colour[20, 30] == colour[20, 30, 0])
+    np.testing.assert_array_equal(grey[:4], colour[:4])  # the blanked background is the same
+
+
+def test_the_torso_anchored_crop_ignores_the_arms_and_the_legs_leaving_the_frame():
+    room = _room(200, 200)
+    down = _body(room.copy(), 100, 20, 150, (200, 180, 40))
+    up = room.copy()
+    _body(up, 100, 20, 150, (200, 180, 40))
+    up[20 + 30 + 2:20 + 30 + 5] = room[20 + 30 + 2:20 + 30 + 5]  # no arms out sideways ...
+    up[0:52, 60:63] = (200, 180, 40)  # ... but raised (touching the frame's top)
+    up[0:52, 137:140] = (200, 180, 40)
+    cut = room.copy()
+    _body(cut, 100, 60, 150, (200, 180, 40))  # 40 px lower: the legs leave the frame
+    cfg = CropConfig(size=100, anchor="torso")
+    boxes = [torso_box(person_mask(im, room, cfg)[0], cfg) for im in (down, up, cut)]
+    w = 30  # the torso's width: height // 5
+    for x0, y0, side in boxes:
+        assert side == pytest.approx(cfg.torso_sides * w, rel=0.1)
+        assert x0 + side / 2 == pytest.approx(100, abs=2)
+    assert boxes[2][1] - boxes[0][1] == pytest.approx(40, abs=3)  # it follows the body down
+    assert boxes[1][1] == pytest.approx(boxes[0][1], abs=3)  # raised arms do not move it
