@@ -6,7 +6,9 @@ Every choice is made by code, by one rule, on games stratified over base conditi
 - the score of a candidate in a game is its NMAE8 on the game's novel shown poses, averaged over
   every level of change, after teaching all the game's pairs;
 - the best candidate has the lowest mean score; a candidate *ties* with it when the 95% cluster
-  bootstrap interval (over base conditions, then games) of their paired score difference reaches 0;
+  bootstrap interval (over base conditions, then games) of their paired score difference lies
+  within +-:data:`EQUIVALENCE` (shown to be as good, not merely not shown to be worse: with few
+  conditions the interval is wide, and "reaches 0" made nearly every candidate a tie);
 - among the best and its ties the simplest is taken (:func:`complexity`: fewest departures from
   the paper's rule, then the lower mean score), and the margin to the best other candidate is
   reported with its interval.
@@ -25,6 +27,12 @@ from eval import benchmark as B
 from eval import trials
 from eval.stats import cluster_bootstrap
 from oneshot import memory as M
+
+EQUIVALENCE = 0.005
+"""Half-width of the equivalence margin of a tie: 0.5 points of NMAE8 (a tenth of the 5% anchor).
+Set in the sixth round after the full benchmark's selection, under the old rule (a tie when the
+interval reaches 0), took CLS keys among 11 "ties" and was at chance on held-out conditions
+(README, "The selection rule")."""
 
 MLP_GRID = tuple(trials.MLP(hidden=h, steps=s, lr=lr) for h in (32, 64) for s in (100, 300)
                  for lr in (1e-3, 1e-2))
@@ -53,7 +61,8 @@ class Choice:
     Attributes:
       chosen: the candidate's name.
       best: the lowest-scoring candidate's name (differs from ``chosen`` when a simpler one tied).
-      ties: the candidates whose difference from the best is within its interval.
+      ties: the candidates whose paired difference from the best has its 95% interval within
+        +-``EQUIVALENCE``.
       scores: {name: {"mean", "lo", "hi"}} per candidate, NMAE8.
       margin: {"mean", "lo", "hi"} of (runner-up - chosen): the runner-up is the best candidate
         that is neither the chosen one nor a tie of it; NaN when every candidate tied.
@@ -90,12 +99,13 @@ def _interval(values: np.ndarray, clusters: np.ndarray, seed: int) -> dict:
     return {"mean": float(r.mean), "lo": float(r.lo), "hi": float(r.hi)}
 
 
-def choose(scores: dict, clusters: np.ndarray, rank: Callable[[str], tuple], seed: int = 0) -> Choice:
+def choose(scores: dict, clusters: np.ndarray, rank: Callable[[str], tuple], seed: int = 0,
+           equivalence: float = EQUIVALENCE) -> Choice:
     """The rule of the module docstring on per-game scores {name: (G,)} of the same games."""
     stats = {n: _interval(v, clusters, seed) for n, v in scores.items()}
     best = min(stats, key=lambda n: stats[n]["mean"])
-    ties = tuple(n for n in scores if n != best
-                 and _interval(scores[n] - scores[best], clusters, seed)["lo"] <= 0.0)
+    diff = {n: _interval(scores[n] - scores[best], clusters, seed) for n in scores if n != best}
+    ties = tuple(n for n, d in diff.items() if -equivalence <= d["lo"] and d["hi"] <= equivalence)
     chosen = min((best,) + ties, key=lambda n: (rank(n), stats[n]["mean"]))
     others = [n for n in scores if n != chosen and n not in ties and n != best]
     if others:

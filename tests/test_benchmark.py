@@ -142,6 +142,13 @@ def test_choice_rule_takes_the_simpler_of_tied_candidates_and_the_best_when_sepa
     assert c.margin["runner_up"] == "bad" and c.margin["lo"] > 0.04
     c = S.choose({"simple": simple, "fancy": simple - 0.02}, clusters, rank)
     assert c.chosen == c.best == "fancy" and not c.ties and c.margin["lo"] > 0.015
+    # not shown worse is not shown as good: a candidate 0.4 pt worse on average whose per-condition
+    # noise (2 pt) makes its interval reach 0 but also +-0.5 pt is no tie, and the best is taken
+    noisy = simple + 0.004 + np.repeat(rng.normal(size=8), 8) * 0.02
+    d = S._interval(noisy - simple, clusters, 0)
+    assert d["lo"] < 0 < d["hi"] and d["hi"] - d["lo"] > 2 * S.EQUIVALENCE
+    c = S.choose({"noisy_simple": noisy, "fancy": simple}, clusters, {"noisy_simple": (0,), "fancy": (2,)}.get)
+    assert c.chosen == c.best == "fancy" and not c.ties
 
 
 def test_report_on_synthetic_pools_is_finite_clustered_and_learns():
