@@ -139,3 +139,49 @@ def test_the_torso_anchored_crop_ignores_the_arms_and_the_legs_leaving_the_frame
         assert x0 + side / 2 == pytest.approx(100, abs=2)
     assert boxes[2][1] - boxes[0][1] == pytest.approx(40, abs=3)  # it follows the body down
     assert boxes[1][1] == pytest.approx(boxes[0][1], abs=3)  # raised arms do not move it
+
+
+class _TokenF:
+    """A stand-in F: 1 + 4x4 tokens of 3 numbers, each patch's mean colour (and the CLS their mean)."""
+
+    def tokens(self, images):
+        images = np.asarray(images, np.float32)
+        b, s = images.shape[0], images.shape[1] // 4
+        patches = images.reshape(b, 4, s, 4, s, 3).mean(axis=(2, 4)).reshape(b, 16, 3)
+        return np.concatenate([patches.mean(1, keepdims=True), patches], 1)
+
+    def heads(self, images, specs):
+        t = self.tokens(np.stack([cv2_resize(im) for im in images]))
+        return {sp: head(t, *(sp if isinstance(sp, tuple) else (sp, False))) for sp in specs}
+
+
+def cv2_resize(im):
+    import cv2
+
+    return cv2.resize(im, (64, 64))
+
+
+def test_crop_heads_are_the_heads_of_the_crops_tokens_and_views_keep_their_order():
+    from eval import views
+
+    room = _room()
+    imgs = np.stack([_with_box(room, 30, 90, 70, 100), _with_box(room, 20, 100, 40, 90, colour=(90, 20, 220))])
+    crop = CropConfig(size=64)
+    f = _TokenF()
+    heads = {"c4": views.CropHead(4, True), "m2": views.CropHead(2, False, True), "c0": views.CropHead(0)}
+    got = views.crop_features(f, imgs, room, heads, crop)
+    crops = [person_crop(im, room, crop) for im in imgs]
+    tokens = f.tokens(np.stack([c.image for c in crops]))
+    np.testing.assert_array_equal(got["c4"], head(tokens, 4, True))
+    np.testing.assert_array_equal(got["c0"], head(tokens, 0))
+    w = patch_weights(np.stack([c.mask for c in crops]), 4)
+    np.testing.assert_array_equal(got["m2"], masked_head(tokens, w, 2, False))
+    # blanked: a corner patch of the crop, beside the figure, is the ImageNet mean colour, not the room
+    np.testing.assert_allclose(tokens[0, 1], IMAGENET_MEAN_BGR, atol=0.5)
+    mixed = views.features(f, imgs, room, {"whole": (4, True), "c4": heads["c4"]})
+    assert list(mixed) == ["whole", "c4"]
+    np.testing.assert_array_equal(mixed["c4"], views.crop_features(f, imgs, room, {"c4": heads["c4"]})["c4"])
+    np.testing.assert_array_equal(mixed["whole"], f.heads(list(imgs), [(4, True)])[(4, True)])
+    assert views.split_views({"whole": 0, "c4": heads["c4"]}) == {"full": {"whole": 0}, "crop": {"c4": heads["c4"]}}
+    with pytest.raises(InputError, match="nobody in view"):
+        views.crop_features(f, np.stack([room]), room, heads, crop)
