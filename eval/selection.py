@@ -100,12 +100,16 @@ def _interval(values: np.ndarray, clusters: np.ndarray, seed: int) -> dict:
 
 
 def choose(scores: dict, clusters: np.ndarray, rank: Callable[[str], tuple], seed: int = 0,
-           equivalence: float = EQUIVALENCE) -> Choice:
-    """The rule of the module docstring on per-game scores {name: (G,)} of the same games."""
+           equivalence: float | None = EQUIVALENCE) -> Choice:
+    """The rule of the module docstring on per-game scores {name: (G,)} of the same games
+    (``equivalence=None``: the previous round's rule, a tie when the interval reaches 0)."""
     stats = {n: _interval(v, clusters, seed) for n, v in scores.items()}
     best = min(stats, key=lambda n: stats[n]["mean"])
     diff = {n: _interval(scores[n] - scores[best], clusters, seed) for n in scores if n != best}
-    ties = tuple(n for n, d in diff.items() if -equivalence <= d["lo"] and d["hi"] <= equivalence)
+    if equivalence is None:  # the previous round's rule, kept to measure the change: not shown worse
+        ties = tuple(n for n, d in diff.items() if d["lo"] <= 0.0)
+    else:
+        ties = tuple(n for n, d in diff.items() if -equivalence <= d["lo"] and d["hi"] <= equivalence)
     chosen = min((best,) + ties, key=lambda n: (rank(n), stats[n]["mean"]))
     others = [n for n in scores if n != chosen and n not in ties and n != best]
     if others:
@@ -117,7 +121,8 @@ def choose(scores: dict, clusters: np.ndarray, rank: Callable[[str], tuple], see
 
 
 def select_default(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec, generator,
-                   evaluate: Callable | None = None) -> tuple[str, M.MemoryConfig, Choice]:
+                   evaluate: Callable | None = None,
+                   equivalence: float | None = EQUIVALENCE) -> tuple[str, M.MemoryConfig, Choice]:
     """The project's default (feature head, memory option set) on selection conditions.
 
     Args:
@@ -125,6 +130,7 @@ def select_default(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpe
       spec: the benchmark spec (games, pairs, seed).
       generator: G.
       evaluate: ``eval.trials.evaluate`` (None, looked up at the call) or a sharded version of it.
+      equivalence: the tie margin of :func:`choose`.
 
     Returns:
       (head, its memory config, the :class:`Choice` over every head x option set).
@@ -139,7 +145,7 @@ def select_default(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpe
                                           teach, spec, generator, evaluate)
         for n, v in per_game.items():
             scores[f"{head}/{n}"], configs[f"{head}/{n}"] = v, (head, cands[n])
-    choice = choose(scores, clusters, lambda n: complexity(*configs[n]), spec.seed)
+    choice = choose(scores, clusters, lambda n: complexity(*configs[n]), spec.seed, equivalence)
     head, config = configs[choice.chosen]
     return head, config, choice
 

@@ -149,6 +149,9 @@ def test_choice_rule_takes_the_simpler_of_tied_candidates_and_the_best_when_sepa
     assert d["lo"] < 0 < d["hi"] and d["hi"] - d["lo"] > 2 * S.EQUIVALENCE
     c = S.choose({"noisy_simple": noisy, "fancy": simple}, clusters, {"noisy_simple": (0,), "fancy": (2,)}.get)
     assert c.chosen == c.best == "fancy" and not c.ties
+    old = S.choose({"noisy_simple": noisy, "fancy": simple}, clusters, {"noisy_simple": (0,), "fancy": (2,)}.get,
+                   equivalence=None)  # the previous round's rule takes the noisy simple one
+    assert old.ties == ("noisy_simple",) and old.chosen == "noisy_simple"
 
 
 def test_report_on_synthetic_pools_is_finite_clustered_and_learns():
