@@ -203,11 +203,13 @@ def _study_data(cfg: GradientsConfig, world, progress: bool, log) -> _StudyData:
     extractor = load_extractor()
     train_spec = PoolSpec(cfg.train_poses, "train", cfg.train_conditions, seed=dcfg.seed)
     test_spec = PoolSpec(dcfg.test_poses, "test", dcfg.test_conditions, seed=dcfg.seed + 100)
-    train_pools, _, _ = load_pools(train_spec, world, extractor, generator, progress, 0)
-    test_pools, _, _ = load_pools(test_spec, world, extractor, generator, progress, 0)
+    from eval.benchmark import POOL_HEADS
     from eval.selection import project_default
 
     head, default_config = project_default(world, extractor, generator, dcfg.dataset_quick, progress)
+    heads = {h: POOL_HEADS[h] for h in dict.fromkeys(("cls", head))}  # only the views the studies use
+    train_pools, _, _ = load_pools(train_spec, world, extractor, generator, progress, 0, heads)
+    test_pools, _, _ = load_pools(test_spec, world, extractor, generator, progress, 0, heads)
     n_default = test_pools[head].features.shape[-1]
     studies = {"paper": ("cls", trials.paper_config(test_pools["cls"].features.shape[-1])),
                "default": (head, dataclasses.replace(default_config, key_dim=n_default))}

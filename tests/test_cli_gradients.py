@@ -113,7 +113,10 @@ def _reference(r):
         def render(self, *a, **k):
             raise AssertionError("the study's test pool is not in the cache")
 
-    pools, _, info = load_pools(spec, NoWorld(), load_extractor(), generator, False, 0)
+    from eval.benchmark import POOL_HEADS
+
+    heads = {h: POOL_HEADS[h] for h in dict.fromkeys(["cls"] + [st["head"] for st in r["studies"].values()])}
+    pools, _, info = load_pools(spec, NoWorld(), load_extractor(), generator, False, 0, heads)
     assert info["cached"]
     k = r["taught_pairs"]
     games = trials.draw_games(pools["cls"], dcfg.test_games, k, dcfg.tests, seed=dcfg.seed + 11)

@@ -87,10 +87,10 @@ def test_corrupt_pool_cache_is_said_and_rebuilt(tmp_path, monkeypatch, capsys):
     path = tmp_path / "pools" / f"pool-{key}.npz"
     path.parent.mkdir(parents=True)
     path.write_bytes(b"this is not an npz file")
-    pools, _, info = game.load_pools(spec, world, extractor, generator, False, 0)
+    pools, _, info = game.load_pools(spec, world, extractor, generator, False, 0, game.HEADS)
     assert calls == [1] and not info["cached"]
     assert "unreadable" in capsys.readouterr().out
     # The rebuilt file is whole and is reused next time.
-    pools2, _, info2 = game.load_pools(spec, world, extractor, generator, False, 0)
+    pools2, _, info2 = game.load_pools(spec, world, extractor, generator, False, 0, game.HEADS)
     assert calls == [1] and info2["cached"]
     np.testing.assert_array_equal(pools2["cls"].features, pools["cls"].features)
