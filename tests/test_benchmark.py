@@ -160,6 +160,10 @@ def test_report_on_synthetic_pools_is_finite_clustered_and_learns():
     sel = {"cls": synthetic_pool(spec, "selection", seed=1)}
     head, config, choice = S.select_default(sel, spec, g)
     assert head == "cls" and choice.games == 16 and choice.conditions == 2
+    # the report is checked on the best candidate: on these synthetic pools (NMAE8 near 5%) several
+    # option sets are within the 0.5 pt equivalence margin and the rule takes the simplest, a soft
+    # cosine that is no test of whether the features carry the pose
+    config = trials.candidate_configs(int(np.shape(sel["cls"].features)[-1]))[choice.best.split("/", 1)[1]]
     mlps = S.validate_mlp({"cls": synthetic_pool(spec, "validation", seed=2)}, spec, g, grid=S.MLP_GRID[:2])
     pools = {"cls": synthetic_pool(spec, "test", seed=3)}
     summary = summarise(held_out_results(pools, spec, g, config, mlps), pools, seed=0)

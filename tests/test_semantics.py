@@ -153,11 +153,11 @@ class _Recorder:
         self.pools = []  # (spec, head, pool)
         self.evaluations = []  # (role or split, games, method names)
 
-    def load_pools(self, spec, world, extractor, generator, progress, keep):
+    def load_pools(self, spec, world, extractor, generator, progress, keep, heads=None):
         from eval.game import HEADS
 
         out = {}
-        for head in HEADS:
+        for head in heads or HEADS:
             pool = _pool(self.rng, b=spec.n_conditions, k=spec.n_poses, n=self.n)
             self.spec_of[id(pool)] = spec
             self.pools.append((spec, head, pool))
@@ -166,11 +166,11 @@ class _Recorder:
         return out, images, {"render_s": 0.0, "features_s": 0.0, "cached": True}
 
     def load_bench_pool(self, spec, role, world, extractor, generator, natural, progress=True, keep_images=0,
-                        log=print):
+                        log=print, heads=None):
         from eval.game import HEADS
         from test_benchmark import synthetic_pool
 
-        pools = {h: synthetic_pool(spec, role, n=self.n, seed=i) for i, h in enumerate(HEADS)}
+        pools = {h: synthetic_pool(spec, role, n=self.n, seed=i) for i, h in enumerate(heads or HEADS)}
         images = np.zeros((len(next(iter(pools.values())).levels), keep_images, 4, 4, 3), np.uint8)
         return pools, images, {"render_s": 0.0, "features_s": 0.0, "cached": True}
 
