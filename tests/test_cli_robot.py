@@ -30,19 +30,33 @@ def test_robot_renders_pose_to_png(tmp_path):
     assert 0.005 < changed < 0.5
 
 
-@pytest.mark.parametrize(
-    "pose, message",
-    [
-        ("right=-40,200,20,70,0", "right_shoulder_roll = 200 is outside its range [0, 160.8] deg"),
-        ("left_elbow=5", "left_elbow = 5 is outside its range [15.5, 106] deg"),
-        ("right=1,2,3,4,5,6,7,8", "right: got 8 values, expected 1 to 7"),
-        ("right_knee=10", "unknown joint 'right_knee'"),
-        ("middle=1,2", "unknown arm or joint 'middle'"),
-        ("right=a,b", "values must be numbers"),
-    ],
-)
-def test_robot_bad_pose_is_a_one_line_error_with_exit_code_2(tmp_path, pose, message):
+BAD_POSES = [
+    ("right=-40,200,20,70,0", "right_shoulder_roll = 200 is outside its range [0, 160.8] deg"),
+    ("left_elbow=5", "left_elbow = 5 is outside its range [15.5, 106] deg"),
+    ("right=1,2,3,4,5,6,7,8", "right: got 8 values, expected 1 to 7"),
+    ("right_knee=10", "unknown joint 'right_knee'"),
+    ("middle=1,2", "unknown arm or joint 'middle'"),
+    ("right=a,b", "values must be numbers"),
+]
+
+
+@pytest.mark.parametrize("pose, message", BAD_POSES)
+def test_robot_bad_pose_is_a_one_line_error_with_exit_code_2(tmp_path, capsys, pose, message):
+    """Every bad pose through ``main`` (what ``python -m scripts.cli`` calls): exit code 2, one line."""
     out = tmp_path / "x.png"
+    assert main(["robot", "--pose", pose, "--out", str(out)]) == 2
+    stderr = capsys.readouterr().err
+    err = [line for line in stderr.splitlines() if line.startswith("oneshot")]
+    assert len(err) == 1 and message in err[0], stderr
+    assert "Traceback" not in stderr
+    assert not out.exists()
+
+
+def test_bad_pose_in_a_process_exits_with_code_2_and_one_line(tmp_path):
+    """The process itself (``python -m scripts.cli``): its exit status is 2 and stderr has one line,
+    no traceback (one bad pose; the messages of all of them are checked through ``main`` above)."""
+    out = tmp_path / "x.png"
+    pose, message = BAD_POSES[0]
     proc = subprocess.run(
         [sys.executable, "-m", "scripts.cli", "robot", "--pose", pose, "--out", str(out)],
         capture_output=True, text=True,

@@ -45,7 +45,11 @@ CHILD = textwrap.dedent(r'''
         return (w / w.sum(1, keepdims=True)) @ values
 
     mesh = S.make_mesh(4)
+    # every USE jitted: one compiled program per config and dtype (op by op, shard_map and the
+    # fold each compile dozens of small programs)
     use = jax.jit(S.use, static_argnames=("mesh", "axis"))
+    one_use = jax.jit(M.use)
+    sharded_use = jax.jit(S.sharded_use, static_argnames=("scale", "mesh", "axis", "similarity", "precision", "chunk"))
     errs, bounds = {}, {}
     # float32, a common component as strong as the pose-dependent part (logits ~ 50)
     keys, values, valid, queries = data(1.0, 1.0)
@@ -71,14 +75,14 @@ CHILD = textwrap.dedent(r'''
         sm = S.shard_memory(mem, mesh)
         assert sm.config.capacity == 204 and len(sm.keys.sharding.device_set) == 4
         errs[name] = float(jnp.max(jnp.abs(use(sm, jnp.asarray(queries, jnp.float32), mesh)
-                                           - M.use(mem, jnp.asarray(queries, jnp.float32)))))
+                                           - one_use(mem, jnp.asarray(queries, jnp.float32)))))
         bounds[name] = bound(cfg, np.float32)
         # the same in float64, where the two summation orders must agree to float64 rounding
         with jax.enable_x64(True):
             cfg64 = dataclasses.replace(cfg, dtype="float64")
             mem64 = memory(cfg64, jnp.float64)
-            got = S.use(S.shard_memory(mem64, mesh), jnp.asarray(queries), mesh)
-            errs[name + "_f64"] = float(jnp.max(jnp.abs(got - M.use(mem64, jnp.asarray(queries)))))
+            got = use(S.shard_memory(mem64, mesh), jnp.asarray(queries), mesh)
+            errs[name + "_f64"] = float(jnp.max(jnp.abs(got - one_use(mem64, jnp.asarray(queries)))))
             bounds[name + "_f64"] = bound(cfg64, np.float64)
     out["use_bounds"] = bounds
     # the plain-array entry point against NumPy in float64: a strong common component (logits ~ 470,
@@ -86,17 +90,17 @@ CHILD = textwrap.dedent(r'''
     keys, values, valid, queries = data(3.0, 0.3)
     pad = lambda x: np.concatenate([x, np.zeros((1,) + x.shape[1:], x.dtype)])
     with jax.enable_x64(True):
-        got = S.sharded_use(jnp.asarray(pad(keys)), jnp.asarray(pad(values)), jnp.asarray(pad(valid)),
+        got = sharded_use(jnp.asarray(pad(keys)), jnp.asarray(pad(values)), jnp.asarray(pad(valid)),
                             jnp.asarray(queries), "cbrt", mesh)
         cfg = M.MemoryConfig(capacity=C, key_dim=n, value_dim=m, dtype="float64")
         mem = dataclasses.replace(M.init(cfg), keys=jnp.asarray(keys), values=jnp.asarray(values),
                                   valid=jnp.asarray(valid), count=jnp.asarray(valid.sum(), jnp.int32))
         ref = reference(keys, values, valid, queries, n ** (1 / 3))
-        errs["strong_f64_vs_use"] = float(np.max(np.abs(np.asarray(got) - np.asarray(M.use(mem, queries)))))
+        errs["strong_f64_vs_use"] = float(np.max(np.abs(np.asarray(got) - np.asarray(one_use(mem, jnp.asarray(queries))))))
         errs["strong_f64_vs_numpy"] = float(np.max(np.abs(np.asarray(got) - ref)))
         out["strong_peak_weight_logit_gap"] = float(np.median(np.diff(np.sort(
             queries @ keys[valid].T / n ** (1 / 3), 1)[:, -2:], axis=1)))
-        empty = S.sharded_use(jnp.zeros((8, n)), jnp.ones((8, m)), jnp.zeros(8, bool), jnp.ones((3, n)), 1.0, mesh)
+        empty = sharded_use(jnp.zeros((8, n)), jnp.ones((8, m)), jnp.zeros(8, bool), jnp.ones((3, n)), 1.0, mesh)
         errs["empty_is_prior"] = float(np.max(np.abs(np.asarray(empty))))
     out["use"] = errs
 
