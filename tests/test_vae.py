@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 
 import cv2
@@ -29,10 +30,17 @@ def cfg():
 
 
 @pytest.fixture(scope="module")
-def dataset_path(tmp_path_factory):
-    """6,000 synthetic poses (one smooth parameter per arm): 5,000 train / 1,000 test."""
+def poses():
+    """6,000 synthetic poses (one smooth parameter per arm), made once: each call of
+    ``synthetic_pose_dataset`` compiles its kinematics anew, so tests that need some poses slice these."""
+    return T.synthetic_pose_dataset(6000, seed=1, arm_dim=1)
+
+
+@pytest.fixture(scope="module")
+def dataset_path(tmp_path_factory, poses):
+    """The 6,000 poses on disk: 5,000 train / 1,000 test."""
     path = tmp_path_factory.mktemp("data") / "poses.npz"
-    T.save_pose_dataset(path, T.synthetic_pose_dataset(6000, seed=1, arm_dim=1))
+    T.save_pose_dataset(path, poses)
     return path
 
 
@@ -126,12 +134,12 @@ def test_loss_gradients_match_finite_differences(cfg):
         check_grads(f, (params,), order=1, modes=("rev",), atol=1e-5, rtol=1e-5, eps=1e-6)
 
 
-def test_training_loss_is_elbo_plus_prior_violation(cfg):
+def test_training_loss_is_elbo_plus_prior_violation(cfg, poses):
     """The training step's fused decoder pass gives the negative ELBO of ``oneshot.vae`` plus the
     weighted coupled-limit violation of the poses decoded from the prior latents eps."""
     tcfg = T.TrainConfig(recon_weight=30.0, kl_weight=0.7, constraint_weight=2.0)
     params = jax.tree.map(lambda a: a * 3, vae.init_params(cfg, jax.random.key(11)))  # some violations
-    x = vae.to_unit(cfg, T.synthetic_pose_dataset(64, seed=4).joints_deg)
+    x = vae.to_unit(cfg, poses.joints_deg[:64])
     eps = jax.random.normal(jax.random.key(12), (64, 2))
     loss, (elbo, mse, kl, viol) = T.training_loss(cfg, tcfg, params, x, eps)
     ref_elbo, (ref_mse, ref_kl) = vae.batch_loss(cfg, params, x, eps, 30.0, 0.7)
@@ -198,14 +206,13 @@ def _reference_train(cfg, tcfg, n_train):
     return train
 
 
-def test_compiled_training_equals_the_plain_program_bit_for_bit(cfg):
+def test_compiled_training_equals_the_plain_program_bit_for_bit(cfg, poses):
     """``make_train`` reads its poses and noise in place from one draw, carries the parameters and
     Adam's moments as one stacked array and counts Adam's steps by the loop (all to compile fewer,
     smaller kernels): the same float32 operations in the same order as the plain program, so the
     trained parameters and every history entry are equal bit for bit, not merely close."""
     tcfg = T.TrainConfig(epochs=3, batch_size=32)
-    ds = T.synthetic_pose_dataset(1200, seed=6)
-    x_train, x_test = jnp.asarray(ds.joints_deg[:1000]), jnp.asarray(ds.joints_deg[1000:])  # 31 batches
+    x_train, x_test = jnp.asarray(poses.joints_deg[:1000]), jnp.asarray(poses.joints_deg[1000:1200])  # 31 batches
     key = jax.random.key(7)
     got = T.compile_train(T.make_train(cfg, tcfg, 1000), key, x_train, x_test)(key, x_train, x_test)
     ref = jax.jit(_reference_train(cfg, tcfg, 1000))(key, x_train, x_test)
@@ -428,9 +435,18 @@ def _write(path, **cols):
     return path
 
 
-def _good_columns(n=20):
-    ds = T.synthetic_pose_dataset(n, seed=2)
-    return dict(joints_deg=ds.joints_deg, kind=ds.kind, kind_names=np.array(ds.kind_names), points_m=ds.points_m)
+@functools.cache
+def _small_dataset():
+    """20 synthetic poses, made once per module (each call of synthetic_pose_dataset compiles its
+    kinematics anew)."""
+    return T.synthetic_pose_dataset(20, seed=2)
+
+
+def _good_columns():
+    """The columns of a good 20-pose dataset, fresh copies (tests edit them in place)."""
+    ds = _small_dataset()
+    return dict(joints_deg=ds.joints_deg.copy(), kind=ds.kind.copy(), kind_names=np.array(ds.kind_names),
+                points_m=ds.points_m.copy())
 
 
 @pytest.mark.parametrize(
@@ -550,7 +566,7 @@ def test_cli_checks_the_output_folders_before_training(tmp_path, monkeypatch):
         raise AssertionError("training started before the output paths were checked")
 
     monkeypatch.setattr(T, "train_vae", no_training)
-    data = T.save_pose_dataset(tmp_path / "d.npz", T.synthetic_pose_dataset(60, seed=0))
+    data = T.save_pose_dataset(tmp_path / "d.npz", _small_dataset())
     afile = tmp_path / "afile"
     afile.write_text("x")
     parser = argparse.ArgumentParser()
