@@ -1,8 +1,5 @@
 """IK (FABRIK on the DH chain under limits) and the natural-pose dataset."""
 
-import subprocess
-import sys
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,8 +19,12 @@ def _random_reachable(n, seed=0):
     return q7, np.asarray(arm_points(jnp.asarray(q7, jnp.float32), "right"))[:, 2]
 
 
+BATCH = 256
+"""Targets per IK batch in these tests: one size, so the solver compiles once per side for all of them."""
+
+
 def test_ik_solves_known_reachable_targets():
-    q7, targets = _random_reachable(1500)
+    q7, targets = _random_reachable(BATCH)
     q, err, ok = ik.solve(targets, "right", restarts=True)
     assert ok.mean() >= 0.99, ok.mean()
     assert np.median(err) < 1e-4
@@ -34,7 +35,7 @@ def test_ik_solves_known_reachable_targets():
 
 
 def test_ik_mirror_symmetry_and_single_target_jit():
-    _, targets = _random_reachable(64, seed=1)
+    _, targets = _random_reachable(BATCH, seed=1)
     qr, er, _ = ik.solve(targets, "right")
     ql, el, _ = ik.solve(targets * np.array([1, -1, 1]), "left")
     np.testing.assert_allclose(qr, ql, atol=1e-2)
@@ -136,12 +137,15 @@ def test_bad_settings_are_clear_errors(kwargs, message):
         ds.DatasetConfig(**kwargs).validate()
 
 
-def test_cli_unwritable_path_and_bad_file(tmp_path):
+def test_cli_unwritable_path_and_bad_file(tmp_path, capsys):
+    from scripts.cli import main
+
     bad = tmp_path / "file"
     bad.write_text("x")
-    proc = subprocess.run([sys.executable, "-m", "scripts.cli", "dataset", "--out", str(bad / "d.npz"),
-                           "--step-mm", "40", "--samples", "10"], capture_output=True, text=True)
-    assert proc.returncode == 2 and "cannot create folder" in proc.stderr, proc.stderr
+    # through main, what `python -m scripts.cli` exits with (tests/test_cli_robot.py runs the process)
+    assert main(["dataset", "--out", str(bad / "d.npz"), "--step-mm", "40", "--samples", "10"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot create folder" in err, err
     corrupt = tmp_path / "c.npz"
     corrupt.write_bytes(b"not a zip")
     with pytest.raises(InputError, match="not a readable .npz"):
