@@ -52,6 +52,10 @@ def _rounding_bound(pool, games, k, eps):
     return eps * (n + k) * (2 * terms + 10)
 
 
+STEPWISE_GAMES = 2
+"""Games the stepwise (live-system) loop plays in the float64 check (the other ways play all 6)."""
+
+
 def test_vectorised_games_equal_games_one_by_one(setup):
     """The same games vectorised, one jitted game at a time and as the live system plays them
     (stepwise ACQUIRE/USE): equal in float64 to float64 rounding, and in float32 within the float32
@@ -67,13 +71,15 @@ def test_vectorised_games_equal_games_one_by_one(setup):
             vec = trials.evaluate(g, {"paper": trials.memory_method(config)}, [k], generator,
                                   taught=False)["novel"]["paper"]
             others = {"one by one": trials.evaluate_one_by_one(g, trials.memory_method(config), k, generator)}
-            if dtype == np.float64:  # the stepwise loop is slow: once, where the check is sharp
-                others["stepwise"] = trials.play_stepwise(g, config, k, generator)
+            if dtype == np.float64:  # the stepwise loop is slow: once, where the check is sharp, on 2 games
+                others["stepwise"] = trials.play_stepwise(g.rows(0, STEPWISE_GAMES), config, k, generator)
             rtol = 2 * _rounding_bound(pool, games, k, float(np.finfo(dtype).eps))
             for name in ("nmae8", "nmae10", "joint_err", "wrist_mm", "elbow_mm"):
                 assert vec[name].dtype == dtype
                 for how, other in others.items():
-                    np.testing.assert_allclose(vec[name][0], other[name], rtol=rtol, err_msg=f"{dtype.__name__} {name} {how}")
+                    games_of = vec[name][0][..., :other[name].shape[-1]]  # the games are last
+                    np.testing.assert_allclose(games_of, other[name], rtol=rtol, err_msg=f"{dtype.__name__} {name} {how}")
+                assert others["one by one"][name].shape == vec[name][0].shape  # every game, one by one
     assert rtol < 1e-9  # float64: a discriminating check (a different game differs by ~1e-1)
 
 
