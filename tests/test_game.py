@@ -8,6 +8,7 @@ import numpy as np
 
 from oneshot import game
 from oneshot import memory as M
+from tolerance import attention_bound
 
 W = np.random.default_rng(42).normal(size=(2, 10)).astype(np.float32)
 B = np.linspace(-0.5, 0.5, 10).astype(np.float32)
@@ -117,22 +118,32 @@ def test_use_step_with_query_centring_advances_the_memory():
 
 
 def test_vmap_over_games_equals_separate_games():
+    """In float64, where the batched products' other summation order is worth a few eps64: the
+    vmapped games equal the games one at a time, and NumPy's answer, to float64 rounding."""
     rng = np.random.default_rng(4)
     games, n = 8, 32
-    keys = rng.normal(size=(games, 3, n)).astype(np.float32) * 4
-    vals = rng.uniform(-1, 1, size=(games, 3, 2)).astype(np.float32)
-    queries = rng.normal(size=(games, 5, n)).astype(np.float32) * 4
+    keys = rng.normal(size=(games, 3, n)) * 4
+    vals = rng.uniform(-1, 1, size=(games, 3, 2))
+    queries = rng.normal(size=(games, 5, n)) * 4
 
     @jax.jit
     def play(k, v, q):
-        mem = M.init(4, n, 2)
+        mem = M.init(4, n, 2, dtype="float64")
         for i in range(3):
             mem = game.acquire_step(mem, k[i], v[i])
         return game.use_step(mem, q, toy_generator)
 
-    batched = jax.jit(jax.vmap(play))(keys, vals, queries)
-    for g in range(games):
-        one = play(keys[g], vals[g], queries[g])
-        np.testing.assert_allclose(batched.pose[g], one.pose, rtol=1e-5, atol=1e-4)
-        ref, _ = np_answer(queries[g], keys[g], vals[g], n ** (1 / 3))
-        np.testing.assert_allclose(one.latent, ref, rtol=1e-4, atol=1e-5)
+    eps = np.finfo(np.float64).eps
+    gain = 90.0 * np.abs(W).sum(0).max()  # |d pose / d latent| of G (tanh' <= 1)
+    with jax.enable_x64(True):
+        batched = jax.jit(jax.vmap(play))(keys, vals, queries)
+        for g in range(games):
+            one = play(keys[g], vals[g], queries[g])
+            assert one.pose.dtype == np.float64
+            bound = attention_bound(queries[g], keys[g], vals[g], n ** (1 / 3), dtype=np.float64)
+            # G (a sum of 2 products and a bias, tanh, x 90) rounds a few times more on each side
+            pose_bound = gain * bound + 2 * 90.0 * eps * (3 * (np.abs(W).sum(0).max() + np.abs(B).max()) + 2)
+            np.testing.assert_allclose(batched.latent[g], one.latent, rtol=0, atol=bound)
+            np.testing.assert_allclose(batched.pose[g], one.pose, rtol=0, atol=pose_bound)
+            ref, _ = np_answer(queries[g], keys[g], vals[g], n ** (1 / 3))
+            np.testing.assert_allclose(one.latent, ref, rtol=0, atol=bound)

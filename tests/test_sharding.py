@@ -13,6 +13,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from oneshot import sharding as S
@@ -26,7 +27,7 @@ CHILD = textwrap.dedent(r'''
     from oneshot import memory as M, sharding as S
     from eval import trials, sharded
     from scripts.bench_trials import synthetic_pool
-    from tests.tolerance import attention_bound
+    from tests.tolerance import attention_bound, game_metric_rtol
 
     out = {"devices": jax.device_count()}
     rng = np.random.default_rng(0)
@@ -104,40 +105,57 @@ CHILD = textwrap.dedent(r'''
         errs["empty_is_prior"] = float(np.max(np.abs(np.asarray(empty))))
     out["use"] = errs
 
+    # the trials in float64, where the per-device batches' other summation order is worth a few
+    # eps64 (float32's worst-case bound, with the pool's large common component, is not sharp enough
+    # to tell a game given to the wrong device from rounding)
     pool, gen = synthetic_pool(30, n_conditions=2)
-    games = trials.draw_games(pool, 10, 6, 4, seed=3)
-    methods = {"paper": trials.memory_method(trials.paper_config())}
-    one = trials.evaluate(games, methods, [6], gen, oracle=lambda p: p)
-    four = sharded.evaluate(games, methods, [6], gen, oracle=lambda p: p, devices=4, batch_games=6)
+    with jax.enable_x64(True):
+        pool64 = trials.FeaturePool(*(np.asarray(a, np.float64) for a in (pool.features, pool.latents, pool.poses)))
+        games = trials.draw_games(pool, 10, 6, 4, seed=3).on(pool64)
+        methods = {"paper": trials.memory_method(dataclasses.replace(trials.paper_config(), dtype="float64"))}
+        one = trials.evaluate(games, methods, [6], gen, oracle=lambda p: p)
+        four = sharded.evaluate(games, methods, [6], gen, oracle=lambda p: p, devices=4, batch_games=6)
     diffs = {}
     for part in one:
         for meth in one[part]:
             for metric, a in one[part][meth].items():
                 b = four[part][meth][metric]
                 assert a.shape == b.shape, (part, meth, metric, a.shape, b.shape)
+                assert a.dtype == b.dtype and (metric == "operational" or a.dtype == np.float64), (metric, a.dtype)
                 diffs[f"{part}/{meth}/{metric}"] = float(np.max(np.abs(a - b) / (1.0 + np.abs(a))))
     out["trials"] = diffs
     out["trials_nmae8_mean"] = float(one["novel"]["paper"]["nmae8"].mean())
+    # both sides round: twice one side's derived bound
+    out["trials_rtol"] = 2 * game_metric_rtol(pool64, games, 6, float(np.finfo(np.float64).eps))
+    out["trials_games_spread"] = float(one["novel"]["paper"]["nmae8"][0].std(-1).min())  # over games
 
-    # the gradient study's seeds split over the 4 devices: the same training as on one device
+    # the gradient study's seeds split over the 4 devices: the same training as on one device, in
+    # float64 (float32 sums in another order differ by more than a bound can say through Adam's steps)
     import optax
     from eval import gradients as GR
     steps, batch = 6, 3
-    draws = trials.draw_games(pool, 4 * steps * batch, 6, 4, seed=5)
-    loss = GR.batch_loss(GR.game_loss(GR.answer_fn(dataclasses.replace(trials.paper_config(), scale=3.0)), gen,
-                                      GR.icub_joint_error))
-    starts = {"log_scale": jnp.log(jnp.asarray([1.0, 3.0, 10.0, 30.0], jnp.float32))}
-    a = GR.fit(loss, starts, draws, steps, batch, optax.adam(0.1))
-    b = GR.fit(loss, starts, draws, steps, batch, optax.adam(0.1), devices=4)
-    out["fit_seeds_max_diff"] = float(max(np.max(np.abs(np.asarray(a[k]["log_scale"] if k != "loss" else a[k])
-                                                          - np.asarray(b[k]["log_scale"] if k != "loss" else b[k])))
-                                          for k in ("params", "loss")))
-    out["fit_loss_moved"] = float(np.max(np.abs(np.diff(np.asarray(a["loss"]), axis=1))))
-    try:
-        GR.fit(loss, {"log_scale": starts["log_scale"][:3]}, draws.rows(0, 54), steps, batch, optax.adam(0.1), devices=4)
-        out["fit_uneven_error"] = ""
-    except Exception as e:
-        out["fit_uneven_error"] = str(e)
+    with jax.enable_x64(True):
+        draws = trials.draw_games(pool, 4 * steps * batch, 6, 4, seed=5).on(pool64)
+        cfg64 = dataclasses.replace(trials.paper_config(), scale=3.0, dtype="float64")
+        loss = GR.batch_loss(GR.game_loss(GR.answer_fn(cfg64), gen, GR.icub_joint_error))
+        starts = {"log_scale": jnp.log(jnp.asarray([1.0, 3.0, 10.0, 30.0], jnp.float64))}
+        a = GR.fit(loss, starts, draws, steps, batch, optax.adam(0.1))
+        b = GR.fit(loss, starts, draws, steps, batch, optax.adam(0.1), devices=4)
+        pairs = [(np.asarray(a["params"]["log_scale"]), np.asarray(b["params"]["log_scale"])),
+                 (np.asarray(a["loss"]), np.asarray(b["loss"]))]
+        assert all(x.dtype == np.float64 for pair in pairs for x in pair)
+        out["fit_seeds_max_diff"] = float(max(np.max(np.abs(x - y)) for x, y in pairs))
+        # each of the steps sums the batch's games (pairs + n terms each) in another order, and the
+        # difference is carried forward at most linearly
+        out["fit_bound"] = float(np.finfo(np.float64).eps * steps * batch * (6 + n)
+                                 * max(1.0, *(float(np.max(np.abs(x))) for x, _ in pairs)))
+        out["fit_loss_moved"] = float(np.max(np.abs(np.diff(np.asarray(a["loss"]), axis=1))))
+        try:
+            GR.fit(loss, {"log_scale": starts["log_scale"][:3]}, draws.rows(0, 54), steps, batch, optax.adam(0.1),
+                   devices=4)
+            out["fit_uneven_error"] = ""
+        except Exception as e:
+            out["fit_uneven_error"] = str(e)
     print("RESULT" + json.dumps(out))
 ''')
 
@@ -171,15 +189,25 @@ def test_sharded_use_equals_use(child):
     assert child["strong_peak_weight_logit_gap"] < 5.0
 
 
+FK32_MM = 2 * 8 * 10 * float(np.finfo(np.float32).eps) * 710.0
+"""Two float32 kinematic chains of 10 links (a few roundings each) over iCub's 710 mm reach, in mm."""
+
+
 def test_sharded_trials_equal_one_device(child):
     assert len(child["trials"]) >= 10
-    for name, diff in child["trials"].items():
-        assert diff < 1e-6, (name, diff)
+    rtol = child["trials_rtol"]
+    for name, diff in child["trials"].items():  # |a - b| / (1 + |a|) <= |a - b| / |a|, and <= |a - b|
+        # eval/sharded.py places the pool in float32, so the sharded side's true poses go through
+        # the kinematics in float32: the distances in mm are good to FK32_MM, the rest to float64
+        bound = rtol + (FK32_MM if name.endswith("_mm") else 0.0)
+        assert diff <= bound, (name, diff, bound)
     assert 0.0 < child["trials_nmae8_mean"] < 1.0
+    # discriminating: games given to the wrong device slot would differ by the games' spread
+    assert rtol < 0.1 * child["trials_games_spread"], (rtol, child["trials_games_spread"])
 
 
 def test_gradient_seeds_split_over_devices_equal_one_device(child):
-    assert child["fit_seeds_max_diff"] < 5e-4  # float32 sums in another order, through 6 Adam steps
+    assert child["fit_seeds_max_diff"] <= child["fit_bound"] < 1e-9, (child["fit_seeds_max_diff"], child["fit_bound"])
     assert child["fit_loss_moved"] > 0  # the runs really trained
     assert "cannot be split evenly over 4 devices" in child["fit_uneven_error"]
 

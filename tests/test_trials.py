@@ -12,6 +12,7 @@ from oneshot.errors import InputError
 from robots.icub import constants as C
 from robots.icub.kinematics import pose_points
 from scripts.bench_trials import synthetic_pool
+from tolerance import game_metric_rtol
 
 
 @pytest.fixture(scope="module")
@@ -39,19 +40,6 @@ def test_metrics_against_numpy():
     assert float(same["nmae8"].max()) == 0.0 and float(same["wrist_mm"].max()) < 1e-3
 
 
-def _rounding_bound(pool, games, k, eps):
-    """Relative rounding bound of a game's error metric: each logit is a sum of n products and the
-    answer a weighted sum of k values, so a logit moves by at most eps (n + k) times the largest sum
-    of |terms| of a logit over d; the answer's relative error is at most twice that (softmax) plus
-    eps k, and G and the metric add a few more roundings of the same size."""
-    n = pool.features.shape[-1]
-    f = pool.features[games.condition].astype(np.float64)
-    keys = np.take_along_axis(f[:, 0], games.teach[:, :k, None], 1)
-    terms = max(np.max(np.abs(np.take_along_axis(f[:, level], games.test[:, :, None], 1))
-                       @ np.abs(keys).transpose(0, 2, 1)) for level in range(f.shape[1])) / n ** (1 / 3)
-    return eps * (n + k) * (2 * terms + 10)
-
-
 STEPWISE_GAMES = 2
 """Games the stepwise (live-system) loop plays in the float64 check (the other ways play all 6)."""
 
@@ -73,7 +61,7 @@ def test_vectorised_games_equal_games_one_by_one(setup):
             others = {"one by one": trials.evaluate_one_by_one(g, trials.memory_method(config), k, generator)}
             if dtype == np.float64:  # the stepwise loop is slow: once, where the check is sharp, on 2 games
                 others["stepwise"] = trials.play_stepwise(g.rows(0, STEPWISE_GAMES), config, k, generator)
-            rtol = 2 * _rounding_bound(pool, games, k, float(np.finfo(dtype).eps))
+            rtol = 2 * game_metric_rtol(pool, games, k, float(np.finfo(dtype).eps))  # both sides round
             for name in ("nmae8", "nmae10", "joint_err", "wrist_mm", "elbow_mm"):
                 assert vec[name].dtype == dtype
                 for how, other in others.items():

@@ -44,3 +44,21 @@ def attention_bound(queries, keys, values, scale: float, similarity: str = "dot"
     n, c = np.shape(keys)[-1], np.shape(keys)[0]
     dl = eps * (n + c) * logit_magnitude(queries, keys, scale, similarity, key_centre, query_centre)
     return sides * float((2 * dl + eps * c) * np.abs(np.asarray(values, np.float64)).max())
+
+
+def game_metric_rtol(pool, games, k: int, eps: float) -> float:
+    """Relative rounding bound of one side's per-game error metric (NMAE, joint errors, mm) after
+    teaching ``k`` pairs of each game with the paper's rule (dot product over d = n^(1/3)).
+
+    Each logit is a sum of n products, and the answer a weighted sum of k values, so a logit moves by
+    at most eps (n + k) times the largest sum of |terms| of a logit over d; the answer's relative
+    error is at most twice that (softmax) plus eps k, and G and the metric add a few more roundings
+    of the same size (the 10).
+    """
+    n = pool.features.shape[-1]
+    f = np.asarray(pool.features, np.float64)[games.condition]
+    keys = np.take_along_axis(f[:, 0], np.asarray(games.teach)[:, :k, None], 1)
+    test = np.asarray(games.test)[:, :, None]
+    terms = max(np.max(np.abs(np.take_along_axis(f[:, level], test, 1)) @ np.abs(keys).transpose(0, 2, 1))
+                for level in range(f.shape[1])) / n ** (1 / 3)
+    return float(eps * (n + k) * (2 * terms + 10))
