@@ -185,9 +185,9 @@ def test_mjx_steps_scene_without_nan():
     rng = np.random.default_rng(5)
     qpos = jnp.asarray(arms_to_qpos(model, random_arm(rng, 1)[0], random_arm(rng, 1)[0]), jnp.float32)
     d = mjx.make_data(mx).replace(qpos=qpos, ctrl=qpos[jnp.asarray(model.actuator_trnid[:, 0])])
-    # Compiled at LLVM -O0 without its expensive passes: the same XLA program and the same float
-    # semantics (no fast math either way), half the compile time; what is tested is the values
-    # (finite, time advanced), not the speed of the compiled step.
+    # Compiled at LLVM -O0 without its expensive passes: the same XLA program in about half the
+    # compile time (its last bits may round otherwise, e.g. where -O2 would fuse a multiply-add);
+    # what is tested is that the step stays finite and advances time, not its speed or its last bits.
     step = jax.jit(mjx.step).lower(mx, d).compile({"xla_backend_optimization_level": 0,
                                                      "xla_llvm_disable_expensive_passes": True})
     for _ in range(50):
