@@ -237,14 +237,36 @@ def _pool_reference(tokens, g, relative=False):
     return out.reshape(b, -1)
 
 
+def _pool_bound(tokens, g, relative=False):
+    """Bound of the float32 pooled head against the float64 reference: a cell is a sum of P = side^2
+    patch tokens times float32 weights (the weights round once, the sum P times: eps32 (P + 2) times
+    the sum of |w t|); the relative head subtracts a float32 mean over the P patches (eps32 (P + 1)
+    mean |t|) and rounds once more."""
+    b, t, n = tokens.shape
+    side = int(round((t - 1) ** 0.5))
+    eps = float(np.finfo(np.float32).eps)
+    a = np.abs(tokens[:, 1:].astype(np.float64))
+    w = pool_matrix(side, g).astype(np.float64)
+    bound = eps * (side * side + 2) * np.einsum("cp,bpn->bcn", w, a)
+    if relative:
+        bound += eps * (side * side + 1) * a.mean(1, keepdims=True)
+        bound += eps * np.abs(_pool_reference(tokens, g, True)).reshape(bound.shape)
+    return bound.reshape(b, -1)
+
+
 @pytest.mark.parametrize("side,g", [(16, 1), (16, 2), (16, 3), (16, 4), (16, 5), (16, 16), (28, 4), (28, 3)])
 def test_pooled_head_equals_numpy_reference(side, g):
     tokens = np.random.default_rng(side * 10 + g).standard_normal((2, 1 + side * side, 6)).astype(np.float32)
-    np.testing.assert_allclose(head(tokens, g), _pool_reference(tokens, g), rtol=1e-5, atol=1e-5)
+    err = np.abs(head(tokens, g).astype(np.float64) - _pool_reference(tokens, g))
+    assert np.all(err <= _pool_bound(tokens, g)), err.max()
     if g >= 2:
-        np.testing.assert_allclose(head(tokens, g, relative=True), _pool_reference(tokens, g, True), rtol=1e-5, atol=1e-5)
+        err = np.abs(head(tokens, g, relative=True).astype(np.float64) - _pool_reference(tokens, g, True))
+        assert np.all(err <= _pool_bound(tokens, g, True)), err.max()
     np.testing.assert_array_equal(head(tokens, 0), tokens[:, 0])
-    np.testing.assert_allclose(pool_matrix(side, g).sum(axis=1), 1.0, rtol=1e-6)
+    # float32 weights 1/k (one rounding each, <= eps32 / 2 relative) summed over a cell's k patches
+    pm = pool_matrix(side, g)
+    k = np.count_nonzero(pm, axis=1)
+    assert np.all(np.abs(pm.sum(axis=1, dtype=np.float64) - 1.0) <= np.finfo(np.float32).eps * k / 2)
 
 
 def test_heads_refuse_what_they_cannot_pool():

@@ -19,6 +19,7 @@ from oneshot import memory as M
 from oneshot import vae
 from oneshot.errors import InputError
 from train import vae as T
+from tolerance import attention_bound
 
 
 @pytest.fixture(scope="module")
@@ -42,9 +43,14 @@ def test_losses_equal_the_metrics_without_smoothing():
 
     lo, hi = C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1]
     a, b = (jnp.asarray(rng.uniform(lo, hi, size=(6, 10))) for _ in range(2))
-    np.testing.assert_allclose(GR.icub_joint_error(a, b, eps=0.0), nmae(a, b), rtol=1e-6)
+    f32 = float(np.finfo(np.float32).eps)
+    # float32 means of the same 8 positive terms |a - b| / range, in two orders: a few roundings of
+    # a positive sum each (|x| as sqrt(x^2), the division, 7 additions and the mean's division)
+    np.testing.assert_allclose(GR.icub_joint_error(a, b, eps=0.0), nmae(a, b), rtol=2 * f32 * 12)
     elbow, wrist = point_errors_mm(a, b)
-    np.testing.assert_allclose(GR.icub_cartesian_error(a, b, eps=0.0), (elbow + wrist) / 2, rtol=1e-5)
+    # the same kinematics (elementwise: the same float32 points on both sides), then per side a sum
+    # of 3 squares, a square root, x 1000 and a mean of the 4 distances: 8 roundings of positive values
+    np.testing.assert_allclose(GR.icub_cartesian_error(a, b, eps=0.0), (elbow + wrist) / 2, rtol=2 * f32 * 8)
     # smoothing moves the value by at most eps per joint, and the loss is 0 at the target
     np.testing.assert_allclose(GR.icub_joint_error(a, b, eps=0.01), nmae(a, b), atol=0.01 / np.min(hi - lo))
     assert np.all(np.asarray(GR.icub_cartesian_error(a, a)) == 0) and np.all(np.asarray(GR.icub_joint_error(a, a)) == 0)
@@ -172,7 +178,16 @@ def test_influence_finds_a_planted_bad_pair_and_removal_is_exact():
     keep = np.array([i for i in range(p) if i != bad])
     mem = M.acquire_many(M.init(dataclasses.replace(cfg, capacity=p - 1)), keys[keep], jnp.asarray(values[keep]))
     ref = losses.imitation_loss(mem, decoder32, GR.icub_joint_error, queries, targets)
-    np.testing.assert_allclose(float(out["removed"][bad]), float(ref), rtol=1e-5)
+    # float32 on both sides: the answers within the attention bound of the 9 kept pairs (the removed
+    # one adds an exact zero), through G (|d pose / d z| <= sum |w|, a few roundings of < 180 deg),
+    # then the mean of 8 errors over ranges (each >= the smallest range)
+    from eval.metrics import POSE_RANGE_DEG
+
+    f32 = float(np.finfo(np.float32).eps)
+    latent = attention_bound(np.asarray(queries), np.asarray(keys)[keep], values[keep], 60.0)
+    pose = np.abs(np.asarray(w)).sum(0).max() * latent + 2 * 4 * f32 * 180.0
+    bound = pose / POSE_RANGE_DEG.min() + 2 * f32 * 12 * abs(float(ref))
+    assert abs(float(out["removed"][bad]) - float(ref)) <= bound, (float(out["removed"][bad]), float(ref), bound)
     assert out["keys"].shape == (p, n) and np.abs(np.asarray(out["values"][bad])).sum() > 0
 
 
@@ -205,7 +220,11 @@ def test_fit_learns_the_temperature_and_seeds_are_independent(decoder32):
     part = slice(steps * batch, 2 * steps * batch)
     alone = GR.fit(loss, {"log_scale": starts[1:2]}, draws.rows(part.start, part.stop), steps, batch,
                    optax.adam(0.1))
-    np.testing.assert_allclose(np.asarray(alone["loss"][0]), curve[1], rtol=1e-4, atol=1e-6)
+    # vmapped with other seeds, the same float32 steps may sum in another order: each of the steps
+    # sums the batch's games (14 taught pairs + n features per logit) and the difference is carried
+    # forward at most linearly
+    rtol = 2 * np.finfo(np.float32).eps * steps * batch * (14 + n)
+    np.testing.assert_allclose(np.asarray(alone["loss"][0]), curve[1], rtol=rtol, atol=0)
 
 
 def test_within_pose_directions_recover_the_nuisance_subspace():

@@ -38,6 +38,16 @@ def reference_points(q_deg, side):
     return np.stack([origins[i] for i in C.POINT_LINKS])
 
 
+REACH_M = 0.71
+"""The arm's reach from the root (shoulder offset + upper arm + forearm + hand), metres."""
+
+
+def chain_bound(dtype, links=10):
+    """Rounding bound of a point at the end of a kinematic chain of ``links`` links in ``dtype``:
+    a few roundings per link (a rotation and a translation), each relative to the reach."""
+    return 8 * links * float(np.finfo(dtype).eps) * REACH_M
+
+
 def random_arm(rng, n):
     lo, hi = C.LIMITS_DEG[:, 0], C.LIMITS_DEG[:, 1]
     return rng.uniform(lo, hi, size=(n, 7))
@@ -53,7 +63,7 @@ def test_fk_matches_numpy_dh_float64_and_float32(side):
     assert np.max(np.abs(got64 - ref)) < 1e-9
     got32 = np.asarray(jax.jit(arm_points, static_argnums=1)(jnp.asarray(q, jnp.float32), side))
     assert got32.dtype == np.float32
-    assert np.max(np.abs(got32 - ref)) < 1e-5
+    assert np.max(np.abs(got32 - ref)) <= chain_bound(np.float32)
 
 
 def test_known_point_and_mirror_symmetry():
@@ -62,13 +72,14 @@ def test_known_point_and_mirror_symmetry():
     q = random_arm(np.random.default_rng(1), 100)
     right = np.asarray(arm_points(q, "right"))
     left = np.asarray(arm_points(q, "left"))
-    np.testing.assert_allclose(left, right * np.array([1, -1, 1]), atol=1e-6)
+    np.testing.assert_allclose(left, right * np.array([1, -1, 1]), rtol=0, atol=2 * chain_bound(np.float32))
     # Upper arm, forearm lengths are the DH lengths whatever the pose.
     np.testing.assert_allclose(np.linalg.norm(right[:, 2] - right[:, 1], axis=-1), 0.1373, atol=1e-6)
     # Prosup does not move the wrist point.
     q2 = q.copy()
     q2[:, 4] = -q2[:, 4]
-    np.testing.assert_allclose(np.asarray(arm_points(q2, "right"))[:, :3], right[:, :3], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(arm_points(q2, "right"))[:, :3], right[:, :3], rtol=0,
+                               atol=2 * chain_bound(np.float32))
 
 
 def test_any_batch_shape_and_frames_are_rotations():
@@ -110,7 +121,7 @@ def test_elbow_wrist_jacobian_equals_autodiff(side):
             assert pts.shape == (2, 3, 2, 3) and jac.shape == (2, 3, 2, 3, n)
             # float64 chains of 10 links (a few roundings each) over a 0.71 m reach; per radian
             # from per degree multiplies the error by 180 / pi
-            tol = 8 * 10 * np.finfo(np.float64).eps * 0.71
+            tol = chain_bound(np.float64)
             np.testing.assert_allclose(pts, fk[..., 1:3, :], rtol=0, atol=tol)
             np.testing.assert_allclose(jac, np.rad2deg(per_deg[..., :n]), rtol=0, atol=tol * 180 / np.pi)
     # the wrist's pitch and yaw come after both points: asking for their columns is an error
@@ -149,7 +160,8 @@ def test_mjx_kinematics_vmapped_equals_mujoco(configs):
     mj = site_points(model, qpos)
     got = np.asarray(mjx_site_points_fn(model)(jnp.asarray(qpos, jnp.float32)))
     assert got.shape == mj.shape
-    assert np.max(np.abs(got - mj)) < 2e-5
+    # MJX in float32 along the kinematic tree (every body of the model) against MuJoCo in float64
+    assert np.max(np.abs(got - mj)) <= chain_bound(np.float32, links=model.nbody)
 
 
 def test_joint_ranges_and_actuators_follow_icub_sim():

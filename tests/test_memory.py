@@ -317,8 +317,19 @@ def test_vmap_over_64_memories_equals_64_separate_calls():
     grown = jax.jit(jax.vmap(M.acquire))(stacked, new_k, new_v)
     for i in (0, 3, 63):
         ref = add(mems[i], new_k[i], new_v[i])
+        # copies, counts and one float32 addition of the same two numbers (key_sum + key): exact
         for name in ("keys", "values", "valid", "count", "key_sum"):
-            np.testing.assert_allclose(getattr(grown, name)[i], getattr(ref, name), rtol=1e-6)
+            np.testing.assert_array_equal(getattr(grown, name)[i], getattr(ref, name), err_msg=name)
+
+
+F32 = float(np.finfo(np.float32).eps)
+
+
+def key_sum_bound(offered, steps):
+    """Bound of a float32 running key sum over ``steps`` ACQUIREs of the ``offered`` keys against
+    its exact value: each step adds a key and may subtract an evicted one (2 roundings), each of
+    at most eps32 times the sum of the |keys| ever offered."""
+    return F32 * (2 * steps + 1) * np.abs(np.asarray(offered, np.float64)).sum(0)
 
 
 def _fill_one_by_one(mem, keys, values):
@@ -344,13 +355,19 @@ def test_filling_past_capacity_follows_the_policy(policy, centre):
     np.testing.assert_array_equal(mem.keys, keys[expect])
     assert int(mem.count) == cap
     assert int(mem.written) == (4 if policy == "reject" else 6)
-    np.testing.assert_allclose(M.key_mean(mem), keys[expect].mean(0), rtol=1e-5, atol=1e-5)
+    exact = keys[expect].astype(np.float64)
+    bound = key_sum_bound(keys, len(keys))  # against the exact sum of the float32 keys
+    # the mean divides the sum by the count: one rounding more
+    assert np.all(np.abs(np.asarray(M.key_mean(mem), np.float64) - exact.mean(0))
+                  <= bound / cap + F32 * np.abs(exact.mean(0)))
     if centre:
-        np.testing.assert_allclose(mem.key_sum, keys[expect].sum(0), rtol=1e-5, atol=1e-5)
+        assert np.all(np.abs(np.asarray(mem.key_sum, np.float64) - exact.sum(0)) <= bound)
     batch = acquire_many(M.init(cap, n, 2, full=policy, center_keys=centre), keys, values)
     for name in ("keys", "values", "valid", "count", "written"):
         np.testing.assert_array_equal(getattr(batch, name), getattr(mem, name))
-    np.testing.assert_allclose(batch.key_sum, mem.key_sum, rtol=1e-5, atol=1e-5)
+    # one sum over the batch against the running sum: both round, in other orders
+    assert np.all(np.abs(np.asarray(batch.key_sum, np.float64) - np.asarray(mem.key_sum, np.float64))
+                  <= 2 * key_sum_bound(keys, len(keys)))
 
 
 def test_ring_batches_longer_than_capacity_keep_the_last_pairs():
@@ -359,9 +376,11 @@ def test_ring_batches_longer_than_capacity_keep_the_last_pairs():
     start = acquire_many(M.init(4, 3, 2, full="ring", center_keys=True), keys[:1], values[:1])
     seq = _fill_one_by_one(start, keys[1:], values[1:])
     many = acquire_many(start, keys[1:], values[1:])
-    np.testing.assert_allclose(many.keys, seq.keys, rtol=1e-6)
-    np.testing.assert_allclose(many.values, seq.values, rtol=1e-6)
-    np.testing.assert_allclose(many.key_sum, keys[7:].sum(0), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(many.keys, seq.keys)  # the same float32 copies of the same pairs
+    np.testing.assert_array_equal(many.values, seq.values)
+    # the float64 keys rounded once to float32 (eps32 / 2 each), then summed as they came and went
+    bound = key_sum_bound(keys, len(keys)) + F32 * np.abs(keys[7:]).sum(0)
+    assert np.all(np.abs(np.asarray(many.key_sum, np.float64) - keys[7:].sum(0)) <= bound)
     assert int(many.written) == int(seq.written) == 11
 
 
@@ -446,8 +465,14 @@ def test_observe_is_the_sequential_moving_mean():
     seq = mem
     for q in qs.reshape(-1, 4):
         seq = observe(seq, q)
-    np.testing.assert_allclose(batched.query_mean, seq.query_mean, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(batched.query_decay, 0.8**6, rtol=1e-6)
+    # a weighted sum of the 6 queries (float32 weights, one dot product) against 6 steps of
+    # m <- 0.8 m + 0.2 q (3 roundings each, carried on with weight <= 1): eps32 (4 t + 2) sum w |q|
+    t = 6
+    w = 0.2 * 0.8 ** np.arange(t - 1, -1, -1)
+    bound = F32 * (4 * t + 2) * (w @ np.abs(qs.reshape(-1, 4).astype(np.float32).astype(np.float64)))
+    assert np.all(np.abs(np.asarray(batched.query_mean, np.float64) - np.asarray(seq.query_mean, np.float64)) <= bound)
+    # 0.8^6 in float64, rounded to float32, times the decay 1.0: within one float32 rounding
+    np.testing.assert_allclose(batched.query_decay, 0.8**6, rtol=F32)
     np.testing.assert_allclose(M.query_centre(mem), M.key_mean(mem), rtol=1e-6)
 
 

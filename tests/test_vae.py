@@ -20,6 +20,7 @@ from robots.icub import constants as C
 from robots.icub.kinematics import pose_points
 from scripts import cmd_train_vae
 from train import vae as T
+from tolerance import decoder_bound
 
 LIMITS = C.POSE_LIMITS_DEG
 
@@ -306,7 +307,9 @@ def test_checkpoint_round_trip(trained, cfg, tmp_path):
     z = jax.random.normal(jax.random.key(7), (3, 4, 2))
     q = jax.jit(G)(z)
     assert q.shape == (3, 4, 10)
-    np.testing.assert_allclose(np.asarray(q), np.asarray(vae.decode(cfg, params, z)), rtol=1e-6, atol=1e-5)
+    # jit(G) and the plain decode: float32 both, maybe fused otherwise; within the derived bound
+    bound = decoder_bound(params["decoder"], np.asarray(z), (LIMITS[:, 1] - LIMITS[:, 0]) / 2)
+    assert np.all(np.abs(np.asarray(q, np.float64) - np.asarray(vae.decode(cfg, params, z), np.float64)) <= bound)
     # Saving the loaded parameters again and loading them gives the same G, bit for bit.
     vae.save_checkpoint(tmp_path, loaded_cfg, params)
     G2 = vae.load_generator(tmp_path)
@@ -408,11 +411,13 @@ def test_onnx_decoder_equals_jax_decoder(trained):
     sess = ort.InferenceSession(str(out / vae.ONNX_FILE), providers=["CPUExecutionProvider"])
     got = sess.run(["pose_deg"], {"latent": z})[0]
     half = (LIMITS[:, 1] - LIMITS[:, 0]) / 2
-    # Within 1e-5 of each joint's half-range (the decoder's unit output), i.e. float32 rounding.
-    assert np.max(np.abs(got - ref) / half) < 1e-5
+    # ONNX Runtime and JAX evaluate the same float32 decoder: within its derived rounding bound
+    # (the latents as G clips them), a few thousandths of a degree
+    bound = decoder_bound(params["decoder"], np.clip(z, -vae.LATENT_BOUND, vae.LATENT_BOUND), half)
+    assert np.all(np.abs(got.astype(np.float64) - ref) <= bound) and bound.max() < 0.01
     net = cv2.dnn.readNetFromONNX(str(out / vae.ONNX_FILE))  # the paper ran its decoder in OpenCV
     net.setInput(z[:16])
-    assert np.max(np.abs(net.forward() - ref[:16]) / half) < 1e-5
+    assert np.all(np.abs(net.forward().astype(np.float64) - ref[:16]) <= bound[:16])
 
 
 def test_onnx_export_of_deeper_decoder(tmp_path):
@@ -423,7 +428,9 @@ def test_onnx_export_of_deeper_decoder(tmp_path):
     path = vae.export_decoder_onnx(cfg, params, tmp_path / "d.onnx")
     z = np.random.default_rng(9).normal(size=(50, 3)).astype(np.float32)
     got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"latent": z})[0]
-    np.testing.assert_allclose(got, np.asarray(vae.decode(cfg, params, z)), atol=1e-5 * 90)
+    half = (np.asarray(cfg.upper_deg) - np.asarray(cfg.lower_deg)) / 2
+    bound = decoder_bound(params["decoder"], z, half)
+    assert np.all(np.abs(got.astype(np.float64) - np.asarray(vae.decode(cfg, params, z), np.float64)) <= bound)
 
 
 # ---------------------------------------------------------------------------------------------

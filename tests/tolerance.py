@@ -62,3 +62,35 @@ def game_metric_rtol(pool, games, k: int, eps: float) -> float:
     terms = max(np.max(np.abs(np.take_along_axis(f[:, level], test, 1)) @ np.abs(keys).transpose(0, 2, 1))
                 for level in range(f.shape[1])) / n ** (1 / 3)
     return float(eps * (n + k) * (2 * terms + 10))
+
+
+def decoder_bound(params, z, half, dtype=np.float32, sides: int = 2) -> np.ndarray:
+    """Bound of the difference of two evaluations of the VAE decoder G(z) = mid + half tanh(MLP(z))
+    (Dense layers, ReLU between them) in ``dtype``, in degrees per joint: each Dense layer sums
+    fan_in products and a bias (eps (fan_in + 1) times the sum of their |terms|) and passes the
+    error of its input on through |W| (ReLU is 1-Lipschitz); tanh scales an error e of its input by
+    at most sech^2(|x| - e) (so a saturated joint is exact) and rounds once, and mid + half u
+    rounds twice.
+
+    Args:
+      params: the decoder's parameters {"Dense_i": {"kernel", "bias"}}.
+      z: (..., latent_dim) latents as the decoder sees them (clipped; the same on both sides).
+      half: (n_joints,) the joint ranges' half-widths [deg].
+      dtype: the dtype both sides compute in.
+      sides: 2 when both sides round, 1 against an exact reference.
+
+    Returns:
+      (..., n_joints) the bound [deg].
+    """
+    eps = float(np.finfo(dtype).eps)
+    x = np.asarray(z, np.float64)
+    err = np.zeros_like(x)
+    for i in range(len(params)):
+        w = np.asarray(params[f"Dense_{i}"]["kernel"], np.float64)
+        b = np.asarray(params[f"Dense_{i}"]["bias"], np.float64)
+        pre = x @ w + b
+        err = err @ np.abs(w) + eps * (w.shape[0] + 1) * (np.abs(x) @ np.abs(w) + np.abs(b))
+        x = np.maximum(pre, 0.0) if i < len(params) - 1 else pre
+    slope = 1.0 - np.tanh(np.maximum(np.abs(x) - err, 0.0)) ** 2
+    half = np.abs(np.asarray(half, np.float64))
+    return sides * (half * (np.minimum(err * slope, 2.0) + eps) + 2 * eps * (half + 180.0))  # |mid + half u| < 180
