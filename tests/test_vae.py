@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 
 import cv2
@@ -19,6 +20,7 @@ from robots.icub import constants as C
 from robots.icub.kinematics import pose_points
 from scripts import cmd_train_vae
 from train import vae as T
+from tolerance import decoder_bound
 
 LIMITS = C.POSE_LIMITS_DEG
 
@@ -29,10 +31,17 @@ def cfg():
 
 
 @pytest.fixture(scope="module")
-def dataset_path(tmp_path_factory):
-    """6,000 synthetic poses (one smooth parameter per arm): 5,000 train / 1,000 test."""
+def poses():
+    """6,000 synthetic poses (one smooth parameter per arm), made once: each call of
+    ``synthetic_pose_dataset`` compiles its kinematics anew, so tests that need some poses slice these."""
+    return T.synthetic_pose_dataset(6000, seed=1, arm_dim=1)
+
+
+@pytest.fixture(scope="module")
+def dataset_path(tmp_path_factory, poses):
+    """The 6,000 poses on disk: 5,000 train / 1,000 test."""
     path = tmp_path_factory.mktemp("data") / "poses.npz"
-    T.save_pose_dataset(path, T.synthetic_pose_dataset(6000, seed=1, arm_dim=1))
+    T.save_pose_dataset(path, poses)
     return path
 
 
@@ -126,12 +135,12 @@ def test_loss_gradients_match_finite_differences(cfg):
         check_grads(f, (params,), order=1, modes=("rev",), atol=1e-5, rtol=1e-5, eps=1e-6)
 
 
-def test_training_loss_is_elbo_plus_prior_violation(cfg):
+def test_training_loss_is_elbo_plus_prior_violation(cfg, poses):
     """The training step's fused decoder pass gives the negative ELBO of ``oneshot.vae`` plus the
     weighted coupled-limit violation of the poses decoded from the prior latents eps."""
     tcfg = T.TrainConfig(recon_weight=30.0, kl_weight=0.7, constraint_weight=2.0)
     params = jax.tree.map(lambda a: a * 3, vae.init_params(cfg, jax.random.key(11)))  # some violations
-    x = vae.to_unit(cfg, T.synthetic_pose_dataset(64, seed=4).joints_deg)
+    x = vae.to_unit(cfg, poses.joints_deg[:64])
     eps = jax.random.normal(jax.random.key(12), (64, 2))
     loss, (elbo, mse, kl, viol) = T.training_loss(cfg, tcfg, params, x, eps)
     ref_elbo, (ref_mse, ref_kl) = vae.batch_loss(cfg, params, x, eps, 30.0, 0.7)
@@ -198,14 +207,13 @@ def _reference_train(cfg, tcfg, n_train):
     return train
 
 
-def test_compiled_training_equals_the_plain_program_bit_for_bit(cfg):
+def test_compiled_training_equals_the_plain_program_bit_for_bit(cfg, poses):
     """``make_train`` reads its poses and noise in place from one draw, carries the parameters and
     Adam's moments as one stacked array and counts Adam's steps by the loop (all to compile fewer,
     smaller kernels): the same float32 operations in the same order as the plain program, so the
     trained parameters and every history entry are equal bit for bit, not merely close."""
     tcfg = T.TrainConfig(epochs=3, batch_size=32)
-    ds = T.synthetic_pose_dataset(1200, seed=6)
-    x_train, x_test = jnp.asarray(ds.joints_deg[:1000]), jnp.asarray(ds.joints_deg[1000:])  # 31 batches
+    x_train, x_test = jnp.asarray(poses.joints_deg[:1000]), jnp.asarray(poses.joints_deg[1000:1200])  # 31 batches
     key = jax.random.key(7)
     got = T.compile_train(T.make_train(cfg, tcfg, 1000), key, x_train, x_test)(key, x_train, x_test)
     ref = jax.jit(_reference_train(cfg, tcfg, 1000))(key, x_train, x_test)
@@ -299,7 +307,9 @@ def test_checkpoint_round_trip(trained, cfg, tmp_path):
     z = jax.random.normal(jax.random.key(7), (3, 4, 2))
     q = jax.jit(G)(z)
     assert q.shape == (3, 4, 10)
-    np.testing.assert_allclose(np.asarray(q), np.asarray(vae.decode(cfg, params, z)), rtol=1e-6, atol=1e-5)
+    # jit(G) and the plain decode: float32 both, maybe fused otherwise; within the derived bound
+    bound = decoder_bound(params["decoder"], np.asarray(z), (LIMITS[:, 1] - LIMITS[:, 0]) / 2)
+    assert np.all(np.abs(np.asarray(q, np.float64) - np.asarray(vae.decode(cfg, params, z), np.float64)) <= bound)
     # Saving the loaded parameters again and loading them gives the same G, bit for bit.
     vae.save_checkpoint(tmp_path, loaded_cfg, params)
     G2 = vae.load_generator(tmp_path)
@@ -401,11 +411,13 @@ def test_onnx_decoder_equals_jax_decoder(trained):
     sess = ort.InferenceSession(str(out / vae.ONNX_FILE), providers=["CPUExecutionProvider"])
     got = sess.run(["pose_deg"], {"latent": z})[0]
     half = (LIMITS[:, 1] - LIMITS[:, 0]) / 2
-    # Within 1e-5 of each joint's half-range (the decoder's unit output), i.e. float32 rounding.
-    assert np.max(np.abs(got - ref) / half) < 1e-5
+    # ONNX Runtime and JAX evaluate the same float32 decoder: within its derived rounding bound
+    # (the latents as G clips them), a few thousandths of a degree
+    bound = decoder_bound(params["decoder"], np.clip(z, -vae.LATENT_BOUND, vae.LATENT_BOUND), half)
+    assert np.all(np.abs(got.astype(np.float64) - ref) <= bound) and bound.max() < 0.01
     net = cv2.dnn.readNetFromONNX(str(out / vae.ONNX_FILE))  # the paper ran its decoder in OpenCV
     net.setInput(z[:16])
-    assert np.max(np.abs(net.forward() - ref[:16]) / half) < 1e-5
+    assert np.all(np.abs(net.forward().astype(np.float64) - ref[:16]) <= bound[:16])
 
 
 def test_onnx_export_of_deeper_decoder(tmp_path):
@@ -416,7 +428,9 @@ def test_onnx_export_of_deeper_decoder(tmp_path):
     path = vae.export_decoder_onnx(cfg, params, tmp_path / "d.onnx")
     z = np.random.default_rng(9).normal(size=(50, 3)).astype(np.float32)
     got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"latent": z})[0]
-    np.testing.assert_allclose(got, np.asarray(vae.decode(cfg, params, z)), atol=1e-5 * 90)
+    half = (np.asarray(cfg.upper_deg) - np.asarray(cfg.lower_deg)) / 2
+    bound = decoder_bound(params["decoder"], z, half)
+    assert np.all(np.abs(got.astype(np.float64) - np.asarray(vae.decode(cfg, params, z), np.float64)) <= bound)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -428,9 +442,18 @@ def _write(path, **cols):
     return path
 
 
-def _good_columns(n=20):
-    ds = T.synthetic_pose_dataset(n, seed=2)
-    return dict(joints_deg=ds.joints_deg, kind=ds.kind, kind_names=np.array(ds.kind_names), points_m=ds.points_m)
+@functools.cache
+def _small_dataset():
+    """20 synthetic poses, made once per module (each call of synthetic_pose_dataset compiles its
+    kinematics anew)."""
+    return T.synthetic_pose_dataset(20, seed=2)
+
+
+def _good_columns():
+    """The columns of a good 20-pose dataset, fresh copies (tests edit them in place)."""
+    ds = _small_dataset()
+    return dict(joints_deg=ds.joints_deg.copy(), kind=ds.kind.copy(), kind_names=np.array(ds.kind_names),
+                points_m=ds.points_m.copy())
 
 
 @pytest.mark.parametrize(
@@ -550,7 +573,7 @@ def test_cli_checks_the_output_folders_before_training(tmp_path, monkeypatch):
         raise AssertionError("training started before the output paths were checked")
 
     monkeypatch.setattr(T, "train_vae", no_training)
-    data = T.save_pose_dataset(tmp_path / "d.npz", T.synthetic_pose_dataset(60, seed=0))
+    data = T.save_pose_dataset(tmp_path / "d.npz", _small_dataset())
     afile = tmp_path / "afile"
     afile.write_text("x")
     parser = argparse.ArgumentParser()
