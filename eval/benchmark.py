@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval.game import HEADS, _render_and_extract, prior_latents, world_code_digest
-from eval.views import CROP_HEADS, describe, split_views
+from eval.views import CROP_HEADS, describe, load_by_view
 from eval.pools import FeaturePool, Games, Section
 from oneshot import io
 from oneshot.errors import InputError
@@ -284,15 +284,8 @@ def load_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natur
     """:func:`build_pool`, cached by content, each view's heads in a file of their own: a cached
     pool is reused; a corrupt one is said and rebuilt, never trusted. The third item gains
     "cached" (every view was cached)."""
-    pools, kept, seconds, cached = {}, None, {"render_s": 0.0, "features_s": 0.0}, True
-    for view, vheads in split_views(heads).items():
-        p, k, s = _load_view(spec, role, world, extractor, generator, natural, progress,
-                             keep_images if kept is None else 0, log, vheads)
-        pools.update(p)
-        kept = k if kept is None else kept
-        cached = cached and s.pop("cached")
-        seconds = {n: seconds[n] + s[n] for n in seconds}
-    return {h: pools[h] for h in heads}, kept, {**seconds, "cached": cached}
+    return load_by_view(heads, lambda vheads, keep: _load_view(
+        spec, role, world, extractor, generator, natural, progress, keep_images if keep else 0, log, vheads))
 
 
 def _load_view(spec, role, world, extractor, generator, natural, progress, keep_images, log, heads):

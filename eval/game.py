@@ -258,18 +258,11 @@ def load_pools(spec: PoolSpec, world, extractor, generator: VAEGenerator, progre
     built (then cached): ({head: FeaturePool}, kept images, {"render_s", "features_s", "cached"}).
     A corrupt cache file is said and rebuilt, never trusted. (The benchmark's pools, which render
     each pose only where it is used, are ``eval.benchmark.load_pool``.)"""
-    from eval.views import CROP_HEADS, split_views
+    from eval.views import CROP_HEADS, load_by_view
 
     heads = {**HEADS, **CROP_HEADS} if heads is None else heads
-    pools, images, seconds, cached = {}, None, {"render_s": 0.0, "features_s": 0.0}, True
-    for vheads in split_views(heads).values():
-        p, im, s = _load_view_pools(spec, world, extractor, generator, progress, keep if images is None else 0,
-                                    vheads)
-        pools.update(p)
-        images = im if images is None else images
-        cached = cached and s.pop("cached")
-        seconds = {n: seconds[n] + s[n] for n in seconds}
-    return {h: pools[h] for h in heads}, images, {**seconds, "cached": cached}
+    return load_by_view(heads, lambda vheads, first: _load_view_pools(
+        spec, world, extractor, generator, progress, keep if first else 0, vheads))
 
 
 def _load_view_pools(spec: PoolSpec, world, extractor, generator, progress: bool, keep: int, heads: dict):
