@@ -65,15 +65,19 @@ def test_masked_head_equals_a_hand_computed_weighted_pool_and_the_plain_head_wit
     rng = np.random.default_rng(1)
     tokens = rng.normal(size=(2, 1 + 16, 3)).astype(np.float32)  # a 4 x 4 patch grid
     full = np.ones((2, 16), np.float32)
-    np.testing.assert_allclose(masked_head(tokens, full, 2, True), head(tokens, 2, True), rtol=0, atol=1e-6)
+    eps = float(np.finfo(np.float32).eps)
+    # float32 pooling (head) against float64 (masked_head, rounded once): eps x (16 patches + the
+    # mean's 16 + 2 roundings) x the largest |token|, from both sides
+    bound = 2 * eps * (16 + 16 + 2) * float(np.abs(tokens).max())
+    np.testing.assert_allclose(masked_head(tokens, full, 2, True), head(tokens, 2, True), rtol=0, atol=bound)
     w = np.zeros((2, 16), np.float32)
     w[:, [0, 1, 4]] = [1.0, 0.5, 0.25]  # three patches of the top-left cell, nothing elsewhere
     got = masked_head(tokens, w, 2, False).reshape(2, 4, 3)
     ref = (1.0 * tokens[:, 1] + 0.5 * tokens[:, 2] + 0.25 * tokens[:, 5]) / 1.75
-    np.testing.assert_allclose(got[:, 0], ref, rtol=1e-6)
+    np.testing.assert_allclose(got[:, 0], ref, rtol=0, atol=2 * eps * 5 * float(np.abs(tokens).max()))  # 3 terms, /1.75
     assert np.all(got[:, 1:] == 0.0)  # cells holding none of the mask
     rel = masked_head(tokens, w, 2, True).reshape(2, 4, 3)
-    np.testing.assert_allclose(rel[:, 0], 0.0, atol=1e-6)  # one occupied cell: itself is the mean
+    np.testing.assert_allclose(rel[:, 0], 0.0, atol=eps * float(np.abs(tokens).max()))  # itself is the mean (float64, rounded once)
 
 
 def test_patch_weights_average_the_mask_over_each_patch():
