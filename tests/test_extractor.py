@@ -39,6 +39,8 @@ from oneshot.extractor import (
 from oneshot.features_cache import FeatureCache, image_key
 from oneshot.io import write_png
 
+from tolerance import VIT_S14, assert_vit_close, vit_bound
+
 
 # ------------------------------------------------------------------------------------------------
 # Synthetic examiner: a person in a room, arms in a pose, under a given light and clothing.
@@ -198,10 +200,11 @@ def test_cut_equals_original_intermediate_output(extractor):
     got = _session(str(extractor.path), basic).run(None, {"input_image": blob})[0]
     assert got.shape == (1, 257, 384)
     np.testing.assert_array_equal(got, want)  # same graph, same kernels: bit for bit
-    # The extractor's own session (all optimisations, fusions differ by graph) to 1e-5.
+    # The extractor's own session (all optimisations, fusions differ by graph) within the ViT's
+    # rounding bound.
     full = _session(original, ort.GraphOptimizationLevel.ORT_ENABLE_ALL)
     want_full = full.run([DINOV2_S14_CUT], {"input_image": blob})[0]
-    np.testing.assert_allclose(extractor.run_blob(blob), want_full, rtol=0, atol=1e-5)
+    assert_vit_close(extractor.run_blob(blob), want_full)
 
 
 def test_cut_is_cached_verified_and_remade_when_corrupt(extractor, cache_root):
@@ -288,10 +291,12 @@ def test_all_heads_come_from_one_run_and_match_configured_extractors(extractor, 
     heads = extractor.heads(images, [0, 2, (4, True)])
     assert extractor.images_run - before == len(images)
     assert heads[0].shape == (2, 384) and heads[2].shape == (2, 4 * 384) and heads[(4, True)].shape == (2, 16 * 384)
-    np.testing.assert_allclose(heads[0], tokens[:, 0], rtol=0, atol=1e-5)
-    np.testing.assert_allclose(heads[(4, True)], _pool_reference(tokens, 4, True), rtol=1e-4, atol=1e-4)
+    assert_vit_close(heads[0], tokens[:, 0], tokens=tokens)
+    # a cell's mean less the image's mean moves by at most twice the tokens' bound, plus the pooling's rounding
+    err = np.abs(heads[(4, True)].astype(np.float64) - _pool_reference(tokens, 4, True))
+    assert np.all(err <= 2 * vit_bound(tokens, **VIT_S14)[:, None] + _pool_bound(tokens, 4, True)), err.max()
     pooled = Extractor(extractor.path, dataclasses.replace(extractor.config, pool=2), extractor.spec, extractor.sha256)
-    np.testing.assert_allclose(pooled(images), heads[2], rtol=0, atol=1e-5)
+    assert_vit_close(pooled(images), heads[2], tokens=tokens)
     assert pooled.identity != extractor.identity and pooled.feature_size == 1536
 
 
@@ -299,18 +304,32 @@ def test_all_heads_come_from_one_run_and_match_configured_extractors(extractor, 
 # Batching
 
 
+def test_the_vit_bound_tells_rounding_from_a_change(examiner_tokens):
+    """The bound (about 3e-4 of the largest |token|) passes rounding-sized noise and fails a change
+    of 1e-3 of the largest |token| in one element, well below what another image moves."""
+    t = _fixture_tokens(examiner_tokens, 3, "base").astype(np.float64)
+    rel = vit_bound(t, **VIT_S14) / np.abs(t).max()
+    assert 1e-5 < rel < 5e-4, rel
+    noise = np.random.default_rng(0).standard_normal(t.shape) * np.finfo(np.float32).eps * np.abs(t)
+    assert_vit_close(t + 8 * noise, t)
+    bumped = t.copy()
+    bumped[5, 7] += 1e-3 * np.abs(t).max()
+    with pytest.raises(AssertionError, match="derived bound"):
+        assert_vit_close(bumped, t)
+
+
 def test_batches_equal_one_image_at_a_time(extractor, examiner_tokens):
     # examiner_tokens ran 32 images in batches of 4; here the same images run alone or otherwise grouped.
     alone = extractor.tokens(examiner(3, "dim-warm"))
     assert alone.shape == (257, 384)
-    np.testing.assert_allclose(alone, _fixture_tokens(examiner_tokens, 3, "dim-warm"), rtol=0, atol=1e-5)
+    assert_vit_close(alone, _fixture_tokens(examiner_tokens, 3, "dim-warm"))
     stacked = extractor(np.stack([examiner(1, "base"), examiner(2, "base")]))
     want = np.stack([_fixture_tokens(examiner_tokens, i, "base")[0] for i in (1, 2)])
-    np.testing.assert_allclose(stacked, want, rtol=0, atol=1e-5)
+    assert_vit_close(stacked, want, tokens=np.stack([_fixture_tokens(examiner_tokens, i, "base") for i in (1, 2)]))
     other = np.random.default_rng(3).integers(0, 256, (300, 200, 3), dtype=np.uint8)
     mixed = extractor([examiner(7, "base"), other])  # images of different sizes in one batch
-    np.testing.assert_allclose(mixed[0], _fixture_tokens(examiner_tokens, 7, "base")[0], rtol=0, atol=1e-5)
-    np.testing.assert_allclose(mixed[1], extractor(other), rtol=0, atol=1e-5)
+    assert_vit_close(mixed[0], _fixture_tokens(examiner_tokens, 7, "base")[0], tokens=_fixture_tokens(examiner_tokens, 7, "base"))
+    assert_vit_close(mixed[1], extractor(other), tokens=extractor.tokens(other))
     assert np.linalg.norm(mixed[0] - mixed[1]) > 1.0
     assert extractor([]).shape == (0, 384)
 
@@ -380,7 +399,8 @@ def test_feature_cache_never_reruns_the_vit(extractor, examiner_tokens, tmp_path
     second = extractor(images, cache=cache)
     assert extractor.images_run == runs and cache.hits == 2
     np.testing.assert_array_equal(first, second)
-    np.testing.assert_allclose(first, [_fixture_tokens(examiner_tokens, p, a)[0] for p, a in picks], rtol=0, atol=1e-5)
+    tokens = np.stack([_fixture_tokens(examiner_tokens, p, a) for p, a in picks])
+    assert_vit_close(first, tokens[:, 0], tokens=tokens)
 
     on_disk = FeatureCache(tmp_path / "features")  # a later process: finds the files
     np.testing.assert_array_equal(extractor(images, cache=on_disk), first)
@@ -396,7 +416,7 @@ def test_feature_cache_never_reruns_the_vit(extractor, examiner_tokens, tmp_path
     entry.write_bytes(b"not an npz")
     fresh = FeatureCache(tmp_path / "features")
     with pytest.warns(UserWarning, match=f"{entry}: cached feature is not a readable feature file"):
-        np.testing.assert_allclose(extractor(images[1], cache=fresh), first[1], rtol=0, atol=1e-6)
+        assert_vit_close(extractor(images[1], cache=fresh), first[1], tokens=tokens[1])
     assert fresh.misses == 1 and FeatureCache(tmp_path / "features").get(extractor.identity, image_key(images[1])) is not None
 
 
@@ -441,6 +461,18 @@ def _tiny_reference(images, w, size=32, patch=8):
     return np.stack(out)
 
 
+def _tiny_bound(images, w, size=32, patch=8):
+    """Per image, the float32 rounding bound of the tiny model's outputs against the float64 reference:
+    a patch token sums 3 patch^2 products (eps32 (3 patch^2 + 1) times the sum of their |terms|, the
+    input rounded once to float32 too), a pooled cell or the CLS mean adds at most g^2 more roundings
+    of values of that size, and both the model and the pooling run in float32."""
+    g, k = size // patch, 3 * patch * patch
+    wk = np.abs(w.reshape(w.shape[0], -1).astype(np.float64))
+    terms = [np.abs(preprocess(im, size).astype(np.float64).reshape(3, g, patch, g, patch)
+                    .transpose(1, 3, 0, 2, 4).reshape(g * g, -1)) @ wk.T for im in images]
+    return np.array([float(np.finfo(np.float32).eps) * (k + 2 + 2 * g * g) * t.max() for t in terms])
+
+
 @pytest.mark.parametrize("batch", ["N", 1])
 def test_any_onnx_image_model_by_path(tmp_path, batch):
     path = tmp_path / "tiny.onnx"
@@ -449,9 +481,10 @@ def test_any_onnx_image_model_by_path(tmp_path, batch):
     tokens = _tiny_reference(images, w)
     ex = load_extractor(str(path), pool=2, batch_size=2)
     assert ex.input_size == 32 and ex.output_name == "tokens" and ex.fixed_batch == (None if batch == "N" else 1)
-    np.testing.assert_allclose(ex(images), _pool_reference(tokens, 2), rtol=1e-4, atol=1e-4)
+    bound = _tiny_bound(images, w)
+    assert np.all(np.abs(ex(images) - _pool_reference(tokens, 2)) <= bound[:, None]), "pooled tokens off the float64 reference"
     vec = load_extractor(str(path), output_name="vector")
-    np.testing.assert_allclose(vec(images), tokens[:, 1:].max(axis=1), rtol=1e-4, atol=1e-4)
+    assert np.all(np.abs(vec(images) - tokens[:, 1:].max(axis=1)) <= bound[:, None]), "max token off the float64 reference"
     with pytest.raises(InputError, match="one vector an image"):
         load_extractor(str(path), output_name="vector", pool=2)
     with pytest.raises(InputError, match="has outputs tokens, vector"):
@@ -573,7 +606,7 @@ def test_cli_features_saves_what_the_extractor_gives(examiner_tokens, tmp_path, 
     assert args.func(args) == 0
     with np.load(out) as data:
         tokens = np.stack([_fixture_tokens(examiner_tokens, p, a) for p, a in picks])
-        np.testing.assert_allclose(data["features"], head(tokens, 2), rtol=0, atol=1e-5)
+        assert_vit_close(data["features"], head(tokens, 2), tokens=tokens)
         assert list(data["paths"]) == [str(f) for f in files]
 
     bad = tmp_path / "bad.png"

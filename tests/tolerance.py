@@ -94,3 +94,48 @@ def decoder_bound(params, z, half, dtype=np.float32, sides: int = 2) -> np.ndarr
     slope = 1.0 - np.tanh(np.maximum(np.abs(x) - err, 0.0)) ** 2
     half = np.abs(np.asarray(half, np.float64))
     return sides * (half * (np.minimum(err * slope, 2.0) + eps) + 2 * eps * (half + 180.0))  # |mid + half u| < 180
+
+
+# DINOv2-S/14 (the cut the extractor runs): 12 blocks, width 384, 6 heads of 64, MLP 1536.
+VIT_S14 = dict(depth=12, width=384, head_dim=64, mlp=1536)
+
+
+def vit_bound(tokens, depth: int, width: int, head_dim: int, mlp: int, lam: float = 6.0,
+              sides: int = 2) -> np.ndarray:
+    """Bound of the difference between two float32 runs of one ViT that differ only in summation order
+    (ONNX Runtime picks its GEMM blocking and fusions by batch size, graph and CPU), per image.
+
+    Each block sums products over its matrix products' reduction lengths: the Q, K, V projection, the
+    output projection and the MLP's first layer over ``width``, the attention scores over ``head_dim``,
+    the weighted values over the T tokens, the MLP's second layer over ``mlp``; in all
+    K = depth (3 width + head_dim + T + mlp) roundings lie on the path from the input to an output.
+    Worst-case (Higham's gamma_K) bounds of a 12-block network are of order one and test nothing, so
+    this is the probabilistic bound of Higham and Mary (2019): rounding errors that are independent
+    and of mean zero sum to at most lam sqrt(K) eps, except with probability below 2 K exp(-lam^2 / 2)
+    (about 1e-3 for K = 36,000 at lam = 6), relative to the magnitude of the values they round. The
+    layer norms rescale the residual stream and its errors alike, so the magnitude is the output's:
+    the largest |token| of the image.
+
+    Args:
+      tokens: (..., T, width) one run's output tokens (float32).
+      depth, width, head_dim, mlp: the ViT's shape (``VIT_S14`` for the extractor's model).
+      lam: the bound's number of standard deviations.
+      sides: 2 when both runs round.
+
+    Returns:
+      (...) the bound of max |difference| per image (broadcasts against (..., 1, 1) after [..., None, None]).
+    """
+    t = np.asarray(tokens, np.float64)
+    k = depth * (3 * width + head_dim + t.shape[-2] + mlp)
+    eps = float(np.finfo(np.float32).eps)
+    return sides * lam * np.sqrt(k) * eps * np.abs(t).max(axis=(-2, -1))
+
+
+def assert_vit_close(got, want, **shape) -> None:
+    """``got`` and ``want`` (tokens (..., T, n), or one token (..., n) of them given with its image's
+    tokens in ``shape['tokens']``) agree within :func:`vit_bound` of ``want``'s image."""
+    tokens = shape.pop("tokens", want)
+    bound = vit_bound(tokens, **{**VIT_S14, **shape})
+    err = np.abs(np.asarray(got, np.float64) - np.asarray(want, np.float64))
+    err = err.reshape(*np.shape(bound), -1).max(-1)
+    assert np.all(err <= bound), f"max |difference| {err.max():.3g} over the derived bound {np.min(bound):.3g}"
