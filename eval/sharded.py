@@ -52,8 +52,8 @@ class _GamesSplit:
         self.rep, self.split = NamedSharding(mesh, P()), NamedSharding(mesh, P(GAMES))
 
     def arrays(self, pool: trials.FeaturePool):
-        return tuple(place(np.asarray(x, np.float32), self.rep)
-                     for x in (pool.features, pool.latents, pool.poses))
+        # the pool's own dtype, as on one device (a float64 pool under x64 stays float64)
+        return tuple(place(np.asarray(x), self.rep) for x in (pool.features, pool.latents, pool.poses))
 
     def batch(self, size: int) -> int:
         return -(-size // self.d) * self.d

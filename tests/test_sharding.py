@@ -189,18 +189,13 @@ def test_sharded_use_equals_use(child):
     assert child["strong_peak_weight_logit_gap"] < 5.0
 
 
-FK32_MM = 2 * 8 * 10 * float(np.finfo(np.float32).eps) * 710.0
-"""Two float32 kinematic chains of 10 links (a few roundings each) over iCub's 710 mm reach, in mm."""
-
-
 def test_sharded_trials_equal_one_device(child):
     assert len(child["trials"]) >= 10
     rtol = child["trials_rtol"]
     for name, diff in child["trials"].items():  # |a - b| / (1 + |a|) <= |a - b| / |a|, and <= |a - b|
-        # eval/sharded.py places the pool in float32, so the sharded side's true poses go through
-        # the kinematics in float32: the distances in mm are good to FK32_MM, the rest to float64
-        bound = rtol + (FK32_MM if name.endswith("_mm") else 0.0)
-        assert diff <= bound, (name, diff, bound)
+        # the sharded path keeps the float64 pool's dtype, so the distances in mm are good to float64
+        # too (when it cast the pool to float32 they differed by up to a float32 chain of 10 links over a 710 mm reach, far over rtol)
+        assert diff <= rtol, (name, diff, rtol)
     assert 0.0 < child["trials_nmae8_mean"] < 1.0
     # discriminating: games given to the wrong device slot would differ by the games' spread
     assert rtol < 0.1 * child["trials_games_spread"], (rtol, child["trials_games_spread"])
