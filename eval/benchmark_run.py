@@ -37,8 +37,8 @@ CURVE_METHODS = ("paper", "default", "nearest", "sqrt_n", "cosine", "mean")
 game and count are most of a run's time), the oracle needs no pairs."""
 
 
-def _models(spec: B.BenchmarkSpec, progress: bool, log):
-    """G, F, and the natural-pose dataset's held-out poses (N, 10) [deg]."""
+def models(spec: B.BenchmarkSpec, progress: bool, log):
+    """G, F, and the natural-pose dataset's held-out poses (N, 10) [deg] (the natural test poses)."""
     from eval.game import ensure_dataset, ensure_generator
     from oneshot.extractor import load_extractor
     from train.dataset import DatasetConfig
@@ -190,7 +190,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
     """The benchmark's stages (module docstring), printing its table; nothing is written."""
     spec.validate()
     t0 = time.perf_counter()
-    generator, extractor, natural = _models(spec, progress, log)
+    generator, extractor, natural = models(spec, progress, log)
     pools, images, seconds = _pools(spec, extractor, generator, natural, progress, log, keep_images)
     t = time.perf_counter()
     with CompileCounter() as compiles:

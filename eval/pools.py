@@ -152,3 +152,45 @@ def draw_games(pool: FeaturePool, n_games: int, n_teach: int, n_test: int, seed:
     perm = np.argsort(rng.random((n_games, k)), axis=1)
     return Games(pool, condition=rng.integers(0, b, n_games), teach=perm[:, :n_teach],
                  test=perm[:, n_teach:n_teach + n_test])
+
+
+def condition_span(pool: FeaturePool) -> FeaturePool:
+    """The pool with each base condition's features written in an orthonormal basis of their span.
+
+    A game's keys and queries all come from one base condition, and a method that sees features only
+    through inner products between them (every memory option set: dot or cosine, centred keys or
+    queries, top-k, the novelty gate; nearest neighbour; the mean) answers the same on any features
+    with the same inner products. The R rendered features of a condition (R = its rendered levels x
+    poses, NaN placeholders left out) span at most R dimensions: with Q (n, r) an orthonormal basis
+    of that span (QR in float64, r = min(n, R)), x Q keeps every inner product, norm and mean within
+    the condition, so such a method plays a game in r dimensions instead of n. For a 4 x 4 pooled
+    head (n = 6144) and a demo pool (R = 252) that is 24 times less work; where n <= R the pool is
+    returned as it is, and also where r > n / 2 (the saving would not pay for the new programs'
+    compilation: a CLS head of 384 against 252). Placeholders stay NaN. The features are rounded once
+    more to the pool's dtype.
+    """
+    feats = np.asarray(pool.features)
+    b, n_levels, k, n = feats.shape
+    rendered = pool.rendered()
+    r = min(n, int(rendered.sum()))
+    if 2 * r > n:
+        return pool
+    out = np.empty((b, n_levels, k, r), feats.dtype)
+    for c in range(b):
+        x = feats[c].astype(np.float64)
+        q, _ = np.linalg.qr(x[rendered].T)  # (n, r)
+        out[c] = x @ q
+    return dataclasses.replace(pool, features=out)
+
+
+def at_levels(pool: FeaturePool, levels: tuple[str, ...]) -> FeaturePool:
+    """The pool at some of its levels only (in the order given), its sections cut to match."""
+    missing = [lv for lv in levels if lv not in pool.levels]
+    if missing or not levels or levels[0] != pool.levels[0]:
+        raise InputError(f"feature pool: levels {list(levels)} must start with {pool.levels[0]!r} and come "
+                         f"from {list(pool.levels)}")
+    idx = [pool.levels.index(lv) for lv in levels]
+    sections = tuple(dataclasses.replace(s, levels=tuple(lv for lv in s.levels if lv in levels))
+                     for s in pool.sections)
+    return dataclasses.replace(pool, features=np.asarray(pool.features)[:, idx], levels=tuple(levels),
+                               sections=sections)

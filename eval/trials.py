@@ -31,7 +31,7 @@ import optax
 from jax import Array
 
 from eval.metrics import pose_metrics
-from eval.pools import ROLES, FeaturePool, Games, Section, _rendered, draw_games, refuse_test  # noqa: F401 (re-exported)
+from eval.pools import ROLES, FeaturePool, Games, Section, _rendered, condition_span, draw_games, refuse_test  # noqa: F401 (re-exported)
 from oneshot import memory as M
 from oneshot.errors import InputError
 from oneshot.game import Method, game_arrays, play, recall
@@ -257,11 +257,15 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
     if any(not 1 <= int(k) <= p for k in counts):
         raise InputError(f"pair counts must be 1..{p} (the games teach {p} pairs), got {list(counts)}")
     where = placement or _OneDevice()
-    features, latents, poses = where.arrays(games.pool)
-    pool = dataclasses.replace(games.pool, features=features, latents=latents, poses=poses)
+    placed = {}
     out = {"novel": {}, "taught": {}}
     for name, method in methods.items():
-        per_count = [_evaluate_count(games, pool, method, int(k), generator, taught, where, batch_games)
+        span = inner_product_only(method)
+        if span not in placed:  # a method that sees only inner products plays on the conditions' spans
+            src = _span(games.pool) if span else games.pool
+            features, latents, poses = where.arrays(src)
+            placed[span] = dataclasses.replace(src, features=features, latents=latents, poses=poses)
+        per_count = [_evaluate_count(games, placed[span], method, int(k), generator, taught, where, batch_games)
                      for k in counts]
         for part in out:
             if per_count[0][part]:
@@ -271,13 +275,35 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
     return out
 
 
+def inner_product_only(method: Method) -> bool:
+    """Whether ``method`` sees the features only through inner products of one game's keys and
+    queries, so that it answers the same on :func:`eval.pools.condition_span` of the pool: every
+    memory option set, nearest neighbour and the mean do; the MLP (it standardises each feature)
+    does not."""
+    return isinstance(method, MemoryMethod) or method in (nearest_neighbour, mean_latent)
+
+
+_SPANS: dict[int, tuple[FeaturePool, FeaturePool]] = {}
+
+
+def _span(pool: FeaturePool) -> FeaturePool:
+    """:func:`eval.pools.condition_span` of ``pool``, kept for the last few pools (selection,
+    validation and the test heads evaluate the same pool object several times)."""
+    key = id(pool.features)
+    if key not in _SPANS or _SPANS[key][0] is not pool:
+        while len(_SPANS) >= 8:
+            _SPANS.pop(next(iter(_SPANS)))
+        _SPANS[key] = (pool, condition_span(pool))
+    return _SPANS[key][1]
+
+
 def _evaluate_count(games: Games, pool: FeaturePool, method: Method, k: int, generator, taught: bool,
                     where, batch_games: int | None) -> dict:
     """{"novel"/"taught": {metric: (L, G)}} of every game at k taught pairs, in batches."""
     n_games = len(games)
     batch = where.batch(batch_games or n_games)
     mask = jnp.arange(np.shape(games.teach)[1]) < k
-    args = _args(method, k, taught)
+    args = _args(method, k, taught, int(np.shape(pool.features)[-1]))
     chunks = {"novel": [], "taught": []}
     for s in range(0, n_games, batch):
         e = min(s + batch, n_games)
@@ -317,9 +343,12 @@ class _OneDevice:
         return jax.tree.map(lambda x: np.asarray(x)[..., :n], metrics)
 
 
-def _args(method: Method, k: int, taught: bool) -> tuple:
-    """The arguments of :func:`answers` after the games, for ``method`` at k taught pairs."""
+def _args(method: Method, k: int, taught: bool, n: int | None = None) -> tuple:
+    """The arguments of :func:`answers` after the games, for ``method`` at k taught pairs on features
+    of size ``n`` (a memory's d or t comes from its own key size before, see :func:`compiled_form`)."""
     compiled, log_scale = compiled_form(method)
+    if isinstance(compiled, MemoryMethod) and n is not None and compiled.config.key_dim != n:
+        compiled = MemoryMethod(dataclasses.replace(compiled.config, key_dim=n))
     return compiled, jnp.int32(k), taught, log_scale
 
 

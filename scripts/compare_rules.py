@@ -37,7 +37,7 @@ def held_out(pool, spec, generator, config) -> dict:
 def main(argv=None) -> None:
     from eval import benchmark as B
     from eval import selection as S
-    from eval.benchmark_run import _models
+    from eval.benchmark_run import models
     from eval.game import HEADS
     from oneshot import io
     from robots.scene import World, WorldConfig
@@ -48,7 +48,7 @@ def main(argv=None) -> None:
     a = p.parse_args(argv)
     out = io.check_output_file(a.out, "--out")
     spec = B.BenchmarkSpec.full() if a.preset == "full" else B.DemoSpec()
-    generator, extractor, natural = _models(spec, True, print)
+    generator, extractor, natural = models(spec, True, print)
     with World(WorldConfig()) as world:
         sel, _, _ = B.load_pool(spec, "selection", world, extractor, generator, natural, True, heads=HEADS)
         test, _, _ = B.load_pool(spec, "test", world, extractor, generator, natural, True, heads=HEADS)

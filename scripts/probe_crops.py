@@ -87,7 +87,7 @@ def score(pools: dict, spec, generator) -> dict:
 
 def main(argv=None) -> None:
     from eval import benchmark as B
-    from eval.benchmark_run import _models
+    from eval.benchmark_run import models
     from oneshot import io
 
     p = argparse.ArgumentParser(prog="python -m scripts.probe_crops", description=__doc__.splitlines()[0])
@@ -97,7 +97,7 @@ def main(argv=None) -> None:
     out = io.check_output_file(a.out, "--out")  # before minutes of rendering
     spec = B.BenchmarkSpec(name="probe", validation_conditions=a.conditions, select_teach_poses=30, shown_tests=8,
                            tests_per_game=8, select_games_per_condition=8).validate()
-    generator, extractor, natural = _models(spec, False, print)
+    generator, extractor, natural = models(spec, False, print)
     table = score(render_pools(spec, generator, extractor, natural), spec, generator)
     levels = [lv for lv in B.pool_levels(spec) if lv != B.RETAKE]
     print(f"\nNMAE8 % at 30 pairs, {a.conditions} validation conditions x 8 games, best cosine option set per row")

@@ -128,3 +128,53 @@ def test_bad_pools_and_games_are_clear_errors(setup):
     bad[0, 0, 0, 0] = np.nan
     with pytest.raises(InputError, match="NaN"):
         trials.FeaturePool(bad, pool.latents, pool.poses)
+
+
+SPAN_METHODS = {
+    "paper": trials.memory_method(trials.paper_config(256)),
+    "cosine": trials.memory_method(dataclasses.replace(trials.paper_config(256), similarity="cosine", temperature=0.05)),
+    "centred_cosine": trials.memory_method(dataclasses.replace(trials.paper_config(256), similarity="cosine",
+                                                               temperature=0.1, center_keys=True)),
+    "centred_dot_top4": trials.memory_method(dataclasses.replace(trials.paper_config(256), scale=3.0,
+                                                                 center_keys=True, top_k=4)),
+    "centred_queries": trials.memory_method(dataclasses.replace(trials.paper_config(256), similarity="cosine",
+                                                                temperature=0.1, center_queries=True)),
+    "nearest": trials.nearest_neighbour,
+    "mean": trials.mean_latent,
+}
+
+
+def test_games_on_the_conditions_spans_equal_games_on_the_features():
+    """Methods that see only inner products play on each condition's span (r = 3 levels x 40 poses
+    = 120 dimensions instead of 256) and answer as on the features: in float64, vectorised on the
+    span against one jitted game at a time on the full features, within the game bound of a logit
+    of n + r terms (the basis adds one n-term sum a coordinate and Householder QR's O(r eps) loss
+    of orthogonality); the MLP, which standardises each feature, is not given the span."""
+    pool32, generator = synthetic_pool(40, n_conditions=2, key_dim=256, seed=5)
+    with jax.enable_x64(True):
+        pool = trials.FeaturePool(*(np.asarray(a, np.float64) for a in (pool32.features, pool32.latents, pool32.poses)))
+        span = trials.condition_span(pool)
+        assert span.features.shape == (2, 3, 40, 120)
+        c = pool.features[1].reshape(-1, 256)
+        s = span.features[1].reshape(-1, 120)
+        np.testing.assert_allclose(s @ s.T, c @ c.T, rtol=0, atol=1e-10 * np.abs(c).sum(1).max() ** 2)
+        games = trials.draw_games(pool, 4, 12, 6, seed=2)
+        k = 12
+        rtol = 2 * game_metric_rtol(pool, games, k, float(np.finfo(np.float64).eps) * (1 + 120 / 256) * 120)
+        assert rtol < 1e-8  # discriminating: another game differs by ~1e-1
+        for name, method in SPAN_METHODS.items():
+            cfg = dataclasses.replace(method.config, dtype="float64") if isinstance(method, trials.MemoryMethod) else None
+            m = trials.memory_method(cfg) if cfg is not None else method
+            assert trials.inner_product_only(m)
+            vec = trials.evaluate(games, {name: m}, [4, k], generator, taught=False)["novel"][name]
+            one = trials.evaluate_one_by_one(games, m, k, generator)
+            for metric in ("nmae8", "joint_err", "wrist_mm"):
+                np.testing.assert_allclose(vec[metric][1], one[metric], rtol=rtol, atol=rtol, err_msg=f"{name} {metric}")
+        assert not trials.inner_product_only(trials.mlp_method())
+
+
+def test_small_heads_keep_their_features():
+    """Where the span would save less than half (a CLS head of 384 against a 252-feature pool), the
+    pool is played as it is, so its numbers stay bit for bit those of the features."""
+    pool, _ = synthetic_pool(80, n_conditions=2, key_dim=384, seed=1)  # 3 x 80 = 240 > 384 / 2
+    assert trials.condition_span(pool) is pool
