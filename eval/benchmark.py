@@ -80,6 +80,9 @@ class BenchmarkSpec:
       levels: levels of change tested.
       seed: seeds conditions, poses and games.
       dataset_quick: play on the quick natural-pose dataset (and its VAE), not the embedded one.
+      extractor: the feature model F, a registered name (``dinov2-s14``, the project's backbone;
+        ``dino-vits8``, the paper's ViT-S/8, once its ONNX is in the cache) or the path of an ONNX
+        image model. The pools are cached per model (its SHA-256 names them).
     """
 
     name: str = "full"
@@ -98,6 +101,7 @@ class BenchmarkSpec:
     levels: tuple[str, ...] = LEVELS
     seed: int = 0
     dataset_quick: bool = False
+    extractor: str = "dinov2-s14"
 
     @classmethod
     def full(cls) -> "BenchmarkSpec":

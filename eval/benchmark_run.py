@@ -45,6 +45,8 @@ def models(spec: B.BenchmarkSpec, progress: bool, log):
     from train.poses import load_pose_dataset, split_dataset
     from train.vae import TrainConfig
 
+    extractor = load_extractor(spec.extractor)  # first: a missing or bad model is said before any work
+    log(f"extractor: {spec.extractor} ({extractor.identity})")
     data = DatasetConfig.quick() if spec.dataset_quick else DatasetConfig()
     path, built = ensure_dataset(progress, data.step_mm, data.samples)
     log(f"dataset: {'built' if built else 'reused'} {path}")
@@ -53,7 +55,6 @@ def models(spec: B.BenchmarkSpec, progress: bool, log):
     log(said[0] if said and not built else f"generator: {'trained' if built else 'reused'} {generator.folder}")
     tcfg = TrainConfig()
     _, held_out = split_dataset(load_pose_dataset(path), tcfg.test_fraction, tcfg.seed)
-    extractor = load_extractor()
     return generator, extractor, held_out.joints_deg
 
 
@@ -157,7 +158,7 @@ def print_table(summary: dict, spec: B.BenchmarkSpec, head: str, log) -> None:
     """NMAE8 mean [95% cluster interval] per level at the largest count, per kind of test pose."""
     for kind, s in summary.items():
         levels = s["levels"]
-        log(f"\n{kind} test poses: {s['conditions']} held-out base conditions, {s['games']} games, "
+        log(f"\n{kind} test poses, F = {spec.extractor}: {s['conditions']} held-out base conditions, {s['games']} games, "
             f"{spec.counts[-1]} taught pairs (MLP: {spec.counts[-1]}); NMAE8 % mean [95% cluster-bootstrap "
             f"interval]; operational = NMAE8 <= {100 * OPERATIONAL_NMAE:g}%")
         header = f"{'method':28s} " + " ".join(f"{lv:>22s}" for lv in levels) + f" {'operational':>11s}"
@@ -210,7 +211,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
         "mlp": {h: {"settings": dataclasses.asdict(m), "validation": c.to_json()} for h, (m, c) in mlps.items()},
         "operational_nmae8": OPERATIONAL_NMAE, "counts": list(spec.counts), "test": summary,
         "timings": {**seconds, "games_s": games_s, "compiled": compiles.compiled, "total_s": time.perf_counter() - t0},
-        "run": run_info(spec),
+        "run": run_info(spec), "extractor": extractor.describe(),
     }
     return Measured(metrics, head, pools["test"], images, config, generator)
 

@@ -13,8 +13,12 @@ The study (``run``) uses the demo's embedded defaults and feature pools:
 * training games come from a pool under TRAINING conditions (its own, larger than the demo's, so
   that the nuisance directions are seen under several rooms and persons); every learned part is
   fitted there, once, offline;
-* evaluation games are exactly the demo's held-out games (TEST conditions, novel poses), so the
-  numbers compare with the demo's table; ACQUIRE and USE stay one-shot at game time.
+* evaluation games are exactly the demo's held-out games (``eval.benchmark.DemoSpec``: 8 held-out
+  people x rooms, 8 games each, 30 taught pairs, the shown test poses at every level the benchmark
+  reports), so the raw rows equal the demo's table; ACQUIRE and USE stay one-shot at game time.
+
+Every interval is a 95% two-stage cluster bootstrap over the base conditions (``eval.stats``), paired
+per game for differences: the games of one person and room are not independent.
 
 Every NMAE it reports (the ``*_nmae`` fields of its JSON and the held-out level tables) is NMAE8,
 the mean over the 8 moving joints (``eval.metrics.nmae``), and the "joint" loss is NMAE8 smoothed.
@@ -62,7 +66,7 @@ from eval.influence import influence_check
 from eval.influence import query_jacobian_sizes as _jacobians
 from eval.key_space import nuisance_params, select_rank, within_pose_directions
 from eval.key_space import transform  # noqa: F401 (re-exported)
-from eval.metrics import mean_ci
+from eval.stats import cluster_bootstrap
 from oneshot import memory as M
 from oneshot.errors import InputError
 from oneshot.provenance import run_info
@@ -149,10 +153,10 @@ class _StudyData:
     """What the study works on: the demo's settings and G, pools, the studied (head, memory) pairs
     and the games drawn for training, selection and evaluation."""
 
-    dcfg: object
+    dcfg: object  # the benchmark spec of the evaluation games (eval.benchmark.DemoSpec)
     generator: object
     train_spec: object
-    test_spec: object
+    test_spec: object  # its name
     train_pools: dict
     test_pools: dict
     studies: dict
@@ -162,73 +166,56 @@ class _StudyData:
     timings: dict
 
 
-@dataclasses.dataclass(frozen=True)
-class StudyGames:
-    """The games the study evaluates on (its held-out pool, 3 levels: same, mild, strong), and the
-    dataset it plays on. Not the benchmark's: the study needs every pose at every level, and its
-    numbers compare methods within the study, not with the benchmark's table.
-
-    Attributes:
-      test_poses: poses in the held-out pool.
-      test_conditions: held-out base conditions.
-      teach: pairs taught in a held-out game.
-      tests: novel test poses per game.
-      test_games: held-out games.
-      seed: seeds pools, conditions and games.
-      dataset_quick: the quick dataset (and its VAE).
-    """
-
-    test_poses: int = 64
-    test_conditions: int = 2
-    teach: int = 40
-    tests: int = 20
-    test_games: int = 48
-    seed: int = 0
-    dataset_quick: bool = False
-
-    @classmethod
-    def quick(cls) -> "StudyGames":
-        return cls(test_poses=20, teach=10, tests=6, test_games=6, dataset_quick=True)
-
-
 def _study_data(cfg: GradientsConfig, world, progress: bool, log) -> _StudyData:
-    from eval.game import PoolSpec, ensure_dataset, ensure_generator, load_pools
-    from oneshot.extractor import load_extractor
-    from train.dataset import DatasetConfig
-
-    dcfg = StudyGames.quick() if cfg.quick else StudyGames()
-    data = DatasetConfig.quick() if dcfg.dataset_quick else DatasetConfig()
-    dataset_path, _ = ensure_dataset(progress, data.step_mm, data.samples)
-    generator, _ = ensure_generator(dataset_path, progress, log=lambda s: None)
-    extractor = load_extractor()
-    train_spec = PoolSpec(cfg.train_poses, "train", cfg.train_conditions, seed=dcfg.seed)
-    test_spec = PoolSpec(dcfg.test_poses, "test", dcfg.test_conditions, seed=dcfg.seed + 100)
-    from eval.benchmark import POOL_HEADS
+    from eval import benchmark as B
+    from eval.benchmark_run import models
+    from eval.game import PoolSpec, load_pools
     from eval.selection import project_default
 
-    head, default_config = project_default(world, extractor, generator, dcfg.dataset_quick, progress)
-    heads = {h: POOL_HEADS[h] for h in dict.fromkeys(("cls", head))}  # only the views the studies use
+    spec = B.DemoSpec.quick() if cfg.quick else B.DemoSpec()
+    generator, extractor, natural = models(spec, progress, lambda s: None)
+    train_spec = PoolSpec(cfg.train_poses, "train", cfg.train_conditions, seed=spec.seed)
+    head, default_config = project_default(world, extractor, generator, spec.dataset_quick, progress)
+    heads = {h: B.POOL_HEADS[h] for h in dict.fromkeys(("cls", head))}  # only the views the studies use
     train_pools, _, _ = load_pools(train_spec, world, extractor, generator, progress, 0, heads)
-    test_pools, _, _ = load_pools(test_spec, world, extractor, generator, progress, 0, heads)
+    test_pools = held_out_pools(spec, world, extractor, generator, natural, progress, heads)
     n_default = test_pools[head].features.shape[-1]
     studies = {"paper": ("cls", trials.paper_config(test_pools["cls"].features.shape[-1])),
                "default": (head, dataclasses.replace(default_config, key_dim=n_default))}
     log(f"studies: paper = cls keys, dot, d = n^(1/3); default = {head} keys, {default_config}")
-    k, n_tests = dcfg.teach, dcfg.tests
+    k, n_tests = spec.teach_poses, spec.tests_per_game
     train_k = min(k, cfg.train_poses - n_tests)
     return _StudyData(
-        dcfg, generator, train_spec, test_spec, train_pools, test_pools, studies,
+        spec, generator, train_spec, spec.name, train_pools, test_pools, studies,
         draws=trials.draw_games(train_pools["cls"], cfg.seeds * cfg.steps * cfg.batch, train_k, n_tests,
-                                seed=dcfg.seed + 21),
-        sel_games=trials.draw_games(train_pools["cls"], 48, train_k, n_tests, seed=dcfg.seed + 31),
-        eval_games=trials.draw_games(test_pools["cls"], dcfg.test_games, k, n_tests, seed=dcfg.seed + 11),
+                                seed=spec.seed + 21),
+        sel_games=trials.draw_games(train_pools["cls"], 48, train_k, n_tests, seed=spec.seed + 31),
+        eval_games=held_out_games(spec, test_pools["cls"], spec.games_per_condition),
         timings={})
+
+
+def held_out_pools(spec, world, extractor, generator, natural, progress: bool, heads: dict) -> dict:
+    """The demo's test pool (shared with its cache) at the levels the benchmark reports (its
+    ``retake`` level holds only the taught poses' other takes)."""
+    from eval import benchmark as B
+    from eval.pools import at_levels
+
+    pools, _, _ = B.load_pool(spec, "test", world, extractor, generator, natural, progress, heads=heads)
+    return {h: at_levels(p, tuple(spec.levels)) for h, p in pools.items()}
+
+
+def held_out_games(spec, pool: trials.FeaturePool, per_condition: int, seed_offset: int = 17) -> trials.Games:
+    """Shown-pose games of the demo's draw (its seed: the same games as its table when
+    ``per_condition`` is the spec's)."""
+    from eval import benchmark as B
+
+    return B.draw_games(pool, "shown", spec.teach_poses, spec.tests_per_game, per_condition, spec.seed + seed_offset)
 
 
 def _run_studies(cfg: GradientsConfig, data: _StudyData, log) -> dict:
     """The temperature and key-space studies of each (head, memory) pair."""
-    results = {"config": dataclasses.asdict(cfg), "demo_config": dataclasses.asdict(data.dcfg),
-               "levels": list(data.test_pools["cls"].levels), "taught_pairs": data.dcfg.teach,
+    results = {"config": dataclasses.asdict(cfg), "benchmark": data.dcfg.to_json(),
+               "levels": list(data.test_pools["cls"].levels), "taught_pairs": data.dcfg.teach_poses,
                "train_taught_pairs": int(data.draws.teach.shape[1]), "studies": {}}
     error = error_fn(cfg.loss)
     for sname, (h, mcfg) in data.studies.items():
@@ -250,8 +237,10 @@ def _run_influence(cfg: GradientsConfig, data: _StudyData, results: dict, log):
     """Which taught pairs help and which hurt, on held-out games of the default."""
     t = time.perf_counter()
     h, mcfg = data.studies["default"]
-    dcfg = data.dcfg
-    infl = trials.draw_games(data.test_pools[h], cfg.influence_games, dcfg.teach, dcfg.tests, seed=dcfg.seed + 41)
+    pool = data.test_pools[h]
+    per = -(-cfg.influence_games // int(np.shape(pool.features)[0]))
+    infl = held_out_games(data.dcfg, pool, per, seed_offset=41)
+    infl = infl.rows(0, cfg.influence_games) if len(infl) > cfg.influence_games else infl
     held = on_device(infl)
     check = influence_check(mcfg, data.generator, error_fn(cfg.loss), held)
     results["influence"] = {"study": "default", **check["summary"]}
@@ -263,13 +252,13 @@ def _run_influence(cfg: GradientsConfig, data: _StudyData, results: dict, log):
 
 
 def _figures(results: dict, check: dict, infl: trials.Games, data: _StudyData, world, out_dir: Path) -> list:
+    from eval import benchmark as B
     from eval import figures_gradients as F
-    from eval.game import pool_conditions
 
     figs = [F.temperature_figure(results, out_dir / "temperature.png"),
             F.projection_figure(results, out_dir / "projection.png")]
     g = 0
-    cond = pool_conditions(data.test_spec)[int(infl.condition[g])][0]
+    cond = B.base_conditions(data.dcfg, "test")[int(infl.condition[g])]
     teach = infl.teach[g]
     images = world.render(infl.pool.poses[teach], cond, takes=np.zeros(len(teach), int))
     figs.append(F.influence_figure(images, check["bias"][g], check["delta"][g], check["summary"],
@@ -309,25 +298,27 @@ def _reference_scales(mcfg: M.MemoryConfig) -> dict[str, float]:
     return out
 
 
-def _level_table(per_game: np.ndarray, levels) -> dict:
-    """(L, G) -> {level: {mean, ci95}} and "all" (mean over levels per game)."""
+def _level_table(per_game: np.ndarray, levels, clusters: np.ndarray) -> dict:
+    """(L, G) -> {level: {mean, lo, hi, ci95}} and "all" (mean over levels per game): the mean over
+    base conditions and its 95% two-stage cluster-bootstrap interval (``eval.stats``); ``ci95`` is
+    its half-width, for error bars."""
+    rows = np.concatenate([per_game, per_game.mean(0, keepdims=True)])
+    ci = cluster_bootstrap(rows, clusters)
     out = {}
-    for li, lvl in enumerate(levels):
-        m, h = mean_ci(per_game[li])
-        out[lvl] = {"mean": float(m), "ci95": float(h)}
-    m, h = mean_ci(per_game.mean(0))
-    out["all"] = {"mean": float(m), "ci95": float(h)}
+    for i, lvl in enumerate(list(levels) + ["all"]):
+        lo, hi = float(ci.lo[i]), float(ci.hi[i])
+        out[lvl] = {"mean": float(ci.mean[i]), "lo": lo, "hi": hi, "ci95": (hi - lo) / 2}
     return out
 
 
-def _paired(a: np.ndarray, b: np.ndarray, levels) -> dict:
+def _paired(a: np.ndarray, b: np.ndarray, levels, clusters: np.ndarray) -> dict:
     """Per-game difference a - b (L, G) as a level table (negative: a is better)."""
-    return _level_table(a - b, levels)
+    return _level_table(a - b, levels, clusters)
 
 
 def temperature_study(mcfg, generator, error, train: trials.Games, held: trials.Games, sel: trials.Games,
                       cfg) -> dict:
-    levels = held.pool.levels
+    levels, clusters = held.pool.levels, np.asarray(held.condition)
     answer = answer_fn(mcfg)
     per_game = jax.jit(per_game_nmae(answer, generator))
     grid = _scale_grid(mcfg, cfg.sweep_points)
@@ -341,7 +332,7 @@ def temperature_study(mcfg, generator, error, train: trials.Games, held: trials.
     out = {"grid": grid, "held_out_sweep_nmae": held_sweep.mean(axis=(1, 2)),
            "train_sweep_nmae": train_sweep.mean(axis=(1, 2)), "references": refs, "losses": {}}
     fixed = {nm: np.asarray(per_game({"log_scale": jnp.float32(math.log(v))}, held)) for nm, v in refs.items()}
-    out["fixed"] = {nm: _level_table(v, levels) for nm, v in fixed.items()}
+    out["fixed"] = {nm: _level_table(v, levels, clusters) for nm, v in fixed.items()}
     for loss_name in LOSSES if not cfg.quick else (cfg.loss,):
         one = game_loss(answer, generator, error_fn(loss_name))
         fitted = fit(batch_loss(one), {"log_scale": jnp.asarray(starts, jnp.float32)}, train, cfg.steps,
@@ -353,8 +344,8 @@ def temperature_study(mcfg, generator, error, train: trials.Games, held: trials.
             "start_scale": np.exp(starts), "learned_scale": np.exp(learned),
             "trajectory_scale": np.exp(np.asarray(fitted["trajectory"]["log_scale"])),
             "train_loss": np.asarray(fitted["loss"]),
-            "held_out": _level_table(avg, levels),
-            "held_out_minus_fixed": _paired(avg, fixed[ref_name], levels),
+            "held_out": _level_table(avg, levels, clusters),
+            "held_out_minus_fixed": _paired(avg, fixed[ref_name], levels, clusters),
             "seed_spread_nmae": float(np.std(per_seed.mean(axis=(1, 2)))),
         }
     return out
@@ -362,7 +353,7 @@ def temperature_study(mcfg, generator, error, train: trials.Games, held: trials.
 
 def projection_study(mcfg, generator, error, train: trials.Games, held: trials.Games, sel: trials.Games, cfg,
                      train_features: np.ndarray, log) -> dict:
-    levels = held.pool.levels
+    levels, clusters = held.pool.levels, np.asarray(held.condition)
     answer = answer_fn(mcfg)
     per_game = jax.jit(per_game_nmae(answer, generator))
     u, var = within_pose_directions(train_features)
@@ -394,10 +385,10 @@ def projection_study(mcfg, generator, error, train: trials.Games, held: trials.G
         "rank_chosen": r_best, "selection_train_nmae": sel_scores, "selection": how,
         "within_pose_variance": var[:64],
         "learned_rank": q, "learned_from": cfg.learn_from,
-        "raw": _level_table(raw, levels),
-        "nuisance": _level_table(nuis, levels), "nuisance_minus_raw": _paired(nuis, raw, levels),
-        "learned": _level_table(learned, levels), "learned_minus_raw": _paired(learned, raw, levels),
-        "learned_minus_nuisance": _paired(learned, nuis, levels),
+        "raw": _level_table(raw, levels, clusters),
+        "nuisance": _level_table(nuis, levels, clusters), "nuisance_minus_raw": _paired(nuis, raw, levels, clusters),
+        "learned": _level_table(learned, levels, clusters), "learned_minus_raw": _paired(learned, raw, levels, clusters),
+        "learned_minus_nuisance": _paired(learned, nuis, levels, clusters),
         "train_loss": np.asarray(fitted["loss"]),
         "seed_spread_nmae": float(np.std(per_seed.mean(axis=(1, 2)))),
     }

@@ -230,3 +230,30 @@ def test_a_corrupt_cached_pool_is_said_and_rebuilt(tmp_path, monkeypatch):
     # a spec that changes only the games (not what a pool holds) reuses the same pool
     assert B._cache_path(dataclasses.replace(SPEC, counts=(1, 2), games_per_condition=3), "test", extractor,
                          generator, world, natural) == path
+
+
+def test_the_feature_model_comes_from_the_spec_and_a_bad_one_is_said_before_any_work(tmp_path, capsys, monkeypatch):
+    """``--extractor`` (the paper's ViT-S/8 where a user has its ONNX, any ONNX image model by path)
+    is loaded first: a missing file is one line naming it, before the dataset or a pool is built."""
+    from helpers import cli_error
+
+    import eval.game
+    import oneshot.extractor
+    from eval import benchmark_run
+
+    monkeypatch.setattr(eval.game, "ensure_dataset", lambda *a, **k: pytest.fail("built the dataset before F"))
+    missing = tmp_path / "vits8.onnx"
+    line = cli_error(capsys, ["benchmark", "--quick", "--extractor", str(missing)])
+    assert line.startswith("oneshot benchmark: error: ") and str(missing) in line, line
+    asked = []
+
+    def fake_load(name=None, **k):
+        asked.append(name)
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr(oneshot.extractor, "load_extractor", fake_load)
+    for spec in (SPEC, dataclasses.replace(SPEC, extractor=str(missing))):
+        with pytest.raises(RuntimeError, match="stop"):
+            benchmark_run.models(spec, False, lambda s: None)
+    assert asked == ["dinov2-s14", str(missing)]
+    assert B.BenchmarkSpec().extractor == "dinov2-s14" and "extractor" in B.BenchmarkSpec().to_json()

@@ -92,20 +92,15 @@ def _attend(mcfg, keys, values, queries):
 
 def _reference(r):
     """(per study: NumPy raw-key NMAE (L,) and its float32 tolerance (L,)), mean-guess NMAE (L,)."""
-    from eval import trials
-    from eval.game import PoolSpec, ensure_dataset, ensure_generator, load_pools
-    from eval.gradients import StudyGames
-    from train.dataset import DatasetConfig
-    from oneshot.extractor import load_extractor
+    from eval import benchmark as B
+    from eval.benchmark_run import models
+    from eval.gradients import held_out_games, held_out_pools
     from robots.icub import constants as C
     from robots.scene import WorldConfig
 
-    dcfg = StudyGames(**r["demo_config"])
-    data = DatasetConfig.quick() if dcfg.dataset_quick else DatasetConfig()
-    path, built = ensure_dataset(False, data.step_mm, data.samples)
-    generator, trained = ensure_generator(path, False, log=lambda s: None)
-    assert not built and not trained  # the study's own, from the cache
-    spec = PoolSpec(dcfg.test_poses, "test", dcfg.test_conditions, seed=dcfg.seed + 100)
+    spec = B.DemoSpec.quick()
+    assert r["benchmark"] == json.loads(json.dumps(spec.to_json()))  # the quick demo's games
+    generator, extractor, natural = models(spec, False, lambda s: None)
 
     class NoWorld:  # the pools must come from the cache the study filled, never be rebuilt
         config = WorldConfig()
@@ -113,13 +108,12 @@ def _reference(r):
         def render(self, *a, **k):
             raise AssertionError("the study's test pool is not in the cache")
 
-    from eval.benchmark import POOL_HEADS
-
-    heads = {h: POOL_HEADS[h] for h in dict.fromkeys(["cls"] + [st["head"] for st in r["studies"].values()])}
-    pools, _, info = load_pools(spec, NoWorld(), load_extractor(), generator, False, 0, heads)
-    assert info["cached"]
+    heads = {h: B.POOL_HEADS[h] for h in dict.fromkeys(["cls"] + [st["head"] for st in r["studies"].values()])}
+    pools = held_out_pools(spec, NoWorld(), extractor, generator, natural, False, heads)
+    assert list(pools["cls"].levels) == r["levels"] == list(spec.levels)
     k = r["taught_pairs"]
-    games = trials.draw_games(pools["cls"], dcfg.test_games, k, dcfg.tests, seed=dcfg.seed + 11)
+    games = held_out_games(spec, pools["cls"], spec.games_per_condition)
+    assert np.shape(games.teach)[1] == k
     g, jacobian, fan_in = _decoder(generator.folder)
     span = C.POSE_LIMITS_DEG[:, 1] - C.POSE_LIMITS_DEG[:, 0]  # iCub_SIM ranges of the 10 joints
     moving = [0, 1, 2, 3, 5, 6, 7, 8]  # NMAE8, the reported metric: all but the prosups
@@ -135,7 +129,7 @@ def _reference(r):
             tol[:, i] = (dpose / span)[..., moving].mean(-1).mean(-1)
         # G's own float32 roundings (fan-in summed over layers, poses < 180 deg), and the float32
         # means over tests x joints x games of values <= 1
-        reductions = dcfg.tests * len(moving) * len(games.condition)
+        reductions = spec.tests_per_game * len(moving) * len(games.condition)
         extra = LAMBDA * np.sqrt(fan_in) * F32 * 180.0 / span.min() + reductions * F32
         return nm.mean(1), tol.mean(1) + extra
 
@@ -190,7 +184,8 @@ def test_gradients_quick_end_to_end(tmp_path):
     figcheck.check_figure(out / "temperature.png", size=figcheck.expected_size((12.4, 8.2)), min_hues=3)
     figcheck.check_figure(out / "projection.png", size=figcheck.expected_size((12.4, 8.0)), min_hues=3)
     # Influence: the 5 most helpful and 5 most harmful taught pairs of one game (10 pictures of the
-    # examiner in 10 taught poses, figsize 20 x 6.4 in), above a scatter plot. Two taught poses may
-    # look alike at this size: ask for most, not all, to differ.
+    # examiner in its taught poses, each pose once: all 6 of the quick game's; figsize 20 x 6.4 in),
+    # above a scatter plot. Two taught poses may look alike at this size: ask for most, not all, to differ.
     img = figcheck.check_figure(out / "influence.png", size=figcheck.expected_size((20.0, 6.4)), min_hues=2)
-    figcheck.check_panels(figcheck.picture_panels(img), count=10, min_distinct=6, name="influence pictures")
+    shown = min(10, r["taught_pairs"])
+    figcheck.check_panels(figcheck.picture_panels(img), count=shown, min_distinct=shown - 2, name="influence pictures")
