@@ -77,7 +77,7 @@ def game_loss(answer: Callable, generator: Callable, error: Callable) -> Callabl
     """(params, pool, cond, teach, test) -> () loss of one game (:func:`oneshot.game.play`)."""
 
     def loss(params, pool: trials.FeaturePool, cond, teach, test):
-        latent = play(pool.features[cond], pool.latents, teach, test, functools.partial(answer, params))
+        latent = play(pool.features, pool.latents, teach, test, functools.partial(answer, params), condition=cond)
         return jnp.mean(error(generator(latent), pool.poses[test][None]))
 
     return loss
@@ -97,7 +97,7 @@ def per_game_nmae(answer: Callable, generator: Callable) -> Callable:
     """Jittable (params, games) -> (L, G) NMAE8 per level and game (the metric, not smoothed)."""
 
     def one(params, pool, cond, teach, test):
-        latent = play(pool.features[cond], pool.latents, teach, test, functools.partial(answer, params))
+        latent = play(pool.features, pool.latents, teach, test, functools.partial(answer, params), condition=cond)
         return nmae(generator(latent), pool.poses[test][None]).mean(-1)  # (L,)
 
     def fn(params, g: trials.Games):

@@ -399,9 +399,9 @@ def _log_study(name: str, r: dict, log) -> None:
     for loss_name, lr in t["losses"].items():
         d = lr["held_out_minus_fixed"]["all"]
         log(f"  temperature ({loss_name} loss): learned {', '.join(f'{v:.3g}' for v in lr['learned_scale'])} -> held-out NMAE8 "
-            f"{100 * lr['held_out']['all']['mean']:.2f}% ({100 * d['mean']:+.2f} ± {100 * d['ci95']:.2f} vs fixed)")
+            f"{100 * lr['held_out']['all']['mean']:.2f}% ({100 * d['mean']:+.2f} [{100 * d['lo']:+.2f}, {100 * d['hi']:+.2f}] vs fixed)")
     p = r["projection"]
     for part in ("raw", "nuisance", "learned"):
         log(f"  keys {part:9s}: held-out NMAE8 " + ", ".join(
-            f"{lvl} {100 * p[part][lvl]['mean']:.2f} ± {100 * p[part][lvl]['ci95']:.2f}%" for lvl in ("same", "mild", "strong")
-            if lvl in p[part]))
+            f"{lvl} {100 * p[part][lvl]['mean']:.2f} [{100 * p[part][lvl]['lo']:.2f}, {100 * p[part][lvl]['hi']:.2f}]%"
+            for lvl in p[part] if lvl != "all"))

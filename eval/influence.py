@@ -18,7 +18,7 @@ import numpy as np
 from jax import Array
 
 from eval import trials
-from eval.metrics import mean_ci
+from eval.stats import cluster_bootstrap
 from oneshot import losses
 from oneshot import memory as M
 from oneshot.game import game_arrays, recall
@@ -76,7 +76,7 @@ def influence_check(config: M.MemoryConfig, generator: Callable, error: Callable
     pool = data.pool
 
     def one(cond, teach, test):
-        keys, values, queries = game_arrays(pool.features[cond], pool.latents, teach, test)
+        keys, values, queries = game_arrays(pool.features, pool.latents, teach, test, cond)
         r = influence(config, generator, error, keys, values, queries, pool.poses[test][None])
         return {k: r[k] for k in ("loss", "bias", "removed")}
 
@@ -92,7 +92,7 @@ def influence_check(config: M.MemoryConfig, generator: Callable, error: Callable
     delta = out["removed"] - base  # (G, P) change of L when pair i is removed
     worst = np.argmax(out["bias"], axis=1)
     d_worst = delta[np.arange(len(worst)), worst]
-    return out | {"delta": delta, "summary": _influence_summary(delta, d_worst, out["bias"])}
+    return out | {"delta": delta, "summary": _influence_summary(delta, d_worst, out["bias"], np.asarray(data.condition))}
 
 
 def _rank_correlation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -105,21 +105,26 @@ def _rank_correlation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(den > 0, (ra * rb).sum(1) / np.where(den > 0, den, 1.0), np.nan)
 
 
-def _influence_summary(delta: np.ndarray, d_worst: np.ndarray, bias: np.ndarray) -> dict:
-    lower_worst = (d_worst < 0).astype(float)
-    lower_random = (delta < 0).mean(axis=1)
+def _influence_summary(delta: np.ndarray, d_worst: np.ndarray, bias: np.ndarray, clusters: np.ndarray) -> dict:
+    """Fractions and mean changes of L over the games, each with its 95% two-stage cluster-bootstrap
+    interval over the games' base conditions (``clusters``, (G,)): "<name>" the estimate, "<name>_ci"
+    [lo, hi]."""
     # first order, removing pair i changes L by about -dL/db_i (times a factor of order one)
     rho = _rank_correlation(-bias, delta)
-    best = delta.min(axis=1)
-    return {
-        "games": int(len(delta)),
-        "p_lower_removing_most_harmful": float(lower_worst.mean()),
-        "p_lower_removing_random": float(lower_random.mean()),
-        "mean_delta_most_harmful": mean_ci(d_worst)[0].item(), "ci95_delta_most_harmful": mean_ci(d_worst)[1].item(),
-        "mean_delta_random": float(delta.mean()), "ci95_delta_random": mean_ci(delta.mean(axis=1))[1].item(),
-        "mean_delta_best_single_removal": float(best.mean()),
-        "spearman_predicted_vs_actual": float(np.nanmean(rho)),
+    per_game = {
+        "p_lower_removing_most_harmful": (d_worst < 0).astype(float),
+        "p_lower_removing_random": (delta < 0).mean(axis=1),
+        "mean_delta_most_harmful": d_worst,
+        "mean_delta_random": delta.mean(axis=1),
+        "mean_delta_best_single_removal": delta.min(axis=1),
+        "spearman_predicted_vs_actual": np.nan_to_num(rho, nan=0.0),
     }
+    ci = cluster_bootstrap(np.stack(list(per_game.values())), clusters)
+    out = {"games": int(len(delta)), "conditions": int(ci.n_clusters)}
+    for i, name in enumerate(per_game):
+        out[name] = float(ci.mean[i])
+        out[f"{name}_ci"] = [float(ci.lo[i]), float(ci.hi[i])]
+    return out
 
 
 def query_jacobian_sizes(mcfg, generator, held: trials.Games, games: int) -> dict:

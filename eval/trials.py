@@ -181,9 +181,8 @@ def answers(games: Games, method: Method, count: Array, taught: bool = True,
         method = functools.partial(method, log_scale=log_scale)
 
     def one(cond, teach, test):
-        f = pool.features[cond]
-        novel = play(f, pool.latents, teach, test, method, count)
-        again = play(f, pool.latents, teach, teach, method, count) if taught else jnp.zeros(())
+        novel = play(pool.features, pool.latents, teach, test, method, count, cond)
+        again = play(pool.features, pool.latents, teach, teach, method, count, cond) if taught else jnp.zeros(())
         return novel, again
 
     return jax.vmap(one)(games.condition, games.teach, games.test)

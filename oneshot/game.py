@@ -66,34 +66,43 @@ def recall(memory: M.Memory, queries: Array, log_scale: Array | None = None,
     return M.use(memory, queries, log_scale=log_scale, slot_bias=slot_bias)
 
 
-def game_arrays(features: Array, latents: Array, teach: Array, test: Array) -> tuple[Array, Array, Array]:
+def game_arrays(features: Array, latents: Array, teach: Array, test: Array,
+                condition: Array | int | None = None) -> tuple[Array, Array, Array]:
     """The arrays of one game: the pairs taught at level 0 and the test queries at every level.
 
     Args:
       features: (L, K, n) F of K poses under one base condition (a room and a person) and its L
-        levels of change, level 0 unchanged.
+        levels of change, level 0 unchanged; or (B, L, K, n) of every base condition, with
+        ``condition`` the game's.
       latents: (K, m) v of each pose (the robot showed G(v)).
       teach: (P,) indices of the taught poses, in teaching order.
       test: (T,) indices of the test poses.
+      condition: () index of the game's base condition in (B, L, K, n) ``features``. Gathering
+        keys and queries straight from the whole array lets XLA fuse each gather into its reader;
+        gathering the condition's (L, K, n) block first makes it copy that block for every game
+        under ``vmap`` (1.5 times slower for 2,000 games of 200 pairs on 384 features).
 
     Returns:
       (keys (P, n), values (P, m), queries (L, T, n)).
     """
+    if condition is not None:
+        return features[condition, 0][teach], latents[teach], features[condition][:, test]
     return features[0, teach], latents[teach], features[:, test]
 
 
 def play(features: Array, latents: Array, teach: Array, test: Array, method: Method,
-         count: Array | int | None = None) -> Array:
+         count: Array | int | None = None, condition: Array | int | None = None) -> Array:
     """One game: teach the first ``count`` of ``teach`` (all when None) at level 0, then answer
     every test pose at every level.
 
     ``count`` may be traced: the P taught slots are always given to ``method``, with the first
     ``count`` marked valid, so one compiled program plays every number of taught pairs.
+    ``features`` and ``condition`` are as for :func:`game_arrays`.
 
     Returns:
       (L, T, m) the answered latents.
     """
-    keys, values, queries = game_arrays(features, latents, teach, test)
+    keys, values, queries = game_arrays(features, latents, teach, test, condition)
     valid = None if count is None else jnp.arange(teach.shape[-1]) < count
     return method(keys, values, queries, valid)
 

@@ -171,6 +171,8 @@ class _Recorder:
         from test_benchmark import synthetic_pool
 
         pools = {h: synthetic_pool(spec, role, n=self.n, seed=i) for i, h in enumerate(heads or HEADS)}
+        for h, pool in pools.items():
+            self.pools.append(((spec, role), h, pool))
         images = np.zeros((len(next(iter(pools.values())).levels), keep_images, 4, 4, 3), np.uint8)
         return pools, images, {"render_s": 0.0, "features_s": 0.0, "cached": True}
 
@@ -191,17 +193,33 @@ class _Recorder:
 
     def spec_of_split(self, split):
         """The pool (spec, head, pool) whose arrays equal those of games on the device."""
+        def at(pool):  # the pool at the split's levels (the gradient study plays the reported ones)
+            if not set(split.pool.levels) <= set(pool.levels):
+                return None
+            return pool.features[:, [pool.levels.index(lv) for lv in split.pool.levels]]
+
         hits = [(spec, head, pool) for spec, head, pool in self.pools
-                if pool.features.shape == split.pool.features.shape
-                and np.array_equal(pool.features, np.asarray(split.pool.features))]
+                if (f := at(pool)) is not None and f.shape == split.pool.features.shape
+                and np.array_equal(f, np.asarray(split.pool.features), equal_nan=True)]
         assert len(hits) == 1
         return hits[0]
 
 
 def _conditions_of(spec, games):
-    """The base conditions (Condition objects) that the games' condition ids name in the spec's pool."""
+    """The base conditions (Condition objects) that the games' condition ids name in the spec's pool
+    (a ``PoolSpec``, or a benchmark pool's (BenchmarkSpec, role))."""
+    if isinstance(spec, tuple):
+        from eval import benchmark as B
+
+        conds = B.base_conditions(*spec)
+        return [conds[int(c)] for c in np.asarray(games.condition)]
     conds = pool_conditions(spec)
     return [conds[int(c)][0] for c in np.asarray(games.condition)]
+
+
+def _split_of(spec) -> str:
+    """"train" or "test": the palette a pool's base conditions come from."""
+    return ("test" if spec[1] == "test" else "train") if isinstance(spec, tuple) else spec.split
 
 
 class _Generator:
@@ -256,7 +274,8 @@ def test_benchmark_chooses_on_selection_fits_on_validation_and_reports_on_test(m
 
     rec = _Recorder(np.random.default_rng(4))
     generator = _fake_environment(monkeypatch, rec)
-    monkeypatch.setattr(benchmark_run, "_models", lambda *a: (generator, None, np.zeros((8, 10))))
+    fake_f = SimpleNamespace(identity="fake-F", describe=lambda: {"model": "fake"})
+    monkeypatch.setattr(benchmark_run, "models", lambda *a: (generator, fake_f, np.zeros((8, 10))))
     m = benchmark_run.measure(B.BenchmarkSpec.quick(), progress=False, log=lambda s: None, evaluate=rec.evaluate)
     candidates = set(trials.candidate_configs())
     grid = {f"mlp_h{g.hidden}_s{g.steps}_lr{g.lr:g}" for g in selection.MLP_GRID}
@@ -276,10 +295,13 @@ def test_gradient_study_selects_and_fits_on_training_conditions_only(monkeypatch
     from eval import gradients as GR
     import eval.figures_gradients as F
 
+    from eval import benchmark_run
+
     rec = _Recorder(np.random.default_rng(5))
-    _fake_environment(monkeypatch, rec)
+    generator = _fake_environment(monkeypatch, rec)
+    monkeypatch.setattr(benchmark_run, "models", lambda *a: (generator, None, np.zeros((8, 10))))
     calls = []
-    level = {"mean": 0.1, "ci95": 0.0}
+    level = {"mean": 0.1, "lo": 0.1, "hi": 0.1, "ci95": 0.0}
 
     def temperature_study(mcfg, generator, error, train, held, sel, cfg):
         calls.append(("temperature", train, held, sel, None))
@@ -309,7 +331,7 @@ def test_gradient_study_selects_and_fits_on_training_conditions_only(monkeypatch
     for kind, train, held, sel, train_features in studies:
         for split, want in ((train, "train"), (sel, "train"), (held, "test")):
             spec, _, _ = rec.spec_of_split(split)
-            assert spec.split == want, (kind, want, spec)
+            assert _split_of(spec) == want, (kind, want, spec)
             games = SimpleNamespace(condition=np.asarray(split.condition))
             assert all(c.split == want for c in _conditions_of(spec, games)), (kind, want)
         # the fitting games are indexed into the training pool
@@ -324,7 +346,7 @@ def test_gradient_study_selects_and_fits_on_training_conditions_only(monkeypatch
     assert [c for c in calls if c[0] == "influence"]
     for call in calls:
         if call[0] == "influence":  # the influence check measures held-out games
-            assert rec.spec_of_split(call[2])[0].split == "test"
+            assert _split_of(rec.spec_of_split(call[2])[0]) == "test"
 
 
 # ---------------------------------------------------------------------------------------------
