@@ -74,7 +74,10 @@ def projection_figure(results: dict, path: str | Path) -> Path:
         x = np.arange(len(levels))
         for i, (key, label) in enumerate(parts):
             m = [100 * p[key][lvl]["mean"] for lvl in levels]
-            e = [100 * p[key][lvl]["ci95"] for lvl in levels]
+            # the 95% cluster-bootstrap interval, which need not be symmetric about the mean
+            e = np.array([[100 * (p[key][lvl]["mean"] - p[key][lvl].get("lo", p[key][lvl]["mean"] - p[key][lvl]["ci95"])),
+                           100 * (p[key][lvl].get("hi", p[key][lvl]["mean"] + p[key][lvl]["ci95"]) - p[key][lvl]["mean"])]
+                          for lvl in levels]).T
             if key == "nuisance":
                 label = f"I - U_r U_r^T (r = {p['rank_chosen']})"
             ax.bar(x + (i - 1) * 0.27, m, 0.27, yerr=e, capsize=3, label=label)
