@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval.game import HEADS, _render_and_extract, prior_latents, world_code_digest
-from eval.views import CROP_HEADS, describe, load_by_view
+from eval.views import CROP_HEADS, describe, load_by_view, split_views
 from eval.pools import FeaturePool, Games, Section
 from oneshot import io
 from oneshot.errors import InputError
@@ -286,10 +286,42 @@ def load_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natur
               progress: bool = True, keep_images: int = 0, log=print,
               heads: dict = POOL_HEADS) -> tuple[dict, np.ndarray, dict]:
     """:func:`build_pool`, cached by content, each view's heads in a file of their own: a cached
-    pool is reused; a corrupt one is said and rebuilt, never trusted. The third item gains
-    "cached" (every view was cached)."""
-    return load_by_view(heads, lambda vheads, keep: _load_view(
+    pool is reused; a corrupt one is said and rebuilt, never trusted. Views missing together are
+    built from one rendering of the images. The third item gains "cached" (every view was cached)."""
+    built = _build_views_together(spec, role, world, extractor, generator, natural, progress, keep_images, heads)
+    pools, kept, seconds = load_by_view(heads, lambda vheads, keep: _load_view(
         spec, role, world, extractor, generator, natural, progress, keep_images if keep else 0, log, vheads))
+    if built is None:
+        return pools, kept, seconds
+    return pools, kept, {n: seconds[n] + built[n] for n in built} | {"cached": False}
+
+
+def _build_views_together(spec, role, world, extractor, generator, natural, progress, keep_images,
+                          heads) -> dict | None:
+    """Where two or more views' pools are missing from the cache, render the images once and run
+    F on each view of them, then write each view's file (as :func:`_load_view` would have, one
+    rendering fewer per view). Returns the seconds spent, or None when nothing was built here."""
+    import contextlib
+
+    views = split_views(heads)
+    paths = {v: _cache_path(spec, role, extractor, generator, world, natural, vh) for v, vh in views.items()}
+    missing = [v for v in views if not paths[v].exists()]
+    if len(missing) < 2:
+        return None
+    with contextlib.ExitStack() as locks:
+        for v in missing:  # always in the views' order, so two processes cannot deadlock
+            locks.enter_context(build_lock(paths[v]))
+        if any(paths[v].exists() for v in missing):  # another process built one meanwhile
+            return None
+        union = {n: s for v in missing for n, s in views[v].items()}
+        pools, kept, seconds = build_pool(spec, role, world, extractor, generator, natural, progress,
+                                          keep_images, heads=union)
+        first = next(iter(pools.values()))
+        for v in missing:
+            images = kept if v == next(iter(views)) else kept[:, :0]  # the first view keeps the images
+            io.write_npz(paths[v], latents=first.latents, poses=first.poses, images=images,
+                         **{f"features_{h}": pools[h].features for h in views[v]})
+    return seconds
 
 
 def _load_view(spec, role, world, extractor, generator, natural, progress, keep_images, log, heads):

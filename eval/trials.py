@@ -322,10 +322,17 @@ def _oracle(games: Games, oracle: Callable[[Array], Array], n_counts: int) -> di
     return {k: np.broadcast_to(v, (n_counts, len(games.pool.levels)) + v.shape) for k, v in m.items()}
 
 
+MIN_GAME_BATCH = 4
+"""Games are padded to a power of two, at least this many. Batches of other sizes share a compiled
+program, and the demo's validation games (2 conditions x 2 MLP games, the costliest method) are not
+padded (at least 8 doubled their Adam steps)."""
+
+
 class _OneDevice:
     """The default placement of ``evaluate``: every array on the default device, the games padded
-    (with copies of the last) to a power of two, at least 8, so that batches of other sizes
-    (selection, validation, test games) share compiled programs; padded games are dropped."""
+    (with copies of the last) to a power of two, at least :data:`MIN_GAME_BATCH`, so that batches
+    of other sizes (selection, validation, test games) share compiled programs; padded games are
+    dropped."""
 
     def arrays(self, pool: FeaturePool) -> tuple[Array, Array, Array]:
         return jnp.asarray(pool.features), jnp.asarray(pool.latents), jnp.asarray(pool.poses)
@@ -335,7 +342,7 @@ class _OneDevice:
 
     def games(self, rows: np.ndarray, batch: int) -> Array:
         rows = np.asarray(rows)
-        size = max(8, 2 ** math.ceil(math.log2(max(len(rows), 1))))
+        size = max(MIN_GAME_BATCH, 2 ** math.ceil(math.log2(max(len(rows), 1))))
         return jnp.asarray(np.concatenate([rows, np.repeat(rows[-1:], size - len(rows), axis=0)]))
 
     def results(self, metrics: dict, n: int) -> dict:

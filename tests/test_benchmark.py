@@ -257,3 +257,35 @@ def test_the_feature_model_comes_from_the_spec_and_a_bad_one_is_said_before_any_
             benchmark_run.models(spec, False, lambda s: None)
     assert asked == ["dinov2-s14", str(missing)]
     assert B.BenchmarkSpec().extractor == "dinov2-s14" and "extractor" in B.BenchmarkSpec().to_json()
+
+
+def test_views_missing_together_are_built_from_one_rendering(tmp_path, monkeypatch):
+    """With no view cached, one build (one rendering of the images) makes every view's pool, each
+    written to its own file; the next load reads them all."""
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from robots.scene import WorldConfig
+
+    monkeypatch.setenv("ONESHOT_CACHE", str(tmp_path))
+    world = SimpleNamespace(config=WorldConfig(threads=1))
+    extractor, generator = SimpleNamespace(identity="fake-F"), SimpleNamespace(folder=Path("vae-fake"))
+    built = []
+
+    def fake_build(spec, role, *a, heads=B.HEADS, **k):
+        built.append(tuple(heads))
+        return {h: synthetic_pool(spec, role, seed=i) for i, h in enumerate(heads)}, np.zeros((6, 2, 2, 2, 3), np.uint8), \
+            {"render_s": 1.0, "features_s": 2.0}
+
+    monkeypatch.setattr(B, "build_pool", fake_build)
+    natural = np.zeros((8, 10), np.float32)
+    pools, kept, info = B.load_pool(SPEC, "test", world, extractor, generator, natural, False, keep_images=2)
+    assert built == [tuple(B.POOL_HEADS)] and not info["cached"]  # one build for both views
+    assert info["render_s"] == 1.0 and info["features_s"] == 2.0 and kept.shape[1] == 2
+    for vheads in split_views(B.POOL_HEADS).values():
+        assert B._cache_path(SPEC, "test", extractor, generator, world, natural, vheads).exists()
+    again, kept2, info = B.load_pool(SPEC, "test", world, extractor, generator, natural, False, keep_images=2)
+    assert len(built) == 1 and info["cached"] and set(again) == set(B.POOL_HEADS)
+    np.testing.assert_array_equal(kept2, kept)
+    for h in B.POOL_HEADS:
+        np.testing.assert_array_equal(again[h].features, pools[h].features)
