@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from oneshot.errors import InputError
 from oneshot.extractor.heads import head, masked_head, patch_weights
 from oneshot.person import CropConfig, person_crops
 
@@ -113,3 +114,45 @@ def describe(heads: dict) -> str:
     """Stable text naming heads and, where any is a crop head, the crop (for cache keys)."""
     text = repr(heads)
     return text + (" " + CROP.describe() if any(is_crop(s) for s in heads.values()) else "")
+
+
+def crop_sheet(world, pose_deg, conditions, labels, crop: CropConfig = CROP) -> np.ndarray:
+    """What the crop view looks at, a row per condition: the eye image with the examiner's square
+    drawn (green), the examiner's mask against the empty room (white; other figures, a bystander,
+    grey), and the crop F is given (background and bystanders blanked), scaled to the image height.
+
+    Args:
+      world: the renderer (``robots.scene.World``).
+      pose_deg: (10,) the robot's pose [deg], which the examiner copies.
+      conditions: R conditions (e.g. one base condition under every level).
+      labels: R labels, written on the eye images.
+      crop: how the examiner is found and cropped.
+
+    Returns:
+      (R h, 2 w + h, 3) uint8 BGR, h x w the eye image's size.
+    """
+    import cv2
+
+    from oneshot.person import person_crop, person_mask
+    from robots.scene import label_tile
+
+    conditions = list(conditions)
+    if len(labels) != len(conditions) or not conditions:
+        raise InputError(f"crop sheet: expected a label per condition, got {len(conditions)} conditions "
+                         f"and {len(labels)} labels")
+    eyes = world.render(np.tile(np.asarray(pose_deg, float), (len(conditions), 1)), conditions)
+    empties = world.empty(conditions)
+    rows = []
+    for eye, empty, text in zip(eyes, empties, labels):
+        where = f"crop sheet, {text}"
+        found = person_crop(eye, empty, crop, where)
+        chosen, _ = person_mask(eye, empty, crop, where)
+        everyone = np.abs(eye.astype(np.int16) - empty.astype(np.int16)).max(-1) > crop.threshold
+        mask = np.where(chosen, 255, np.where(everyone, 96, 0)).astype(np.uint8)
+        x0, y0, side = found.box
+        boxed = eye.copy()
+        cv2.rectangle(boxed, (round(x0), round(y0)), (round(x0 + side), round(y0 + side)), (0, 200, 0), 2)
+        h = eye.shape[0]
+        rows.append(np.concatenate([label_tile(boxed, text), np.repeat(mask[..., None], 3, -1),
+                                    cv2.resize(found.image, (h, h), interpolation=cv2.INTER_AREA)], axis=1))
+    return np.concatenate(rows, axis=0)

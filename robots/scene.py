@@ -775,6 +775,12 @@ def demo_poses(n: int, seed: int = 0) -> np.ndarray:
     return np.stack(out)
 
 
+def label_tile(image: np.ndarray, text: str, scale: float | None = None) -> np.ndarray:
+    """A copy of ``image`` with ``text`` in its top-left corner (white on a black outline), as the
+    sheets label their tiles; ``scale`` by default follows the image's width."""
+    return _label(image, text, max(0.42, image.shape[1] / 560) if scale is None else scale)
+
+
 def _label(image: np.ndarray, text: str, scale: float = 0.42) -> np.ndarray:
     import cv2
 

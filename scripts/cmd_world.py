@@ -56,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
     from oneshot.provenance import run_info
     from robots.examiner.conditions import LEVELS, sample_conditions
     from robots.scene import CANONICAL_POSES, World, WorldConfig, condition_sheet, contact_sheet, demo_poses
+    from eval.views import crop_sheet
 
     cfg = settings.from_args(ContactSheetConfig, args)
     if not 1 <= cfg.poses <= 64:
@@ -66,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--noise {cfg.noise}: expected 0..45 degrees")
     if not 1 <= cfg.level_rows <= 8:
         raise InputError(f"--level-rows {cfg.level_rows}: expected 1..8")
-    out = io.check_output_dir(args.out, "--out", ("contact_sheet.png", "contact_sheet.json", "levels_sheet.png"))
+    out = io.check_output_dir(args.out, "--out", ("contact_sheet.png", "contact_sheet.json", "levels_sheet.png",
+                                                  "crop_sheet.png"))
     poses = demo_poses(cfg.poses, cfg.seed)
     conditions = sample_conditions(cfg.split, cfg.conditions, cfg.seed)
     config = WorldConfig(imitation=ImitationConfig(mode=cfg.mode, noise_deg=cfg.noise))
@@ -74,8 +76,10 @@ def run(args: argparse.Namespace) -> int:
     with World(config) as world:
         sheet = contact_sheet(world, poses, conditions)
         levels = condition_sheet(world, CANONICAL_POSES[1], rows, labels)
+        crops = crop_sheet(world, CANONICAL_POSES[1], rows[0], labels[0])
     png = io.write_png(out / "contact_sheet.png", sheet)
     levels_png = io.write_png(out / "levels_sheet.png", levels)
+    crops_png = io.write_png(out / "crop_sheet.png", crops)
     meta = io.write_json(out / "contact_sheet.json", {
         "poses_deg": poses, "conditions": [c.to_dict() for c in conditions],
         "mode": cfg.mode, "noise_deg": cfg.noise, "seed": cfg.seed, "split": cfg.split,
@@ -87,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {png} ({sheet.shape[1]}x{sheet.shape[0]}: {len(poses)} poses x "
           f"{len(conditions)} {cfg.split} conditions, {cfg.mode} copy, noise {cfg.noise:g} deg), "
           f"{levels_png} ({levels.shape[1]}x{levels.shape[0]}: {len(rows)} {cfg.split} conditions x "
-          f"{len(LEVELS)} levels) and {meta}")
+          f"{len(LEVELS)} levels), {crops_png} (what the crop view sees of the first, at every level) and {meta}")
     return 0
 
 

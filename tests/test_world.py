@@ -347,6 +347,15 @@ def test_cli_writes_a_contact_sheet(tmp_path, capsys):
     assert [row[0] for row in grid] == K.sample_conditions("train", 2, 0)
     assert [c.bystander for c in grid[0]] == [False, False, False, False, True]
     assert grid[0][3].skin_rgb != grid[0][0].skin_rgb  # the stranger
+    # The crop sheet: the first base condition at every level, as the crop view sees it: the eye image
+    # with the examiner's square, the mask against the empty room, the crop (scaled to 240 x 240).
+    crops = figcheck.check_figure(tmp_path / "crop_sheet.png", size=((5 * 240, 5 * 240), (2 * 320 + 240, 2 * 320 + 240)),
+                                  min_hues=2)
+    masks = crops[:, 320:640].astype(int)
+    assert set(np.unique(masks)) <= {0, 96, 255} and 0.03 < np.mean(masks == 255) < 0.6  # one figure, not the room
+    assert np.mean(masks[4 * 240:] == 96) < np.mean(masks[4 * 240:] > 0)  # with a bystander: still mostly the examiner
+    crop_tiles = [crops[240 * r:240 * (r + 1), 640:].astype(int) for r in range(5)]
+    assert np.mean(np.abs(crop_tiles[0] - crop_tiles[2]) > 12) > 0.05  # strong: other clothes, same blank
     assert main(["world", "--poses", "0", "--out", str(tmp_path)]) == 2
     assert "--poses 0" in capsys.readouterr().err
     assert main(["world", "--level-rows", "9", "--out", str(tmp_path)]) == 2
