@@ -316,11 +316,9 @@ def _build_views_together(spec, role, world, extractor, generator, natural, prog
         union = {n: s for v in missing for n, s in views[v].items()}
         pools, kept, seconds = build_pool(spec, role, world, extractor, generator, natural, progress,
                                           keep_images, heads=union)
-        first = next(iter(pools.values()))
         for v in missing:
             images = kept if v == next(iter(views)) else kept[:, :0]  # the first view keeps the images
-            io.write_npz(paths[v], latents=first.latents, poses=first.poses, images=images,
-                         **{f"features_{h}": pools[h].features for h in views[v]})
+            _write_pool(paths[v], {h: pools[h] for h in views[v]}, images)
     return seconds
 
 
@@ -335,10 +333,16 @@ def _load_view(spec, role, world, extractor, generator, natural, progress, keep_
                 path.unlink(missing_ok=True)
         pools, kept, seconds = build_pool(spec, role, world, extractor, generator, natural, progress, keep_images,
                                           heads=heads)
-        first = next(iter(pools.values()))
-        io.write_npz(path, latents=first.latents, poses=first.poses, images=kept,
-                     **{f"features_{h}": p.features for h, p in pools.items()})
+        _write_pool(path, pools, kept)
     return pools, kept, {**seconds, "cached": False}
+
+
+def _write_pool(path: Path, pools: dict, images: np.ndarray) -> None:
+    """One view's pool file (what :func:`_read_pool` reads): the poses' latents and poses, the kept
+    images and each head's features."""
+    first = next(iter(pools.values()))
+    io.write_npz(path, latents=first.latents, poses=first.poses, images=images,
+                 **{f"features_{h}": p.features for h, p in pools.items()})
 
 
 def _read_pool(path: Path, spec: BenchmarkSpec, role: str, heads: dict = HEADS) -> tuple[dict, np.ndarray]:

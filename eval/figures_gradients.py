@@ -75,8 +75,7 @@ def projection_figure(results: dict, path: str | Path) -> Path:
         for i, (key, label) in enumerate(parts):
             m = [100 * p[key][lvl]["mean"] for lvl in levels]
             # the 95% cluster-bootstrap interval, which need not be symmetric about the mean
-            e = np.array([[100 * (p[key][lvl]["mean"] - p[key][lvl].get("lo", p[key][lvl]["mean"] - p[key][lvl]["ci95"])),
-                           100 * (p[key][lvl].get("hi", p[key][lvl]["mean"] + p[key][lvl]["ci95"]) - p[key][lvl]["mean"])]
+            e = np.array([[100 * (p[key][lvl]["mean"] - p[key][lvl]["lo"]), 100 * (p[key][lvl]["hi"] - p[key][lvl]["mean"])]
                           for lvl in levels]).T
             if key == "nuisance":
                 label = f"I - U_r U_r^T (r = {p['rank_chosen']})"

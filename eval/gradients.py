@@ -137,7 +137,7 @@ def run(out_dir: str | Path = "runs/gradients", cfg: GradientsConfig = Gradients
         data = _study_data(cfg, world, progress, log)
         data.timings["data_s"] = time.perf_counter() - t0
         log(f"pools ready ({data.timings['data_s']:.1f} s): training {data.train_spec}, evaluation "
-            f"{data.test_spec}")
+            f"the {data.spec.name} benchmark's held-out games")
         results = _run_studies(cfg, data, log)
         check, held = _run_influence(cfg, data, results, log)
         figs = _figures(results, check, held, data, world, out_dir)
@@ -153,10 +153,9 @@ class _StudyData:
     """What the study works on: the demo's settings and G, pools, the studied (head, memory) pairs
     and the games drawn for training, selection and evaluation."""
 
-    dcfg: object  # the benchmark spec of the evaluation games (eval.benchmark.DemoSpec)
+    spec: object  # the benchmark spec of the evaluation games (eval.benchmark.DemoSpec)
     generator: object
     train_spec: object
-    test_spec: object  # its name
     train_pools: dict
     test_pools: dict
     studies: dict
@@ -186,7 +185,7 @@ def _study_data(cfg: GradientsConfig, world, progress: bool, log) -> _StudyData:
     k, n_tests = spec.teach_poses, spec.tests_per_game
     train_k = min(k, cfg.train_poses - n_tests)
     return _StudyData(
-        spec, generator, train_spec, spec.name, train_pools, test_pools, studies,
+        spec, generator, train_spec, train_pools, test_pools, studies,
         draws=trials.draw_games(train_pools["cls"], cfg.seeds * cfg.steps * cfg.batch, train_k, n_tests,
                                 seed=spec.seed + 21),
         sel_games=trials.draw_games(train_pools["cls"], 48, train_k, n_tests, seed=spec.seed + 31),
@@ -214,8 +213,8 @@ def held_out_games(spec, pool: trials.FeaturePool, per_condition: int, seed_offs
 
 def _run_studies(cfg: GradientsConfig, data: _StudyData, log) -> dict:
     """The temperature and key-space studies of each (head, memory) pair."""
-    results = {"config": dataclasses.asdict(cfg), "benchmark": data.dcfg.to_json(),
-               "levels": list(data.test_pools["cls"].levels), "taught_pairs": data.dcfg.teach_poses,
+    results = {"config": dataclasses.asdict(cfg), "benchmark": data.spec.to_json(),
+               "levels": list(data.test_pools["cls"].levels), "taught_pairs": data.spec.teach_poses,
                "train_taught_pairs": int(data.draws.teach.shape[1]), "studies": {}}
     error = error_fn(cfg.loss)
     for sname, (h, mcfg) in data.studies.items():
@@ -239,7 +238,7 @@ def _run_influence(cfg: GradientsConfig, data: _StudyData, results: dict, log):
     h, mcfg = data.studies["default"]
     pool = data.test_pools[h]
     per = -(-cfg.influence_games // int(np.shape(pool.features)[0]))
-    infl = held_out_games(data.dcfg, pool, per, seed_offset=41)
+    infl = held_out_games(data.spec, pool, per, seed_offset=41)
     infl = infl.rows(0, cfg.influence_games) if len(infl) > cfg.influence_games else infl
     held = on_device(infl)
     check = influence_check(mcfg, data.generator, error_fn(cfg.loss), held)
@@ -258,7 +257,7 @@ def _figures(results: dict, check: dict, infl: trials.Games, data: _StudyData, w
     figs = [F.temperature_figure(results, out_dir / "temperature.png"),
             F.projection_figure(results, out_dir / "projection.png")]
     g = 0
-    cond = B.base_conditions(data.dcfg, "test")[int(infl.condition[g])]
+    cond = B.base_conditions(data.spec, "test")[int(infl.condition[g])]
     teach = infl.teach[g]
     images = world.render(infl.pool.poses[teach], cond, takes=np.zeros(len(teach), int))
     figs.append(F.influence_figure(images, check["bias"][g], check["delta"][g], check["summary"],

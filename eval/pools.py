@@ -166,7 +166,9 @@ def condition_span(pool: FeaturePool) -> FeaturePool:
     the condition, so such a method plays a game in r dimensions instead of n. For a 4 x 4 pooled
     head (n = 6144) and a demo pool (R = 252) that is 24 times less work; where n <= R the pool is
     returned as it is, and also where r > n / 2 (the saving would not pay for the new programs'
-    compilation: a CLS head of 384 against 252). Placeholders stay NaN. The features are rounded once
+    compilation: a CLS head of 384 on a pool of 252 rendered features a condition; a benchmark
+    pool, which renders each pose only where it is used, has 50 to 120, so its CLS head is played
+    on the span too). Placeholders stay NaN. The features are rounded once
     more to the pool's dtype.
     """
     feats = np.asarray(pool.features)

@@ -133,7 +133,7 @@ def crop_sheet(world, pose_deg, conditions, labels, crop: CropConfig = CROP) -> 
     """
     import cv2
 
-    from oneshot.person import person_crop, person_mask
+    from oneshot.person import changed_mask, person_crop, person_mask
     from robots.scene import label_tile
 
     conditions = list(conditions)
@@ -147,7 +147,7 @@ def crop_sheet(world, pose_deg, conditions, labels, crop: CropConfig = CROP) -> 
         where = f"crop sheet, {text}"
         found = person_crop(eye, empty, crop, where)
         chosen, _ = person_mask(eye, empty, crop, where)
-        everyone = np.abs(eye.astype(np.int16) - empty.astype(np.int16)).max(-1) > crop.threshold
+        everyone = changed_mask(eye, empty, crop)
         mask = np.where(chosen, 255, np.where(everyone, 96, 0)).astype(np.uint8)
         x0, y0, side = found.box
         boxed = eye.copy()

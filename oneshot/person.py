@@ -111,6 +111,12 @@ def check_background(background: object, image: np.ndarray, where: str = "backgr
     return background
 
 
+def changed_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = CropConfig()) -> np.ndarray:
+    """(H, W) bool: the pixels of ``image`` that differ from the empty room ``background`` by more
+    than ``config.threshold`` in some channel (everyone in view, before the figures are told apart)."""
+    return np.abs(image.astype(np.int16) - background.astype(np.int16)).max(axis=-1) > config.threshold
+
+
 def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = CropConfig(),
                 where: str = "image") -> tuple[np.ndarray, int]:
     """The examiner's mask: the largest figure that differs from the empty room.
@@ -128,8 +134,7 @@ def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = 
       InputError: the background is not a picture of the image's size, or nobody is in view.
     """
     check_background(background, image)
-    changed = (np.abs(image.astype(np.int16) - background.astype(np.int16)).max(axis=-1)
-               > config.threshold).astype(np.uint8)
+    changed = changed_mask(image, background, config).astype(np.uint8)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.close, config.close))
     closed = cv2.morphologyEx(changed, cv2.MORPH_CLOSE, kernel)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=8)
