@@ -176,7 +176,9 @@ def _study(rng, cosine: bool) -> dict:
                      "trajectory_scale": grid[8] * np.exp(rng.standard_normal((4, 150)).cumsum(1) * 0.02)}
               for name in ("joint", "cartesian")}
     refs = {"fixed t (default)": 0.01} if cosine else {"n^(1/3) (paper)": 7.27, "sqrt(n)": 19.6}
-    part = {lvl: {"mean": 0.03 + 0.02 * i, "ci95": 0.005} for i, lvl in enumerate(LEVELS)}
+    # as the study writes a level: the mean and its (cluster-bootstrap) interval, lo/hi and half-width
+    part = {lvl: {"mean": 0.03 + 0.02 * i, "lo": 0.025 + 0.02 * i, "hi": 0.035 + 0.02 * i, "ci95": 0.005}
+            for i, lvl in enumerate(LEVELS)}
     return {"head": "pool4_relative" if cosine else "cls", "memory": {"similarity": "cosine" if cosine else "dot"},
             "temperature": {"grid": grid, "held_out_sweep_nmae": bowl, "train_sweep_nmae": bowl + 0.01,
                             "references": refs, "losses": losses},
