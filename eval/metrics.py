@@ -92,21 +92,25 @@ def nmae10(pose: Array, target: Array) -> Array:
     return nmae(pose, target, None)
 
 
-def point_errors_mm(pose: Array, target: Array) -> tuple[Array, Array]:
-    """(elbow (...,), wrist (...,)) mean distance over both arms [mm]."""
-    d = jnp.linalg.norm(pose_points(pose) - pose_points(target), axis=-1) * 1000.0  # (..., 2, 4)
+def point_errors_mm(pose: Array, target: Array, target_points: Array | None = None) -> tuple[Array, Array]:
+    """(elbow (...,), wrist (...,)) mean distance over both arms [mm]; ``target_points``
+    (..., 2, 4, 3), when given, are ``pose_points(target)`` computed beforehand."""
+    tp = pose_points(target) if target_points is None else target_points
+    d = jnp.linalg.norm(pose_points(pose) - tp, axis=-1) * 1000.0  # (..., 2, 4)
     return jnp.mean(d[..., 1], axis=-1), jnp.mean(d[..., 2], axis=-1)
 
 
-def pose_metrics(pose: Array, target: Array) -> dict[str, Array]:
-    """Per-pose metrics of answers (..., 10) against targets (..., 10).
+def pose_metrics(pose: Array, target: Array, target_points: Array | None = None) -> dict[str, Array]:
+    """Per-pose metrics of answers (..., 10) against targets (..., 10). ``target_points``
+    (..., 2, 4, 3), when given, are the targets' arm points (``pose_points(target)``) computed
+    beforehand: many answers scored against one target need its kinematics once.
 
     Returns:
       {"nmae8": (...,) the headline NMAE over the 8 moving joints, "nmae10": (...,) over all 10,
        "joint_err": (..., 10) each joint's |error| / range, "elbow_mm", "wrist_mm": (...,) mean
        distance over both arms [mm], "operational": (...,) 1.0 where NMAE8 <= OPERATIONAL_NMAE}.
     """
-    elbow, wrist = point_errors_mm(pose, target)
+    elbow, wrist = point_errors_mm(pose, target, target_points)
     err = joint_errors(pose, target)
     n8 = jnp.mean(select_joints(err, MOVING_JOINTS), axis=-1)
     return {

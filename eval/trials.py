@@ -31,6 +31,7 @@ import optax
 from jax import Array
 
 from eval.metrics import pose_metrics
+from robots.icub.kinematics import pose_points
 from eval.pools import ROLES, FeaturePool, Games, Section, _rendered, condition_span, draw_games, refuse_test  # noqa: F401 (re-exported)
 from oneshot import memory as M
 from oneshot.errors import InputError
@@ -195,40 +196,74 @@ batch, level count and number of test poses."""
 
 
 @functools.partial(jax.jit, static_argnames=("generator",))
-def pose_scores(latents: Array, target: Array, generator: Callable[[Array], Array]) -> dict:
+def pose_scores(latents: Array, target: Array, generator: Callable[[Array], Array],
+                target_points: Array | None = None) -> dict:
     """Per-pose metrics (``eval.metrics.pose_metrics``) of answered latents (N, m) against true
-    poses (N, J)."""
-    return pose_metrics(generator(latents), target)
+    poses (N, J), whose arm points (N, 2, 4, 3) may be given (``target_points``)."""
+    return pose_metrics(generator(latents), target, target_points)
+
+
+@jax.jit
+def _arm_points(poses: Array) -> Array:
+    return pose_points(poses)
+
+
+pose_points_shape = (2, 4, 3)
+"""The arm points of one pose: (right, left) x the arm's 4 points x (x, y, z)."""
+
+
+def arm_points(poses: Array) -> Array:
+    """``robots.icub.kinematics.pose_points`` of poses (N, J) -> (N, 2, 4, 3), in padded blocks
+    (:data:`SCORE_BUCKET`) so that one compiled program serves every N."""
+    n = poses.shape[0]
+    return _arm_points(_padded(jnp.asarray(poses), _bucket(n)))[:n]
 
 
 def _bucket(n: int) -> int:
     return SCORE_BUCKET * 2 ** max(0, math.ceil(math.log2(max(n, 1) / SCORE_BUCKET)))
 
 
+def _padded(x: Array, n: int) -> Array:
+    """x (N, ...) padded with zeros to n rows."""
+    return jnp.pad(x, ((0, n - x.shape[0]),) + ((0, 0),) * (x.ndim - 1))
+
+
 def score(latents: Array, target: Array, generator: Callable[[Array], Array],
-          mask: Array | None = None) -> dict:
+          mask: Array | None = None, target_points: Array | None = None) -> dict:
     """Answered latents (G, L, T, m) and true poses (G, T, J) -> per-game metrics, games last: the
     mean over the T test poses, or over those with ``mask`` (T,) True. A scalar metric of
     ``eval.metrics.pose_metrics`` gives (L, G); "joint_err" (one value per pose number) gives
     (L, J, G), so that every metric keeps the games on its last axis (batches of games are joined,
-    padded games dropped and intervals taken along it). The poses are scored by
-    :func:`pose_scores` in padded blocks (:data:`SCORE_BUCKET`); the means are summed in float64 and
-    given in the poses' dtype."""
+    padded games dropped and intervals taken along it). The true poses' arm points (G, T, 2, 4, 3)
+    may be given (``target_points``, e.g. gathered from :func:`arm_points` of the pool's poses);
+    otherwise they are computed once per game and test pose, not once per level. The answers are
+    scored by
+    :func:`pose_scores` in padded blocks (:data:`SCORE_BUCKET`); the means are summed in float64
+    and given in the poses' dtype."""
     g, n_levels, t, m = latents.shape
-    target = jnp.broadcast_to(jnp.asarray(target)[:, None], (g, n_levels, t, target.shape[-1]))
+    target = jnp.reshape(jnp.asarray(target), (g * t, -1))
+    if target_points is None:
+        points = arm_points(target)
+    else:
+        points = jnp.reshape(jnp.asarray(target_points), (g * t,) + pose_points_shape)
     n = g * n_levels * t
-    pad = _bucket(n) - n
-    flat = jnp.pad(jnp.reshape(latents, (n, m)), ((0, pad), (0, 0)))
-    goal = jnp.pad(jnp.reshape(target, (n, -1)), ((0, pad), (0, 0)))
+    size = _bucket(n)
+
+    def per_pose(x):  # (G T, ...) -> (N padded, ...): the same value at every level
+        x = jnp.broadcast_to(x.reshape((g, 1, t) + x.shape[1:]), (g, n_levels, t) + x.shape[1:])
+        return _padded(x.reshape((n,) + x.shape[3:]), size)
+
+    flat = _padded(jnp.reshape(latents, (n, m)), size)
     w = np.ones(t) if mask is None else np.asarray(mask, np.float64)
 
     def per_game(x):
-        x = np.asarray(x[:n])
+        x = np.asarray(x)[:n]
         y = x.astype(np.float64).reshape((g, n_levels, t) + x.shape[1:])
         mean = np.tensordot(y, w, axes=([2], [0])) if y.ndim == 3 else np.einsum("gltj,t->glj", y, w)
         return np.moveaxis(mean / w.sum(), 0, -1).astype(x.dtype)  # in the dtype of the games
 
-    return {k: per_game(v) for k, v in pose_scores(flat, goal, generator).items()}
+    scores = pose_scores(flat, per_pose(target), generator, per_pose(points))
+    return {k: per_game(v) for k, v in scores.items()}
 
 
 def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
@@ -242,7 +277,8 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
       counts: numbers of taught pairs (the first k of each game's teaching order; k <= P).
       generator: G, latent (..., m) -> pose (..., J) degrees.
       oracle: pose (..., J) -> pose (..., J), e.g. G(E(p)); reported as the method "oracle".
-      batch_games: games per jitted call (all at once when None).
+      batch_games: games per jitted call, the last call padded to it (all at once when None, padded
+        to :func:`padded_batch`).
       taught: also test the taught poses again at every level (the one-shot and forgetting
         checks; k more queries per level and game).
       placement: where the arrays live (one device when None; ``eval.sharded`` splits the games
@@ -263,8 +299,9 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
         if span not in placed:  # a method that sees only inner products plays on the conditions' spans
             src = _span(games.pool) if span else games.pool
             features, latents, poses = where.arrays(src)
-            placed[span] = dataclasses.replace(src, features=features, latents=latents, poses=poses)
-        per_count = [_evaluate_count(games, placed[span], method, int(k), generator, taught, where, batch_games)
+            placed[span] = (dataclasses.replace(src, features=features, latents=latents, poses=poses),
+                            arm_points(poses))
+        per_count = [_evaluate_count(games, *placed[span], method, int(k), generator, taught, where, batch_games)
                      for k in counts]
         for part in out:
             if per_count[0][part]:
@@ -296,11 +333,12 @@ def _span(pool: FeaturePool) -> FeaturePool:
     return _SPANS[key][1]
 
 
-def _evaluate_count(games: Games, pool: FeaturePool, method: Method, k: int, generator, taught: bool,
-                    where, batch_games: int | None) -> dict:
-    """{"novel"/"taught": {metric: (L, G)}} of every game at k taught pairs, in batches."""
+def _evaluate_count(games: Games, pool: FeaturePool, points: Array, method: Method, k: int, generator,
+                    taught: bool, where, batch_games: int | None) -> dict:
+    """{"novel"/"taught": {metric: (L, G)}} of every game at k taught pairs, in batches; ``points``
+    are the arm points of the pool's poses (:func:`arm_points`)."""
     n_games = len(games)
-    batch = where.batch(batch_games or n_games)
+    batch = where.batch(min(batch_games, padded_batch(n_games)) if batch_games else padded_batch(n_games))
     mask = jnp.arange(np.shape(games.teach)[1]) < k
     args = _args(method, k, taught, int(np.shape(pool.features)[-1]))
     chunks = {"novel": [], "taught": []}
@@ -308,9 +346,11 @@ def _evaluate_count(games: Games, pool: FeaturePool, method: Method, k: int, gen
         e = min(s + batch, n_games)
         cond, teach, test = (where.games(a[s:e], batch) for a in (games.condition, games.teach, games.test))
         v_novel, v_taught = answers(Games(pool, cond, teach, test), *args)
-        chunks["novel"].append(where.results(score(v_novel, pool.poses[test], generator), e - s))
+        chunks["novel"].append(where.results(score(v_novel, pool.poses[test], generator,
+                                                   target_points=points[test]), e - s))
         if taught:
-            chunks["taught"].append(where.results(score(v_taught, pool.poses[teach], generator, mask), e - s))
+            chunks["taught"].append(where.results(score(v_taught, pool.poses[teach], generator, mask,
+                                                        target_points=points[teach]), e - s))
     return {part: ({m: np.concatenate([c[m] for c in cs], -1) for m in cs[0]} if cs else {})
             for part, cs in chunks.items()}
 
@@ -323,16 +363,22 @@ def _oracle(games: Games, oracle: Callable[[Array], Array], n_counts: int) -> di
 
 
 MIN_GAME_BATCH = 4
-"""Games are padded to a power of two, at least this many. Batches of other sizes share a compiled
-program, and the demo's validation games (2 conditions x 2 MLP games, the costliest method) are not
-padded (at least 8 doubled their Adam steps)."""
+"""Games played all at once are padded to a power of two, at least this many. Batches of other
+sizes share a compiled program, and the demo's validation games (2 conditions x 2 MLP games, the
+costliest method) are not padded (at least 8 doubled their Adam steps)."""
+
+
+def padded_batch(n_games: int) -> int:
+    """Games per call when ``evaluate`` is given no ``batch_games``: the power of two at or above
+    ``n_games``, at least :data:`MIN_GAME_BATCH` (so that selection, validation and test games of
+    other sizes share compiled programs). A batch the caller names is played as named, the last
+    one padded to it (or to this, when fewer games are played)."""
+    return max(MIN_GAME_BATCH, 2 ** math.ceil(math.log2(max(n_games, 1))))
 
 
 class _OneDevice:
-    """The default placement of ``evaluate``: every array on the default device, the games padded
-    (with copies of the last) to a power of two, at least :data:`MIN_GAME_BATCH`, so that batches
-    of other sizes (selection, validation, test games) share compiled programs; padded games are
-    dropped."""
+    """The default placement of ``evaluate``: every array on the default device, each batch of
+    games padded (with copies of the last game) to the batch size; padded games are dropped."""
 
     def arrays(self, pool: FeaturePool) -> tuple[Array, Array, Array]:
         return jnp.asarray(pool.features), jnp.asarray(pool.latents), jnp.asarray(pool.poses)
@@ -342,8 +388,7 @@ class _OneDevice:
 
     def games(self, rows: np.ndarray, batch: int) -> Array:
         rows = np.asarray(rows)
-        size = max(MIN_GAME_BATCH, 2 ** math.ceil(math.log2(max(len(rows), 1))))
-        return jnp.asarray(np.concatenate([rows, np.repeat(rows[-1:], size - len(rows), axis=0)]))
+        return jnp.asarray(np.concatenate([rows, np.repeat(rows[-1:], batch - len(rows), axis=0)]))
 
     def results(self, metrics: dict, n: int) -> dict:
         return jax.tree.map(lambda x: np.asarray(x)[..., :n], metrics)

@@ -178,3 +178,24 @@ def test_small_heads_keep_their_features():
     pool is played as it is, so its numbers stay bit for bit those of the features."""
     pool, _ = synthetic_pool(80, n_conditions=2, key_dim=384, seed=1)  # 3 x 80 = 240 > 384 / 2
     assert trials.condition_span(pool) is pool
+
+
+def test_score_with_the_pool_s_arm_points_equals_score_on_the_poses(setup):
+    """``evaluate`` scores against arm points gathered from the pool's poses (computed once per
+    pool, not once per level and game): the same numbers as computing them from the true poses,
+    and the points given are the ones used (points of other poses change the Cartesian errors)."""
+    pool, generator, games = setup
+    rng = np.random.default_rng(5)
+    latents = jnp.asarray(rng.normal(size=(len(games), len(pool.levels), 10, 2)).astype(np.float32))
+    target = jnp.asarray(pool.poses)[jnp.asarray(games.test)]
+    points = trials.arm_points(jnp.asarray(pool.poses))[jnp.asarray(games.test)]
+    assert points.shape == (len(games), 10) + trials.pose_points_shape
+    np.testing.assert_allclose(np.asarray(points), np.asarray(pose_points(target)), rtol=0,
+                               atol=8 * np.finfo(np.float32).eps)  # metres, |x| < 1, a few roundings
+    plain = trials.score(latents, target, generator)
+    given = trials.score(latents, target, generator, target_points=points)
+    for m in plain:  # the same kinematics of the same poses: equal up to the metres' rounding above
+        np.testing.assert_allclose(given[m], plain[m], rtol=0, atol=1e-3 if m.endswith("_mm") else 0)
+    other = trials.score(latents, target, generator, target_points=points[:, ::-1])
+    assert np.abs(other["wrist_mm"] - plain["wrist_mm"]).max() > 1.0
+    np.testing.assert_array_equal(other["nmae8"], plain["nmae8"])  # joint errors use the poses
