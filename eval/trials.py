@@ -229,7 +229,7 @@ def _padded(x: Array, n: int) -> Array:
 
 
 def score(latents: Array, target: Array, generator: Callable[[Array], Array],
-          mask: Array | None = None, target_points: Array | None = None) -> dict:
+          mask: Array | None = None, target_points: Array | None = None, blocks: bool = True) -> dict:
     """Answered latents (G, L, T, m) and true poses (G, T, J) -> per-game metrics, games last: the
     mean over the T test poses, or over those with ``mask`` (T,) True. A scalar metric of
     ``eval.metrics.pose_metrics`` gives (L, G); "joint_err" (one value per pose number) gives
@@ -238,22 +238,14 @@ def score(latents: Array, target: Array, generator: Callable[[Array], Array],
     may be given (``target_points``, e.g. gathered from :func:`arm_points` of the pool's poses);
     otherwise they are computed once per game and test pose, not once per level. The answers are
     scored by
-    :func:`pose_scores` in padded blocks (:data:`SCORE_BUCKET`); the means are summed in float64
-    and given in the poses' dtype."""
-    g, n_levels, t, m = latents.shape
-    target = jnp.reshape(jnp.asarray(target), (g * t, -1))
-    if target_points is None:
-        points = arm_points(target)
-    else:
-        points = jnp.reshape(jnp.asarray(target_points), (g * t,) + pose_points_shape)
+    :func:`pose_scores` in padded blocks (:data:`SCORE_BUCKET`), or as they are when not
+    ``blocks`` (a loop of calls of one shape: one program, no padding); the means are summed in
+    float64 and given in the poses' dtype."""
+    g, n_levels, t, _ = latents.shape
     n = g * n_levels * t
-    size = _bucket(n)
-
-    def per_pose(x):  # (G T, ...) -> (N padded, ...): the same value at every level
-        x = jnp.broadcast_to(x.reshape((g, 1, t) + x.shape[1:]), (g, n_levels, t) + x.shape[1:])
-        return _padded(x.reshape((n,) + x.shape[3:]), size)
-
-    flat = _padded(jnp.reshape(latents, (n, m)), size)
+    target = jnp.asarray(target)
+    points = arm_points(target.reshape(g * t, -1)).reshape((g, t) + pose_points_shape) \
+        if target_points is None else jnp.asarray(target_points)
     w = np.ones(t) if mask is None else np.asarray(mask, np.float64)
 
     def per_game(x):
@@ -262,8 +254,24 @@ def score(latents: Array, target: Array, generator: Callable[[Array], Array],
         mean = np.tensordot(y, w, axes=([2], [0])) if y.ndim == 3 else np.einsum("gltj,t->glj", y, w)
         return np.moveaxis(mean / w.sum(), 0, -1).astype(x.dtype)  # in the dtype of the games
 
-    scores = pose_scores(flat, per_pose(target), generator, per_pose(points))
+    flat, goal, goal_points = _per_pose(latents, target, points, _bucket(n) if blocks else n)
+    scores = pose_scores(flat, goal, generator, goal_points)
     return {k: per_game(v) for k, v in scores.items()}
+
+
+@functools.partial(jax.jit, static_argnames=("size",))
+def _per_pose(latents: Array, target: Array, points: Array, size: int) -> tuple[Array, Array, Array]:
+    """Answers (G, L, T, m), true poses (G, T, J) and their arm points (G, T, 2, 4, 3) -> one row
+    per answered pose (the true pose repeated at every level), padded with zeros to ``size`` rows:
+    the inputs of :func:`pose_scores`. One small program per shape (a copy), so that the costly
+    one is compiled once per block size."""
+    g, n_levels, t, m = latents.shape
+
+    def rows(x):
+        x = jnp.broadcast_to(x[:, None], (g, n_levels) + x.shape[1:])
+        return _padded(x.reshape((g * n_levels * t,) + x.shape[3:]), size)
+
+    return _padded(latents.reshape(-1, m), size), rows(target), rows(points)
 
 
 def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
@@ -406,11 +414,14 @@ def _args(method: Method, k: int, taught: bool, n: int | None = None) -> tuple:
 def evaluate_one_by_one(games: Games, method: Method, k: int, generator: Callable[[Array], Array]) -> dict:
     """The same games in a Python loop, one jitted game at a time (the reference and baseline)."""
     pool = jax.tree.map(jnp.asarray, games.pool)
+    poses, points = np.asarray(pool.poses), np.asarray(arm_points(pool.poses))
+    args = _args(method, k, False)
     rows = []
     for g in range(len(games)):
         one = Games(pool, *(jnp.asarray(a[g:g + 1]) for a in (games.condition, games.teach, games.test)))
-        v, _ = answers(one, *_args(method, k, False))
-        rows.append(jax.tree.map(np.asarray, score(v, pool.poses[one.test], generator)))
+        v, _ = answers(one, *args)
+        test = games.test[g:g + 1]
+        rows.append(score(v, poses[test], generator, target_points=points[test], blocks=False))
     return {m: np.concatenate([r[m] for r in rows], -1) for m in rows[0]}
 
 

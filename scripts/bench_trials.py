@@ -104,7 +104,8 @@ def main(argv=None) -> int:
         g = trials.draw_games(pool, n, args.pairs, args.tests, seed=2)
         batch = min(n, args.batch_games)
         t0 = time.perf_counter()
-        trials.evaluate(g.rows(0, batch), {"paper": method}, [args.pairs], generator, taught=False)
+        trials.evaluate(g.rows(0, batch), {"paper": method}, [args.pairs], generator, batch_games=batch,
+                        taught=False)  # the same program as the timed run's
         first = time.perf_counter() - t0
         t0 = time.perf_counter()
         trials.evaluate(g, {"paper": method}, [args.pairs], generator, batch_games=batch,
