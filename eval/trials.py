@@ -78,7 +78,7 @@ def mean_latent(keys: Array, values: Array, queries: Array, valid: Array | None 
 @dataclasses.dataclass(frozen=True)
 class MLP:
     """A small MLP (standardised features -> hidden -> latent) trained with Adam on the valid
-    taught pairs: the gradual learner. Full-batch steps in ``lax.scan``; invalid pairs carry zero
+    taught pairs: the gradual learner. Full-batch Adam steps in a loop; invalid pairs carry zero
     weight in the standardisation and the loss."""
 
     hidden: int = 64
@@ -87,9 +87,10 @@ class MLP:
     seed: int = 0
 
     def __call__(self, keys: Array, values: Array, queries: Array, valid: Array | None = None,
-                 log_scale: Array | None = None) -> Array:
-        """Train on the valid pairs, answer the queries; ``log_scale``, when given, is the log of the
-        learning rate as data (``compiled_form``: settings that differ only in it share a program)."""
+                 log_scale: Array | None = None, steps: Array | None = None) -> Array:
+        """Train on the valid pairs, answer the queries. ``log_scale`` (the log of the learning
+        rate) and ``steps`` (the number of Adam steps), when given, are data (``compiled_form``:
+        settings that differ only in them share a program)."""
         w = _all_valid(keys, valid).astype(keys.dtype)[:, None]
         count = jnp.sum(w)
         mu = jnp.sum(w * keys, 0) / count
@@ -101,12 +102,14 @@ class MLP:
         def loss(p):
             return jnp.sum(w * (self._f(p, x) - values) ** 2) / (count * values.shape[-1])
 
-        def step(carry, _):
+        def step(_, carry):
             p, s = carry
             u, s = opt.update(jax.grad(loss)(p), s, p)
-            return (optax.apply_updates(p, u), s), None
+            return optax.apply_updates(p, u), s
 
-        (params, _), _ = jax.lax.scan(step, (params, opt.init(params)), None, length=self.steps)
+        # a Python number of steps is a scan; a traced one a while loop (the same steps)
+        params, _ = jax.lax.fori_loop(0, self.steps if steps is None else steps, step,
+                                      (params, opt.init(params)))
         return self._f(params, (queries - mu) / sd)
 
     def _init(self, n: int, m: int) -> dict:
@@ -156,30 +159,32 @@ def candidate_configs(key_dim: int = 384, value_dim: int = 2) -> dict[str, M.Mem
 # many games
 
 
-def compiled_form(method: Method) -> tuple[Method, Array | None]:
-    """(the method that is compiled, its traced numbers): memory option sets that differ only in
-    d (dot) or t (cosine), and MLPs that differ only in their learning rate, share one program, the
-    log of that number passed as data. The memory
-    stores log d as the same float (``memory.init``), so the answers are the same numbers."""
+def compiled_form(method: Method) -> tuple[Method, dict | None]:
+    """(the method that is compiled, its numbers as data: keyword arguments of the method): memory
+    option sets that differ only in d (dot) or t (cosine) share one program, the log of that
+    number passed as ``log_scale`` (the memory stores log d as the same float, ``memory.init``, so
+    the answers are the same numbers); MLPs that differ only in their learning rate and number of
+    steps share one, with ``log_scale`` the log of the learning rate and ``steps`` the count."""
     if isinstance(method, MLP):
-        return dataclasses.replace(method, lr=1.0), jnp.asarray(math.log(method.lr), jnp.float32)
+        return dataclasses.replace(method, lr=1.0, steps=0), {
+            "log_scale": jnp.asarray(math.log(method.lr)), "steps": jnp.int32(method.steps)}  # float64 under x64
     if not isinstance(method, MemoryMethod):
         return method, None
     cfg = method.config
     log_scale = jnp.asarray(math.log(cfg.initial_scale), cfg.dtype)
-    return MemoryMethod(dataclasses.replace(cfg, scale=1.0, temperature=1.0)), log_scale
+    return MemoryMethod(dataclasses.replace(cfg, scale=1.0, temperature=1.0)), {"log_scale": log_scale}
 
 
 @functools.partial(jax.jit, static_argnames=("method", "taught"))
 def answers(games: Games, method: Method, count: Array, taught: bool = True,
-            log_scale: Array | None = None) -> tuple[Array, Array]:
+            numbers: dict | None = None) -> tuple[Array, Array]:
     """Every game, vmapped: the answered latents of the novel (G, L, T, m) and, when ``taught``,
     the taught poses seen again (G, L, P, m; only the first ``count`` were taught) after teaching
     the first ``count`` pairs. Compiled once per method, game batch shape and ``taught``; the
-    count and a memory's ``log_scale`` (see :func:`compiled_form`) are data."""
+    count and a method's ``numbers`` (keyword arguments, see :func:`compiled_form`) are data."""
     pool = games.pool
-    if log_scale is not None:
-        method = functools.partial(method, log_scale=log_scale)
+    if numbers:
+        method = functools.partial(method, **numbers)
 
     def one(cond, teach, test):
         novel = play(pool.features, pool.latents, teach, test, method, count, cond)
@@ -405,10 +410,10 @@ class _OneDevice:
 def _args(method: Method, k: int, taught: bool, n: int | None = None) -> tuple:
     """The arguments of :func:`answers` after the games, for ``method`` at k taught pairs on features
     of size ``n`` (a memory's d or t comes from its own key size before, see :func:`compiled_form`)."""
-    compiled, log_scale = compiled_form(method)
+    compiled, numbers = compiled_form(method)
     if isinstance(compiled, MemoryMethod) and n is not None and compiled.config.key_dim != n:
         compiled = MemoryMethod(dataclasses.replace(compiled.config, key_dim=n))
-    return compiled, jnp.int32(k), taught, log_scale
+    return compiled, jnp.int32(k), taught, numbers
 
 
 def evaluate_one_by_one(games: Games, method: Method, k: int, generator: Callable[[Array], Array]) -> dict:

@@ -130,7 +130,28 @@ def test_memory_options_that_differ_only_in_d_or_t_share_one_program():
     for name, method in candidates.items():
         f = jnp.asarray(games.pool.features[games.condition[0]])
         a = play(f, jnp.asarray(games.pool.latents), games.teach[0], games.test[0], method)
-        shared, log_scale = trials.compiled_form(method)
+        shared, numbers = trials.compiled_form(method)
         b = play(f, jnp.asarray(games.pool.latents), games.teach[0], games.test[0],
-                 lambda *x: shared(*x, log_scale=log_scale))
+                 lambda *x: shared(*x, **numbers))
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+
+
+def test_mlps_that_differ_only_in_learning_rate_and_steps_share_one_program():
+    """The validation grid's MLPs of one width are one program (the learning rate and the number
+    of Adam steps are data), and each answers as the MLP compiled with its own numbers: in float64
+    within the bound of the module docstring (S Adam steps), and the numbers reach the program."""
+    grid = {f"s{s}_lr{lr:g}": trials.MLP(hidden=16, steps=s, lr=lr) for s in (10, 30) for lr in (1e-3, 1e-2)}
+    before = trials.answers._cache_size()
+    out = trials.evaluate(_pool_and_games(), grid, [P], _generator, taught=False)
+    assert trials.answers._cache_size() - before == 1  # one width: one program
+    scores = {name: float(r["nmae8"].mean()) for name, r in out["novel"].items()}
+    assert len(set(scores.values())) == len(scores)
+    with jax.enable_x64(True):
+        f, latents, teach, test = game("float64")
+        for name, method in grid.items():
+            own = np.asarray(alone(f, latents, teach, test, method))
+            shared, numbers = trials.compiled_form(method)
+            as_data = np.asarray(jax.jit(lambda f, v, nb: play(f, v, teach, test, lambda *x: shared(*x, **nb)))(
+                f, latents, numbers))
+            bound = EPS64 * method.steps * (P + N + method.hidden) * np.abs(own).max()
+            np.testing.assert_allclose(as_data, own, rtol=0, atol=bound, err_msg=name)
