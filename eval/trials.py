@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import weakref
 from typing import Callable, Mapping, Sequence
 
 import jax
@@ -247,18 +248,22 @@ def inner_product_only(method: Method) -> bool:
     return isinstance(method, MemoryMethod) or method in (nearest_neighbour, mean_latent)
 
 
-_SPANS: dict[int, tuple[FeaturePool, FeaturePool]] = {}
+_SPANS: dict[int, tuple[weakref.ref, FeaturePool | None]] = {}
+"""id(pool) -> (a weak reference to the pool, its span or None when the span is the pool itself)."""
 
 
 def _span(pool: FeaturePool) -> FeaturePool:
-    """:func:`eval.pools.condition_span` of ``pool``, kept for the last few pools (selection,
-    validation and the test heads evaluate the same pool object several times)."""
-    key = id(pool.features)
-    if key not in _SPANS or _SPANS[key][0] is not pool:
-        while len(_SPANS) >= 8:
-            _SPANS.pop(next(iter(_SPANS)))
-        _SPANS[key] = (pool, condition_span(pool))
-    return _SPANS[key][1]
+    """:func:`eval.pools.condition_span` of ``pool``, kept while the pool lives (selection,
+    validation and the test heads evaluate the same pool object several times). The memo holds the
+    pool weakly: its entry goes when the pool does, so it keeps no pool alive."""
+    hit = _SPANS.get(id(pool))
+    if hit is not None and hit[0]() is pool:
+        return pool if hit[1] is None else hit[1]
+    span = condition_span(pool)
+    key = id(pool)
+    _SPANS[key] = (weakref.ref(pool), None if span is pool else span)
+    weakref.finalize(pool, _SPANS.pop, key, None)
+    return span
 
 
 def _evaluate_count(games: Games, pool: FeaturePool, points: Array, method: Method, k: int, generator,

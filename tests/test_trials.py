@@ -199,3 +199,24 @@ def test_score_with_the_pool_s_arm_points_equals_score_on_the_poses(setup):
     other = trials.score(latents, target, generator, target_points=points[:, ::-1])
     assert np.abs(other["wrist_mm"] - plain["wrist_mm"]).max() > 1.0
     np.testing.assert_array_equal(other["nmae8"], plain["nmae8"])  # joint errors use the poses
+
+
+def test_a_pool_s_span_is_made_once_and_kept_only_while_the_pool_lives(monkeypatch):
+    """``evaluate`` plays inner-product methods on a pool's span, made once per pool object (the
+    demo evaluates one pool many times) and forgotten with the pool (the memo holds it weakly)."""
+    import gc
+
+    from eval import pools
+
+    made = []
+    monkeypatch.setattr(trials, "condition_span", lambda p: made.append(p) or pools.condition_span(p))
+    pool, generator = synthetic_pool(40, n_conditions=2, key_dim=64, seed=6)
+    games = trials.draw_games(pool, 4, 10, 5, seed=7)
+    first = trials.evaluate(games, {"paper": trials.memory_method(trials.paper_config(64))}, [10], generator)
+    again = trials.evaluate(games, {"nearest": trials.nearest_neighbour}, [10], generator)
+    assert len(made) == 1 and made[0] is pool and id(pool) in trials._SPANS
+    assert np.isfinite(first["novel"]["paper"]["nmae8"]).all() and np.isfinite(again["novel"]["nearest"]["nmae8"]).all()
+    key = id(pool)
+    del pool, games, made[:]
+    gc.collect()
+    assert key not in trials._SPANS
