@@ -221,17 +221,18 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
     if any(not 1 <= int(k) <= p for k in counts):
         raise InputError(f"pair counts must be 1..{p} (the games teach {p} pairs), got {list(counts)}")
     where = placement or _OneDevice()
-    placed = {}
+    placed, points = {}, None
     out = {"novel": {}, "taught": {}}
     for name, method in methods.items():
         span = inner_product_only(method)
         if span not in placed:  # a method that sees only inner products plays on the conditions' spans
             src = _span(games.pool) if span else games.pool
             features, latents, poses = where.arrays(src)
-            placed[span] = (dataclasses.replace(src, features=features, latents=latents, poses=poses),
-                            arm_points(poses))
-        per_count = [_evaluate_count(games, *placed[span], method, int(k), generator, taught, where, batch_games)
-                     for k in counts]
+            placed[span] = dataclasses.replace(src, features=features, latents=latents, poses=poses)
+            if points is None:  # a span keeps the poses: their arm points are made once
+                points = arm_points(poses)
+        per_count = [_evaluate_count(games, placed[span], points, method, int(k), generator, taught, where,
+                                     batch_games) for k in counts]
         for part in out:
             if per_count[0][part]:
                 out[part][name] = {m: np.stack([c[part][m] for c in per_count]) for m in per_count[0][part]}
@@ -256,11 +257,11 @@ def _span(pool: FeaturePool) -> FeaturePool:
     """:func:`eval.pools.condition_span` of ``pool``, kept while the pool lives (selection,
     validation and the test heads evaluate the same pool object several times). The memo holds the
     pool weakly: its entry goes when the pool does, so it keeps no pool alive."""
-    hit = _SPANS.get(id(pool))
+    key = id(pool)
+    hit = _SPANS.get(key)
     if hit is not None and hit[0]() is pool:
         return pool if hit[1] is None else hit[1]
     span = condition_span(pool)
-    key = id(pool)
     _SPANS[key] = (weakref.ref(pool), None if span is pool else span)
     weakref.finalize(pool, _SPANS.pop, key, None)
     return span
@@ -271,7 +272,8 @@ def _evaluate_count(games: Games, pool: FeaturePool, points: Array, method: Meth
     """{"novel"/"taught": {metric: (L, G)}} of every game at k taught pairs, in batches; ``points``
     are the arm points of the pool's poses (:func:`arm_points`)."""
     n_games = len(games)
-    batch = where.batch(min(batch_games, padded_batch(n_games)) if batch_games else padded_batch(n_games))
+    whole = padded_batch(n_games)
+    batch = where.batch(min(batch_games or whole, whole))
     mask = jnp.arange(np.shape(games.teach)[1]) < k
     args = _args(method, k, taught, int(np.shape(pool.features)[-1]))
     chunks = {"novel": [], "taught": []}
