@@ -1,9 +1,10 @@
-"""Scoring answered games: per-pose metrics in padded blocks, per-game means summed in float64.
+"""Scoring answered games: per-pose metrics in blocks of one size, per-game means summed in float64.
 
 A batch of games answers latents (G, L, T, m) for true poses (G, T, J). G (the VAE decoder) and the
-kinematics are the costly part of scoring and take seconds to compile, so they run in one program per
-block size (:data:`SCORE_BUCKET` times a power of two), whatever the number of games, levels and test
-poses; the copies that lay the answers out in rows are a small program of their own. The true
+kinematics are the costly part of scoring and take seconds to compile, so they run in blocks of one
+size (:data:`SCORE_BUCKET` poses, the last block padded): one compiled program, whatever the number of
+games, levels and test poses; the copies that lay the answers out in rows are a small program of
+their own. The true
 poses' arm points do not depend on the answer: they are computed once (per pool, or per game and
 test pose), not once per level.
 """
@@ -22,10 +23,11 @@ from jax import Array
 from eval.metrics import pose_metrics
 from robots.icub.kinematics import pose_points
 
-SCORE_BUCKET = 1024
-"""Poses are scored in padded blocks of a power of two times this many, so that one compiled
-scoring program (G, the VAE decoder and the kinematics: seconds to compile) serves every game
-batch, level count and number of test poses."""
+SCORE_BUCKET = 4096
+"""Poses are scored in blocks of this many (the last one padded), so that one compiled scoring
+program (G, the VAE decoder and the kinematics: seconds to compile) serves every game batch, level
+count and number of test poses. A block of 4,096 poses scores in milliseconds; blocks of sizes that
+grew with the batch (1,024 times a power of two) compiled three programs in ``oneshot demo``."""
 
 
 @functools.partial(jax.jit, static_argnames=("generator",))
@@ -46,14 +48,22 @@ pose_points_shape = (2, 4, 3)
 
 
 def arm_points(poses: Array) -> Array:
-    """``robots.icub.kinematics.pose_points`` of poses (N, J) -> (N, 2, 4, 3), in padded blocks
-    (:data:`SCORE_BUCKET`) so that one compiled program serves every N."""
+    """``robots.icub.kinematics.pose_points`` of poses (N, J) -> (N, 2, 4, 3), in blocks of
+    :data:`SCORE_BUCKET` so that one compiled program serves every N."""
+    poses = np.asarray(poses)  # laid out on the host: no small programs of their own
     n = poses.shape[0]
-    return _arm_points(_padded(jnp.asarray(poses), _bucket(n)))[:n]
+    padded = np.pad(poses, ((0, _bucket(n) - n), (0, 0)))
+    return np.concatenate([np.asarray(_arm_points(b)) for b in _blocks(padded)])[:n]
 
 
 def _bucket(n: int) -> int:
-    return SCORE_BUCKET * 2 ** max(0, math.ceil(math.log2(max(n, 1) / SCORE_BUCKET)))
+    """Rows after padding n to whole blocks (at least one)."""
+    return SCORE_BUCKET * max(1, math.ceil(n / SCORE_BUCKET))
+
+
+def _blocks(x: np.ndarray) -> list[np.ndarray]:
+    """x (k * SCORE_BUCKET, ...), a host array, as its k blocks."""
+    return [x[i:i + SCORE_BUCKET] for i in range(0, x.shape[0], SCORE_BUCKET)]
 
 
 def _padded(x: Array, n: int) -> Array:
@@ -71,7 +81,7 @@ def score(latents: Array, target: Array, generator: Callable[[Array], Array],
     may be given (``target_points``, e.g. gathered from :func:`arm_points` of the pool's poses);
     otherwise they are computed once per game and test pose, not once per level. The answers are
     scored by
-    :func:`pose_scores` in padded blocks (:data:`SCORE_BUCKET`), or as they are when not
+    :func:`pose_scores` in blocks of :data:`SCORE_BUCKET` poses, or as they are when not
     ``blocks`` (a loop of calls of one shape: one program, no padding); the means are summed in
     float64 and given in the poses' dtype."""
     g, n_levels, t, _ = latents.shape
@@ -88,8 +98,11 @@ def score(latents: Array, target: Array, generator: Callable[[Array], Array],
         return np.moveaxis(mean / w.sum(), 0, -1).astype(x.dtype)  # in the dtype of the games
 
     flat, goal, goal_points = _per_pose(latents, target, points, _bucket(n) if blocks else n)
-    scores = pose_scores(flat, goal, generator, goal_points)
-    return {k: per_game(v) for k, v in scores.items()}
+    if not blocks:
+        return {k: per_game(v) for k, v in pose_scores(flat, goal, generator, goal_points).items()}
+    flat, goal, goal_points = (np.asarray(a) for a in (flat, goal, goal_points))  # blocks cut on the host
+    parts = [pose_scores(*b, generator, p) for *b, p in zip(_blocks(flat), _blocks(goal), _blocks(goal_points))]
+    return {k: per_game(np.concatenate([np.asarray(p[k]) for p in parts])) for k in parts[0]}
 
 
 @functools.partial(jax.jit, static_argnames=("size",))

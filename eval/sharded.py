@@ -59,16 +59,10 @@ class _GamesSplit:
         return -(-size // self.d) * self.d
 
     def games(self, rows: np.ndarray, batch: int):
-        return place(_pad(rows, batch), self.split)
+        return place(trials.pad_rows(rows, batch), self.split)
 
     def results(self, metrics: dict, n: int) -> dict:
         return _take(metrics, n)
-
-
-def _pad(a: np.ndarray, size: int) -> np.ndarray:
-    """Rows up to ``size`` by repeating the last game (its results are dropped)."""
-    a = np.asarray(a)
-    return a if len(a) == size else np.concatenate([a, np.repeat(a[-1:], size - len(a), 0)])
 
 
 def _take(metrics: dict, n: int) -> dict:

@@ -274,24 +274,28 @@ def _evaluate_count(games: Games, pool: FeaturePool, points: Array, method: Meth
     n_games = len(games)
     whole = padded_batch(n_games)
     batch = where.batch(min(batch_games or whole, whole))
-    mask = jnp.arange(np.shape(games.teach)[1]) < k
+    mask = np.arange(np.shape(games.teach)[1]) < k
     args = _args(method, k, taught, int(np.shape(pool.features)[-1]))
+    # the true poses and their points are gathered on the host (eager gathers compile programs)
+    poses, points = np.asarray(pool.poses), np.asarray(points)
     chunks = {"novel": [], "taught": []}
     for s in range(0, n_games, batch):
         e = min(s + batch, n_games)
         cond, teach, test = (where.games(a[s:e], batch) for a in (games.condition, games.teach, games.test))
         v_novel, v_taught = answers(Games(pool, cond, teach, test), *args)
-        chunks["novel"].append(where.results(score(v_novel, pool.poses[test], generator,
+        test, teach = (pad_rows(a[s:e], batch) for a in (games.test, games.teach))
+        chunks["novel"].append(where.results(score(v_novel, poses[test], generator,
                                                    target_points=points[test]), e - s))
         if taught:
-            chunks["taught"].append(where.results(score(v_taught, pool.poses[teach], generator, mask,
+            chunks["taught"].append(where.results(score(v_taught, poses[teach], generator, mask,
                                                         target_points=points[teach]), e - s))
     return {part: ({m: np.concatenate([c[m] for c in cs], -1) for m in cs[0]} if cs else {})
             for part, cs in chunks.items()}
 
 
 def _oracle(games: Games, oracle: Callable[[Array], Array], n_counts: int) -> dict:
-    test_poses = jnp.asarray(games.pool.poses)[jnp.asarray(games.test)]  # (G, T, J)
+    # op by op: its small programs compile in less time than one jitted copy of G and the kinematics
+    test_poses = jnp.asarray(np.asarray(games.pool.poses)[np.asarray(games.test)])  # (G, T, J)
     m = jax.tree.map(lambda x: np.moveaxis(np.asarray(x).mean(1), 0, -1),  # (G,) or (J, G)
                      pose_metrics(oracle(test_poses), test_poses))
     return {k: np.broadcast_to(v, (n_counts, len(games.pool.levels)) + v.shape) for k, v in m.items()}
@@ -311,6 +315,12 @@ def padded_batch(n_games: int) -> int:
     return max(MIN_GAME_BATCH, 2 ** math.ceil(math.log2(max(n_games, 1))))
 
 
+def pad_rows(rows: np.ndarray, size: int) -> np.ndarray:
+    """Games' rows (n, ...) up to ``size`` by repeating the last game (its results are dropped)."""
+    rows = np.asarray(rows)
+    return rows if len(rows) == size else np.concatenate([rows, np.repeat(rows[-1:], size - len(rows), axis=0)])
+
+
 class _OneDevice:
     """The default placement of ``evaluate``: every array on the default device, each batch of
     games padded (with copies of the last game) to the batch size; padded games are dropped."""
@@ -322,8 +332,7 @@ class _OneDevice:
         return size
 
     def games(self, rows: np.ndarray, batch: int) -> Array:
-        rows = np.asarray(rows)
-        return jnp.asarray(np.concatenate([rows, np.repeat(rows[-1:], batch - len(rows), axis=0)]))
+        return jnp.asarray(pad_rows(rows, batch))
 
     def results(self, metrics: dict, n: int) -> dict:
         return jax.tree.map(lambda x: np.asarray(x)[..., :n], metrics)

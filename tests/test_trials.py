@@ -180,6 +180,36 @@ def test_small_heads_keep_their_features():
     assert trials.condition_span(pool) is pool
 
 
+def test_scoring_any_number_of_poses_is_one_program_and_blocks_change_nothing(setup):
+    """Poses are scored in blocks of one size: batches of 1 and of 700 games (1 block and 5 of
+    ``SCORE_BUCKET`` poses, the last padded) add one program of G and the kinematics, and every
+    game's scores equal scoring it as it is (``blocks=False``: no padding, one block). In float64,
+    where the two programs' other vector widths (their summation orders) are worth at most a few
+    hundred roundings of eps64 along one pose's path (G's fan-ins, the kinematics' chain of 7
+    rotations); another game's row would differ by more than 1e-3."""
+    pool, generator, games = setup
+    rng = np.random.default_rng(9)
+    rtol = 2 * 1000 * float(np.finfo(np.float64).eps)
+    with jax.enable_x64(True):
+        poses = np.asarray(pool.poses, np.float64)
+        before, played = trials.pose_scores._cache_size(), []
+        for n in (1, 700):
+            test = np.asarray(games.test)[rng.integers(0, len(games), n)]
+            latents = rng.normal(size=(n, len(pool.levels), test.shape[1], 2))
+            target, points = poses[test], trials.arm_points(poses)[test]
+            played.append((n, latents, target, points, trials.score(latents, target, generator, target_points=points)))
+        assert played[-1][1][..., 0].size > 4 * trials.SCORE_BUCKET
+        assert trials.pose_scores._cache_size() - before == 1  # one block size for both batches
+        for n, latents, target, points, blocked in played:
+            for g in (0, n - 1):
+                alone = trials.score(latents[g:g + 1], target[g:g + 1], generator, target_points=points[g:g + 1],
+                                     blocks=False)
+                for m in alone:
+                    assert blocked[m].dtype == np.float64 or m == "operational"  # a 0/1 flag
+                    np.testing.assert_allclose(blocked[m][..., g:g + 1], alone[m], rtol=rtol, atol=0,
+                                               err_msg=f"{m} game {g} of {n}")
+
+
 def test_score_with_the_pool_s_arm_points_equals_score_on_the_poses(setup):
     """``evaluate`` scores against arm points gathered from the pool's poses (computed once per
     pool, not once per level and game): the same numbers as computing them from the true poses,
