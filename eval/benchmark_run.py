@@ -2,8 +2,9 @@
 conditions, then report on the held-out test conditions with clustered intervals.
 
 Stages: the natural-pose dataset, G and F; the pools of every role (``eval.benchmark``); the
-default memory and head chosen on selection conditions and the MLP's settings on validation
-conditions (``eval.selection``); then every method on every feature head on the same test games,
+default memory and head chosen on selection conditions, the MLP's settings on validation
+conditions, and the nuisance directions removed in the ``default_nuisance`` row (estimated on
+validation conditions, their number chosen on selection conditions; ``eval.selection``); then every method on every feature head on the same test games,
 for ``shown`` and ``natural`` test poses apart; the summary (NMAE8 with 95% cluster-bootstrap
 intervals over base conditions, the spread between them, NMAE10 named, per-joint errors, elbow and
 wrist error in mm, the operational fraction), the taught poses seen again on another take, and the
@@ -21,9 +22,10 @@ import numpy as np
 
 from eval import benchmark as B
 from eval import trials
+from eval.key_space import without_directions
 from eval.metrics import OPERATIONAL_NMAE
-from eval.selection import select_default, validate_mlp
-from eval.stats import summarise as summarise_result
+from eval.selection import choose_nuisance, select_default, validate_mlp
+from eval.stats import cluster_bootstrap, summarise as summarise_result
 from oneshot import io
 from oneshot.compilation import CompileCounter
 from oneshot.provenance import run_info
@@ -32,7 +34,7 @@ OUTPUT_FILES = ("benchmark.json", "per_condition.png", "learning_curves.png")
 """What :func:`run` writes into its output folder."""
 
 SCALAR_METRICS = ("nmae8", "nmae10", "elbow_mm", "wrist_mm", "operational")
-CURVE_METHODS = ("paper", "default", "nearest", "sqrt_n", "cosine", "mean")
+CURVE_METHODS = ("paper", "default", "nearest", "sqrt_n", "cosine", "mean", "default_nuisance")
 """Methods run at every pair count; the MLP runs at the largest only (its 100s of Adam steps per
 game and count are most of a run's time), the oracle needs no pairs."""
 
@@ -90,10 +92,12 @@ def head_methods(n: int, default_config, mlp: trials.MLP) -> tuple[dict, dict]:
 
 
 def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_config, mlps: dict,
-                 evaluate: Callable | None = None) -> dict:
+                 evaluate: Callable | None = None, nuisance: dict | None = None) -> dict:
     """{kind: {"clusters": (G,), "heads": {head: {"novel"/"taught": {method: {metric: (C, L, G)}}}},
     "oracle": {metric: (1, L, G)}, "mlp_clusters": (G_mlp,)}} on the same test games for every head
-    and method (the MLP on the first ``mlp_games_per_condition`` of each condition's games)."""
+    and method (the MLP on the first ``mlp_games_per_condition`` of each condition's games).
+    ``nuisance`` ({head: (U, Choice)} of ``eval.selection.choose_nuisance``) adds the method
+    ``default_nuisance``: the default on the head's features with U's directions removed."""
     evaluate = evaluate or trials.evaluate
     out = {}
     for kind in ("shown", "natural"):
@@ -109,6 +113,12 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
             few = B.first_games(g, spec.mlp_games_per_condition, spec.games_per_condition)
             last = evaluate(few, top, [spec.counts[-1]], generator, taught=False)
             res["novel"].update(last["novel"])
+            if nuisance is not None:
+                removed = g.on(without_directions(pool, nuisance[head][0]))
+                extra = evaluate(removed, {"default_nuisance": curve["default"]}, list(spec.counts), generator,
+                                 taught=True)
+                for part in ("novel", "taught"):
+                    res[part].update(extra[part])
             heads[head] = res
         oracle = evaluate(games, {}, [spec.counts[-1]], generator, oracle=generator.oracle, taught=False)
         out[kind] = {"clusters": np.asarray(games.condition), "heads": heads, "oracle": oracle["novel"]["oracle"],
@@ -147,7 +157,22 @@ def summarise(results: dict, pools: dict, seed: int) -> dict:
                      for m, v in r["novel"].items()}
             taught = {m: summarise_method(v, c, levels, (B.RETAKE,), seed) for m, v in r["taught"].items()}
             out[kind]["heads"][head] = {"novel": novel, "taught_retake": taught}
+            if "default_nuisance" in r["novel"]:
+                out[kind]["heads"][head]["nuisance_minus_default"] = paired_difference(
+                    r["novel"]["default_nuisance"]["nmae8"], r["novel"]["default"]["nmae8"], c, levels, tested, seed)
     return out
+
+
+def paired_difference(a: np.ndarray, b: np.ndarray, clusters: np.ndarray, levels, tested, seed: int) -> dict:
+    """{level: {mean, lo, hi}} of the per-game difference a - b of NMAE8 (C, L, G) at the largest
+    count, on the same games: its mean and 95% cluster-bootstrap interval over base conditions
+    (negative: a is better), and "all", the mean over the tested levels per game."""
+    d = np.asarray(a)[-1] - np.asarray(b)[-1]  # (L, G)
+    idx = [levels.index(lv) for lv in tested]
+    rows = np.concatenate([d[idx], d[idx].mean(0, keepdims=True)])
+    ci = cluster_bootstrap(rows, clusters, seed=seed)
+    return {lv: {"mean": float(ci.mean[i]), "lo": float(ci.lo[i]), "hi": float(ci.hi[i])}
+            for i, lv in enumerate(list(tested) + ["all"])}
 
 
 def _cell(s: dict, level: str, i: int = -1) -> str:
@@ -171,6 +196,12 @@ def print_table(summary: dict, spec: B.BenchmarkSpec, head: str, log) -> None:
             mark = " *" if name == f"{head}/default" else "  "
             log(f"{name + mark:28s} " + " ".join(f"{_cell(r['nmae8'], lv):>22s}" for lv in levels)
                 + f" {100 * op:10.1f}%")
+        for h, hs in s["heads"].items():
+            if "nuisance_minus_default" in hs:
+                d = hs["nuisance_minus_default"]
+                log(f"{h + ' nuisance - default':28s} " + " ".join(
+                    f"{100 * d[lv]['mean']:+5.2f} [{100 * d[lv]['lo']:+5.2f}, {100 * d[lv]['hi']:+5.2f}]" for lv in levels)
+                    + f"  all {100 * d['all']['mean']:+.2f} [{100 * d['all']['lo']:+.2f}, {100 * d['all']['hi']:+.2f}]")
 
 
 @dataclasses.dataclass
@@ -200,7 +231,10 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
             f"games: {choice.chosen} (best {choice.best}; {len(choice.ties)} within its interval)")
         mlps = validate_mlp(pools["validation"], spec, generator, evaluate=evaluate)
         log("MLP settings chosen on validation conditions: " + ", ".join(f"{h} {c.chosen}" for h, (_, c) in mlps.items()))
-        results = held_out_results(pools["test"], spec, generator, config, mlps, evaluate)
+        nuisance = choose_nuisance(pools["validation"], pools["selection"], spec, generator, config, evaluate=evaluate)
+        log("nuisance directions (from validation conditions) removed, chosen on selection conditions: "
+            + ", ".join(f"{h} {c.chosen}" for h, (_, c) in nuisance.items()))
+        results = held_out_results(pools["test"], spec, generator, config, mlps, evaluate, nuisance)
     games_s = time.perf_counter() - t
     log(f"games: {games_s:.1f} s ({compiles.describe()})")
     summary = summarise(results, pools["test"], spec.seed)
@@ -209,6 +243,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
         "benchmark": spec.to_json(), "digest": spec.digest(),
         "default": {"head": head, "memory": choice.chosen.split("/", 1)[1], "selection": choice.to_json()},
         "mlp": {h: {"settings": dataclasses.asdict(m), "validation": c.to_json()} for h, (m, c) in mlps.items()},
+        "nuisance": {h: {"rank": int(np.shape(u)[1]), "selection": c.to_json()} for h, (u, c) in nuisance.items()},
         "operational_nmae8": OPERATIONAL_NMAE, "counts": list(spec.counts), "test": summary,
         "timings": {**seconds, "games_s": games_s, "compiled": compiles.compiled, "total_s": time.perf_counter() - t0},
         "run": run_info(spec), "extractor": extractor.describe(),

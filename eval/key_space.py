@@ -5,10 +5,13 @@ closed form removes the directions along which the features of one pose move whe
 conditions (room, person, light) change: with U_r the top r eigenvectors of the within-pose
 scatter, A = -U_r and B = U_r give T = I - U_r U_r^T. The number r is chosen on games under
 training conditions, leaving each training condition out of the directions (``select_rank``).
+The benchmark's row of it (``eval.selection.choose_nuisance``) takes the directions from one set of
+training conditions and r from another (:func:`shown_features`, :func:`without_directions`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Callable
 
@@ -81,3 +84,21 @@ def select_rank(per_game: Callable, features: np.ndarray, sel: trials.Games, ran
     scores = {r: float(v.mean()) for r, v in per_r.items() if np.all(v > 0)}
     how = "leaving each training condition out" if b > 1 else "on the one training condition (in sample)"
     return scores, how
+
+
+def shown_features(pool: trials.FeaturePool) -> np.ndarray:
+    """(B, L', K', n) features of the poses of the pool's "shown" section, the poses rendered at
+    every one of its levels (a sectioned pool holds others at some levels only)."""
+    sec = pool.section("shown")
+    return np.asarray(pool.features)[:, [pool.levels.index(lv) for lv in sec.levels]][:, :, sec.indices]
+
+
+def without_directions(pool: trials.FeaturePool, u: np.ndarray) -> trials.FeaturePool:
+    """The pool with every feature's component along the orthonormal columns of ``u`` (n, r)
+    removed: x - (x U) U^T, that is T = I - U U^T applied to keys and queries alike, in the
+    features' dtype. ``u`` with no column gives the pool itself."""
+    if np.shape(u)[1] == 0:
+        return pool
+    f = np.asarray(pool.features)
+    u = np.asarray(u, f.dtype)
+    return dataclasses.replace(pool, features=f - (f @ u) @ u.T)

@@ -13,7 +13,10 @@ Every choice is made by code, by one rule, on games stratified over base conditi
   the paper's rule, then the lower mean score), and the margin to the best other candidate is
   reported with its interval.
 
-Both entry points call ``eval.trials.refuse_test``: a test pool raises InputError.
+The nuisance directions of the default's keys (:func:`choose_nuisance`) are estimated on validation
+conditions and their number chosen on selection conditions, by the same rule.
+
+Every entry point calls ``eval.trials.refuse_test``: a test pool raises InputError.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from eval import benchmark as B
-from eval import trials
+from eval import key_space, trials
 from eval.stats import cluster_bootstrap
 from oneshot import memory as M
 
@@ -163,6 +166,42 @@ def validate_mlp(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec,
                                         spec.mlp_games_per_condition)
         choice = choose(scores, clusters, lambda n: complexity("cls", mlp=named[n]), spec.seed)
         out[head] = (named[choice.chosen], choice)
+    return out
+
+
+NUISANCE_RANKS = (0, 2, 4, 8, 16)
+"""Numbers r of nuisance directions the benchmark's ``default_nuisance`` row is chosen from (0: none
+removed, the default itself). The gradient study chose 8 of (2, 4, 8, 16) on its training games."""
+
+
+def choose_nuisance(directions: Mapping[str, trials.FeaturePool], rank_pools: Mapping[str, trials.FeaturePool],
+                    spec: B.BenchmarkSpec, generator, config: M.MemoryConfig, ranks=NUISANCE_RANKS,
+                    evaluate: Callable | None = None) -> dict[str, tuple[np.ndarray, Choice]]:
+    """Per head, the nuisance directions removed from the default's keys and queries:
+    {head: (U (n, r), Choice over r)}.
+
+    U holds the top within-pose directions of the head's features on the ``directions`` pools
+    (validation conditions: how one pose's features move when only the room, person or light
+    change, ``eval.key_space.within_pose_directions`` of the shown poses); r is chosen from
+    ``ranks`` on the ``rank_pools`` (selection conditions) by the module's rule, playing the default
+    ``config`` on their games with the directions removed (fewer directions are simpler). A test
+    pool raises InputError.
+    """
+    out = {}
+    for head, pool in rank_pools.items():
+        trials.refuse_test(pool, "choose_nuisance")
+        trials.refuse_test(directions[head], "choose_nuisance")
+        u, _ = key_space.within_pose_directions(key_space.shown_features(directions[head]))
+        usable = [r for r in ranks if r <= u.shape[1]]
+        teach = pool.section("teach").stop - pool.section("teach").start
+        method = {"default": trials.memory_method(dataclasses.replace(config, key_dim=int(np.shape(pool.features)[-1])))}
+        scores, clusters = {}, None
+        for r in usable:
+            per_game, clusters = _game_scores(key_space.without_directions(pool, u[:, :r]), method, teach, spec,
+                                              generator, evaluate)
+            scores[f"r{r}"] = per_game["default"]
+        choice = choose(scores, clusters, lambda n: (int(n[1:]),), spec.seed)
+        out[head] = (u[:, :int(choice.chosen[1:])], choice)
     return out
 
 

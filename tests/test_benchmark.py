@@ -129,6 +129,72 @@ def test_selection_and_fitting_refuse_test_conditions():
         S.select_default(test_pools, SPEC, g)
     with pytest.raises(InputError, match="validate_mlp: refuses"):
         S.validate_mlp(test_pools, SPEC, g, grid=S.MLP_GRID[:1])
+    config = trials.paper_config(16)
+    for directions, ranks in ((test_pools, {"cls": synthetic_pool(SPEC, "selection")}),
+                              ({"cls": synthetic_pool(SPEC, "validation")}, test_pools)):
+        with pytest.raises(InputError, match="choose_nuisance: refuses"):
+            S.choose_nuisance(directions, ranks, SPEC, g, config)
+
+
+PLANTED = np.linalg.qr(np.random.default_rng(7).normal(size=(64, 3)))[0]
+"""Three orthonormal directions (64, 3) along which the planted nuisance moves the features."""
+
+
+def nuisance_pool(spec, role, seed, amplitude=2.0):
+    """:func:`synthetic_pool` plus a shift of every (condition, level) along :data:`PLANTED`: what
+    a room or a wardrobe does to every pose's features alike."""
+    pool = synthetic_pool(spec, role, n=64, seed=seed)
+    b, n_levels = np.shape(pool.features)[:2]
+    shift = np.random.default_rng(seed + 50).normal(size=(b, n_levels, 1, 3)) * amplitude @ PLANTED.T
+    return dataclasses.replace(pool, features=(pool.features + shift).astype(np.float32))
+
+
+def test_without_directions_removes_exactly_the_span_of_u():
+    """x - (x U) U^T against NumPy in float64: nothing left along U, the rest untouched; no
+    direction, the pool itself; unrendered (NaN) rows stay NaN and touch no other row."""
+    from eval.key_space import without_directions
+
+    pool = synthetic_pool(SPEC, "validation", n=64, seed=4)
+    f = np.asarray(pool.features, np.float64)
+    got = np.asarray(without_directions(pool, PLANTED.astype(np.float32)).features, np.float64)
+    want = f - (f @ PLANTED) @ PLANTED.T
+    ok = np.isfinite(f).all(-1)
+    assert np.array_equal(np.isfinite(got).all(-1), ok)
+    # float32: x U sums 64 products, then 3 more, of values |x| |u|: eps32 * (64 + 3) * max|x| * 2
+    tol = float(np.finfo(np.float32).eps) * 67 * 2 * np.abs(f[ok]).max()
+    np.testing.assert_allclose(got[ok], want[ok], rtol=0, atol=tol)
+    assert np.abs(got[ok] @ PLANTED).max() <= 4 * tol
+    assert without_directions(pool, np.zeros((64, 0), np.float32)) is pool
+
+
+def test_nuisance_directions_are_found_on_validation_and_help_on_held_out_conditions():
+    """Directions estimated on validation conditions span the planted nuisance; the number removed
+    is chosen on selection conditions (at least the 3 planted); on held-out conditions the default
+    with them removed beats the default on the raw features at every changed level."""
+    g = LinearG()
+    spec = dataclasses.replace(SPEC, select_games_per_condition=8)
+    config = trials.candidate_configs(64)["centred_dot_d1"]
+    val, sel = {"cls": nuisance_pool(spec, "validation", 2)}, {"cls": nuisance_pool(spec, "selection", 1)}
+    (u, choice), = S.choose_nuisance(val, sel, spec, g, config).values()
+    r = u.shape[1]
+    assert choice.chosen == f"r{r}" and r >= 3 and set(choice.scores) == {f"r{k}" for k in S.NUISANCE_RANKS}
+    captured = np.linalg.norm(u.T @ PLANTED, axis=0)  # each planted direction's length inside span(U)
+    assert captured.min() > 0.95, captured
+    test = {"cls": nuisance_pool(spec, "test", 3)}
+    mlps = S.validate_mlp({"cls": synthetic_pool(spec, "validation", seed=2)}, spec, g, grid=S.MLP_GRID[:1])
+    out = held_out_results(test, spec, g, config, mlps, nuisance={"cls": (u, choice)})
+    summary = summarise(out, test, seed=0)
+    for kind in ("shown", "natural"):
+        novel = summary[kind]["heads"]["cls"]["novel"]
+        changed = summary[kind]["levels"][1:]
+        removed, raw = ([novel[m]["nmae8"][lv]["mean"][-1] for lv in changed] for m in ("default_nuisance", "default"))
+        if kind == "shown":  # poses like the taught ones: better at every changed level
+            assert all(a < b for a, b in zip(removed, raw)), (removed, raw)
+        else:  # the synthetic natural poses lie far from the taught ones (NMAE8 ~18%): not worse
+            assert np.mean(removed) <= np.mean(raw), (removed, raw)
+        assert "default_nuisance" in summary[kind]["heads"]["cls"]["taught_retake"]
+    d = summary["shown"]["heads"]["cls"]["nuisance_minus_default"]  # the paired difference, its interval
+    assert set(d) == {*summary["shown"]["levels"], "all"} and d["all"]["lo"] <= d["all"]["mean"] <= d["all"]["hi"] < 0
 
 
 def test_choice_rule_takes_the_simpler_of_tied_candidates_and_the_best_when_separated():

@@ -9,7 +9,7 @@ import numpy as np
 
 from tests import figcheck
 
-METHODS = ("paper", "default", "nearest", "sqrt_n", "cosine", "mean", "mlp")
+METHODS = ("paper", "default", "nearest", "sqrt_n", "cosine", "mean", "mlp", "default_nuisance")
 
 
 def test_demo_quick_end_to_end(tmp_path):

@@ -281,7 +281,8 @@ def test_benchmark_chooses_on_selection_fits_on_validation_and_reports_on_test(m
     grid = {f"mlp_h{g.hidden}_s{g.steps}_lr{g.lr:g}" for g in selection.MLP_GRID}
     by_role = {role: [set(e[2]) for e in rec.evaluations if e[0] == role] for role in ("selection", "validation", "test")}
     assert len(rec.evaluations) == sum(map(len, by_role.values()))  # every evaluation has a benchmark role
-    assert by_role["selection"] and all(ms == candidates for ms in by_role["selection"])
+    # on selection pools: the candidates, and the default with r nuisance directions removed (r chosen)
+    assert {frozenset(ms) for ms in by_role["selection"]} == {frozenset(candidates), frozenset({"default"})}
     assert by_role["validation"] and all(ms == grid for ms in by_role["validation"])
     assert by_role["test"] and not set().union(*by_role["test"]) & (candidates | grid)
     for role, games, _ in rec.evaluations:  # the games' conditions are the pool's, one set per role
