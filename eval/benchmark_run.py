@@ -207,7 +207,8 @@ def print_table(summary: dict, spec: B.BenchmarkSpec, head: str, log) -> None:
 @dataclasses.dataclass
 class Measured:
     """What :func:`measure` found: the metrics (JSON-ready), the summary's head, the test pools, the
-    kept test images, the default's memory config and G (for pictures of the game)."""
+    kept test images, the default's memory config, G (for pictures of the game) and the nuisance
+    directions removed per head ({head: (U, Choice)})."""
 
     metrics: dict
     head: str
@@ -215,6 +216,7 @@ class Measured:
     images: np.ndarray | None
     config: object
     generator: object
+    nuisance: dict | None = None
 
 
 def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: Callable | None = None,
@@ -248,7 +250,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
         "timings": {**seconds, "games_s": games_s, "compiled": compiles.compiled, "total_s": time.perf_counter() - t0},
         "run": run_info(spec), "extractor": extractor.describe(),
     }
-    return Measured(metrics, head, pools["test"], images, config, generator)
+    return Measured(metrics, head, pools["test"], images, config, generator, nuisance)
 
 
 def write_figures(m: Measured, out_dir: Path) -> list[Path]:

@@ -13,11 +13,14 @@ picture of the game:
 5. Held-out games under test conditions: ACQUIRE k pairs, USE on novel poses, ``shown`` (G(v)) and
    ``natural`` (held-out dataset poses) apart; the paper's rule, the default, the baselines and the
    oracle on the same pairs; NMAE8 with 95% cluster-bootstrap intervals over the test conditions.
-Writes ``metrics.json``, the per-condition scatter, the learning curves and a picture of the game.
+Writes ``metrics.json``, the per-condition scatter, the learning curves, a picture of the game and
+one of the taught poses the default attends to most, with raw keys and with the nuisance directions
+removed.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from pathlib import Path
 
@@ -28,7 +31,7 @@ from eval.benchmark import DemoSpec
 from oneshot import io
 from oneshot.errors import InputError
 
-OUTPUT_FILES = ("metrics.json", "per_condition.png", "learning_curves.png", "game.png")
+OUTPUT_FILES = ("metrics.json", "per_condition.png", "learning_curves.png", "game.png", "nearest_keys.png")
 """What ``run`` writes into its output folder."""
 
 
@@ -57,6 +60,7 @@ def run(out_dir: str | Path = "runs/demo", cfg: DemoSpec = DemoSpec(), progress:
     m = benchmark_run.measure(check(cfg), progress, log, _evaluate(cfg), keep_images=cfg.picture_poses)
     figures = benchmark_run.write_figures(m, out_dir)
     figures.append(_picture(m, cfg, out_dir / "game.png"))
+    figures.append(_nearest_keys(m, cfg, out_dir / "nearest_keys.png"))
     io.write_json(out_dir / "metrics.json", m.metrics)
     log(f"wrote {out_dir / 'metrics.json'}, " + ", ".join(str(f) for f in figures))
     return m.metrics
@@ -92,3 +96,54 @@ def _picture(m: "benchmark_run.Measured", cfg: DemoSpec, path: Path) -> Path:
     finally:
         robot.close()
     return game_sheet(np.stack(seen), np.stack(answered), np.stack(true), labels, path)
+
+
+NEAREST_LEVELS = ("strong", "stranger")
+"""The levels pictured in nearest_keys.png: a new wardrobe and room, another person."""
+
+
+def _nearest_keys(m: "benchmark_run.Measured", cfg: DemoSpec, path: Path) -> Path:
+    """For the pictured shown poses of the first test condition at :data:`NEAREST_LEVELS`: what the
+    robot saw, and the taught pose of largest attention weight (the default's option set, every
+    teach candidate taught) with the head's raw keys and with its nuisance directions removed, each
+    as the examiner showed it when taught (level ``same``) and its NMAE8 from the true pose."""
+    import jax.numpy as jnp
+
+    from eval import benchmark as B
+    from eval.figures import game_sheet
+    from eval.key_space import without_directions
+    from eval.metrics import nmae
+    from oneshot import memory as M
+    from robots.scene import World, WorldConfig
+
+    pool = m.pools[m.head]
+    teach, shown = pool.section("teach").indices, pool.section("shown")
+    tests, levels = shown.indices[:cfg.picture_poses], [lv for lv in NEAREST_LEVELS if lv in shown.levels]
+    config = dataclasses.replace(m.config, key_dim=int(np.shape(pool.features)[-1]))
+
+    def most_attended(features: np.ndarray) -> dict:
+        mem = M.of_pairs(config, jnp.asarray(features[0, 0, teach]), jnp.asarray(pool.latents[teach]))
+        return {lv: np.asarray(jnp.argmax(M.attend(mem, jnp.asarray(features[0, pool.levels.index(lv), tests])).weights,
+                                          -1)) for lv in levels}
+
+    raw, removed = most_attended(pool.features), most_attended(without_directions(pool, m.nuisance[m.head][0]).features)
+    picked = sorted({int(i) for d in (raw, removed) for v in d.values() for i in v})
+    taught = B.level_conditions(cfg, B.base_conditions(cfg, "test")[0], 0)["same"]
+    with World(WorldConfig()) as world:
+        images = dict(zip(picked, world.render(pool.poses[teach[picked]], taught)))
+    seen, by_raw, by_removed, labels, captions = [], [], [], [], []
+    for lv in levels:
+        for j, k in enumerate(tests):
+            seen.append(m.images[pool.levels.index(lv), j])
+            row = [f"test pose {k}"]
+            for out, found in ((by_raw, raw), (by_removed, removed)):
+                i = int(found[lv][j])
+                out.append(images[i])
+                err = float(nmae(jnp.asarray(pool.poses[teach[i]]), jnp.asarray(pool.poses[k])))
+                row.append(f"taught pose {teach[i]}: NMAE8 {100 * err:.1f}% from the truth")
+            labels.append(lv)
+            captions.append(row)
+    rank = int(np.shape(m.nuisance[m.head][0])[1])
+    return game_sheet(np.stack(seen), np.stack(by_raw), np.stack(by_removed), labels, path,
+                      titles=("what the robot saw", "most attended: raw keys",
+                              f"most attended: {rank} directions removed"), captions=captions)

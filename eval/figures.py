@@ -34,17 +34,20 @@ def pair_count_axis(ax, counts: Sequence[int]) -> None:
 
 
 def game_sheet(seen_bgr: np.ndarray, answered_bgr: np.ndarray, true_bgr: np.ndarray,
-               labels: Sequence[str], path: str | Path) -> Path:
+               labels: Sequence[str], path: str | Path,
+               titles: Sequence[str] = ("what the robot saw", "the pose it answered", "the true pose"),
+               captions: Sequence[Sequence[str]] | None = None) -> Path:
     """Rows of (what the robot saw | the pose it answered | the true pose), one row per test pose.
 
     Args:
       seen_bgr, answered_bgr, true_bgr: (R, H, W, 3) uint8 BGR images (any sizes per column).
       labels: R row captions (e.g. the pose's NMAE8).
+      titles: the three columns' titles.
+      captions: (R, 3) text under each picture, or None.
     """
     plt = _plt()
     rows = len(seen_bgr)
     fig, axes = plt.subplots(rows, 3, figsize=(9, 2.4 * rows), squeeze=False)
-    titles = ("what the robot saw", "the pose it answered", "the true pose")
     for r in range(rows):
         for c, img in enumerate((seen_bgr[r], answered_bgr[r], true_bgr[r])):
             ax = axes[r, c]
@@ -53,6 +56,8 @@ def game_sheet(seen_bgr: np.ndarray, answered_bgr: np.ndarray, true_bgr: np.ndar
             ax.set_yticks([])
             if r == 0:
                 ax.set_title(titles[c], fontsize=10)
+            if captions is not None and captions[r][c]:
+                ax.set_xlabel(captions[r][c], fontsize=8)
         axes[r, 0].set_ylabel(labels[r], fontsize=8)
     fig.tight_layout()
     return io.save_figure(fig, path)

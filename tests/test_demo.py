@@ -64,3 +64,13 @@ def test_demo_quick_end_to_end(tmp_path):
     for r in range(rows):  # the examiner's picture, then the robot's renders
         assert figcheck.differ(seen[r], answered[r]) and figcheck.differ(seen[r], true[r]), r
     assert figcheck.distinct_panels(true) >= metrics["benchmark"]["picture_poses"]
+    # The taught poses most attended, with raw keys and with the nuisance directions removed: a row
+    # per pictured pose at strong and stranger, each taught pose as the examiner showed it (a
+    # picture other than the test image; the quick preset removes r = 0 directions, so the two
+    # taught columns may agree).
+    rows = metrics["benchmark"]["picture_poses"] * 2
+    img = figcheck.check_figure(out / "nearest_keys.png", size=figcheck.expected_size((9.0, 2.4 * rows)), min_hues=3)
+    panels = figcheck.picture_panels(img)
+    figcheck.check_panels(panels, count=3 * rows, min_distinct=rows, name="nearest_keys.png")
+    for r in range(rows):
+        assert figcheck.differ(panels[3 * r], panels[3 * r + 1]) and figcheck.differ(panels[3 * r], panels[3 * r + 2]), r

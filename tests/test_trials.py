@@ -192,14 +192,16 @@ def test_scoring_any_number_of_poses_is_one_program_and_blocks_change_nothing(se
     rtol = 2 * 1000 * float(np.finfo(np.float64).eps)
     with jax.enable_x64(True):
         poses = np.asarray(pool.poses, np.float64)
-        before, played = trials.pose_scores._cache_size(), []
+        before, played, sizes = trials.pose_scores._cache_size(), [], []
         for n in (1, 700):
             test = np.asarray(games.test)[rng.integers(0, len(games), n)]
             latents = rng.normal(size=(n, len(pool.levels), test.shape[1], 2))
             target, points = poses[test], trials.arm_points(poses)[test]
             played.append((n, latents, target, points, trials.score(latents, target, generator, target_points=points)))
+            sizes.append(trials.pose_scores._cache_size())
         assert played[-1][1][..., 0].size > 4 * trials.SCORE_BUCKET
-        assert trials.pose_scores._cache_size() - before == 1  # one block size for both batches
+        # one block size for both batches: at most one program (none when an earlier test made it)
+        assert sizes[0] - before <= 1 and sizes[1] == sizes[0]
         for n, latents, target, points, blocked in played:
             for g in (0, n - 1):
                 alone = trials.score(latents[g:g + 1], target[g:g + 1], generator, target_points=points[g:g + 1],
