@@ -181,7 +181,7 @@ def test_nuisance_directions_are_found_on_validation_and_help_on_held_out_condit
     captured = np.linalg.norm(u.T @ PLANTED, axis=0)  # each planted direction's length inside span(U)
     assert captured.min() > 0.95, captured
     test = {"cls": nuisance_pool(spec, "test", 3)}
-    mlps = S.validate_mlp({"cls": synthetic_pool(spec, "validation", seed=2)}, spec, g, grid=S.MLP_GRID[:1])
+    mlps = {"cls": (S.MLP_GRID[0], None)}  # the MLP's own validation is tested above
     out = held_out_results(test, spec, g, config, mlps, nuisance={"cls": (u, choice)})
     summary = summarise(out, test, seed=0)
     for kind in ("shown", "natural"):
