@@ -25,7 +25,7 @@ from eval import trials
 from eval.key_space import without_directions
 from eval.metrics import OPERATIONAL_NMAE
 from eval.selection import choose_nuisance, select_default, validate_mlp
-from eval.stats import cluster_bootstrap, summarise as summarise_result
+from eval.stats import level_table, summarise as summarise_result
 from oneshot import io
 from oneshot.compilation import CompileCounter
 from oneshot.provenance import run_info
@@ -99,6 +99,8 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
     ``nuisance`` ({head: (U, Choice)} of ``eval.selection.choose_nuisance``) adds the method
     ``default_nuisance``: the default on the head's features with U's directions removed."""
     evaluate = evaluate or trials.evaluate
+    # made once per head: both kinds of test pose then share the pool (and its spans)
+    removed = {h: without_directions(p, nuisance[h][0]) for h, p in pools.items()} if nuisance is not None else {}
     out = {}
     for kind in ("shown", "natural"):
         first = next(iter(pools.values()))
@@ -113,10 +115,9 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
             few = B.first_games(g, spec.mlp_games_per_condition, spec.games_per_condition)
             last = evaluate(few, top, [spec.counts[-1]], generator, taught=False)
             res["novel"].update(last["novel"])
-            if nuisance is not None:
-                removed = g.on(without_directions(pool, nuisance[head][0]))
-                extra = evaluate(removed, {"default_nuisance": curve["default"]}, list(spec.counts), generator,
-                                 taught=True)
+            if head in removed:
+                extra = evaluate(g.on(removed[head]), {"default_nuisance": curve["default"]}, list(spec.counts),
+                                 generator, taught=True)
                 for part in ("novel", "taught"):
                     res[part].update(extra[part])
             heads[head] = res
@@ -164,15 +165,11 @@ def summarise(results: dict, pools: dict, seed: int) -> dict:
 
 
 def paired_difference(a: np.ndarray, b: np.ndarray, clusters: np.ndarray, levels, tested, seed: int) -> dict:
-    """{level: {mean, lo, hi}} of the per-game difference a - b of NMAE8 (C, L, G) at the largest
-    count, on the same games: its mean and 95% cluster-bootstrap interval over base conditions
-    (negative: a is better), and "all", the mean over the tested levels per game."""
+    """{level: {mean, lo, hi, ci95}} of the per-game difference a - b of NMAE8 (C, L, G) at the
+    largest count, on the same games, over the ``tested`` levels and "all" of them
+    (``eval.stats.level_table``; negative: a is better)."""
     d = np.asarray(a)[-1] - np.asarray(b)[-1]  # (L, G)
-    idx = [levels.index(lv) for lv in tested]
-    rows = np.concatenate([d[idx], d[idx].mean(0, keepdims=True)])
-    ci = cluster_bootstrap(rows, clusters, seed=seed)
-    return {lv: {"mean": float(ci.mean[i]), "lo": float(ci.lo[i]), "hi": float(ci.hi[i])}
-            for i, lv in enumerate(list(tested) + ["all"])}
+    return level_table(d[[levels.index(lv) for lv in tested]], tested, clusters, seed)
 
 
 def _cell(s: dict, level: str, i: int = -1) -> str:

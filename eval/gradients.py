@@ -66,7 +66,7 @@ from eval.influence import influence_check
 from eval.influence import query_jacobian_sizes as _jacobians
 from eval.key_space import nuisance_params, select_rank, within_pose_directions
 from eval.key_space import transform  # noqa: F401 (re-exported)
-from eval.stats import cluster_bootstrap
+from eval.stats import level_table as _level_table  # one table for every study
 from oneshot import memory as M
 from oneshot.errors import InputError
 from oneshot.provenance import run_info
@@ -294,19 +294,6 @@ def _reference_scales(mcfg: M.MemoryConfig) -> dict[str, float]:
     for name, d in (("n^(1/3) (paper)", n ** (1 / 3)), ("sqrt(n)", n**0.5)):
         if not math.isclose(d, own, rel_tol=1e-9):
             out[name] = d
-    return out
-
-
-def _level_table(per_game: np.ndarray, levels, clusters: np.ndarray) -> dict:
-    """(L, G) -> {level: {mean, lo, hi, ci95}} and "all" (mean over levels per game): the mean over
-    base conditions and its 95% two-stage cluster-bootstrap interval (``eval.stats``); ``ci95`` is
-    its half-width, for error bars."""
-    rows = np.concatenate([per_game, per_game.mean(0, keepdims=True)])
-    ci = cluster_bootstrap(rows, clusters)
-    out = {}
-    for i, lvl in enumerate(list(levels) + ["all"]):
-        lo, hi = float(ci.lo[i]), float(ci.hi[i])
-        out[lvl] = {"mean": float(ci.mean[i]), "lo": lo, "hi": hi, "ci95": (hi - lo) / 2}
     return out
 
 

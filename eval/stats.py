@@ -191,3 +191,17 @@ def summarise(result: Mapping[str, np.ndarray], clusters, levels: Sequence[str],
                              "n_clusters": n_clusters, "n_games": int(v.shape[-1])}
                        for li, lvl in enumerate(levels)}
     return out
+
+
+def level_table(per_game, levels: Sequence[str], clusters, seed: int = 0) -> dict:
+    """(L, G) per-game values -> {level: {mean, lo, hi, ci95}} and "all" (the mean over the levels
+    per game): the mean over clusters and its 95% two-stage cluster-bootstrap interval
+    (:func:`cluster_bootstrap`); ``ci95`` is its half-width, for error bars."""
+    per_game = np.asarray(per_game)
+    rows = np.concatenate([per_game, per_game.mean(0, keepdims=True)])
+    ci = cluster_bootstrap(rows, clusters, seed=seed)
+    out = {}
+    for i, lvl in enumerate(list(levels) + ["all"]):
+        lo, hi = float(ci.lo[i]), float(ci.hi[i])
+        out[lvl] = {"mean": float(ci.mean[i]), "lo": lo, "hi": hi, "ci95": (hi - lo) / 2}
+    return out

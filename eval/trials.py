@@ -281,9 +281,8 @@ def _evaluate_count(games: Games, pool: FeaturePool, points: Array, method: Meth
     chunks = {"novel": [], "taught": []}
     for s in range(0, n_games, batch):
         e = min(s + batch, n_games)
-        cond, teach, test = (where.games(a[s:e], batch) for a in (games.condition, games.teach, games.test))
-        v_novel, v_taught = answers(Games(pool, cond, teach, test), *args)
-        test, teach = (pad_rows(a[s:e], batch) for a in (games.test, games.teach))
+        cond, teach, test = (pad_rows(a[s:e], batch) for a in (games.condition, games.teach, games.test))
+        v_novel, v_taught = answers(Games(pool, *(where.games(a, batch) for a in (cond, teach, test))), *args)
         chunks["novel"].append(where.results(score(v_novel, poses[test], generator,
                                                    target_points=points[test]), e - s))
         if taught:
