@@ -560,7 +560,12 @@ def test_query_centring_adapts_to_a_shifted_room():
     adaptive = stored(feats[0], latents, 48, center_queries=True, query_momentum=0.9, **opts)
     err_home = _quality(keyed, feats[1], latents)[0]
     err_keyed = _quality(keyed, room_b, latents)[0]
-    np.testing.assert_allclose(_quality(adaptive, feats[1], latents)[0], err_home, rtol=1e-5)
+    # before any observation the query centre is the key mean: the same answers, in another
+    # program's summation order; the error (a mean of 2-d norms) moves by at most sqrt(2) times the
+    # answers' derived float32 bound (~0.03 here; a memory that does not centre errs by 0.3)
+    mu = feats[0].mean(0)
+    bound = np.sqrt(2) * attention_bound(feats[1], feats[0], latents, 0.1, "cosine", key_centre=mu, query_centre=mu)
+    assert abs(_quality(adaptive, feats[1], latents)[0] - err_home) <= bound
     err_adapted = _quality(observe(adaptive, room_b), room_b, latents)[0]
     assert err_keyed > 1.5 * err_home
     assert err_adapted < 0.7 * err_keyed and err_adapted < 1.25 * err_home

@@ -14,6 +14,7 @@ from oneshot.agents.whistle import Whistle
 from oneshot.blackboard import Blackboard
 from oneshot.game import make_steps
 from helpers import linear_g as _linear_g, wait_until as _wait
+from tolerance import attention_bound
 
 
 @pytest.fixture(scope="module")
@@ -155,8 +156,15 @@ def test_play_sim_end_to_end_matches_the_offline_memory(tmp_path, generator):
         g = generator.g
         for l in uses[:: max(1, len(uses) // 6)]:
             # the live USE step returns the weights too, so it answers through M.attend
-            v = np.asarray(M.attend(ref, jnp.asarray(feats(l["examiner_pose"]))).value)
-            np.testing.assert_allclose(l["latent"], v, rtol=1e-5, atol=1e-6)
+            q = feats(l["examiner_pose"])
+            v = np.asarray(M.attend(ref, jnp.asarray(q)).value)
+            # two float32 programs of one rule (tests/tolerance.py), plus the stored keys' own
+            # difference from these (<= 1e-6 each, above) carried through the logits
+            keys, values = np.asarray(ref.keys)[:int(ref.count)], np.asarray(ref.values)[:int(ref.count)]
+            d = float(np.exp(ref.log_scale))
+            bound = attention_bound(q, keys, values, d, ref.config.similarity) \
+                + 2 * np.abs(q).sum() * 1e-6 / d * np.abs(values).max()
+            np.testing.assert_allclose(l["latent"], v, rtol=0, atol=bound)
             pose = np.asarray(g(jnp.asarray(v)))
             assert l["nmae8"] == pytest.approx(pose_nmae(pose, np.asarray(l["examiner_pose"])), abs=1e-6)
     assert int(mem.count) == 3
