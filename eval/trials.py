@@ -36,7 +36,7 @@ from eval.scoring import SCORE_BUCKET, arm_points, pose_points_shape, pose_score
 from eval.pools import ROLES, FeaturePool, Games, Section, _rendered, condition_span, draw_games, refuse_test  # noqa: F401 (re-exported)
 from oneshot import memory as M
 from oneshot.errors import InputError
-from oneshot.game import Method, game_arrays, play, recall
+from oneshot.game import Method, game_arrays, play, recall_sessions
 
 
 # ---------------------------------------------------------------------------------------------
@@ -45,14 +45,15 @@ from oneshot.game import Method, game_arrays, play, recall
 
 @dataclasses.dataclass(frozen=True)
 class MemoryMethod:
-    """The attention memory as a method: ACQUIRE the valid pairs, then USE on the queries (a
-    memory that centres queries observes them first). Hashable, so ``jit`` compiles it once."""
+    """The attention memory as a method: ACQUIRE the valid pairs, then USE on the queries (..., T, n),
+    each leading index a session whose T queries a memory that centres queries observes first
+    (:func:`oneshot.game.recall_sessions`). Hashable, so ``jit`` compiles it once."""
 
     config: M.MemoryConfig
 
     def __call__(self, keys: Array, values: Array, queries: Array, valid: Array | None = None,
                  log_scale: Array | None = None) -> Array:
-        return recall(M.of_pairs(self.config, keys, values, valid), queries, log_scale=log_scale)
+        return recall_sessions(M.of_pairs(self.config, keys, values, valid), queries, log_scale=log_scale)
 
 
 def memory_method(config: M.MemoryConfig) -> MemoryMethod:
@@ -153,7 +154,20 @@ def candidate_configs(key_dim: int = 384, value_dim: int = 2) -> dict[str, M.Mem
             base, similarity="cosine", temperature=t, center_keys=True)
     for d in (1.0, 3.0):
         out[f"centred_dot_d{d:g}"] = dataclasses.replace(base, scale=d, center_keys=True)
+    for m in ADAPTIVE_MOMENTA:
+        for t in (0.05, 0.1):
+            out[f"adaptive_cosine_m{m:g}_t{t:g}"] = dataclasses.replace(
+                base, similarity="cosine", temperature=t, center_keys=True, center_queries=True, query_momentum=m)
     return out
+
+
+ADAPTIVE_MOMENTA = (0.5, 0.8)
+"""Momenta of the running query mean of the candidates that adapt to the session (``adaptive_*``:
+keys centred on their mean, each query on the running mean of the session's queries, which starts
+at the keys' mean; a game's session is one level's T test images, so after them the prior keeps
+m^T of the weight: 2% at m = 0.5 and 26% at m = 0.8 for T = 6). Set in the eleventh round from a
+sweep of 0.5, 0.7, 0.8 and 0.9 on the demo's selection conditions only (README, "Adapting to the
+session")."""
 
 
 # ---------------------------------------------------------------------------------------------

@@ -147,3 +147,38 @@ def test_vmap_over_games_equals_separate_games():
             np.testing.assert_allclose(batched.pose[g], one.pose, rtol=0, atol=pose_bound)
             ref, _ = np_answer(queries[g], keys[g], vals[g], n ** (1 / 3))
             np.testing.assert_allclose(one.latent, ref, rtol=0, atol=bound)
+
+
+def test_each_level_is_its_own_session_for_a_memory_that_centres_queries():
+    """A game's levels are sessions: a memory that centres queries observes one level's T test
+    queries, from the memory as taught, then answers them (the centre c = qbar + m^T mu_K of those
+    T queries alone, against NumPy in float64); a level with no image of its poses (NaN features)
+    leaves the other levels' answers as they are, where one centre over every level made all of
+    them NaN."""
+    rng = np.random.default_rng(5)
+    levels, poses, n, taught, mom = 3, 10, 16, 6, 0.5
+    feats = rng.normal(size=(levels, poses, n)) * 3
+    feats[2, taught:] = np.nan  # the last level has no image of the test poses
+    latents = rng.uniform(-1, 1, size=(poses, 2))
+    teach, test = np.arange(taught), np.arange(taught, poses)
+    cfg = M.MemoryConfig(capacity=taught, key_dim=n, value_dim=2, center_queries=True, query_momentum=mom,
+                         dtype="float64")
+    with jax.enable_x64(True):
+        out = np.asarray(game.play(jnp.asarray(feats), jnp.asarray(latents), teach, test, _memory_method(cfg)))
+    assert out.shape == (levels, len(test), 2)
+    keys, d, t = feats[0, teach], n ** (1 / 3), len(test)
+    for lv in range(2):
+        q = feats[lv, test]
+        centre = sum((1 - mom) * mom ** (t - 1 - i) * q[i] for i in range(t)) + mom**t * keys.mean(0)
+        ref, _ = np_answer(q - centre, keys, latents[teach], d)
+        # the centre is a sum of t + 1 terms: its rounding is inside the bound of a logit whose
+        # query terms are |q| + |c|, the sum of |terms| of q - c before it was formed
+        bound = attention_bound(np.abs(q) + np.abs(centre), keys, latents[teach], d, dtype=np.float64)
+        np.testing.assert_allclose(out[lv], ref, rtol=0, atol=bound)
+    assert np.all(np.isnan(out[2]))
+
+
+def _memory_method(cfg):
+    from eval.trials import memory_method
+
+    return memory_method(cfg)
