@@ -105,7 +105,8 @@ NEAREST_LEVELS = ("strong", "stranger")
 def _nearest_keys(m: "benchmark_run.Measured", cfg: DemoSpec, path: Path) -> Path:
     """For the pictured shown poses of the first test condition at :data:`NEAREST_LEVELS`: what the
     robot saw, and the taught pose of largest attention weight (the default's option set, every
-    teach candidate taught) with the head's raw keys and with its nuisance directions removed, each
+    teach candidate taught; a memory that centres queries first observes the level's pictured
+    poses, as :func:`oneshot.game.recall_sessions` does) with the head's raw keys and with its nuisance directions removed, each
     as the examiner showed it when taught (level ``same``) and its NMAE8 from the true pose."""
     import jax.numpy as jnp
 
@@ -123,8 +124,12 @@ def _nearest_keys(m: "benchmark_run.Measured", cfg: DemoSpec, path: Path) -> Pat
 
     def most_attended(features: np.ndarray) -> dict:
         mem = M.of_pairs(config, jnp.asarray(features[0, 0, teach]), jnp.asarray(pool.latents[teach]))
-        return {lv: np.asarray(jnp.argmax(M.attend(mem, jnp.asarray(features[0, pool.levels.index(lv), tests])).weights,
-                                          -1)) for lv in levels}
+        out = {}
+        for lv in levels:  # each level a session, as in the game and game.png (its pictured poses)
+            q = jnp.asarray(features[0, pool.levels.index(lv), tests])
+            seen = M.observe(mem, q) if config.center_queries else mem
+            out[lv] = np.asarray(jnp.argmax(M.attend(seen, q).weights, -1))
+        return out
 
     raw, removed = most_attended(pool.features), most_attended(without_directions(pool, m.nuisance[m.head][0]).features)
     picked = sorted({int(i) for d in (raw, removed) for v in d.values() for i in v})

@@ -39,7 +39,7 @@ interval reaches 0), took CLS keys among 11 "ties" and was at chance on held-out
 
 MLP_GRID = tuple(trials.MLP(hidden=h, steps=s, lr=lr) for h in (32, 64) for s in (100, 300)
                  for lr in (1e-3, 1e-2))
-"""The gradual MLP's candidate settings (8, a budget like the 10 memory option sets per head)."""
+"""The gradual MLP's candidate settings (8, a budget like the 14 memory option sets per head)."""
 
 
 def complexity(head: str, config: M.MemoryConfig | None = None, mlp: trials.MLP | None = None) -> tuple:
