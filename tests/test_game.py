@@ -23,6 +23,20 @@ def toy_generator_np(latent):
     return 90.0 * np.tanh(np.asarray(latent, np.float64) @ W + B)
 
 
+EPS32 = float(np.finfo(np.float32).eps)
+
+
+def g_rounding(eps: float, z_max: float = 1.0) -> float:
+    """Bound of the rounding of the toy G in a float type of epsilon ``eps``, both sides, for latents
+    with |z| <= z_max: the pre-activation z W + b is a sum of 3 terms (at most 3 eps of its sum of
+    |terms|), tanh and the factor 90 add one rounding each."""
+    return 2 * 90.0 * eps * (3 * (z_max * np.abs(W).sum(0).max() + np.abs(B).max()) + 2)
+
+
+GAIN = 90.0 * np.abs(W).sum(0).max()
+"""|d pose / d latent| of the toy G in the max norm (tanh' <= 1)."""
+
+
 def np_answer(q, keys, values, d):
     logits = np.asarray(q, np.float64) @ np.asarray(keys, np.float64).T / d
     w = np.exp(logits - logits.max(-1, keepdims=True))
@@ -50,15 +64,15 @@ def test_empty_then_one_pair_one_shot():
     feats, latents = scene(np.random.default_rng(0), poses=3)
     out = steps.use(mem, feats[0, 0])
     assert bool(out.empty)
-    np.testing.assert_allclose(out.latent, [0.1, -0.2], rtol=1e-6)
-    np.testing.assert_allclose(out.pose, toy_generator_np([0.1, -0.2]), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(out.latent, [0.1, -0.2], rtol=EPS32 / 2)  # the prior, rounded to float32 once
+    np.testing.assert_allclose(out.pose, toy_generator_np([0.1, -0.2]), rtol=0, atol=g_rounding(EPS32) + GAIN * EPS32)
     assert np.all(out.weights == 0) and np.all(np.isfinite(out.pose))
 
     mem = steps.acquire(mem, feats[0, 0], latents[0])
     out = steps.use(mem, feats[1, 2])             # any image: one pair answers with its latent
     assert not bool(out.empty)
     np.testing.assert_array_equal(out.latent, latents[0])
-    np.testing.assert_allclose(out.pose, toy_generator_np(latents[0]), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(out.pose, toy_generator_np(latents[0]), rtol=0, atol=g_rounding(EPS32))
     np.testing.assert_array_equal(out.weights, np.eye(16)[0])
 
 
@@ -78,10 +92,14 @@ def test_jitted_steps_match_numpy_and_compile_once_as_the_memory_fills():
         assert old.keys.is_deleted()              # donated: updated in place
         out = steps.use(mem, feats[1])
         assert out.memory is mem and not mem.keys.is_deleted()
-        ref, w = np_answer(feats[1], feats[0, : i + 1], latents[: i + 1], 384 ** (1 / 3))
-        np.testing.assert_allclose(out.latent, ref, rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(out.pose, toy_generator_np(ref), rtol=1e-4, atol=2e-3)
-        np.testing.assert_allclose(np.asarray(out.weights)[:, : i + 1], w, rtol=1e-4, atol=1e-6)
+        keys, d = feats[0, : i + 1], 384 ** (1 / 3)
+        ref, w = np_answer(feats[1], keys, latents[: i + 1], d)
+        bound = attention_bound(feats[1], keys, latents[: i + 1], d)
+        np.testing.assert_allclose(out.latent, ref, rtol=0, atol=bound)
+        np.testing.assert_allclose(out.pose, toy_generator_np(ref), rtol=0, atol=GAIN * bound + g_rounding(EPS32))
+        # a weight is an answer whose values are 0 and 1
+        np.testing.assert_allclose(np.asarray(out.weights)[:, : i + 1], w, rtol=0,
+                                   atol=attention_bound(feats[1], keys, np.ones((i + 1, 1)), d))
     assert traces == [(12, 2)]
 
 
@@ -110,11 +128,15 @@ def test_use_step_with_query_centring_advances_the_memory():
     assert float(mem.query_decay) == 1.0
     np.testing.assert_allclose(out.memory.query_decay, 0.5**4, rtol=1e-6)
     qbar = sum(0.5 * 0.5 ** (3 - i) * feats[1, i] for i in range(4))
-    np.testing.assert_allclose(out.memory.query_mean, qbar, rtol=1e-5, atol=1e-4)
+    # a weighted sum of 4 queries, each weight and product rounded: at most 6 eps of its |terms|
+    terms = sum(np.abs(0.5 * 0.5 ** (3 - i) * feats[1, i]) for i in range(4))
+    np.testing.assert_allclose(out.memory.query_mean, qbar, rtol=0, atol=2 * 6 * EPS32 * terms.max())
     centre = qbar + 0.5**4 * feats[0].mean(0)
-    logits = (feats[1, :4] - centre) @ feats[0].T / 384 ** (1 / 3)
-    w = np.exp(logits - logits.max(-1, keepdims=True))
-    np.testing.assert_allclose(out.latent, (w / w.sum(-1, keepdims=True)) @ latents, rtol=1e-4, atol=1e-5)
+    d = 384 ** (1 / 3)
+    ref, _ = np_answer(feats[1, :4] - centre, feats[0], latents, d)
+    # the centre's own rounding is inside the bound of a logit whose query terms are |q| + |c|
+    bound = attention_bound(np.abs(feats[1, :4]) + np.abs(centre), feats[0], latents, d)
+    np.testing.assert_allclose(out.latent, ref, rtol=0, atol=bound)
 
 
 def test_vmap_over_games_equals_separate_games():
@@ -134,7 +156,6 @@ def test_vmap_over_games_equals_separate_games():
         return game.use_step(mem, q, toy_generator)
 
     eps = np.finfo(np.float64).eps
-    gain = 90.0 * np.abs(W).sum(0).max()  # |d pose / d latent| of G (tanh' <= 1)
     with jax.enable_x64(True):
         batched = jax.jit(jax.vmap(play))(keys, vals, queries)
         for g in range(games):
@@ -142,7 +163,7 @@ def test_vmap_over_games_equals_separate_games():
             assert one.pose.dtype == np.float64
             bound = attention_bound(queries[g], keys[g], vals[g], n ** (1 / 3), dtype=np.float64)
             # G (a sum of 2 products and a bias, tanh, x 90) rounds a few times more on each side
-            pose_bound = gain * bound + 2 * 90.0 * eps * (3 * (np.abs(W).sum(0).max() + np.abs(B).max()) + 2)
+            pose_bound = GAIN * bound + g_rounding(eps)
             np.testing.assert_allclose(batched.latent[g], one.latent, rtol=0, atol=bound)
             np.testing.assert_allclose(batched.pose[g], one.pose, rtol=0, atol=pose_bound)
             ref, _ = np_answer(queries[g], keys[g], vals[g], n ** (1 / 3))

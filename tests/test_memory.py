@@ -209,7 +209,12 @@ def test_distinct_stored_keys_answer_their_own_values_at_real_magnitudes():
     assert 0.6 < cos[~np.eye(poses, dtype=bool)].mean() < 0.8
     values = rng.uniform(-1, 1, size=(poses, 2)).astype(np.float32)
     mem = acquire_many(M.init(64, n, 2), keys, values)
-    np.testing.assert_allclose(use(mem, keys), values, atol=1e-6)
+    d = n ** (1 / 3)
+    logits = keys.astype(np.float64) @ keys.T.astype(np.float64) / d
+    w = np.exp(logits - logits.max(-1, keepdims=True))
+    exact = (w / w.sum(-1, keepdims=True)) @ values  # in float64: each key's own value, to 1e-6
+    np.testing.assert_allclose(exact, values, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(use(mem, keys), exact, rtol=0, atol=attention_bound(keys, keys, values, d))
 
 
 # ----------------------------------------------------------------------------------------------

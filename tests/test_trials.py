@@ -23,21 +23,27 @@ def setup():
 
 
 def test_metrics_against_numpy():
+    """In float64, where the metrics and NumPy differ by float64 rounding alone (means of at most
+    10 terms, the arm points through 5 joint transforms): held to 1e-12 of values of order 1 and
+    1e-9 mm. The float32 metrics of the games are held to their own derived bound elsewhere
+    (``tolerance.game_metric_rtol``)."""
     rng = np.random.default_rng(0)
     lo, hi = C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1]
     a, b = rng.uniform(lo, hi, (50, 10)), rng.uniform(lo, hi, (50, 10))
-    m = metrics.pose_metrics(jnp.asarray(a), jnp.asarray(b))
+    with jax.enable_x64(True):
+        m = {k: np.asarray(v) for k, v in metrics.pose_metrics(jnp.asarray(a), jnp.asarray(b)).items()}
+        same = {k: np.asarray(v) for k, v in metrics.pose_metrics(jnp.asarray(a), jnp.asarray(a)).items()}
+        pa, pb = np.asarray(pose_points(jnp.asarray(a))), np.asarray(pose_points(jnp.asarray(b)))
+    assert m["nmae8"].dtype == np.float64 and pa.dtype == np.float64
     per_joint = np.abs(a - b) / (hi - lo)
     ref = per_joint[:, [0, 1, 2, 3, 5, 6, 7, 8]].mean(-1)  # NMAE8: all but the prosups
-    np.testing.assert_allclose(np.asarray(m["nmae8"]), ref, rtol=1e-5)
-    np.testing.assert_allclose(np.asarray(m["nmae10"]), per_joint.mean(-1), rtol=1e-5)
-    np.testing.assert_allclose(np.asarray(m["joint_err"]), per_joint, rtol=0, atol=2 * np.finfo(np.float32).eps)  # values <= 1
-    pa, pb = np.asarray(pose_points(a)), np.asarray(pose_points(b))
+    np.testing.assert_allclose(m["nmae8"], ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(m["nmae10"], per_joint.mean(-1), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(m["joint_err"], per_joint, rtol=0, atol=1e-12)
     wrist = np.linalg.norm(pa[:, :, 2] - pb[:, :, 2], axis=-1).mean(-1) * 1000
-    np.testing.assert_allclose(np.asarray(m["wrist_mm"]), wrist, rtol=1e-4, atol=1e-3)
-    np.testing.assert_array_equal(np.asarray(m["operational"]), (ref <= 0.05).astype(np.float32))
-    same = metrics.pose_metrics(jnp.asarray(a), jnp.asarray(a))
-    assert float(same["nmae8"].max()) == 0.0 and float(same["wrist_mm"].max()) < 1e-3
+    np.testing.assert_allclose(m["wrist_mm"], wrist, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(m["operational"], (ref <= 0.05).astype(m["operational"].dtype))
+    assert float(same["nmae8"].max()) == 0.0 and float(same["wrist_mm"].max()) < 1e-9
 
 
 STEPWISE_GAMES = 2

@@ -99,25 +99,35 @@ def test_kl_is_that_of_the_reparameterised_samples():
 
 
 def test_example_loss_equals_numpy_reference(cfg):
+    """In float64 (the parameters, the unit pose and the noise promoted exactly from float32), where
+    the two sides differ by float64 rounding alone: a few eps64 of sums of at most 10 terms, held to
+    1e-12, a bound no summation order of float64 comes near (float32 would need ~1e-5)."""
     params = vae.init_params(cfg, jax.random.key(0))
     rng = np.random.default_rng(1)
     x_deg = rng.uniform(LIMITS[:, 0], LIMITS[:, 1])
     eps = rng.normal(size=2)
-    loss, (mse, kl) = vae.example_loss(cfg, params, vae.to_unit(cfg, x_deg), jnp.asarray(eps, jnp.float32), 7.0, 0.5)
-    p = jax.tree.map(np.asarray, params)
+    u = np.asarray(vae.to_unit(cfg, x_deg), np.float64)
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
+    with jax.enable_x64(True):
+        loss, (mse, kl) = vae.example_loss(cfg, jax.tree.map(jnp.asarray, p), jnp.asarray(u), jnp.asarray(eps), 7.0, 0.5)
+        assert loss.dtype == np.float64
 
     def mlp(ps, x):
         h = np.maximum(x @ ps["Dense_0"]["kernel"] + ps["Dense_0"]["bias"], 0)
         return h @ ps["Dense_1"]["kernel"] + ps["Dense_1"]["bias"]
 
-    x_unit = 2 * (x_deg - LIMITS[:, 0]) / (LIMITS[:, 1] - LIMITS[:, 0]) - 1
+    x_unit = u
+    np.testing.assert_allclose(u, 2 * (x_deg - LIMITS[:, 0]) / (LIMITS[:, 1] - LIMITS[:, 0]) - 1,
+                               rtol=0, atol=4 * np.finfo(np.float32).eps)
+    # to_unit in float32: 4 roundings (x, the mid-point, their difference, the quotient), each at most
+    # eps/2 of its size over the half-range; with these limits the sum is under 3 eps
     h = mlp(p["encoder"], x_unit)
     mu, logvar = h[:2], h[2:]
     z = mu + np.exp(logvar / 2) * eps
     x_hat = np.tanh(mlp(p["decoder"], z))
     ref_mse = np.mean((x_hat - x_unit) ** 2)
     ref_kl = -0.5 * np.sum(1 + logvar - mu**2 - np.exp(logvar))
-    np.testing.assert_allclose([mse, kl, loss], [ref_mse, ref_kl, 7 * ref_mse + 0.5 * ref_kl], rtol=2e-5, atol=1e-6)
+    np.testing.assert_allclose([mse, kl, loss], [ref_mse, ref_kl, 7 * ref_mse + 0.5 * ref_kl], rtol=1e-12)
 
 
 def test_loss_gradients_match_finite_differences(cfg):
@@ -137,21 +147,29 @@ def test_loss_gradients_match_finite_differences(cfg):
 
 def test_training_loss_is_elbo_plus_prior_violation(cfg, poses):
     """The training step's fused decoder pass gives the negative ELBO of ``oneshot.vae`` plus the
-    weighted coupled-limit violation of the poses decoded from the prior latents eps."""
+    weighted coupled-limit violation of the poses decoded from the prior latents eps. In float64
+    (inputs promoted exactly from float32), where the two programs' other summation orders over 64
+    poses are worth a few eps64 of sums of positive terms: held to 1e-10."""
     tcfg = T.TrainConfig(recon_weight=30.0, kl_weight=0.7, constraint_weight=2.0)
-    params = jax.tree.map(lambda a: a * 3, vae.init_params(cfg, jax.random.key(11)))  # some violations
-    x = vae.to_unit(cfg, poses.joints_deg[:64])
-    eps = jax.random.normal(jax.random.key(12), (64, 2))
-    loss, (elbo, mse, kl, viol) = T.training_loss(cfg, tcfg, params, x, eps)
-    ref_elbo, (ref_mse, ref_kl) = vae.batch_loss(cfg, params, x, eps, 30.0, 0.7)
-    q = np.asarray(vae.decode(cfg, params, eps), np.float64)
+    f64 = lambda t: jax.tree.map(lambda a: jnp.asarray(np.asarray(a, np.float64)), t)  # noqa: E731
+    with jax.enable_x64(True):
+        params = f64(jax.tree.map(lambda a: a * 3, vae.init_params(cfg, jax.random.key(11))))  # some violations
+        x = f64(vae.to_unit(cfg, poses.joints_deg[:64]))
+        eps = f64(jax.random.normal(jax.random.key(12), (64, 2)))
+        loss, (elbo, mse, kl, viol) = T.training_loss(cfg, tcfg, params, x, eps)
+        assert loss.dtype == np.float64
+        ref_elbo, (ref_mse, ref_kl) = vae.batch_loss(cfg, params, x, eps, 30.0, 0.7)
+        q = np.asarray(vae.decode(cfg, params, eps), np.float64)
+        off, (_, _, _, v0) = T.training_loss(cfg, dataclasses.replace(tcfg, constraint_weight=0.0), params, x, eps)
+        # NumPy copies: JAX arithmetic on these outside the float64 context would round to float32
+        loss, elbo, mse, kl, viol, ref_elbo, ref_mse, ref_kl, off, v0 = (
+            np.asarray(a) for a in (loss, elbo, mse, kl, viol, ref_elbo, ref_mse, ref_kl, off, v0))
     margins = np.concatenate([C.coupled_margins(q[:, :5]), C.coupled_margins(q[:, 5:])], axis=-1)
     ref_viol = np.mean(np.sum(np.maximum(-margins, 0), axis=-1))
     assert ref_viol > 1.0
-    np.testing.assert_allclose([elbo, mse, kl, viol], [ref_elbo, ref_mse, ref_kl, ref_viol], rtol=1e-4)
-    np.testing.assert_allclose(loss, ref_elbo + 2.0 * ref_viol, rtol=1e-4)
-    off, (_, _, _, v0) = T.training_loss(cfg, dataclasses.replace(tcfg, constraint_weight=0.0), params, x, eps)
-    np.testing.assert_allclose(off, ref_elbo, rtol=1e-5)
+    np.testing.assert_allclose([elbo, mse, kl, viol], [ref_elbo, ref_mse, ref_kl, ref_viol], rtol=1e-10)
+    np.testing.assert_allclose(loss, ref_elbo + 2.0 * ref_viol, rtol=1e-10)
+    np.testing.assert_allclose(off, ref_elbo, rtol=1e-10)
     assert v0 == 0
 
 
