@@ -105,9 +105,10 @@ NEAREST_LEVELS = ("strong", "stranger")
 def _nearest_keys(m: "benchmark_run.Measured", cfg: DemoSpec, path: Path) -> Path:
     """For the pictured shown poses of the first test condition at :data:`NEAREST_LEVELS`: what the
     robot saw, and the taught pose of largest attention weight (the default's option set, every
-    teach candidate taught; a memory that centres queries first observes the level's pictured
-    poses, as :func:`oneshot.game.recall_sessions` does) with the head's raw keys and with its nuisance directions removed, each
-    as the examiner showed it when taught (level ``same``) and its NMAE8 from the true pose."""
+    teach candidate taught; :func:`oneshot.game.use_step`, so a memory that centres queries first
+    observes the level's pictured poses) with the head's raw keys and with its nuisance directions
+    removed, each as the examiner showed it when taught (level ``same``) and its NMAE8 from the true
+    pose."""
     import jax.numpy as jnp
 
     from eval import benchmark as B
@@ -115,6 +116,7 @@ def _nearest_keys(m: "benchmark_run.Measured", cfg: DemoSpec, path: Path) -> Pat
     from eval.key_space import without_directions
     from eval.metrics import nmae
     from oneshot import memory as M
+    from oneshot.game import use_step
     from robots.scene import World, WorldConfig
 
     pool = m.pools[m.head]
@@ -124,12 +126,9 @@ def _nearest_keys(m: "benchmark_run.Measured", cfg: DemoSpec, path: Path) -> Pat
 
     def most_attended(features: np.ndarray) -> dict:
         mem = M.of_pairs(config, jnp.asarray(features[0, 0, teach]), jnp.asarray(pool.latents[teach]))
-        out = {}
-        for lv in levels:  # each level a session, as in the game and game.png (its pictured poses)
-            q = jnp.asarray(features[0, pool.levels.index(lv), tests])
-            seen = M.observe(mem, q) if config.center_queries else mem
-            out[lv] = np.asarray(jnp.argmax(M.attend(seen, q).weights, -1))
-        return out
+        # each level a session, as in the game and game.png (its pictured poses), through USE itself
+        return {lv: np.asarray(jnp.argmax(use_step(mem, jnp.asarray(features[0, pool.levels.index(lv), tests]),
+                                                   m.generator.g).weights, -1)) for lv in levels}
 
     raw, removed = most_attended(pool.features), most_attended(without_directions(pool, m.nuisance[m.head][0]).features)
     picked = sorted({int(i) for d in (raw, removed) for v in d.values() for i in v})

@@ -36,7 +36,7 @@ from eval.scoring import SCORE_BUCKET, arm_points, pose_points_shape, pose_score
 from eval.pools import ROLES, FeaturePool, Games, Section, _rendered, condition_span, draw_games, refuse_test  # noqa: F401 (re-exported)
 from oneshot import memory as M
 from oneshot.errors import InputError
-from oneshot.game import Method, game_arrays, play, recall_sessions
+from oneshot.game import Method, game_arrays, play, recall
 
 
 # ---------------------------------------------------------------------------------------------
@@ -47,13 +47,13 @@ from oneshot.game import Method, game_arrays, play, recall_sessions
 class MemoryMethod:
     """The attention memory as a method: ACQUIRE the valid pairs, then USE on the queries (..., T, n),
     each leading index a session whose T queries a memory that centres queries observes first
-    (:func:`oneshot.game.recall_sessions`). Hashable, so ``jit`` compiles it once."""
+    (:func:`oneshot.game.recall`). Hashable, so ``jit`` compiles it once."""
 
     config: M.MemoryConfig
 
     def __call__(self, keys: Array, values: Array, queries: Array, valid: Array | None = None,
                  log_scale: Array | None = None) -> Array:
-        return recall_sessions(M.of_pairs(self.config, keys, values, valid), queries, log_scale=log_scale)
+        return recall(M.of_pairs(self.config, keys, values, valid), queries, log_scale=log_scale)
 
 
 def memory_method(config: M.MemoryConfig) -> MemoryMethod:

@@ -18,8 +18,8 @@ Two views of the same game live here:
   gather "teach at level 0, test at every level" is written once, in :func:`game_arrays`.
 
 Both views USE through :func:`recall`: a memory that centres queries observes them first. In a
-whole game each level of change is its own session (:func:`recall_sessions`): the centre adapts to
-that level's test images, as the live system's running mean adapts to the room it is in.
+whole game each level of change is its own session: the centre adapts to that level's test images,
+as the live system's running mean adapts to the room it is in.
 """
 
 from __future__ import annotations
@@ -61,26 +61,20 @@ class Steps(NamedTuple):
 
 def recall(memory: M.Memory, queries: Array, log_scale: Array | None = None,
            slot_bias: Array | None = None) -> Array:
-    """USE on queries (..., n) -> latents (..., m); a memory that centres queries observes them
-    first (all of them, as one batch), so the answer adapts to the room the queries come from."""
-    if memory.config.center_queries:
-        memory = M.observe(memory, queries.reshape(-1, queries.shape[-1]))
-    return M.use(memory, queries, log_scale=log_scale, slot_bias=slot_bias)
+    """USE on queries (..., n) -> latents (..., m). A memory that centres queries observes them
+    first, so the answer adapts to the room they come from.
 
-
-def recall_sessions(memory: M.Memory, queries: Array, log_scale: Array | None = None,
-                    slot_bias: Array | None = None) -> Array:
-    """USE on the queries of several sessions, (..., T, n) -> latents (..., T, m).
-
-    Each leading index is one session: another room, person or light (a game's level of change).
-    A memory that centres queries observes the T queries of a session, starting from the memory as
-    taught, before it answers them, so no session's centre sees another's queries (and a level
-    with no image of a pose, NaN features, leaves the other levels' answers as they are). Queries
-    (T, n) or (n,) are one session; a memory that does not centre queries answers every query
-    alike.
+    Queries (n,) or (T, n) are one session, observed as one batch. Queries (..., T, n) are several:
+    each leading index is one session (another room, person or light; a game's level of change),
+    whose T queries are observed from the memory as given, so no session's centre sees another's
+    queries (and a level with no image of a pose, NaN features, leaves the other levels' answers as
+    they are). A memory that does not centre queries answers every query alike.
     """
-    if not memory.config.center_queries or jnp.ndim(queries) <= 2:
-        return recall(memory, queries, log_scale=log_scale, slot_bias=slot_bias)
+    if not memory.config.center_queries:
+        return M.use(memory, queries, log_scale=log_scale, slot_bias=slot_bias)
+    if jnp.ndim(queries) <= 2:
+        seen = M.observe(memory, jnp.reshape(queries, (-1, jnp.shape(queries)[-1])))
+        return M.use(seen, queries, log_scale=log_scale, slot_bias=slot_bias)
     sessions = jnp.reshape(queries, (-1,) + jnp.shape(queries)[-2:])
     out = jax.vmap(lambda q: recall(memory, q, log_scale=log_scale, slot_bias=slot_bias))(sessions)
     return out.reshape(jnp.shape(queries)[:-1] + out.shape[-1:])
@@ -117,7 +111,7 @@ def play(features: Array, latents: Array, teach: Array, test: Array, method: Met
 
     ``count`` may be traced: the P taught slots are always given to ``method``, with the first
     ``count`` marked valid, so one compiled program plays every number of taught pairs.
-    Each level is its own session (:func:`recall_sessions`: a memory that centres queries adapts
+    Each level is its own session (:func:`recall`: a memory that centres queries adapts
     to the level's T test images, not to the other levels').
     ``features`` and ``condition`` are as for :func:`game_arrays`.
 

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from oneshot import memory as M
-from oneshot.game import Generator, recall_sessions
+from oneshot.game import Generator, recall
 
 
 def smooth_abs(x: Array, eps: float) -> Array:
@@ -61,9 +61,9 @@ def imitation_loss(memory: M.Memory, generator: Generator, error: Callable[[Arra
     """() mean error of the answered poses for queries (..., n) against target poses (..., J).
 
     ``error`` is e.g. ``functools.partial(joint_error, ranges=...)`` or a bound ``point_error``.
-    The memory answers as a game's USE does (:func:`oneshot.game.recall_sessions`: queries
-    (..., T, n) are sessions, each observed first by a memory that centres queries). Gradients flow to the memory's keys and values, the queries, ``log_scale`` and
-    ``slot_bias``.
+    The memory answers as a game's USE does (:func:`oneshot.game.recall`: queries (..., T, n) are
+    sessions, each observed first by a memory that centres queries). Gradients flow to the memory's
+    keys and values, the queries, ``log_scale`` and ``slot_bias``.
     """
-    pose = generator(recall_sessions(memory, queries, log_scale=log_scale, slot_bias=slot_bias))
+    pose = generator(recall(memory, queries, log_scale=log_scale, slot_bias=slot_bias))
     return jnp.mean(error(pose, targets))

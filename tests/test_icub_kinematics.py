@@ -73,8 +73,13 @@ def test_known_point_and_mirror_symmetry():
     right = np.asarray(arm_points(q, "right"))
     left = np.asarray(arm_points(q, "left"))
     np.testing.assert_allclose(left, right * np.array([1, -1, 1]), rtol=0, atol=2 * chain_bound(np.float32))
-    # Upper arm, forearm lengths are the DH lengths whatever the pose.
-    np.testing.assert_allclose(np.linalg.norm(right[:, 2] - right[:, 1], axis=-1), 0.1373, atol=1e-6)
+    # Upper arm, forearm lengths are the DH lengths whatever the pose: in float64, where two chain
+    # ends each within chain_bound(float64) per coordinate give a length within 2 sqrt(3) of it
+    with jax.enable_x64(True):
+        right64 = np.asarray(arm_points(jnp.asarray(q, jnp.float64), "right"))
+    assert right64.dtype == np.float64
+    np.testing.assert_allclose(np.linalg.norm(right64[:, 2] - right64[:, 1], axis=-1), 0.1373, rtol=0,
+                               atol=2 * np.sqrt(3) * chain_bound(np.float64))
     # Prosup does not move the wrist point.
     q2 = q.copy()
     q2[:, 4] = -q2[:, 4]
