@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from eval.game import HEADS, _render_and_extract, prior_latents, world_code_digest
+from eval.game import HEADS, _render_and_extract, pose_ids, prior_latents, world_code_digest
 from eval.views import CROP_HEADS, describe, load_by_view, split_views
 from eval.pools import FeaturePool, Games, Section
 from oneshot import io
@@ -244,6 +244,7 @@ def build_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natu
     plan, levels = pool_plan(spec, role), pool_levels(spec)
     latents, poses = pool_poses(spec, role, generator, natural)
     bases = base_conditions(spec, role)
+    ids = role_pose_ids(spec, role, len(poses))
     feats = {h: None for h in heads}
     kept = np.zeros((len(levels), keep_images, world.config.height, world.config.width, 3), np.uint8)
     seconds = {"render_s": 0.0, "features_s": 0.0}
@@ -258,7 +259,7 @@ def build_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natu
                     keep = kept[li] if (b == 0 and sec.name == "shown") else kept[li, :0]
                     out = _render_and_extract(world, extractor, poses[sec.start:sec.stop], conds[lv], li,
                                               heads, f"{role} condition {b}, level {lv}, {sec.name} poses",
-                                              keep, seconds, bar)
+                                              keep, seconds, bar, ids[sec.start:sec.stop])
                     for h, x in out.items():
                         if feats[h] is None:
                             feats[h] = np.full((len(bases), len(levels), len(poses), x.shape[-1]), np.nan,
@@ -266,6 +267,12 @@ def build_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natu
                         feats[h][b, li, sec.start:sec.stop] = x
     pools = {h: FeaturePool(f, latents, poses, levels, tuple(plan), role) for h, f in feats.items()}
     return pools, kept, seconds
+
+
+def role_pose_ids(spec: BenchmarkSpec, role: str, k: int) -> np.ndarray:
+    """The ids of a pool's poses for the examiner's imprecision (``eval.game.pose_ids``): its role,
+    seed and pose index, the same on every CPU."""
+    return pose_ids(f"benchmark/{role}/{spec.seed}", k)
 
 
 def _cache_path(spec: BenchmarkSpec, role: str, extractor, generator, world, natural: np.ndarray,

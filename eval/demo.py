@@ -134,7 +134,8 @@ def _nearest_keys(m: "benchmark_run.Measured", cfg: DemoSpec, path: Path) -> Pat
     picked = sorted({int(i) for d in (raw, removed) for v in d.values() for i in v})
     taught = B.level_conditions(cfg, B.base_conditions(cfg, "test")[0], 0)["same"]
     with World(WorldConfig()) as world:
-        images = dict(zip(picked, world.render(pool.poses[teach[picked]], taught)))
+        ids = B.role_pose_ids(cfg, "test", len(pool.poses))[teach[picked]]  # the pool's own copies
+        images = dict(zip(picked, world.render(pool.poses[teach[picked]], taught, ids=ids)))
     seen, by_raw, by_removed, labels, captions = [], [], [], [], []
     for lv in levels:
         for j, k in enumerate(tests):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import zlib
 from pathlib import Path
 
 import jax
@@ -172,7 +173,7 @@ def build_pools(spec: PoolSpec, world, extractor, generator: VAEGenerator,
             for li in range(len(spec.levels)):
                 where = f"{spec.split} condition {b}, level {spec.levels[li]}"
                 out = _render_and_extract(world, extractor, poses, conds[b][li], li, heads, where,
-                                          kept[b, li], seconds, bar)
+                                          kept[b, li], seconds, bar, pose_ids(f"{spec.split}/{spec.seed}", len(poses)))
                 for name in heads:
                     feats[name][b][li] = out[name]
     pools = {name: FeaturePool(np.stack([np.stack(row) for row in f]), latents, poses, spec.levels)
@@ -183,10 +184,19 @@ def build_pools(spec: PoolSpec, world, extractor, generator: VAEGenerator,
 _RENDER_BATCH = 16
 
 
+def pose_ids(name: str, k: int) -> np.ndarray:
+    """(k,) uint32 ids of a pool's k poses for the examiner's imprecision (``World.render(ids=)``):
+    a function of the pool's name and the pose's index only, never of the pose's last bits, so a
+    pool's images are the same on every CPU although its poses (decoded or solved there) may differ
+    in rounding."""
+    return np.array([zlib.crc32(f"{name}/{i}".encode()) for i in range(k)], np.uint32)
+
+
 def _render_and_extract(world, extractor, poses, condition, take: int, heads: dict, where: str,
-                        kept: np.ndarray, seconds: dict, bar) -> dict[str, np.ndarray]:
+                        kept: np.ndarray, seconds: dict, bar, ids: np.ndarray) -> dict[str, np.ndarray]:
     """Every pose under one condition, rendered and through F in batches: {head: (K, n)}; the
-    first ``len(kept)`` images are copied into ``kept``."""
+    first ``len(kept)`` images are copied into ``kept``; ``ids`` (K,) name the poses
+    (:func:`pose_ids`)."""
     import time
 
     from eval import views
@@ -197,7 +207,7 @@ def _render_and_extract(world, extractor, poses, condition, take: int, heads: di
     for s in range(0, len(poses), _RENDER_BATCH):
         p = poses[s:s + _RENDER_BATCH]
         t0 = time.perf_counter()
-        images = world.render(p, condition, takes=np.full(len(p), take))
+        images = world.render(p, condition, takes=np.full(len(p), take), ids=ids[s:s + _RENDER_BATCH])
         seconds["render_s"] += time.perf_counter() - t0
         _check_in_view(images, empty, f"{where}, poses {s}..{s + len(p) - 1}")
         t0 = time.perf_counter()

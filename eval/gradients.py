@@ -259,7 +259,8 @@ def _figures(results: dict, check: dict, infl: trials.Games, data: _StudyData, w
     g = 0
     cond = B.base_conditions(data.spec, "test")[int(infl.condition[g])]
     teach = infl.teach[g]
-    images = world.render(infl.pool.poses[teach], cond, takes=np.zeros(len(teach), int))
+    ids = B.role_pose_ids(data.spec, "test", len(infl.pool.poses))[teach]  # the pool's own copies
+    images = world.render(infl.pool.poses[teach], cond, takes=np.zeros(len(teach), int), ids=ids)
     figs.append(F.influence_figure(images, check["bias"][g], check["delta"][g], check["summary"],
                                    out_dir / "influence.png"))
     return figs

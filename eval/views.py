@@ -156,3 +156,43 @@ def crop_sheet(world, pose_deg, conditions, labels, crop: CropConfig = CROP) -> 
         rows.append(np.concatenate([label_tile(boxed, text), np.repeat(mask[..., None], 3, -1),
                                     cv2.resize(found.image, (h, h), interpolation=cv2.INTER_AREA)], axis=1))
     return np.concatenate(rows, axis=0)
+
+
+def figure_quality(world, poses_deg, conditions, configs: dict, per_condition: int) -> dict:
+    """How well each crop setting finds the examiner, against the simulator's true silhouette
+    (``World.examiner_masks``).
+
+    Args:
+      world: the renderer.
+      poses_deg: (len(conditions) * per_condition, 10) robot poses [deg], ``per_condition`` for each
+        condition in turn.
+      conditions: the conditions.
+      configs: {name: CropConfig}.
+      per_condition: poses per condition.
+
+    Returns:
+      {name: {"recall": (N,), "precision": (N,)}}: of each image, the share of the examiner's true
+      pixels inside the chosen figure, and the share of the chosen figure that is the examiner (a
+      bystander or the room in it lowers it); 0 and 0 where nobody was found.
+    """
+    from oneshot.person import person_mask
+
+    conditions = list(conditions)
+    poses = np.asarray(poses_deg, np.float64)
+    if len(poses) != len(conditions) * per_condition or not len(poses):
+        raise InputError(f"figure quality: {len(poses)} poses for {len(conditions)} conditions x "
+                         f"{per_condition}; expected one pose per image")
+    each = [c for c in conditions for _ in range(per_condition)]
+    eyes, truth, empties = world.render(poses, each), world.examiner_masks(poses, each), world.empty(conditions)
+    out = {}
+    for name, cfg in configs.items():
+        recall, precision = np.zeros(len(eyes)), np.zeros(len(eyes))
+        for i, (eye, true) in enumerate(zip(eyes, truth)):
+            try:
+                mask, _ = person_mask(eye, empties[i // per_condition], cfg)
+            except InputError:
+                continue
+            both = np.count_nonzero(mask & true)
+            recall[i], precision[i] = both / max(np.count_nonzero(true), 1), both / np.count_nonzero(mask)
+        out[name] = {"recall": recall, "precision": precision}
+    return out

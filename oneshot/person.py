@@ -54,6 +54,8 @@ class CropConfig:
         torso widths, whatever the arms do and also when the legs leave the frame) or "box" (the
         figure's bounding box grown by ``margin``, :func:`square_box`).
       torso_sides: the side of a torso-anchored crop in torso widths.
+      join: the reach [px] within which thin figures (limbs) join the examiner, and whether the
+        examiner's parts are joined at all (:func:`join_parts`; 0: the largest figure alone).
     """
 
     threshold: int = 24
@@ -67,6 +69,7 @@ class CropConfig:
     gray: bool = False
     anchor: str = "box"
     torso_sides: float = 5.0
+    join: int = 21
 
     def __post_init__(self):
         if not 0 <= self.threshold < 255:
@@ -77,6 +80,8 @@ class CropConfig:
         if self.anchor not in ("torso", "box") or not 1.0 <= self.torso_sides <= 20.0:
             raise InputError(f"crop anchor {self.anchor!r}, torso_sides {self.torso_sides}: expected "
                              "'torso' or 'box', and 1..20 torso widths")
+        if not 0 <= self.join <= 200:
+            raise InputError(f"crop join {self.join}: expected a reach of 0..200 pixels")
         if not 0.0 < self.min_fraction < 1.0:
             raise InputError(f"crop min_fraction {self.min_fraction}: expected a fraction in (0, 1)")
 
@@ -84,7 +89,8 @@ class CropConfig:
         """A short stable text of the settings (names caches of cropped features)."""
         return (f"crop(t{self.threshold},c{self.close},m{self.margin:g},s{self.size},"
                 f"{'blank' if self.blank else 'keep'},{'-'.join(map(str, self.fill))},f{self.min_fraction:g},"
-                f"p{self.split:g}{',gray' if self.gray else ''},{self.anchor}{self.torso_sides:g})")
+                f"p{self.split:g}{',gray' if self.gray else ''},{self.anchor}{self.torso_sides:g}"
+                f"{f',j{self.join}' if self.join else ''})")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,12 +150,64 @@ def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = 
         biggest = 0.0 if n < 2 else 100.0 * areas.max() / (image.shape[0] * image.shape[1])
         raise InputError(f"{where}: nobody in view (the largest figure that differs from the empty room "
                          f"covers {biggest:.2f}% of the image; expected >= {100 * config.min_fraction:g}%)")
-    figures = int(np.sum(areas >= need))
-    mask = labels == 1 + int(np.argmax(areas))
+    big = 1 + int(np.argmax(areas))
+    parts = join_parts(closed, labels, big, config.join, need / 10) if config.join else np.array([big])
+    figures = int(np.sum(areas >= need)) - int(np.sum(areas[parts[1:] - 1] >= need))
+    mask = np.isin(labels, parts)
     if config.split > 0:
         mask, parted = split_figure(mask, config.split)
         figures += parted
     return mask, figures
+
+
+def join_parts(closed: np.ndarray, labels: np.ndarray, big: int, reach: int, least: float) -> np.ndarray:
+    """The labels of the examiner's figure ``big`` and of its parts that the difference with the
+    room cut away.
+
+    Where clothes match the room (a dark shirt on a dark backdrop, a pattern of the shirt's colour),
+    the changed pixels fall apart into pieces of one body: the legs below the waist, a forearm. A
+    piece joins the examiner when
+
+    * its columns overlap the columns of the examiner's torso (the pixels at least half the figure's
+      greatest depth inside it, its distance transform): the head above, the legs below; or
+    * it is thin (its own greatest depth is less than half the torso's: a limb, not another
+      person's body) and comes within ``reach`` pixels of what has joined so far.
+
+    Another person stands beside the examiner with a body of their own, so neither holds for them
+    unless they touch the examiner (then they are one figure already; ``split`` parts them).
+
+    Args:
+      closed: (H, W) uint8 0/1, the changed pixels after the closing.
+      labels: (H, W) int32, its connected figures (0: the room).
+      big: the examiner's label (the largest figure).
+      reach: [px] how far a limb may lie from the body.
+      least: [px] the smallest piece that may join (smaller ones are noise).
+
+    Returns:
+      (k,) int labels, ``big`` first.
+    """
+    n = int(labels.max()) + 1
+    area = np.bincount(labels.ravel(), minlength=n)
+    dist = cv2.distanceTransform(closed, cv2.DIST_L2, 5)
+    depth = np.zeros(n, np.float32)
+    np.maximum.at(depth, labels.ravel(), dist.ravel())
+    torso = depth[big]
+    cols = np.flatnonzero((dist * (labels == big) >= 0.5 * torso).any(axis=0))
+    spans = np.full((n, 2), [labels.shape[1], -1])
+    ys, xs = np.nonzero(labels)
+    np.minimum.at(spans[:, 0], labels[ys, xs], xs)
+    np.maximum.at(spans[:, 1], labels[ys, xs], xs)
+    pieces = [k for k in range(1, n) if k != big and area[k] >= least]
+    joined = {big} | {k for k in pieces if spans[k, 0] <= cols.max() and spans[k, 1] >= cols.min()}
+    thin = [k for k in pieces if depth[k] < 0.5 * torso]
+    while True:
+        away = cv2.distanceTransform((~np.isin(labels, list(joined))).astype(np.uint8), cv2.DIST_L2, 5)
+        gap = np.full(n, np.inf, np.float32)
+        np.minimum.at(gap, labels.ravel(), away.ravel())
+        new = {k for k in thin if k not in joined and gap[k] <= reach}
+        if not new:
+            return np.array([big] + sorted(joined - {big}))
+        joined |= new
 
 
 def split_figure(mask: np.ndarray, split: float) -> tuple[np.ndarray, int]:

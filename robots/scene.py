@@ -470,6 +470,7 @@ class _Canvas:
         self.option = mujoco.MjvOption()
 
     def draw(self, camera: str, shadows: bool, reflections: bool, out: np.ndarray) -> None:
+        """The picture (BGR into ``out``), or with an (H, W) bool ``out``, the examiner's pixels."""
         eye = camera in EYE_CAMERAS
         self.option.geomgroup[ROBOT_GROUP] = not eye
         self.renderer.update_scene(self.data, camera=camera, scene_option=self.option)
@@ -477,8 +478,16 @@ class _Canvas:
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = reflections
         flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = not eye
-        self.renderer.render(out=self.buffer)
-        out[...] = self.buffer[..., ::-1]
+        if out.dtype != bool:
+            self.renderer.render(out=self.buffer)
+            out[...] = self.buffer[..., ::-1]
+            return
+        self.renderer.enable_segmentation_rendering()
+        try:
+            seg = self.renderer.render()  # (H, W, 2): object id, object type per pixel
+        finally:
+            self.renderer.disable_segmentation_rendering()
+        out[...] = (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM) & np.isin(seg[..., 0], self.index.ex_geoms)
 
     def close(self) -> None:
         self.renderer.close()
@@ -522,6 +531,7 @@ _CHUNK = 64
 
 
 def _pose_hash(poses: np.ndarray) -> np.ndarray:
+    """(B,) uint32: each pose's default id, the CRC-32 of its float32 bytes."""
     return np.array([zlib.crc32(np.ascontiguousarray(p, np.float32).tobytes()) for p in poses], np.uint32)
 
 
@@ -557,7 +567,7 @@ class World:
         self.close()
 
     def render(self, robot_poses_deg, conditions: Condition | Sequence[Condition],
-               takes=None) -> np.ndarray:
+               takes=None, ids=None) -> np.ndarray:
         """What the robot's eye sees of the examiner copying each pose.
 
         Args:
@@ -565,32 +575,36 @@ class World:
             clipped to iCub_SIM's limits, as its controller does.
           conditions: one ``Condition`` for all, or B of them.
           takes: (B,) ints, default 0: the examiner's attempt number. Its imprecision is a fixed
-            function of (``noise_seed``, pose, take): the same pose and take give the same copy under
-            any condition; another take is a fresh attempt.
+            function of (``noise_seed``, pose id, take): the same pose and take give the same copy
+            under any condition; another take is a fresh attempt.
+          ids: (B,) uint32 names of the poses for the examiner's imprecision; default a hash of each
+            pose's float32 bytes. Give them where the same pose may be computed elsewhere with
+            other rounding (a pool's pose index: a pose solved or decoded on another CPU differs in
+            its last bits, and its hash, so its copy, would differ entirely).
 
         Returns:
           (B, height, width, 3) uint8 images in BGR order from ``config.camera``. The robot's own
           arms are at its rest pose in these images (it holds still while looking).
         """
-        poses, conds, examiner = self._copies(robot_poses_deg, conditions, takes)
+        poses, conds, examiner = self._copies(robot_poses_deg, conditions, takes, ids)
         rest = np.broadcast_to(C.REST_DEG, (len(poses), 2, C.N_ARM))
         cfg = self.config
         return self._draw(cfg.width, cfg.height, cfg.camera, conds, rest, examiner)
 
     def hand_pixels(self, robot_poses_deg, conditions: Condition | Sequence[Condition],
-                    takes=None) -> np.ndarray:
+                    takes=None, ids=None) -> np.ndarray:
         """Where the eye camera puts the examiner's hands in each image ``render`` draws with the
         same arguments (the same examiner joints: the same code path, noise and takes), without
         rendering.
 
         Args:
-          robot_poses_deg, conditions, takes: as in ``render``.
+          robot_poses_deg, conditions, takes, ids: as in ``render``.
 
         Returns:
           (B, 2, 3) float64 ``eye_pixels`` answers (u [px], v [px], depth [m]) of the right and
           left hand's point (``HAND_SITES``: the fingertips), for ``config``'s camera and image size.
         """
-        poses, conds, examiner = self._copies(robot_poses_deg, conditions, takes)
+        poses, conds, examiner = self._copies(robot_poses_deg, conditions, takes, ids)
         out = np.empty((len(poses), len(E.SIDES), 3))
         if not len(poses):
             return out
@@ -606,7 +620,7 @@ class World:
         return out
 
     def hands_in_view(self, robot_poses_deg, conditions: Condition | Sequence[Condition],
-                      takes=None) -> np.ndarray:
+                      takes=None, ids=None) -> np.ndarray:
         """Whether each image ``render`` draws with the same arguments has the examiner's right and
         left hand in its frame.
 
@@ -616,12 +630,12 @@ class World:
         examiner's body, or the bystander, still counts as in view.
 
         Args:
-          robot_poses_deg, conditions, takes: as in ``render``.
+          robot_poses_deg, conditions, takes, ids: as in ``render``.
 
         Returns:
           (B, 2) bool: right hand, left hand (the examiner's own sides).
         """
-        uvd = self.hand_pixels(robot_poses_deg, conditions, takes)
+        uvd = self.hand_pixels(robot_poses_deg, conditions, takes, ids)
         return in_frame(world_model(), uvd, self.config.width, self.config.height)
 
     def third_person(self, robot_poses_deg, conditions: Condition | Sequence[Condition], takes=None,
@@ -648,6 +662,17 @@ class World:
         copies = self._examiner(poses, takes) if examiner else None
         return self._draw(width, height, f"stage/{camera}", conds, arms, copies)
 
+    def examiner_masks(self, robot_poses_deg, conditions: Condition | Sequence[Condition],
+                       takes=None, ids=None) -> np.ndarray:
+        """The examiner's true silhouette in each image ``render`` draws with the same arguments:
+        (B, height, width) bool, the pixels where the eye camera sees one of the examiner's geoms
+        (MuJoCo's segmentation rendering; the bystander and the room are False). A reference to
+        judge the robot's own figure finding by (``oneshot.person``), not for its perception."""
+        poses, conds, examiner = self._copies(robot_poses_deg, conditions, takes, ids)
+        rest = np.broadcast_to(C.REST_DEG, (len(poses), 2, C.N_ARM))
+        cfg = self.config
+        return self._draw(cfg.width, cfg.height, cfg.camera, conds, rest, examiner, masks=True)
+
     def empty(self, conditions: Sequence[Condition]) -> np.ndarray:
         """(B, height, width, 3) BGR eye images of the scene with nobody in it, one per condition:
         what the robot sees when the examiner is out of view."""
@@ -671,19 +696,24 @@ class World:
             raise InputError(f"takes: expected {n} integers >= 0")
         return poses, conds, takes.astype(np.uint32)
 
-    def _copies(self, robot_poses_deg, conditions, takes):
+    def _copies(self, robot_poses_deg, conditions, takes, ids=None):
         """Checked inputs and the examiner's (B, 2, 5) hinge angles [deg] for them: the one path by
         which ``render`` and ``hand_pixels`` get the examiner's joints. Returns (poses, conditions,
         hinges)."""
         poses, conds, takes = self._inputs(robot_poses_deg, conditions, takes)
-        return poses, conds, self._examiner(poses, takes)
+        if ids is not None:
+            ids = np.asarray(ids)
+            if ids.shape != (len(poses),) or not np.issubdtype(ids.dtype, np.integer) or np.any(ids < 0) \
+                    or np.any(ids > np.iinfo(np.uint32).max):
+                raise InputError(f"pose ids: expected {len(poses)} integers in 0..2^32-1, got shape {ids.shape}")
+        return poses, conds, self._examiner(poses, takes, ids)
 
-    def _examiner(self, poses: np.ndarray, takes: np.ndarray) -> np.ndarray:
+    def _examiner(self, poses: np.ndarray, takes: np.ndarray, ids=None) -> np.ndarray:
         n = len(poses)
         chunks = -(-n // _CHUNK)
         pad = chunks * _CHUNK - n
         p32 = np.pad(poses.astype(np.float32), ((0, pad), (0, 0)))
-        hashes = np.pad(_pose_hash(p32[:n]), (0, pad))
+        hashes = np.pad(_pose_hash(p32[:n]) if ids is None else np.asarray(ids, np.uint32), (0, pad))
         takes = np.pad(takes, (0, pad))
         cfg = self.config
         out = []
@@ -693,9 +723,9 @@ class World:
             out.append(np.asarray(noisy_hinges_batch(q, keys, jnp.float32(cfg.imitation.noise_deg))))
         return np.concatenate(out or [np.zeros((0, 2, E.N_JOINTS))]).astype(np.float64)[:n]
 
-    def _draw(self, width, height, camera, conds, robot_arms, examiner) -> np.ndarray:
+    def _draw(self, width, height, camera, conds, robot_arms, examiner, masks: bool = False) -> np.ndarray:
         n = len(conds)
-        out = np.empty((n, height, width, 3), np.uint8)
+        out = np.empty((n, height, width), bool) if masks else np.empty((n, height, width, 3), np.uint8)
         if n == 0:
             return out
         cfg = self.config

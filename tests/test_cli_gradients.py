@@ -22,6 +22,8 @@ LAMBDA = 6.0
 """Probabilistic rounding-error bound: a float32 sum of n terms errs by at most
 LAMBDA * sqrt(n) * eps32 * sum|terms| except with probability 2 exp(-LAMBDA^2 / 2) ~ 3e-8 (roundings
 independent, zero mean); the worst case n * eps32 is never approached by real dot products."""
+NORM_EPS = 1e-12
+"""Added to |x|^2 before the memory's L2 normalisation (``oneshot.memory.state``)."""
 PAPER_RULE = {"similarity": "dot", "scale": "cbrt", "center_keys": False, "center_queries": False, "top_k": None,
               "prior": None}
 """The published rule: softmax(q . k / d) over raw keys, d = n^(1/3)."""
@@ -74,9 +76,13 @@ def _attend(mcfg, keys, values, queries):
             mu = keys.mean(0)
             amp_k = (np.linalg.norm(keys, axis=-1) + np.linalg.norm(mu)) / np.linalg.norm(keys - mu, axis=-1)
             amp_q = (np.linalg.norm(queries, axis=-1) + np.linalg.norm(mu)) / np.linalg.norm(queries - mu, axis=-1)
+            # Keys that (nearly) equal their mean keep no digits after centring: F saw one picture for
+            # different poses (a crop on the wrong figure), and no float32 answer is pinned down.
+            assert np.all(amp_k < 1e3) and np.all(amp_q < 1e3), ("keys or queries equal their mean",
+                                                                 amp_k.max(), amp_q.max())
             keys, queries = keys - mu, queries - mu
-        kn = keys / np.linalg.norm(keys, axis=-1, keepdims=True)
-        qn = queries / np.linalg.norm(queries, axis=-1, keepdims=True)
+        kn = keys / np.sqrt(np.sum(keys ** 2, axis=-1, keepdims=True) + NORM_EPS)  # as the memory normalises
+        qn = queries / np.sqrt(np.sum(queries ** 2, axis=-1, keepdims=True) + NORM_EPS)
         s = qn @ kn.T / t
         # the dot product of unit vectors, plus each vector's own relative error (a few roundings
         # in centring and normalising, times the centring's loss of digits)

@@ -6,7 +6,8 @@ import pytest
 
 from oneshot.errors import InputError
 from oneshot.extractor.heads import head, masked_head, patch_weights
-from oneshot.person import IMAGENET_MEAN_BGR, CropConfig, person_crop, person_mask, square_box, torso_box
+from oneshot.person import (IMAGENET_MEAN_BGR, CropConfig, changed_mask, person_crop, person_mask, square_box,
+                             torso_box)
 
 
 def _room(h=120, w=160):
@@ -114,6 +115,30 @@ def test_touching_people_are_parted_and_the_front_one_is_kept():
     assert mask.sum() >= 0.9 * lone_mask.sum()
     # a single person is never cut
     assert np.array_equal(person_mask(alone, room, CropConfig(split=0.4))[0], lone_mask)
+
+
+def test_parts_of_the_examiner_cut_apart_by_the_room_are_joined_and_a_bystander_is_not():
+    # The examiner's shirt matches the room across the torso (rows 58..69 show the room itself)
+    # and at the right forearm (columns 40..51): gaps wider than the closing, so the difference
+    # falls apart into the legs' piece (the largest), the head, shoulders and arms, and a forearm's end.
+    room = _room(160, 220)
+    cut = _body(room.copy(), 70, 20, 120, (200, 180, 40))  # torso rows 44..91, arms 22..117
+    cut[58:70] = room[58:70]
+    cut[:, 40:52] = room[:, 40:52]
+    with_bystander = _body(cut.copy(), 180, 50, 70, (40, 200, 200))  # apart, smaller, a body of its own
+    examiner = changed_mask(cut, room)  # every pixel of the examiner that differs from the room
+    alone, _ = person_mask(cut, room, CropConfig(join=0))
+    assert alone.sum() < 0.7 * examiner.sum()  # the largest piece alone misses the rest
+    for img, people in ((cut, 1), (with_bystander, 2)):
+        mask, figures = person_mask(img, room)  # the default joins the parts
+        assert np.all(mask[examiner]) and figures == people
+        assert not mask[:, 140:].any()  # nothing of the bystander
+        ys, xs = np.nonzero(examiner)  # and nothing outside the examiner's box
+        assert not mask[:ys.min()].any() and not mask[ys.max() + 1:].any() and not mask[:, xs.max() + 1:].any()
+    # the crop's box spans the whole examiner again
+    assert square_box(person_mask(cut, room)[0], 0.0) == square_box(examiner, 0.0)
+    with pytest.raises(InputError, match="join"):
+        CropConfig(join=-1)
 
 
 def test_the_grey_crop_drops_colour_only():

@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from oneshot.errors import InputError
 from robots import scene
 from robots.examiner import constants as E
 from robots.examiner import conditions as K
@@ -212,6 +213,62 @@ def test_a_crowd_shows_a_bystander_beside_the_examiner_who_hides_none_of_it(worl
         assert np.sign(cols) == np.sign(c.bystander_beside_m)  # image right = the robot's right
 
 
+def test_the_true_silhouette_is_the_examiner_s_pixels_and_none_of_the_bystander_s(world):
+    """``World.examiner_masks`` (MuJoCo's segmentation) against the pictures: alone in the room, it
+    covers the pixels that differ from the empty room (all but antialiased edge pixels); in a
+    crowd it is the same silhouette, and no pixel the bystander changed is in it."""
+    rng = np.random.default_rng(3)
+    bases = K.sample_conditions("train", 2, seed=5) + K.sample_conditions("test", 2, seed=5)
+    crowd = [K.perturb(c, "crowd", rng) for c in bases]
+    alone = [dataclasses.replace(c, bystander=False) for c in crowd]
+    pose = np.tile(POSES[3], (len(crowd), 1))
+    true_alone, true_crowd = world.examiner_masks(pose, alone), world.examiner_masks(pose, crowd)
+    assert true_alone.shape == (len(alone), 240, 320) and true_alone.dtype == bool
+    np.testing.assert_array_equal(true_crowd, true_alone)
+    seen, unseen, empty = world.render(pose, crowd), world.render(pose, alone), world.empty(alone)
+    for t, a, b, e in zip(true_alone, seen, unseen, empty):
+        differs = np.any(b != e, axis=-1)
+        assert t.mean() > 0.03 and np.mean(t & differs) / np.mean(t | differs) > 0.9
+        assert not np.any(t & np.any(a != b, axis=-1))
+
+
+def test_the_crop_finds_an_examiner_whose_shirt_matches_the_room(world):
+    """A held-out condition of the quick benchmark (a dark purple shirt before a dark backdrop): the
+    difference with the room breaks the examiner in two at the waist, and the largest piece is the
+    legs, the same for every pose. With the parts joined (the default) the figure holds the examiner
+    (found where the quick demo's default was the crop: its keys of this condition were all equal)."""
+    from eval import benchmark as B
+    from eval.views import figure_quality
+    from oneshot.person import CropConfig
+
+    cond = B.base_conditions(B.DemoSpec.quick(), "test")[1]
+    got = figure_quality(world, POSES, [cond], {"largest": CropConfig(join=0), "joined": CropConfig()}, len(POSES))
+    # measured 0.82, 0.44, 0.82, 0.47: with the arms out or up, the legs alone are the largest piece
+    assert np.sum(got["largest"]["recall"] < 0.5) >= 2
+    # measured 0.82, 0.84, 0.82, 0.79 (the shirt's middle matches the backdrop: a hole in any mask
+    # of differences) and precision 0.99
+    assert np.all(got["joined"]["recall"] > 0.75) and np.all(got["joined"]["precision"] > 0.9)
+    assert np.all(got["joined"]["recall"] >= got["largest"]["recall"])
+
+
+def test_a_pose_named_by_an_id_is_copied_alike_whatever_its_last_bits(world):
+    """Poses solved or decoded on another CPU differ in their last bits; by default the examiner's
+    imprecision hashes those bits, so its copy changes entirely. A pool names its poses by id, and
+    then one id gives one copy (and another id another)."""
+    cond = _still()
+    pose = np.array([[-40.0, 60.0, 20.0, 70.0, 0.0, -30.0, 40.0, 10.0, 50.0, 0.0]], np.float32)
+    nudged = np.nextafter(pose, np.float32(np.inf))  # one float32 step up in every joint
+    a, b = world.render(pose, cond)[0], world.render(nudged, cond)[0]
+    assert np.any(a != b)  # another hash, another copy
+    ids = np.array([7])
+    same = world.render(pose, cond, ids=ids)[0]
+    np.testing.assert_array_equal(same, world.render(nudged, cond, ids=ids)[0])
+    assert np.any(same != world.render(pose, cond, ids=np.array([8]))[0])
+    np.testing.assert_array_equal(world.examiner_masks(pose, cond, ids=ids), world.examiner_masks(nudged, cond, ids=ids))
+    with pytest.raises(InputError, match="pose ids"):
+        world.render(pose, cond, ids=np.array([1, 2]))
+
+
 def test_the_absent_bystander_changes_no_pixel():
     """Drawn with the bystander's geoms in a hidden group or hidden under the floor (as every
     condition without one is): the same picture; with a bystander, the group switch shows it."""
@@ -314,8 +371,6 @@ def test_third_person_view_shows_robot_and_examiner(world):
 
 
 def test_bad_inputs_are_one_line_input_errors(world):
-    from oneshot.errors import InputError
-
     with pytest.raises(InputError, match=r"shape \(B, 10\)"):
         world.render(np.zeros((2, 9)), K.Condition())
     with pytest.raises(InputError, match="conditions"):

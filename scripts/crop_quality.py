@@ -1,0 +1,86 @@
+"""How often the crop view finds the examiner, judged against the simulator's true silhouette.
+
+    python -m scripts.crop_quality [--conditions 24] [--poses 4] [--split train] [--out runs/crop_quality.json]
+
+For each crop setting it renders ``--conditions`` base conditions of a split at every level of
+change (``--poses`` random legal poses each), finds the examiner as the robot does
+(``oneshot.person.person_mask``: the largest figure that differs from the empty room, with or
+without its parts joined) and compares the chosen figure with the examiner's pixels in MuJoCo's
+segmentation rendering (``World.examiner_masks``). It prints, per level, the share of images where
+the figure holds less than half the examiner (*missed*), the mean recall (examiner's pixels found)
+and the mean precision (the figure's pixels that are the examiner: a bystander touching them lowers
+it), and writes JSON. Settings are chosen on ``--split train``; the test split is a check only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+LEVELS = ("same", "mild", "strong", "stranger", "crowd")
+
+
+def settings() -> dict:
+    from oneshot.person import CropConfig
+
+    return {"largest figure (join 0)": CropConfig(join=0), "parts joined (join 21, default)": CropConfig(),
+            "parts joined, people parted (split 0.4)": CropConfig(split=0.4)}
+
+
+def run(split: str, n_conditions: int, per_condition: int, seed: int, log=print) -> dict:
+    from eval.views import figure_quality
+    from robots.examiner.conditions import perturb, sample_conditions
+    from robots.icub import constants as C
+    from robots.scene import World, WorldConfig
+
+    configs = settings()
+    bases = sample_conditions(split, n_conditions, seed=seed)
+    rng = np.random.default_rng([seed, 1])
+    lo, hi = C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1]
+    rows = {}
+    with World(WorldConfig()) as world:
+        for lv in LEVELS:
+            t = time.perf_counter()
+            conds = [b if lv == "same" else perturb(b, lv, np.random.default_rng([seed, 5, i]))
+                     for i, b in enumerate(bases)]
+            poses = rng.uniform(lo, hi, (len(conds) * per_condition, 10))
+            got = figure_quality(world, poses, conds, configs, per_condition)
+            rows[lv] = {name: {"missed": float(np.mean(q["recall"] < 0.5)), "recall": float(q["recall"].mean()),
+                               "precision": float(q["precision"].mean()), "images": int(len(q["recall"]))}
+                        for name, q in got.items()}
+            log(f"{lv}: {len(poses)} images, {time.perf_counter() - t:.1f} s")
+    return {"split": split, "conditions": n_conditions, "poses_per_condition": per_condition, "seed": seed,
+            "settings": {n: c.describe() for n, c in configs.items()}, "levels": rows}
+
+
+def table(result: dict) -> str:
+    names = list(result["settings"])
+    lines = [f"{result['split']} split, {result['conditions']} conditions x {result['poses_per_condition']} poses "
+             "per level: missed % / recall / precision",
+             "| level | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for lv, row in result["levels"].items():
+        cells = [f"{100 * row[n]['missed']:.1f} / {row[n]['recall']:.3f} / {row[n]['precision']:.3f}" for n in names]
+        lines.append(f"| {lv} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    from oneshot import io
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--split", choices=("train", "test"), default="train")
+    ap.add_argument("--conditions", type=int, default=24)
+    ap.add_argument("--poses", type=int, default=4, help="poses per condition and level")
+    ap.add_argument("--seed", type=int, default=123)
+    ap.add_argument("--out", default="runs/crop_quality.json")
+    a = ap.parse_args(argv)
+    result = run(a.split, a.conditions, a.poses, a.seed)
+    print(table(result))
+    io.write_json(a.out, result)
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
