@@ -1,6 +1,6 @@
 """Gradients through the memory: the losses against references, check_grads over the whole chain
 (memory -> G -> forward kinematics -> Cartesian loss), finite at the edges, learning that learns,
-influence that finds a planted bad pair (the study end to end: test_cli_gradients.py)."""
+influence that finds a planted bad pair (the study end to end: test_cli_quick.py)."""
 
 import dataclasses
 import functools
