@@ -254,7 +254,7 @@ def _fake_environment(monkeypatch, rec):
         def __exit__(self, *a):
             return False
 
-        def render(self, poses, cond, takes=None):
+        def render(self, poses, cond, takes=None, ids=None):
             return np.zeros((len(poses), 4, 4, 3), np.uint8)
 
     monkeypatch.setattr(eval.game, "ensure_dataset", lambda *a, **k: (Path("poses.npz"), False))

@@ -258,13 +258,21 @@ def test_a_pose_named_by_an_id_is_copied_alike_whatever_its_last_bits(world):
     cond = _still()
     pose = np.array([[-40.0, 60.0, 20.0, 70.0, 0.0, -30.0, 40.0, 10.0, 50.0, 0.0]], np.float32)
     nudged = np.nextafter(pose, np.float32(np.inf))  # one float32 step up in every joint
-    a, b = world.render(pose, cond)[0], world.render(nudged, cond)[0]
-    assert np.any(a != b)  # another hash, another copy
+    def changed(x, y, levels):  # share of pixels that differ by more than ``levels`` in some channel
+        return np.mean(np.abs(x.astype(int) - y.astype(int)).max(axis=-1) > levels)
+
+    # Another copy moves the arms by degrees: measured 2.6% of the pixels change by more than 8 levels
+    # (another hash) and 3.2% (another id).
+    assert changed(world.render(pose, cond)[0], world.render(nudged, cond)[0], 8) > 0.01
     ids = np.array([7])
-    same = world.render(pose, cond, ids=ids)[0]
-    np.testing.assert_array_equal(same, world.render(nudged, cond, ids=ids)[0])
-    assert np.any(same != world.render(pose, cond, ids=np.array([8]))[0])
-    np.testing.assert_array_equal(world.examiner_masks(pose, cond, ids=ids), world.examiner_masks(nudged, cond, ids=ids))
+    same, again = world.render(pose, cond, ids=ids)[0], world.render(nudged, cond, ids=ids)[0]
+    assert changed(same, world.render(pose, cond, ids=np.array([8]))[0], 8) > 0.01
+    # The same copy: the nudge still moves the examiner's solved joints by about one float32 step,
+    # the geometry by ~1e-7 m, an antialiased edge pixel's coverage by ~1e-5 of a pixel, so a
+    # pixel may round one level the other way (seen on one Xeon; bit-equal on one EPYC), no more.
+    assert changed(same, again, 1) == 0 and changed(same, again, 0) < 1e-3
+    masks = world.examiner_masks(pose, cond, ids=ids), world.examiner_masks(nudged, cond, ids=ids)
+    assert np.mean(masks[0] != masks[1]) < 1e-3
     with pytest.raises(InputError, match="pose ids"):
         world.render(pose, cond, ids=np.array([1, 2]))
 
