@@ -1,0 +1,93 @@
+"""Do two runs of `oneshot demo` or `oneshot benchmark` agree? (e.g. the same code on two CPUs)
+
+    python -m scripts.compare_runs A/metrics.json B/benchmark.json [--out runs/compare.json]
+
+Both must be runs of one spec. It says whether they chose the same default, MLP settings and
+nuisance ranks, and for every method x head x level of the held-out table at the largest pair
+count, |Δ NMAE8| in points and as a share of A's 95% cluster interval's half-width. It prints a
+line per kind of test pose and every cell beyond its half-width, and writes JSON. Cells whose
+interval has no width (the mean guess) are compared in points only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from oneshot.errors import InputError
+
+
+def _load(path: str) -> dict:
+    try:
+        with open(path) as f:
+            r = json.load(f)
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: cannot read a run's JSON ({e})") from None
+    for key in ("benchmark", "default", "test"):
+        if key not in r:
+            raise InputError(f"{path}: field {key!r} missing; expected the metrics.json of `oneshot demo` "
+                             "or the benchmark.json of `oneshot benchmark`")
+    return r
+
+
+def compare(a: dict, b: dict) -> dict:
+    """The agreement of run b with run a (see the module docstring)."""
+    if a["benchmark"] != b["benchmark"]:
+        raise InputError("the two runs are of different specs (field 'benchmark' differs)")
+    choices = {"default": a["default"]["selection"]["chosen"] == b["default"]["selection"]["chosen"],
+               "margins_pt": [100 * a["default"]["selection"]["margin"]["mean"],
+                              100 * b["default"]["selection"]["margin"]["mean"]],
+               "mlp": {h: a["mlp"][h]["settings"] == b["mlp"][h]["settings"] for h in a["mlp"]},
+               "nuisance_ranks": {h: [a["nuisance"][h]["rank"], b["nuisance"][h]["rank"]] for h in a["nuisance"]}}
+    kinds = {}
+    for kind, ta in a["test"].items():
+        diff, ratio, beyond = [], [], []
+        for h, hv in ta["heads"].items():
+            for method, r in hv["novel"].items():
+                for level, cell in r["nmae8"].items():
+                    other = b["test"][kind]["heads"][h]["novel"][method]["nmae8"][level]
+                    d = other["mean"][-1] - cell["mean"][-1]
+                    half = (cell["hi"][-1] - cell["lo"][-1]) / 2
+                    diff.append(abs(d))
+                    if half > 0:
+                        ratio.append(abs(d) / half)
+                        if ratio[-1] > 1:
+                            beyond.append({"head": h, "method": method, "level": level, "delta_pt": 100 * d,
+                                           "half_widths": ratio[-1]})
+        kinds[kind] = {"cells": len(diff), "median_abs_pt": 100 * float(np.median(diff)),
+                       "max_abs_pt": 100 * float(np.max(diff)), "median_half_widths": float(np.median(ratio)),
+                       "max_half_widths": float(np.max(ratio)), "beyond_half_width": beyond}
+    return {"choices": choices, "kinds": kinds,
+            "devices": [a.get("run", {}).get("device"), b.get("run", {}).get("device")]}
+
+
+def main(argv=None) -> None:
+    from oneshot import io
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("a")
+    ap.add_argument("b")
+    ap.add_argument("--out", default="runs/compare.json")
+    args = ap.parse_args(argv)
+    try:
+        out = compare(_load(args.a), _load(args.b))
+    except InputError as e:
+        raise SystemExit(f"error: {e}") from None
+    c = out["choices"]
+    print(f"same default: {c['default']} (margins {c['margins_pt'][0]:+.3f}, {c['margins_pt'][1]:+.3f} pt); "
+          f"same MLP settings: {c['mlp']}; nuisance ranks: {c['nuisance_ranks']}")
+    for kind, k in out["kinds"].items():
+        print(f"{kind}: {k['cells']} cells, |d| median {k['median_abs_pt']:.3f} pt, max {k['max_abs_pt']:.2f} pt; "
+              f"half-widths median {k['median_half_widths']:.3f}, max {k['max_half_widths']:.2f}; "
+              f"{len(k['beyond_half_width'])} beyond")
+        for cell in k["beyond_half_width"]:
+            print(f"  {cell['head']} {cell['method']} {cell['level']}: {cell['delta_pt']:+.2f} pt "
+                  f"({cell['half_widths']:.2f} half-widths)")
+    io.write_json(args.out, out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,43 @@
+"""``scripts.compare_runs``: two runs' agreement, cell by cell, against a hand-made pair of runs."""
+
+import copy
+
+import pytest
+
+from oneshot.errors import InputError
+from scripts.compare_runs import compare
+
+
+def _run():
+    def cell(m, half):
+        return {"mean": [0.2, m], "lo": [0.1, m - half], "hi": [0.3, m + half]}
+
+    novel = {"default": {"nmae8": {"same": cell(0.08, 0.01), "strong": cell(0.10, 0.02)}},
+             "mean": {"nmae8": {"same": cell(0.17, 0.0), "strong": cell(0.17, 0.0)}}}
+    return {"benchmark": {"name": "demo", "seed": 0},
+            "default": {"selection": {"chosen": "pool4/a", "margin": {"mean": 0.003}}},
+            "mlp": {"cls": {"settings": {"hidden": 64}}}, "nuisance": {"cls": {"rank": 4}},
+            "test": {"shown": {"heads": {"cls": {"novel": novel}}}}}
+
+
+def test_a_run_agrees_with_itself_and_a_moved_cell_is_named():
+    a = _run()
+    same = compare(a, copy.deepcopy(a))
+    k = same["kinds"]["shown"]
+    assert same["choices"]["default"] and k["cells"] == 4 and k["max_abs_pt"] == 0 and not k["beyond_half_width"]
+    b = copy.deepcopy(a)
+    b["test"]["shown"]["heads"]["cls"]["novel"]["default"]["nmae8"]["strong"]["mean"][-1] = 0.13  # +3 pt, 1.5 half-widths
+    b["test"]["shown"]["heads"]["cls"]["novel"]["mean"]["nmae8"]["same"]["mean"][-1] = 0.18  # no width: points only
+    b["default"]["selection"]["chosen"] = "cls/b"
+    out = compare(a, b)
+    (moved,) = out["kinds"]["shown"]["beyond_half_width"]
+    assert (moved["method"], moved["level"]) == ("default", "strong")
+    assert moved["delta_pt"] == pytest.approx(3.0) and moved["half_widths"] == pytest.approx(1.5)
+    assert out["kinds"]["shown"]["max_abs_pt"] == pytest.approx(3.0) and not out["choices"]["default"]
+
+
+def test_runs_of_other_specs_are_refused():
+    b = _run()
+    b["benchmark"]["seed"] = 1
+    with pytest.raises(InputError, match="different specs"):
+        compare(_run(), b)
