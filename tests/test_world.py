@@ -185,16 +185,22 @@ def _eye_pixel(cond, point, world):
     return C.CAMERA_CX + C.CAMERA_FX * p[0] / -p[2], C.CAMERA_CY - C.CAMERA_FY * p[1] / -p[2]
 
 
+def _crowds(n: int, seed: int, perturb_seed: int, pose):
+    """n training and n test conditions made crowds, the same without their bystander, and the pose
+    for each."""
+    rng = np.random.default_rng(perturb_seed)
+    bases = K.sample_conditions("train", n, seed=seed) + K.sample_conditions("test", n, seed=seed)
+    crowd = [K.perturb(c, "crowd", rng) for c in bases]
+    alone = [dataclasses.replace(c, bystander=False) for c in crowd]
+    return crowd, alone, np.tile(pose, (len(crowd), 1))
+
+
 def test_a_crowd_shows_a_bystander_beside_the_examiner_who_hides_none_of_it(world):
     """Each crowd variant against the same condition without its bystander: every pixel of the
     examiner is the same (the bystander stands behind it), a real share of the picture away from
     them changes, around the pixel where the pinhole camera puts the bystander's hips and on its
     side of the examiner; and the room with nobody stays empty of both people."""
-    rng = np.random.default_rng(8)
-    bases = K.sample_conditions("train", 3, seed=7) + K.sample_conditions("test", 3, seed=7)
-    crowd = [K.perturb(c, "crowd", rng) for c in bases]
-    alone = [dataclasses.replace(c, bystander=False) for c in crowd]
-    pose = np.tile(POSES[1], (len(crowd), 1))
+    crowd, alone, pose = _crowds(3, 7, 8, POSES[1])
     seen, unseen = world.render(pose, crowd), world.render(pose, alone)
     empty = world.empty(alone)
     np.testing.assert_array_equal(world.empty(crowd), empty)
@@ -217,11 +223,7 @@ def test_the_true_silhouette_is_the_examiner_s_pixels_and_none_of_the_bystander_
     """``World.examiner_masks`` (MuJoCo's segmentation) against the pictures: alone in the room, it
     covers the pixels that differ from the empty room (all but antialiased edge pixels); in a
     crowd it is the same silhouette, and no pixel the bystander changed is in it."""
-    rng = np.random.default_rng(3)
-    bases = K.sample_conditions("train", 2, seed=5) + K.sample_conditions("test", 2, seed=5)
-    crowd = [K.perturb(c, "crowd", rng) for c in bases]
-    alone = [dataclasses.replace(c, bystander=False) for c in crowd]
-    pose = np.tile(POSES[3], (len(crowd), 1))
+    crowd, alone, pose = _crowds(2, 5, 3, POSES[3])
     true_alone, true_crowd = world.examiner_masks(pose, alone), world.examiner_masks(pose, crowd)
     assert true_alone.shape == (len(alone), 240, 320) and true_alone.dtype == bool
     np.testing.assert_array_equal(true_crowd, true_alone)
