@@ -593,3 +593,20 @@ def test_out_of_view_fraction_counts_every_pose_under_every_condition(world):
 
     with pytest.raises(InputError, match="out of view"):
         scene.out_of_view_fraction(world, poses, [])
+
+
+def test_the_crop_quality_probe_reports_every_setting_at_every_level(monkeypatch, capsys, tmp_path):
+    """``scripts/crop_quality.py`` on one training condition and one pose per level: a row per level
+    and setting, shares in [0, 1], joining never below the largest figure's recall, the JSON written."""
+    import json
+
+    from scripts import crop_quality
+
+    crop_quality.main(["--conditions", "1", "--poses", "1", "--out", str(tmp_path / "q.json")])
+    r = json.loads((tmp_path / "q.json").read_text())
+    assert list(r["levels"]) == list(crop_quality.LEVELS) and len(r["settings"]) == 3
+    for row in r["levels"].values():
+        assert all(0 <= c[k] <= 1 for c in row.values() for k in ("missed", "recall", "precision"))
+        largest, joined = row["largest figure (join 0)"], row["parts joined (join 21, default)"]
+        assert joined["recall"] >= largest["recall"] and joined["images"] == 1
+    assert "| crowd |" in capsys.readouterr().out
