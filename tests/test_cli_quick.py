@@ -9,7 +9,7 @@ The demo: it plays, measures and writes its results (the benchmark's machinery o
 The gradients: it runs the study and what it measures holds up. The held-out NMAE8 it reports for
 raw keys is recomputed here in float64 NumPy, from the very pools, games and generator the study
 used (the demo's held-out games: ``eval.gradients`` documents that its evaluation games are exactly
-those): the memory's rule written out (dot product over d, or cosine over t on centred keys), the
+those): the memory's rule written out (dot product over d, or cosine over t on centred keys, each level a session for a memory that centres its queries: whichever default the quick selection picks on this CPU), the
 VAE decoder re-implemented from its checkpoint, NMAE8 against the true poses over iCub_SIM's joint
 ranges. The default, chosen on training conditions, must also beat answering the mean taught
 latent on the same held-out games.
@@ -134,43 +134,65 @@ def _decoder(folder):
     return g, jacobian, sum(cfg["decoder_widths"]) + cfg["latent_dim"]
 
 
+def _centres(mcfg, keys, queries):
+    """(what the key side subtracts or None, what each query subtracts (..., T, n) or None): mu_K
+    for centred keys; for a memory that centres queries, each session's (level's) centre after it
+    has observed its T queries in order, c = m^T mu_K + sum_t (1 - m) m^(T-1-t) q_t
+    (``oneshot.memory.observe``; ``oneshot.game.recall`` answers a session after observing it)."""
+    mu = keys.mean(0)
+    key_side = mu if mcfg["center_keys"] and mcfg["similarity"] == "cosine" else None
+    if mcfg["center_queries"]:
+        m, t = float(mcfg["query_momentum"]), queries.shape[-2]
+        w = (1.0 - m) * m ** np.arange(t - 1, -1, -1)
+        return key_side, (m ** t * mu + np.einsum("t,...tn->...n", w, queries))[..., None, :]
+    return key_side, (mu if mcfg["center_keys"] else None)
+
+
 def _attend(mcfg, keys, values, queries):
     """The memory's answer (..., m) in float64, and a first-order bound on how far float32
-    rounding of the logits moves it: d a / d s_i = w_i (v_i - a), |ds_i| <= delta_i."""
+    rounding of the logits moves it: d a / d s_i = w_i (v_i - a), |ds_i| <= delta_i. Queries are
+    (L, T, n): a session of T queries per level."""
     n = keys.shape[-1]
-    assert not mcfg["center_queries"] and mcfg["top_k"] is None and mcfg["prior"] is None, mcfg
+    assert mcfg["top_k"] is None and mcfg["prior"] is None, mcfg
+    key_side, query_side = _centres(mcfg, keys, queries)
     if mcfg["similarity"] == "dot":
         d = float({"cbrt": n ** (1 / 3), "sqrt": n ** 0.5}.get(mcfg["scale"], mcfg["scale"]))
-        if mcfg["center_keys"]:  # softmax ignores the key side's constant: the query alone
-            queries = queries - keys.mean(0)
+        if query_side is not None:  # softmax ignores the key side's constant: the query alone
+            queries = queries - query_side
         s = queries @ keys.T / d
         delta = LAMBDA * np.sqrt(n) * F32 * (np.abs(queries) @ np.abs(keys).T) / d
     else:
         t = float(mcfg["temperature"])
         amp_k, amp_q = np.ones(len(keys)), np.ones(queries.shape[:-1])
-        if mcfg["center_keys"]:  # centring in float32 loses the digits of the common part
-            mu = keys.mean(0)
-            amp_k = (np.linalg.norm(keys, axis=-1) + np.linalg.norm(mu)) / np.linalg.norm(keys - mu, axis=-1)
-            amp_q = (np.linalg.norm(queries, axis=-1) + np.linalg.norm(mu)) / np.linalg.norm(queries - mu, axis=-1)
-            # Keys that (nearly) equal their mean keep no digits after centring: F saw one picture for
-            # different poses (a crop on the wrong figure), and no float32 answer is pinned down.
-            assert np.all(amp_k < 1e3) and np.all(amp_q < 1e3), ("keys or queries equal their mean",
-                                                                 amp_k.max(), amp_q.max())
-            keys, queries = keys - mu, queries - mu
+        # centring in float32 loses the digits of the common part
+        if key_side is not None:
+            amp_k = (np.linalg.norm(keys, axis=-1) + np.linalg.norm(key_side)) / np.linalg.norm(keys - key_side, axis=-1)
+            keys = keys - key_side
+        if query_side is not None:
+            amp_q = ((np.linalg.norm(queries, axis=-1) + np.linalg.norm(query_side, axis=-1))
+                     / np.linalg.norm(queries - query_side, axis=-1))
+            queries = queries - query_side
+        # Keys or queries that (nearly) equal their centre keep no digits after centring: F saw one
+        # picture for different poses (a crop on the wrong figure), and no float32 answer is pinned down.
+        assert np.all(amp_k < 1e3) and np.all(amp_q < 1e3), ("keys or queries equal their centre",
+                                                             amp_k.max(), amp_q.max())
         kn = keys / np.sqrt(np.sum(keys ** 2, axis=-1, keepdims=True) + NORM_EPS)  # as the memory normalises
         qn = queries / np.sqrt(np.sum(queries ** 2, axis=-1, keepdims=True) + NORM_EPS)
         s = qn @ kn.T / t
         # the dot product of unit vectors, plus each vector's own relative error (a few roundings
-        # in centring and normalising, times the centring's loss of digits)
+        # in centring and normalising, times the centring's loss of digits; a session's centre adds
+        # the roundings of its T + 1 terms)
         delta = (LAMBDA * np.sqrt(n) * F32 * (np.abs(qn) @ np.abs(kn).T)
-                 + 4 * F32 * (amp_q[..., None] + amp_k)) / t
+                 + 4 * F32 * (amp_q[..., None] * (1 + queries.shape[-2] * bool(mcfg["center_queries"])) + amp_k)) / t
     s = s - s.max(-1, keepdims=True)
     weights = np.exp(s)
     weights /= weights.sum(-1, keepdims=True)
     answer = weights @ values
     spread = np.abs(values[None, None] - answer[..., None, :])  # (L, T, k, m)
     PEAK.append(weights.max(-1).ravel())  # how one-hot the attention is (the influence check below)
-    return answer, np.einsum("...k,...k,...km->...m", weights, delta, spread)
+    # plus the float32 weighted sum of the k values itself
+    return answer, (np.einsum("...k,...k,...km->...m", weights, delta, spread)
+                    + (len(values) + 1) * F32 * np.abs(values).max())
 
 
 def _reference(r):
