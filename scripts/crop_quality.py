@@ -26,6 +26,7 @@ def settings() -> dict:
     from oneshot.person import CropConfig
 
     return {"largest figure (join 0)": CropConfig(join=0), "parts joined (join 21, default)": CropConfig(),
+            "parts joined, people parted (split 0.25)": CropConfig(split=0.25),
             "parts joined, people parted (split 0.4)": CropConfig(split=0.4)}
 
 

@@ -604,7 +604,7 @@ def test_the_crop_quality_probe_reports_every_setting_at_every_level(monkeypatch
 
     crop_quality.main(["--conditions", "1", "--poses", "1", "--out", str(tmp_path / "q.json")])
     r = json.loads((tmp_path / "q.json").read_text())
-    assert list(r["levels"]) == list(crop_quality.LEVELS) and len(r["settings"]) == 3
+    assert list(r["levels"]) == list(crop_quality.LEVELS) and len(r["settings"]) == 4
     for row in r["levels"].values():
         assert all(0 <= c[k] <= 1 for c in row.values() for k in ("missed", "recall", "precision"))
         largest, joined = row["largest figure (join 0)"], row["parts joined (join 21, default)"]
