@@ -7,6 +7,9 @@ import dataclasses
 import inspect
 
 from eval.play import PlaySpec, run_live
+from robots.icub.yarp import DEFAULT_RATE_HZ as YARP_RATE_HZ
+from robots.icub.yarp import DEFAULT_SPEED_DEG_S as YARP_SPEED_DEG_S
+from robots.icub.yarp import PREFIX as YARP_PREFIX
 from scripts import settings
 from train.dataset import DatasetConfig
 
@@ -22,6 +25,9 @@ class PlayConfig:
       sim: scripted session in simulation (headless); give it or --camera.
       camera: webcam index, video file or folder of images (a real set-up); none: --sim.
       robot: yarp://HOST:PORT (iCubSim or an iCub) or 'sim' (MuJoCo).
+      robot_prefix: the YARP robot's port prefix: /icubSim (the simulator), /icub (a real iCub).
+      max_speed: the fastest a commanded joint moves over YARP [deg/s].
+      rate: motion commands a second per arm over YARP, at most.
       audio: whistles from 'mic', 'mic:DEVICE' or a WAV file (real set-up).
       pairs: pairs taught in the simulated session.
       use_poses: new poses shown in USE (simulated session).
@@ -34,6 +40,9 @@ class PlayConfig:
     sim: bool = False
     camera: str | None = dataclasses.field(default=None, metadata={"metavar": "SOURCE"})
     robot: str = dataclasses.field(default="sim", metadata={"metavar": "yarp://HOST:PORT|sim"})
+    robot_prefix: str = dataclasses.field(default=YARP_PREFIX, metadata={"metavar": "/icubSim|/icub"})
+    max_speed: float = YARP_SPEED_DEG_S
+    rate: float = YARP_RATE_HZ
     audio: str = dataclasses.field(default="mic", metadata={"metavar": "mic|mic:DEVICE|FILE.wav"})
     seconds: float | None = dataclasses.field(default=None, metadata={"help": (
         f"end the session after this long [s] (none: {PlaySpec.seconds:g} simulated, {LIVE_SECONDS:g} live)")})
@@ -84,6 +93,14 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--seconds {cfg.seconds}: expected > 0")
     if not cfg.sim and cfg.robot != "sim" and not cfg.robot.startswith("yarp://"):
         raise InputError(f"--robot {cfg.robot!r}: expected yarp://HOST:PORT or 'sim'")
+    parts = cfg.robot_prefix.split("/")
+    if not cfg.robot_prefix.startswith("/") or len(parts) < 2 or not all(p and p.isprintable() and " " not in p
+                                                                        for p in parts[1:]):
+        raise InputError(f"--robot-prefix {cfg.robot_prefix!r}: expected a YARP port prefix such as /icubSim "
+                         "(the simulator) or /icub (a real iCub)")
+    if not (0 < cfg.max_speed <= 200) or not (0 < cfg.rate <= 100):
+        raise InputError(f"--max-speed {cfg.max_speed:g}, --rate {cfg.rate:g}: expected 0 < speed <= 200 deg/s "
+                         "and 0 < rate <= 100 commands/s")
     out = check_output_dir(args.out, "--out", OUTPUT_FILES)
     spec = None
     if cfg.sim:  # the memory is sized to the pairs asked for (PlaySpec refuses less)
@@ -104,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             from robots.icub.yarp import ICubSim
 
-            robot = ICubSim(cfg.robot)
+            robot = ICubSim(cfg.robot, prefix=cfg.robot_prefix, rate_hz=cfg.rate, max_speed_deg_s=cfg.max_speed)
         summary = run_live(cfg.camera, robot, generator, out, audio=cfg.audio, extractor=extractor,
                            seconds=cfg.seconds or LIVE_SECONDS, seed=cfg.seed)
     if (out / "summary.json").is_file():  # the session's summary: its settings beside the provenance

@@ -263,6 +263,49 @@ def test_play_sizes_the_memory_to_the_pairs_asked_for(tmp_path, monkeypatch):
     assert seen["spec"].pairs == 100 and seen["spec"].capacity >= 100
 
 
+def test_play_reaches_a_real_icub_by_its_prefix_and_limits(tmp_path, monkeypatch):
+    """``--robot-prefix /icub --max-speed --rate`` reach the YARP client; a bad prefix or limit is a
+    one-line error before the dataset, the generator or the robot is touched; the real client then
+    talks to ``/icub/<arm>/rpc:i`` ports (a fake server with that prefix)."""
+    from eval import game, play
+    from robots.icub import yarp
+    from scripts.cli import main
+    from tests.fake_yarp import FakeYarp
+
+    touched = []
+    monkeypatch.setattr(game, "ensure_dataset", lambda **k: touched.append("dataset") or ("dataset.npz", False))
+    monkeypatch.setattr(game, "ensure_generator", lambda d, **k: (None, False))
+    base = ["play", "--camera", "0", "--robot", "yarp://127.0.0.1:1", "--out", str(tmp_path / "p")]
+    for bad in (["--robot-prefix", "icub"], ["--robot-prefix", "/ic ub"], ["--robot-prefix", "/"],
+                ["--max-speed", "0"], ["--rate", "1000"]):
+        assert main(base + bad) == 2, bad
+    assert not touched
+    made = {}
+
+    class Client(yarp.ICubSim):  # the real client, its arguments recorded
+        def __init__(self, address, **kw):
+            made.update(kw, address=address)
+            super().__init__(address, **kw)
+
+    def fake_live(camera, robot, *a, **k):
+        made["encoders"] = robot.read_pose()
+        robot.close()
+        return {"pairs": 0, "answers": 0, "errors": [], "refused": 0}
+
+    server = FakeYarp(prefix="/icub")
+    try:
+        monkeypatch.setattr(yarp, "ICubSim", Client)
+        monkeypatch.setattr(play, "run_live", fake_live)
+        monkeypatch.setattr("scripts.cmd_play.run_live", fake_live)
+        rc = main(["play", "--camera", "0", "--robot", f"yarp://127.0.0.1:{server.port}", "--robot-prefix", "/icub",
+                   "--max-speed", "20", "--rate", "10", "--out", str(tmp_path / "q")])
+    finally:
+        server.stop()
+    assert rc == 0 and made["prefix"] == "/icub" and made["max_speed_deg_s"] == 20 and made["rate_hz"] == 10
+    assert made["encoders"].shape == (10,)
+    assert any(n.startswith("/icub/right_arm/rpc:i") for n, _ in server.log)
+
+
 def _scripted_session(steps, out, value, capacity=2, whistles=3):
     """A session of the control agent and a script that shows features then whistles ``whistles``
     times, saved by ``run_system``: (summary, log lines)."""
