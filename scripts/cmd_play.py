@@ -28,6 +28,8 @@ class PlayConfig:
       robot_prefix: the YARP robot's port prefix: /icubSim (the simulator), /icub (a real iCub).
       max_speed: the fastest a commanded joint moves over YARP [deg/s].
       rate: motion commands a second per arm over YARP, at most.
+      dry_run: connect to the YARP robot, print the first motion command of each arm (toward the
+        rest pose, where every session starts) and exit without sending any.
       audio: whistles from 'mic', 'mic:DEVICE' or a WAV file (real set-up).
       pairs: pairs taught in the simulated session.
       use_poses: new poses shown in USE (simulated session).
@@ -43,6 +45,7 @@ class PlayConfig:
     robot_prefix: str = dataclasses.field(default=YARP_PREFIX, metadata={"metavar": "/icubSim|/icub"})
     max_speed: float = YARP_SPEED_DEG_S
     rate: float = YARP_RATE_HZ
+    dry_run: bool = False
     audio: str = dataclasses.field(default="mic", metadata={"metavar": "mic|mic:DEVICE|FILE.wav"})
     seconds: float | None = dataclasses.field(default=None, metadata={"help": (
         f"end the session after this long [s] (none: {PlaySpec.seconds:g} simulated, {LIVE_SECONDS:g} live)")})
@@ -73,6 +76,29 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _dry_run(cfg: PlayConfig) -> int:
+    """Connect, read the encoders, print the first command each arm would get (toward the rest
+    pose, at the speed and rate limits), send none."""
+    import numpy as np
+
+    from robots.icub import constants as C
+    from robots.icub.sim import rest_pose
+    from robots.icub.yarp import ICubSim
+
+    with ICubSim(cfg.robot, prefix=cfg.robot_prefix, rate_hz=cfg.rate, max_speed_deg_s=cfg.max_speed,
+                 dry_run=True) as robot:
+        start = robot.read_pose()
+        robot.send_pose(rest_pose())
+        print(f"play --dry-run: {cfg.robot} {cfg.robot_prefix}: pose now {[round(float(x), 2) for x in start]} deg")
+        for k, (side, arm) in enumerate(robot.arms.items()):
+            if np.any(C.coupled_margins(start[5 * k:5 * k + 5]) < -1e-6):
+                print(f"play --dry-run: the {side} arm starts outside iKin's coupled shoulder limits; its first "
+                      "command moves it onto them at once")
+            print(f"play --dry-run: would send to {arm.rpc.name}: {arm.withheld[0] if arm.withheld else '(nothing)'}")
+    print("play --dry-run: nothing was sent")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     import os
 
@@ -101,6 +127,11 @@ def run(args: argparse.Namespace) -> int:
     if not (0 < cfg.max_speed <= 200) or not (0 < cfg.rate <= 100):
         raise InputError(f"--max-speed {cfg.max_speed:g}, --rate {cfg.rate:g}: expected 0 < speed <= 200 deg/s "
                          "and 0 < rate <= 100 commands/s")
+    if cfg.dry_run and (cfg.sim or not cfg.robot.startswith("yarp://")):
+        raise InputError("--dry-run: give --camera SOURCE and --robot yarp://HOST:PORT (it prints a YARP robot's "
+                         "first commands)")
+    if cfg.dry_run:
+        return _dry_run(cfg)
     out = check_output_dir(args.out, "--out", OUTPUT_FILES)
     spec = None
     if cfg.sim:  # the memory is sized to the pairs asked for (PlaySpec refuses less)

@@ -306,6 +306,40 @@ def test_play_reaches_a_real_icub_by_its_prefix_and_limits(tmp_path, monkeypatch
     assert any(n.startswith("/icub/right_arm/rpc:i") for n, _ in server.log)
 
 
+def test_play_dry_run_prints_the_first_commands_and_sends_none(tmp_path, capsys):
+    """``--dry-run`` reads the robot and prints each arm's first command toward the rest pose, at the
+    speed limit, and the server receives no motion command; without a YARP robot it is refused."""
+    from scripts.cli import main
+    from tests.fake_yarp import FakeYarp
+
+    assert main(["play", "--sim", "--dry-run", "--out", str(tmp_path / "d")]) == 2
+    server = FakeYarp()
+    try:
+        rc = main(["play", "--camera", "0", "--robot", f"yarp://127.0.0.1:{server.port}", "--dry-run",
+                   "--max-speed", "10", "--out", str(tmp_path / "d")])
+        cmds = {n: [c for c in server.commands(n)] for n in ("/icubSim/right_arm/rpc:i", "/icubSim/left_arm/rpc:i")}
+    finally:
+        server.stop()
+    out = capsys.readouterr().out
+    assert rc == 0 and "nothing was sent" in out and not (tmp_path / "d").exists()
+    from robots.icub import constants as C
+    from robots.icub.yarp import STEP_HORIZON_S, project_to_limits
+
+    start = np.array(next(x for x in out.splitlines() if "pose now" in x).split("pose now [")[1].split("]")[0]
+                     .split(","), float)
+    for k, (name, seen) in enumerate(cmds.items()):
+        assert seen and all(not c.startswith("set") for c in seen), seen  # encoders read, nothing moved
+        line = next(x for x in out.splitlines() if f"would send to {name}: set poss (" in x)
+        first = np.array(line.split("set poss (")[1].rstrip(")").split(), float)
+        assert first.shape == (16,)
+        # The first step: at most 10 deg/s x the step horizon from where the arm is, projected onto
+        # the legal poses (the fake arm starts outside iKin's coupled limits, and the projection
+        # onto those linear limits moves no two points further apart than they were).
+        now = start[5 * k:5 * k + 5]
+        assert np.linalg.norm(first[:5] - project_to_limits(now)) <= 10 * STEP_HORIZON_S * np.sqrt(5) + 0.01
+        assert ("outside iKin's coupled" in out) == bool(np.any(C.coupled_margins(now) < -1e-6))
+
+
 def _scripted_session(steps, out, value, capacity=2, whistles=3):
     """A session of the control agent and a script that shows features then whistles ``whistles``
     times, saved by ``run_system``: (summary, log lines)."""

@@ -525,6 +525,9 @@ class ArmPart:
       setpoint: (dof,) the last position commanded (the encoders, before any command) [deg].
       goal: (dof,) the target being approached [deg].
       sent: the latest motion commands sent (up to ``HISTORY``), as (clock time, (dof,) values).
+      dry_run: when True, motion commands are composed and checked as ever but kept in ``withheld``
+        instead of sent (queries such as ``get encs`` still go out): nothing moves.
+      withheld: the motion commands a dry run kept back, in order.
     """
 
     HISTORY = 10_000
@@ -549,6 +552,8 @@ class ArmPart:
         self.sent: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=self.HISTORY)
         self._last_t: float | None = None
         self._joint: int | None = None  # the joint of a set_pos goal: its steps go as ``set pos``
+        self.dry_run = False
+        self.withheld: list[str] = []
 
     # -- limits ------------------------------------------------------------------------------------
 
@@ -605,7 +610,10 @@ class ArmPart:
         else:
             command = "set poss (" + " ".join(wire_number(x) for x in point) + ")"
         self._last_t = now
-        self.rpc.check(command)
+        if self.dry_run:
+            self.withheld.append(command)
+        else:
+            self.rpc.check(command)
         self.setpoint = point
         self.sent.append((now, point.copy()))
         return point.copy()
@@ -716,6 +724,8 @@ class ICubSim:
       max_speed_deg_s: the fastest a commanded joint position moves [deg/s].
       retries: reconnect attempts of a call after a failed reply.
       clock, sleep: time source and interruptible sleep of the rate and speed limits (for tests).
+      dry_run: compose and check every motion command but send none (``ArmPart.withheld``); the
+        encoders are still read.
 
     Attributes:
       target: (10,) the (legal) pose last commanded [deg].
@@ -729,7 +739,7 @@ class ICubSim:
                  timeout: float = DEFAULT_TIMEOUT, client_name: str = CLIENT_NAME, *,
                  rate_hz: float = DEFAULT_RATE_HZ, max_speed_deg_s: float = DEFAULT_SPEED_DEG_S,
                  retries: int = DEFAULT_RETRIES, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], bool] | None = None):
+                 sleep: Callable[[float], bool] | None = None, dry_run: bool = False):
         host, port = parse_address(address)
         self.address = f"yarp://{host}:{port}"
         _positive(rate_hz, "ICubSim rate_hz")
@@ -739,6 +749,7 @@ class ICubSim:
             for side in C.SIDES:
                 rpc = RpcPort(f"{prefix}/{side}_arm/rpc:i", host, port, timeout, client_name, retries=retries)
                 self.arms[side] = ArmPart(rpc, rate_hz=rate_hz, max_speed_deg_s=max_speed_deg_s, clock=clock, sleep=sleep)
+                self.arms[side].dry_run = bool(dry_run)
             self._hold = {side: arm.sync() for side, arm in self.arms.items()}
         except BaseException:
             self.close()
