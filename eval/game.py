@@ -162,6 +162,7 @@ def build_pools(spec: PoolSpec, world, extractor, generator: VAEGenerator,
     latents = prior_latents(spec.n_poses, generator.latent_dim, spec.seed)
     poses = np.asarray(jax.jit(generator.g)(jnp.asarray(latents)), np.float32)
     conds = pool_conditions(spec)
+    ids = pose_ids(f"{spec.split}/{spec.seed}", len(poses))
     kept = np.zeros((spec.n_conditions, len(spec.levels), keep_images, world.config.height,
                      world.config.width, 3), np.uint8)
     seconds = {"render_s": 0.0, "features_s": 0.0}
@@ -173,7 +174,7 @@ def build_pools(spec: PoolSpec, world, extractor, generator: VAEGenerator,
             for li in range(len(spec.levels)):
                 where = f"{spec.split} condition {b}, level {spec.levels[li]}"
                 out = _render_and_extract(world, extractor, poses, conds[b][li], li, heads, where,
-                                          kept[b, li], seconds, bar, pose_ids(f"{spec.split}/{spec.seed}", len(poses)))
+                                          kept[b, li], seconds, bar, ids)
                 for name in heads:
                     feats[name][b][li] = out[name]
     pools = {name: FeaturePool(np.stack([np.stack(row) for row in f]), latents, poses, spec.levels)

@@ -151,7 +151,7 @@ def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = 
         raise InputError(f"{where}: nobody in view (the largest figure that differs from the empty room "
                          f"covers {biggest:.2f}% of the image; expected >= {100 * config.min_fraction:g}%)")
     big = 1 + int(np.argmax(areas))
-    parts = join_parts(closed, labels, big, config.join, need / 10) if config.join else np.array([big])
+    parts = join_parts(closed, labels, stats, big, config.join, need / 10) if config.join else np.array([big])
     figures = int(np.sum(areas >= need)) - int(np.sum(areas[parts[1:] - 1] >= need))
     mask = np.isin(labels, parts)
     if config.split > 0:
@@ -160,7 +160,8 @@ def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = 
     return mask, figures
 
 
-def join_parts(closed: np.ndarray, labels: np.ndarray, big: int, reach: int, least: float) -> np.ndarray:
+def join_parts(closed: np.ndarray, labels: np.ndarray, stats: np.ndarray, big: int, reach: int,
+               least: float) -> np.ndarray:
     """The labels of the examiner's figure ``big`` and of its parts that the difference with the
     room cut away.
 
@@ -179,6 +180,7 @@ def join_parts(closed: np.ndarray, labels: np.ndarray, big: int, reach: int, lea
     Args:
       closed: (H, W) uint8 0/1, the changed pixels after the closing.
       labels: (H, W) int32, its connected figures (0: the room).
+      stats: (n, 5) OpenCV's statistics of the figures (``connectedComponentsWithStats``).
       big: the examiner's label (the largest figure).
       reach: [px] how far a limb may lie from the body.
       least: [px] the smallest piece that may join (smaller ones are noise).
@@ -186,19 +188,16 @@ def join_parts(closed: np.ndarray, labels: np.ndarray, big: int, reach: int, lea
     Returns:
       (k,) int labels, ``big`` first.
     """
-    n = int(labels.max()) + 1
-    area = np.bincount(labels.ravel(), minlength=n)
+    n = len(stats)
+    area = stats[:, cv2.CC_STAT_AREA]
+    left, right = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_LEFT] + stats[:, cv2.CC_STAT_WIDTH] - 1
     dist = cv2.distanceTransform(closed, cv2.DIST_L2, 5)
     depth = np.zeros(n, np.float32)
     np.maximum.at(depth, labels.ravel(), dist.ravel())
     torso = depth[big]
     cols = np.flatnonzero((dist * (labels == big) >= 0.5 * torso).any(axis=0))
-    spans = np.full((n, 2), [labels.shape[1], -1])
-    ys, xs = np.nonzero(labels)
-    np.minimum.at(spans[:, 0], labels[ys, xs], xs)
-    np.maximum.at(spans[:, 1], labels[ys, xs], xs)
     pieces = [k for k in range(1, n) if k != big and area[k] >= least]
-    joined = {big} | {k for k in pieces if spans[k, 0] <= cols.max() and spans[k, 1] >= cols.min()}
+    joined = {big} | {k for k in pieces if left[k] <= cols.max() and right[k] >= cols.min()}
     thin = [k for k in pieces if depth[k] < 0.5 * torso]
     while True:
         away = cv2.distanceTransform((~np.isin(labels, list(joined))).astype(np.uint8), cv2.DIST_L2, 5)

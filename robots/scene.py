@@ -586,10 +586,7 @@ class World:
           (B, height, width, 3) uint8 images in BGR order from ``config.camera``. The robot's own
           arms are at its rest pose in these images (it holds still while looking).
         """
-        poses, conds, examiner = self._copies(robot_poses_deg, conditions, takes, ids)
-        rest = np.broadcast_to(C.REST_DEG, (len(poses), 2, C.N_ARM))
-        cfg = self.config
-        return self._draw(cfg.width, cfg.height, cfg.camera, conds, rest, examiner)
+        return self._eye(robot_poses_deg, conditions, takes, ids, masks=False)
 
     def hand_pixels(self, robot_poses_deg, conditions: Condition | Sequence[Condition],
                     takes=None, ids=None) -> np.ndarray:
@@ -668,10 +665,15 @@ class World:
         (B, height, width) bool, the pixels where the eye camera sees one of the examiner's geoms
         (MuJoCo's segmentation rendering; the bystander and the room are False). A reference to
         judge the robot's own figure finding by (``oneshot.person``), not for its perception."""
+        return self._eye(robot_poses_deg, conditions, takes, ids, masks=True)
+
+    def _eye(self, robot_poses_deg, conditions, takes, ids, masks: bool) -> np.ndarray:
+        """The eye camera's pictures (or the examiner's pixels) of the examiner copying each pose,
+        the robot at rest: the one body of ``render`` and ``examiner_masks``."""
         poses, conds, examiner = self._copies(robot_poses_deg, conditions, takes, ids)
         rest = np.broadcast_to(C.REST_DEG, (len(poses), 2, C.N_ARM))
         cfg = self.config
-        return self._draw(cfg.width, cfg.height, cfg.camera, conds, rest, examiner, masks=True)
+        return self._draw(cfg.width, cfg.height, cfg.camera, conds, rest, examiner, masks=masks)
 
     def empty(self, conditions: Sequence[Condition]) -> np.ndarray:
         """(B, height, width, 3) BGR eye images of the scene with nobody in it, one per condition:

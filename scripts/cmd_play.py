@@ -90,8 +90,9 @@ def _dry_run(cfg: PlayConfig) -> int:
         start = robot.read_pose()
         robot.send_pose(rest_pose())
         print(f"play --dry-run: {cfg.robot} {cfg.robot_prefix}: pose now {[round(float(x), 2) for x in start]} deg")
+        n = C.N_POSE_PER_ARM
         for k, (side, arm) in enumerate(robot.arms.items()):
-            if np.any(C.coupled_margins(start[5 * k:5 * k + 5]) < -1e-6):
+            if np.any(C.coupled_margins(start[n * k:n * (k + 1)]) < -1e-6):
                 print(f"play --dry-run: the {side} arm starts outside iKin's coupled shoulder limits; its first "
                       "command moves it onto them at once")
             print(f"play --dry-run: would send to {arm.rpc.name}: {arm.withheld[0] if arm.withheld else '(nothing)'}")
@@ -119,9 +120,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--seconds {cfg.seconds}: expected > 0")
     if not cfg.sim and cfg.robot != "sim" and not cfg.robot.startswith("yarp://"):
         raise InputError(f"--robot {cfg.robot!r}: expected yarp://HOST:PORT or 'sim'")
-    parts = cfg.robot_prefix.split("/")
-    if not cfg.robot_prefix.startswith("/") or len(parts) < 2 or not all(p and p.isprintable() and " " not in p
-                                                                        for p in parts[1:]):
+    names = cfg.robot_prefix.split("/")[1:]  # "/icub" -> ["icub"]
+    if not cfg.robot_prefix.startswith("/") or not all(p and p.isprintable() and " " not in p for p in names):
         raise InputError(f"--robot-prefix {cfg.robot_prefix!r}: expected a YARP port prefix such as /icubSim "
                          "(the simulator) or /icub (a real iCub)")
     if not (0 < cfg.max_speed <= 200) or not (0 < cfg.rate <= 100):

@@ -534,7 +534,8 @@ class ArmPart:
 
     def __init__(self, rpc: RpcPort, dof: int = C.YARP_ARM_DOF, *, limits_deg=None,
                  rate_hz: float = DEFAULT_RATE_HZ, max_speed_deg_s: float = DEFAULT_SPEED_DEG_S,
-                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], bool] | None = None):
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], bool] | None = None,
+                 dry_run: bool = False):
         self.rpc, self.dof = rpc, int(dof)
         if limits_deg is None:
             if self.dof != len(ARM_LIMITS_DEG):
@@ -552,7 +553,7 @@ class ArmPart:
         self.sent: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=self.HISTORY)
         self._last_t: float | None = None
         self._joint: int | None = None  # the joint of a set_pos goal: its steps go as ``set pos``
-        self.dry_run = False
+        self.dry_run = bool(dry_run)
         self.withheld: list[str] = []
 
     # -- limits ------------------------------------------------------------------------------------
@@ -748,8 +749,8 @@ class ICubSim:
         try:
             for side in C.SIDES:
                 rpc = RpcPort(f"{prefix}/{side}_arm/rpc:i", host, port, timeout, client_name, retries=retries)
-                self.arms[side] = ArmPart(rpc, rate_hz=rate_hz, max_speed_deg_s=max_speed_deg_s, clock=clock, sleep=sleep)
-                self.arms[side].dry_run = bool(dry_run)
+                self.arms[side] = ArmPart(rpc, rate_hz=rate_hz, max_speed_deg_s=max_speed_deg_s, clock=clock, sleep=sleep,
+                                          dry_run=dry_run)
             self._hold = {side: arm.sync() for side, arm in self.arms.items()}
         except BaseException:
             self.close()
