@@ -261,9 +261,11 @@ def test_one_pair_gradients_are_finite_and_exact():
     gq, gk, gv, gs = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(key * 40.0, mem.keys, mem.values, mem.log_scale)
     for g in (gq, gk, gv, gs):
         assert np.all(np.isfinite(g))
-    np.testing.assert_allclose(gq, 0.0, atol=1e-6)
-    np.testing.assert_allclose(gk, 0.0, atol=1e-6)
-    np.testing.assert_allclose(gs, 0.0, atol=1e-6)
+    # One valid slot: its weight is exp(0) / exp(0) = 1 exactly and the empty slots' exp(-inf) = 0
+    # exactly, so the answer is the value and softmax's backward w (g - sum w g) is 0 exactly, in any
+    # IEEE arithmetic and summation order.
+    for g in (gq, gk, gs):
+        np.testing.assert_array_equal(g, 0.0)
     np.testing.assert_allclose(gv[0], [1.0, 2.0])
     np.testing.assert_array_equal(gv[1:], 0.0)
 
@@ -430,7 +432,10 @@ def test_mismatched_dimensions_are_clear_errors():
 def test_scale_rules_set_the_initial_log_scale():
     for options, d in [(dict(), 384 ** (1 / 3)), (dict(scale="sqrt"), 384**0.5), (dict(scale=3.5), 3.5),
                        (dict(similarity="cosine", temperature=0.05), 0.05)]:
-        np.testing.assert_allclose(np.exp(M.init(2, 384, 2, **options).log_scale), d, rtol=1e-6)
+        # log d is made in float64 and stored in float32: exp of it (in float64) is off by at most
+        # that one rounding, eps32 / 2 x |log d|, relative (twice that allowed)
+        np.testing.assert_allclose(np.exp(np.float64(M.init(2, 384, 2, **options).log_scale)), d,
+                                   rtol=F32 * abs(np.log(d)))
 
 
 def test_acquire_is_in_place_with_donation_and_never_retraces():

@@ -89,6 +89,8 @@ def test_pose_metrics_jit_and_bad_shapes():
     g = jax.grad(lambda x: metrics.nmae(x, jnp.asarray(b, jnp.float32)).sum())(jnp.asarray(a, jnp.float32))
     sign = np.sign(a - b) / (HI - LO) / 8
     sign[:, [4, 9]] = 0.0  # prosup does not enter NMAE8
-    np.testing.assert_allclose(np.asarray(g), sign, rtol=1e-6, atol=0)
+    # each element: the cotangent 1/8 (exact) times sign (exact) over the joint's range: at most
+    # three float32 roundings, no reduction
+    np.testing.assert_allclose(np.asarray(g), sign, rtol=4 * np.finfo(np.float32).eps, atol=0)
     with pytest.raises(InputError, match="pose"):
         metrics.nmae(jnp.zeros((3, 8)), jnp.zeros((3, 8)))

@@ -89,10 +89,15 @@ def test_control_stores_only_on_short_whistles_and_loses_none():
     np.testing.assert_allclose(np.asarray(mem.keys[:3]), np.tile(q, (3, 1)))
     np.testing.assert_allclose(np.asarray(mem.values[:3]), latents[:3])
     # The answer is the memory's: A(q, K, V) through oneshot.memory directly, and G of it.
+    # Three equal keys: equal logits, weights 1/3 each, so either path (the step's jitted USE, the
+    # memory's own) computes the mean of three positive values with a few float32 roundings (the
+    # weight or the division, two additions), within 2 eps32 of it relative; two such paths differ
+    # by at most 4 eps32, and G's x 10 adds one more rounding.
+    eps = np.finfo(np.float32).eps
     ref = np.asarray(M.use(mem, jnp.asarray(q)))
-    np.testing.assert_allclose(act.latent, ref, rtol=1e-6)
-    np.testing.assert_allclose(act.pose, np.asarray(_linear_g(jnp.asarray(ref))), rtol=1e-6)
-    np.testing.assert_allclose(ref, latents[:3].mean(0), rtol=1e-5)  # equal keys: the mean value
+    np.testing.assert_allclose(act.latent, ref, rtol=4 * eps)
+    np.testing.assert_allclose(act.pose, np.asarray(_linear_g(jnp.asarray(ref))), rtol=5 * eps)
+    np.testing.assert_allclose(ref, latents[:3].mean(0), rtol=4 * eps)  # equal keys: the mean value
 
 
 def test_empty_memory_in_use_rests_and_says_so():
