@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval.game import HEADS, _render_and_extract, pose_ids, prior_latents, world_code_digest
-from eval.views import CROP_HEADS, describe, load_by_view, split_views
+from eval.views import CROP_HEADS, MIRRORED, describe, head_plan, load_by_view, mirrored_heads, split_views
 from eval.pools import FeaturePool, Games, Section
 from oneshot import io
 from oneshot.errors import InputError
@@ -50,8 +50,11 @@ RETAKE = "retake"
 
 POOL_HEADS = {**HEADS, **CROP_HEADS}
 """The heads of a benchmark pool: of the whole eye image (``eval.game.HEADS``) and of the examiner's
-crop (``eval.views.CROP_HEADS``). Each view is cached apart, so adding a head of one view keeps the
-other's features."""
+crop (``eval.views.CROP_HEADS``), each view cached apart (a head added to one keeps the other's)."""
+
+MIRRORED_HEADS = mirrored_heads(POOL_HEADS)
+"""The mirrored twins of :data:`POOL_HEADS`, which a test pool holds where its spec asks
+(``BenchmarkSpec.mirror``): two more runs of F per teach candidate (``eval.views.head_plan``)."""
 
 ROLE_SEEDS = {"selection": 1000, "validation": 2000, "test": 3000}
 """Base-condition draws are seeded by role (and the spec's seed), so the three sets never share one."""
@@ -83,6 +86,8 @@ class BenchmarkSpec:
       extractor: the feature model F, a registered name (``dinov2-s14``, the project's backbone;
         ``dino-vits8``, the paper's ViT-S/8, once its ONNX is in the cache) or the path of an ONNX
         image model. The pools are cached per model (its SHA-256 names them).
+      mirror: also measure the default taught each pair twice, as shown and mirrored left to right
+        (the row ``default_mirrored``; its test pool holds :data:`MIRRORED_HEADS`).
     """
 
     name: str = "full"
@@ -102,6 +107,7 @@ class BenchmarkSpec:
     seed: int = 0
     dataset_quick: bool = False
     extractor: str = "dinov2-s14"
+    mirror: bool = True
 
     @classmethod
     def full(cls) -> "BenchmarkSpec":
@@ -174,6 +180,7 @@ class DemoSpec(BenchmarkSpec):
     natural_tests: int = 6
     tests_per_game: int = 6
     counts: tuple[int, ...] = (1, 2, 5, 10, 20, 30)
+    mirror: bool = False  # two more runs of F per taught candidate: 1.5 min more on 2 cores
     picture_poses: int = 3
     devices: int | None = None
 
@@ -212,6 +219,12 @@ def pool_plan(spec: BenchmarkSpec, role: str) -> list[Section]:
     return out
 
 
+def pool_heads(spec: BenchmarkSpec, role: str) -> dict:
+    """The heads of a pool of ``role``: :data:`POOL_HEADS`, and on test conditions their mirrored twins
+    where the spec asks (``mirror``)."""
+    return {**POOL_HEADS, **(MIRRORED_HEADS if spec.mirror and role == "test" else {})}
+
+
 def pool_poses(spec: BenchmarkSpec, role: str, generator, natural: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(latents (K, m), poses (K, 10) deg) of a pool of ``role``: G(v) with v from the prior for the
     teach and shown sections; for the natural section, held-out dataset poses p and their E(p)."""
@@ -248,24 +261,26 @@ def build_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natu
     feats = {h: None for h in heads}
     kept = np.zeros((len(levels), keep_images, world.config.height, world.config.width, 3), np.uint8)
     seconds = {"render_s": 0.0, "features_s": 0.0}
-    total = len(bases) * sum((s.stop - s.start) * len(s.levels) for s in plan)
+    plans = {h: head_plan(plan, s) for h, s in heads.items()}
+    wanted = [(sec, lv, hs) for i, sec in enumerate(plan) for lv in sec.levels  # what no head reads is not rendered
+              if (hs := {h: s for h, s in heads.items() if lv in plans[h][i].levels})]
+    total = len(bases) * sum(sec.stop - sec.start for sec, _, _ in wanted)
     with tqdm(total=total, desc=f"render + features ({role} conditions)", unit="image",
               disable=not progress, leave=False) as bar:
         for b, base in enumerate(bases):
             conds = level_conditions(spec, base, b)
-            for sec in plan:
-                for lv in sec.levels:
-                    li = levels.index(lv)
-                    keep = kept[li] if (b == 0 and sec.name == "shown") else kept[li, :0]
-                    out = _render_and_extract(world, extractor, poses[sec.start:sec.stop], conds[lv], li,
-                                              heads, f"{role} condition {b}, level {lv}, {sec.name} poses",
-                                              keep, seconds, bar, ids[sec.start:sec.stop])
-                    for h, x in out.items():
-                        if feats[h] is None:
-                            feats[h] = np.full((len(bases), len(levels), len(poses), x.shape[-1]), np.nan,
-                                               np.float32)
-                        feats[h][b, li, sec.start:sec.stop] = x
-    pools = {h: FeaturePool(f, latents, poses, levels, tuple(plan), role) for h, f in feats.items()}
+            for sec, lv, sec_heads in wanted:
+                li = levels.index(lv)
+                keep = kept[li] if (b == 0 and sec.name == "shown") else kept[li, :0]
+                out = _render_and_extract(world, extractor, poses[sec.start:sec.stop], conds[lv], li,
+                                          sec_heads, f"{role} condition {b}, level {lv}, {sec.name} poses",
+                                          keep, seconds, bar, ids[sec.start:sec.stop])
+                for h, x in out.items():
+                    if feats[h] is None:
+                        feats[h] = np.full((len(bases), len(levels), len(poses), x.shape[-1]), np.nan,
+                                           np.float32)
+                    feats[h][b, li, sec.start:sec.stop] = x
+    pools = {h: FeaturePool(f, latents, poses, levels, plans[h], role) for h, f in feats.items()}
     return pools, kept, seconds
 
 
@@ -291,10 +306,11 @@ def _cache_path(spec: BenchmarkSpec, role: str, extractor, generator, world, nat
 
 def load_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natural: np.ndarray,
               progress: bool = True, keep_images: int = 0, log=print,
-              heads: dict = POOL_HEADS) -> tuple[dict, np.ndarray, dict]:
-    """:func:`build_pool`, cached by content, each view's heads in a file of their own: a cached
-    pool is reused; a corrupt one is said and rebuilt, never trusted. Views missing together are
-    built from one rendering of the images. The third item gains "cached" (every view was cached)."""
+              heads: dict | None = None) -> tuple[dict, np.ndarray, dict]:
+    """:func:`build_pool` of ``heads`` (default: :func:`pool_heads`), cached by content, a file per
+    view: a cached pool is reused, a corrupt one said and rebuilt; views missing together are built
+    from one rendering. The third item gains "cached" (every view was cached)."""
+    heads = pool_heads(spec, role) if heads is None else heads
     built = _build_views_together(spec, role, world, extractor, generator, natural, progress, keep_images, heads)
     pools, kept, seconds = load_by_view(heads, lambda vheads, keep: _load_view(
         spec, role, world, extractor, generator, natural, progress, keep_images if keep else 0, log, vheads))
@@ -353,9 +369,10 @@ def _write_pool(path: Path, pools: dict, images: np.ndarray) -> None:
 
 
 def _read_pool(path: Path, spec: BenchmarkSpec, role: str, heads: dict = HEADS) -> tuple[dict, np.ndarray]:
-    plan, levels = tuple(pool_plan(spec, role)), pool_levels(spec)
+    plan, levels = pool_plan(spec, role), pool_levels(spec)
     with np.load(path, allow_pickle=False) as f:
-        pools = {h: FeaturePool(f[f"features_{h}"], f["latents"], f["poses"], levels, plan, role) for h in heads}
+        pools = {h: FeaturePool(f[f"features_{h}"], f["latents"], f["poses"], levels, head_plan(plan, s), role)
+                 for h, s in heads.items()}
         return pools, f["images"]
 
 

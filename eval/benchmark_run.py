@@ -24,6 +24,7 @@ from eval import benchmark as B
 from eval import trials
 from eval.key_space import without_directions
 from eval.metrics import OPERATIONAL_NMAE
+from eval.pools import with_mirrored
 from eval.selection import choose_nuisance, select_default, validate_mlp
 from eval.stats import level_table, summarise as summarise_result
 from oneshot import io
@@ -34,7 +35,7 @@ OUTPUT_FILES = ("benchmark.json", "per_condition.png", "learning_curves.png")
 """What :func:`run` writes into its output folder."""
 
 SCALAR_METRICS = ("nmae8", "nmae10", "elbow_mm", "wrist_mm", "operational")
-CURVE_METHODS = ("paper", "default", "nearest", "sqrt_n", "cosine", "mean", "default_nuisance")
+CURVE_METHODS = ("paper", "default", "nearest", "sqrt_n", "cosine", "mean", "default_nuisance", "default_mirrored")
 """Methods run at every pair count; the MLP runs at the largest only (its 100s of Adam steps per
 game and count are most of a run's time), the oracle needs no pairs."""
 
@@ -92,12 +93,14 @@ def head_methods(n: int, default_config, mlp: trials.MLP) -> tuple[dict, dict]:
 
 
 def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_config, mlps: dict,
-                 evaluate: Callable | None = None, nuisance: dict | None = None) -> dict:
+                 evaluate: Callable | None = None, nuisance: dict | None = None, mirrored: dict | None = None) -> dict:
     """{kind: {"clusters": (G,), "heads": {head: {"novel"/"taught": {method: {metric: (C, L, G)}}}},
     "oracle": {metric: (1, L, G)}, "mlp_clusters": (G_mlp,)}} on the same test games for every head
     and method (the MLP on the first ``mlp_games_per_condition`` of each condition's games).
     ``nuisance`` ({head: (U, Choice)} of ``eval.selection.choose_nuisance``) adds the method
-    ``default_nuisance``: the default on the head's features with U's directions removed."""
+    ``default_nuisance``: the default on the head's features with U's directions removed.
+    ``mirrored`` ({head: its mirrored twin pool}) adds ``default_mirrored``: the default taught each
+    pair twice, as shown and mirrored (``eval.pools.with_mirrored``), at every count of pairs shown."""
     evaluate = evaluate or trials.evaluate
     # made once per head: both kinds of test pose then share the pool (and its spans)
     removed = {h: without_directions(p, nuisance[h][0]) for h, p in pools.items()} if nuisance is not None else {}
@@ -120,6 +123,10 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
                                  generator, taught=True)
                 for part in ("novel", "taught"):
                     res[part].update(extra[part])
+            if mirrored and head in mirrored:
+                twice = with_mirrored(g, mirrored[head], generator.encode_mean)
+                res["novel"].update(evaluate(twice, {"default_mirrored": curve["default"]},
+                                             [2 * k for k in spec.counts], generator, taught=False)["novel"])
             heads[head] = res
         oracle = evaluate(games, {}, [spec.counts[-1]], generator, oracle=generator.oracle, taught=False)
         out[kind] = {"clusters": np.asarray(games.condition), "heads": heads, "oracle": oracle["novel"]["oracle"],
@@ -143,6 +150,10 @@ def summarise_method(r: dict, clusters: np.ndarray, levels: tuple, tested: tuple
     return out
 
 
+PAIRED = {"nuisance_minus_default": "default_nuisance", "mirrored_minus_default": "default_mirrored"}
+"""Rows reported with their paired difference from the default on the same games: {name: row}."""
+
+
 def summarise(results: dict, pools: dict, seed: int) -> dict:
     """The JSON-ready summary of :func:`held_out_results`."""
     first = next(iter(pools.values()))
@@ -158,9 +169,10 @@ def summarise(results: dict, pools: dict, seed: int) -> dict:
                      for m, v in r["novel"].items()}
             taught = {m: summarise_method(v, c, levels, (B.RETAKE,), seed) for m, v in r["taught"].items()}
             out[kind]["heads"][head] = {"novel": novel, "taught_retake": taught}
-            if "default_nuisance" in r["novel"]:
-                out[kind]["heads"][head]["nuisance_minus_default"] = paired_difference(
-                    r["novel"]["default_nuisance"]["nmae8"], r["novel"]["default"]["nmae8"], c, levels, tested, seed)
+            for name, row in PAIRED.items():
+                if row in r["novel"]:
+                    out[kind]["heads"][head][name] = paired_difference(
+                        r["novel"][row]["nmae8"], r["novel"]["default"]["nmae8"], c, levels, tested, seed)
     return out
 
 
@@ -194,9 +206,8 @@ def print_table(summary: dict, spec: B.BenchmarkSpec, head: str, log) -> None:
             log(f"{name + mark:28s} " + " ".join(f"{_cell(r['nmae8'], lv):>22s}" for lv in levels)
                 + f" {100 * op:10.1f}%")
         for h, hs in s["heads"].items():
-            if "nuisance_minus_default" in hs:
-                d = hs["nuisance_minus_default"]
-                log(f"{h + ' nuisance - default':28s} " + " ".join(
+            for name, d in ((n, hs[n]) for n in PAIRED if n in hs):
+                log(f"{h + ' ' + name.split('_')[0] + ' - default':28s} " + " ".join(
                     f"{100 * d[lv]['mean']:+5.2f} [{100 * d[lv]['lo']:+5.2f}, {100 * d[lv]['hi']:+5.2f}]" for lv in levels)
                     + f"  all {100 * d['all']['mean']:+.2f} [{100 * d['all']['lo']:+.2f}, {100 * d['all']['hi']:+.2f}]")
 
@@ -223,6 +234,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
     t0 = time.perf_counter()
     generator, extractor, natural = models(spec, progress, log)
     pools, images, seconds = _pools(spec, extractor, generator, natural, progress, log, keep_images)
+    mirrored = {h[:-len(B.MIRRORED)]: pools["test"].pop(h) for h in list(pools["test"]) if h.endswith(B.MIRRORED)}
     t = time.perf_counter()
     with CompileCounter() as compiles:
         head, config, choice = select_default(pools["selection"], spec, generator, evaluate)
@@ -233,7 +245,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
         nuisance = choose_nuisance(pools["validation"], pools["selection"], spec, generator, config, evaluate=evaluate)
         log("nuisance directions (from validation conditions) removed, chosen on selection conditions: "
             + ", ".join(f"{h} {c.chosen}" for h, (_, c) in nuisance.items()))
-        results = held_out_results(pools["test"], spec, generator, config, mlps, evaluate, nuisance)
+        results = held_out_results(pools["test"], spec, generator, config, mlps, evaluate, nuisance, mirrored)
     games_s = time.perf_counter() - t
     log(f"games: {games_s:.1f} s ({compiles.describe()})")
     summary = summarise(results, pools["test"], spec.seed)

@@ -14,7 +14,8 @@ from oneshot import io
 ROWS = (("default", "default (chosen on selection conditions)"), ("paper", "paper's rule (dot, d = n^(1/3))"),
         ("mlp", "MLP (settings chosen on validation conditions)"), ("nearest", "nearest neighbour"),
         ("mean", "mean taught latent"),
-        ("default_nuisance", "default, nuisance directions removed (from validation conditions)"))
+        ("default_nuisance", "default, nuisance directions removed (from validation conditions)"),
+        ("default_mirrored", "default, each pair also taught mirrored"))
 
 
 def _plt():

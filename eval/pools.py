@@ -196,3 +196,38 @@ def at_levels(pool: FeaturePool, levels: tuple[str, ...]) -> FeaturePool:
                      for s in pool.sections)
     return dataclasses.replace(pool, features=np.asarray(pool.features)[:, idx], levels=tuple(levels),
                                sections=sections)
+
+
+def with_mirrored(games: Games, mirrored: FeaturePool, encode) -> Games:
+    """The same games, each taught pair taught twice: as shown, and mirrored left to right.
+
+    A taught image of the examiner copying pose p, mirrored, is what the robot would see of the
+    examiner copying the mirrored pose (the two arms exchanged, ``robots.icub.kinematics.mirror_pose``;
+    the examiner copies the robot the same way with either arm). So each pair (F(image), v) gives a
+    second (F(mirrored image), E(mirror(p))) at no cost to the person; the latent of the mirrored
+    pose is the encoder's mean E, as for natural poses.
+
+    Args:
+      games: games on a pool with a ``teach`` section.
+      mirrored: the same pool's mirrored twin (``eval.benchmark.MIRRORED_HEADS``): F of the mirrored
+        images of the teach candidates at the first level.
+      encode: E, poses (N, J) degrees -> latents (N, m).
+
+    Returns:
+      Games on a pool of K + P poses (the mirrored teach candidates appended as a section
+      ``mirrored`` at the first level only), teaching (G, 2P): each taught pose, then its mirror.
+      The first 2k taught are the first k pairs and their mirrors, so a count of 2k plays k pairs.
+    """
+    from robots.icub.kinematics import mirror_pose
+
+    pool, sec = games.pool, games.pool.section("teach")
+    k = int(np.shape(pool.features)[2])
+    extra = np.asarray(mirrored.features)[:, :, sec.start:sec.stop]
+    poses = np.asarray(mirror_pose(np.asarray(pool.poses)[sec.start:sec.stop]), np.float32)
+    latents = np.asarray(encode(poses), np.float32)
+    grown = FeaturePool(np.concatenate([np.asarray(pool.features), extra], 2),
+                        np.concatenate([np.asarray(pool.latents), latents]), np.concatenate([np.asarray(pool.poses), poses]),
+                        pool.levels, pool.sections + (Section("mirrored", k, k + len(poses), pool.levels[:1]),), pool.role)
+    teach = np.asarray(games.teach)
+    both = np.stack([teach, k + teach - sec.start], -1).reshape(len(teach), -1)
+    return Games(grown, games.condition, both, games.test)

@@ -42,14 +42,48 @@ pooling over the mask only: none did better than the 4x4 relative grid, and 8x8 
 size."""
 
 
+@dataclasses.dataclass(frozen=True)
+class Flipped:
+    """A head (of the whole image or a :class:`CropHead`) on the view mirrored left to right: F of
+    what the robot would see were the scene its mirror image. With the arms exchanged in the pose
+    (``robots.icub.kinematics.mirror_pose``), one taught image gives a second pair (the mirrored
+    view, the mirrored pose) for free; ``eval.pools.with_mirrored`` makes the games that use them."""
+
+    of: object
+
+
+MIRRORED = "_mirrored"
+"""Suffix of a head's mirrored twin: F of the taught images mirrored left to right, for the games
+that teach each pair twice (``eval.pools.with_mirrored``)."""
+
+
+def mirrored_heads(heads: dict) -> dict:
+    """{name + MIRRORED: Flipped(head)} of every head."""
+    return {f"{h}{MIRRORED}": Flipped(s) for h, s in heads.items()}
+
+
+def head_plan(plan, spec) -> tuple:
+    """The sections (``eval.pools.Section``) of one head's features in a pool of sections ``plan``: a
+    :class:`Flipped` head holds the teach candidates at ``same`` only (what ACQUIRE sees), every
+    other head the whole plan."""
+    if not isinstance(spec, Flipped):
+        return tuple(plan)
+    return tuple(dataclasses.replace(s, levels=("same",) if s.name == "teach" else ()) for s in plan)
+
+
 def is_crop(spec) -> bool:
-    return isinstance(spec, CropHead)
+    return isinstance(spec.of if isinstance(spec, Flipped) else spec, CropHead)
+
+
+def view_of(spec) -> str:
+    """The view a head reads: "full", "crop", "full_flip" or "crop_flip"."""
+    return ("crop" if is_crop(spec) else "full") + ("_flip" if isinstance(spec, Flipped) else "")
 
 
 def split_views(heads: dict) -> dict[str, dict]:
-    """{"full": heads of the whole image, "crop": crop heads} (views without heads left out)."""
-    out = {"full": {n: s for n, s in heads.items() if not is_crop(s)},
-           "crop": {n: s for n, s in heads.items() if is_crop(s)}}
+    """{view: its heads} (:func:`view_of`), in the order full, crop, then the mirrored views; views
+    without heads left out. Each view is one run of F and one cache file."""
+    out = {v: {n: s for n, s in heads.items() if view_of(s) == v} for v in ("full", "crop", "full_flip", "crop_flip")}
     return {v: h for v, h in out.items() if h}
 
 
@@ -99,9 +133,13 @@ def crop_features(extractor, images, empty: np.ndarray, heads: dict, crop: CropC
 
 def features(extractor, images, empty: np.ndarray, heads: dict, where: str = "image") -> dict[str, np.ndarray]:
     """{name: (N, n) float32} of any heads: the whole-image ones from one run of F on the images,
-    the crop ones from one run on the crops."""
+    the crop ones from one run on the crops, and :class:`Flipped` ones the same on the mirrored
+    images (the crop found in the mirrored image is the crop of the image, mirrored)."""
     views = split_views(heads)
     out = {}
+    mirrored = {n: s.of for v in ("full_flip", "crop_flip") for n, s in views.get(v, {}).items()}
+    if mirrored:  # the same heads on the mirrored images and empty room
+        out.update(features(extractor, np.asarray(images)[:, :, ::-1], np.asarray(empty)[:, ::-1], mirrored, where))
     if "full" in views:
         got = extractor.heads(list(images), list(views["full"].values()))
         out.update({n: np.asarray(got[s], np.float32) for n, s in views["full"].items()})

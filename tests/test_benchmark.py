@@ -282,19 +282,20 @@ def test_a_corrupt_cached_pool_is_said_and_rebuilt(tmp_path, monkeypatch):
             {"render_s": 0.0, "features_s": 0.0}
 
     monkeypatch.setattr(B, "build_pool", fake_build)
+    spec = dataclasses.replace(SPEC, mirror=False)  # the whole image and the crop: two views
     natural = np.zeros((8, 10), np.float32)
-    path = B._cache_path(SPEC, "test", extractor, generator, world, natural)
+    path = B._cache_path(spec, "test", extractor, generator, world, natural)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(b"not an npz")
     said = []
-    pools, _, info = B.load_pool(SPEC, "test", world, extractor, generator, natural, False, log=said.append)
+    pools, _, info = B.load_pool(spec, "test", world, extractor, generator, natural, False, log=said.append)
     views = len(split_views(B.POOL_HEADS))  # each view's heads are built and cached apart
     assert built == ["test"] * views and not info["cached"] and "unreadable" in said[0] and str(path) in said[0]
-    again, _, info = B.load_pool(SPEC, "test", world, extractor, generator, natural, False, log=said.append)
+    again, _, info = B.load_pool(spec, "test", world, extractor, generator, natural, False, log=said.append)
     assert built == ["test"] * views and info["cached"] and set(again) == set(B.POOL_HEADS) and again["cls"].sections == pools["cls"].sections
     np.testing.assert_array_equal(again["cls"].features, pools["cls"].features)
     # a spec that changes only the games (not what a pool holds) reuses the same pool
-    assert B._cache_path(dataclasses.replace(SPEC, counts=(1, 2), games_per_condition=3), "test", extractor,
+    assert B._cache_path(dataclasses.replace(spec, counts=(1, 2), games_per_condition=3), "test", extractor,
                          generator, world, natural) == path
 
 
@@ -345,13 +346,90 @@ def test_views_missing_together_are_built_from_one_rendering(tmp_path, monkeypat
 
     monkeypatch.setattr(B, "build_pool", fake_build)
     natural = np.zeros((8, 10), np.float32)
+    heads = B.pool_heads(SPEC, "test")  # four views: the whole image, the crop, and both mirrored
+    assert len(split_views(heads)) == 4 and set(heads) == set(B.POOL_HEADS) | set(B.MIRRORED_HEADS)
     pools, kept, info = B.load_pool(SPEC, "test", world, extractor, generator, natural, False, keep_images=2)
-    assert built == [tuple(B.POOL_HEADS)] and not info["cached"]  # one build for both views
+    assert built == [tuple(heads)] and not info["cached"]  # one build for every view
     assert info["render_s"] == 1.0 and info["features_s"] == 2.0 and kept.shape[1] == 2
-    for vheads in split_views(B.POOL_HEADS).values():
+    for vheads in split_views(heads).values():
         assert B._cache_path(SPEC, "test", extractor, generator, world, natural, vheads).exists()
     again, kept2, info = B.load_pool(SPEC, "test", world, extractor, generator, natural, False, keep_images=2)
-    assert len(built) == 1 and info["cached"] and set(again) == set(B.POOL_HEADS)
+    assert len(built) == 1 and info["cached"] and set(again) == set(heads)
+    assert again["cls_mirrored"].sections == B.head_plan(B.pool_plan(SPEC, "test"), heads["cls_mirrored"])
     np.testing.assert_array_equal(kept2, kept)
-    for h in B.POOL_HEADS:
+    for h in heads:
         np.testing.assert_array_equal(again[h].features, pools[h].features)
+
+
+class MirrorG(LinearG):
+    """A stand-in G whose mirror image is G of the latent with its second number negated:
+    mirror_pose(G(v)) = G(v * (1, -1)); ``encode_mean`` is G's exact inverse (its map is full rank)."""
+
+    def __init__(self):
+        super().__init__()
+        a = self.a.copy()
+        a[:, 5:] = a[:, :5] * np.array([[1.0], [-1.0]], np.float32)  # the left arm mirrors the right
+        self.a = a
+
+    def encode_mean(self, pose):
+        z = np.arctanh(np.clip((np.asarray(pose, np.float64) - self.mid) / self.half, -1 + 1e-7, 1 - 1e-7))
+        return np.linalg.lstsq(self.a.T.astype(np.float64), z.T, rcond=None)[0].T.astype(np.float32)
+
+
+def test_each_pair_taught_mirrored_too_is_the_memory_of_both_and_helps_where_features_mirror():
+    from eval.pools import with_mirrored
+    from robots.icub.kinematics import mirror_pose
+
+    g, rng = MirrorG(), np.random.default_rng(7)
+    plan, levels = B.pool_plan(SPEC, "test"), B.pool_levels(SPEC)
+    k, b, n = plan[-1].stop, SPEC.test_conditions, 24
+    latents = rng.normal(size=(k, 2)).astype(np.float32)
+    poses = np.asarray(g(latents))
+    w = rng.normal(size=(10, n)) / 30  # F of what is seen: linear in the pose, so mirrored images
+    offset = rng.normal(size=(b, 1, 1, n)) * 0.3  # carry the mirrored pose
+    noise = lambda: rng.normal(size=(b, len(levels), k, n)) * 0.02  # noqa: E731
+    f = (poses @ w + offset + noise()).astype(np.float32)
+    f_m = (np.asarray(mirror_pose(poses)) @ w + offset + noise()).astype(np.float32)
+    rendered = trials._rendered(levels, tuple(plan), k)
+    pool = trials.FeaturePool(np.where(rendered[None, :, :, None], f, np.nan).astype(np.float32), latents, poses,
+                              levels, tuple(plan), "test")
+    m_plan = B.head_plan(plan, B.MIRRORED_HEADS["cls_mirrored"])
+    m_rendered = trials._rendered(levels, m_plan, k)
+    mirrored = trials.FeaturePool(np.where(m_rendered[None, :, :, None], f_m, np.nan).astype(np.float32), latents,
+                                  poses, levels, m_plan, "test")
+    games = B.draw_games(pool, "shown", SPEC.teach_poses, SPEC.tests_per_game, 4, seed=1)
+    twice = with_mirrored(games, mirrored, g.encode_mean)
+    p = SPEC.teach_poses
+    assert twice.teach.shape == (len(games), 2 * p) and np.array_equal(twice.teach[:, ::2], games.teach)
+    taught_m = twice.teach[:, 1::2]
+    np.testing.assert_array_equal(twice.pool.features[:, 0][:, taught_m[0]], mirrored.features[:, 0][:, games.teach[0]])
+    # the mirrored pairs' values are the latents of the mirrored poses (here v * (1, -1)), within G's
+    # float32 rounding of the poses carried through its inverse: eps32 |p| / half / (1 - u^2), then
+    # the least-squares map's condition number
+    u = (poses[games.teach] - g.mid) / g.half
+    slack = (np.finfo(np.float32).eps * np.abs(poses).max() / g.half.min() / np.min(1 - u ** 2)
+             * np.linalg.cond(g.a.astype(np.float64)) * 4)
+    np.testing.assert_allclose(twice.pool.latents[taught_m], latents[games.teach] * np.array([1, -1]), rtol=0, atol=slack)
+    # one memory of both: a game's answers are those of the memory of its pairs and their mirrors,
+    # given explicitly in the same order (a weighted mean of 2P values: within 2P roundings of max |v|,
+    # plus the largest difference between the encoded and the exact mirrored latents)
+    from oneshot.game import play
+
+    config = dataclasses.replace(trials.candidate_configs(n)["cosine_t0.05"], key_dim=n)
+    method = trials.memory_method(config)
+    c, t, q = int(games.condition[0]), games.teach[0], games.test[0]
+    got = np.asarray(play(twice.pool.features, twice.pool.latents, twice.teach[0], q, method, 2 * p, c))
+    keys = np.stack([f[c, 0, t], f_m[c, 0, t]], 1).reshape(2 * p, n)
+    values = np.stack([latents[t], latents[t] * np.array([1, -1], np.float32)], 1).reshape(2 * p, 2)
+    want = np.asarray(method(jnp.asarray(keys), jnp.asarray(values), jnp.asarray(f[c][:, q])))
+    tested = [levels.index(lv) for lv in pool.section("shown").levels]
+    bound = 2 * p * np.finfo(np.float32).eps * np.abs(values).max() + np.abs(twice.pool.latents[twice.teach[0]] - values).max()
+    assert np.max(np.abs(got[tested] - want[tested])) <= bound
+    # the quality claim: where features mirror, teaching each pair mirrored too beats teaching it once
+    shown_once = trials.evaluate(games, {"d": method}, [1, p], g, taught=False)["novel"]["d"]["nmae8"]
+    mirrored_too = trials.evaluate(twice, {"d": method}, [2, 2 * p], g, taught=False)["novel"]["d"]["nmae8"]
+    once, both = shown_once[:, tested], mirrored_too[:, tested]
+    assert np.all(np.isfinite(both))
+    assert np.mean(both[0]) < 0.8 * np.mean(once[0])  # one pair: its mirror is a second pose
+    assert np.mean(both[-1]) < np.mean(once[-1])
+    print("NMAE8 taught once / mirrored too:", np.mean(once, (1, 2)), np.mean(both, (1, 2)))

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from robots.icub import arm_frames, arm_points, constants as C, point_jacobian
+from robots.icub import arm_frames, arm_points, constants as C, mirror_pose, point_jacobian, pose_points
 from robots.icub.mjcf import SCENE_PATH, XML_PATH, icub_xml, scene_xml
 from robots.icub.model import ArmIndex, arms_to_qpos, load_model, mjx_site_points_fn, site_points
 
@@ -85,6 +85,29 @@ def test_known_point_and_mirror_symmetry():
     q2[:, 4] = -q2[:, 4]
     np.testing.assert_allclose(np.asarray(arm_points(q2, "right"))[:, :3], right[:, :3], rtol=0,
                                atol=2 * chain_bound(np.float32))
+
+
+def test_mirror_pose_mirrors_both_arms_in_dh_and_mujoco():
+    """mirror_pose(p) puts every arm point at the mirror (y -> -y) of p's point on the other arm, in
+    the DH kinematics (float64, within two chain ends' rounding) and in MuJoCo's model; and mirroring
+    twice gives the pose back exactly. A pose whose arms differ must change (the exchange is real)."""
+    rng = np.random.default_rng(5)
+    right, left = random_arm(rng, 200), random_arm(rng, 200)
+    pose = np.concatenate([right[:, :5], left[:, :5]], 1).astype(np.float32)  # the exchange is exact
+    mirrored = np.asarray(mirror_pose(pose))
+    assert np.array_equal(np.asarray(mirror_pose(mirrored)), pose)
+    assert np.all(np.abs(mirrored - pose).max(1) > 1.0)
+    flip_y = np.array([1.0, -1.0, 1.0])
+    with jax.enable_x64(True):
+        pts = np.asarray(pose_points(jnp.asarray(pose, jnp.float64)))  # (N, 2, 4, 3)
+        got = np.asarray(pose_points(jnp.asarray(mirrored, jnp.float64)))
+    np.testing.assert_allclose(got, pts[:, ::-1] * flip_y, rtol=0, atol=2 * chain_bound(np.float64))
+    model = load_model(scene=False)
+    rest = np.broadcast_to(C.REST_DEG[5:7], (len(pose), 2))
+    arms = lambda p: [np.concatenate([p[:, s:s + 5], rest], 1) for s in (0, 5)]  # noqa: E731
+    mj, mj_mirrored = (site_points(model, arms_to_qpos(model, *arms(p))) for p in (pose, mirrored))
+    # MuJoCo's model agrees with the DH points within 1e-6 m (test above): twice that here
+    np.testing.assert_allclose(mj_mirrored, mj[:, ::-1] * flip_y, rtol=0, atol=2e-6)
 
 
 def test_any_batch_shape_and_frames_are_rotations():

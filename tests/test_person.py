@@ -214,3 +214,24 @@ def test_crop_heads_are_the_heads_of_the_crops_tokens_and_views_keep_their_order
     assert views.split_views({"whole": 0, "c4": heads["c4"]}) == {"full": {"whole": 0}, "crop": {"c4": heads["c4"]}}
     with pytest.raises(InputError, match="nobody in view"):
         views.crop_features(f, np.stack([room]), room, heads, crop)
+
+
+def test_mirrored_heads_are_the_heads_of_the_mirrored_view():
+    """A Flipped head is the same head on the image mirrored left to right (the crop found there: the
+    crop of the image, mirrored), one more view each, and not the unmirrored head (the images are
+    not symmetric)."""
+    from eval import views
+
+    room = _room()
+    imgs = np.stack([_with_box(room, 30, 90, 70, 100), _with_box(room, 20, 100, 40, 90, colour=(90, 20, 220))])
+    imgs[:, 35:45, 100:120] = (40, 200, 90)  # an arm to one side: neither figure is its own mirror
+    f = _TokenF()
+    heads = {"whole": (4, True), "c4": views.CropHead(4, True),
+             "whole_m": views.Flipped((4, True)), "c4_m": views.Flipped(views.CropHead(4, True))}
+    got = views.features(f, imgs, room, heads)
+    assert list(got) == list(heads)
+    mirrored = views.features(f, imgs[:, :, ::-1], room[:, ::-1], {"whole": (4, True), "c4": views.CropHead(4, True)})
+    for name in ("whole", "c4"):
+        np.testing.assert_array_equal(got[f"{name}_m"], mirrored[name])
+        assert np.abs(got[f"{name}_m"] - got[name]).max() > 1e-3
+    assert list(views.split_views(heads)) == ["full", "crop", "full_flip", "crop_flip"]

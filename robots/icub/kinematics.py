@@ -156,6 +156,20 @@ def pose_points(pose_deg: Array) -> Array:
     return jnp.stack([arm_points(right, "right"), arm_points(left, "left")], axis=-3)
 
 
+def mirror_pose(pose_deg: Array) -> Array:
+    """The pose's mirror image across the robot's sagittal plane (the x-z plane of the root frame):
+    (..., 10) -> (..., 10) degrees, the two arms' numbers exchanged.
+
+    iCub's left arm is the right arm's mirror in its DH table and joint signs alike: equal joint
+    values on the two arms put their points at mirror positions (y -> -y, every other coordinate
+    the same), so mirroring a pose needs no sign change, only the exchange. (Tested against the DH
+    points and MuJoCo.) Prosupination, which the mirror also maps to itself, is exchanged with its arm.
+    """
+    pose_deg = jnp.asarray(pose_deg)
+    half = pose_deg.shape[-1] // 2
+    return jnp.concatenate([pose_deg[..., half:], pose_deg[..., :half]], axis=-1)
+
+
 def point_jacobian(q_deg: Array, side: str, point: str = "wrist") -> Array:
     """Jacobian of one arm point with respect to the 7 joints, through ``jax.jacfwd``.
 
