@@ -65,7 +65,7 @@ def _summary(rng, conditions=4) -> dict:
 
     def kind():
         heads = {h: {"novel": {m: method(0.02 + 0.02 * i, rising=bool(i % 2)) for i, m in enumerate(
-            ["default", "paper", "nearest", "mean", "default_nuisance"])} | {"mlp": method(0.05, counts=1)},
+            ["default", "paper", "nearest", "mean", "default_nuisance", "default_mirrored"])} | {"mlp": method(0.05, counts=1)},
             "taught_retake": {m: method(0.03 + 0.01 * i, rising=True) for i, m in enumerate(["default", "nearest", "mean"])}}
             for h in ("cls", "pool4_relative")}
         return {"levels": BENCH_LEVELS, "conditions": conditions, "games": 4 * conditions, "heads": heads,
@@ -81,7 +81,7 @@ def test_benchmark_learning_curves_count_pairs_plainly_draw_the_cluster_band_and
     s = _summary(np.random.default_rng(0))
     FB.learning_curves(s, COUNTS, "pool4_relative", tmp_path / "curves.png")
     (fig,) = figs
-    names = ["default", "paper", "nearest", "mean", "default_nuisance"]
+    names = ["default", "paper", "nearest", "mean", "default_nuisance", "default_mirrored"]
     assert _legend_texts(fig) == [FB._label(n, "pool4_relative") for n in names]  # the MLP (1 count) has no curve
     for ax in fig.axes[:len(BENCH_LEVELS) + 1]:
         assert figcheck.tick_labels(ax) == [str(c) for c in COUNTS], ax.get_title()
