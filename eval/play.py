@@ -12,6 +12,11 @@ pose the examiner was copying), ``play.gif`` (robot eye view | robot pose), ``me
 kept as ``memory.1.npz``, ``memory.2.npz``, ...) and ``summary.json``. The memory holds at least
 ``pairs`` pairs (``PlaySpec.capacity``); a whistle that stores no pair is always said.
 
+A session may resume a saved memory (``eval.session.Resume``): its pairs come first and the new
+ones append; the log's first line (``"event": "resumed"``) and the summary's ``resumed`` say from
+which file and with how many pairs. F and the memory's options come from ``eval.session``, and the
+memory file records which F and G made it (``meta``).
+
 One concept: a session of the live system (its agents, the scripted examiner, the records it writes).
 It stays one file because ``run_sim`` and ``run_live`` build the same agents around different sources
 (the simulated scene and examiner; a camera, audio and a robot) and share ``run_system`` and the recorder.
@@ -30,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from eval import session
 from oneshot import memory as M
 from oneshot.agents import CameraAgent, PerceptionAgent, WhistleAgent
 from oneshot.agents.action import ActionAgent
@@ -267,7 +273,7 @@ def write_jsonl(path: Path, lines: list[dict]) -> Path:
     return path
 
 
-def _save_memory(out: Path, memory) -> tuple[Path, Path | None]:
+def _save_memory(out: Path, memory, meta: dict | None = None) -> tuple[Path, Path | None]:
     """Save the session's memory as ``out/memory.npz``, an earlier one there kept as ``memory.N.npz``:
     (where the memory went, where the earlier one went or None). Should the earlier one not move,
     it stays and the new memory goes to the first free ``memory.N.npz`` instead: nothing is lost."""
@@ -279,7 +285,7 @@ def _save_memory(out: Path, memory) -> tuple[Path, Path | None]:
         while (out / f"memory.{n}.npz").exists():
             n += 1
         path, previous = out / f"memory.{n}.npz", None
-    return M.save(path, memory), previous
+    return M.save(path, memory, meta), previous
 
 
 def _log_session_end(board: Blackboard, control: ControlAgent, previous, capacity: int, log) -> None:
@@ -297,13 +303,31 @@ def _log_session_end(board: Blackboard, control: ControlAgent, previous, capacit
             "refused before the first features, on features that are not finite, or for a pair not novel enough)")
 
 
+def _start_memory(capacity: int, key_dim: int, value_dim: int, resume, room: int, log):
+    """The session's memory (``eval.session.memory_config``), or the resumed one with ``room`` for
+    more pairs: (memory, what the log records of the resumption or None)."""
+    if resume is None:
+        return M.init(session.memory_config(capacity, key_dim, value_dim)), None
+    cfg = resume.memory.config
+    if (cfg.key_dim, cfg.value_dim) != (key_dim, value_dim):
+        raise InputError(f"{resume.path}: memory config fields 'key_dim', 'value_dim' are {cfg.key_dim}, "
+                         f"{cfg.value_dim}; expected {key_dim}, {value_dim} (this session's features and latents)")
+    memory = resume.start(capacity, room)
+    resumed = resume.record(memory)
+    log(f"play: resumed from {resume.path}: {resumed['pairs']} pairs, capacity {resumed['capacity']}")
+    return memory, resumed
+
+
 def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAgent | None, out: Path,
-               seconds: float, log=print, pairs_requested: int | None = None) -> dict:
+               seconds: float, log=print, pairs_requested: int | None = None, meta: dict | None = None,
+               resumed: dict | None = None) -> dict:
     """Run agents on a blackboard until one asks to stop or ``seconds`` pass; save everything.
 
     A ``memory.npz`` already in ``out`` (an earlier session's) is kept as ``memory.N.npz`` (the
     first free N) and said; short whistles that stored no pair (memory full, no features yet) are
-    counted and said, and so is a session that stored fewer than ``pairs_requested`` pairs.
+    counted and said, and so is a session that stored fewer than ``pairs_requested`` pairs. The
+    memory is saved with ``meta`` (``eval.session.memory_meta``); ``resumed`` (``Resume.record``)
+    goes into the summary.
 
     Returns:
       The summary (also in ``out/summary.json``): stop reasons, errors, agent stats, pairs (stored,
@@ -322,7 +346,7 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
     finally:
         stuck = board.stop(timeout=10.0)
         wall = time.monotonic() - t0
-        memory_path, previous = _save_memory(out, control.memory)
+        memory_path, previous = _save_memory(out, control.memory, meta)
     reasons = board.stop_reasons
     capacity = int(control.memory.config.capacity)
     _log_session_end(board, control, previous, capacity, log)
@@ -333,7 +357,7 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
         "pairs_requested": pairs_requested, "previous_memory": None if previous is None else str(previous),
         "answers": control.answers, "short_whistles": control.short_whistles,
         "long_whistles": control.long_whistles, "mode": control.mode, "memory": str(memory_path),
-        "latency_s": list(action.latencies) if action else [], "agents": board.stats(),
+        "latency_s": list(action.latencies) if action else [], "agents": board.stats(), "resumed": resumed,
     }
     if recorder is not None:
         write_jsonl(out / "log.jsonl", recorder.lines)
@@ -351,15 +375,17 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
 
 
 def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | None = None,
-            camera_fn: Callable | None = None, log=print) -> dict:
+            camera_fn: Callable | None = None, log=print, resume=None, meta: dict | None = None) -> dict:
     """The scripted headless session (module docstring).
 
     Args:
       spec: the session's settings.
       out: output folder.
       generator: ``eval.game.VAEGenerator`` (``.g`` is G, ``.latent_dim`` m).
-      extractor: F for one image (default: ``oneshot.extractor.load_extractor()``).
+      extractor: F for one image (default: ``eval.session.load_perception()``).
       camera_fn: wraps the scene's frame callable (tests make a source that dies).
+      resume: an ``eval.session.Resume``: continue its memory (room is made for ``spec.pairs`` more).
+      meta: saved with the memory (``eval.session.memory_meta``).
 
     Returns:
       The summary of ``run_system``.
@@ -372,10 +398,7 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
 
     out = Path(out)
     if extractor is None:
-        from oneshot.extractor import load_extractor
-
-        ex = load_extractor()
-        extractor = lambda image: ex([image])[0]  # noqa: E731
+        extractor = session.load_perception()
     g = generator.g
     latents = prior_latents(spec.pairs + 64, generator.latent_dim, spec.seed)
     use_poses = np.asarray(jax.jit(g)(jnp.asarray(prior_latents(spec.use_poses, generator.latent_dim, spec.seed + 1))),
@@ -384,11 +407,13 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
     with World(WorldConfig(threads=1)) as world:
         scene = SimScene(world, condition, rest_pose())
         key_dim = int(np.asarray(extractor(scene.world.render(rest_pose()[None], condition)[0])).size)
-        memory = M.init(spec.capacity, key_dim, generator.latent_dim)
+        memory, resumed = _start_memory(spec.capacity, key_dim, generator.latent_dim, resume, spec.pairs, log)
         control = ControlAgent(make_steps(g), memory, latents)
         audio = SimulatedAudio(level=0.01, seed=spec.seed)
         recorder = RecorderAgent(g, scene.frame_pose, spec.gif_fps,
                                  (lambda: PoseRenderer("front", 240, 240)) if spec.gif_fps else None)
+        if resumed:
+            recorder.lines.append({"event": "resumed", **resumed})
         agents = [
             CameraAgent(camera_fn(scene) if camera_fn else scene, fps=spec.camera_fps),
             PerceptionAgent(extractor),
@@ -398,12 +423,13 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
             ExaminerAgent(scene, audio, spec, use_poses),
             recorder,
         ]
-        return run_system(agents, control, recorder, out, spec.seconds, log, pairs_requested=spec.pairs)
+        return run_system(agents, control, recorder, out, spec.seconds, log, pairs_requested=spec.pairs, meta=meta,
+                          resumed=resumed)
 
 
 def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extractor: Callable | None = None,
              seconds: float = 600.0, capacity: int = 64, camera_fps: float | None = None, seed: int = 0,
-             log=print) -> dict:
+             log=print, resume=None, meta: dict | None = None) -> dict:
     """The live system on a real set-up: a camera, whistles from ``audio``, a robot backend.
 
     Args:
@@ -412,8 +438,10 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
       generator: ``eval.game.VAEGenerator``.
       out: output folder (``memory.npz``, ``log.jsonl``, ``summary.json``).
       audio: what ``oneshot.agents.whistle.open_audio`` accepts (``"mic"``, a WAV file, an AudioSource).
-      extractor: F for one image (default ``load_extractor()``).
+      extractor: F for one image (default ``eval.session.load_perception()``).
       seconds: the session ends after this long at most [s].
+      resume: an ``eval.session.Resume``: continue its memory (with room for ``capacity`` more pairs).
+      meta: saved with the memory (``eval.session.memory_meta``).
 
     Returns:
       The summary of ``run_system``; the memory is saved whatever ended the session.
@@ -426,19 +454,18 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
     try:
         source = open_source(camera, camera_fps)
         if extractor is None:
-            from oneshot.extractor import load_extractor
-
-            ex = load_extractor()
-            extractor = lambda image: ex([image])[0]  # noqa: E731
+            extractor = session.load_perception()
         first = source.read()
         if first is None:
             raise StopAgent(f"{source.description}: gave no frame")
         key_dim = int(np.asarray(extractor(first)).size)
-        control = ControlAgent(make_steps(generator.g), M.init(capacity, key_dim, generator.latent_dim),
-                               prior_latents(256, generator.latent_dim, seed))
+        memory, resumed = _start_memory(capacity, key_dim, generator.latent_dim, resume, capacity, log)
+        control = ControlAgent(make_steps(generator.g), memory, prior_latents(256, generator.latent_dim, seed))
         recorder = RecorderAgent(generator.g, None, 0.0, None)
+        if resumed:
+            recorder.lines.append({"event": "resumed", **resumed})
         agents = [CameraAgent(source), PerceptionAgent(extractor), WhistleAgent(audio), control,
                   ActionAgent(generator.g, robot, rest_pose=rest_pose()), recorder]
-        return run_system(agents, control, recorder, out, seconds, log)
+        return run_system(agents, control, recorder, out, seconds, log, meta=meta, resumed=resumed)
     finally:
         robot.close()

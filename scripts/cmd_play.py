@@ -7,6 +7,7 @@ import dataclasses
 import inspect
 
 from eval.play import PlaySpec, run_live
+from eval.session import PERCEPTIONS
 from robots.icub.yarp import DEFAULT_RATE_HZ as YARP_RATE_HZ
 from robots.icub.yarp import DEFAULT_SPEED_DEG_S as YARP_SPEED_DEG_S
 from robots.icub.yarp import PREFIX as YARP_PREFIX
@@ -34,6 +35,8 @@ class PlayConfig:
       pairs: pairs taught in the simulated session.
       use_poses: new poses shown in USE (simulated session).
       extractor: F: the ONNX DINOv2 (dino) or 'pixels', a downsampled image (fast smoke runs).
+      memory: resume this saved memory (a memory.npz of play or teach): its pairs come first, new pairs
+        append; it must hold features of this F and latents of this G (none: start empty).
       seed: seeds the latents shown, the new poses and the condition.
       dataset_step_mm: grid step of the natural-pose dataset G is trained on [mm].
       dataset_samples: poses in that dataset.
@@ -51,7 +54,8 @@ class PlayConfig:
         f"end the session after this long [s] (none: {PlaySpec.seconds:g} simulated, {LIVE_SECONDS:g} live)")})
     pairs: int = PlaySpec.pairs
     use_poses: int = PlaySpec.use_poses
-    extractor: str = dataclasses.field(default="dino", metadata={"choices": ("dino", "pixels")})
+    extractor: str = dataclasses.field(default="dino", metadata={"choices": PERCEPTIONS})
+    memory: str | None = dataclasses.field(default=None, metadata={"metavar": "FILE.npz"})
     seed: int = PlaySpec.seed
     dataset_step_mm: float = DatasetConfig.step_mm
     dataset_samples: int = DatasetConfig.samples
@@ -105,8 +109,9 @@ def run(args: argparse.Namespace) -> int:
 
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless unless the user chose otherwise
 
+    from eval import session
     from eval.game import ensure_dataset, ensure_generator
-    from eval.play import OUTPUT_FILES, pixel_features, run_sim
+    from eval.play import OUTPUT_FILES, run_sim
     from oneshot.errors import InputError
     from oneshot.io import check_output_dir
     from oneshot.provenance import stamp
@@ -137,13 +142,21 @@ def run(args: argparse.Namespace) -> int:
     if cfg.sim:  # the memory is sized to the pairs asked for (PlaySpec refuses less)
         spec = PlaySpec(pairs=cfg.pairs, use_poses=cfg.use_poses, seed=cfg.seed,
                         seconds=cfg.seconds or PlaySpec.seconds)
+    # the memory to resume and F first, so that a memory of another F or options is said at once
+    resume = session.Resume.open(cfg.memory) if cfg.memory is not None else None
     if (out / "memory.npz").is_file():
         print(f"play: {out / 'memory.npz'} from an earlier session will be kept (moved to memory.N.npz)")
+    extractor = session.load_perception(cfg.extractor)
+    if resume is not None:
+        session.check_features(resume.path, resume.memory, resume.meta, extractor)
     dataset, _ = ensure_dataset(progress=False, step_mm=cfg.dataset_step_mm, samples=cfg.dataset_samples)
     generator, _ = ensure_generator(dataset, progress=False)
-    extractor = pixel_features if cfg.extractor == "pixels" else None
+    if resume is not None:
+        session.check_generator(resume.path, resume.memory, resume.meta, generator)
+    meta = session.memory_meta(extractor, generator, cfg.dataset_step_mm, cfg.dataset_samples)
+    more = {"resume": resume, "meta": meta}
     if spec is not None:
-        summary = run_sim(spec, out, generator, extractor)
+        summary = run_sim(spec, out, generator, extractor, **more)
     else:
         if cfg.robot == "sim":
             from robots.icub.sim import SimICub
@@ -154,11 +167,12 @@ def run(args: argparse.Namespace) -> int:
 
             robot = ICubSim(cfg.robot, prefix=cfg.robot_prefix, rate_hz=cfg.rate, max_speed_deg_s=cfg.max_speed)
         summary = run_live(cfg.camera, robot, generator, out, audio=cfg.audio, extractor=extractor,
-                           seconds=cfg.seconds or LIVE_SECONDS, seed=cfg.seed)
+                           seconds=cfg.seconds or LIVE_SECONDS, seed=cfg.seed, **more)
     if (out / "summary.json").is_file():  # the session's summary: its settings beside the provenance
         stamp(out / "summary.json", cfg)
     refused = f", {summary['refused']} whistles refused" if summary.get("refused") else ""
-    print(f"play: wrote {out} ({summary['pairs']} pairs{refused}, {summary['answers']} answers)")
+    resumed = f" after the {summary['resumed']['pairs']} resumed" if summary.get("resumed") else ""
+    print(f"play: wrote {out} ({summary['pairs']} pairs{resumed}{refused}, {summary['answers']} answers)")
     if summary.get("previous_memory"):
         print(f"play: the previous memory.npz is kept as {summary['previous_memory']}")
     short = spec is not None and summary["pairs"] < spec.pairs

@@ -52,13 +52,15 @@ The package's modules: :mod:`~oneshot.memory.config` (the config and its checks)
 :mod:`~oneshot.memory.fold` (the chunked online-softmax and top-k fold), :mod:`~oneshot.memory.attention`
 (:func:`use`, :func:`attend`), :mod:`~oneshot.memory.kernel` (dispatch to the CPU kernel),
 :mod:`~oneshot.memory.acquisition` (ACQUIRE, :func:`of_pairs`) and :mod:`~oneshot.memory.files`
-(:func:`save`, :func:`load`). Everything is importable from ``oneshot.memory`` itself.
+(:func:`save`, :func:`load`, :func:`read_meta`) and :mod:`~oneshot.memory.combine` (a memory's pairs in
+the order it stored them, :func:`resize`, :func:`merge`). Everything is importable from ``oneshot.memory`` itself.
 """
 
 from oneshot.memory.acquisition import acquire, acquire_many, of_pairs
 from oneshot.memory.attention import IMPLEMENTATIONS, Attention, attend, use
 from oneshot.memory.config import DTYPES, FULL_POLICIES, PRECISIONS, SCALES, SIMILARITIES, MemoryConfig
-from oneshot.memory.files import FILE_FORMAT, load, save
+from oneshot.memory.combine import differences, merge, of_stored, pairs, resize
+from oneshot.memory.files import FILE_FORMAT, load, read_meta, save
 from oneshot.memory.state import Memory, init, is_empty, key_mean, observe, query_centre
 
 # Internals that oneshot.sharding and the tests reach through ``oneshot.memory``.
@@ -68,6 +70,6 @@ from oneshot.memory.state import _DATA_FIELDS, _check_last
 __all__ = [
     "DTYPES", "FILE_FORMAT", "FULL_POLICIES", "IMPLEMENTATIONS", "PRECISIONS", "SCALES", "SIMILARITIES",
     "Attention", "Memory", "MemoryConfig",
-    "acquire", "acquire_many", "attend", "init", "is_empty", "key_mean", "load", "observe", "of_pairs",
-    "query_centre", "save", "use",
+    "acquire", "acquire_many", "attend", "differences", "init", "is_empty", "key_mean", "load", "merge",
+    "observe", "of_pairs", "of_stored", "pairs", "query_centre", "read_meta", "resize", "save", "use",
 ]

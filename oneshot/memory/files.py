@@ -2,6 +2,10 @@
 .npz file, atomically; :func:`load` reads one back, trusting nothing in the file until every
 invariant that ACQUIRE keeps has been checked (a bad file raises one line naming the file, the
 field and what it should hold).
+
+A file may also carry ``meta``, a JSON object the caller gives :func:`save` (the live system
+records there which F made the keys and which G the values are latents of); :func:`read_meta`
+reads it back. The memory itself never reads it, and files without it load as before.
 """
 
 from __future__ import annotations
@@ -24,15 +28,41 @@ from oneshot.memory.state import _DATA_FIELDS, Memory
 FILE_FORMAT = "oneshot.memory/1"
 
 
-def save(path: str | os.PathLike, memory: Memory) -> Path:
-    """Write a memory (any leading batch of memories) and its config to an .npz file, atomically."""
+def save(path: str | os.PathLike, memory: Memory, meta: dict | None = None) -> Path:
+    """Write a memory (any leading batch of memories) and its config to an .npz file, atomically;
+    ``meta``, a JSON object, is kept beside them (:func:`read_meta`)."""
     arrays = {name: np.asarray(getattr(memory, name)) for name in _DATA_FIELDS}
+    if meta is not None:
+        if not isinstance(meta, dict):
+            raise InputError(f"{path}: meta must be a JSON object (a dict), got {type(meta).__name__}")
+        arrays["meta"] = np.array(json.dumps(meta))
     return write_npz(
         path,
         format=np.array(FILE_FORMAT),
         config=np.array(json.dumps(memory.config.to_dict())),
         **arrays,
     )
+
+
+def read_meta(path: str | os.PathLike) -> dict | None:
+    """The ``meta`` object a memory file carries (:func:`save`), or None when it carries none.
+
+    Raises:
+      InputError: not a memory file, or its ``meta`` is not a JSON object.
+    """
+    path = Path(path)
+    data = read_npz(path, "memory file")
+    if "format" not in data or str(data["format"]) != FILE_FORMAT:
+        raise InputError(f"{path}: not a oneshot memory file (field 'format' is not {FILE_FORMAT!r})")
+    if "meta" not in data:
+        return None
+    try:
+        meta = json.loads(str(data["meta"]))
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}: field 'meta' is not JSON ({e.msg}); expected a JSON object") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: field 'meta' is a JSON {type(meta).__name__}; expected a JSON object")
+    return meta
 
 
 def load(path: str | os.PathLike, expect: MemoryConfig | None = None) -> Memory:
