@@ -10,7 +10,7 @@ path under ``/proc``) become one-line ``InputError``s naming the path.
 
 ``check_output_dir`` / ``check_output_file`` check a command's output paths before it starts any
 long work; ``keep_previous`` moves an existing file aside (``name.1.ext``, ``name.2.ext``, ...)
-instead of overwriting it.
+instead of overwriting it, and ``write_keeping_previous`` moves it back should the new write fail.
 """
 
 from __future__ import annotations
@@ -137,6 +137,21 @@ def keep_previous(path: str | os.PathLike) -> Path | None:
     except OSError as e:
         raise InputError(f"{path}: cannot keep the previous file as {target} ({_reason(e)})") from None
     return target
+
+
+def write_keeping_previous(path: str | os.PathLike, write) -> Path | None:
+    """Write ``path`` by ``write(path)`` (an atomic write), a file already there first moved aside by
+    ``keep_previous``; should the write fail, that file moves back, so ``path`` holds either the old
+    file or the whole new one. Returns where the old file went, or None if there was none."""
+    path = Path(path)
+    previous = keep_previous(path)
+    try:
+        write(path)
+    except BaseException:
+        if previous is not None and not path.exists():
+            os.replace(previous, path)
+        raise
+    return previous
 
 
 # -- atomic writes --------------------------------------------------------------------------------

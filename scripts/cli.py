@@ -31,6 +31,9 @@ COMMANDS = [
     "cmd_train_vae",
     "cmd_world",
     "cmd_play",
+    "cmd_teach",
+    "cmd_answer",
+    "cmd_memory",
 ]
 
 

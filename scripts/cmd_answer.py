@@ -1,0 +1,103 @@
+"""``oneshot answer memory.npz IMAGES_OR_VIDEO --out answers.csv [--render DIR]``: a memory's answers
+to images, offline: the joint angles per frame (``eval.offline``), with the F and G the memory was
+taught with."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+from eval.session import PERCEPTIONS
+from scripts import settings
+from scripts.cmd_teach import GeneratorSettings
+
+
+@dataclasses.dataclass(frozen=True)
+class AnswerConfig(GeneratorSettings):
+    """The settings of ``oneshot answer``.
+
+    Attributes:
+      extractor: F for a memory that does not record its own: dino or pixels (none: the memory's
+        record, else dino as oneshot play); one that contradicts the record is refused.
+    """
+
+    extractor: str | None = dataclasses.field(default=None, metadata={"choices": PERCEPTIONS})
+
+    @classmethod
+    def quick(cls):
+        """The quick dataset's VAE (as ``oneshot play --quick``), for a memory that records no G."""
+        return cls(**dataclasses.asdict(GeneratorSettings.quick()))
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "answer", help="a memory's answers to images or a video: joint angles per frame (a CSV)",
+        description="Answer every frame (a folder's images in name order, or a video's frames) with a taught "
+                    "memory, one USE step a frame as the live system does, through the F and G the memory "
+                    "records. Writes a CSV: frame, image, the 10 joint angles [deg], latent_0, latent_1, "
+                    "top_pair, top_weight.")
+    p.add_argument("memory", metavar="memory.npz", help="a memory saved by play, teach or memory merge")
+    p.add_argument("images", metavar="IMAGES_OR_VIDEO", help="a folder of images (name order) or a video file")
+    p.add_argument("--out", required=True, metavar="answers.csv",
+                   help="the answers CSV; one already there is kept as answers.N.csv (required)")
+    p.add_argument("--render", default=None, metavar="DIR",
+                   help="also write one picture per frame there, the frame | the answered pose drawn "
+                        "(answer_00000.png, ...) (default: none)")
+    settings.add_quick(p, "the quick dataset's VAE as G, for a memory that records none")
+    settings.add_fields(p, AnswerConfig)
+    p.set_defaults(func=run)
+
+
+def _setup(args, cfg: AnswerConfig, path, meta):
+    """(F, G) of the memory: its records, else the options; an option against the record is refused."""
+    from eval import session
+    from eval.game import ensure_dataset, ensure_generator
+    from oneshot.errors import InputError
+    from scripts.cmd_play import PlayConfig
+
+    recorded = ((meta or {}).get("features") or {}).get("name")
+    if recorded is not None and recorded not in PERCEPTIONS:
+        raise InputError(f"{path}: field 'meta.features.name' is {recorded!r}; expected one of {', '.join(PERCEPTIONS)}")
+    if cfg.extractor is not None and recorded is not None and cfg.extractor != recorded:
+        raise InputError(f"--extractor {cfg.extractor}: {path} was taught with F {recorded!r} (field "
+                         "'meta.features.name'); expected that or no option")
+    perception = session.load_perception(cfg.extractor or recorded or PlayConfig.extractor)
+    given = getattr(args, settings.GIVEN, set())
+    step, samples = session.generator_settings(path, meta, cfg.dataset_step_mm, cfg.dataset_samples, given)
+    dataset, _ = ensure_dataset(progress=False, step_mm=step, samples=samples)
+    generator, _ = ensure_generator(dataset, progress=False)
+    return perception, generator
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from eval import offline, session
+    from oneshot.errors import InputError
+    from oneshot.io import check_output_dir, check_output_file, write_keeping_previous
+
+    cfg = settings.from_args(AnswerConfig, args)
+    out = check_output_file(args.out, "--out")
+    render = None
+    if args.render is not None:
+        render = check_output_dir(args.render, "--render")
+        if render.is_dir() and any(render.glob("answer_*.png")):
+            raise InputError(f"--render {render}: holds answer_*.png pictures of an earlier run; expected a folder "
+                             "without them (nothing is overwritten)")
+    resume = session.Resume.open(args.memory)
+    images = offline.open_images(args.images)
+    if int(resume.memory.count) == 0:
+        raise InputError(f"{resume.path}: the memory holds no pairs; expected a taught memory")
+    perception, generator = _setup(args, cfg, resume.path, resume.meta)
+    session.check_features(resume.path, resume.memory, resume.meta, perception, options=False)
+    session.check_generator(resume.path, resume.memory, resume.meta, generator)
+    answers = offline.answer(resume.memory, images, perception, generator)
+    previous = write_keeping_previous(out, lambda path: offline.write_answers(path, answers))
+    if previous is not None:
+        print(f"answer: kept the answers that were at {out} as {previous}")
+    print(f"answer: wrote {out}: {len(answers.names)} frames answered by {resume.path} ({int(resume.memory.count)} "
+          f"pairs; F {session.describe_features(perception.record)}, G {Path(generator.folder).name})")
+    if render is not None:
+        pictures = offline.render_answers(images, answers, render)
+        print(f"answer: wrote {len(pictures)} pictures (the frame | the answered pose) into {render}")
+    return 0
