@@ -159,7 +159,9 @@ def _columns(path: Path, header: list[str]) -> tuple[str, list[str]]:
     elif joints:
         missing = [j for j in JOINTS if j not in seen]
         if missing:
-            raise InputError(f"{path}: column {missing[0]!r} is missing; expected all 10 joint columns "
+            odd = [n for n in names if n not in JOINTS and n != IMAGE]
+            also = f" (the header has the unknown column {odd[0]!r})" if odd else ""
+            raise InputError(f"{path}: column {missing[0]!r} is missing{also}; expected all 10 joint columns "
                              f"({', '.join(JOINTS)}) in degrees")
         kind, value_columns = "joints", list(JOINTS)
     else:

@@ -1,5 +1,6 @@
 """The live system's control and action agents, the MuJoCo backend and ``oneshot play`` end to end."""
 
+import dataclasses
 import json
 import time
 
@@ -245,6 +246,10 @@ def test_play_cli_with_yarp_robot_stops_when_the_server_goes_away(tmp_path, gene
     assert any(c.startswith("set poss") for c in server.commands("/icubSim/right_arm/rpc:i"))
 
 
+_FAKE_G = __import__("types").SimpleNamespace(folder=__import__("pathlib").Path("vae-fake"), latent_dim=2)
+"""What a test that never plays needs of G: the name and latent size a memory file records."""
+
+
 def test_play_sizes_the_memory_to_the_pairs_asked_for(tmp_path, monkeypatch):
     """``play --sim --pairs 100`` used to teach into a 64-slot memory: 36 pairs rejected, no USE."""
     from eval import game, play
@@ -257,14 +262,14 @@ def test_play_sizes_the_memory_to_the_pairs_asked_for(tmp_path, monkeypatch):
         play.PlaySpec(pairs=100, capacity=64)
     seen = {}
 
-    def fake_run_sim(spec, out, generator, extractor):
+    def fake_run_sim(spec, out, generator, extractor, **kw):
         seen["spec"] = spec
         return {"pairs": spec.pairs, "answers": 3, "errors": [], "refused": 0, "previous_memory": None}
 
     monkeypatch.setattr(game, "ensure_dataset", lambda **k: ("dataset.npz", False))
-    monkeypatch.setattr(game, "ensure_generator", lambda d, **k: (None, False))
+    monkeypatch.setattr(game, "ensure_generator", lambda d, **k: (_FAKE_G, False))
     monkeypatch.setattr(play, "run_sim", fake_run_sim)
-    assert main(["play", "--sim", "--pairs", "100", "--out", str(tmp_path / "p")]) == 0
+    assert main(["play", "--sim", "--pairs", "100", "--extractor", "pixels", "--out", str(tmp_path / "p")]) == 0
     assert seen["spec"].pairs == 100 and seen["spec"].capacity >= 100
 
 
@@ -279,7 +284,7 @@ def test_play_reaches_a_real_icub_by_its_prefix_and_limits(tmp_path, monkeypatch
 
     touched = []
     monkeypatch.setattr(game, "ensure_dataset", lambda **k: touched.append("dataset") or ("dataset.npz", False))
-    monkeypatch.setattr(game, "ensure_generator", lambda d, **k: (None, False))
+    monkeypatch.setattr(game, "ensure_generator", lambda d, **k: (_FAKE_G, False))
     base = ["play", "--camera", "0", "--robot", "yarp://127.0.0.1:1", "--out", str(tmp_path / "p")]
     for bad in (["--robot-prefix", "icub"], ["--robot-prefix", "/ic ub"], ["--robot-prefix", "/"],
                 ["--max-speed", "0"], ["--rate", "1000"]):
@@ -303,7 +308,7 @@ def test_play_reaches_a_real_icub_by_its_prefix_and_limits(tmp_path, monkeypatch
         monkeypatch.setattr(play, "run_live", fake_live)
         monkeypatch.setattr("scripts.cmd_play.run_live", fake_live)
         rc = main(["play", "--camera", "0", "--robot", f"yarp://127.0.0.1:{server.port}", "--robot-prefix", "/icub",
-                   "--max-speed", "20", "--rate", "10", "--out", str(tmp_path / "q")])
+                   "--max-speed", "20", "--rate", "10", "--extractor", "pixels", "--out", str(tmp_path / "q")])
     finally:
         server.stop()
     assert rc == 0 and made["prefix"] == "/icub" and made["max_speed_deg_s"] == 20 and made["rate_hz"] == 10
@@ -388,3 +393,99 @@ def test_refused_pairs_are_said_and_the_previous_memory_is_kept(tmp_path):
     assert int(first.count) == 2 and np.all(np.asarray(first.values[:2]) == 1.0)
     assert int(second.count) == 1 and np.all(np.asarray(second.values[:1]) == 2.0)
     assert sorted(p.name for p in out.iterdir()) == ["memory.1.npz", "memory.npz", "summary.json"]
+
+
+def _session_memory(tmp_path, name, count=3, key_dim=None, meta=None, **options):
+    """A saved memory of ``count`` random pairs with a session's options (or others), and its pairs."""
+    from eval import session
+
+    key_dim = key_dim or session.load_perception("pixels").size
+    rng = np.random.default_rng(0)
+    keys = rng.normal(size=(count, key_dim)).astype(np.float32)
+    latents = rng.normal(size=(count, 2)).astype(np.float32)
+    cfg = dataclasses.replace(session.memory_config(4, key_dim, 2), **options)
+    path = M.save(tmp_path / name, M.acquire_many(M.init(cfg), keys, latents), meta)
+    return path, keys, latents
+
+
+def test_play_resumes_a_saved_memory_and_appends_to_it(tmp_path, capsys, generator):
+    """``play --memory FILE``: the saved pairs come first, the new ones append, USE answers with all
+    of them, the log and the summary say it resumed and from which file, the file is untouched."""
+    from eval import session
+    from robots.examiner.conditions import sample_conditions
+    from robots.scene import World, WorldConfig
+    from scripts.cli import main
+    from train.dataset import DatasetConfig
+
+    quick = DatasetConfig.quick()
+    meta = session.memory_meta(session.load_perception("pixels"), generator, quick.step_mm, quick.samples)
+    saved, keys, latents = _session_memory(tmp_path, "saved.npz", meta=meta)
+    before = saved.read_bytes()
+    out = tmp_path / "play"
+    assert main(["play", "--sim", "--quick", "--extractor", "pixels", "--pairs", "2", "--use-poses", "1",
+                 "--memory", str(saved), "--out", str(out)]) == 0
+    assert "play: wrote" in (printed := capsys.readouterr().out) and "2 pairs after the 3 resumed" in printed
+    mem = M.load(out / "memory.npz")
+    lines = _lines(out)
+    # the 4-slot file, grown to a session's capacity (room for the 2 pairs asked for and more)
+    assert lines[0] == {"event": "resumed", "from": str(saved), "pairs": 3, "capacity": 64, "capacity_in_file": 4}
+    assert json.loads((out / "summary.json").read_text())["resumed"] == {k: v for k, v in lines[0].items() if k != "event"}
+    stored = [l for l in lines if l["event"] == "stored"]
+    assert int(mem.count) == 5 and [l["pair"] for l in stored] == [4, 5]
+    np.testing.assert_array_equal(np.asarray(mem.keys[:3]), keys)
+    np.testing.assert_array_equal(np.asarray(mem.values[:3]), latents)
+    np.testing.assert_allclose(np.asarray(mem.values[3:5]), [l["latent"] for l in stored])
+    assert M.read_meta(out / "memory.npz") == meta and saved.read_bytes() == before
+    # a USE answer is the five pairs' answer (tests/tolerance.py: two float32 programs of one rule)
+    use = next(l for l in lines if l["event"] == "use")
+    with World(WorldConfig(threads=1)) as world:
+        image = world.render(np.asarray(use["examiner_pose"])[None], sample_conditions("test", 1, seed=0)[0])[0]
+    q = session.load_perception("pixels")(image)
+    k, v = np.asarray(mem.keys[:5]), np.asarray(mem.values[:5])
+    bound = attention_bound(q, k, v, float(np.exp(mem.log_scale))) + 2 * np.abs(q).sum() * 1e-6 / float(
+        np.exp(mem.log_scale)) * np.abs(v).max()  # the stored keys' own rendering difference, as above
+    np.testing.assert_allclose(use["latent"], np.asarray(M.attend(mem, jnp.asarray(q)).value), rtol=0, atol=bound)
+
+
+def test_play_refuses_a_memory_of_another_f_or_options_before_any_work(tmp_path, capsys, monkeypatch):
+    from eval import game
+    from helpers import cli_error
+
+    def no_work(*a, **k):
+        raise AssertionError("play started its work before checking the memory")
+
+    monkeypatch.setattr(game, "ensure_dataset", no_work)
+    out = tmp_path / "play"
+    base = ["play", "--sim", "--extractor", "pixels", "--out", str(out), "--memory"]
+    path, _, _ = _session_memory(tmp_path, "small.npz", key_dim=5)
+    assert cli_error(capsys, base + [str(path)]) == (
+        f"oneshot play: error: {path}: memory config field 'key_dim' is 5; expected 192 (the size of this "
+        "session's features: pixels (16x12 grey, standardised))")
+    path, _, _ = _session_memory(tmp_path, "cosine.npz", similarity="cosine")
+    assert cli_error(capsys, base + [str(path)]) == (
+        f"oneshot play: error: {path}: memory config field 'similarity' is 'cosine'; expected 'dot' (the session's "
+        "memory options, eval.session.memory_config)")
+    path, _, _ = _session_memory(tmp_path, "dino.npz", meta={"features": {"name": "dino", "model": "dinov2-s14",
+                                                                         "identity": "abc"}})
+    assert cli_error(capsys, base + [str(path)]).startswith(
+        f"oneshot play: error: {path}: field 'meta.features' records keys of dinov2-s14, CLS token (identity abc); "
+        "expected pixels (16x12 grey, standardised)")
+    (tmp_path / "text.npz").write_text("not a memory")
+    assert f"{tmp_path / 'text.npz'}: not a readable .npz memory file" in cli_error(capsys, base + [str(tmp_path / "text.npz")])
+    assert not out.exists()
+
+
+def test_play_refuses_a_memory_of_another_g(tmp_path, capsys, generator):
+    from helpers import cli_error
+
+    base = ["play", "--sim", "--quick", "--extractor", "pixels", "--out", str(tmp_path / "play"), "--memory"]
+    path, _, _ = _session_memory(tmp_path, "g.npz", meta={"generator": {"folder": "vae-other"}})
+    assert cli_error(capsys, base + [str(path)]).startswith(
+        f"oneshot play: error: {path}: field 'meta.generator.folder' is 'vae-other'; expected '{generator.folder.name}'")
+    from eval import session
+
+    cfg = session.memory_config(4, 192, 3)
+    M.save(tmp_path / "v3.npz", M.init(cfg))
+    assert cli_error(capsys, base + [str(tmp_path / "v3.npz")]).startswith(
+        f"oneshot play: error: {tmp_path / 'v3.npz'}: memory config field 'value_dim' is 3; expected 2")
+    assert not (tmp_path / "play").exists()

@@ -23,7 +23,9 @@ from scripts import settings
 from helpers import cli_error
 from scripts.cli import build_parser, main
 from scripts.cmd_features import FeaturesConfig
+from scripts.cmd_answer import AnswerConfig
 from scripts.cmd_play import PlayConfig
+from scripts.cmd_teach import TeachConfig
 from scripts.cmd_robot import RobotRenderConfig
 from scripts.cmd_train_vae import ModelSettings
 from scripts.cmd_trials import TrialsConfig
@@ -40,6 +42,9 @@ RUNS = {
     "dataset": ((DatasetConfig,), []), "features": ((FeaturesConfig,), []),
     "train-vae": ((ModelSettings, TrainConfig), ["--data", "d.npz", "--out", "o"]),
     "world": ((ContactSheetConfig,), []), "play": ((PlayConfig,), []),
+    "teach": ((TeachConfig,), ["frames", "--poses", "p.csv", "--out", "m.npz"]),
+    "answer": ((AnswerConfig,), ["m.npz", "frames", "--out", "a.csv"]),
+    "memory": ((), ["show", "m.npz"]),
 }
 
 
