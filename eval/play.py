@@ -12,10 +12,11 @@ pose the examiner was copying), ``play.gif`` (robot eye view | robot pose), ``me
 kept as ``memory.1.npz``, ``memory.2.npz``, ...) and ``summary.json``. The memory holds at least
 ``pairs`` pairs (``PlaySpec.capacity``); a whistle that stores no pair is always said.
 
-A session may resume a saved memory (``eval.session.Resume``): its pairs come first and the new
+A session may resume a saved memory (``eval.session.SavedMemory``): its pairs come first and the new
 ones append; the log's first line (``"event": "resumed"``) and the summary's ``resumed`` say from
-which file and with how many pairs. F and the memory's options come from ``eval.session``, and the
-memory file records which F and G made it (``meta``).
+which file and with how many pairs. Its ACQUIRE shows the prior's latents after the first N (N the
+pairs resumed), so a session resumed with the same seed shows new poses. F and the memory's options
+come from ``eval.session``, and the memory file records which F and G made it (``meta``).
 
 One concept: a session of the live system (its agents, the scripted examiner, the records it writes).
 It stays one file because ``run_sim`` and ``run_live`` build the same agents around different sources
@@ -326,7 +327,7 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
     A ``memory.npz`` already in ``out`` (an earlier session's) is kept as ``memory.N.npz`` (the
     first free N) and said; short whistles that stored no pair (memory full, no features yet) are
     counted and said, and so is a session that stored fewer than ``pairs_requested`` pairs. The
-    memory is saved with ``meta`` (``eval.session.memory_meta``); ``resumed`` (``Resume.record``)
+    memory is saved with ``meta`` (``eval.session.memory_meta``); ``resumed`` (``SavedMemory.record``)
     goes into the summary.
 
     Returns:
@@ -384,7 +385,7 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
       generator: ``eval.game.VAEGenerator`` (``.g`` is G, ``.latent_dim`` m).
       extractor: F for one image (default: ``eval.session.load_perception()``).
       camera_fn: wraps the scene's frame callable (tests make a source that dies).
-      resume: an ``eval.session.Resume``: continue its memory (room is made for ``spec.pairs`` more).
+      resume: an ``eval.session.SavedMemory``: continue its memory (room is made for ``spec.pairs`` more).
       meta: saved with the memory (``eval.session.memory_meta``).
 
     Returns:
@@ -400,7 +401,8 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
     if extractor is None:
         extractor = session.load_perception()
     g = generator.g
-    latents = prior_latents(spec.pairs + 64, generator.latent_dim, spec.seed)
+    skip = 0 if resume is None else int(resume.memory.count)  # a resumed session shows the next latents
+    latents = prior_latents(skip + spec.pairs + 64, generator.latent_dim, spec.seed)[skip:]
     use_poses = np.asarray(jax.jit(g)(jnp.asarray(prior_latents(spec.use_poses, generator.latent_dim, spec.seed + 1))),
                            np.float64)
     condition = sample_conditions(spec.split, 1, seed=spec.seed)[0]
@@ -440,7 +442,7 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
       audio: what ``oneshot.agents.whistle.open_audio`` accepts (``"mic"``, a WAV file, an AudioSource).
       extractor: F for one image (default ``eval.session.load_perception()``).
       seconds: the session ends after this long at most [s].
-      resume: an ``eval.session.Resume``: continue its memory (with room for ``capacity`` more pairs).
+      resume: an ``eval.session.SavedMemory``: continue its memory (with room for ``capacity`` more pairs).
       meta: saved with the memory (``eval.session.memory_meta``).
 
     Returns:
@@ -460,7 +462,8 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
             raise StopAgent(f"{source.description}: gave no frame")
         key_dim = int(np.asarray(extractor(first)).size)
         memory, resumed = _start_memory(capacity, key_dim, generator.latent_dim, resume, capacity, log)
-        control = ControlAgent(make_steps(generator.g), memory, prior_latents(256, generator.latent_dim, seed))
+        skip = 0 if resume is None else int(resume.memory.count)  # a resumed session shows the next latents
+        control = ControlAgent(make_steps(generator.g), memory, prior_latents(skip + 256, generator.latent_dim, seed)[skip:])
         recorder = RecorderAgent(generator.g, None, 0.0, None)
         if resumed:
             recorder.lines.append({"event": "resumed", **resumed})

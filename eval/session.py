@@ -119,15 +119,16 @@ def generator_settings(path, meta: dict | None, step_mm: float, samples: int,
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class Resume:
-    """A saved memory a session continues: the file, the memory in it, its ``meta`` (or None)."""
+class SavedMemory:
+    """A saved memory opened (``open``: loaded, every invariant checked, one memory, not a batch):
+    the file, the memory, its ``meta`` (or None). A session continues it with ``start``."""
 
     path: Path
     memory: M.Memory
     meta: dict | None
 
     @classmethod
-    def open(cls, path) -> "Resume":
+    def open(cls, path) -> "SavedMemory":
         path = Path(path)
         memory = M.load(path)
         if np.ndim(memory.count) != 0:

@@ -84,18 +84,18 @@ def run(args: argparse.Namespace) -> int:
         if render.is_dir() and any(render.glob("answer_*.png")):
             raise InputError(f"--render {render}: holds answer_*.png pictures of an earlier run; expected a folder "
                              "without them (nothing is overwritten)")
-    resume = session.Resume.open(args.memory)
+    saved = session.SavedMemory.open(args.memory)
     images = offline.open_images(args.images)
-    if int(resume.memory.count) == 0:
-        raise InputError(f"{resume.path}: the memory holds no pairs; expected a taught memory")
-    perception, generator = _setup(args, cfg, resume.path, resume.meta)
-    session.check_features(resume.path, resume.memory, resume.meta, perception, options=False)
-    session.check_generator(resume.path, resume.memory, resume.meta, generator)
-    answers = offline.answer(resume.memory, images, perception, generator)
+    if int(saved.memory.count) == 0:
+        raise InputError(f"{saved.path}: the memory holds no pairs; expected a taught memory")
+    perception, generator = _setup(args, cfg, saved.path, saved.meta)
+    session.check_features(saved.path, saved.memory, saved.meta, perception, options=False)
+    session.check_generator(saved.path, saved.memory, saved.meta, generator)
+    answers = offline.answer(saved.memory, images, perception, generator)
     previous = write_keeping_previous(out, lambda path: offline.write_answers(path, answers))
     if previous is not None:
         print(f"answer: kept the answers that were at {out} as {previous}")
-    print(f"answer: wrote {out}: {len(answers.names)} frames answered by {resume.path} ({int(resume.memory.count)} "
+    print(f"answer: wrote {out}: {len(answers.names)} frames answered by {saved.path} ({int(saved.memory.count)} "
           f"pairs; F {session.describe_features(perception.record)}, G {Path(generator.folder).name})")
     if render is not None:
         pictures = offline.render_answers(images, answers, render)

@@ -48,7 +48,7 @@ def run_show(args: argparse.Namespace) -> int:
 
     cfg = settings.from_args(GeneratorSettings, args)
     sheet = check_output_file(args.out, "--out") if args.out else None
-    held = session.Resume.open(args.file)
+    held = session.SavedMemory.open(args.file)
     memory, meta = held.memory, held.meta
     given = getattr(args, settings.GIVEN, set())
     step, samples = session.generator_settings(held.path, meta, cfg.dataset_step_mm, cfg.dataset_samples, given)
@@ -90,7 +90,7 @@ def run_merge(args: argparse.Namespace) -> int:
     out = check_output_file(args.out, "--out")
     if args.capacity is not None and args.capacity < 1:
         raise InputError(f"--capacity {args.capacity}: expected a positive number of slots")
-    a, b = session.Resume.open(args.a), session.Resume.open(args.b)
+    a, b = session.SavedMemory.open(args.a), session.SavedMemory.open(args.b)
     for name, x, y in M.differences(a.memory.config, b.memory.config)[:1]:
         raise InputError(f"memory merge: memory config field {name!r} is {x!r} in {a.path} and {y!r} in {b.path}; "
                          "expected the same")

@@ -143,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         spec = PlaySpec(pairs=cfg.pairs, use_poses=cfg.use_poses, seed=cfg.seed,
                         seconds=cfg.seconds or PlaySpec.seconds)
     # the memory to resume and F first, so that a memory of another F or options is said at once
-    resume = session.Resume.open(cfg.memory) if cfg.memory is not None else None
+    resume = session.SavedMemory.open(cfg.memory) if cfg.memory is not None else None
     if (out / "memory.npz").is_file():
         print(f"play: {out / 'memory.npz'} from an earlier session will be kept (moved to memory.N.npz)")
     extractor = session.load_perception(cfg.extractor)

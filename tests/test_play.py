@@ -435,6 +435,10 @@ def test_play_resumes_a_saved_memory_and_appends_to_it(tmp_path, capsys, generat
     np.testing.assert_array_equal(np.asarray(mem.keys[:3]), keys)
     np.testing.assert_array_equal(np.asarray(mem.values[:3]), latents)
     np.testing.assert_allclose(np.asarray(mem.values[3:5]), [l["latent"] for l in stored])
+    from eval.game import prior_latents
+
+    first = next(l for l in lines if l["event"] == "show")  # the prior's latents after the 3 resumed
+    np.testing.assert_array_equal(np.float32(first["latent"]), prior_latents(3 + 2 + 64, 2, 0)[3])
     assert M.read_meta(out / "memory.npz") == meta and saved.read_bytes() == before
     # a USE answer is the five pairs' answer (tests/tolerance.py: two float32 programs of one rule)
     use = next(l for l in lines if l["event"] == "use")

@@ -324,3 +324,31 @@ def test_answer_refuses_another_f_and_teach_keeps_an_earlier_memory(tmp_path, sc
                               "--extractor", "dino"])
     assert line == (f"oneshot answer: error: --extractor dino: {out} was taught with F 'pixels' (field "
                     "'meta.features.name'); expected that or no option")
+
+
+def test_an_unreadable_image_writes_nothing(tmp_path, scene, capsys, monkeypatch):
+    """F meets a broken image only after the CSV passed: the error names it and no file is written
+    (the answers CSV and the memory are written whole, at the end)."""
+    import shutil
+
+    from eval import session
+
+    root, _, empty = scene
+    monkeypatch.setattr(session, "load_perception", lambda name="dino": _sharp_pixels(empty))
+    broken = tmp_path / "frames"
+    shutil.copytree(root / "test", broken)
+    (broken / "img_005.png").write_bytes(b"not a png")
+    out = tmp_path / "memory.npz"
+    line = cli_error(capsys, ["teach", str(broken), "--poses", str(root / "poses.csv"), "--out", str(out), "--quick"])
+    assert line == (f"oneshot teach: error: {broken / 'img_005.png'}: not an image OpenCV can read; expected a "
+                    "colour image")
+    assert cli_error(capsys, ["answer", str(tmp_path / "missing.npz"), str(broken), "--out", str(tmp_path / "a.csv")]) \
+        == f"oneshot answer: error: {tmp_path / 'missing.npz'}: no such memory file"
+    from scripts.cli import main
+
+    assert main(["teach", str(root / "teach"), "--poses", str(root / "poses.csv"), "--out", str(out), "--quick"]) == 0
+    line = cli_error(capsys, ["answer", str(out), str(broken), "--out", str(tmp_path / "a.csv"), "--render",
+                              str(tmp_path / "r")])
+    assert line.endswith(f"{broken / 'img_005.png'}: not an image OpenCV can read; expected a colour image")
+    assert not (tmp_path / "a.csv").exists() and not (tmp_path / "r").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frames", "memory.npz"]
