@@ -1,0 +1,297 @@
+"""F in JAX: the ONNX file's ViT as a Flax (linen) network, so that the whole loop from pixels to joints
+is one jittable, differentiable program that runs wherever JAX runs (the GPU among them, where
+onnxruntime's CPU session cannot go).
+
+The network and its weights come from the ONNX file (``oneshot.extractor.onnx_vit.read_vit``); it
+returns the same tokens as ``Extractor.tokens`` on the same preprocessed pixels, so the same heads
+(CLS, pooled grid, relative) apply. ``vit_tokens(params, pixels, spec, dtype)`` is the pure function
+(jit it with ``spec``, ``dtype`` and ``attention`` static, or take ``tokens_fn``); ``JaxViT`` holds
+one file's parameters on a device and runs preprocessed blobs in fixed batches (one compilation).
+
+Precision. ``dtype="float32"`` multiplies at full float32 precision (``Precision.HIGHEST``: on a GPU
+the default would be TF32, whose 10-bit mantissa is far from onnxruntime); ``"bfloat16"`` rounds
+the operands of every matrix product to bfloat16 and accumulates in float32, while LayerNorm,
+softmax, GELU and the residual stream stay float32 (mixed precision: the products are where the time
+goes, the rest is where precision is lost).
+
+``preprocess_batch`` is the project's preprocessing (``oneshot.extractor.preprocess``: OpenCV's
+fixed-point bilinear crop and resize, then ImageNet mean/std) written in JAX for a batch of images of
+one size, equal to the host's to the bit on the CPU.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from pathlib import Path
+from typing import Any, Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from oneshot.errors import InputError
+from oneshot.extractor.onnx_vit import ViTSpec, read_vit
+from oneshot.extractor.preprocess import IMAGENET_MEAN, IMAGENET_STD, _linear_taps
+
+log = logging.getLogger("oneshot.extractor")
+
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+ATTENTION = ("xla", "cudnn")
+
+
+# -- the position grid's resize, as the graph's Resize node computes it --------------------------------
+
+def _source_coordinates(n_in: int, n_out: int, coord: str, scale: float | None) -> np.ndarray:
+    """Where output pixels 0..n_out-1 sample the input, in float32 as onnxruntime computes them."""
+    f = np.float32
+    s = f(scale) if scale is not None else f(n_out) / f(n_in)
+    x = np.arange(n_out, dtype=np.float32)
+    if coord == "half_pixel" or (coord == "pytorch_half_pixel" and n_out > 1):
+        return (x + f(0.5)) / s - f(0.5)
+    if coord == "pytorch_half_pixel":
+        return np.zeros(n_out, np.float32)
+    if coord == "align_corners":
+        return x * (f(n_in - 1) / f(n_out - 1)) if n_out > 1 else np.zeros(n_out, np.float32)
+    return x / s  # asymmetric
+
+
+def resize_matrix(n_in: int, n_out: int, resize: tuple, scale: float | None = None) -> np.ndarray:
+    """(n_out, n_in) float64 weights of ONNX's 1-d Resize along one axis (cubic: 4 taps with
+    coefficient a, edge taps clamped or, with exclude_outside, dropped and the rest renormalised;
+    linear: 2 taps, the coordinate clamped into the input)."""
+    mode, coord, a, exclude = resize
+    x = _source_coordinates(n_in, n_out, coord, scale).astype(np.float64)
+    m = np.zeros((n_out, n_in))
+    for o, xo in enumerate(x):
+        if mode == "linear":
+            xo = min(max(xo, 0.0), n_in - 1.0)
+            i0 = int(np.floor(xo))
+            m[o, i0] += 1.0 - (xo - i0)
+            m[o, min(i0 + 1, n_in - 1)] += xo - i0
+            continue
+        i0 = int(np.floor(xo))
+        s = xo - i0
+        c = [((a * (s + 1) - 5 * a) * (s + 1) + 8 * a) * (s + 1) - 4 * a,
+             ((a + 2) * s - (a + 3)) * s * s + 1,
+             ((a + 2) * (1 - s) - (a + 3)) * (1 - s) * (1 - s) + 1,
+             ((a * (2 - s) - 5 * a) * (2 - s) + 8 * a) * (2 - s) - 4 * a]
+        taps = [i0 - 1 + k for k in range(4)]
+        if exclude:
+            keep = [0 <= t < n_in for t in taps]
+            total = sum(w for w, k in zip(c, keep) if k)
+            c = [w / total if k else 0.0 for w, k in zip(c, keep)]
+        for t, w in zip(taps, c):
+            m[o, min(max(t, 0), n_in - 1)] += w
+    return m
+
+
+# -- the network ------------------------------------------------------------------------------------------
+
+def _dot(x, w, dtype):
+    """x @ w with operands in ``dtype`` and a float32 result (full float32 precision for float32)."""
+    precision = lax.Precision.HIGHEST if dtype == jnp.float32 else None
+    return jnp.matmul(x.astype(dtype), w.astype(dtype), precision=precision, preferred_element_type=jnp.float32)
+
+
+class DenseParams(nn.Module):
+    """The kernel (in, out) and bias (out,) of one matrix product, applied by the caller."""
+
+    shape: tuple[int, int]
+
+    @nn.compact
+    def __call__(self):
+        return (self.param("kernel", nn.initializers.lecun_normal(), self.shape),
+                self.param("bias", nn.initializers.zeros, self.shape[1:]))
+
+
+class LayerNorm(nn.Module):
+    """LayerNorm over the last axis in float32, as the graph spells it: (x - mean) / sqrt(var + eps)."""
+
+    eps: float
+
+    @nn.compact
+    def __call__(self, x):
+        n = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (n,))
+        bias = self.param("bias", nn.initializers.zeros, (n,))
+        c = x - x.mean(-1, keepdims=True)
+        return c / jnp.sqrt((c * c).mean(-1, keepdims=True) + jnp.float32(self.eps)) * scale + bias
+
+
+class Block(nn.Module):
+    """One pre-norm transformer block: x + ls1 * attn(norm1(x)), then + ls2 * mlp(norm2(.))."""
+
+    spec: ViTSpec
+    dtype: Any
+    attention: str = "xla"
+
+    def _attend(self, h):
+        s, dt = self.spec, self.dtype
+        d = s.width
+        qkv = [DenseParams((d, d), name=n)() for n in ("query", "key", "value")]
+        kernel = jnp.concatenate([k for k, _ in qkv], axis=1)  # one (D, 3D) product instead of three
+        bias = jnp.concatenate([b for _, b in qkv])
+        q, k, v = jnp.split((_dot(h, kernel, dt) + bias).reshape(*h.shape[:2], 3 * s.heads, -1), 3, axis=2)
+        if self.attention == "cudnn":
+            o = jax.nn.dot_product_attention(q.astype(dt), k.astype(dt), v.astype(dt), scale=s.scale,
+                                             implementation="cudnn")
+        else:
+            precision = lax.Precision.HIGHEST if dt == jnp.float32 else None
+            logits = jnp.einsum("bqhd,bkhd->bhqk", (q * jnp.float32(s.scale)).astype(dt), k.astype(dt),
+                                precision=precision, preferred_element_type=jnp.float32)
+            p = jax.nn.softmax(logits, axis=-1)
+            o = jnp.einsum("bhqk,bkhd->bqhd", p.astype(dt), v.astype(dt), precision=precision,
+                           preferred_element_type=jnp.float32)
+        kernel, bias = DenseParams((d, d), name="proj")()
+        return _dot(o.reshape(h.shape).astype(jnp.float32), kernel, dt) + bias
+
+    def _mlp(self, h):
+        s = self.spec
+        k1, b1 = DenseParams((s.width, s.mlp), name="fc1")()
+        k2, b2 = DenseParams((s.mlp, s.width), name="fc2")()
+        return _dot(jax.nn.gelu(_dot(h, k1, self.dtype) + b1, approximate=s.gelu == "tanh"), k2, self.dtype) + b2
+
+    @nn.compact
+    def __call__(self, x):
+        s = self.spec
+        a = self._attend(LayerNorm(s.eps, name="norm1")(x))
+        if s.layer_scale:
+            a = a * self.param("ls1", nn.initializers.ones, (s.width,))
+        x = x + a
+        m = self._mlp(LayerNorm(s.eps, name="norm2")(x))
+        if s.layer_scale:
+            m = m * self.param("ls2", nn.initializers.ones, (s.width,))
+        return x + m
+
+
+def patches(pixels, p: int):
+    """(B, C, S, S) -> (B, g*g, C*p*p): the patches the stride-p Conv reads, row-major (a remainder of
+    S dropped, as the Conv drops it), each flattened in the Conv weight's (C, p, p) order."""
+    b, c, s, _ = pixels.shape
+    g = s // p
+    x = pixels[:, :, : g * p, : g * p].reshape(b, c, g, p, g, p)
+    return x.transpose(0, 2, 4, 1, 3, 5).reshape(b, g * g, c * p * p)
+
+
+class ViT(nn.Module):
+    """The ViT of a ``ViTSpec``: patch embedding, CLS token, position embedding (resized as the graph
+    does), the blocks and the last LayerNorm. ``__call__(pixels)`` takes (B, C, S, S) float32
+    preprocessed pixels and gives (B, T, D) tokens, or (B, D) where the graph's output is the CLS row."""
+
+    spec: ViTSpec
+    dtype: Any = jnp.float32
+    attention: str = "xla"
+
+    def _position(self, g: int):
+        s = self.spec
+        cls = self.param("pos_cls", nn.initializers.zeros, (s.width,))
+        grid = self.param("pos_patch", nn.initializers.zeros, (s.pos_grid**2, s.width))
+        if s.resize is None:
+            if g != s.pos_grid:
+                raise InputError(f"input of {g * s.patch} px: this graph adds a position embedding for "
+                                 f"{s.pos_grid}x{s.pos_grid} patches only ({s.pos_grid * s.patch} px)")
+        else:
+            r = jnp.asarray(resize_matrix(s.pos_grid, g, s.resize, s.resize_scale), jnp.float32)
+            grid = jnp.einsum("ai,bj,ijd->abd", r, r, grid.reshape(s.pos_grid, s.pos_grid, s.width),
+                              precision=lax.Precision.HIGHEST).reshape(g * g, s.width)
+        return jnp.concatenate([cls[None], grid])
+
+    @nn.compact
+    def __call__(self, pixels):
+        s = self.spec
+        if pixels.ndim != 4 or pixels.shape[1] != s.channels or pixels.shape[2] != pixels.shape[3]:
+            raise InputError(f"pixels: shape {pixels.shape}, expected (batch, {s.channels}, S, S)")
+        g = s.grid(pixels.shape[2])
+        kernel, bias = DenseParams((s.channels * s.patch**2, s.width), name="patch")()
+        x = _dot(patches(pixels.astype(jnp.float32), s.patch), kernel, self.dtype) + bias
+        cls = self.param("cls", nn.initializers.zeros, (s.width,))
+        x = jnp.concatenate([jnp.broadcast_to(cls, (x.shape[0], 1, s.width)), x], axis=1) + self._position(g)
+        for i in range(s.depth):
+            x = Block(s, self.dtype, self.attention, name=f"block_{i}")(x)
+        x = LayerNorm(s.eps, name="norm")(x)
+        return x[:, 0] if s.output == "cls" else x
+
+
+def vit_tokens(params, pixels, spec: ViTSpec, dtype: str = "float32", attention: str = "xla"):
+    """The ViT's output for preprocessed pixels: a pure function of (params, pixels).
+
+    Args:
+      params: the parameters ``read_vit`` gives (numpy or JAX arrays).
+      pixels: (B, C, S, S) float32, as ``oneshot.extractor.preprocess`` makes them.
+      spec: the network's shape (static under jit).
+      dtype: "float32" or "bfloat16", the matrix products' operands (static).
+      attention: "xla" (einsum and softmax) or "cudnn" (cuDNN's fused attention; GPU, bfloat16).
+
+    Returns:
+      (B, T, D) float32 tokens (token 0 the CLS token), or (B, D) where the graph gives the CLS row.
+    """
+    return ViT(spec, DTYPES[dtype], attention).apply({"params": params}, pixels)
+
+
+def tokens_fn(spec: ViTSpec, dtype: str = "float32", attention: str = "xla") -> Callable:
+    """``tokens(params, pixels)``, jitted, for one network shape, dtype and attention."""
+    if dtype not in DTYPES:
+        raise InputError(f"dtype {dtype!r}: expected one of {', '.join(DTYPES)}")
+    if attention not in ATTENTION:
+        raise InputError(f"attention {attention!r}: expected one of {', '.join(ATTENTION)}")
+    return jax.jit(functools.partial(vit_tokens, spec=spec, dtype=dtype, attention=attention))
+
+
+_said_cpu: list[str] = []
+
+
+def compute_device():
+    """The device F's JAX backend runs on: JAX's default, or the CPU where no accelerator can be used
+    (said once a process in one log line; never an error)."""
+    try:
+        device = jax.devices()[0]
+        why = f"JAX's default backend is {device.platform}"
+    except RuntimeError as e:  # a platform asked for (JAX_PLATFORMS) that cannot start
+        why = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
+        jax.config.update("jax_platforms", "cpu")
+        device = jax.devices("cpu")[0]
+    if device.platform == "cpu" and not _said_cpu:
+        _said_cpu.append(why)
+        log.warning("F (--backend jax): no accelerator JAX can use (%s); running on the CPU", why)
+    return device
+
+
+class JaxViT:
+    """One ONNX file's ViT in JAX, its parameters on a device, run on preprocessed blobs in batches of
+    one fixed size (the last one padded), so that a run compiles once.
+
+    Attributes:
+      spec: the network's shape.
+      dtype: "float32" or "bfloat16".
+      device: where it runs (``compute_device``).
+      params: the parameters, on ``device``.
+    """
+
+    def __init__(self, path: str | Path, output_name: str | None = None, dtype: str = "float32",
+                 batch_size: int = 16, attention: str = "xla"):
+        self.spec, params = read_vit(path, output_name)
+        self._tokens = tokens_fn(self.spec, dtype, attention)
+        self.dtype, self.batch_size, self.device = dtype, int(batch_size), compute_device()
+        self.params = jax.device_put(params, self.device)
+
+    def check_size(self, size: int, path) -> None:
+        """InputError unless the graph's position embedding covers a size x size input."""
+        s = self.spec
+        if s.resize is None and s.grid(size) != s.pos_grid:
+            raise InputError(f"input_size {size}: {path} adds a position embedding for {s.pos_grid}x{s.pos_grid} "
+                             f"patches only ({s.pos_grid * s.patch} px)")
+
+    def __call__(self, blob: np.ndarray) -> np.ndarray:
+        """The output for (B, C, S, S) float32 pixels, as a float32 NumPy array."""
+        outs, step = [], self.batch_size
+        for start in range(0, blob.shape[0], step):
+            chunk = blob[start : start + step]
+            real = chunk.shape[0]
+            if real < step:
+                chunk = np.concatenate([chunk, np.zeros((step - real,) + chunk.shape[1:], chunk.dtype)])
+            out = self._tokens(self.params, jax.device_put(np.ascontiguousarray(chunk, np.float32), self.device))
+            outs.append(np.asarray(out)[:real])
+        return np.concatenate(outs) if outs else np.zeros((0,), np.float32)
