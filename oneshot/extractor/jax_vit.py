@@ -16,7 +16,7 @@ goes, the rest is where precision is lost).
 
 ``preprocess_batch`` is the project's preprocessing (``oneshot.extractor.preprocess``: OpenCV's
 fixed-point bilinear crop and resize, then ImageNet mean/std) written in JAX for a batch of images of
-one size, equal to the host's to the bit on the CPU.
+one size, equal to the host's bit for bit.
 """
 
 from __future__ import annotations
@@ -249,8 +249,9 @@ def compute_device():
     try:
         device = jax.devices()[0]
         why = f"JAX's default backend is {device.platform}"
-    except RuntimeError as e:  # a platform asked for (JAX_PLATFORMS) that cannot start
-        why = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
+    except Exception as e:  # noqa: BLE001 - a platform asked for (JAX_PLATFORMS) that cannot start: a
+        # RuntimeError where its plugin fails, an AssertionError where no device of it is visible
+        why = str(e).strip().splitlines()[0][:160] if str(e).strip() else f"JAX could not start ({type(e).__name__})"
         jax.config.update("jax_platforms", "cpu")
         device = jax.devices("cpu")[0]
     if device.platform == "cpu" and not _said_cpu:
@@ -295,3 +296,44 @@ class JaxViT:
             out = self._tokens(self.params, jax.device_put(np.ascontiguousarray(chunk, np.float32), self.device))
             outs.append(np.asarray(out)[:real])
         return np.concatenate(outs) if outs else np.zeros((0,), np.float32)
+
+
+# -- preprocessing -------------------------------------------------------------------------------------
+
+def preprocess_batch(images, size: int, rgb: bool = False):
+    """``oneshot.extractor.preprocess`` of a batch of images of one size, in JAX: OpenCV's fixed-point
+    bilinear scale of the short side to ``size`` and centre crop (the taps and 11-bit weights made
+    on the host by the same code, the integer arithmetic here), then RGB order, 1/255 and ImageNet
+    mean/std.
+
+    Args:
+      images: (N, H, W, 3) uint8, BGR (RGB when ``rgb``), NumPy or JAX.
+      size: S, the model's input side.
+      rgb: the images are already RGB.
+
+    Returns:
+      (N, 3, S, S) float32, the host's pixels, bit for bit.
+    """
+    n, h, w, c = np.shape(images)
+    if c != 3 or jnp.asarray(images).dtype != jnp.uint8:
+        raise InputError(f"images: shape {np.shape(images)}, dtype {jnp.asarray(images).dtype}; expected (N, H, W, 3) uint8")
+    x = jnp.asarray(images).astype(jnp.int32)
+    if (h, w) != (size, size):
+        factor = max(np.float32(size) / np.float32(w), np.float32(size) / np.float32(h))
+        x0 = (int(np.rint(w * float(factor))) - size) // 2
+        y0 = (int(np.rint(h * float(factor))) - size) // 2
+        xs0, xs1, a0, a1 = _linear_taps(w, factor, x0, size, clamp=True)
+        ys0, ys1, b0, b1 = _linear_taps(h, factor, y0, size, clamp=False)
+
+        def across(rows):  # the horizontal pass, into int32 >> 4
+            return (rows[:, :, xs0] * a0[:, None] + rows[:, :, xs1] * a1[:, None]) >> 4
+
+        top, bottom = across(x[:, ys0]), across(x[:, ys1])
+        x = (((top * b0[:, None, None]) >> 16) + ((bottom * b1[:, None, None]) >> 16) + 2) >> 2
+    if not rgb:
+        x = x[..., ::-1]
+    # the 256 values a channel can take, normalised on the host as ``preprocess`` does it, then looked
+    # up: compiled, the product and difference would fuse into one multiply-add and the division by
+    # a constant into a product with its reciprocal, each rounding differently from the host
+    table = (np.arange(256, dtype=np.float32)[:, None] * np.float32(1.0 / 255.0) - IMAGENET_MEAN) / IMAGENET_STD
+    return jnp.asarray(table)[x, jnp.arange(3)].transpose(0, 3, 1, 2)

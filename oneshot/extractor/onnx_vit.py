@@ -23,6 +23,10 @@ each tensor is found by what it does in the graph rather than by its name:
 
 What does not fit raises ``InputError`` naming the file and the tensor or shape that is missing or
 unexpected, before any image is run.
+
+One concept: the ViT as its ONNX graph spells it. The graph helpers and the readers of each role
+stay together because each reader is written against the others' outputs (a block starts where the
+last residual Add ended, the heads come from the query's path that the attention reader traced).
 """
 
 from __future__ import annotations
@@ -280,13 +284,14 @@ def _to_softmax(g: _Graph, node) -> float | None:
 
 
 def _heads(g: _Graph, shape, width: int, fused: bool, role: str) -> int:
-    """The head count from the Reshape that splits the query (or the fused q, k, v) into heads."""
-    tail = (shape or [None])[-3:] if fused else (shape or [None])[-2:]
-    ok = tail and None not in tail and (not fused or tail[0] == 3) and tail[-1] * tail[-2] == width
-    if not ok:
-        want = "[..., 3, heads, head width]" if fused else "[..., heads, head width]"
-        raise g.fail(f"{role}: the Reshape into heads has shape {shape}, expected {want} with heads x head width = {width}")
-    return int(tail[-2])
+    """The head count from the first Reshape on the query's way: [..., heads, head width], or
+    [..., 3, heads, head width] where a fused projection is split into q, k, v by it."""
+    shape = shape or [None]
+    for tail in ([shape[-3:]] if fused else []) + [shape[-2:]]:
+        if None not in tail and (len(tail) == 2 or tail[0] == 3) and tail[-1] * tail[-2] == width:
+            return int(tail[-2])
+    raise g.fail(f"{role}: the Reshape into heads has shape {shape}, expected [..., heads, head width] "
+                 f"with heads x head width = {width}")
 
 
 def _attention(g: _Graph, h: str, width: int, role: str):

@@ -22,6 +22,9 @@ from oneshot.extractor.model import ModelSpec, resolve_model, sha256_file
 from oneshot.extractor.preprocess import PREPROCESSING, check_image, preprocess
 from oneshot.features_cache import FeatureCache, image_key
 
+BACKENDS = ("onnx", "jax")
+DTYPES = ("float32", "bfloat16")
+
 
 @dataclasses.dataclass(frozen=True)
 class ExtractorConfig:
@@ -37,6 +40,10 @@ class ExtractorConfig:
       threads: onnxruntime intra-op threads; 0 uses every core this process may run on.
       relative: with pool g >= 2, every cell minus the image's mean patch token (see ``head``).
       rgb: images come in RGB order instead of OpenCV's BGR.
+      backend: what runs the ViT: "onnx" (onnxruntime on the CPU, the design's F) or "jax" (the same
+        network read from the ONNX file into JAX, ``oneshot.extractor.jax_vit``: on the GPU where
+        JAX has one, else the CPU).
+      dtype: the JAX backend's matrix products, "float32" or "bfloat16" (onnxruntime runs float32).
     """
 
     model: str = "dinov2-s14"
@@ -47,8 +54,16 @@ class ExtractorConfig:
     threads: int = 0
     relative: bool = False
     rgb: bool = False
+    backend: str = "onnx"
+    dtype: str = "float32"
 
     def __post_init__(self):
+        if self.backend not in BACKENDS:
+            raise InputError(f"backend: expected one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        if self.dtype not in DTYPES:
+            raise InputError(f"dtype: expected one of {', '.join(DTYPES)}, got {self.dtype!r}")
+        if self.backend == "onnx" and self.dtype != "float32":
+            raise InputError(f"dtype {self.dtype}: onnxruntime runs float32; {self.dtype} needs backend jax")
         if self.pool < 0:
             raise InputError(f"pool: expected 0 (CLS token) or a grid side >= 1, got {self.pool}")
         if self.batch_size < 1:
@@ -67,7 +82,8 @@ def _dims(shape) -> list:
 
 
 class Extractor:
-    """F: images -> features q, over one onnxruntime session made once.
+    """F: images -> features q, over one onnxruntime session made once (with the backend "jax", the
+    session checks the graph and the ViT read from it runs, ``oneshot.extractor.jax_vit``).
 
     Build it with ``load_extractor``. Static facts (input size, output, head, batch, threads) are
     attributes; ``identity`` names everything that determines the features, for caches.
@@ -124,10 +140,20 @@ class Extractor:
         if config.pool and len(out_dims) == 2:
             raise InputError(f"pool {config.pool}: output {name!r} of {self.path} is one vector an image, not tokens")
         self._out_dims = out_dims
+        self.jax = self._open_jax() if config.backend == "jax" else None
+
+    def _open_jax(self):
+        """The JAX twin of the session (the backend "jax"): the same graph's ViT, checked to be one."""
+        from oneshot.extractor.jax_vit import JaxViT
+
+        vit = JaxViT(self.path, self.output_name, self.config.dtype, self.fixed_batch or self.config.batch_size)
+        vit.check_size(self.input_size, self.path)
+        return vit
 
     @property
     def identity(self) -> str:
-        """A short hash of the model file, output, input size, head, colour order and preprocessing."""
+        """A short hash of the model file, output, input size, head, colour order and preprocessing, and
+        of the backend and dtype where the backend is not onnxruntime."""
         facts = {
             "model_sha256": self.sha256,
             "output": self.output_name,
@@ -137,6 +163,8 @@ class Extractor:
             "colour": "rgb" if self.config.rgb else "bgr",
             "preprocessing": PREPROCESSING,
         }
+        if self.config.backend != "onnx":  # only then: the features cached under onnxruntime keep their names
+            facts.update(backend=self.config.backend, dtype=self.config.dtype)
         return hashlib.sha256(json.dumps(facts, sort_keys=True).encode()).hexdigest()[:32]
 
     @property
@@ -162,6 +190,9 @@ class Extractor:
             "batch_size": self.config.batch_size,
             "threads": self.threads,
             "rgb": self.config.rgb,
+            "backend": self.config.backend,
+            "dtype": self.config.dtype,
+            **({"device": str(self.jax.device)} if self.jax is not None else {}),
             "identity": self.identity,
         }
 
@@ -174,6 +205,10 @@ class Extractor:
         Returns:
           The model's output for each image: (B, T, n) tokens or (B, n).
         """
+        if self.jax is not None:
+            out = self.jax(blob)
+            self.images_run += blob.shape[0]
+            return out
         step = self.fixed_batch or self.config.batch_size
         outs = []
         for start in range(0, blob.shape[0], step):
