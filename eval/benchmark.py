@@ -83,6 +83,9 @@ class BenchmarkSpec:
       extractor: the feature model F, a registered name (``dinov2-s14``, the project's backbone;
         ``dino-vits8``, the paper's ViT-S/8, once its ONNX is in the cache) or the path of an ONNX
         image model. The pools are cached per model (its SHA-256 names them).
+      backend: what runs F: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on the GPU
+        where JAX has one); jax pools are cached apart.
+      dtype: F's matrix products under the jax backend: float32 or bfloat16.
     """
 
     name: str = "full"
@@ -102,6 +105,8 @@ class BenchmarkSpec:
     seed: int = 0
     dataset_quick: bool = False
     extractor: str = "dinov2-s14"
+    backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
+    dtype: str = dataclasses.field(default="float32", metadata={"choices": ("float32", "bfloat16")})
 
     @classmethod
     def full(cls) -> "BenchmarkSpec":
@@ -148,7 +153,12 @@ class BenchmarkSpec:
         return self
 
     def to_json(self) -> dict:
-        return {"version": VERSION, **dataclasses.asdict(self)}
+        """The spec as JSON; F's backend and dtype only where they are not onnxruntime's float32, so
+        that the digests of the runs before the JAX backend existed stay theirs."""
+        fields = dataclasses.asdict(self)
+        if (self.backend, self.dtype) == ("onnx", "float32"):
+            del fields["backend"], fields["dtype"]
+        return {"version": VERSION, **fields}
 
     def digest(self) -> str:
         """12 hex digits naming this version and spec (its pools, its results)."""

@@ -45,6 +45,9 @@ class ProtocolConfig:
       threshold: a pose is operational when its mean NMAE8 over its test images is at most this.
       seed: seeds the poses and the conditions.
       split: the condition split the images are taken under (train or test).
+      backend: what runs F: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on the GPU
+        where JAX has one, else the CPU).
+      dtype: F's matrix products under the jax backend: float32 or bfloat16.
     """
 
     poses: int = 10
@@ -52,6 +55,8 @@ class ProtocolConfig:
     threshold: float = OPERATIONAL_NMAE
     seed: int = 5
     split: str = dataclasses.field(default="test", metadata={"choices": ("train", "test")})
+    backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
+    dtype: str = dataclasses.field(default="float32", metadata={"choices": ("float32", "bfloat16")})
 
 
 def protocol_features(cfg: ProtocolConfig, world, extractor, generator, head=0):
@@ -155,7 +160,7 @@ def run(out_dir: str | Path = "runs/protocol", cfg: ProtocolConfig = ProtocolCon
     out_dir = Path(out_dir)
     path, _ = ensure_dataset(progress)
     generator, _ = ensure_generator(path, progress, log=lambda s: None)
-    extractor = load_extractor()
+    extractor = load_extractor(backend=cfg.backend, dtype=cfg.dtype)
     results = {}
     with World(WorldConfig()) as world:
         head, default = project_default(world, extractor, generator, progress=progress)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from oneshot.extractor import ExtractorConfig
+from oneshot.extractor import BACKENDS, DTYPES, ExtractorConfig
 from scripts import settings
 
 
@@ -21,6 +21,9 @@ class FeaturesConfig:
       output_name: graph output to read for a model by path (none: the registry's or the first).
       batch_size: images per onnxruntime call.
       threads: onnxruntime threads (0: all cores).
+      backend: what runs the ViT: onnx (onnxruntime on the CPU) or jax (the same network read from
+        the ONNX file into JAX; on the GPU where JAX has one, else the CPU).
+      dtype: the matrix products under --backend jax: float32 or bfloat16.
     """
 
     model: str = dataclasses.field(default=ExtractorConfig.model,
@@ -31,6 +34,8 @@ class FeaturesConfig:
     output_name: str | None = dataclasses.field(default=ExtractorConfig.output_name, metadata={"metavar": "NAME"})
     batch_size: int = ExtractorConfig.batch_size
     threads: int = ExtractorConfig.threads
+    backend: str = dataclasses.field(default=ExtractorConfig.backend, metadata={"choices": BACKENDS})
+    dtype: str = dataclasses.field(default=ExtractorConfig.dtype, metadata={"choices": DTYPES})
 
     def extractor_config(self) -> ExtractorConfig:
         return ExtractorConfig(**dataclasses.asdict(self))

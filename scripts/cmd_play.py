@@ -34,6 +34,8 @@ class PlayConfig:
       pairs: pairs taught in the simulated session.
       use_poses: new poses shown in USE (simulated session).
       extractor: F: the ONNX DINOv2 (dino) or 'pixels', a downsampled image (fast smoke runs).
+      backend: what runs the DINOv2: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on
+        the GPU where JAX has one, else the CPU).
       seed: seeds the latents shown, the new poses and the condition.
       dataset_step_mm: grid step of the natural-pose dataset G is trained on [mm].
       dataset_samples: poses in that dataset.
@@ -52,6 +54,7 @@ class PlayConfig:
     pairs: int = PlaySpec.pairs
     use_poses: int = PlaySpec.use_poses
     extractor: str = dataclasses.field(default="dino", metadata={"choices": ("dino", "pixels")})
+    backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     seed: int = PlaySpec.seed
     dataset_step_mm: float = DatasetConfig.step_mm
     dataset_samples: int = DatasetConfig.samples
@@ -142,6 +145,11 @@ def run(args: argparse.Namespace) -> int:
     dataset, _ = ensure_dataset(progress=False, step_mm=cfg.dataset_step_mm, samples=cfg.dataset_samples)
     generator, _ = ensure_generator(dataset, progress=False)
     extractor = pixel_features if cfg.extractor == "pixels" else None
+    if cfg.extractor == "dino" and cfg.backend != "onnx":
+        from oneshot.extractor import load_extractor
+
+        dino = load_extractor(backend=cfg.backend, batch_size=1)  # one camera frame at a time
+        extractor = lambda image: dino([image])[0]  # noqa: E731
     if spec is not None:
         summary = run_sim(spec, out, generator, extractor)
     else:

@@ -21,6 +21,9 @@ class TrialsConfig:
       seed: seeds pools, conditions and games.
       devices: split the games over this many devices (all hosts' devices in a multi-host run;
         none: one device).
+      backend: what runs F: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on the GPU
+        where JAX has one, else the CPU).
+      dtype: F's matrix products under the jax backend: float32 or bfloat16.
     """
 
     games: int = 64
@@ -29,6 +32,8 @@ class TrialsConfig:
     conditions: int = 8
     seed: int = 0
     devices: int | None = None
+    backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
+    dtype: str = dataclasses.field(default="float32", metadata={"choices": ("float32", "bfloat16")})
 
     def __post_init__(self):
         object.__setattr__(self, "pairs", tuple(sorted(set(self.pairs))))
@@ -45,7 +50,7 @@ class TrialsConfig:
         return DemoSpec(test_conditions=self.conditions, teach_poses=max(self.pairs), counts=self.pairs,
                         tests_per_game=self.tests, shown_tests=max(6, self.tests), natural_tests=max(6, self.tests),
                         games_per_condition=self.games // self.conditions, seed=self.seed,
-                        devices=self.devices).validate()
+                        devices=self.devices, backend=self.backend, dtype=self.dtype).validate()
 
 
 def check_devices(devices: int | None) -> None:

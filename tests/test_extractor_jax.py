@@ -306,3 +306,41 @@ def test_a_graph_that_is_not_a_vit_names_what_is_missing(tmp_path):
         bad = tmp_path / "bad.onnx"
         bad.write_bytes(b"not onnx")
         read_vit(bad)
+
+
+# ------------------------------------------------------------------------------------------------
+# The commands that run F
+
+
+def test_features_command_runs_the_jax_backend(tmp_path, capsys):
+    from oneshot.io import write_png
+    from scripts.cli import main
+
+    path, w = _tiny(tmp_path, "dinov2")
+    files = [str(write_png(tmp_path / f"im{i}.png", examiner(i, "base"))) for i in range(2)]
+    common = [*files, "--extractor", str(path), "--input-size", "28", "--pool", "2", "--no-cache"]
+    for backend in ("onnx", "jax"):
+        assert main(["features", *common, "--backend", backend, "--out", str(tmp_path / f"{backend}.npz")]) == 0
+    with np.load(tmp_path / "onnx.npz") as a, np.load(tmp_path / "jax.npz") as b:
+        assert str(a["extractor"]) != str(b["extractor"])  # cached apart
+        tokens = load_extractor(str(path), input_size=28).tokens([examiner(i, "base") for i in range(2)])
+        assert np.all(np.abs(a["features"] - b["features"]).max(1) <= _head_bound(tokens, _tiny_bound(tokens, w, 2), False))
+    capsys.readouterr()
+    assert main(["features", *common, "--dtype", "bfloat16"]) == 2
+    assert capsys.readouterr().err.strip() == ("oneshot features: error: dtype bfloat16: onnxruntime runs float32; "
+                                               "bfloat16 needs backend jax")
+
+
+def test_the_benchmark_s_runs_keep_their_digests_and_pass_the_backend_on():
+    import dataclasses
+
+    from eval.benchmark import BenchmarkSpec, DemoSpec
+    from eval.protocol import ProtocolConfig
+    from scripts.cmd_trials import TrialsConfig
+
+    spec = BenchmarkSpec()
+    assert "backend" not in spec.to_json() and "dtype" not in spec.to_json()
+    jax_spec = dataclasses.replace(spec, backend="jax", dtype="bfloat16")
+    assert jax_spec.to_json()["backend"] == "jax" and jax_spec.digest() != spec.digest()
+    assert TrialsConfig(backend="jax").demo_config() == dataclasses.replace(DemoSpec(), backend="jax")
+    assert ProtocolConfig().backend == "onnx"

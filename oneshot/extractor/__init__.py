@@ -22,6 +22,11 @@ Modules: ``preprocess`` (image checks, crop and resize, ImageNet normalisation),
 pooled heads on the tokens), ``model`` (registry, provenance, cutting, checksums, downloads, locating
 a model) and ``session`` (``ExtractorConfig``, the onnxruntime ``Extractor``, ``load_extractor``).
 Every name is importable from ``oneshot.extractor`` itself.
+
+The backend ``jax`` (``ExtractorConfig.backend``) runs the same ViT in JAX: ``onnx_vit`` reads its
+shape and weights from the ONNX graph by their roles (``read_vit``), ``jax_vit`` is the Flax network,
+its jittable ``vit_tokens(params, pixels)`` and the preprocessing in JAX. ``jax_vit`` is imported by
+its path, only when used (importing ``oneshot.extractor`` does not start JAX).
 """
 
 from oneshot.extractor.heads import head, pool_matrix
@@ -52,9 +57,12 @@ from oneshot.extractor.preprocess import (
     preprocess,
     resize_crop,
 )
-from oneshot.extractor.session import Extractor, ExtractorConfig, load_extractor
+from oneshot.extractor.onnx_vit import ViTSpec, read_vit
+from oneshot.extractor.session import BACKENDS, DTYPES, Extractor, ExtractorConfig, load_extractor
 
 __all__ = [
+    "BACKENDS",
+    "DTYPES",
     "DINO_VITS8_ONNX",
     "DINOV2_S14_CUT",
     "IMAGENET_MEAN",
@@ -65,6 +73,7 @@ __all__ = [
     "MAX_PIXELS",
     "PREPROCESSING",
     "REGISTRY",
+    "ViTSpec",
     "Extractor",
     "ExtractorConfig",
     "ModelSpec",
@@ -77,6 +86,7 @@ __all__ = [
     "load_extractor",
     "pool_matrix",
     "preprocess",
+    "read_vit",
     "registry_table",
     "resize_crop",
     "resolve_model",
