@@ -6,6 +6,18 @@ session.run an image), all in one run so that the ratios share the machine's noi
 
 Configurations are interleaved within each repeat and the best time of each is kept (the machines are
 shared and noisy: compare the ratios). Prints a table and writes JSON.
+
+With ``--jax`` it also times F's JAX twin (``oneshot.extractor.jax_vit``) on whatever JAX runs on
+(a GPU where there is one, else the CPU), model only: preprocessed pixels on the device in, tokens
+out, for each batch size of ``--jax-batch-sizes`` (default 64 ... 4096 on an accelerator, 1, 4, 16
+on the CPU) in float32 and bfloat16, each compiled once before timing (the compile time is its own
+column). Beside it, in the same run: onnxruntime on the same pixels at the same batch sizes (model
+only, on the CPU), a large matrix product in each dtype (its rate is what the ViT's FLOP rate is
+measured against; the ViT's FLOPs are counted from its shapes, ``ViTSpec.flops``), and the JAX
+outputs' distance from onnxruntime's (float32: max |diff| / max |token|; bfloat16: the CLS token's
+cosine).
+
+    python scripts/bench_extractor.py --jax [--jax-batch-sizes 64,256,1024,4096] [--matmul-size 8192]
 """
 
 from __future__ import annotations
@@ -54,6 +66,123 @@ def image_by_image(session, input_name: str, output_name: str, images, size: int
     return np.stack(out)
 
 
+
+# -- the JAX twin ------------------------------------------------------------------------------------
+
+def matmul_rate(dtype: str, n: int, repeats: int) -> float:
+    """FLOP/s of an n x n by n x n product in ``dtype`` as the ViT forms its products (float32 at full
+    precision; bfloat16 operands accumulated into float32), best of ``repeats`` calls."""
+    import jax
+    import jax.numpy as jnp
+
+    from oneshot.extractor.jax_vit import DTYPES, _dot
+
+    dt = DTYPES[dtype]
+    key = jax.random.PRNGKey(0)
+    a = jax.random.normal(key, (n, n), jnp.float32).astype(dt)
+    b = jax.random.normal(jax.random.fold_in(key, 1), (n, n), jnp.float32).astype(dt)
+    product = jax.jit(lambda x, y: _dot(x, y, dt)).lower(a, b).compile()
+    jax.block_until_ready(product(a, b))
+    best = np.inf
+    for _ in range(max(repeats, 3)):
+        t0 = time.perf_counter()
+        jax.block_until_ready(product(a, b))
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best
+
+
+def _device_pixels(blob: np.ndarray, batch: int, device):
+    """``batch`` preprocessed images on the device, the workload's images repeated (content does not
+    change the cost)."""
+    import jax
+
+    return jax.device_put(blob[np.arange(batch) % blob.shape[0]], device)
+
+
+def _accuracy(vit, fn, blob: np.ndarray, reference: np.ndarray, dtype: str) -> float:
+    """float32: the worst max |diff| / max |token| over the images; bfloat16: the worst cosine of
+    the CLS token (or the output vector) against onnxruntime's."""
+    out = np.asarray(fn(vit.params, _device_pixels(blob, blob.shape[0], vit.device)), np.float64)
+    ref = np.asarray(reference, np.float64)
+    axes = tuple(range(1, ref.ndim))
+    if dtype == "float32":
+        return float((np.abs(out - ref).max(axis=axes) / np.abs(ref).max(axis=axes)).max())
+    a, b = (x[:, 0] if x.ndim == 3 else x for x in (out, ref))
+    return float(((a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)).min())
+
+
+def jax_rows(base, blob: np.ndarray, args) -> tuple[list[dict], dict]:
+    """Rows of the JAX twin and of onnxruntime on the same pixels, and the run's facts."""
+    import jax
+
+    from oneshot.extractor.jax_vit import JaxViT, tokens_fn
+
+    vit = JaxViT(base.path, base.output_name)
+    accelerated = vit.device.platform != "cpu"
+    sizes = [int(b) for b in (args.jax_batch_sizes or ("64,256,1024,4096" if accelerated else "1,4,16")).split(",")]
+    dtypes = args.dtypes.split(",")
+    flops = vit.spec.flops(base.input_size)
+    n = args.matmul_size or (8192 if accelerated else 1024)
+    rates = {dt: matmul_rate(dt, n, args.repeats) for dt in dtypes}
+    reference = base.run_blob(blob)
+    configs, rows = [], []
+    for dt in dtypes:
+        fn = tokens_fn(vit.spec, dt, args.attention)
+        accuracy = _accuracy(vit, fn, blob, reference, dt)
+        for b in sizes:
+            x = _device_pixels(blob, b, vit.device)
+            t0 = time.perf_counter()
+            compiled = fn.lower(vit.params, x).compile()
+            compile_s = time.perf_counter() - t0
+            jax.block_until_ready(compiled(vit.params, x))  # warm-up
+            configs.append({"dtype": dt, "batch": b, "run": compiled, "x": x, "compile_s": compile_s,
+                            "accuracy": accuracy, "best": np.inf})
+    onnx = {b: {"best": np.inf, "x": blob[np.arange(b) % blob.shape[0]]} for b in sizes if b <= args.onnx_max_batch}
+    for _ in range(args.repeats):
+        for c in configs:
+            t0 = time.perf_counter()
+            jax.block_until_ready(c["run"](vit.params, c["x"]))
+            c["best"] = min(c["best"], time.perf_counter() - t0)
+        for b, o in onnx.items():
+            t0 = time.perf_counter()
+            base.session.run([base.output_name], {base.input_name: o["x"]})
+            o["best"] = min(o["best"], time.perf_counter() - t0)
+    for b, o in onnx.items():
+        ips = b / o["best"]
+        rows.append({"config": f"onnxruntime float32 (CPU, {base.threads} threads)", "dtype": "float32", "batch": b,
+                     "images_per_s": ips, "ms_per_image": 1e3 / ips, "gflop_s": ips * flops / 1e9,
+                     "of_matmul": ips * flops / rates["float32"] if "float32" in rates else None, "ratio": 1.0})
+    for c in configs:
+        ips = c["batch"] / c["best"]
+        base_ips = onnx[c["batch"]]["best"] if c["batch"] in onnx else None
+        rows.append({"config": f"jax {c['dtype']} ({vit.device.platform})", "dtype": c["dtype"], "batch": c["batch"],
+                     "images_per_s": ips, "ms_per_image": 1e3 / ips, "gflop_s": ips * flops / 1e9,
+                     "of_matmul": ips * flops / rates[c["dtype"]], "compile_s": c["compile_s"],
+                     "ratio": ips / (c["batch"] / base_ips) if base_ips else None, "accuracy": c["accuracy"]})
+    facts = {"device": str(vit.device), "device_kind": getattr(vit.device, "device_kind", vit.device.platform),
+             "platform": vit.device.platform, "jax": jax.__version__, "gflop_per_image": flops / 1e9,
+             "matmul_size": n, "matmul_tflop_s": {k: v / 1e12 for k, v in rates.items()},
+             "attention": args.attention, "spec": dataclasses.asdict(vit.spec)}
+    return rows, facts
+
+
+def print_jax(rows: list[dict], facts: dict) -> None:
+    rates = ", ".join(f"{k} {v:.3g} TFLOP/s" for k, v in facts["matmul_tflop_s"].items())
+    print(f"\nmodel only (preprocessed pixels in, tokens out); JAX {facts['jax']} on {facts['device_kind']} "
+          f"({facts['device']}); ViT {facts['gflop_per_image']:.2f} GFLOP an image; measured "
+          f"{facts['matmul_size']}^2 matmul: {rates}")
+    print(f"{'configuration':37s} {'batch':>6s} {'images/s':>10s} {'ms/image':>9s} {'GFLOP/s':>9s} "
+          f"{'of matmul':>9s} {'compile s':>9s} {'vs onnx':>8s} {'accuracy':>10s}")
+    for r in rows:
+        def cell(key, fmt, width):
+            return format(r[key], fmt).rjust(width) if r.get(key) is not None else "".rjust(width)
+        accuracy = cell("accuracy", ".2e" if r["dtype"] == "float32" else ".6f", 10)
+        print(f"{r['config']:37s} {r['batch']:6d} {cell('images_per_s', '.1f', 10)} {cell('ms_per_image', '.2f', 9)} "
+              f"{cell('gflop_s', '.1f', 9)} {cell('of_matmul', '.1%', 9)} {cell('compile_s', '.2f', 9)} "
+              f"{cell('ratio', '.2f', 7)}{'x' if r.get('ratio') is not None else ' '} {accuracy}")
+    print("accuracy: float32, worst max|diff| / max|token| against onnxruntime; bfloat16, worst CLS cosine")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", default="dinov2-s14", help="registry name or ONNX path")
@@ -62,12 +191,22 @@ def main(argv=None) -> int:
     parser.add_argument("--batch-sizes", default="1,4,16")
     parser.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: all cores)")
     parser.add_argument("--out", default="runs/bench_extractor.json")
+    parser.add_argument("--jax", action="store_true", help="also time F's JAX twin (model only)")
+    parser.add_argument("--jax-batch-sizes", default=None,
+                        help="batch sizes of the JAX twin (default: 64,256,1024,4096 on an accelerator, else 1,4,16)")
+    parser.add_argument("--dtypes", default="float32,bfloat16", help="the JAX twin's dtypes")
+    parser.add_argument("--attention", default="xla", choices=("xla", "cudnn"), help="the JAX twin's attention")
+    parser.add_argument("--matmul-size", type=int, default=None,
+                        help="side of the matmul whose rate is measured (default: 8192 on an accelerator, else 1024)")
+    parser.add_argument("--onnx-max-batch", type=int, default=64,
+                        help="largest batch onnxruntime runs beside the JAX twin (CPU time grows with it)")
     args = parser.parse_args(argv)
 
     import onnxruntime as ort
 
     from oneshot.extractor import Extractor, load_extractor, preprocess
     from oneshot.io import write_json
+    from oneshot.provenance import cpu_model
 
     t0 = time.perf_counter()
     base = load_extractor(args.model, threads=args.threads)
@@ -114,6 +253,7 @@ def main(argv=None) -> int:
         "providers": base.session.get_providers(),
         "threads": base.threads,
         "cpu": platform.processor() or platform.machine(),
+        "cpu_model": cpu_model(),
         "cpu_count": os.cpu_count(),
         "load_avg_1min": os.getloadavg()[0],
         "images": len(images),
@@ -129,7 +269,12 @@ def main(argv=None) -> int:
     print(f"{'configuration':30s} {'images/s':>9s} {'s/image':>8s} {'vs loop':>8s}")
     for r in rows:
         print(f"{r['config']:30s} {r['images_per_s']:9.2f} {r['s_per_image']:8.3f} {r['ratio']:7.2f}x")
-    write_json(args.out, {"info": info, "rows": rows})
+    result = {"info": info, "rows": rows}
+    if args.jax:
+        blob = np.stack([preprocess(img, base.input_size) for img in images])
+        result["jax_rows"], result["jax"] = jax_rows(base, blob, args)
+        print_jax(result["jax_rows"], result["jax"])
+    write_json(args.out, result)
     print(f"wrote {args.out}")
     return 0
 
