@@ -128,15 +128,16 @@ def jax_rows(base, blob: np.ndarray, args) -> tuple[list[dict], dict]:
     configs, rows = [], []
     for dt in dtypes:
         fn = tokens_fn(vit.spec, dt, args.attention)
-        accuracy = _accuracy(vit, fn, blob, reference, dt)
         for b in sizes:
             x = _device_pixels(blob, b, vit.device)
             t0 = time.perf_counter()
             compiled = fn.lower(vit.params, x).compile()
             compile_s = time.perf_counter() - t0
             jax.block_until_ready(compiled(vit.params, x))  # warm-up
-            configs.append({"dtype": dt, "batch": b, "run": compiled, "x": x, "compile_s": compile_s,
-                            "accuracy": accuracy, "best": np.inf})
+            configs.append({"dtype": dt, "batch": b, "run": compiled, "x": x, "compile_s": compile_s, "best": np.inf})
+        accuracy = _accuracy(vit, fn, blob, reference, dt)  # after: its compilation is not timed as one above
+        for c in configs:
+            c.setdefault("accuracy", accuracy)
     onnx = {b: {"best": np.inf, "x": blob[np.arange(b) % blob.shape[0]]} for b in sizes if b <= args.onnx_max_batch}
     for _ in range(args.repeats):
         for c in configs:

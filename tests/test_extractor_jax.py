@@ -344,3 +344,19 @@ def test_the_benchmark_s_runs_keep_their_digests_and_pass_the_backend_on():
     assert jax_spec.to_json()["backend"] == "jax" and jax_spec.digest() != spec.digest()
     assert TrialsConfig(backend="jax").demo_config() == dataclasses.replace(DemoSpec(), backend="jax")
     assert ProtocolConfig().backend == "onnx"
+
+
+def test_the_benchmark_script_times_the_jax_twin(tmp_path):
+    from scripts import bench_extractor
+
+    path, _ = _tiny(tmp_path, "dino")
+    out = tmp_path / "bench.json"
+    argv = ["--model", str(path), "--images", "2", "--repeats", "1", "--batch-sizes", "1", "--jax",
+            "--jax-batch-sizes", "2", "--matmul-size", "64", "--out", str(out)]
+    assert bench_extractor.main(argv) == 0
+    data = json.loads(out.read_text())
+    rows = {(r["config"].split()[0], r["dtype"]): r for r in data["jax_rows"]}
+    assert set(rows) == {("onnxruntime", "float32"), ("jax", "float32"), ("jax", "bfloat16")}
+    assert rows["jax", "float32"]["accuracy"] <= 1e-4 and rows["jax", "bfloat16"]["accuracy"] >= 0.999
+    assert data["jax"]["gflop_per_image"] == read_vit(path)[0].flops(32) / 1e9
+    assert all(r["images_per_s"] > 0 and r["compile_s"] > 0 for k, r in rows.items() if k[0] == "jax")
