@@ -237,6 +237,8 @@ def tokens_fn(spec: ViTSpec, dtype: str = "float32", attention: str = "xla") -> 
         raise InputError(f"dtype {dtype!r}: expected one of {', '.join(DTYPES)}")
     if attention not in ATTENTION:
         raise InputError(f"attention {attention!r}: expected one of {', '.join(ATTENTION)}")
+    if attention == "cudnn" and dtype == "float32":
+        raise InputError("attention cudnn: cuDNN's fused attention takes bfloat16, not float32; use xla")
     return jax.jit(functools.partial(vit_tokens, spec=spec, dtype=dtype, attention=attention))
 
 
