@@ -47,8 +47,8 @@ def models(spec: B.BenchmarkSpec, progress: bool, log):
     from train.poses import load_pose_dataset, split_dataset
     from train.vae import TrainConfig
 
-    extractor = load_extractor(spec.extractor, backend=spec.backend, dtype=spec.dtype)  # first: a missing or
-    # bad model is said before any work
+    # first: a missing or bad model is said before any work
+    extractor = load_extractor(spec.extractor, backend=spec.backend, dtype=spec.dtype)
     log(f"extractor: {spec.extractor} ({extractor.identity})")
     data = DatasetConfig.quick() if spec.dataset_quick else DatasetConfig()
     path, built = ensure_dataset(progress, data.step_mm, data.samples)
