@@ -88,6 +88,9 @@ class BenchmarkSpec:
         image model. The pools are cached per model (its SHA-256 names them).
       mirror: also measure the default taught each pair twice, as shown and mirrored left to right
         (the row ``default_mirrored``; its test pool holds :data:`MIRRORED_HEADS`).
+      backend: what runs F: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on the GPU
+        where JAX has one); jax pools are cached apart.
+      dtype: F's matrix products under the jax backend: float32 or bfloat16.
     """
 
     name: str = "full"
@@ -108,6 +111,8 @@ class BenchmarkSpec:
     dataset_quick: bool = False
     extractor: str = "dinov2-s14"
     mirror: bool = True
+    backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
+    dtype: str = dataclasses.field(default="float32", metadata={"choices": ("float32", "bfloat16")})
 
     @classmethod
     def full(cls) -> "BenchmarkSpec":
@@ -154,7 +159,12 @@ class BenchmarkSpec:
         return self
 
     def to_json(self) -> dict:
-        return {"version": VERSION, **dataclasses.asdict(self)}
+        """The spec as JSON; F's backend and dtype only where they are not onnxruntime's float32, so
+        that the digests of the runs before the JAX backend existed stay theirs."""
+        fields = dataclasses.asdict(self)
+        if (self.backend, self.dtype) == ("onnx", "float32"):
+            del fields["backend"], fields["dtype"]
+        return {"version": VERSION, **fields}
 
     def digest(self) -> str:
         """12 hex digits naming this version and spec (its pools, its results)."""

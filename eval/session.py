@@ -58,8 +58,9 @@ class Perception:
         return np.asarray(self.batch([image]))[0]
 
 
-def load_perception(name: str = "dino") -> Perception:
-    """The F named ``name`` (one of :data:`PERCEPTIONS`), loaded (the ONNX model opened)."""
+def load_perception(name: str = "dino", backend: str = "onnx") -> Perception:
+    """The F named ``name`` (one of :data:`PERCEPTIONS`), loaded (the ONNX model opened), run by
+    ``backend`` (onnx, or jax: the same ViT in JAX; its identity, and so the memory's record, names it)."""
     if name == "pixels":
         from eval.play import pixel_features
 
@@ -70,7 +71,7 @@ def load_perception(name: str = "dino") -> Perception:
         raise InputError(f"extractor {name!r}: expected one of {', '.join(PERCEPTIONS)}")
     from oneshot.extractor import load_extractor
 
-    ex = load_extractor(EXTRACTOR)
+    ex = load_extractor(dataclasses.replace(EXTRACTOR, backend=backend))
     size = ex.feature_size or int(np.asarray(ex(np.zeros((224, 224, 3), np.uint8))).size)
     record = {"name": "dino", "model": ex.config.model, "pool": ex.config.pool, "relative": ex.config.relative,
               "identity": ex.identity}

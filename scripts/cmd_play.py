@@ -37,6 +37,8 @@ class PlayConfig:
       extractor: F: the ONNX DINOv2 (dino) or 'pixels', a downsampled image (fast smoke runs).
       memory: resume this saved memory (a memory.npz of play or teach): its pairs come first, new pairs
         append; it must hold features of this F and latents of this G (none: start empty).
+      backend: what runs the DINOv2: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on
+        the GPU where JAX has one, else the CPU).
       seed: seeds the latents shown, the new poses and the condition.
       dataset_step_mm: grid step of the natural-pose dataset G is trained on [mm].
       dataset_samples: poses in that dataset.
@@ -56,6 +58,7 @@ class PlayConfig:
     use_poses: int = PlaySpec.use_poses
     extractor: str = dataclasses.field(default="dino", metadata={"choices": PERCEPTIONS})
     memory: str | None = dataclasses.field(default=None, metadata={"metavar": "FILE.npz"})
+    backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     seed: int = PlaySpec.seed
     dataset_step_mm: float = DatasetConfig.step_mm
     dataset_samples: int = DatasetConfig.samples
@@ -146,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
     resume = session.SavedMemory.open(cfg.memory) if cfg.memory is not None else None
     if (out / "memory.npz").is_file():
         print(f"play: {out / 'memory.npz'} from an earlier session will be kept (moved to memory.N.npz)")
-    extractor = session.load_perception(cfg.extractor)
+    extractor = session.load_perception(cfg.extractor, backend=cfg.backend)
     if resume is not None:
         session.check_features(resume.path, resume.memory, resume.meta, extractor)
     dataset, _ = ensure_dataset(progress=False, step_mm=cfg.dataset_step_mm, samples=cfg.dataset_samples)
