@@ -35,7 +35,8 @@ import numpy as np
 
 from eval.game import HEADS, _render_and_extract, pose_ids, prior_latents, world_code_digest
 from eval.views import CROP_HEADS, MIRRORED, describe, head_plan, load_by_view, mirrored_heads, split_views
-from eval.pools import FeaturePool, Games, Section
+from eval.pools import FeaturePool, Games, Section, first_games  # noqa: F401 (first_games: the benchmark's name)
+from eval.pools import draw_games_of_kind as draw_games  # noqa: F401 (the benchmark's stratified games)
 from oneshot import io
 from oneshot.errors import InputError
 from oneshot.paths import build_lock, cache_dir
@@ -384,27 +385,3 @@ def _read_pool(path: Path, spec: BenchmarkSpec, role: str, heads: dict = HEADS) 
         pools = {h: FeaturePool(f[f"features_{h}"], f["latents"], f["poses"], levels, head_plan(plan, s), role)
                  for h, s in heads.items()}
         return pools, f["images"]
-
-
-def draw_games(pool: FeaturePool, kind: str, teach: int, tests: int, per_condition: int, seed: int) -> Games:
-    """Games stratified over base conditions: ``per_condition`` games in each, each teaching a random
-    order of ``teach`` of the pool's teach candidates and testing ``tests`` of its ``kind`` poses."""
-    t_sec, q_sec = pool.section("teach"), pool.section(kind)
-    if teach > t_sec.stop - t_sec.start or tests > q_sec.stop - q_sec.start:
-        raise InputError(f"a game needs {teach} taught and {tests} {kind} test poses; the pool has "
-                         f"{t_sec.stop - t_sec.start} and {q_sec.stop - q_sec.start}")
-    b = int(np.shape(pool.features)[0])
-    rng = np.random.default_rng([seed, 13])
-    n = b * per_condition
-
-    def pick(sec, k):
-        return sec.start + np.argsort(rng.random((n, sec.stop - sec.start)), axis=1)[:, :k]
-
-    return Games(pool, condition=np.repeat(np.arange(b), per_condition), teach=pick(t_sec, teach),
-                 test=pick(q_sec, tests))
-
-
-def first_games(games: Games, per_condition: int, of: int) -> Games:
-    """The first ``per_condition`` of the ``of`` games of each condition (games of :func:`draw_games`)."""
-    keep = np.flatnonzero(np.arange(len(games)) % of < per_condition)
-    return Games(games.pool, games.condition[keep], games.teach[keep], games.test[keep])

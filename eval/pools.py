@@ -231,3 +231,27 @@ def with_mirrored(games: Games, mirrored: FeaturePool, encode) -> Games:
     teach = np.asarray(games.teach)
     both = np.stack([teach, k + teach - sec.start], -1).reshape(len(teach), -1)
     return Games(grown, games.condition, both, games.test)
+
+
+def draw_games_of_kind(pool: FeaturePool, kind: str, teach: int, tests: int, per_condition: int, seed: int) -> Games:
+    """Games stratified over base conditions: ``per_condition`` games in each, each teaching a random
+    order of ``teach`` of the pool's teach candidates and testing ``tests`` of its ``kind`` poses."""
+    t_sec, q_sec = pool.section("teach"), pool.section(kind)
+    if teach > t_sec.stop - t_sec.start or tests > q_sec.stop - q_sec.start:
+        raise InputError(f"a game needs {teach} taught and {tests} {kind} test poses; the pool has "
+                         f"{t_sec.stop - t_sec.start} and {q_sec.stop - q_sec.start}")
+    b = int(np.shape(pool.features)[0])
+    rng = np.random.default_rng([seed, 13])
+    n = b * per_condition
+
+    def pick(sec, k):
+        return sec.start + np.argsort(rng.random((n, sec.stop - sec.start)), axis=1)[:, :k]
+
+    return Games(pool, condition=np.repeat(np.arange(b), per_condition), teach=pick(t_sec, teach),
+                 test=pick(q_sec, tests))
+
+
+def first_games(games: Games, per_condition: int, of: int) -> Games:
+    """The first ``per_condition`` of the ``of`` games of each condition (games of :func:`draw_games_of_kind`)."""
+    keep = np.flatnonzero(np.arange(len(games)) % of < per_condition)
+    return Games(games.pool, games.condition[keep], games.teach[keep], games.test[keep])
