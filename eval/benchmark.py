@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval.game import HEADS, _render_and_extract, pose_ids, prior_latents, world_code_digest
-from eval.views import CROP_HEADS, MIRRORED, describe, head_plan, load_by_view, mirrored_heads, split_views
+from eval.views import (COLOUR_HEADS, CROP_HEADS, MIRRORED, describe, head_plan, load_by_view, mirrored_heads,
+                        needs_colours, reference_colours, split_views)
 from eval.pools import FeaturePool, Games, Section, first_games  # noqa: F401 (first_games: the benchmark's name)
 from eval.pools import draw_games_of_kind as draw_games  # noqa: F401 (the benchmark's stratified games)
 from oneshot import io
@@ -88,7 +89,9 @@ class BenchmarkSpec:
         ``dino-vits8``, the paper's ViT-S/8, once its ONNX is in the cache) or the path of an ONNX
         image model. The pools are cached per model (its SHA-256 names them).
       mirror: also measure the default taught each pair twice, as shown and mirrored left to right
-        (the row ``default_mirrored``; its test pool holds :data:`MIRRORED_HEADS`).
+        (the row default_mirrored; the test pool holds the mirrored views of the teach candidates).
+      colours: every pool also holds the heads of the crop cut to the examiner's own colours
+        (eval.views.COLOUR_HEADS), candidates for the default like the other heads.
       backend: what runs F: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on the GPU
         where JAX has one); jax pools are cached apart.
       dtype: F's matrix products under the jax backend: float32 or bfloat16.
@@ -112,6 +115,7 @@ class BenchmarkSpec:
     dataset_quick: bool = False
     extractor: str = "dinov2-s14"
     mirror: bool = True
+    colours: bool = True
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     dtype: str = dataclasses.field(default="float32", metadata={"choices": ("float32", "bfloat16")})
 
@@ -192,6 +196,7 @@ class DemoSpec(BenchmarkSpec):
     tests_per_game: int = 6
     counts: tuple[int, ...] = (1, 2, 5, 10, 20, 30)
     mirror: bool = False  # two more runs of F per taught candidate: 1.5 min more on 2 cores
+    colours: bool = False  # one more run of F per image: 1.3 min more on 2 cores
     picture_poses: int = 3
     devices: int | None = None
 
@@ -231,9 +236,10 @@ def pool_plan(spec: BenchmarkSpec, role: str) -> list[Section]:
 
 
 def pool_heads(spec: BenchmarkSpec, role: str) -> dict:
-    """The heads of a pool of ``role``: :data:`POOL_HEADS`, and on test conditions their mirrored twins
-    where the spec asks (``mirror``)."""
-    return {**POOL_HEADS, **(MIRRORED_HEADS if spec.mirror and role == "test" else {})}
+    """The heads of a pool of ``role``: :data:`POOL_HEADS`, the colour crop's where the spec asks
+    (``colours``), and on test conditions the mirrored twins where it asks (``mirror``)."""
+    return {**POOL_HEADS, **(COLOUR_HEADS if spec.colours else {}),
+            **(MIRRORED_HEADS if spec.mirror and role == "test" else {})}
 
 
 def pool_poses(spec: BenchmarkSpec, role: str, generator, natural: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -280,12 +286,13 @@ def build_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natu
               disable=not progress, leave=False) as bar:
         for b, base in enumerate(bases):
             conds = level_conditions(spec, base, b)
+            colours = reference_colours(world, conds["same"]) if needs_colours(heads) else None
             for sec, lv, sec_heads in wanted:
                 li = levels.index(lv)
                 keep = kept[li] if (b == 0 and sec.name == "shown") else kept[li, :0]
                 out = _render_and_extract(world, extractor, poses[sec.start:sec.stop], conds[lv], li,
                                           sec_heads, f"{role} condition {b}, level {lv}, {sec.name} poses",
-                                          keep, seconds, bar, ids[sec.start:sec.stop])
+                                          keep, seconds, bar, ids[sec.start:sec.stop], colours)
                 for h, x in out.items():
                     if feats[h] is None:
                         feats[h] = np.full((len(bases), len(levels), len(poses), x.shape[-1]), np.nan,

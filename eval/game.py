@@ -194,10 +194,11 @@ def pose_ids(name: str, k: int) -> np.ndarray:
 
 
 def _render_and_extract(world, extractor, poses, condition, take: int, heads: dict, where: str,
-                        kept: np.ndarray, seconds: dict, bar, ids: np.ndarray) -> dict[str, np.ndarray]:
+                        kept: np.ndarray, seconds: dict, bar, ids: np.ndarray,
+                        colours: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Every pose under one condition, rendered and through F in batches: {head: (K, n)}; the
     first ``len(kept)`` images are copied into ``kept``; ``ids`` (K,) name the poses
-    (:func:`pose_ids`)."""
+    (:func:`pose_ids`); ``colours``: the examiner's, for heads of the colour crop."""
     import time
 
     from eval import views
@@ -212,7 +213,7 @@ def _render_and_extract(world, extractor, poses, condition, take: int, heads: di
         seconds["render_s"] += time.perf_counter() - t0
         _check_in_view(images, empty, f"{where}, poses {s}..{s + len(p) - 1}")
         t0 = time.perf_counter()
-        out = views.features(extractor, images, background, heads, f"{where}, pose")
+        out = views.features(extractor, images, background, heads, f"{where}, pose", colours)
         seconds["features_s"] += time.perf_counter() - t0
         for name in heads:
             chunks[name].append(out[name])

@@ -46,11 +46,11 @@ def complexity(head: str, config: M.MemoryConfig | None = None, mlp: trials.MLP 
     """How far a candidate departs from the simplest choice (smaller is simpler)."""
     if mlp is not None:
         return (mlp.steps, mlp.hidden)
-    from eval.views import CROP_HEADS
+    from eval.views import COLOUR_HEADS, CROP_HEADS
 
     paper = trials.paper_config(config.key_dim, config.value_dim)
-    crop = CROP_HEADS.get(head)
-    view = 0 if crop is None else 1 + int(crop.masked)  # the crop, and pooling over its mask only
+    crop = {**CROP_HEADS, **COLOUR_HEADS}.get(head)
+    view = 0 if crop is None else 1 + int(crop.masked) + int(crop.colours)  # the crop, its mask, its colours
     pooled = int(head not in ("cls", "crop_cls"))
     departures = (pooled + view + int(config.similarity != paper.similarity)
                   + int(config.center_keys) + int(config.center_queries))

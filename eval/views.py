@@ -20,14 +20,20 @@ from oneshot.extractor.heads import head, masked_head, patch_weights
 from oneshot.person import CropConfig, person_crops
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, repr=False)
 class CropHead:
     """A head on F's tokens of the examiner's crop: pool grid g (0 = CLS), ``relative`` (minus the
-    mean patch token, over the mask when ``masked``), ``masked`` (pooled over the mask only)."""
+    mean patch token, over the mask when ``masked``), ``masked`` (pooled over the mask only),
+    ``colours`` (the crop of :data:`CROP_COLOURS`: the figure cut to the examiner's own colours)."""
 
     pool: int
     relative: bool = False
     masked: bool = False
+    colours: bool = False
+
+    def __repr__(self) -> str:  # names cached pools: ``colours`` only where it is on, as before it existed
+        more = ", colours=True" if self.colours else ""
+        return f"CropHead(pool={self.pool}, relative={self.relative}, masked={self.masked}{more})"
 
 
 CROP = CropConfig()
@@ -35,6 +41,16 @@ CROP = CropConfig()
 its bounding box grown by 8% and made square, background and bystanders blanked to the ImageNet
 mean colour. Kept after a probe on validation conditions (README, "Invariant keys"): the torso
 anchor, the parting of touching people and grey levels were measured there and dropped."""
+
+CROP_COLOURS = dataclasses.replace(CROP, colours=0.1, colour_share=0.6)
+"""The crop that keeps the examiner's own colours (``oneshot.person.examiner_colours`` of a picture of
+them alone, the session's first look at them; :func:`reference_colours`): the pixels at least 0.1 as
+likely as their most frequent colour, where at least 0.6 of the figure has them. A bystander touching
+the examiner in other clothes leaves the figure; an examiner in new clothes keeps theirs. Chosen on
+validation conditions (``scripts/probe_crops.py``, README "Invariant keys") from five settings."""
+
+COLOUR_HEADS = {"crop_colours_pool4_relative": CropHead(4, True, colours=True)}
+"""Heads of the colour crop's view (``BenchmarkSpec.colours``)."""
 
 CROP_HEADS = {"crop_pool4_relative": CropHead(4, True)}
 """Heads of the crop view. The same probe measured the crop's CLS token, a 2x2 and an 8x8 grid and
@@ -76,14 +92,19 @@ def is_crop(spec) -> bool:
 
 
 def view_of(spec) -> str:
-    """The view a head reads: "full", "crop", "full_flip" or "crop_flip"."""
-    return ("crop" if is_crop(spec) else "full") + ("_flip" if isinstance(spec, Flipped) else "")
+    """The view a head reads: "full", "crop", "crop_colours", or one of them mirrored ("..._flip")."""
+    inner = spec.of if isinstance(spec, Flipped) else spec
+    view = ("crop_colours" if inner.colours else "crop") if is_crop(inner) else "full"
+    return view + ("_flip" if isinstance(spec, Flipped) else "")
+
+
+VIEWS = ("full", "crop", "crop_colours", "full_flip", "crop_flip", "crop_colours_flip")
 
 
 def split_views(heads: dict) -> dict[str, dict]:
     """{view: its heads} (:func:`view_of`), in the order full, crop, then the mirrored views; views
     without heads left out. Each view is one run of F and one cache file."""
-    out = {v: {n: s for n, s in heads.items() if view_of(s) == v} for v in ("full", "crop", "full_flip", "crop_flip")}
+    out = {v: {n: s for n, s in heads.items() if view_of(s) == v} for v in VIEWS}
     return {v: h for v, h in out.items() if h}
 
 
@@ -102,7 +123,7 @@ def load_by_view(heads: dict, load_view) -> tuple[dict, object, dict]:
 
 
 def crop_features(extractor, images, empty: np.ndarray, heads: dict, crop: CropConfig = CROP,
-                  where: str = "image") -> dict[str, np.ndarray]:
+                  where: str = "image", colours: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """{name: (N, n) float32} of crop heads, from one run of F on the examiner's crops.
 
     Args:
@@ -112,11 +133,12 @@ def crop_features(extractor, images, empty: np.ndarray, heads: dict, crop: CropC
       heads: {name: CropHead}.
       crop: how the examiner is found and cropped.
       where: names the images in errors.
+      colours: the examiner's colours (``oneshot.person.examiner_colours``), where ``crop`` keeps them.
 
     Raises:
       InputError: nobody in view in some image, or a background of another size.
     """
-    crops = person_crops(images, empty, crop, where)
+    crops = person_crops(images, empty, crop, where, colours)
     tokens = extractor.tokens(np.stack([c.image for c in crops]))
     weights = None
     out = {}
@@ -131,27 +153,49 @@ def crop_features(extractor, images, empty: np.ndarray, heads: dict, crop: CropC
     return out
 
 
-def features(extractor, images, empty: np.ndarray, heads: dict, where: str = "image") -> dict[str, np.ndarray]:
+def features(extractor, images, empty: np.ndarray, heads: dict, where: str = "image",
+             colours: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """{name: (N, n) float32} of any heads: the whole-image ones from one run of F on the images,
     the crop ones from one run on the crops, and :class:`Flipped` ones the same on the mirrored
-    images (the crop found in the mirrored image is the crop of the image, mirrored)."""
+    images (the crop found in the mirrored image is the crop of the image, mirrored). ``colours``:
+    the examiner's colours, for the heads of the colour crop."""
     views = split_views(heads)
     out = {}
-    mirrored = {n: s.of for v in ("full_flip", "crop_flip") for n, s in views.get(v, {}).items()}
+    mirrored = {n: s.of for v in VIEWS if v.endswith("_flip") for n, s in views.get(v, {}).items()}
     if mirrored:  # the same heads on the mirrored images and empty room
-        out.update(features(extractor, np.asarray(images)[:, :, ::-1], np.asarray(empty)[:, ::-1], mirrored, where))
+        out.update(features(extractor, np.asarray(images)[:, :, ::-1], np.asarray(empty)[:, ::-1], mirrored, where,
+                            colours))
     if "full" in views:
         got = extractor.heads(list(images), list(views["full"].values()))
         out.update({n: np.asarray(got[s], np.float32) for n, s in views["full"].items()})
     if "crop" in views:
         out.update(crop_features(extractor, images, empty, views["crop"], CROP, where))
+    if "crop_colours" in views:
+        out.update(crop_features(extractor, images, empty, views["crop_colours"], CROP_COLOURS, where, colours))
     return {n: out[n] for n in heads}
+
+
+def needs_colours(heads: dict) -> bool:
+    """Whether some head reads the colour crop (then its caller needs :func:`reference_colours`)."""
+    return any("crop_colours" in view_of(s) for s in heads.values())
+
+
+def reference_colours(world, condition) -> np.ndarray:
+    """The examiner's colours in ``condition`` from a picture of them alone: the session's first look
+    at the person, who stands in the rest pose (as the robot does) before anyone else steps in."""
+    from oneshot.person import examiner_colours
+    from robots.icub import constants as C
+
+    rest = np.concatenate([C.REST_DEG[:5], C.REST_DEG[:5]])[None]
+    return examiner_colours(world.render(rest, condition)[0], world.empty([condition])[0], CROP_COLOURS,
+                            "the picture of the examiner alone")
 
 
 def describe(heads: dict) -> str:
     """Stable text naming heads and, where any is a crop head, the crop (for cache keys)."""
     text = repr(heads)
-    return text + (" " + CROP.describe() if any(is_crop(s) for s in heads.values()) else "")
+    text += " " + CROP.describe() if any(is_crop(s) for s in heads.values()) else ""
+    return text + (" " + CROP_COLOURS.describe() if needs_colours(heads) else "")
 
 
 def crop_sheet(world, pose_deg, conditions, labels, crop: CropConfig = CROP) -> np.ndarray:

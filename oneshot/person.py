@@ -56,6 +56,15 @@ class CropConfig:
       torso_sides: the side of a torso-anchored crop in torso widths.
       join: the reach [px] within which thin figures (limbs) join the examiner, and whether the
         examiner's parts are joined at all (:func:`join_parts`; 0: the largest figure alone).
+      colours: with the examiner's colours known (:func:`examiner_colours`), keep only the figure's
+        pixels whose hue and saturation are at least this likely under them (0..1 of the most
+        likely; 0: colours unused), then the largest figure of those; a bystander in other clothes
+        leaves it. Where under ``colour_share`` of the figure, or under ``min_fraction`` of the
+        image, keeps the colours (the examiner changed clothes, or the light moved them), the figure
+        stays as it is.
+      colour_share: see ``colours``.
+      regrow: [px] the examiner's figure of their own colours grows back by this much inside the
+        changed pixels (their shadows and the colours the light moved; 0: their colours only).
     """
 
     threshold: int = 24
@@ -70,6 +79,9 @@ class CropConfig:
     anchor: str = "box"
     torso_sides: float = 5.0
     join: int = 21
+    colours: float = 0.0
+    regrow: int = 0
+    colour_share: float = 0.5
 
     def __post_init__(self):
         if not 0 <= self.threshold < 255:
@@ -82,6 +94,9 @@ class CropConfig:
                              "'torso' or 'box', and 1..20 torso widths")
         if not 0 <= self.join <= 200:
             raise InputError(f"crop join {self.join}: expected a reach of 0..200 pixels")
+        if not 0.0 <= self.colours < 1.0 or not 0 <= self.regrow <= 100 or not 0.0 <= self.colour_share <= 1.0:
+            raise InputError(f"crop colours {self.colours}, regrow {self.regrow}, colour_share {self.colour_share}: "
+                             "expected a likelihood in 0..1 (0: off), 0..100 pixels and a share in 0..1")
         if not 0.0 < self.min_fraction < 1.0:
             raise InputError(f"crop min_fraction {self.min_fraction}: expected a fraction in (0, 1)")
 
@@ -90,7 +105,8 @@ class CropConfig:
         return (f"crop(t{self.threshold},c{self.close},m{self.margin:g},s{self.size},"
                 f"{'blank' if self.blank else 'keep'},{'-'.join(map(str, self.fill))},f{self.min_fraction:g},"
                 f"p{self.split:g}{',gray' if self.gray else ''},{self.anchor}{self.torso_sides:g}"
-                f"{f',j{self.join}' if self.join else ''})")
+                f"{f',j{self.join}' if self.join else ''}"
+                f"{f',col{self.colours:g}r{self.regrow}s{self.colour_share:g}' if self.colours else ''})")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,40 +140,98 @@ def changed_mask(image: np.ndarray, background: np.ndarray, config: CropConfig =
 
 
 def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = CropConfig(),
-                where: str = "image") -> tuple[np.ndarray, int]:
-    """The examiner's mask: the largest figure that differs from the empty room.
+                where: str = "image", colours: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """The examiner's mask: the largest figure that differs from the empty room (of the examiner's
+    own colours, where ``config.colours`` asks).
 
     Args:
       image: (H, W, 3) uint8, what the robot sees.
       background: (H, W, 3) uint8, the same view with nobody in it.
       config: the crop's settings.
       where: names the image in errors.
+      colours: the examiner's colours (:func:`examiner_colours`); needed when ``config.colours``.
 
     Returns:
       ((H, W) bool mask of the largest figure, the number of figures in view).
 
     Raises:
-      InputError: the background is not a picture of the image's size, or nobody is in view.
+      InputError: the background is not a picture of the image's size, nobody is in view, or the
+        crop uses colours and none are given.
     """
     check_background(background, image)
+    if config.colours and colours is None:
+        raise InputError(f"{where}: the crop keeps the examiner's colours (colours = {config.colours:g}); "
+                         "expected their colours from a picture of them alone (oneshot.person.examiner_colours)")
     changed = changed_mask(image, background, config).astype(np.uint8)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.close, config.close))
-    closed = cv2.morphologyEx(changed, cv2.MORPH_CLOSE, kernel)
+    mask, figures = _figure(cv2.morphologyEx(changed, cv2.MORPH_CLOSE, kernel), config, where)
+    if config.colours:
+        mask = _own_colours(mask, image, colours, config, kernel)
+    if config.split > 0:
+        mask, parted = split_figure(mask, config.split)
+        figures += parted
+    return mask, figures
+
+
+def _figure(closed: np.ndarray, config: CropConfig, where: str) -> tuple[np.ndarray, int]:
+    """The largest figure of the closed changed pixels with its parts joined, and the figures in view."""
     n, labels, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=8)
     areas = stats[1:, cv2.CC_STAT_AREA]
-    need = config.min_fraction * image.shape[0] * image.shape[1]
+    need = config.min_fraction * closed.shape[0] * closed.shape[1]
     if n < 2 or areas.max() < need:
-        biggest = 0.0 if n < 2 else 100.0 * areas.max() / (image.shape[0] * image.shape[1])
+        biggest = 0.0 if n < 2 else 100.0 * areas.max() / (closed.shape[0] * closed.shape[1])
         raise InputError(f"{where}: nobody in view (the largest figure that differs from the empty room "
                          f"covers {biggest:.2f}% of the image; expected >= {100 * config.min_fraction:g}%)")
     big = 1 + int(np.argmax(areas))
     parts = join_parts(closed, labels, stats, big, config.join, need / 10) if config.join else np.array([big])
     figures = int(np.sum(areas >= need)) - int(np.sum(areas[parts[1:] - 1] >= need))
-    mask = np.isin(labels, parts)
-    if config.split > 0:
-        mask, parted = split_figure(mask, config.split)
-        figures += parted
-    return mask, figures
+    return np.isin(labels, parts), figures
+
+
+def _own_colours(mask: np.ndarray, image: np.ndarray, colours: np.ndarray, config: CropConfig,
+                 kernel: np.ndarray) -> np.ndarray:
+    """The largest figure of the mask's pixels in the examiner's own colours (``config.colours``),
+    grown back by ``config.regrow`` inside the mask; the mask as it is where under
+    ``config.colour_share`` of it has those colours (new clothes: no cue) or that figure covers under
+    ``config.min_fraction`` of the image (the light moved the colours)."""
+    own = (mask & (colour_likelihood(image, colours) >= config.colours)).astype(np.uint8)
+    if np.count_nonzero(own) < config.colour_share * np.count_nonzero(mask):
+        return mask
+    try:
+        mine, _ = _figure(cv2.morphologyEx(own, cv2.MORPH_CLOSE, kernel), config, "")
+    except InputError:
+        return mask
+    if not config.regrow:
+        return mask & mine
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * config.regrow + 1,) * 2)
+    return mask & cv2.dilate(mine.astype(np.uint8), grow).astype(bool)
+
+
+COLOUR_BINS = (30, 32)
+"""Bins of the examiner's colour histogram: hue (OpenCV's 0..180) x saturation (0..255)."""
+
+
+def examiner_colours(image: np.ndarray, background: np.ndarray, config: CropConfig = CropConfig(),
+                     where: str = "picture of the examiner") -> np.ndarray:
+    """The examiner's colours, from a picture of them alone (the session's first look at the person,
+    before anyone else steps in): the hue x saturation histogram of their figure, blurred over
+    neighbouring bins (light moves colours a little) and scaled to 1 at its most frequent.
+
+    Returns:
+      :data:`COLOUR_BINS` float32 in [0, 1].
+    """
+    mask, _ = person_mask(image, background, dataclasses.replace(config, colours=0.0, split=0.0), where)
+    hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+    hist = cv2.calcHist([hsv], [0, 1], mask.astype(np.uint8), list(COLOUR_BINS), [0, 180, 0, 256])
+    hist = cv2.GaussianBlur(hist, (3, 3), 0)
+    return (hist / hist.max()).astype(np.float32)
+
+
+def colour_likelihood(image: np.ndarray, colours: np.ndarray) -> np.ndarray:
+    """(H, W) float32 in [0, 1]: each pixel's hue and saturation under the examiner's colours
+    (:func:`examiner_colours`; OpenCV's back-projection)."""
+    hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+    return cv2.calcBackProject([hsv], [0, 1], colours, [0, 180, 0, 256], 255.0).astype(np.float32) / 255.0
 
 
 def join_parts(closed: np.ndarray, labels: np.ndarray, stats: np.ndarray, big: int, reach: int,
@@ -276,13 +350,14 @@ def torso_box(mask: np.ndarray, config: CropConfig) -> tuple[float, float, float
 
 
 def person_crop(image: np.ndarray, background: np.ndarray, config: CropConfig = CropConfig(),
-                where: str = "image") -> PersonCrop:
-    """The examiner's square crop at ``config.size`` (see the module docstring).
+                where: str = "image", colours: np.ndarray | None = None) -> PersonCrop:
+    """The examiner's square crop at ``config.size`` (see the module docstring); ``colours`` as for
+    :func:`person_mask`.
 
     Raises:
       InputError: as :func:`person_mask`.
     """
-    mask, figures = person_mask(image, background, config, where)
+    mask, figures = person_mask(image, background, config, where, colours)
     x0, y0, side = torso_box(mask, config) if config.anchor == "torso" else square_box(mask, config.margin)
     s = config.size / side
     warp = np.array([[s, 0.0, -x0 * s], [0.0, s, -y0 * s]], np.float64)
@@ -299,12 +374,13 @@ def person_crop(image: np.ndarray, background: np.ndarray, config: CropConfig = 
 
 
 def person_crops(images, backgrounds, config: CropConfig = CropConfig(),
-                 where: str = "image") -> list[PersonCrop]:
-    """:func:`person_crop` of each image, with one background for all or one each."""
+                 where: str = "image", colours: np.ndarray | None = None) -> list[PersonCrop]:
+    """:func:`person_crop` of each image, with one background for all or one each (and the
+    examiner's ``colours``, where the crop keeps them)."""
     images = list(images)
     if isinstance(backgrounds, np.ndarray) and backgrounds.ndim == 3:
         backgrounds = [backgrounds] * len(images)
     backgrounds = list(backgrounds)
     if len(backgrounds) != len(images):
         raise InputError(f"backgrounds: got {len(backgrounds)} for {len(images)} images; expected one, or one each")
-    return [person_crop(im, bg, config, f"{where} {i}") for i, (im, bg) in enumerate(zip(images, backgrounds))]
+    return [person_crop(im, bg, config, f"{where} {i}", colours) for i, (im, bg) in enumerate(zip(images, backgrounds))]

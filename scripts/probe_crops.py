@@ -23,25 +23,34 @@ SETTINGS = {
     "box, people parted": CropConfig(split=0.4),
     "torso anchor, people parted": CropConfig(anchor="torso", split=0.4),
     "torso anchor, grey, parted": CropConfig(anchor="torso", split=0.4, gray=True),
+    "box, examiner's colours": CropConfig(colours=0.05, colour_share=0.0),
+    "box, examiner's colours, regrown 10 px": CropConfig(colours=0.05, regrow=10, colour_share=0.0),
+    "box, examiner's colours where half the figure has them": CropConfig(colours=0.05),
+    "box, examiner's colours where 0.6 of the figure has them": CropConfig(colours=0.05, colour_share=0.6),
+    "box, examiner's colours where 0.7 of the figure has them": CropConfig(colours=0.05, colour_share=0.7),
+    "box, examiner's colours (likelihood 0.1) where 0.6 of the figure has them": CropConfig(colours=0.1, colour_share=0.6),
 }
+"""The settings probed (``--only`` picks some). The examiner's colours come from a picture of them
+alone: the base condition at ``same``, the robot (and the examiner) in the rest pose."""
 HEADS = {"cls": (0, False, False), "pool4_relative": (4, True, False), "pool8_relative": (8, True, False),
          "mask4_relative": (4, True, True)}
 
 
-def _features(extractor, images, empty, crop) -> dict:
+def _features(extractor, images, empty, crop, colours) -> dict:
     from eval.views import CropHead, crop_features
 
     if crop is None:
         got = extractor.heads(list(images), [(0, False), (4, True)])
         return {"cls": got[(0, False)], "pool4_relative": got[(4, True)]}
     heads = {n: CropHead(g, rel, masked) for n, (g, rel, masked) in HEADS.items()}
-    return crop_features(extractor, images, empty, heads, crop)
+    return crop_features(extractor, images, empty, heads, crop, colours=colours)
 
 
-def render_pools(spec, generator, extractor, natural, progress=print) -> dict:
+def render_pools(spec, generator, extractor, natural, progress=print, settings=SETTINGS) -> dict:
     """{(setting, head): FeaturePool} on the spec's validation conditions."""
     from eval import benchmark as B
     from eval.pools import FeaturePool
+    from eval.views import reference_colours
     from robots.scene import World, WorldConfig
 
     role = "validation"
@@ -52,13 +61,14 @@ def render_pools(spec, generator, extractor, natural, progress=print) -> dict:
     with World(WorldConfig()) as world:
         for b, base in enumerate(bases):
             conds = B.level_conditions(spec, base, b)
+            colours = reference_colours(world, conds["same"])  # the examiner's, for the colour settings
             for sec in plan:
                 for lv in sec.levels:
                     li = levels.index(lv)
                     images = world.render(poses[sec.start:sec.stop], conds[lv], takes=np.full(sec.stop - sec.start, li))
                     empty = world.empty([conds[lv]])[0]
-                    for setting, crop in SETTINGS.items():
-                        for h, f in _features(extractor, images, empty, crop).items():
+                    for setting, crop in settings.items():
+                        for h, f in _features(extractor, images, empty, crop, colours).items():
                             arr = feats.setdefault((setting, h), np.full((len(bases), len(levels), len(poses),
                                                                           f.shape[-1]), np.nan, np.float32))
                             arr[b, li, sec.start:sec.stop] = f
@@ -93,12 +103,15 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m scripts.probe_crops", description=__doc__.splitlines()[0])
     p.add_argument("--conditions", type=int, default=4, help="validation conditions (default 4)")
     p.add_argument("--out", default="runs/probe_crops.json", help="JSON of the table (default runs/probe_crops.json)")
+    p.add_argument("--only", nargs="+", metavar="SETTING", choices=list(SETTINGS), default=list(SETTINGS),
+                   help="the settings to probe (default: all)")
     a = p.parse_args(argv)
     out = io.check_output_file(a.out, "--out")  # before minutes of rendering
     spec = B.BenchmarkSpec(name="probe", validation_conditions=a.conditions, select_teach_poses=30, shown_tests=8,
                            tests_per_game=8, select_games_per_condition=8).validate()
     generator, extractor, natural = models(spec, False, print)
-    table = score(render_pools(spec, generator, extractor, natural), spec, generator)
+    table = score(render_pools(spec, generator, extractor, natural, settings={n: SETTINGS[n] for n in a.only}),
+                  spec, generator)
     levels = [lv for lv in B.pool_levels(spec) if lv != B.RETAKE]
     print(f"\nNMAE8 % at 30 pairs, {a.conditions} validation conditions x 8 games, best cosine option set per row")
     print(f"{'setting / head':46s} {'memory':22s} " + " ".join(f"{lv:>8s}" for lv in levels) + "     mean")

@@ -235,3 +235,53 @@ def test_mirrored_heads_are_the_heads_of_the_mirrored_view():
         np.testing.assert_array_equal(got[f"{name}_m"], mirrored[name])
         assert np.abs(got[f"{name}_m"] - got[name]).max() > 1e-3
     assert list(views.split_views(heads)) == ["full", "crop", "full_flip", "crop_flip"]
+
+
+def test_the_examiners_colours_cut_a_touching_bystander_and_new_clothes_keep_the_figure():
+    """With the examiner's colours from a picture of them alone, a bystander in other clothes who
+    touches them leaves the figure (the mask is the examiner's box exactly); an examiner in new
+    clothes (too little of the figure in their colours) keeps the whole figure; a crop asked to keep
+    colours without them is a one-line error."""
+    from oneshot.person import colour_likelihood, examiner_colours
+
+    room = _room()
+    alone = _with_box(room, 30, 90, 60, 90)  # the examiner, BGR (200, 180, 40)
+    colours = examiner_colours(alone, room)
+    assert colours.shape == (30, 32) and colours.max() == 1.0
+    crowd = _with_box(alone, 40, 80, 90, 110, colour=(90, 20, 220))  # a bystander touching them (behind: smaller)
+    cfg = CropConfig(colours=0.05)
+    together, _ = person_mask(crowd, room, CropConfig())
+    examiner = np.zeros(room.shape[:2], bool)
+    examiner[30:90, 60:90] = True
+    bystander = np.zeros(room.shape[:2], bool)
+    bystander[40:80, 90:110] = True
+    assert together[bystander].all()  # without colours one figure holds both
+    cut, _ = person_mask(crowd, room, cfg, colours=colours)
+    assert np.array_equal(cut, examiner)
+    assert colour_likelihood(crowd, colours)[bystander].max() < 0.05 < colour_likelihood(crowd, colours)[examiner].min()
+    # new clothes: the figure has none of the examiner's colours, so it stays whole
+    changed = _with_box(_with_box(room, 30, 90, 60, 90, colour=(20, 200, 60)), 40, 100, 90, 130, colour=(90, 20, 220))
+    assert np.array_equal(person_mask(changed, room, cfg, colours=colours)[0], person_mask(changed, room)[0])
+    with pytest.raises(InputError, match="expected their colours from a picture of them alone"):
+        person_mask(crowd, room, cfg)
+    with pytest.raises(InputError, match="crop colours 2"):
+        CropConfig(colours=2.0)
+
+
+def test_the_colour_crop_is_its_own_view_and_needs_the_examiners_colours():
+    from eval import views
+    from oneshot.person import examiner_colours
+
+    room = _room()
+    alone = _with_box(room, 30, 90, 60, 90)
+    crowd = _with_box(alone, 40, 80, 90, 110, colour=(90, 20, 220))
+    colours, f = examiner_colours(alone, room), _TokenF()
+    heads = {"c4": views.CropHead(4, True), "k4": views.CropHead(4, True, colours=True)}
+    assert list(views.split_views(heads)) == ["crop", "crop_colours"] and views.needs_colours(heads)
+    got = views.features(f, np.stack([crowd]), room, heads, colours=colours)
+    np.testing.assert_array_equal(got["k4"], views.crop_features(f, np.stack([crowd]), room, {"k4": heads["k4"]},
+                                                                 views.CROP_COLOURS, colours=colours)["k4"])
+    assert np.abs(got["k4"] - got["c4"]).max() > 1e-3  # the bystander left the colour crop
+    assert "colours=True" in repr(heads["k4"]) and "colours" not in repr(heads["c4"])  # old cache names kept
+    with pytest.raises(InputError, match="picture of them alone"):
+        views.features(f, np.stack([crowd]), room, heads)
