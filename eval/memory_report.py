@@ -124,7 +124,7 @@ def report_lines(path, memory: M.Memory, meta: dict | None, generator, stats: di
     lines.append(f"  G: {Path(generator.folder).name} (latent size {generator.latent_dim}"
                  + (f"; recorded: {gen.get('folder')}, dataset step {gen.get('dataset_step_mm')} mm, "
                     f"{gen.get('dataset_samples')} samples" if gen else "; not recorded in the file") + ")")
-    for key in ("taught_from", "poses_csv", "merged_from"):
+    for key in ("memory_options", "taught_from", "poses_csv", "merged_from"):
         if meta and key in meta:
             lines.append(f"  {key.replace('_', ' ')}: {meta[key]}")
     if stats:

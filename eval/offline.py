@@ -276,15 +276,16 @@ def latents_of(poses: Poses, generator) -> np.ndarray:
     return np.asarray(jax.jit(generator.encode_mean)(jnp.asarray(poses.values, jnp.float32)), np.float32)
 
 
-def teach(images: Images, poses: Poses, perception, generator, capacity: int) -> tuple[M.Memory, list[str]]:
-    """A session's memory (``eval.session.memory_config``) holding (F(image i), latent of row i) for
-    every row, ACQUIREd in order: (memory, image names)."""
-    from eval import session
+def teach(images: Images, poses: Poses, perception, generator, capacity: int,
+          options: str | None = None) -> tuple[M.Memory, list[str]]:
+    """A session's memory (``eval.session.memory_config`` of the option set ``options``, none: the
+    default) holding (F(image i), latent of row i) for every row, ACQUIREd in order: (memory, image names)."""
+    from eval import defaults, session
 
+    cfg = session.memory_config(capacity, perception.size, generator.latent_dim, options or defaults.MEMORY)
     latents = latents_of(poses, generator)
     names, keys = features_of(images, perception, limit=len(poses))
-    memory = M.acquire_many(M.init(session.memory_config(capacity, perception.size, generator.latent_dim)),
-                            jnp.asarray(keys), jnp.asarray(latents))
+    memory = M.acquire_many(M.init(cfg), jnp.asarray(keys), jnp.asarray(latents))
     if int(memory.count) != len(poses):
         raise InputError(f"{poses.path}: the memory stored {int(memory.count)} of {len(poses)} pairs; expected all")
     return memory, names

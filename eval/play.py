@@ -12,11 +12,14 @@ pose the examiner was copying), ``play.gif`` (robot eye view | robot pose), ``me
 kept as ``memory.1.npz``, ``memory.2.npz``, ...) and ``summary.json``. The memory holds at least
 ``pairs`` pairs (``PlaySpec.capacity``); a whistle that stores no pair is always said.
 
-A session may resume a saved memory (``eval.session.SavedMemory``): its pairs come first and the new
-ones append; the log's first line (``"event": "resumed"``) and the summary's ``resumed`` say from
-which file and with how many pairs. Its ACQUIRE shows the prior's latents after the first N (N the
-pairs resumed), so a session resumed with the same seed shows new poses. F and the memory's options
-come from ``eval.session``, and the memory file records which F and G made it (``meta``).
+F and the memory's options come from ``eval.session``, by the names of ``eval.defaults`` unless the
+caller names others; the log's first line (``"event": "setup"``) and the summary's ``setup`` say
+which F, head and option set the session runs with, and the memory file records which F, options
+and G made it (``meta``). A session may resume a saved memory (``eval.session.SavedMemory``): its
+pairs come first and the new ones append; the log's next line (``"event": "resumed"``) and the
+summary's ``resumed`` say from which file and with how many pairs. Its ACQUIRE shows the prior's
+latents after the first N (N the pairs resumed), so a session resumed with the same seed shows new
+poses.
 
 One concept: a session of the live system (its agents, the scripted examiner, the records it writes).
 It stays one file because ``run_sim`` and ``run_live`` build the same agents around different sources
@@ -36,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from eval import session
+from eval import defaults, session
 from oneshot import memory as M
 from oneshot.agents import CameraAgent, PerceptionAgent, WhistleAgent
 from oneshot.agents.action import ActionAgent
@@ -304,11 +307,12 @@ def _log_session_end(board: Blackboard, control: ControlAgent, previous, capacit
             "refused before the first features, on features that are not finite, or for a pair not novel enough)")
 
 
-def _start_memory(capacity: int, key_dim: int, value_dim: int, resume, room: int, log):
-    """The session's memory (``eval.session.memory_config``), or the resumed one with ``room`` for
-    more pairs: (memory, what the log records of the resumption or None)."""
+def _start_memory(capacity: int, key_dim: int, value_dim: int, resume, room: int, log,
+                  options: str = defaults.MEMORY):
+    """The session's memory (``eval.session.memory_config`` of the option set ``options``), or the
+    resumed one with ``room`` for more pairs: (memory, what the log records of the resumption or None)."""
     if resume is None:
-        return M.init(session.memory_config(capacity, key_dim, value_dim)), None
+        return M.init(session.memory_config(capacity, key_dim, value_dim, options)), None
     cfg = resume.memory.config
     if (cfg.key_dim, cfg.value_dim) != (key_dim, value_dim):
         raise InputError(f"{resume.path}: memory config fields 'key_dim', 'value_dim' are {cfg.key_dim}, "
@@ -319,16 +323,28 @@ def _start_memory(capacity: int, key_dim: int, value_dim: int, resume, room: int
     return memory, resumed
 
 
+def _first_lines(recorder: RecorderAgent, extractor, options: str, resumed: dict | None, log) -> dict:
+    """The log's first lines: what the session runs with (``"event": "setup"``), then the resumption
+    when there is one; returns the setup (``eval.session.setup_record``), which is also said."""
+    setup = session.setup_record(extractor, options)
+    recorder.lines.append({"event": "setup", **setup})
+    if resumed:
+        recorder.lines.append({"event": "resumed", **resumed})
+    head = f", head {setup['head']}" if setup["head"] else ""
+    log(f"play: F {setup['extractor'] or 'given by the caller'}{head}, memory options {options}")
+    return setup
+
+
 def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAgent | None, out: Path,
                seconds: float, log=print, pairs_requested: int | None = None, meta: dict | None = None,
-               resumed: dict | None = None) -> dict:
+               resumed: dict | None = None, setup: dict | None = None) -> dict:
     """Run agents on a blackboard until one asks to stop or ``seconds`` pass; save everything.
 
     A ``memory.npz`` already in ``out`` (an earlier session's) is kept as ``memory.N.npz`` (the
     first free N) and said; short whistles that stored no pair (memory full, no features yet) are
     counted and said, and so is a session that stored fewer than ``pairs_requested`` pairs. The
-    memory is saved with ``meta`` (``eval.session.memory_meta``); ``resumed`` (``SavedMemory.record``)
-    goes into the summary.
+    memory is saved with ``meta`` (``eval.session.memory_meta``); ``setup`` (``eval.session.setup_record``:
+    F, its head, the memory option set) and ``resumed`` (``SavedMemory.record``) go into the summary.
 
     Returns:
       The summary (also in ``out/summary.json``): stop reasons, errors, agent stats, pairs (stored,
@@ -358,7 +374,8 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
         "pairs_requested": pairs_requested, "previous_memory": None if previous is None else str(previous),
         "answers": control.answers, "short_whistles": control.short_whistles,
         "long_whistles": control.long_whistles, "mode": control.mode, "memory": str(memory_path),
-        "latency_s": list(action.latencies) if action else [], "agents": board.stats(), "resumed": resumed,
+        "latency_s": list(action.latencies) if action else [], "agents": board.stats(), "setup": setup,
+        "resumed": resumed,
     }
     if recorder is not None:
         write_jsonl(out / "log.jsonl", recorder.lines)
@@ -376,17 +393,20 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
 
 
 def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | None = None,
-            camera_fn: Callable | None = None, log=print, resume=None, meta: dict | None = None) -> dict:
+            camera_fn: Callable | None = None, log=print, resume=None, meta: dict | None = None,
+            options: str = defaults.MEMORY) -> dict:
     """The scripted headless session (module docstring).
 
     Args:
       spec: the session's settings.
       out: output folder.
       generator: ``eval.game.VAEGenerator`` (``.g`` is G, ``.latent_dim`` m).
-      extractor: F for one image (default: ``eval.session.load_perception()``).
+      extractor: F for one image (default: ``eval.session.load_perception()``, the default head).
       camera_fn: wraps the scene's frame callable (tests make a source that dies).
       resume: an ``eval.session.SavedMemory``: continue its memory (room is made for ``spec.pairs`` more).
       meta: saved with the memory (``eval.session.memory_meta``).
+      options: the memory option set of a new memory (``eval.session.memory_config``); a resumed
+        one keeps its own, which the caller names here (``eval.session.recorded_setup``).
 
     Returns:
       The summary of ``run_system``.
@@ -409,13 +429,13 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
     with World(WorldConfig(threads=1)) as world:
         scene = SimScene(world, condition, rest_pose())
         key_dim = int(np.asarray(extractor(scene.world.render(rest_pose()[None], condition)[0])).size)
-        memory, resumed = _start_memory(spec.capacity, key_dim, generator.latent_dim, resume, spec.pairs, log)
+        memory, resumed = _start_memory(spec.capacity, key_dim, generator.latent_dim, resume, spec.pairs, log,
+                                        options)
         control = ControlAgent(make_steps(g), memory, latents)
         audio = SimulatedAudio(level=0.01, seed=spec.seed)
         recorder = RecorderAgent(g, scene.frame_pose, spec.gif_fps,
                                  (lambda: PoseRenderer("front", 240, 240)) if spec.gif_fps else None)
-        if resumed:
-            recorder.lines.append({"event": "resumed", **resumed})
+        setup = _first_lines(recorder, extractor, options, resumed, log)
         agents = [
             CameraAgent(camera_fn(scene) if camera_fn else scene, fps=spec.camera_fps),
             PerceptionAgent(extractor),
@@ -426,12 +446,12 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
             recorder,
         ]
         return run_system(agents, control, recorder, out, spec.seconds, log, pairs_requested=spec.pairs, meta=meta,
-                          resumed=resumed)
+                          resumed=resumed, setup=setup)
 
 
 def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extractor: Callable | None = None,
              seconds: float = 600.0, capacity: int = 64, camera_fps: float | None = None, seed: int = 0,
-             log=print, resume=None, meta: dict | None = None) -> dict:
+             log=print, resume=None, meta: dict | None = None, options: str = defaults.MEMORY) -> dict:
     """The live system on a real set-up: a camera, whistles from ``audio``, a robot backend.
 
     Args:
@@ -440,10 +460,11 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
       generator: ``eval.game.VAEGenerator``.
       out: output folder (``memory.npz``, ``log.jsonl``, ``summary.json``).
       audio: what ``oneshot.agents.whistle.open_audio`` accepts (``"mic"``, a WAV file, an AudioSource).
-      extractor: F for one image (default ``eval.session.load_perception()``).
+      extractor: F for one image (default ``eval.session.load_perception()``, the default head).
       seconds: the session ends after this long at most [s].
       resume: an ``eval.session.SavedMemory``: continue its memory (with room for ``capacity`` more pairs).
       meta: saved with the memory (``eval.session.memory_meta``).
+      options: the memory option set, as for :func:`run_sim`.
 
     Returns:
       The summary of ``run_system``; the memory is saved whatever ended the session.
@@ -461,14 +482,13 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
         if first is None:
             raise StopAgent(f"{source.description}: gave no frame")
         key_dim = int(np.asarray(extractor(first)).size)
-        memory, resumed = _start_memory(capacity, key_dim, generator.latent_dim, resume, capacity, log)
+        memory, resumed = _start_memory(capacity, key_dim, generator.latent_dim, resume, capacity, log, options)
         skip = 0 if resume is None else int(resume.memory.count)  # a resumed session shows the next latents
         control = ControlAgent(make_steps(generator.g), memory, prior_latents(skip + 256, generator.latent_dim, seed)[skip:])
         recorder = RecorderAgent(generator.g, None, 0.0, None)
-        if resumed:
-            recorder.lines.append({"event": "resumed", **resumed})
+        setup = _first_lines(recorder, extractor, options, resumed, log)
         agents = [CameraAgent(source), PerceptionAgent(extractor), WhistleAgent(audio), control,
                   ActionAgent(generator.g, robot, rest_pose=rest_pose()), recorder]
-        return run_system(agents, control, recorder, out, seconds, log, meta=meta, resumed=resumed)
+        return run_system(agents, control, recorder, out, seconds, log, meta=meta, resumed=resumed, setup=setup)
     finally:
         robot.close()

@@ -1,18 +1,22 @@
 """What a session of the live system perceives with and remembers in, written once: F (the model and
 its feature head), the memory's options, and the record of F and G that a memory file keeps, so a
-memory is resumed, merged and answered only with the F and the G it was taught with.
+memory is resumed, merged and answered only with the F, the options and the G it was taught with.
 
 ``oneshot play``, ``oneshot teach`` and ``oneshot answer`` all take F and the memory options from
-here. They are what ``oneshot play`` has always used: DINOv2 ViT-S/14 (``dinov2-s14``) and its CLS
-token (:data:`EXTRACTOR`), and the paper's memory, the dot product over d = n^(1/3) with no
-centring (:func:`memory_config`). ``pixels`` (``eval.play.pixel_features``, a downsampled grey
-image) stands in for F in smoke runs and tests.
+here, by the names of ``eval.defaults``: DINOv2 ViT-S/14 (``dinov2-s14``) with the feature head
+``defaults.HEAD`` (:func:`extractor_config`) and the memory option set ``defaults.MEMORY``
+(:func:`memory_config`), unless ``--head`` and ``--memory-config`` name others. ``pixels``
+(``eval.play.pixel_features``, a downsampled grey image) stands in for F in smoke runs and tests; it
+has no head.
 
 A memory file's ``meta`` (``oneshot.memory.save``) holds :func:`memory_meta`: ``features`` (which F
 made the keys: its name, model, head and ``identity``, the hash of everything that fixes the
-features) and ``generator`` (which G the values are latents of: the VAE's folder name, its latent
-size and the dataset settings it was trained on, from which :func:`generator_settings` finds it
-again). Files saved before this record existed carry none; then only the config can be checked.
+features), ``memory_options`` (the option set's name) and ``generator`` (which G the values are
+latents of: the VAE's folder name, its latent size and the dataset settings it was trained on, from
+which :func:`generator_settings` finds it again). :func:`recorded_setup` reads the head and the
+option set back. Files saved before a record existed carry less: one without ``memory_options`` is
+taken to hold the paper's options (all that sessions used then) only when its config is theirs, and
+one without a head, the CLS token only with those options.
 """
 
 from __future__ import annotations
@@ -23,15 +27,14 @@ from typing import Callable
 
 import numpy as np
 
+from eval import defaults
+from eval.game import HEADS
 from oneshot import memory as M
 from oneshot.errors import InputError
 from oneshot.extractor import ExtractorConfig
 
-EXTRACTOR = ExtractorConfig()
-"""F of a session: the registry's default model, its CLS token (``pool=0``)."""
-
 PERCEPTIONS = ("dino", "pixels")
-"""The Fs a session can run: ``dino`` (:data:`EXTRACTOR` through onnxruntime) and ``pixels``."""
+"""The Fs a session can run: ``dino`` (DINOv2 through onnxruntime, with a head) and ``pixels``."""
 
 PIXELS_IDENTITY = "pixels/16x12-grey-standardised"
 """The ``identity`` of the pixel stand-in for F (``eval.play.pixel_features``)."""
@@ -39,9 +42,58 @@ PIXELS_IDENTITY = "pixels/16x12-grey-standardised"
 META_FORMAT = "oneshot.session/1"
 
 
-def memory_config(capacity: int, key_dim: int, value_dim: int) -> M.MemoryConfig:
-    """The memory options of a session: the paper's (``MemoryConfig``'s defaults) at this size."""
-    return M.MemoryConfig(capacity=int(capacity), key_dim=int(key_dim), value_dim=int(value_dim))
+def check_head(head: str) -> str:
+    """``head`` when it names a head of F on the whole image (``eval.game.HEADS``); else InputError."""
+    from eval.views import CROP_HEADS
+
+    if head in HEADS:
+        return head
+    if head in CROP_HEADS:
+        raise InputError(f"--head {head}: a head on the examiner's crop needs the room's empty picture, which the "
+                         f"live system does not take yet; expected a head on the whole image: {', '.join(HEADS)}")
+    raise InputError(f"--head {head}: expected one of {', '.join(HEADS)} (the heads on the whole image)")
+
+
+def extractor_config(head: str = defaults.HEAD) -> ExtractorConfig:
+    """F of a session: the registry's default model with the head ``head`` (``eval.game.HEADS``:
+    a pool grid, 0 for the CLS token, or a pair (grid, relative))."""
+    spec = HEADS[check_head(head)]
+    pool, relative = spec if isinstance(spec, tuple) else (spec, False)
+    return ExtractorConfig(pool=int(pool), relative=bool(relative))
+
+
+def head_of(pool: int, relative: bool) -> str | None:
+    """The name in ``eval.game.HEADS`` of the head (pool grid, relative), or None."""
+    for name, spec in HEADS.items():
+        if (spec if isinstance(spec, tuple) else (spec, False)) == (int(pool), bool(relative)):
+            return name
+    return None
+
+
+def _option_sets(key_dim: int, value_dim: int) -> dict[str, M.MemoryConfig]:
+    from eval.trials import candidate_configs, paper_config
+
+    return {defaults.PAPER: paper_config(key_dim, value_dim), **candidate_configs(key_dim, value_dim)}
+
+
+def option_sets() -> tuple[str, ...]:
+    """The names of the memory option sets a session can take: ``paper`` and the benchmark's candidates."""
+    return tuple(_option_sets(1, 1))
+
+
+def memory_config(capacity: int, key_dim: int, value_dim: int, options: str = defaults.MEMORY) -> M.MemoryConfig:
+    """The memory of a session at this size: the option set named ``options`` (``paper``, the
+    paper's rule, or one of ``eval.trials.candidate_configs``), with ``capacity`` slots."""
+    sets = _option_sets(int(key_dim), int(value_dim))
+    if options not in sets:
+        raise InputError(f"--memory-config {options}: expected one of {', '.join(sets)}")
+    return dataclasses.replace(sets[options], capacity=int(capacity))
+
+
+def check_setup(head: str, options: str) -> None:
+    """InputError (one line) unless ``head`` and ``options`` name a whole-image head and an option set."""
+    check_head(head)
+    memory_config(1, 1, 1, options)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -58,8 +110,9 @@ class Perception:
         return np.asarray(self.batch([image]))[0]
 
 
-def load_perception(name: str = "dino") -> Perception:
-    """The F named ``name`` (one of :data:`PERCEPTIONS`), loaded (the ONNX model opened)."""
+def load_perception(name: str = "dino", head: str | None = None) -> Perception:
+    """The F named ``name`` (one of :data:`PERCEPTIONS`), loaded (the ONNX model opened); ``dino``
+    with the feature head ``head`` (none: ``defaults.HEAD``), which ``pixels`` has not."""
     if name == "pixels":
         from eval.play import pixel_features
 
@@ -70,11 +123,26 @@ def load_perception(name: str = "dino") -> Perception:
         raise InputError(f"extractor {name!r}: expected one of {', '.join(PERCEPTIONS)}")
     from oneshot.extractor import load_extractor
 
-    ex = load_extractor(EXTRACTOR)
+    head = head or defaults.HEAD
+    ex = load_extractor(extractor_config(head))
     size = ex.feature_size or int(np.asarray(ex(np.zeros((224, 224, 3), np.uint8))).size)
-    record = {"name": "dino", "model": ex.config.model, "pool": ex.config.pool, "relative": ex.config.relative,
-              "identity": ex.identity}
+    record = {"name": "dino", "model": ex.config.model, "head": head, "pool": ex.config.pool,
+              "relative": ex.config.relative, "identity": ex.identity}
     return Perception("dino", int(size), record, lambda images: np.asarray(ex(list(images)), np.float32))
+
+
+def check_pixels_head(extractor: str, head_given: bool) -> None:
+    """InputError when a head was asked for explicitly (``head_given``) of the pixel stand-in for F."""
+    if extractor == "pixels" and head_given:
+        raise InputError("--head: the pixel stand-in for F (--extractor pixels) has no feature head; expected no "
+                         "--head with it (or --extractor dino)")
+
+
+def setup_record(perception, options: str) -> dict:
+    """What a session's log and summary say it ran with: F (``extractor``: its name, None for an F
+    not made by :func:`load_perception`), its ``head`` (None for ``pixels``) and ``memory_options``."""
+    record = getattr(perception, "record", None) or {}
+    return {"extractor": record.get("name"), "head": record.get("head"), "memory_options": options}
 
 
 def describe_features(record: dict | None) -> str:
@@ -85,7 +153,8 @@ def describe_features(record: dict | None) -> str:
         return "pixels (16x12 grey, standardised)"
     pool = record.get("pool", 0)
     head = "CLS token" if not pool else f"patch tokens pooled {pool}x{pool}{' relative' if record.get('relative') else ''}"
-    return f"{record.get('model', record.get('name', '?'))}, {head}"
+    named = f" (head {record['head']})" if record.get("head") else ""
+    return f"{record.get('model', record.get('name', '?'))}, {head}{named}"
 
 
 def generator_record(generator, dataset_step_mm: float, dataset_samples: int) -> dict:
@@ -95,9 +164,10 @@ def generator_record(generator, dataset_step_mm: float, dataset_samples: int) ->
 
 
 def memory_meta(perception: Perception, generator, dataset_step_mm: float, dataset_samples: int,
-                **more) -> dict:
-    """The ``meta`` a session saves with its memory (module docstring), plus ``more`` fields."""
-    return {"format": META_FORMAT, "features": dict(perception.record),
+                options: str = defaults.MEMORY, **more) -> dict:
+    """The ``meta`` a session saves with its memory (module docstring): F, the memory option set
+    ``options``, G, plus ``more`` fields."""
+    return {"format": META_FORMAT, "features": dict(perception.record), "memory_options": options,
             "generator": generator_record(generator, dataset_step_mm, dataset_samples), **more}
 
 
@@ -147,22 +217,72 @@ class SavedMemory:
                 "capacity": int(memory.config.capacity), "capacity_in_file": int(self.memory.config.capacity)}
 
 
-def check_features(path, memory: M.Memory, meta: dict | None, perception: Perception, options: bool = True) -> None:
+def recorded_setup(path, memory: M.Memory, meta: dict | None, head: str | None = None,
+                   options: str | None = None) -> tuple[str | None, str]:
+    """(head, option set) a saved memory was taught with, from its record: the head (None for the
+    pixel stand-in for F) and the option set's name, whose config the memory's must be (all but the
+    capacity). ``head`` and ``options`` are what the command was asked for explicitly (None:
+    nothing): one that contradicts the record is refused; for a file without a record they name
+    what it holds (module docstring: else the paper's options and the CLS token, if its config is theirs).
+
+    Raises:
+      InputError: one line naming the file, the field and the expected value.
+    """
+    meta = meta or {}
+    recorded = meta.get("memory_options")
+    if recorded is not None and recorded not in option_sets():
+        raise InputError(f"{path}: field 'meta.memory_options' is {recorded!r}; expected one of {', '.join(option_sets())}")
+    if recorded is not None and options is not None and options != recorded:
+        raise InputError(f"--memory-config {options}: {path} was taught with the option set {recorded!r} (field "
+                         "'meta.memory_options'); expected that or no option")
+    chosen = recorded or options or defaults.PAPER
+    cfg = memory.config
+    for name, got, want in M.differences(cfg, memory_config(cfg.capacity, cfg.key_dim, cfg.value_dim, chosen))[:1]:
+        why = (f"the option set {chosen!r} of field 'meta.memory_options'" if recorded else
+               f"the option set {chosen!r} asked for" if options else
+               "the paper's options, as a file that records none (field 'meta.memory_options') is taken to hold; "
+               "give --memory-config NAME of its options")
+        raise InputError(f"{path}: memory config field {name!r} is {got!r}; expected {want!r} ({why})")
+    return _recorded_head(path, meta.get("features") or {}, head, chosen), chosen
+
+
+def _recorded_head(path, features: dict, head: str | None, options: str) -> str | None:
+    """The head of :func:`recorded_setup` from a ``features`` record (see there)."""
+    if features.get("name") == "pixels":
+        check_pixels_head("pixels", head is not None)
+        return None
+    named = features.get("head")
+    if named is None and "pool" in features:  # recorded before heads were named: its pool grid
+        named = head_of(features["pool"], features.get("relative", False))
+        if named is None:
+            raise InputError(f"{path}: fields 'meta.features.pool', 'meta.features.relative' are {features['pool']!r}, "
+                             f"{features.get('relative')!r}; expected a head of {', '.join(HEADS)}")
+    if named is not None:
+        if named not in HEADS:
+            raise InputError(f"{path}: field 'meta.features.head' is {named!r}; expected one of {', '.join(HEADS)}")
+        if head is not None and head != named:
+            raise InputError(f"--head {head}: {path} was taught with the head {named!r} (field 'meta.features.head'); "
+                             "expected that or no option")
+        return named
+    if head is not None:
+        return check_head(head)
+    if options == defaults.PAPER:  # the paper's options and no head recorded: the setup of every session then
+        return defaults.PAPER_HEAD
+    raise InputError(f"{path}: records no feature head (field 'meta.features.head'); expected a file that does, or "
+                     "--head NAME of its keys")
+
+
+def check_features(path, memory: M.Memory, meta: dict | None, perception: Perception) -> None:
     """InputError (one line: the file, the field, the expected value) unless the memory's keys are
-    features of ``perception`` and, with ``options``, its config is a session's (but the capacity)."""
-    want = memory_config(memory.config.capacity, perception.size, memory.config.value_dim)
-    if memory.config.key_dim != want.key_dim:
-        raise InputError(f"{path}: memory config field 'key_dim' is {memory.config.key_dim}; expected {want.key_dim} "
+    features of ``perception``: its size, and the identity of the F recorded (the model and head)."""
+    if memory.config.key_dim != perception.size:
+        raise InputError(f"{path}: memory config field 'key_dim' is {memory.config.key_dim}; expected {perception.size} "
                          f"(the size of this session's features: {describe_features(perception.record)})")
     rec = (meta or {}).get("features")
     if isinstance(rec, dict) and rec.get("identity") != perception.record["identity"]:
         raise InputError(f"{path}: field 'meta.features' records keys of {describe_features(rec)} (identity "
                          f"{rec.get('identity')}); expected {describe_features(perception.record)} (identity "
                          f"{perception.record['identity']})")
-    if options:
-        for name, got, expected in M.differences(memory.config, want):
-            raise InputError(f"{path}: memory config field {name!r} is {got!r}; expected {expected!r} (the "
-                             "session's memory options, eval.session.memory_config)")
 
 
 def check_generator(path, memory: M.Memory, meta: dict | None, generator) -> None:

@@ -99,8 +99,9 @@ def run_merge(args: argparse.Namespace) -> int:
         merged = M.merge(a.memory, b.memory, args.capacity)
     except InputError as e:
         raise InputError(f"{a.path}, {b.path}: {e}") from None
-    # what the pairs mean (F, G) carries over; where one file's pairs came from does not
-    meta = {k: v for k, v in (a.meta or b.meta or {}).items() if k in ("format", "features", "generator")}
+    # what the pairs mean (F, the memory options, G) carries over; where one file's pairs came from does not
+    meta = {k: v for k, v in (a.meta or b.meta or {}).items()
+            if k in ("format", "features", "memory_options", "generator")}
     meta["merged_from"] = [str(a.path), str(b.path)]
     for r in (a, b):
         if r.meta is None:

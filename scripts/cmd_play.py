@@ -6,13 +6,24 @@ import argparse
 import dataclasses
 import inspect
 
+from eval import defaults
+from eval.game import HEADS
 from eval.play import PlaySpec, run_live
-from eval.session import PERCEPTIONS
+from eval.session import PERCEPTIONS, option_sets
 from robots.icub.yarp import DEFAULT_RATE_HZ as YARP_RATE_HZ
 from robots.icub.yarp import DEFAULT_SPEED_DEG_S as YARP_SPEED_DEG_S
 from robots.icub.yarp import PREFIX as YARP_PREFIX
 from scripts import settings
 from train.dataset import DatasetConfig
+
+HEAD_HELP = (f"F's feature head, on the whole image (dino only): {', '.join(HEADS)} (eval.game.HEADS; "
+             f"{defaults.HEAD}, the project's default, was chosen by the full benchmark, eval/defaults.py)")
+"""The help of ``--head`` (``play``, ``teach``)."""
+
+OPTIONS_HELP = (f"the memory option set: {defaults.PAPER} (the paper's rule: dot product, d = n^(1/3)) or one of "
+                f"eval.trials.candidate_configs: {', '.join(option_sets()[1:])} ({defaults.MEMORY}, the project's "
+                "default, was chosen by the full benchmark, eval/defaults.py)")
+"""The help of ``--memory-config`` (``play``, ``teach``)."""
 
 LIVE_SECONDS = inspect.signature(run_live).parameters["seconds"].default
 """How long a live session lasts when ``--seconds`` is not given [s] (``eval.play.run_live``'s)."""
@@ -36,7 +47,8 @@ class PlayConfig:
       use_poses: new poses shown in USE (simulated session).
       extractor: F: the ONNX DINOv2 (dino) or 'pixels', a downsampled image (fast smoke runs).
       memory: resume this saved memory (a memory.npz of play or teach): its pairs come first, new pairs
-        append; it must hold features of this F and latents of this G (none: start empty).
+        append; it must hold features of this F and latents of this G, and the session takes the head
+        and memory options it records (none: start empty).
       seed: seeds the latents shown, the new poses and the condition.
       dataset_step_mm: grid step of the natural-pose dataset G is trained on [mm].
       dataset_samples: poses in that dataset.
@@ -55,6 +67,8 @@ class PlayConfig:
     pairs: int = PlaySpec.pairs
     use_poses: int = PlaySpec.use_poses
     extractor: str = dataclasses.field(default="dino", metadata={"choices": PERCEPTIONS})
+    head: str = dataclasses.field(default=defaults.HEAD, metadata={"metavar": "NAME", "help": HEAD_HELP})
+    memory_config: str = dataclasses.field(default=defaults.MEMORY, metadata={"metavar": "NAME", "help": OPTIONS_HELP})
     memory: str | None = dataclasses.field(default=None, metadata={"metavar": "FILE.npz"})
     seed: int = PlaySpec.seed
     dataset_step_mm: float = DatasetConfig.step_mm
@@ -104,19 +118,11 @@ def _dry_run(cfg: PlayConfig) -> int:
     return 0
 
 
-def run(args: argparse.Namespace) -> int:
-    import os
-
-    os.environ.setdefault("MUJOCO_GL", "egl")  # headless unless the user chose otherwise
-
+def _check(cfg: PlayConfig, given: set[str]) -> None:
+    """Every option checked before any work: a bad one is one line (InputError)."""
     from eval import session
-    from eval.game import ensure_dataset, ensure_generator
-    from eval.play import OUTPUT_FILES, run_sim
     from oneshot.errors import InputError
-    from oneshot.io import check_output_dir
-    from oneshot.provenance import stamp
 
-    cfg = settings.from_args(PlayConfig, args)
     if cfg.sim == (cfg.camera is not None):
         raise InputError("give one of --sim (a scripted simulated session) or --camera SOURCE (a real set-up)")
     if not 1 <= cfg.pairs <= 1000:
@@ -135,6 +141,24 @@ def run(args: argparse.Namespace) -> int:
     if cfg.dry_run and (cfg.sim or not cfg.robot.startswith("yarp://")):
         raise InputError("--dry-run: give --camera SOURCE and --robot yarp://HOST:PORT (it prints a YARP robot's "
                          "first commands)")
+    session.check_setup(cfg.head, cfg.memory_config)
+    session.check_pixels_head(cfg.extractor, "head" in given)
+
+
+def run(args: argparse.Namespace) -> int:
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless unless the user chose otherwise
+
+    from eval import session
+    from eval.game import ensure_dataset, ensure_generator
+    from eval.play import OUTPUT_FILES, run_sim
+    from oneshot.io import check_output_dir
+    from oneshot.provenance import stamp
+
+    cfg = settings.from_args(PlayConfig, args)
+    given = getattr(args, settings.GIVEN, set())
+    _check(cfg, given)
     if cfg.dry_run:
         return _dry_run(cfg)
     out = check_output_dir(args.out, "--out", OUTPUT_FILES)
@@ -146,15 +170,21 @@ def run(args: argparse.Namespace) -> int:
     resume = session.SavedMemory.open(cfg.memory) if cfg.memory is not None else None
     if (out / "memory.npz").is_file():
         print(f"play: {out / 'memory.npz'} from an earlier session will be kept (moved to memory.N.npz)")
-    extractor = session.load_perception(cfg.extractor)
+    head, options = cfg.head, cfg.memory_config
+    if resume is not None:  # a resumed memory goes on with the head and options it records
+        head, options = session.recorded_setup(resume.path, resume.memory, resume.meta,
+                                               head if "head" in given else None,
+                                               options if "memory_config" in given else None)
+        cfg = dataclasses.replace(cfg, head=head or cfg.head, memory_config=options)  # as the summary records them
+    extractor = session.load_perception(cfg.extractor, head)
     if resume is not None:
         session.check_features(resume.path, resume.memory, resume.meta, extractor)
     dataset, _ = ensure_dataset(progress=False, step_mm=cfg.dataset_step_mm, samples=cfg.dataset_samples)
     generator, _ = ensure_generator(dataset, progress=False)
     if resume is not None:
         session.check_generator(resume.path, resume.memory, resume.meta, generator)
-    meta = session.memory_meta(extractor, generator, cfg.dataset_step_mm, cfg.dataset_samples)
-    more = {"resume": resume, "meta": meta}
+    meta = session.memory_meta(extractor, generator, cfg.dataset_step_mm, cfg.dataset_samples, options)
+    more = {"resume": resume, "meta": meta, "options": options}
     if spec is not None:
         summary = run_sim(spec, out, generator, extractor, **more)
     else:

@@ -1,6 +1,7 @@
 """``oneshot teach IMAGES_OR_VIDEO --poses FILE.csv --out memory.npz``: a memory taught offline from
-one's own images and the poses they show (``eval.offline``), with the F and memory options of
-``oneshot play`` (``eval.session``)."""
+one's own images and the poses they show (``eval.offline``), with the F, head and memory options of
+``oneshot play`` (``eval.session``: the project's default, ``eval.defaults``, unless ``--head`` and
+``--memory-config`` name others)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import dataclasses
 
 from eval.session import PERCEPTIONS
 from scripts import settings
-from scripts.cmd_play import PlayConfig
+from scripts.cmd_play import HEAD_HELP, OPTIONS_HELP, PlayConfig
 from train.dataset import DatasetConfig
 
 
@@ -43,6 +44,9 @@ class TeachConfig(GeneratorSettings):
     """
 
     extractor: str = dataclasses.field(default=PlayConfig.extractor, metadata={"choices": PERCEPTIONS})
+    head: str = dataclasses.field(default=PlayConfig.head, metadata={"metavar": "NAME", "help": HEAD_HELP})
+    memory_config: str = dataclasses.field(default=PlayConfig.memory_config,
+                                           metadata={"metavar": "NAME", "help": OPTIONS_HELP})
     capacity: int | None = None
 
     @classmethod
@@ -57,7 +61,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Teach a memory from a folder of images (in name order) or a video's frames and a CSV of one "
                     "row per image: the 10 joint angles in degrees (encoded to the latent by the VAE's encoder "
                     "mean) or the latent itself. The CSV is checked before F runs. The memory has oneshot play's "
-                    "F and options and can be resumed (play --memory), shown, merged or answered.")
+                    "F, head and memory options (or those --head and --memory-config name), records them, and "
+                    "can be resumed (play --memory), shown, merged or answered.")
     p.add_argument("images", metavar="IMAGES_OR_VIDEO", help="a folder of images (name order) or a video file")
     p.add_argument("--poses", required=True, metavar="FILE.csv",
                    help="one row per image, named columns: the 10 joint angles [deg] or latent_0, latent_1; "
@@ -82,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
     from oneshot.io import check_output_file, write_keeping_previous
 
     cfg = settings.from_args(TeachConfig, args)
+    session.check_setup(cfg.head, cfg.memory_config)
+    session.check_pixels_head(cfg.extractor, "head" in getattr(args, settings.GIVEN, set()))
     out = check_output_file(args.out, "--out")
     images = offline.open_images(args.images)
     poses = offline.read_poses(args.poses, images)  # every row checked before G and F load
@@ -90,15 +97,15 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--capacity {capacity}: the CSV has {len(poses)} rows; expected a capacity >= {len(poses)}")
     dataset, _ = ensure_dataset(progress=False, step_mm=cfg.dataset_step_mm, samples=cfg.dataset_samples)
     generator, _ = ensure_generator(dataset, progress=False)
-    perception = session.load_perception(cfg.extractor)
-    memory, names = offline.teach(images, poses, perception, generator, capacity)
-    meta = session.memory_meta(perception, generator, cfg.dataset_step_mm, cfg.dataset_samples,
+    perception = session.load_perception(cfg.extractor, cfg.head)
+    memory, names = offline.teach(images, poses, perception, generator, capacity, cfg.memory_config)
+    meta = session.memory_meta(perception, generator, cfg.dataset_step_mm, cfg.dataset_samples, cfg.memory_config,
                                taught_from=str(Path(args.images)), poses_csv=str(Path(args.poses)))
     previous = write_keeping_previous(out, lambda path: M.save(path, memory, meta))
     if previous is not None:
         print(f"teach: kept the memory that was at {out} as {previous}")
     print(f"teach: wrote {out}: {int(memory.count)} / {capacity} pairs, F {session.describe_features(perception.record)},"
-          f" G {generator.folder.name}")
+          f" memory options {cfg.memory_config}, G {generator.folder.name}")
     if poses.kind == "joints":  # what G can show of the poses taught: G(E(p)) against p
         from eval.metrics import nmae
 

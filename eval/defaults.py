@@ -1,0 +1,38 @@
+"""The project's default setup, named once: the feature head of F and the memory option set.
+
+Both were chosen by the full benchmark (``oneshot benchmark``, the ``full`` spec) on its selection
+conditions only, by the selection rule of ``eval.selection`` (the best candidate, or the simplest of
+those shown to tie with it); the run is recorded in :data:`RECORD`, whose ``"default"`` field names
+the same two (``tests/test_play.py`` reads it, so the names here and the record cannot part
+silently). The README's section "The imitation game, measured" gives the numbers.
+
+- :data:`HEAD`: ``pool4_relative``, a key of ``eval.game.HEADS``: DINOv2's patch tokens mean-pooled
+  on a 4x4 grid, each cell minus the image's mean patch token.
+- :data:`MEMORY`: ``adaptive_cosine_m0.8_t0.05``, a key of ``eval.trials.candidate_configs``: cosine
+  similarity at temperature 0.05, keys centred on their mean, each query on the running mean of the
+  queries seen (momentum 0.8 a query, starting at the keys' mean).
+
+``oneshot play``, ``teach`` and ``answer`` build F and the memory from these names through
+``eval.session`` (``extractor_config``, ``memory_config``); ``--head`` and ``--memory-config`` name
+others, :data:`PAPER` the paper's own rule (the CLS token, ``cls``, with the dot product over
+d = n^(1/3), what every session used before these names existed).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+HEAD = "pool4_relative"
+"""The default feature head (a name of ``eval.game.HEADS``)."""
+
+MEMORY = "adaptive_cosine_m0.8_t0.05"
+"""The default memory option set (a name of ``eval.trials.candidate_configs``)."""
+
+PAPER = "paper"
+"""The name of the paper's memory rule (``eval.trials.paper_config``): dot product, d = n^(1/3)."""
+
+PAPER_HEAD = "cls"
+"""The paper's feature head: the CLS token."""
+
+RECORD = Path(__file__).resolve().parent.parent / "docs" / "results" / "benchmark_full" / "benchmark.json"
+"""The committed full benchmark run that chose :data:`HEAD` and :data:`MEMORY` (its ``"default"``)."""
