@@ -122,20 +122,76 @@ def test_empty_memory_in_use_rests_and_says_so():
     np.testing.assert_allclose(board.read("robot").pose, rest_pose(), atol=0.5)
 
 
+def test_live_use_centres_queries_on_the_running_mean_a_resumed_memory_kept(tmp_path):
+    """The default memory centres each query on the running mean of the queries seen. Resumed from a
+    file (``SavedMemory.start``, into more slots) it keeps that mean; the live USE step advances it
+    once per answered frame (the agent's warm-up step not at all), and each answer is that of the
+    memory as the frames before left it: the step applied frame after frame, bit for bit (one
+    compiled program on the same numbers)."""
+    from eval import defaults, session
+
+    rng = np.random.default_rng(3)
+    n, mom = 8, 0.8
+    cfg = session.memory_config(5, n, 2)
+    assert cfg.center_queries and cfg.query_momentum == mom
+    taught = M.acquire_many(M.init(cfg), jnp.asarray(rng.normal(size=(5, n)) * 3, jnp.float32),
+                            jnp.asarray(rng.uniform(-1, 1, size=(5, 2)), jnp.float32))
+    seen = M.observe(taught, jnp.asarray(rng.normal(size=(4, n)), jnp.float32))  # an earlier session's frames
+    path = M.save(tmp_path / "memory.npz", seen, {"memory_options": defaults.MEMORY})
+    saved = session.SavedMemory.open(path)
+    start = saved.start(16, 4)
+    assert start.config.capacity == 16
+    np.testing.assert_array_equal(np.asarray(start.query_mean), np.asarray(seen.query_mean))
+    assert float(start.query_decay) == float(seen.query_decay) == pytest.approx(mom**4, rel=1e-6)
+    steps = make_steps(_linear_g)
+    control = ControlAgent(steps, start, mode=USE)
+    queries = rng.normal(size=(6, n)).astype(np.float32) * 3
+    answers = []
+    board = Blackboard()
+    board.add(control)
+    with board:
+        _wait(lambda: board.read("status") is not None)
+        for i, q in enumerate(queries):
+            v0 = board.version("act")
+            board.write("features", Features(q, i, 0.0, 0.0, 0.0, 0))
+            _wait(lambda: board.version("act") > v0)
+            answers.append(np.asarray(board.read("act").latent))
+    assert not board.errors and control.answers == len(queries)
+    ref, expected, alone = session.SavedMemory.open(path).start(16, 4), [], []
+    for q in queries:
+        alone.append(np.asarray(steps.use(start, jnp.asarray(q)).latent))  # each frame as if the first
+        out = steps.use(ref, jnp.asarray(q))
+        ref = out.memory
+        expected.append(np.asarray(out.latent))
+    np.testing.assert_array_equal(np.array(answers), np.array(expected))
+    assert not np.allclose(np.array(expected)[1:], np.array(alone)[1:])  # the mean moved with every frame
+    decay = np.float32(seen.query_decay)
+    for _ in queries:  # observe multiplies the key mean's weight by m, once per query (float32)
+        decay = np.float32(np.float32(mom) * decay)
+    assert np.float32(control.memory.query_decay) == decay
+    np.testing.assert_array_equal(np.asarray(control.memory.query_mean), np.asarray(ref.query_mean))
+
+
 def _lines(out):
     return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
 
 
 def test_play_sim_end_to_end_matches_the_offline_memory(tmp_path, generator):
+    """The live system against ``oneshot.memory`` on the same images, with the paper's rule (a
+    memory that answers each query alike: the reference below needs no running mean)."""
+    from eval import session
     from eval.play import PlaySpec, pixel_features, pose_nmae, run_sim
     from robots.examiner.conditions import sample_conditions
     from robots.scene import World, WorldConfig
 
     spec = PlaySpec(pairs=3, use_poses=2, hold_s=0.8, seconds=50, speed_deg_s=120.0, gif_fps=3.0)
     out = tmp_path / "play"
-    s = run_sim(spec, out, generator, extractor=pixel_features, log=lambda *a: None)
+    s = run_sim(spec, out, generator, extractor=session.load_perception("pixels"), log=lambda *a: None,
+                options="paper")
     assert s["stop_reasons"] == ["examiner: the script is done"] and not s["errors"] and not s["stuck"]
     lines = _lines(out)
+    setup = {"extractor": "pixels", "head": None, "memory_options": "paper"}
+    assert lines[0] == {"event": "setup", **setup} and s["setup"] == setup
     stored = [l for l in lines if l["event"] == "stored"]
     uses = [l for l in lines if l["event"] == "use"]
     # Pairs only on whistles: one per short whistle; the long whistle toggled to USE.
@@ -147,7 +203,8 @@ def test_play_sim_end_to_end_matches_the_offline_memory(tmp_path, generator):
     # The same images through oneshot.memory directly give the same keys, answers and errors.
     condition = sample_conditions(spec.split, 1, seed=spec.seed)[0]
     mem = M.load(out / "memory.npz")
-    ref = M.init(spec.capacity, mem.config.key_dim, 2)
+    ref = M.init(spec.capacity, mem.config.key_dim, 2)  # MemoryConfig's defaults: the paper's rule
+    assert mem.config == ref.config
     with World(WorldConfig(threads=1)) as world:
         def feats(pose):
             return pixel_features(world.render(np.asarray(pose)[None], condition)[0])
@@ -242,12 +299,111 @@ def test_play_cli_with_yarp_robot_stops_when_the_server_goes_away(tmp_path, gene
     assert rc == 1
     assert any(r.startswith("action: failed: YarpError: /icubSim/") for r in s["stop_reasons"]), s["stop_reasons"]
     assert s["pairs"] == 1 and s["short_whistles"] == 1  # the whistle in the WAV stored one pair
-    assert int(M.load(out / "memory.npz").count) == 1
+    mem = M.load(out / "memory.npz")
+    assert int(mem.count) == 1
+    # the project's default memory, the benchmark's chosen option set at the session's capacity
+    from eval.trials import candidate_configs
+
+    chosen = _benchmark_default()["memory"]
+    assert mem.config == dataclasses.replace(candidate_configs(mem.config.key_dim, 2)[chosen], capacity=64)
+    assert s["setup"] == {"extractor": "pixels", "head": None, "memory_options": chosen} == {
+        k: v for k, v in _lines(out)[0].items() if k != "event"}
+    assert M.read_meta(out / "memory.npz")["memory_options"] == chosen
     assert any(c.startswith("set poss") for c in server.commands("/icubSim/right_arm/rpc:i"))
 
 
 _FAKE_G = __import__("types").SimpleNamespace(folder=__import__("pathlib").Path("vae-fake"), latent_dim=2)
 """What a test that never plays needs of G: the name and latent size a memory file records."""
+
+
+BENCHMARK_RECORD = __import__("pathlib").Path(__file__).resolve().parents[1] / "docs/results/benchmark_full/benchmark.json"
+"""The committed full benchmark run, whose ``default`` the project's default must be."""
+
+
+def _benchmark_default() -> dict:
+    """The ``default`` the full benchmark recorded: {"head", "memory", "selection"}."""
+    return json.loads(BENCHMARK_RECORD.read_text())["default"]
+
+
+def test_the_default_is_the_one_the_full_benchmark_chose():
+    from eval import defaults
+    from eval.game import HEADS
+    from eval.trials import candidate_configs
+
+    chosen = _benchmark_default()
+    assert (defaults.HEAD, defaults.MEMORY) == (chosen["head"], chosen["memory"])
+    assert chosen["selection"]["chosen"] == f"{defaults.HEAD}/{defaults.MEMORY}"
+    assert defaults.RECORD == BENCHMARK_RECORD
+    assert defaults.HEAD in HEADS and defaults.MEMORY in candidate_configs()
+
+
+class _FakeExtractor:
+    """What ``eval.session.load_perception`` needs of an extractor; the config it was made with kept."""
+
+    def __init__(self, config):
+        self.config = config
+        self.identity = f"fake/pool{config.pool}/relative{config.relative}"
+        self.feature_size = 384 * max(config.pool, 1) ** 2
+
+    def __call__(self, images):
+        return np.zeros((len(images), self.feature_size), np.float32)
+
+
+def test_play_builds_the_default_head_and_memory_and_the_papers_by_name(tmp_path, monkeypatch):
+    """``play --sim`` asks F for the 4x4 relative head and builds the benchmark's adaptive cosine
+    memory (t = 0.05, keys and queries centred, momentum 0.8); ``--head cls --memory-config paper``
+    gives the setup every session had before: the CLS token, MemoryConfig's defaults."""
+    from eval import game, play
+    from oneshot import extractor as E
+    from scripts.cli import main
+
+    asked, seen = [], {}
+    monkeypatch.setattr(E, "load_extractor", lambda config: asked.append(config) or _FakeExtractor(config))
+    monkeypatch.setattr(game, "ensure_dataset", lambda **k: ("dataset.npz", False))
+    monkeypatch.setattr(game, "ensure_generator", lambda d, **k: (_FAKE_G, False))
+
+    def fake_run_sim(spec, out, generator, extractor, **kw):  # the memory run_sim would start
+        memory, _ = play._start_memory(spec.capacity, extractor.size, 2, kw["resume"], spec.pairs,
+                                       lambda *a: None, kw["options"])
+        seen.update(kw, config=memory.config, features=extractor.record)
+        return {"pairs": spec.pairs, "answers": 0, "errors": [], "refused": 0, "previous_memory": None}
+
+    monkeypatch.setattr(play, "run_sim", fake_run_sim)
+    assert main(["play", "--sim", "--out", str(tmp_path / "default")]) == 0
+    assert asked == [E.ExtractorConfig(pool=4, relative=True)]
+    c = seen["config"]
+    assert (c.capacity, c.key_dim, c.similarity, c.temperature, c.center_keys, c.center_queries, c.query_momentum) \
+        == (64, 16 * 384, "cosine", 0.05, True, True, 0.8)
+    assert seen["options"] == seen["meta"]["memory_options"] == "adaptive_cosine_m0.8_t0.05"
+    assert seen["meta"]["features"] == seen["features"] and seen["features"]["head"] == "pool4_relative"
+    asked.clear()
+    assert main(["play", "--sim", "--head", "cls", "--memory-config", "paper", "--out", str(tmp_path / "paper")]) == 0
+    assert asked == [E.ExtractorConfig()] and asked[0].pool == 0  # the CLS token
+    assert seen["config"] == M.MemoryConfig(capacity=64, key_dim=384, value_dim=2)  # dot, d = n^(1/3), no centring
+    assert seen["meta"]["memory_options"] == "paper" and seen["features"]["head"] == "cls"
+
+
+@pytest.mark.parametrize("command", ["play", "teach", "answer"])
+def test_a_crop_head_or_an_unknown_name_is_one_line_before_any_work(tmp_path, capsys, monkeypatch, command):
+    from eval import game, session
+    from helpers import cli_error
+
+    def no_work(*a, **k):
+        raise AssertionError("the command started its work before checking its options")
+
+    monkeypatch.setattr(game, "ensure_dataset", no_work)
+    monkeypatch.setattr(session, "load_perception", no_work)
+    base = {"play": ["play", "--sim", "--out", str(tmp_path / "p")],
+            "teach": ["teach", str(tmp_path), "--poses", str(tmp_path / "p.csv"), "--out", str(tmp_path / "m.npz")],
+            "answer": ["answer", str(tmp_path / "m.npz"), str(tmp_path), "--out", str(tmp_path / "a.csv")]}[command]
+    assert cli_error(capsys, base + ["--head", "crop_pool4_relative"]) == (
+        f"oneshot {command}: error: --head crop_pool4_relative: a head on the examiner's crop needs the room's empty "
+        "picture, which the live system does not take yet; expected a head on the whole image: cls, pool4_relative")
+    assert cli_error(capsys, base + ["--head", "pool8"]).endswith(
+        "--head pool8: expected one of cls, pool4_relative (the heads on the whole image)")
+    assert cli_error(capsys, base + ["--memory-config", "cosine"]).startswith(
+        f"oneshot {command}: error: --memory-config cosine: expected one of paper, cosine_t0.01, ")
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_play_sizes_the_memory_to_the_pairs_asked_for(tmp_path, monkeypatch):
@@ -395,22 +551,24 @@ def test_refused_pairs_are_said_and_the_previous_memory_is_kept(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["memory.1.npz", "memory.npz", "summary.json"]
 
 
-def _session_memory(tmp_path, name, count=3, key_dim=None, meta=None, **options):
-    """A saved memory of ``count`` random pairs with a session's options (or others), and its pairs."""
+def _session_memory(tmp_path, name, count=3, key_dim=None, meta=None, option_set="paper", **options):
+    """A saved memory of ``count`` random pairs with a session's option set (the paper's, as every
+    session had before the default; changed by ``options``), and its pairs."""
     from eval import session
 
     key_dim = key_dim or session.load_perception("pixels").size
     rng = np.random.default_rng(0)
     keys = rng.normal(size=(count, key_dim)).astype(np.float32)
     latents = rng.normal(size=(count, 2)).astype(np.float32)
-    cfg = dataclasses.replace(session.memory_config(4, key_dim, 2), **options)
+    cfg = dataclasses.replace(session.memory_config(4, key_dim, 2, option_set), **options)
     path = M.save(tmp_path / name, M.acquire_many(M.init(cfg), keys, latents), meta)
     return path, keys, latents
 
 
 def test_play_resumes_a_saved_memory_and_appends_to_it(tmp_path, capsys, generator):
     """``play --memory FILE``: the saved pairs come first, the new ones append, USE answers with all
-    of them, the log and the summary say it resumed and from which file, the file is untouched."""
+    of them, the log and the summary say it resumed and from which file, the file is untouched; the
+    session goes on with the option set the file records (the paper's), not the default."""
     from eval import session
     from robots.examiner.conditions import sample_conditions
     from robots.scene import World, WorldConfig
@@ -418,7 +576,7 @@ def test_play_resumes_a_saved_memory_and_appends_to_it(tmp_path, capsys, generat
     from train.dataset import DatasetConfig
 
     quick = DatasetConfig.quick()
-    meta = session.memory_meta(session.load_perception("pixels"), generator, quick.step_mm, quick.samples)
+    meta = session.memory_meta(session.load_perception("pixels"), generator, quick.step_mm, quick.samples, "paper")
     saved, keys, latents = _session_memory(tmp_path, "saved.npz", meta=meta)
     before = saved.read_bytes()
     out = tmp_path / "play"
@@ -428,8 +586,13 @@ def test_play_resumes_a_saved_memory_and_appends_to_it(tmp_path, capsys, generat
     mem = M.load(out / "memory.npz")
     lines = _lines(out)
     # the 4-slot file, grown to a session's capacity (room for the 2 pairs asked for and more)
-    assert lines[0] == {"event": "resumed", "from": str(saved), "pairs": 3, "capacity": 64, "capacity_in_file": 4}
-    assert json.loads((out / "summary.json").read_text())["resumed"] == {k: v for k, v in lines[0].items() if k != "event"}
+    summary = json.loads((out / "summary.json").read_text())
+    assert lines[0] == {"event": "setup", "extractor": "pixels", "head": None, "memory_options": "paper"}
+    assert lines[1] == {"event": "resumed", "from": str(saved), "pairs": 3, "capacity": 64, "capacity_in_file": 4}
+    assert summary["resumed"] == {k: v for k, v in lines[1].items() if k != "event"}
+    assert summary["setup"] == {k: v for k, v in lines[0].items() if k != "event"}
+    assert summary["run"]["settings"]["PlayConfig"]["memory_config"] == "paper"
+    assert mem.config == dataclasses.replace(M.load(saved).config, capacity=64)
     stored = [l for l in lines if l["event"] == "stored"]
     assert int(mem.count) == 5 and [l["pair"] for l in stored] == [4, 5]
     np.testing.assert_array_equal(np.asarray(mem.keys[:3]), keys)
@@ -465,10 +628,21 @@ def test_play_refuses_a_memory_of_another_f_or_options_before_any_work(tmp_path,
     assert cli_error(capsys, base + [str(path)]) == (
         f"oneshot play: error: {path}: memory config field 'key_dim' is 5; expected 192 (the size of this "
         "session's features: pixels (16x12 grey, standardised))")
-    path, _, _ = _session_memory(tmp_path, "cosine.npz", similarity="cosine")
+    path, _, _ = _session_memory(tmp_path, "cosine.npz", similarity="cosine")  # no record: the paper's, or refused
     assert cli_error(capsys, base + [str(path)]) == (
-        f"oneshot play: error: {path}: memory config field 'similarity' is 'cosine'; expected 'dot' (the session's "
-        "memory options, eval.session.memory_config)")
+        f"oneshot play: error: {path}: memory config field 'similarity' is 'cosine'; expected 'dot' (the paper's "
+        "options, as a file that records none (field 'meta.memory_options') is taken to hold; give --memory-config "
+        "NAME of its options)")
+    path, _, _ = _session_memory(tmp_path, "adaptive.npz", meta={"memory_options": "adaptive_cosine_m0.8_t0.05"},
+                                 option_set="adaptive_cosine_m0.8_t0.05")
+    assert cli_error(capsys, base + [str(path), "--memory-config", "paper"]) == (
+        f"oneshot play: error: --memory-config paper: {path} was taught with the option set "
+        "'adaptive_cosine_m0.8_t0.05' (field 'meta.memory_options'); expected that or no option")
+    path, _, _ = _session_memory(tmp_path, "lies.npz", meta={"memory_options": "adaptive_cosine_m0.8_t0.05"},
+                                 option_set="adaptive_cosine_m0.5_t0.05")
+    assert cli_error(capsys, base + [str(path)]) == (
+        f"oneshot play: error: {path}: memory config field 'query_momentum' is 0.5; expected 0.8 (the option set "
+        "'adaptive_cosine_m0.8_t0.05' of field 'meta.memory_options')")
     path, _, _ = _session_memory(tmp_path, "dino.npz", meta={"features": {"name": "dino", "model": "dinov2-s14",
                                                                          "identity": "abc"}})
     assert cli_error(capsys, base + [str(path)]).startswith(
@@ -488,7 +662,7 @@ def test_play_refuses_a_memory_of_another_g(tmp_path, capsys, generator):
         f"oneshot play: error: {path}: field 'meta.generator.folder' is 'vae-other'; expected '{generator.folder.name}'")
     from eval import session
 
-    cfg = session.memory_config(4, 192, 3)
+    cfg = session.memory_config(4, 192, 3, "paper")
     M.save(tmp_path / "v3.npz", M.init(cfg))
     assert cli_error(capsys, base + [str(tmp_path / "v3.npz")]).startswith(
         f"oneshot play: error: {tmp_path / 'v3.npz'}: memory config field 'value_dim' is 3; expected 2")
