@@ -95,10 +95,11 @@ def test_teach_then_answer_recovers_the_poses_and_answers_as_the_memory(tmp_path
 
     root, poses, empty = scene
     f = _sharp_pixels(empty)
-    monkeypatch.setattr(session, "load_perception", lambda name="dino": f)
+    monkeypatch.setattr(session, "load_perception", lambda name="dino", head=None: f)
     mem_path, answers, render = tmp_path / "memory.npz", tmp_path / "answers.csv", tmp_path / "render"
+    # the paper's rule (each frame answered alike, so the memory itself is the reference below)
     assert main(["teach", str(root / "teach"), "--poses", str(root / "poses.csv"), "--out", str(mem_path), "--quick",
-                 "--extractor", "pixels"]) == 0
+                 "--extractor", "pixels", "--memory-config", "paper"]) == 0
     assert f"teach: wrote {mem_path}: 6 / 64 pairs" in capsys.readouterr().out
     mem = M.load(mem_path)
     # the pairs: F of each teaching image, E(p) of its CSV row
@@ -106,9 +107,11 @@ def test_teach_then_answer_recovers_the_poses_and_answers_as_the_memory(tmp_path
     latents = np.asarray(jax.jit(generator.encode_mean)(jnp.asarray(poses, jnp.float32)))
     np.testing.assert_array_equal(np.asarray(mem.keys[:P]), keys)
     np.testing.assert_array_equal(np.asarray(mem.values[:P]), latents)
-    assert mem.config == session.memory_config(64, 192, 2)
-    assert M.read_meta(mem_path)["features"] == f.record
+    assert mem.config == M.MemoryConfig(capacity=64, key_dim=192, value_dim=2)  # the paper's: the defaults
+    assert M.read_meta(mem_path)["features"] == f.record and M.read_meta(mem_path)["memory_options"] == "paper"
+    # answer takes the options the file records, not the default
     assert main(["answer", str(mem_path), str(root / "test"), "--out", str(answers), "--render", str(render)]) == 0
+    assert "memory options paper" in capsys.readouterr().out
     header, rows = _read_answers(answers)
     assert tuple(header) == offline.answer_columns(2)
     assert [r[:2] for r in rows] == [[str(i), f"img_{i:03d}.png"] for i in range(P)]
@@ -152,15 +155,33 @@ def test_teach_then_answer_recovers_the_poses_and_answers_as_the_memory(tmp_path
         renderer.close()
 
 
+def _stepped(mem, queries, generator):
+    """The live USE step on each query in turn, the memory it returns passed on: (latents (T, m),
+    latents of each query answered by ``mem`` alone (T, m)). One compiled program, as ``answer``'s."""
+    from oneshot.game import make_steps
+
+    steps = make_steps(generator.g, with_weights=True, donate=False)
+    threaded, alone, taught = [], [], mem
+    for q in queries:
+        alone.append(np.asarray(steps.use(taught, jnp.asarray(q)).latent))
+        out = steps.use(mem, jnp.asarray(q))
+        mem = out.memory
+        threaded.append(np.asarray(out.latent))
+    return np.array(threaded), np.array(alone)
+
+
 def test_answer_on_a_video_answers_its_frames_in_order(tmp_path, scene, generator, monkeypatch):
+    """The project's default memory (queries centred on the running mean of the frames seen) taught
+    and asked through the CLI: each frame is answered by the memory as the frames before it left it
+    (this F attends so sharply that the centre barely moves an answer; the real F's test shows it does)."""
     import cv2
 
-    from eval import session
+    from eval import defaults, session
     from scripts.cli import main
 
     root, poses, empty = scene
     f = _sharp_pixels(empty)
-    monkeypatch.setattr(session, "load_perception", lambda name="dino": f)
+    monkeypatch.setattr(session, "load_perception", lambda name="dino", head=None: f)
     video = tmp_path / "test.avi"
     frames = _images(root / "test")
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, frames[0].shape[1::-1])
@@ -170,25 +191,25 @@ def test_answer_on_a_video_answers_its_frames_in_order(tmp_path, scene, generato
     mem_path = tmp_path / "memory.npz"
     assert main(["teach", str(root / "teach"), "--poses", str(root / "poses.csv"), "--out", str(mem_path),
                  "--quick"]) == 0
+    mem = M.load(mem_path)
+    assert M.read_meta(mem_path)["memory_options"] == defaults.MEMORY and mem.config.center_queries
     assert main(["answer", str(mem_path), str(video), "--out", str(tmp_path / "a.csv")]) == 0
     _, rows = _read_answers(tmp_path / "a.csv")
     assert [r[:2] for r in rows] == [[str(i), str(i)] for i in range(P)]
     cap = cv2.VideoCapture(str(video))
     decoded = [cap.read()[1] for _ in range(P)]
     cap.release()
-    mem = M.load(mem_path)
-    keys, values = np.asarray(mem.keys[:P]), np.asarray(mem.values[:P])
-    for i, q in enumerate(f.batch(decoded)):  # the frames as OpenCV decodes them, answered by the memory
-        bound = attention_bound(q, keys, values, float(np.exp(mem.log_scale)))
-        np.testing.assert_allclose(np.array(rows[i][12:14], float), np.asarray(M.attend(mem, jnp.asarray(q)).value),
-                                   rtol=0, atol=bound)
+    threaded, _ = _stepped(mem, f.batch(decoded), generator)  # the frames as OpenCV decodes them
+    # the CSV's 9 significant digits give a float32 back exactly
+    np.testing.assert_array_equal(np.array([r[12:14] for r in rows], float).astype(np.float32), threaded)
     assert [int(r[14]) for r in rows] == list(range(P))  # JPEG frames still find their own pose
 
 
 def test_teach_from_latent_columns_and_with_the_real_f(tmp_path, scene, generator):
-    """The latent columns are stored as given; DINOv2 (the default F) runs on every image and the
-    memory answers as ``oneshot.memory`` does on DINOv2's features (a few seconds of F)."""
-    from eval import session
+    """The latent columns are stored as given; DINOv2 with the default head (4x4 pooled, relative)
+    runs on every image, the memory has the default options, and each frame is answered as the
+    live USE step answers it after the frames before (a few seconds of F)."""
+    from eval import defaults, session
     from scripts.cli import main
 
     root, _, _ = scene
@@ -200,16 +221,17 @@ def test_teach_from_latent_columns_and_with_the_real_f(tmp_path, scene, generato
     mem = M.load(mem_path)
     np.testing.assert_array_equal(np.asarray(mem.values[:P]), latents.astype(np.float32))
     dino = session.load_perception("dino")
-    assert M.read_meta(mem_path)["features"] == dino.record and mem.config.key_dim == dino.size == 384
+    meta = M.read_meta(mem_path)
+    assert meta["features"] == dino.record and dino.record["head"] == defaults.HEAD == "pool4_relative"
+    assert (dino.record["pool"], dino.record["relative"]) == (4, True) and mem.config.key_dim == dino.size == 16 * 384
+    assert meta["memory_options"] == defaults.MEMORY and mem.config.center_queries
     keys = dino.batch(_images(root / "teach"))
     np.testing.assert_allclose(np.asarray(mem.keys[:P]), keys, rtol=0, atol=0)
     assert main(["answer", str(mem_path), str(root / "test"), "--out", str(tmp_path / "a.csv")]) == 0
     _, rows = _read_answers(tmp_path / "a.csv")
-    queries = dino.batch(_images(root / "test"))
-    for i, q in enumerate(queries):
-        bound = attention_bound(q, keys, latents, float(np.exp(mem.log_scale)))
-        np.testing.assert_allclose(np.array(rows[i][12:14], float), np.asarray(M.attend(mem, jnp.asarray(q)).value),
-                                   rtol=0, atol=bound)
+    threaded, alone = _stepped(mem, dino.batch(_images(root / "test")), generator)
+    np.testing.assert_array_equal(np.array([r[12:14] for r in rows], float).astype(np.float32), threaded)
+    assert not np.allclose(threaded[1:], alone[1:])  # each frame moved the centre the next is answered from
 
 
 @pytest.fixture
@@ -314,7 +336,7 @@ def test_answer_refuses_another_f_and_teach_keeps_an_earlier_memory(tmp_path, sc
     from scripts.cli import main
 
     root, _, empty = scene
-    monkeypatch.setattr(session, "load_perception", lambda name="dino": _sharp_pixels(empty))
+    monkeypatch.setattr(session, "load_perception", lambda name="dino", head=None: _sharp_pixels(empty))
     out = tmp_path / "memory.npz"
     args = ["teach", str(root / "teach"), "--poses", str(root / "poses.csv"), "--out", str(out), "--quick"]
     assert main(args) == 0 and main(args) == 0
@@ -326,6 +348,65 @@ def test_answer_refuses_another_f_and_teach_keeps_an_earlier_memory(tmp_path, sc
                     "'meta.features.name'); expected that or no option")
 
 
+def test_answer_takes_the_head_and_options_recorded_and_refuses_others(tmp_path, scene, capsys, monkeypatch):
+    """``answer`` builds F with the head the memory records and answers with its option set; a file
+    saved before the record (a CLS head as its pool grid, no option set) is the old CLS/paper setup
+    when its config is the paper's, and refused otherwise; a head or option set other than the
+    record's is one line naming the file, the field and the value expected, before F or G loads."""
+    from eval import defaults, game, session
+    from eval.session import Perception
+    from scripts.cli import main
+
+    root, _, empty = scene
+    sharp = _sharp_pixels(empty)
+    made = []
+
+    def perception(name="dino", head=None):  # F as a memory of these records asks for it
+        made.append((name, head))
+        return Perception(name, sharp.size, dict(record, head=head) if name == "dino" else sharp.record, sharp.batch)
+
+    record = {"name": "dino", "model": "dinov2-s14", "pool": 4, "relative": True, "identity": "test/sharp"}
+    monkeypatch.setattr(session, "load_perception", perception)
+    taught = tmp_path / "taught.npz"
+    assert main(["teach", str(root / "teach"), "--poses", str(root / "poses.csv"), "--out", str(taught), "--quick",
+                 "--head", "pool4_relative"]) == 0
+    assert made == [("dino", "pool4_relative")] and M.read_meta(taught)["features"]["head"] == "pool4_relative"
+    a = ["answer", str(taught), str(root / "test"), "--out"]
+    assert main(a + [str(tmp_path / "a.csv")]) == 0 and made[-1] == ("dino", "pool4_relative")
+    # a file of the paper's options from before the record: its pool grid says CLS, it answers as the CLS/paper setup
+    record = dict(record, pool=0, relative=False)
+    paper = M.MemoryConfig(capacity=64, key_dim=192, value_dim=2)  # MemoryConfig's defaults: the paper's rule
+    old = M.save(tmp_path / "old.npz", M.of_stored(paper, *M.pairs(M.load(taught))), {"features": record})
+    assert main(["answer", str(old), str(root / "test"), "--out", str(tmp_path / "b.csv")]) == 0
+    assert made[-1] == ("dino", "cls") and "memory options paper" in capsys.readouterr().out
+
+    def no_work(*a, **k):
+        raise AssertionError("answer loaded F or G before checking the memory's record")
+
+    monkeypatch.setattr(game, "ensure_dataset", no_work)
+    monkeypatch.setattr(session, "load_perception", no_work)
+    csv = str(tmp_path / "c.csv")
+    assert cli_error(capsys, a + [csv, "--head", "cls"]) == (
+        f"oneshot answer: error: --head cls: {taught} was taught with the head 'pool4_relative' (field "
+        "'meta.features.head'); expected that or no option")
+    assert cli_error(capsys, a + [csv, "--memory-config", "paper"]) == (
+        f"oneshot answer: error: --memory-config paper: {taught} was taught with the option set "
+        f"'{defaults.MEMORY}' (field 'meta.memory_options'); expected that or no option")
+    assert cli_error(capsys, ["answer", str(old), str(root / "test"), "--out", csv, "--head", "pool4_relative"]) == (
+        f"oneshot answer: error: --head pool4_relative: {old} was taught with the head 'cls' (field "
+        "'meta.features.head'); expected that or no option")
+    bare = M.save(tmp_path / "bare.npz", M.load(taught))  # the default's config, no record at all
+    assert cli_error(capsys, ["answer", str(bare), str(root / "test"), "--out", csv]) == (
+        f"oneshot answer: error: {bare}: memory config field 'similarity' is 'cosine'; expected 'dot' (the paper's "
+        "options, as a file that records none (field 'meta.memory_options') is taken to hold; give --memory-config "
+        "NAME of its options)")
+    assert cli_error(capsys, ["answer", str(bare), str(root / "test"), "--out", csv, "--memory-config",
+                              defaults.MEMORY]) == (
+        f"oneshot answer: error: {bare}: records no feature head (field 'meta.features.head'); expected a file that "
+        "does, or --head NAME of its keys")
+    assert not (tmp_path / "c.csv").exists()
+
+
 def test_an_unreadable_image_writes_nothing(tmp_path, scene, capsys, monkeypatch):
     """F meets a broken image only after the CSV passed: the error names it and no file is written
     (the answers CSV and the memory are written whole, at the end)."""
@@ -334,7 +415,7 @@ def test_an_unreadable_image_writes_nothing(tmp_path, scene, capsys, monkeypatch
     from eval import session
 
     root, _, empty = scene
-    monkeypatch.setattr(session, "load_perception", lambda name="dino": _sharp_pixels(empty))
+    monkeypatch.setattr(session, "load_perception", lambda name="dino", head=None: _sharp_pixels(empty))
     broken = tmp_path / "frames"
     shutil.copytree(root / "test", broken)
     (broken / "img_005.png").write_bytes(b"not a png")
