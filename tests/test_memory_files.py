@@ -142,7 +142,7 @@ def test_merge_refuses_other_f_or_g_and_too_small_a_capacity(tmp_path, capsys):
 def test_merge_cli_writes_a_then_b_keeps_an_earlier_file_and_is_atomic(tmp_path, capsys, monkeypatch):
     from scripts.cli import main
 
-    meta = {"features": {"name": "pixels", "identity": "x"}, "generator": {"folder": "vae-1"}}
+    meta = {"features": {"name": "pixels", "identity": "x"}, "memory_options": "paper", "generator": {"folder": "vae-1"}}
     a, b = _saved(tmp_path, "a.npz", meta=meta, seed=1), _saved(tmp_path, "b.npz", cap=4, count=2, seed=2)
     c = tmp_path / "c.npz"
     assert main(["memory", "merge", str(a), str(b), "--out", str(c)]) == 0
