@@ -16,7 +16,8 @@ latents of: the VAE's folder name, its latent size and the dataset settings it w
 which :func:`generator_settings` finds it again). :func:`recorded_setup` reads the head and the
 option set back. Files saved before a record existed carry less: one without ``memory_options`` is
 taken to hold the paper's options (all that sessions used then) only when its config is theirs, and
-one without a head, the CLS token only with those options.
+one without a head name has the head of its recorded pool grid, else the CLS token only with the
+paper's options.
 """
 
 from __future__ import annotations
