@@ -15,8 +15,10 @@ def linear_g(latent):
     return jnp.concatenate([latent * 10.0] * 5, axis=-1)
 
 
-def wait_until(pred, timeout: float = 10.0) -> None:
-    """Poll ``pred`` until it holds; AssertionError after ``timeout`` seconds."""
+def wait_until(pred, timeout: float = 30.0) -> None:
+    """Poll ``pred`` until it holds; AssertionError after ``timeout`` seconds. A liveness wait, not a
+    timing claim: the first step compiles its programs, which on a loaded 2-core machine took over
+    10 s (seen with the suite on 2 workers beside a benchmark)."""
     deadline = time.monotonic() + timeout
     while not pred():
         if time.monotonic() > deadline:
