@@ -47,7 +47,7 @@ CROP_COLOURS = dataclasses.replace(CROP, colours=0.1, colour_share=0.6)
 them alone, the session's first look at them; :func:`reference_colours`): the pixels at least 0.1 as
 likely as their most frequent colour, where at least 0.6 of the figure has them. A bystander touching
 the examiner in other clothes leaves the figure; an examiner in new clothes keeps theirs. Chosen on
-validation conditions (``scripts/probe_crops.py``, README "Invariant keys") from five settings."""
+validation conditions (``scripts/probe_crops.py``, README "Invariant keys") from six settings."""
 
 COLOUR_HEADS = {"crop_colours_pool4_relative": CropHead(4, True, colours=True)}
 """Heads of the colour crop's view (``BenchmarkSpec.colours``)."""
