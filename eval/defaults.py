@@ -12,6 +12,11 @@ silently). The README's section "The imitation game, measured" gives the numbers
   similarity at temperature 0.05, keys centred on their mean, each query on the running mean of the
   queries seen (momentum 0.8 a query, starting at the keys' mean).
 
+A later full run with the colour crop among the candidates (``docs/results/benchmark_colours``,
+``--no-mirror``) chose ``crop_colours_pool4_relative`` with ``centred_cosine_t0.1``: a crop head,
+which needs the pictures of the empty room and of the person alone that the live system does not
+take yet, so the live system keeps this whole-image default (README, "Not done yet").
+
 ``oneshot play``, ``teach`` and ``answer`` build F and the memory from these names through
 ``eval.session`` (``extractor_config``, ``memory_config``); ``--head`` and ``--memory-config`` name
 others, :data:`PAPER` the paper's own rule (the CLS token, ``cls``, with the dot product over
