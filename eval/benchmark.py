@@ -90,6 +90,7 @@ class BenchmarkSpec:
         image model. The pools are cached per model (its SHA-256 names them).
       mirror: also measure the default taught each pair twice, as shown and mirrored left to right
         (the row default_mirrored; the test pool holds the mirrored views of the teach candidates).
+        Off in the full preset since it was measured and not adopted (README); on in the quick one.
       colours: every pool also holds the heads of the crop cut to the examiner's own colours
         (eval.views.COLOUR_HEADS), candidates for the default like the other heads.
       backend: what runs F: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on the GPU
@@ -114,7 +115,7 @@ class BenchmarkSpec:
     seed: int = 0
     dataset_quick: bool = False
     extractor: str = "dinov2-s14"
-    mirror: bool = True
+    mirror: bool = False
     colours: bool = True
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     dtype: str = dataclasses.field(default="float32", metadata={"choices": ("float32", "bfloat16")})
@@ -135,7 +136,7 @@ class BenchmarkSpec:
         return cls(name="quick", selection_conditions=2, validation_conditions=2, test_conditions=3,
                    teach_poses=6, select_teach_poses=6, shown_tests=3, natural_tests=3, tests_per_game=3,
                    games_per_condition=2, select_games_per_condition=4, mlp_games_per_condition=1, counts=(1, 3, 6),
-                   dataset_quick=True)
+                   dataset_quick=True, mirror=True)
 
     def validate(self) -> "BenchmarkSpec":
         """Check that the spec can be met; InputError naming the first field that cannot."""
@@ -195,7 +196,7 @@ class DemoSpec(BenchmarkSpec):
     natural_tests: int = 6
     tests_per_game: int = 6
     counts: tuple[int, ...] = (1, 2, 5, 10, 20, 30)
-    mirror: bool = False  # two more runs of F per taught candidate: 1.5 min more on 2 cores
+    mirror: bool = False
     colours: bool = False  # one more run of F per image: 1.3 min more on 2 cores
     picture_poses: int = 3
     devices: int | None = None
