@@ -201,6 +201,11 @@ class DemoSpec(BenchmarkSpec):
     picture_poses: int = 3
     devices: int | None = None
 
+    @classmethod
+    def quick(cls) -> "DemoSpec":
+        """The benchmark's quick preset as the demo plays it: without the mirrored row."""
+        return dataclasses.replace(super().quick(), mirror=False)
+
 
 def base_conditions(spec: BenchmarkSpec, role: str) -> list:
     """The base conditions (people x rooms) of one role: a pure function of the spec's seed."""
