@@ -30,11 +30,6 @@ class AnswerConfig(GeneratorSettings):
     head: str | None = dataclasses.field(default=None, metadata={"metavar": "NAME"})
     memory_config: str | None = dataclasses.field(default=None, metadata={"metavar": "NAME"})
 
-    @classmethod
-    def quick(cls):
-        """The quick dataset's VAE (as ``oneshot play --quick``), for a memory that records no G."""
-        return cls(**dataclasses.asdict(GeneratorSettings.quick()))
-
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(

@@ -49,11 +49,6 @@ class TeachConfig(GeneratorSettings):
                                            metadata={"metavar": "NAME", "help": OPTIONS_HELP})
     capacity: int | None = None
 
-    @classmethod
-    def quick(cls):
-        """The quick dataset's VAE (as ``oneshot play --quick``)."""
-        return cls(**dataclasses.asdict(GeneratorSettings.quick()))
-
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
