@@ -367,6 +367,9 @@ HAND_SITES = tuple(f"examiner/{side}_hand" for side in E.SIDES)
 ``{side}_hand`` site of ``examiner.xml``, the far end of the hand's ellipsoid (the fingertips of
 the open hand), the point of the arm farthest from the shoulder."""
 
+ARM_SITES = tuple(tuple(f"examiner/{side}_{joint}" for joint in ("shoulder", "elbow", "wrist")) for side in E.SIDES)
+"""The examiner's (right, left) arm joints' centres (shoulder, elbow, wrist sites of ``examiner.xml``)."""
+
 
 def eye_pixels(model: mujoco.MjModel, data: mujoco.MjData, camera: int, points, width: int,
                height: int) -> np.ndarray:
@@ -601,14 +604,26 @@ class World:
           (B, 2, 3) float64 ``eye_pixels`` answers (u [px], v [px], depth [m]) of the right and
           left hand's point (``HAND_SITES``: the fingertips), for ``config``'s camera and image size.
         """
+        return self._site_pixels(HAND_SITES, robot_poses_deg, conditions, takes, ids)
+
+    def arm_pixels(self, robot_poses_deg, conditions: Condition | Sequence[Condition],
+                   takes=None, ids=None) -> np.ndarray:
+        """Where the eye camera puts the examiner's shoulder, elbow and wrist joints (``ARM_SITES``:
+        the joints' centres) in each image ``render`` draws with the same arguments, without rendering:
+        (B, 2, 3, 3) ``eye_pixels`` answers, examiner arm (right, left) x (shoulder, elbow, wrist).
+        The truth a pose detector is judged by (``oneshot.pose``), not for the robot's perception."""
+        out = self._site_pixels(sum(ARM_SITES, ()), robot_poses_deg, conditions, takes, ids)
+        return out.reshape(len(out), len(E.SIDES), 3, 3)
+
+    def _site_pixels(self, site_names, robot_poses_deg, conditions, takes, ids) -> np.ndarray:
         poses, conds, examiner = self._copies(robot_poses_deg, conditions, takes, ids)
-        out = np.empty((len(poses), len(E.SIDES), 3))
+        out = np.empty((len(poses), len(site_names), 3))
         if not len(poses):
             return out
         cfg = self.config
         model = copy.copy(world_model())  # a fresh copy each call: nothing of the examiner is kept
         index, data = _Index.of(model), mujoco.MjData(model)
-        cam, sites = model.camera(cfg.camera).id, [model.site(s).id for s in HAND_SITES]
+        cam, sites = model.camera(cfg.camera).id, [model.site(s).id for s in site_names]
         rest = np.broadcast_to(C.REST_DEG, (2, C.N_ARM))
         for b in range(len(poses)):
             apply_condition(model, index, conds[b], cfg.gaze_pitch_deg)
