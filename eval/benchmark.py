@@ -34,11 +34,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval.game import HEADS, _render_and_extract, pose_ids, prior_latents, world_code_digest
-from eval.views import (COLOUR_HEADS, CROP_HEADS, MIRRORED, describe, head_plan, load_by_view, mirrored_heads,
-                        needs_colours, reference_colours, split_views)
-from eval.pools import FeaturePool, Games, Section, first_games  # noqa: F401 (first_games: the benchmark's name)
+from eval.views import (COLOUR_HEADS, CROP_HEADS, MIRRORED, POSE_HEADS, describe, head_plan, load_by_view,
+                        mirrored_heads, needs_colours, reference_colours, split_views)
+from eval.pools import FeaturePool, Games, Section, first_games, write_pool_file  # noqa: F401 (first_games: the benchmark's name)
 from eval.pools import draw_games_of_kind as draw_games  # noqa: F401 (the benchmark's stratified games)
-from oneshot import io
 from oneshot.errors import InputError
 from oneshot.paths import build_lock, cache_dir
 from robots.examiner.conditions import LEVELS, perturb, sample_conditions
@@ -93,6 +92,8 @@ class BenchmarkSpec:
         Off in the full preset since it was measured and not adopted (README); on in the quick one.
       colours: every pool also holds the heads of the crop cut to the examiner's own colours
         (eval.views.COLOUR_HEADS), candidates for the default like the other heads.
+      pose: every pool also holds the pose view's keys (eval.views.POSE_HEADS: BlazePose's arm
+        landmarks, no F) and the test tables the peer (the landmarks retargeted, no memory).
       backend: what runs F: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on the GPU
         where JAX has one); jax pools are cached apart.
       dtype: F's matrix products under the jax backend: float32 or bfloat16.
@@ -117,6 +118,7 @@ class BenchmarkSpec:
     extractor: str = "dinov2-s14"
     mirror: bool = False
     colours: bool = True
+    pose: bool = False
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     dtype: str = dataclasses.field(default="float32", metadata={"choices": ("float32", "bfloat16")})
 
@@ -170,6 +172,8 @@ class BenchmarkSpec:
         fields = dataclasses.asdict(self)
         if (self.backend, self.dtype) == ("onnx", "float32"):
             del fields["backend"], fields["dtype"]
+        if not self.pose:  # as before the pose view existed
+            del fields["pose"]
         return {"version": VERSION, **fields}
 
     def digest(self) -> str:
@@ -242,9 +246,9 @@ def pool_plan(spec: BenchmarkSpec, role: str) -> list[Section]:
 
 
 def pool_heads(spec: BenchmarkSpec, role: str) -> dict:
-    """The heads of a pool of ``role``: :data:`POOL_HEADS`, the colour crop's where the spec asks
-    (``colours``), and on test conditions the mirrored twins where it asks (``mirror``)."""
-    return {**POOL_HEADS, **(COLOUR_HEADS if spec.colours else {}),
+    """The heads of a pool of ``role``: :data:`POOL_HEADS`, the colour crop's and the pose view's where
+    the spec asks (``colours``, ``pose``), and on test conditions the mirrored twins (``mirror``)."""
+    return {**POOL_HEADS, **(COLOUR_HEADS if spec.colours else {}), **(POSE_HEADS if spec.pose else {}),
             **(MIRRORED_HEADS if spec.mirror and role == "test" else {})}
 
 
@@ -365,7 +369,7 @@ def _build_views_together(spec, role, world, extractor, generator, natural, prog
                                           keep_images, heads=union)
         for v in missing:
             images = kept if v == next(iter(views)) else kept[:, :0]  # the first view keeps the images
-            _write_pool(paths[v], {h: pools[h] for h in views[v]}, images)
+            write_pool_file(paths[v], {h: pools[h] for h in views[v]}, images)
     return seconds
 
 
@@ -380,16 +384,8 @@ def _load_view(spec, role, world, extractor, generator, natural, progress, keep_
                 path.unlink(missing_ok=True)
         pools, kept, seconds = build_pool(spec, role, world, extractor, generator, natural, progress, keep_images,
                                           heads=heads)
-        _write_pool(path, pools, kept)
+        write_pool_file(path, pools, kept)
     return pools, kept, {**seconds, "cached": False}
-
-
-def _write_pool(path: Path, pools: dict, images: np.ndarray) -> None:
-    """One view's pool file (what :func:`_read_pool` reads): the poses' latents and poses, the kept
-    images and each head's features."""
-    first = next(iter(pools.values()))
-    io.write_npz(path, latents=first.latents, poses=first.poses, images=images,
-                 **{f"features_{h}": p.features for h, p in pools.items()})
 
 
 def _read_pool(path: Path, spec: BenchmarkSpec, role: str, heads: dict = HEADS) -> tuple[dict, np.ndarray]:

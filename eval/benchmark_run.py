@@ -24,6 +24,7 @@ from eval import benchmark as B
 from eval import trials
 from eval.key_space import without_directions
 from eval.metrics import OPERATIONAL_NMAE
+from eval.peer import PEER_HEAD, peer_results
 from eval.pools import with_mirrored
 from eval.selection import choose_nuisance, select_default, validate_mlp
 from eval.stats import level_table, summarise as summarise_result
@@ -50,6 +51,11 @@ def models(spec: B.BenchmarkSpec, progress: bool, log):
 
     # first: a missing or bad model is said before any work
     extractor = load_extractor(spec.extractor, backend=spec.backend, dtype=spec.dtype)
+    if spec.pose:
+        from oneshot.pose.model import FILES, interpreter
+
+        for name in FILES:  # its files and runtime, or a one-line error with the hint
+            interpreter(name)
     log(f"extractor: {spec.extractor} ({extractor.identity})")
     data = DatasetConfig.quick() if spec.dataset_quick else DatasetConfig()
     path, built = ensure_dataset(progress, data.step_mm, data.samples)
@@ -133,6 +139,8 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
         out[kind] = {"clusters": np.asarray(games.condition), "heads": heads, "oracle": oracle["novel"]["oracle"],
                      "mlp_clusters": np.asarray(B.first_games(games, spec.mlp_games_per_condition,
                                                               spec.games_per_condition).condition)}
+        if PEER_HEAD in pools:  # the detector retargeted, no memory: on the same games' test poses
+            out[kind]["peer"] = peer_results(games.on(pools[PEER_HEAD]))
     return out
 
 
@@ -165,6 +173,8 @@ def summarise(results: dict, pools: dict, seed: int) -> dict:
         c = res["clusters"]
         out[kind] = {"levels": list(tested), "conditions": int(len(np.unique(c))), "games": int(len(c)),
                      "oracle": summarise_method(res["oracle"], c, levels, tested, seed), "heads": {}}
+        if "peer" in res:
+            out[kind]["peer"] = summarise_method(res["peer"], c, levels, tested, seed)
         for head, r in res["heads"].items():
             novel = {m: summarise_method(v, res["mlp_clusters"] if m == "mlp" else c, levels, tested, seed)
                      for m, v in r["novel"].items()}
@@ -201,6 +211,7 @@ def print_table(summary: dict, spec: B.BenchmarkSpec, head: str, log) -> None:
         log("-" * len(header))
         rows = [(f"{h}/{m}", r) for h, hs in s["heads"].items() for m, r in hs["novel"].items()]
         rows.append(("oracle G(E(p))", s["oracle"]))
+        rows += [("peer (pose detector)", s["peer"])] if "peer" in s else []
         for name, r in rows:
             op = np.mean([r["operational"][lv]["mean"][-1] for lv in levels])
             mark = " *" if name == f"{head}/default" else "  "

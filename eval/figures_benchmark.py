@@ -27,7 +27,7 @@ def _plt():
     return plt
 
 
-COLOURS = {name: f"C{i}" for i, (name, _) in enumerate(ROWS + (("oracle", ""),))}
+COLOURS = {name: f"C{i}" for i, (name, _) in enumerate(ROWS + (("oracle", ""), ("peer", "")))}
 """One colour per method in every panel and figure."""
 
 
@@ -45,6 +45,8 @@ def _rows(kind_summary: dict, head: str) -> list[tuple[str, str, dict]]:
         if name in heads.get(h, {}).get("novel", {}):
             out.append((name, _label(name, head), heads[h]["novel"][name]))
     out.append(("oracle", "oracle G(E(p))", kind_summary["oracle"]))
+    if "peer" in kind_summary:  # the pose detector retargeted (BenchmarkSpec.pose)
+        out.append(("peer", "peer: pose detector retargeted", kind_summary["peer"]))
     return out
 
 

@@ -255,3 +255,13 @@ def first_games(games: Games, per_condition: int, of: int) -> Games:
     """The first ``per_condition`` of the ``of`` games of each condition (games of :func:`draw_games_of_kind`)."""
     keep = np.flatnonzero(np.arange(len(games)) % of < per_condition)
     return Games(games.pool, games.condition[keep], games.teach[keep], games.test[keep])
+
+
+def write_pool_file(path, pools: dict, images: np.ndarray) -> None:
+    """One view's pool file (what ``eval.benchmark._read_pool`` reads): the poses' latents and
+    poses, the kept images and each head's features, written atomically."""
+    from oneshot import io
+
+    first = next(iter(pools.values()))
+    io.write_npz(path, latents=first.latents, poses=first.poses, images=images,
+                 **{f"features_{h}": p.features for h, p in pools.items()})

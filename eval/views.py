@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 
 import numpy as np
 
@@ -59,6 +60,29 @@ size."""
 
 
 @dataclasses.dataclass(frozen=True)
+class PoseHead:
+    """A key with no F at all: the person's arm landmarks, found by BlazePose (``oneshot.pose``) in
+    the examiner's square against the empty room (the crop's look-first picture).
+
+    ``kind``: "dirs", the unit directions of both upper arms and forearms in the person's own frame
+    from the model's 3-D world landmarks (12 numbers: right then left arm, upper arm then forearm,
+    forward/left/up); "xy", the image points of both shoulders, elbows and wrists minus the shoulders'
+    midpoint, over the shoulder width (12 numbers). Nobody found: all zeros (the memory then answers
+    near the mean of its values)."""
+
+    kind: str
+
+    def __post_init__(self):
+        if self.kind not in ("dirs", "xy"):
+            raise InputError(f"pose head kind {self.kind!r}: expected 'dirs' or 'xy'")
+
+
+POSE_HEADS = {"pose_dirs": PoseHead("dirs"), "pose_xy": PoseHead("xy")}
+"""Heads of the pose view (``BenchmarkSpec.pose``). ``pose_dirs`` also feeds the peer: the same
+directions retargeted onto the robot's joints (``robots.examiner.retarget``), with no memory."""
+
+
+@dataclasses.dataclass(frozen=True)
 class Flipped:
     """A head (of the whole image or a :class:`CropHead`) on the view mirrored left to right: F of
     what the robot would see were the scene its mirror image. With the arms exchanged in the pose
@@ -92,13 +116,16 @@ def is_crop(spec) -> bool:
 
 
 def view_of(spec) -> str:
-    """The view a head reads: "full", "crop", "crop_colours", or one of them mirrored ("..._flip")."""
+    """The view a head reads: "full", "crop", "crop_colours", "pose", or one of the first three
+    mirrored ("..._flip")."""
+    if isinstance(spec, PoseHead):
+        return "pose"
     inner = spec.of if isinstance(spec, Flipped) else spec
     view = ("crop_colours" if inner.colours else "crop") if is_crop(inner) else "full"
     return view + ("_flip" if isinstance(spec, Flipped) else "")
 
 
-VIEWS = ("full", "crop", "crop_colours", "full_flip", "crop_flip", "crop_colours_flip")
+VIEWS = ("full", "crop", "crop_colours", "pose", "full_flip", "crop_flip", "crop_colours_flip")
 
 
 def split_views(heads: dict) -> dict[str, dict]:
@@ -172,7 +199,43 @@ def features(extractor, images, empty: np.ndarray, heads: dict, where: str = "im
         out.update(crop_features(extractor, images, empty, views["crop"], CROP, where))
     if "crop_colours" in views:
         out.update(crop_features(extractor, images, empty, views["crop_colours"], CROP_COLOURS, where, colours))
+    if "pose" in views:
+        out.update(pose_features(images, empty, views["pose"]))
     return {n: out[n] for n in heads}
+
+
+_DETECTORS = threading.local()
+
+
+def detector():
+    """This thread's ``oneshot.pose.blazepose.PoseDetector`` (made once a thread: not thread-safe)."""
+    if not hasattr(_DETECTORS, "one"):
+        from oneshot.pose.blazepose import PoseDetector
+
+        _DETECTORS.one = PoseDetector()
+    return _DETECTORS.one
+
+
+def pose_key(skeleton, kind: str) -> np.ndarray:
+    """(12,) float32 key of a :class:`PoseHead` of ``kind`` from one skeleton (zeros: nobody)."""
+    from oneshot.pose.blazepose import ARM, arm_directions
+
+    if not skeleton.found:
+        return np.zeros(12, np.float32)
+    if kind == "dirs":
+        return arm_directions(skeleton).reshape(12).astype(np.float32)
+    p = skeleton.xy[ARM]  # (2, 3, 2)
+    mid, width = p[:, 0].mean(0), np.linalg.norm(p[0, 0] - p[1, 0])
+    return ((p - mid) / max(width, 1e-6)).reshape(12).astype(np.float32)
+
+
+def pose_features(images, empty: np.ndarray, heads: dict) -> dict[str, np.ndarray]:
+    """{name: (N, 12) float32} of :class:`PoseHead` heads from one run of BlazePose on each image,
+    the person's square found against the empty room ``empty``."""
+    det = detector()
+    skeletons = [det(im, empty) for im in images]
+    return {n: np.stack([pose_key(sk, h.kind) for sk in skeletons]) if skeletons else np.zeros((0, 12), np.float32)
+            for n, h in heads.items()}
 
 
 def needs_colours(heads: dict) -> bool:
@@ -195,6 +258,11 @@ def describe(heads: dict) -> str:
     """Stable text naming heads and, where any is a crop head, the crop (for cache keys)."""
     text = repr(heads)
     text += " " + CROP.describe() if any(is_crop(s) for s in heads.values()) else ""
+    if any(isinstance(s, PoseHead) for s in heads.values()):
+        from oneshot.pose.blazepose import PoseConfig
+        from oneshot.pose.model import FILES
+
+        text += f" {PoseConfig()} {sorted(sha for _, sha in FILES.values())}"
     return text + (" " + CROP_COLOURS.describe() if needs_colours(heads) else "")
 
 

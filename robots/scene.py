@@ -615,6 +615,20 @@ class World:
         out = self._site_pixels(sum(ARM_SITES, ()), robot_poses_deg, conditions, takes, ids)
         return out.reshape(len(out), len(E.SIDES), 3, 3)
 
+    def arm_directions(self, robot_poses_deg, takes=None, ids=None) -> np.ndarray:
+        """The examiner's true arm directions in each image ``render`` draws with the same arguments:
+        (B, 2, 2, 3) examiner arm (right, left) x (upper arm, forearm) x unit xyz in the examiner's own
+        frame (x forward, y their left, z up), of the copy actually made (imprecision included). No
+        condition is needed: stature, build and room do not turn a direction. The truth a judge of
+        imitation is checked against (``eval.pose_eval``)."""
+        from robots.examiner.kinematics import arm_vectors
+
+        hinges = jnp.asarray(self._copies(robot_poses_deg, Condition(), takes, ids)[2], jnp.float32)
+        if not len(hinges):
+            return np.zeros((0, len(E.SIDES), 2, 3))
+        arms = [jax.vmap(lambda q, s=side: arm_vectors(q, s)[:2])(hinges[:, i]) for i, side in enumerate(E.SIDES)]
+        return np.asarray(jnp.stack(arms, axis=1), np.float64)
+
     def _site_pixels(self, site_names, robot_poses_deg, conditions, takes, ids) -> np.ndarray:
         poses, conds, examiner = self._copies(robot_poses_deg, conditions, takes, ids)
         out = np.empty((len(poses), len(site_names), 3))

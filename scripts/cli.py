@@ -34,6 +34,7 @@ COMMANDS = [
     "cmd_teach",
     "cmd_answer",
     "cmd_memory",
+    "cmd_pose_eval",
 ]
 
 

@@ -86,6 +86,33 @@ def test_examiner_copies_in_its_own_frame_on_mujoco(world):
     assert abs(scene.examiner_yaw(cond)) > 0.1  # the examiner was really turned
 
 
+def test_arm_directions_are_the_drawn_examiners_on_mujoco(world):
+    """Noise on, several takes and a turned examiner: ``World.arm_directions`` equals the upper-arm
+    and forearm directions of the examiner MuJoCo poses for the same poses and takes, taken into the
+    examiner's frame. Both are float32-exact kinematics of the same hinges, so the bound is float32
+    rounding over the 5-joint chain (a few ulp of unit vectors), with a 100x margin: 1e-4."""
+    rng = np.random.default_rng(3)
+    p = rng.uniform(C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1], (200, 10))
+    poses = p[C.within_limits(p[:, :5]) & C.within_limits(p[:, 5:])][:6]
+    takes = np.arange(len(poses)) % 3
+    got = world.arm_directions(poses, takes)
+    assert got.shape == (len(poses), 2, 2, 3)
+    hinges = examiner_joints(world, poses, takes)
+    assert np.abs(hinges - examiner_joints(world, poses)).max() > 0.1  # the takes' noise really differs
+    model = copy.copy(scene.world_model())
+    index = scene._Index.of(model)
+    data = mujoco.MjData(model)
+    scene.apply_condition(model, index, _still(stature_m=1.6, lateral_m=-0.3, distance_m=1.9))
+    for b in range(len(poses)):
+        scene.set_pose(model, data, index, np.broadcast_to(C.REST_DEG, (2, 7)), hinges[b])
+        rot = data.xmat[index.ex_root].reshape(3, 3)
+        for i, side in enumerate(E.SIDES):
+            pts = [data.site(f"examiner/{side}_{n}").xpos @ rot for n in ("shoulder", "elbow", "wrist")]
+            for k, d in enumerate((pts[1] - pts[0], pts[2] - pts[1])):
+                np.testing.assert_allclose(got[b, i, k], d / np.linalg.norm(d), atol=1e-4)
+    assert world.arm_directions(poses[:0]).shape == (0, 2, 2, 3)
+
+
 def _reachable(h):
     from robots.examiner.kinematics import to_anatomical
 

@@ -1,0 +1,189 @@
+"""``oneshot pose-eval``: how well BlazePose (``oneshot.pose``) sees the examiner on the benchmark's
+held-out test conditions, and how well it judges an imitation without ground truth.
+
+The images are the benchmark's own: each test base condition (person x room) under every level of
+change, the shown test poses of its test pool, rendered with the same takes and pose ids
+(``eval.benchmark``), and the person's square found against the empty room.
+
+- **Pixel error**: the detected shoulders, elbows and wrists against the examiner's true joint
+  centres projected through the eye camera (``World.arm_pixels``), in pixels of the 320 x 240 image;
+  per level the mean over base conditions of each condition's median, with a 95% cluster-bootstrap
+  interval over base conditions, the share within 20 px, and the share of images where nobody was
+  found.
+- **The judge**: the mean angle between the detected arm directions and those the robot's answer
+  asks of the examiner (``robots.examiner.retarget.judge_score_deg``), against the same angle from the
+  exact directions of the shown pose (the truth in simulation). Answers judged: the shown pose itself,
+  the shown pose with every moving joint off by N(0, 10 deg) (clipped to the limits), the peer's
+  retargeted answer, and another test pose. The judge's error is the mean |judge - truth| [deg].
+- **Cost**: milliseconds an image on this CPU (the ROI and the landmark model).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from eval import benchmark as B
+from eval.stats import level_table
+from oneshot.errors import InputError
+
+ANSWERS = ("shown", "noisy10", "peer", "other")
+
+
+def _images(spec, world, generator, natural):
+    """Yield (base index, level, images, empty room, true joint pixels (N, 2, 3, 2), poses (N, 10))."""
+    plan, levels = B.pool_plan(spec, "test"), B.pool_levels(spec)
+    _, poses = B.pool_poses(spec, "test", generator, natural)
+    ids = B.role_pose_ids(spec, "test", len(poses))
+    shown = next(s for s in plan if s.name == "shown")
+    p, i = poses[shown.start:shown.stop], ids[shown.start:shown.stop]
+    for b, base in enumerate(B.base_conditions(spec, "test")):
+        conds = B.level_conditions(spec, base, b)
+        for lv in shown.levels:
+            takes = np.full(len(p), levels.index(lv))
+            yield (b, lv, world.render(p, conds[lv], takes=takes, ids=i), world.empty([conds[lv]])[0],
+                   world.arm_pixels(p, conds[lv], takes=takes, ids=i)[..., :2], p)
+
+
+def _answers(poses: np.ndarray, dirs: np.ndarray, rng) -> dict[str, np.ndarray]:
+    from eval.peer import peer_poses
+    from robots.icub import constants as C
+    from robots.icub.pose import project_to_limits
+
+    noisy = poses.copy()
+    moving = [0, 1, 2, 3, 5, 6, 7, 8]
+    noisy[:, moving] += rng.normal(0.0, 10.0, (len(poses), len(moving)))
+    noisy = np.clip(noisy, C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1])
+    noisy = np.concatenate([project_to_limits(noisy[:, :5]), project_to_limits(noisy[:, 5:])], axis=1)
+    return {"shown": poses, "noisy10": noisy, "peer": peer_poses(dirs.reshape(len(dirs), 12)),
+            "other": np.roll(poses, 1, axis=0)}
+
+
+def _judge(dirs: np.ndarray, poses: np.ndarray, found: np.ndarray, rng) -> dict:
+    """{answer: (judge (N,), truth (N,))} in degrees, NaN where nobody was found."""
+    import jax.numpy as jnp
+
+    from robots.examiner.imitate import examiner_targets
+    from robots.examiner.retarget import judge_score_deg
+
+    exact = np.stack([np.asarray(examiner_targets(jnp.asarray(p, jnp.float32)))[:, :2] for p in poses])
+    out = {}
+    safe = np.where(found[:, None, None, None], dirs, exact)
+    for name, answer in _answers(poses, safe, rng).items():
+        judge = np.where(found, judge_score_deg(safe, answer), np.nan)
+        out[name] = (judge, judge_score_deg(exact, answer))
+    return out
+
+
+def measure(spec, progress: bool = True, log=print) -> dict:
+    """Every image of the benchmark's shown test poses: pixel errors, the judge and the cost (the
+    module docstring). Returns the JSON-ready summary."""
+    from tqdm import tqdm
+
+    from eval.benchmark_run import models
+    from eval.views import detector
+    from oneshot.pose.blazepose import ARM, arm_directions
+    from robots.scene import World
+
+    spec.validate()
+    generator, _, natural = models(spec, progress, log)
+    det, rng = detector(), np.random.default_rng(spec.seed + 29)
+    levels = spec.levels
+    rows = {lv: {"median": [], "within20": [], "missed": [], "cluster": []} for lv in levels}
+    judged = {lv: {a: [[], []] for a in ANSWERS} for lv in levels}
+    seconds, n_images = 0.0, 0
+    shots = {"examples": [], "worst": (-1.0, None)}
+    with World() as world:
+        n = spec.test_conditions * len(levels)
+        for b, lv, images, empty, truth, poses in tqdm(_images(spec, world, generator, natural), total=n,
+                                                       desc="pose detector", disable=not progress, leave=False):
+            t0 = time.perf_counter()
+            sks = [det(im, empty) for im in images]
+            seconds, n_images = seconds + time.perf_counter() - t0, n_images + len(images)
+            found = np.array([s.found for s in sks])
+            err = np.array([np.linalg.norm(s.xy[ARM] - t, axis=-1) for s, t in zip(sks, truth)])[found]
+            r = rows[lv]
+            r["median"].append(float(np.median(err)) if len(err) else np.nan)
+            r["within20"].append(float(np.mean(err <= 20.0)) if len(err) else 0.0)
+            r["missed"].append(float(1.0 - found.mean()))
+            r["cluster"].append(b)
+            if b == 0:
+                shots["examples"].append((lv, images[0], sks[0], truth[0]))
+            worst = np.nanmax([np.median(np.linalg.norm(s.xy[ARM] - t, axis=-1)) if s.found else np.inf
+                               for s, t in zip(sks, truth)])
+            if worst > shots["worst"][0]:
+                k = int(np.nanargmax([np.median(np.linalg.norm(s.xy[ARM] - t, axis=-1)) if s.found else np.inf
+                                      for s, t in zip(sks, truth)]))
+                shots["worst"] = (worst, (f"{lv}, condition {b}", images[k], sks[k], truth[k]))
+            dirs = np.stack([arm_directions(s) for s in sks])
+            for a, (j, t) in _judge(dirs, poses, found, rng).items():
+                judged[lv][a][0].append(j)
+                judged[lv][a][1].append(t)
+    return _summary(spec, rows, judged, seconds, n_images), shots["examples"] + [shots["worst"][1]]
+
+
+def _draw(image: np.ndarray, sk, truth: np.ndarray, label: str) -> np.ndarray:
+    """The eye image at 2x: the true joints (green dots), the detected arms (the person's right in
+    red, left in blue; "nobody found" written where none)."""
+    import cv2
+
+    from oneshot.pose.blazepose import ARM
+    from robots.scene import label_tile
+
+    im = cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
+    for p in truth.reshape(-1, 2):
+        cv2.circle(im, (int(round(2 * p[0])), int(round(2 * p[1]))), 5, (0, 220, 0), -1)
+    if sk.found:
+        for arm, colour in zip(ARM, ((40, 40, 230), (230, 90, 30))):
+            pts = np.round(2 * sk.xy[arm]).astype(int)
+            cv2.polylines(im, [pts.reshape(-1, 1, 2)], False, colour, 3)
+            for q in pts:
+                cv2.circle(im, tuple(int(v) for v in q), 5, colour, 2)
+    return label_tile(im, label + ("" if sk.found else ": nobody found"), 0.8)
+
+
+def skeleton_sheet(shots: list) -> np.ndarray:
+    """The first test pose under every level (base condition 0), then the run's worst image (the
+    largest median joint error), three a row."""
+    tiles = [_draw(im, sk, t, lv if i < len(shots) - 1 else f"worst: {lv}") for i, (lv, im, sk, t) in enumerate(shots)]
+    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % 3)
+    return np.concatenate([np.concatenate(tiles[r:r + 3], axis=1) for r in range(0, len(tiles), 3)], axis=0)
+
+
+def _summary(spec, rows: dict, judged: dict, seconds: float, n_images: int) -> dict:
+    levels = tuple(rows)
+    clusters = np.asarray(rows[levels[0]]["cluster"])
+    med = np.array([rows[lv]["median"] for lv in levels])  # (L, B)
+    if np.isnan(med).any():
+        raise InputError("pose eval: nobody was found in every image of some condition; no pixel error there")
+    out = {"spec": spec.to_json(), "images": n_images, "ms_per_image": 1e3 * seconds / max(n_images, 1),
+           "pixel_median": level_table(med, levels, clusters, spec.seed),
+           "within20": {lv: float(np.mean(rows[lv]["within20"])) for lv in levels},
+           "missed": {lv: float(np.mean(rows[lv]["missed"])) for lv in levels}, "judge": {}}
+    for a in ANSWERS:
+        per = {}
+        for lv in levels:
+            j, t = (np.concatenate(x) for x in judged[lv][a])
+            ok = np.isfinite(j)
+            per[lv] = {"judge_deg": float(j[ok].mean()), "truth_deg": float(t[ok].mean()),
+                       "abs_error_deg": float(np.abs(j - t)[ok].mean()),
+                       "correlation": float(np.corrcoef(j[ok], t[ok])[0, 1]) if ok.sum() > 2 else float("nan")}
+        out["judge"][a] = per
+    return out
+
+
+def print_summary(s: dict, log=print) -> None:
+    """The tables of :func:`measure`'s summary."""
+    levels = [lv for lv in s["within20"]]
+    log(f"\npose detector on {s['images']} held-out images, {s['ms_per_image']:.1f} ms an image")
+    log(f"{'':24s}" + "".join(f"{lv:>22s}" for lv in levels))
+    pm = s["pixel_median"]
+    log(f"{'median px [95% CI]':24s}" + "".join(f"{pm[lv]['mean']:8.1f} [{pm[lv]['lo']:5.1f}, {pm[lv]['hi']:5.1f}]"
+                                              for lv in levels))
+    log(f"{'within 20 px':24s}" + "".join(f"{100 * s['within20'][lv]:21.1f}%" for lv in levels))
+    log(f"{'nobody found':24s}" + "".join(f"{100 * s['missed'][lv]:21.1f}%" for lv in levels))
+    log("judge: mean angle [deg] judged / true, |judge - truth|")
+    for a, per in s["judge"].items():
+        log(f"{'  ' + a:24s}" + "".join(f"{per[lv]['judge_deg']:7.1f} /{per[lv]['truth_deg']:6.1f}, {per[lv]['abs_error_deg']:5.1f}"
+                                        for lv in levels))
