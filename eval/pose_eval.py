@@ -10,9 +10,13 @@ change, the shown test poses of its test pool, rendered with the same takes and 
   per level the mean over base conditions of each condition's median, with a 95% cluster-bootstrap
   interval over base conditions, the share within 20 px, and the share of images where nobody was
   found.
+- **Direction error**: the angle between each detected upper-arm and forearm direction (from the
+  model's 3-D world landmarks) and the drawn examiner's true one (``World.arm_directions``), the
+  mean of the 4 an image; per level the mean over base conditions of each condition's median.
 - **The judge**: the mean angle between the detected arm directions and those the robot's answer
-  asks of the examiner (``robots.examiner.retarget.judge_score_deg``), against the same angle from the
-  exact directions of the shown pose (the truth in simulation). Answers judged: the shown pose itself,
+  asks of the examiner (``robots.examiner.retarget.judge_score_deg``), against the same angle from
+  the directions the examiner really showed (the truth in simulation: their copy, imprecision
+  included). Answers judged: the shown pose itself,
   the shown pose with every moving joint off by N(0, 10 deg) (clipped to the limits), the peer's
   retargeted answer, and another test pose. The judge's error is the mean |judge - truth| [deg].
 - **Cost**: milliseconds an image on this CPU (the ROI and the landmark model).
@@ -32,7 +36,8 @@ ANSWERS = ("shown", "noisy10", "peer", "other")
 
 
 def _images(spec, world, generator, natural):
-    """Yield (base index, level, images, empty room, true joint pixels (N, 2, 3, 2), poses (N, 10))."""
+    """Yield (base index, level, images, empty room, true joint pixels (N, 2, 3, 2), poses (N, 10),
+    the drawn examiner's true arm directions (N, 2, 2, 3))."""
     plan, levels = B.pool_plan(spec, "test"), B.pool_levels(spec)
     _, poses = B.pool_poses(spec, "test", generator, natural)
     ids = B.role_pose_ids(spec, "test", len(poses))
@@ -43,7 +48,8 @@ def _images(spec, world, generator, natural):
         for lv in shown.levels:
             takes = np.full(len(p), levels.index(lv))
             yield (b, lv, world.render(p, conds[lv], takes=takes, ids=i), world.empty([conds[lv]])[0],
-                   world.arm_pixels(p, conds[lv], takes=takes, ids=i)[..., :2], p)
+                   world.arm_pixels(p, conds[lv], takes=takes, ids=i)[..., :2], p,
+                   world.arm_directions(p, takes=takes, ids=i))
 
 
 def _answers(poses: np.ndarray, dirs: np.ndarray, rng) -> dict[str, np.ndarray]:
@@ -55,72 +61,87 @@ def _answers(poses: np.ndarray, dirs: np.ndarray, rng) -> dict[str, np.ndarray]:
     moving = [0, 1, 2, 3, 5, 6, 7, 8]
     noisy[:, moving] += rng.normal(0.0, 10.0, (len(poses), len(moving)))
     noisy = np.clip(noisy, C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1])
-    noisy = np.concatenate([project_to_limits(noisy[:, :5]), project_to_limits(noisy[:, 5:])], axis=1)
+    noisy = np.array([np.concatenate([project_to_limits(q[:5]), project_to_limits(q[5:])]) for q in noisy])
     return {"shown": poses, "noisy10": noisy, "peer": peer_poses(dirs.reshape(len(dirs), 12)),
             "other": np.roll(poses, 1, axis=0)}
 
 
-def _judge(dirs: np.ndarray, poses: np.ndarray, found: np.ndarray, rng) -> dict:
-    """{answer: (judge (N,), truth (N,))} in degrees, NaN where nobody was found."""
-    import jax.numpy as jnp
-
-    from robots.examiner.imitate import examiner_targets
+def _judge(dirs: np.ndarray, true_dirs: np.ndarray, poses: np.ndarray, found: np.ndarray, rng) -> dict:
+    """{answer: (judge (N,), truth (N,))} in degrees, NaN where nobody was found: the judge scores an
+    answer against the detected directions, the truth against the directions the examiner really
+    showed (their copy, imprecision included: ``World.arm_directions``)."""
     from robots.examiner.retarget import judge_score_deg
 
-    exact = np.stack([np.asarray(examiner_targets(jnp.asarray(p, jnp.float32)))[:, :2] for p in poses])
     out = {}
-    safe = np.where(found[:, None, None, None], dirs, exact)
+    safe = np.where(found[:, None, None, None], dirs, true_dirs)
     for name, answer in _answers(poses, safe, rng).items():
         judge = np.where(found, judge_score_deg(safe, answer), np.nan)
-        out[name] = (judge, judge_score_deg(exact, answer))
+        out[name] = (judge, judge_score_deg(true_dirs, answer))
     return out
 
 
-def measure(spec, progress: bool = True, log=print) -> dict:
-    """Every image of the benchmark's shown test poses: pixel errors, the judge and the cost (the
-    module docstring). Returns the JSON-ready summary."""
+def angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angles [deg] between unit vectors along the last axis, in float64."""
+    dot = np.sum(np.asarray(a, np.float64) * np.asarray(b, np.float64), axis=-1)
+    return np.degrees(np.arccos(np.clip(dot, -1.0, 1.0)))
+
+
+def _per_image(sks, truth: np.ndarray, true_dirs: np.ndarray) -> tuple:
+    """Of one batch: found (N,), each image's median joint error [px] (inf where nobody was found),
+    all found joints' errors [px], the detected directions (N, 2, 2, 3) (NaN where not found) and
+    each image's mean direction error [deg] (NaN where not found)."""
+    from oneshot.pose.blazepose import ARM, arm_directions
+
+    found = np.array([s.found for s in sks])
+    err = np.stack([np.linalg.norm(s.xy[ARM] - t, axis=-1) for s, t in zip(sks, truth)])  # (N, 2, 3)
+    image_px = np.where(found, np.median(err.reshape(len(sks), -1), axis=1), np.inf)
+    dirs = np.stack([arm_directions(s) for s in sks])
+    image_deg = np.where(found, angles_deg(np.nan_to_num(dirs), true_dirs).mean(axis=(1, 2)), np.nan)
+    return found, image_px, err[found], dirs, image_deg
+
+
+def measure(spec, progress: bool = True, log=print) -> tuple[dict, list]:
+    """Every image of the benchmark's shown test poses: pixel and direction errors, the judge and the
+    cost (the module docstring). Returns the JSON-ready summary and the figure's shots: (label,
+    image, skeleton, true joint pixels) for base condition 0's first image at every level, then the
+    run's worst image (largest median joint error; nobody found counts as the worst)."""
     from tqdm import tqdm
 
     from eval.benchmark_run import models
     from eval.views import detector
-    from oneshot.pose.blazepose import ARM, arm_directions
     from robots.scene import World
 
     spec.validate()
     generator, _, natural = models(spec, progress, log)
     det, rng = detector(), np.random.default_rng(spec.seed + 29)
-    levels = spec.levels
-    rows = {lv: {"median": [], "within20": [], "missed": [], "cluster": []} for lv in levels}
-    judged = {lv: {a: [[], []] for a in ANSWERS} for lv in levels}
-    seconds, n_images = 0.0, 0
-    shots = {"examples": [], "worst": (-1.0, None)}
+    keys = ("median", "within20", "missed", "direction", "cluster")
+    rows = {lv: {k: [] for k in keys} for lv in spec.levels}
+    judged = {lv: {a: [[], []] for a in ANSWERS} for lv in spec.levels}
+    seconds, n_images, shots, worst = 0.0, 0, [], (-1.0, None)
     with World() as world:
-        n = spec.test_conditions * len(levels)
-        for b, lv, images, empty, truth, poses in tqdm(_images(spec, world, generator, natural), total=n,
-                                                       desc="pose detector", disable=not progress, leave=False):
+        batches = _images(spec, world, generator, natural)
+        for b, lv, images, empty, truth, poses, true_dirs in tqdm(
+                batches, total=spec.test_conditions * len(spec.levels), desc="pose detector",
+                disable=not progress, leave=False):
             t0 = time.perf_counter()
             sks = [det(im, empty) for im in images]
             seconds, n_images = seconds + time.perf_counter() - t0, n_images + len(images)
-            found = np.array([s.found for s in sks])
-            err = np.array([np.linalg.norm(s.xy[ARM] - t, axis=-1) for s, t in zip(sks, truth)])[found]
+            found, image_px, err, dirs, image_deg = _per_image(sks, truth, true_dirs)
             r = rows[lv]
             r["median"].append(float(np.median(err)) if len(err) else np.nan)
             r["within20"].append(float(np.mean(err <= 20.0)) if len(err) else 0.0)
             r["missed"].append(float(1.0 - found.mean()))
+            r["direction"].append(float(np.nanmedian(image_deg)) if found.any() else np.nan)
             r["cluster"].append(b)
             if b == 0:
-                shots["examples"].append((lv, images[0], sks[0], truth[0]))
-            worst = np.nanmax([np.median(np.linalg.norm(s.xy[ARM] - t, axis=-1)) if s.found else np.inf
-                               for s, t in zip(sks, truth)])
-            if worst > shots["worst"][0]:
-                k = int(np.nanargmax([np.median(np.linalg.norm(s.xy[ARM] - t, axis=-1)) if s.found else np.inf
-                                      for s, t in zip(sks, truth)]))
-                shots["worst"] = (worst, (f"{lv}, condition {b}", images[k], sks[k], truth[k]))
-            dirs = np.stack([arm_directions(s) for s in sks])
-            for a, (j, t) in _judge(dirs, poses, found, rng).items():
+                shots.append((lv, images[0], sks[0], truth[0]))
+            k = int(np.argmax(image_px))
+            if image_px[k] > worst[0]:
+                worst = (image_px[k], (f"{lv}, condition {b}", images[k], sks[k], truth[k]))
+            for a, (j, t) in _judge(dirs, true_dirs, poses, found, rng).items():
                 judged[lv][a][0].append(j)
                 judged[lv][a][1].append(t)
-    return _summary(spec, rows, judged, seconds, n_images), shots["examples"] + [shots["worst"][1]]
+    return _summary(spec, rows, judged, seconds, n_images), shots + [worst[1]]
 
 
 def _draw(image: np.ndarray, sk, truth: np.ndarray, label: str) -> np.ndarray:
@@ -159,6 +180,8 @@ def _summary(spec, rows: dict, judged: dict, seconds: float, n_images: int) -> d
         raise InputError("pose eval: nobody was found in every image of some condition; no pixel error there")
     out = {"spec": spec.to_json(), "images": n_images, "ms_per_image": 1e3 * seconds / max(n_images, 1),
            "pixel_median": level_table(med, levels, clusters, spec.seed),
+           "direction_deg": level_table(np.array([rows[lv]["direction"] for lv in levels]), levels, clusters,
+                                        spec.seed),
            "within20": {lv: float(np.mean(rows[lv]["within20"])) for lv in levels},
            "missed": {lv: float(np.mean(rows[lv]["missed"])) for lv in levels}, "judge": {}}
     for a in ANSWERS:
@@ -181,6 +204,9 @@ def print_summary(s: dict, log=print) -> None:
     pm = s["pixel_median"]
     log(f"{'median px [95% CI]':24s}" + "".join(f"{pm[lv]['mean']:8.1f} [{pm[lv]['lo']:5.1f}, {pm[lv]['hi']:5.1f}]"
                                               for lv in levels))
+    dd = s["direction_deg"]
+    log(f"{'direction deg [95% CI]':24s}" + "".join(f"{dd[lv]['mean']:8.1f} [{dd[lv]['lo']:5.1f}, {dd[lv]['hi']:5.1f}]"
+                                                  for lv in levels))
     log(f"{'within 20 px':24s}" + "".join(f"{100 * s['within20'][lv]:21.1f}%" for lv in levels))
     log(f"{'nobody found':24s}" + "".join(f"{100 * s['missed'][lv]:21.1f}%" for lv in levels))
     log("judge: mean angle [deg] judged / true, |judge - truth|")
