@@ -82,7 +82,8 @@ def test_without_the_runtime_the_error_says_how_to_install_it(monkeypatch):
 @pytest.fixture(scope="module")
 def scenes():
     """Eye images of the examiner copying 6 poses in 2 held-out base conditions at every level, the
-    empty rooms, and the true joint pixels."""
+    empty rooms, and the true joint pixels; under "<level>_directions" the drawn examiner's true arm
+    directions (the same in every condition: a condition does not turn an arm)."""
     from robots.examiner.conditions import LEVELS, perturb, sample_conditions
     from robots.scene import World, demo_poses
 
@@ -95,6 +96,7 @@ def scenes():
             for c0 in sample_conditions("test", 2, seed=21):
                 c = c0 if lv == "same" else perturb(c0, lv, rng)
                 rows.append((world.render(poses, c), world.empty([c])[0], world.arm_pixels(poses, c)[..., :2]))
+            out[lv + "_directions"] = world.arm_directions(poses)
             out[lv] = rows
     return out
 
@@ -106,7 +108,7 @@ def test_nobody_in_the_empty_room_is_found_by_either_way(detector, scenes):
 
 
 def test_the_detected_arm_joints_lie_near_the_true_ones_at_every_level(detector, scenes):
-    for level, rows in scenes.items():
+    for level, rows in _levels(scenes):
         errors, missed = [], 0
         for images, empty, truth in rows:
             for image, true in zip(images, truth):
@@ -130,10 +132,53 @@ def test_the_detector_finds_the_examiner_without_the_empty_room(detector, scenes
     assert sk.found and np.median(np.linalg.norm(sk.xy[ARM] - truth[0], axis=-1)) <= 2 * MEDIAN_PX
 
 
-def test_arm_directions_are_unit_vectors_in_the_person_frame(detector, scenes):
-    images, empty, _ = scenes["same"][0]
-    d = arm_directions(detector(images[0], empty))
-    assert d.shape == (2, 2, 3) and np.allclose(np.linalg.norm(d, axis=-1), 1.0, atol=1e-9)
+def _levels(scenes):
+    return [(k, v) for k, v in scenes.items() if not k.endswith("_directions")]
+
+
+def _angles(a, b):
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)))
+
+
+MEDIAN_DEG = 25.0
+"""Stated bound: the median angle between a detected upper-arm or forearm direction (BlazePose's 3-D
+world landmarks) and the drawn examiner's true one, at every level but crowd. Measured here: 16.0,
+16.8, 16.4 and 21.5 deg (same, mild, strong, stranger); on the quick benchmark's 3 test conditions
+14-18 deg (the depth of a 2-D detector's 3-D guess is its weak part;
+the image-plane angle alone is no better, 10-15 deg, at 3-5 px on 30-40 px segments). Random
+directions would give 90 deg."""
+
+
+def test_detected_arm_directions_are_unit_vectors_near_the_true_ones(detector, scenes):
+    for level, rows in _levels(scenes):
+        if level == "crowd":  # the bystander may be picked: measured apart (oneshot pose-eval)
+            continue
+        truth, errors = scenes[level + "_directions"], []
+        for images, empty, _ in rows:
+            for image, true in zip(images, truth):
+                d = arm_directions(detector(image, empty))
+                if np.all(np.isfinite(d)):
+                    assert np.allclose(np.linalg.norm(d, axis=-1), 1.0, atol=1e-9)
+                    errors.append(_angles(d, true))
+        assert np.median(errors) <= MEDIAN_DEG, (level, np.median(errors))
+
+
+def test_the_judge_scores_the_copied_pose_above_another_one(detector, scenes):
+    """With no truth, the judge (detected directions against an answer's) prefers the pose the person
+    copied to another of the test poses in most pairs: the shown pose at least 80% of the time, at the
+    same level and under strong change (measured: 12 of 12 at both)."""
+    from robots.examiner.retarget import judge_score_deg
+    from robots.scene import demo_poses
+
+    poses = demo_poses(6, seed=2)
+    for level in ("same", "strong"):
+        wins = []
+        for images, empty, _ in scenes[level]:
+            dirs = np.stack([arm_directions(detector(im, empty)) for im in images])
+            ok = np.all(np.isfinite(dirs), axis=(1, 2, 3))
+            shown, other = judge_score_deg(dirs[ok], poses[ok]), judge_score_deg(dirs[ok], np.roll(poses, 1, 0)[ok])
+            wins += list(shown < other)
+        assert np.mean(wins) >= 0.8, (level, np.mean(wins))
 
 
 def test_bad_images_are_one_line_errors(detector):
@@ -141,3 +186,34 @@ def test_bad_images_are_one_line_errors(detector):
         detector(np.zeros((10, 10), np.uint8))
     with pytest.raises(InputError, match="background"):
         detector(np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64), np.uint8))
+
+
+def test_pose_eval_quick_end_to_end(tmp_path):
+    """``oneshot pose-eval --quick``: the detector on the quick benchmark's held-out images. Its
+    pixel error per level lies within the bound above wherever nobody stands beside the examiner; the
+    judge, with no truth, ranks answers as the truth does at every level (the copied pose best, then
+    the pose with 10-deg joint noise, then another pose), and the truth of the copied pose is the
+    examiner's own imprecision (a few degrees); the figure has one tile a level and the worst case."""
+    import json
+    import subprocess
+    import sys
+
+    from tests import figcheck
+
+    out = tmp_path / "pose"
+    proc = subprocess.run([sys.executable, "-m", "scripts.cli", "pose-eval", "--quick", "--quiet", "--out", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "median px [95% CI]" in proc.stdout and "ms an image" in proc.stdout
+    s = json.loads((out / "pose_eval.json").read_text())
+    levels = list(s["within20"])
+    assert levels == ["same", "mild", "strong", "stranger", "crowd"] and s["images"] > 0 and s["ms_per_image"] > 0
+    for lv in levels[:-1]:
+        assert s["pixel_median"][lv]["mean"] <= MEDIAN_PX and s["missed"][lv] <= 0.1, lv
+        assert s["direction_deg"][lv]["mean"] <= MEDIAN_DEG, lv
+    for lv in levels:
+        j = {a: s["judge"][a][lv] for a in ("shown", "noisy10", "other")}
+        assert j["shown"]["judge_deg"] < j["noisy10"]["judge_deg"] < j["other"]["judge_deg"], (lv, j)
+        assert j["shown"]["truth_deg"] < 8.0 < j["other"]["truth_deg"], (lv, j)
+    img = figcheck.check_figure(out / "skeletons.png", min_hues=3)
+    assert img.shape == (2 * 480, 3 * 640, 3)  # 6 tiles of the 320 x 240 image at 2x

@@ -155,3 +155,21 @@ def test_bad_mode_and_pose_are_one_line_errors(poses):
     nan[0, 0] = np.nan
     with pytest.raises(InputError, match="non-finite"):
         retarget.judge_score_deg(shown, nan)
+
+
+def test_the_peer_answers_the_pose_from_its_directions_and_rest_when_nobody_was_found(poses):
+    """``eval.peer.peer_poses`` reads ``pose_dirs`` keys (12 numbers: both arms' upper arm and forearm
+    directions): the exact directions of legal poses give them back (NMAE8 under 0.5%, the round
+    trip's measured median being 1e-5 deg), and a zero or non-finite key (nobody found) gives the
+    robot's rest pose, never a made-up one."""
+    from eval.metrics import nmae
+    from eval.peer import peer_poses
+
+    keys = _shown(poses[:40], "mirror").reshape(40, 12)
+    got = peer_poses(keys)
+    assert got.shape == (40, 10) and _all_legal(got)
+    assert float(np.mean(np.asarray(nmae(jnp.asarray(got), jnp.asarray(poses[:40]))))) < 0.005
+    rest = np.concatenate([C.REST_DEG[:5], C.REST_DEG[:5]])
+    nobody = np.stack([np.zeros(12), np.full(12, np.nan)])
+    np.testing.assert_array_equal(peer_poses(nobody), np.stack([rest, rest]))
+    np.testing.assert_array_equal(peer_poses(np.stack([keys[0], np.zeros(12)]))[0], got[0])
