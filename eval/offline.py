@@ -20,8 +20,8 @@ expected.
 
 The answers CSV (``ANSWER_COLUMNS``): ``frame`` (0, 1, ...), ``image`` (file name, or the frame
 number of a video), the 10 joint angles answered (G of the latent) [deg], ``latent_0`` ...,
-``top_pair`` (the stored pair of most attention weight, 0-based, oldest first) and ``top_weight``
-(its weight).
+``top_pair`` (the stored pair of most attention weight, 0-based, oldest first), ``top_weight``
+(its weight), and when judged (``answer --judge``, ``eval.judge``) ``judge_deg`` (empty: nobody).
 """
 
 from __future__ import annotations
@@ -51,9 +51,10 @@ def latent_columns(m: int) -> tuple[str, ...]:
     return tuple(f"latent_{j}" for j in range(m))
 
 
-def answer_columns(m: int) -> tuple[str, ...]:
-    """The columns of an answers CSV for latents of size m (module docstring)."""
-    return ("frame", IMAGE, *JOINTS, *latent_columns(m), "top_pair", "top_weight")
+def answer_columns(m: int, judge: bool = False) -> tuple[str, ...]:
+    """The columns of an answers CSV for latents of size m (module docstring), with ``judge_deg``
+    last where the answers were judged."""
+    return ("frame", IMAGE, *JOINTS, *latent_columns(m), "top_pair", "top_weight") + (("judge_deg",) if judge else ())
 
 
 # -- images -----------------------------------------------------------------------------------------
@@ -294,20 +295,23 @@ def teach(images: Images, poses: Poses, perception, generator, capacity: int,
 @dataclasses.dataclass(frozen=True)
 class Answers:
     """A memory's answers to frames: names (N,), latents (N, m), poses (N, 10) [deg], the most
-    attended pair (N,) and its weight (N,)."""
+    attended pair (N,) and its weight (N,); ``judge`` (N,) [deg] the judge's score of each
+    (``eval.judge``, NaN where nobody was found) or None where not judged."""
 
     names: list[str]
     latents: np.ndarray
     poses: np.ndarray
     top_pair: np.ndarray
     top_weight: np.ndarray
+    judge: np.ndarray | None = None
 
     def rows(self) -> list[list[str]]:
         out = []
         for i, name in enumerate(self.names):
             nums = [*self.poses[i], *self.latents[i]]
+            judged = [] if self.judge is None else [f"{self.judge[i]:.9g}" if np.isfinite(self.judge[i]) else ""]
             out.append([str(i), name, *(f"{float(x):.9g}" for x in nums), str(int(self.top_pair[i])),
-                        f"{float(self.top_weight[i]):.9g}"])
+                        f"{float(self.top_weight[i]):.9g}", *judged])
         return out
 
 
@@ -364,6 +368,7 @@ RENDER_NAME = "answer_{:05d}.png"
 def render_answers(images: Images, answers: Answers, folder: Path, size: int = 240) -> list[Path]:
     """One picture per frame into ``folder`` (:data:`RENDER_NAME`), each written atomically:
     the frame | the answered pose drawn (``eval.memory_report.draw_pose``)."""
+    from eval.judge import caption
     from eval.memory_report import draw_pose, pose_renderer
     from oneshot.io import write_png
 
@@ -373,7 +378,8 @@ def render_answers(images: Images, answers: Answers, folder: Path, size: int = 2
         for i, (name, frame) in enumerate(images.frames(len(answers.names))):
             picture = draw_pose(renderer, answers.poses[i], size)
             caption = (f"frame {i}" + (f": {name}" if name != str(i) else ""),
-                       f"answer: most weight on pair {answers.top_pair[i]} ({answers.top_weight[i]:.2f})")
+                       f"answer: most weight on pair {answers.top_pair[i]} ({answers.top_weight[i]:.2f})"
+                       + ("" if answers.judge is None else caption(answers.judge[i])))
             written.append(write_png(folder / RENDER_NAME.format(i), side_by_side(frame, picture, caption)))
     finally:
         renderer.close()
@@ -388,6 +394,6 @@ def write_answers(path: Path, answers: Answers) -> Path:
 
     text = _io.StringIO()
     writer = csv.writer(text, lineterminator="\n")
-    writer.writerow(answer_columns(answers.latents.shape[1]))
+    writer.writerow(answer_columns(answers.latents.shape[1], answers.judge is not None))
     writer.writerows(answers.rows())
     return write_bytes(path, text.getvalue().encode())

@@ -45,6 +45,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--render", default=None, metavar="DIR",
                    help="also write one picture per frame there, the frame | the answered pose drawn "
                         "(answer_00000.png, ...) (default: none)")
+    p.add_argument("--judge", action="store_true",
+                   help="also score each answer with no ground truth: BlazePose finds the person's arms, and the "
+                        "answer is scored by the mean angle [deg] between their directions and those it asks of "
+                        "the person (a judge_deg column; needs the pose extra; default: off)")
+    p.add_argument("--empty", default=None, metavar="IMAGE",
+                   help="with --judge: a picture of the empty room, to find the person from the difference with "
+                        "it (default: BlazePose's own person detector)")
     settings.add_quick(p, "the quick dataset's VAE as G, for a memory that records none")
     settings.add_fields(p, AnswerConfig)
     p.set_defaults(func=run)
@@ -74,6 +81,29 @@ def _setup(args, cfg: AnswerConfig, saved):
     return perception, generator, options
 
 
+def _judge_inputs(args):
+    """The empty room's picture for ``--judge`` (or None), with the pose model and its runtime
+    checked: every problem said before any work."""
+    from oneshot.errors import InputError
+
+    if args.empty is not None and not args.judge:
+        raise InputError("--empty: only used with --judge; expected --judge too or no --empty")
+    if not args.judge:
+        return None
+    from oneshot.pose.model import FILES, interpreter
+
+    for name in FILES:
+        interpreter(name)
+    if args.empty is None:
+        return None
+    import cv2
+
+    empty = cv2.imread(args.empty, cv2.IMREAD_COLOR)
+    if empty is None:
+        raise InputError(f"--empty {args.empty}: not an image OpenCV can read; expected a picture of the empty room")
+    return empty
+
+
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -90,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
         if render.is_dir() and any(render.glob("answer_*.png")):
             raise InputError(f"--render {render}: holds answer_*.png pictures of an earlier run; expected a folder "
                              "without them (nothing is overwritten)")
+    empty = _judge_inputs(args)
     saved = session.SavedMemory.open(args.memory)
     images = offline.open_images(args.images)
     if int(saved.memory.count) == 0:
@@ -98,6 +129,11 @@ def run(args: argparse.Namespace) -> int:
     session.check_features(saved.path, saved.memory, saved.meta, perception)
     session.check_generator(saved.path, saved.memory, saved.meta, generator)
     answers = offline.answer(saved.memory, images, perception, generator)
+    if args.judge:
+        from eval.judge import judge_answers, summary_line
+
+        answers = dataclasses.replace(answers, judge=judge_answers(images, answers.poses, empty))
+        print(summary_line(answers.judge))
     previous = write_keeping_previous(out, lambda path: offline.write_answers(path, answers))
     if previous is not None:
         print(f"answer: kept the answers that were at {out} as {previous}")

@@ -433,3 +433,52 @@ def test_an_unreadable_image_writes_nothing(tmp_path, scene, capsys, monkeypatch
     assert line.endswith(f"{broken / 'img_005.png'}: not an image OpenCV can read; expected a colour image")
     assert not (tmp_path / "a.csv").exists() and not (tmp_path / "r").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["frames", "memory.npz"]
+
+
+def test_answer_judge_scores_each_frame_and_has_no_score_where_nobody_is(tmp_path, scene, capsys, monkeypatch):
+    """``answer --judge --empty``: a judge_deg column, the judge's score of each answer against its
+    frame (``eval.judge.Judge``, recomputed here, to the CSV's 9 digits), an angle for each frame
+    with the examiner, and empty for a frame of the empty room, never a made-up score. (How well the
+    judge scores is measured in ``test_pose`` and ``oneshot pose-eval``: this tall examiner near the
+    camera has the head above the frame, BlazePose's hardest case, 26-81 deg off for the copied pose.)"""
+    import shutil
+
+    import cv2
+
+    from eval import session
+    from eval.judge import Judge
+    from scripts.cli import main
+
+    root, poses, empty = scene
+    monkeypatch.setattr(session, "load_perception", lambda name="dino", head=None: _sharp_pixels(empty))
+    mem_path = tmp_path / "memory.npz"
+    assert main(["teach", str(root / "teach"), "--poses", str(root / "poses.csv"), "--out", str(mem_path), "--quick",
+                 "--extractor", "pixels"]) == 0
+    frames = tmp_path / "frames"
+    shutil.copytree(root / "test", frames)
+    cv2.imwrite(str(frames / "img_999.png"), empty)  # nobody in view
+    cv2.imwrite(str(tmp_path / "empty.png"), empty)
+    capsys.readouterr()
+    answers = tmp_path / "answers.csv"
+    assert main(["answer", str(mem_path), str(frames), "--out", str(answers), "--judge",
+                 "--empty", str(tmp_path / "empty.png")]) == 0
+    assert f"over {P} frames with a person; nobody found in 1" in capsys.readouterr().out
+    header, rows = _read_answers(answers)
+    assert header[-1] == "judge_deg" and len(rows) == P + 1 and rows[-1][-1] == ""
+    judge = Judge(empty)
+    for row, image in zip(rows[:P], _images(frames)):
+        got = float(row[-1])
+        assert got == pytest.approx(judge.score(image, np.array(row[2:12], float)), rel=1e-8)
+        assert 0.0 <= got <= 180.0
+
+
+def test_answer_judge_options_are_checked_before_any_work(tmp_path, scene, capsys, no_work):
+    root, _, _ = scene
+    mem = tmp_path / "m.npz"
+    out = str(tmp_path / "a.csv")
+    assert "--empty: only used with --judge" in cli_error(capsys, ["answer", str(mem), str(root / "test"), "--out", out,
+                                                                    "--empty", "x.png"])
+    (tmp_path / "x.png").write_bytes(b"not a png")
+    line = cli_error(capsys, ["answer", str(mem), str(root / "test"), "--out", out, "--judge", "--empty",
+                              str(tmp_path / "x.png")])
+    assert "x.png: not an image OpenCV can read" in line

@@ -18,6 +18,14 @@ Two steps, as the models were made to be run:
    crop's). Coordinates are mapped back to the image; world landmarks are turned back to the
    image's axes (x right, y down, z away from the camera).
 
+3. **Facing the camera** (``facing_camera``, on by default: in the game the person faces the robot).
+   Without the face in view (a tall person near the camera, the head above the frame) the model
+   may take the front for the back and swap the person's sides: their left shoulder then lies on
+   the image's left. Such a skeleton's left and right landmarks are swapped back. Measured on 368
+   skeletons of training-split conditions (12 rooms x same and strong, 16 poses; not the test
+   split): 10% were swapped, and swapping them back took the mean arm-direction error from 31.5
+   to 25.2 deg (errors over 45 deg: 13.6% -> 6.0%); also negating their depth was worse (26.0).
+
 A picture with nobody in it gives ``Skeleton.found = False`` (nobody against the empty room, no
 detection, or a pose score under ``min_pose``), never a made-up pose. The landmark numbering is
 BlazePose's (:data:`NAMES`); "left" and "right" are the person's own sides.
@@ -40,6 +48,10 @@ NAMES = ("nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inne
          "left_foot_index", "right_foot_index")
 """BlazePose's 33 body landmarks, in the model's order."""
 
+SIDE_SWAP = np.array([NAMES.index(n.replace("left", "@").replace("right", "left").replace("@", "right"))
+                      for n in NAMES])
+"""Each landmark's number on the person's other side (itself for the nose)."""
+
 ARM = np.array([[12, 14, 16], [11, 13, 15]])
 """(2, 3): the person's (right, left) arm x (shoulder, elbow, wrist) landmark numbers."""
 
@@ -59,6 +71,8 @@ class PoseConfig:
       margin: the background ROI: the figure's box grows by this fraction of its longer side a side.
       threads: the interpreters' CPU threads.
       refine: landmark passes after the first, each on the ROI the last one's landmarks give.
+      facing_camera: the person faces the camera: a skeleton with the sides swapped (the left
+        shoulder on the image's left) has its left and right landmarks swapped back.
     """
 
     min_detection: float = 0.5
@@ -67,6 +81,7 @@ class PoseConfig:
     margin: float = 0.15
     threads: int = 1
     refine: int = 0
+    facing_camera: bool = True
 
     def __post_init__(self):
         for name in ("min_detection", "min_pose"):
@@ -245,6 +260,9 @@ class PoseDetector:
         turn = a[:, :2] / (roi.side / LANDMARK_SIZE)  # the crop's axes in the image (a rotation)
         world = np.concatenate([world[:, :2] @ turn.T, world[:, 2:]], axis=1)
         sk = Skeleton(True, xy, lm[:, 2] * roi.side / LANDMARK_SIZE, _sigmoid(lm[:, 3]), world, score, roi)
+        if self.config.facing_camera and xy[11, 0] < xy[12, 0]:  # the sides swapped (module docstring, 3.)
+            sk = dataclasses.replace(sk, xy=xy[SIDE_SWAP], z=sk.z[SIDE_SWAP], visibility=sk.visibility[SIDE_SWAP],
+                                     world=world[SIDE_SWAP])
         return sk, raw[33:35, :2] @ a[:, :2].T + a[:, 2]
 
     def __call__(self, image: np.ndarray, background: np.ndarray | None = None, crop=None) -> Skeleton:
