@@ -104,7 +104,8 @@ def measure(spec, progress: bool = True, log=print) -> tuple[dict, list]:
     """Every image of the benchmark's shown test poses: pixel and direction errors, the judge and the
     cost (the module docstring). Returns the JSON-ready summary and the figure's shots: (label,
     image, skeleton, true joint pixels) for base condition 0's first image at every level, then the
-    run's worst image (largest median joint error; nobody found counts as the worst)."""
+    run's worst image with a skeleton (the largest median joint error) and, where there was one, an
+    image where nobody was found."""
     from tqdm import tqdm
 
     from eval.benchmark_run import models
@@ -117,7 +118,7 @@ def measure(spec, progress: bool = True, log=print) -> tuple[dict, list]:
     keys = ("median", "within20", "missed", "direction", "cluster")
     rows = {lv: {k: [] for k in keys} for lv in spec.levels}
     judged = {lv: {a: [[], []] for a in ANSWERS} for lv in spec.levels}
-    seconds, n_images, shots, worst = 0.0, 0, [], (-1.0, None)
+    seconds, n_images, shots, worst, nobody = 0.0, 0, [], (-1.0, None), None
     with World() as world:
         batches = _images(spec, world, generator, natural)
         for b, lv, images, empty, truth, poses, true_dirs in tqdm(
@@ -135,13 +136,16 @@ def measure(spec, progress: bool = True, log=print) -> tuple[dict, list]:
             r["cluster"].append(b)
             if b == 0:
                 shots.append((lv, images[0], sks[0], truth[0]))
-            k = int(np.argmax(image_px))
-            if image_px[k] > worst[0]:
-                worst = (image_px[k], (f"{lv}, condition {b}", images[k], sks[k], truth[k]))
+            k = int(np.argmax(np.where(found, image_px, -1.0)))
+            if found[k] and image_px[k] > worst[0]:
+                worst = (image_px[k], (f"worst: {lv}, condition {b}", images[k], sks[k], truth[k]))
+            if nobody is None and not found.all():
+                k = int(np.argmin(found))
+                nobody = (f"{lv}, condition {b}", images[k], sks[k], truth[k])
             for a, (j, t) in _judge(dirs, true_dirs, poses, found, rng).items():
                 judged[lv][a][0].append(j)
                 judged[lv][a][1].append(t)
-    return _summary(spec, rows, judged, seconds, n_images), shots + [worst[1]]
+    return _summary(spec, rows, judged, seconds, n_images), shots + [worst[1]] + ([nobody] if nobody else [])
 
 
 def _draw(image: np.ndarray, sk, truth: np.ndarray, label: str) -> np.ndarray:
@@ -164,12 +168,12 @@ def _draw(image: np.ndarray, sk, truth: np.ndarray, label: str) -> np.ndarray:
     return label_tile(im, label + ("" if sk.found else ": nobody found"), 0.8)
 
 
-def skeleton_sheet(shots: list) -> np.ndarray:
-    """The first test pose under every level (base condition 0), then the run's worst image (the
-    largest median joint error), three a row."""
-    tiles = [_draw(im, sk, t, lv if i < len(shots) - 1 else f"worst: {lv}") for i, (lv, im, sk, t) in enumerate(shots)]
-    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % 3)
-    return np.concatenate([np.concatenate(tiles[r:r + 3], axis=1) for r in range(0, len(tiles), 3)], axis=0)
+def skeleton_sheet(shots: list, per_row: int = 4) -> np.ndarray:
+    """The shots of :func:`measure` (label, image, skeleton, true joint pixels) drawn, ``per_row`` a
+    row, blank tiles after the last."""
+    tiles = [_draw(im, sk, t, label) for label, im, sk, t in shots]
+    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % per_row)
+    return np.concatenate([np.concatenate(tiles[r:r + per_row], axis=1) for r in range(0, len(tiles), per_row)], axis=0)
 
 
 def _summary(spec, rows: dict, judged: dict, seconds: float, n_images: int) -> dict:

@@ -216,4 +216,6 @@ def test_pose_eval_quick_end_to_end(tmp_path):
         assert j["shown"]["judge_deg"] < j["noisy10"]["judge_deg"] < j["other"]["judge_deg"], (lv, j)
         assert j["shown"]["truth_deg"] < 8.0 < j["other"]["truth_deg"], (lv, j)
     img = figcheck.check_figure(out / "skeletons.png", min_hues=3)
-    assert img.shape == (2 * 480, 3 * 640, 3)  # 6 tiles of the 320 x 240 image at 2x
+    assert img.shape == (2 * 480, 4 * 640, 3)  # a tile a level and the worst (320 x 240 at 2x), 4 a row
+    tiles = figcheck.grid(img, 2, 4)
+    assert figcheck.distinct_panels(tiles[:6]) == 6 and figcheck.ink(tiles[-1]).mean() == 0.0
