@@ -24,6 +24,7 @@ change, the shown test poses of its test pool, rendered with the same takes and 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -182,7 +183,11 @@ def _summary(spec, rows: dict, judged: dict, seconds: float, n_images: int) -> d
     med = np.array([rows[lv]["median"] for lv in levels])  # (L, B)
     if np.isnan(med).any():
         raise InputError("pose eval: nobody was found in every image of some condition; no pixel error there")
-    out = {"spec": spec.to_json(), "images": n_images, "ms_per_image": 1e3 * seconds / max(n_images, 1),
+    from oneshot.pose.blazepose import PoseConfig
+    from oneshot.provenance import run_info
+
+    out = {"spec": spec.to_json(), "run": run_info(spec), "pose_config": dataclasses.asdict(PoseConfig()),
+           "images": n_images, "ms_per_image": 1e3 * seconds / max(n_images, 1),
            "pixel_median": level_table(med, levels, clusters, spec.seed),
            "direction_deg": level_table(np.array([rows[lv]["direction"] for lv in levels]), levels, clusters,
                                         spec.seed),
