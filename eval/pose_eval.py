@@ -101,18 +101,24 @@ def _per_image(sks, truth: np.ndarray, true_dirs: np.ndarray) -> tuple:
     return found, image_px, err[found], dirs, image_deg
 
 
-def measure(spec, progress: bool = True, log=print) -> tuple[dict, list]:
+ROIS = ("room", "detector")
+"""Where the person's square comes from: the difference with the empty room, or BlazePose's detector."""
+
+
+def measure(spec, progress: bool = True, log=print, roi: str = "room") -> tuple[dict, list]:
     """Every image of the benchmark's shown test poses: pixel and direction errors, the judge and the
     cost (the module docstring). Returns the JSON-ready summary and the figure's shots: (label,
     image, skeleton, true joint pixels) for base condition 0's first image at every level, then the
     run's worst image with a skeleton (the largest median joint error) and, where there was one, an
-    image where nobody was found."""
+    image where nobody was found. ``roi``: one of :data:`ROIS`."""
     from tqdm import tqdm
 
     from eval.benchmark_run import models
     from eval.views import detector
     from robots.scene import World
 
+    if roi not in ROIS:
+        raise InputError(f"--roi {roi}: expected one of {', '.join(ROIS)}")
     spec.validate()
     generator, _, natural = models(spec, progress, log)
     det, rng = detector(), np.random.default_rng(spec.seed + 29)
@@ -126,7 +132,7 @@ def measure(spec, progress: bool = True, log=print) -> tuple[dict, list]:
                 batches, total=spec.test_conditions * len(spec.levels), desc="pose detector",
                 disable=not progress, leave=False):
             t0 = time.perf_counter()
-            sks = [det(im, empty) for im in images]
+            sks = [det(im, empty if roi == "room" else None) for im in images]
             seconds, n_images = seconds + time.perf_counter() - t0, n_images + len(images)
             found, image_px, err, dirs, image_deg = _per_image(sks, truth, true_dirs)
             r = rows[lv]
@@ -146,7 +152,7 @@ def measure(spec, progress: bool = True, log=print) -> tuple[dict, list]:
             for a, (j, t) in _judge(dirs, true_dirs, poses, found, rng).items():
                 judged[lv][a][0].append(j)
                 judged[lv][a][1].append(t)
-    return _summary(spec, rows, judged, seconds, n_images), shots + [worst[1]] + ([nobody] if nobody else [])
+    return {**_summary(spec, rows, judged, seconds, n_images), "roi": roi}, shots + [worst[1]] + ([nobody] if nobody else [])
 
 
 def _draw(image: np.ndarray, sk, truth: np.ndarray, label: str) -> np.ndarray:
@@ -208,7 +214,8 @@ def _summary(spec, rows: dict, judged: dict, seconds: float, n_images: int) -> d
 def print_summary(s: dict, log=print) -> None:
     """The tables of :func:`measure`'s summary."""
     levels = [lv for lv in s["within20"]]
-    log(f"\npose detector on {s['images']} held-out images, {s['ms_per_image']:.1f} ms an image")
+    log(f"\npose detector on {s['images']} held-out images (the person's square from the {s['roi']}), "
+        f"{s['ms_per_image']:.1f} ms an image")
     log(f"{'':24s}" + "".join(f"{lv:>22s}" for lv in levels))
     pm = s["pixel_median"]
     log(f"{'median px [95% CI]':24s}" + "".join(f"{pm[lv]['mean']:8.1f} [{pm[lv]['lo']:5.1f}, {pm[lv]['hi']:5.1f}]"

@@ -23,6 +23,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     settings.add_quick(p, "3 test conditions on the quick dataset (for tests)")
     settings.add_config(p, BenchmarkSpec)
     settings.add_fields(p, BenchmarkSpec)
+    p.add_argument("--roi", default="room", choices=("room", "detector"),
+                   help="the person's square: from the difference with the empty room, or from BlazePose's own "
+                        "detector (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bars (default: off)")
     p.set_defaults(func=run)
 
@@ -37,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     out = io.check_output_dir(args.out, "--out", OUTPUT_FILES)
     for name in FILES:  # the model and its runtime, before any work
         interpreter(name)
-    summary, shots = measure(spec, progress=not args.quiet)
+    summary, shots = measure(spec, progress=not args.quiet, roi=args.roi)
     print_summary(summary)
     io.write_json(out / "pose_eval.json", summary)
     io.write_png(out / "skeletons.png", skeleton_sheet(shots))
