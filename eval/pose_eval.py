@@ -8,8 +8,8 @@ change, the shown test poses of its test pool, rendered with the same takes and 
 - **Pixel error**: the detected shoulders, elbows and wrists against the examiner's true joint
   centres projected through the eye camera (``World.arm_pixels``), in pixels of the 320 x 240 image;
   per level the mean over base conditions of each condition's median, with a 95% cluster-bootstrap
-  interval over base conditions, the share within 20 px, and the share of images where nobody was
-  found.
+  interval over base conditions, the share of found joints within 20 px, and the share of images
+  where nobody was found.
 - **Direction error**: the angle between each detected upper-arm and forearm direction (from the
   model's 3-D world landmarks) and the drawn examiner's true one (``World.arm_directions``), the
   mean of the 4 an image; per level the mean over base conditions of each condition's median.
@@ -137,7 +137,7 @@ def measure(spec, progress: bool = True, log=print, roi: str = "room") -> tuple[
             found, image_px, err, dirs, image_deg = _per_image(sks, truth, true_dirs)
             r = rows[lv]
             r["median"].append(float(np.median(err)) if len(err) else np.nan)
-            r["within20"].append(float(np.mean(err <= 20.0)) if len(err) else 0.0)
+            r["within20"].append(float(np.mean(err <= 20.0)) if len(err) else np.nan)
             r["missed"].append(float(1.0 - found.mean()))
             r["direction"].append(float(np.nanmedian(image_deg)) if found.any() else np.nan)
             r["cluster"].append(b)
@@ -183,21 +183,33 @@ def skeleton_sheet(shots: list, per_row: int = 4) -> np.ndarray:
     return np.concatenate([np.concatenate(tiles[r:r + per_row], axis=1) for r in range(0, len(tiles), per_row)], axis=0)
 
 
+def _table(values: np.ndarray, levels, clusters: np.ndarray, seed: int) -> dict:
+    """``eval.stats.level_table`` of (L, B) per-condition values; where some condition has none
+    (NaN: nobody found in any of its images), each level over the conditions that have one, and no
+    "all" row."""
+    if not np.isnan(values).any():
+        return level_table(values, levels, clusters, seed)
+    out = {}
+    for i, lv in enumerate(levels):
+        ok = np.isfinite(values[i])
+        nan = {"mean": float("nan"), "lo": float("nan"), "hi": float("nan"), "ci95": float("nan")}
+        out[lv] = level_table(values[i:i + 1, ok], [lv], clusters[ok], seed)[lv] if ok.any() else nan
+    return out
+
+
 def _summary(spec, rows: dict, judged: dict, seconds: float, n_images: int) -> dict:
     levels = tuple(rows)
     clusters = np.asarray(rows[levels[0]]["cluster"])
-    med = np.array([rows[lv]["median"] for lv in levels])  # (L, B)
-    if np.isnan(med).any():
-        raise InputError("pose eval: nobody was found in every image of some condition; no pixel error there")
+    med = np.array([rows[lv]["median"] for lv in levels])  # (L, B), NaN: nobody found in any image
     from oneshot.pose.blazepose import PoseConfig
     from oneshot.provenance import run_info
 
     out = {"spec": spec.to_json(), "run": run_info(spec), "pose_config": dataclasses.asdict(PoseConfig()),
            "images": n_images, "ms_per_image": 1e3 * seconds / max(n_images, 1),
-           "pixel_median": level_table(med, levels, clusters, spec.seed),
-           "direction_deg": level_table(np.array([rows[lv]["direction"] for lv in levels]), levels, clusters,
-                                        spec.seed),
-           "within20": {lv: float(np.mean(rows[lv]["within20"])) for lv in levels},
+           "pixel_median": _table(med, levels, clusters, spec.seed),
+           "direction_deg": _table(np.array([rows[lv]["direction"] for lv in levels]), levels, clusters, spec.seed),
+           "within20": {lv: float(np.nanmean(rows[lv]["within20"])) for lv in levels},
+           "conditions_nobody": {lv: int(np.isnan(rows[lv]["median"]).sum()) for lv in levels},
            "missed": {lv: float(np.mean(rows[lv]["missed"])) for lv in levels}, "judge": {}}
     for a in ANSWERS:
         per = {}
@@ -224,6 +236,8 @@ def print_summary(s: dict, log=print) -> None:
     log(f"{'direction deg [95% CI]':24s}" + "".join(f"{dd[lv]['mean']:8.1f} [{dd[lv]['lo']:5.1f}, {dd[lv]['hi']:5.1f}]"
                                                   for lv in levels))
     log(f"{'within 20 px':24s}" + "".join(f"{100 * s['within20'][lv]:21.1f}%" for lv in levels))
+    if any(s["conditions_nobody"].values()):
+        log(f"{'conditions, nobody':24s}" + "".join(f"{s['conditions_nobody'][lv]:22d}" for lv in levels))
     log(f"{'nobody found':24s}" + "".join(f"{100 * s['missed'][lv]:21.1f}%" for lv in levels))
     log("judge: mean angle [deg] judged / true, |judge - truth|")
     for a, per in s["judge"].items():
