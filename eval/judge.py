@@ -33,23 +33,51 @@ class Judge:
         self.mode = mode
         self._detector = PoseDetector()
 
+    def skeleton(self, frame: np.ndarray):
+        """What BlazePose sees of the person in the frame (``oneshot.pose.blazepose.Skeleton``)."""
+        return self._detector(frame, self.empty)
+
     def directions(self, frame: np.ndarray) -> np.ndarray | None:
         """The person's (2, 2, 3) arm directions in the frame (``oneshot.pose.blazepose.
         arm_directions``), or None where nobody was found."""
-        from oneshot.pose.blazepose import arm_directions
-
-        sk = self._detector(frame, self.empty)
-        return arm_directions(sk) if sk.found else None
+        return self._directions(self.skeleton(frame))
 
     def score(self, frame: np.ndarray, robot_pose_deg: np.ndarray) -> float:
         """The mean angle [deg] between the person's arms in ``frame`` and those ``robot_pose_deg``
         (10,) asks of them; :data:`NOBODY` (NaN) where nobody was found."""
+        return self.score_skeleton(self.skeleton(frame), robot_pose_deg)
+
+    def score_skeleton(self, skeleton, robot_pose_deg: np.ndarray) -> float:
+        """:meth:`score` of a skeleton already found."""
         from robots.examiner.retarget import judge_score_deg
 
-        d = self.directions(frame)
+        d = self._directions(skeleton)
         if d is None:
             return NOBODY
         return float(judge_score_deg(d[None], np.asarray(robot_pose_deg, np.float64)[None], self.mode)[0])
+
+    @staticmethod
+    def _directions(skeleton) -> np.ndarray | None:
+        from oneshot.pose.blazepose import arm_directions
+
+        return arm_directions(skeleton) if skeleton.found else None
+
+
+def draw_arms(image: np.ndarray, skeleton, score: float) -> np.ndarray:
+    """A copy of the BGR image with the person's detected arms drawn (their right red, left blue)
+    and the judge's score written at the bottom ("nobody found" where none)."""
+    import cv2
+
+    from oneshot.pose.blazepose import ARM
+
+    out = image.copy()
+    if skeleton.found:
+        for arm, colour in zip(ARM, ((40, 40, 230), (230, 90, 30))):
+            pts = np.round(skeleton.xy[arm]).astype(np.int32)
+            cv2.polylines(out, [pts.reshape(-1, 1, 2)], False, colour, 2)
+    text = f"judge {score:.0f} deg" if np.isfinite(score) else "judge: nobody found"
+    cv2.putText(out, text, (6, out.shape[0] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 255), 1, cv2.LINE_AA)
+    return out
 
 
 def judge_answers(images, poses: np.ndarray, empty: np.ndarray | None = None) -> np.ndarray:

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval import defaults, session
+from eval.judge import NOBODY, Judge, draw_arms
 from oneshot import memory as M
 from oneshot.agents import CameraAgent, PerceptionAgent, WhistleAgent
 from oneshot.agents.action import ActionAgent
@@ -76,6 +77,9 @@ class PlaySpec:
         and the session would never reach USE.
       seed: latents shown (ACQUIRE), new poses (USE), the condition.
       split: the condition split of the examiner.
+      judge: score every USE answer with no ground truth (``eval.judge``: BlazePose against the empty
+        room's picture, which the simulated set-up has): ``judge_deg`` in the log beside ``nmae8``,
+        the detected arms and the score in the GIF, ``use_judge_deg_median`` in the summary.
     """
 
     pairs: int = 5
@@ -88,6 +92,7 @@ class PlaySpec:
     capacity: int | None = None
     seed: int = 0
     split: str = "test"
+    judge: bool = False
 
     def __post_init__(self):
         if self.capacity is None:
@@ -196,10 +201,12 @@ class ExaminerAgent(Agent):
 
 
 class RecorderAgent(Agent):
-    """Logs every stored pair and act (JSON lines) and takes GIF frames (eye view | robot pose)."""
+    """Logs every stored pair and act (JSON lines) and takes GIF frames (eye view | robot pose);
+    with ``judge`` (a callable making an ``eval.judge.Judge``, called in the agent's own thread) each
+    USE answer is judged against the latest camera frame, and the GIF shows the detected arms."""
 
     def __init__(self, generator, frame_pose: Callable[[int], np.ndarray] | None, gif_fps: float,
-                 pose_renderer: Callable | None):
+                 pose_renderer: Callable | None, judge: Callable | None = None):
         super().__init__("recorder", events=("stored", "act"), period=1.0 / gif_fps if gif_fps else 3600.0,
                          drain=True)
         self.g = jax.jit(generator)
@@ -209,10 +216,13 @@ class RecorderAgent(Agent):
         self.take_gif = gif_fps > 0
         self._make_renderer = pose_renderer
         self._renderer = None
+        self._make_judge, self.judge = judge, None
 
     def setup(self) -> None:
         if self.take_gif and self._make_renderer is not None:
             self._renderer = self._make_renderer()
+        if self._make_judge is not None:
+            self.judge = self._make_judge()
 
     def step(self, wake: Wake) -> None:
         for e in wake.events:
@@ -231,6 +241,10 @@ class RecorderAgent(Agent):
                 target = self.frame_pose(line["frame"])
                 line["examiner_pose"] = target.tolist()
                 line["nmae8"] = None if line["pose"] is None else pose_nmae(np.asarray(line["pose"]), target)
+            if self.judge is not None and line["event"] == "use" and line["pose"] is not None:
+                frame = self.read("camera")
+                score = NOBODY if frame is None else self.judge.score(frame.image, np.asarray(line["pose"]))
+                line["judge_deg"] = float(score) if np.isfinite(score) else None
             self.lines.append(line)
         if wake.timer and self.take_gif:
             self._gif_frame()
@@ -242,12 +256,15 @@ class RecorderAgent(Agent):
         if frame is None or robot is None:
             return
         eye = frame.image
+        status = self.read("status")
+        if self.judge is not None and status is not None and status.mode == USE:
+            sk = self.judge.skeleton(eye)
+            eye = draw_arms(eye, sk, self.judge.score_skeleton(sk, robot.pose))
         h = eye.shape[0]
         if self._renderer is not None:
             body = self._renderer(robot.pose)
             body = cv2.resize(body, (int(body.shape[1] * h / body.shape[0]), h))
             eye = np.concatenate([eye, body], axis=1)
-        status = self.read("status")
         if status is not None:
             cv2.putText(eye, f"{status.mode} pairs {status.pairs}", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                         (0, 0, 255), 1, cv2.LINE_AA)
@@ -383,6 +400,10 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
         summary["gif"] = None if gif is None else str(gif)
         uses = [l["nmae8"] for l in recorder.lines if l["event"] == "use" and l.get("nmae8") is not None]
         summary["use_nmae8_mean"] = float(np.mean(uses)) if uses else None
+        if recorder.judge is not None:
+            judged = [l["judge_deg"] for l in recorder.lines if l.get("judge_deg") is not None]
+            summary["use_judge_deg_median"] = float(np.median(judged)) if judged else None
+            summary["use_judged"] = len(judged)
     summary["run"] = run_info()  # settings: the command adds its own (scripts/cmd_play.py)
     write_json(out / "summary.json", summary)
     log(f"play: {control.pairs} pairs stored, {control.answers} USE answers; memory saved to {memory_path}")
@@ -433,8 +454,10 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
                                         options)
         control = ControlAgent(make_steps(g), memory, latents)
         audio = SimulatedAudio(level=0.01, seed=spec.seed)
+        empty = world.empty([condition])[0]
         recorder = RecorderAgent(g, scene.frame_pose, spec.gif_fps,
-                                 (lambda: PoseRenderer("front", 240, 240)) if spec.gif_fps else None)
+                                 (lambda: PoseRenderer("front", 240, 240)) if spec.gif_fps else None,
+                                 (lambda: Judge(empty)) if spec.judge else None)
         setup = _first_lines(recorder, extractor, options, resumed, log)
         agents = [
             CameraAgent(camera_fn(scene) if camera_fn else scene, fps=spec.camera_fps),
@@ -451,7 +474,8 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
 
 def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extractor: Callable | None = None,
              seconds: float = 600.0, capacity: int = 64, camera_fps: float | None = None, seed: int = 0,
-             log=print, resume=None, meta: dict | None = None, options: str = defaults.MEMORY) -> dict:
+             log=print, resume=None, meta: dict | None = None, options: str = defaults.MEMORY,
+             judge: bool = False) -> dict:
     """The live system on a real set-up: a camera, whistles from ``audio``, a robot backend.
 
     Args:
@@ -465,6 +489,8 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
       resume: an ``eval.session.SavedMemory``: continue its memory (with room for ``capacity`` more pairs).
       meta: saved with the memory (``eval.session.memory_meta``).
       options: the memory option set, as for :func:`run_sim`.
+      judge: judge every USE answer (``eval.judge``, the person found by BlazePose's detector: the
+        live system takes no picture of the empty room): ``judge_deg`` in the log.
 
     Returns:
       The summary of ``run_system``; the memory is saved whatever ended the session.
@@ -485,7 +511,7 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
         memory, resumed = _start_memory(capacity, key_dim, generator.latent_dim, resume, capacity, log, options)
         skip = 0 if resume is None else int(resume.memory.count)  # a resumed session shows the next latents
         control = ControlAgent(make_steps(generator.g), memory, prior_latents(skip + 256, generator.latent_dim, seed)[skip:])
-        recorder = RecorderAgent(generator.g, None, 0.0, None)
+        recorder = RecorderAgent(generator.g, None, 0.0, None, Judge if judge else None)
         setup = _first_lines(recorder, extractor, options, resumed, log)
         agents = [CameraAgent(source), PerceptionAgent(extractor), WhistleAgent(audio), control,
                   ActionAgent(generator.g, robot, rest_pose=rest_pose()), recorder]

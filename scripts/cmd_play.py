@@ -52,6 +52,9 @@ class PlayConfig:
       backend: what runs the DINOv2: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on
         the GPU where JAX has one, else the CPU).
       seed: seeds the latents shown, the new poses and the condition.
+      judge: score every USE answer with no ground truth (BlazePose: the person's detected arms
+        against the answer's; needs the pose extra): judge_deg in the log, the median in the
+        summary, the detected arms and the score in the simulated session's GIF.
       dataset_step_mm: grid step of the natural-pose dataset G is trained on [mm].
       dataset_samples: poses in that dataset.
     """
@@ -74,6 +77,7 @@ class PlayConfig:
     memory: str | None = dataclasses.field(default=None, metadata={"metavar": "FILE.npz"})
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     seed: int = PlaySpec.seed
+    judge: bool = False
     dataset_step_mm: float = DatasetConfig.step_mm
     dataset_samples: int = DatasetConfig.samples
 
@@ -165,10 +169,15 @@ def run(args: argparse.Namespace) -> int:
     if cfg.dry_run:
         return _dry_run(cfg)
     out = check_output_dir(args.out, "--out", OUTPUT_FILES)
+    if cfg.judge:  # the pose model and its runtime, before any work
+        from oneshot.pose.model import FILES, interpreter
+
+        for name in FILES:
+            interpreter(name)
     spec = None
     if cfg.sim:  # the memory is sized to the pairs asked for (PlaySpec refuses less)
         spec = PlaySpec(pairs=cfg.pairs, use_poses=cfg.use_poses, seed=cfg.seed,
-                        seconds=cfg.seconds or PlaySpec.seconds)
+                        seconds=cfg.seconds or PlaySpec.seconds, judge=cfg.judge)
     # the memory to resume and F first, so that a memory of another F or options is said at once
     resume = session.SavedMemory.open(cfg.memory) if cfg.memory is not None else None
     if (out / "memory.npz").is_file():
@@ -200,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
 
             robot = ICubSim(cfg.robot, prefix=cfg.robot_prefix, rate_hz=cfg.rate, max_speed_deg_s=cfg.max_speed)
         summary = run_live(cfg.camera, robot, generator, out, audio=cfg.audio, extractor=extractor,
-                           seconds=cfg.seconds or LIVE_SECONDS, seed=cfg.seed, **more)
+                           seconds=cfg.seconds or LIVE_SECONDS, seed=cfg.seed, judge=cfg.judge, **more)
     if (out / "summary.json").is_file():  # the session's summary: its settings beside the provenance
         stamp(out / "summary.json", cfg)
     refused = f", {summary['refused']} whistles refused" if summary.get("refused") else ""

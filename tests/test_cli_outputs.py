@@ -19,12 +19,14 @@ def no_work(monkeypatch):
     import eval.demo
     import eval.game
     import eval.gradients
+    import eval.pose_eval
     import eval.protocol
     import robots.scene
     import train.dataset
     import train.vae
 
     for module, name in [(eval.demo, "run"), (eval.benchmark_run, "measure"), (eval.gradients, "run"), (eval.protocol, "run"),
+                         (eval.pose_eval, "measure"),
                          (eval.game, "ensure_dataset"), (robots.scene, "demo_poses"),
                          (train.dataset, "build"), (train.dataset, "ensure"), (train.vae, "train_vae")]:
         monkeypatch.setattr(module, name, _no_work)
@@ -33,7 +35,8 @@ def no_work(monkeypatch):
 _error = cli_error
 
 
-@pytest.mark.parametrize("command", ["demo", "benchmark", "trials", "gradients", "protocol", "world", "play"])
+@pytest.mark.parametrize("command", ["demo", "benchmark", "trials", "gradients", "protocol", "world", "play",
+                                     "pose-eval"])
 def test_out_that_is_a_file(command, tmp_path, capsys, no_work):
     afile = tmp_path / "results"
     afile.write_text("not a folder")
@@ -46,7 +49,7 @@ def test_out_that_is_a_file(command, tmp_path, capsys, no_work):
 @pytest.mark.parametrize("command, inside", [("demo", "metrics.json"), ("benchmark", "benchmark.json"),
                                               ("gradients", "gradients.json"),
                                               ("protocol", "protocol.json"), ("world", "contact_sheet.png"),
-                                              ("play", "memory.npz")])
+                                              ("play", "memory.npz"), ("pose-eval", "skeletons.png")])
 def test_a_result_file_that_is_a_folder(command, inside, tmp_path, capsys, no_work):
     (tmp_path / "out" / inside).mkdir(parents=True)
     extra = ["--sim"] if command == "play" else []
@@ -54,7 +57,7 @@ def test_a_result_file_that_is_a_folder(command, inside, tmp_path, capsys, no_wo
     assert f"{tmp_path / 'out' / inside} is a folder, expected a file there" in line
 
 
-@pytest.mark.parametrize("command", ["demo", "benchmark", "world", "play"])
+@pytest.mark.parametrize("command", ["demo", "benchmark", "world", "play", "pose-eval"])
 def test_out_that_cannot_be_written(command, capsys, no_work):
     extra = ["--sim"] if command == "play" else []
     line = _error(capsys, [command, *extra, "--out", "/proc/oneshot-out"])

@@ -178,13 +178,14 @@ def _lines(out):
 
 def test_play_sim_end_to_end_matches_the_offline_memory(tmp_path, generator):
     """The live system against ``oneshot.memory`` on the same images, with the paper's rule (a
-    memory that answers each query alike: the reference below needs no running mean)."""
+    memory that answers each query alike: the reference below needs no running mean); the judge on
+    (it reads frames only): every USE answer has its score, the summary their median."""
     from eval import session
     from eval.play import PlaySpec, pixel_features, pose_nmae, run_sim
     from robots.examiner.conditions import sample_conditions
     from robots.scene import World, WorldConfig
 
-    spec = PlaySpec(pairs=3, use_poses=2, hold_s=0.8, seconds=50, speed_deg_s=120.0, gif_fps=3.0)
+    spec = PlaySpec(pairs=3, use_poses=2, hold_s=0.8, seconds=50, speed_deg_s=120.0, gif_fps=3.0, judge=True)
     out = tmp_path / "play"
     s = run_sim(spec, out, generator, extractor=session.load_perception("pixels"), log=lambda *a: None,
                 options="paper")
@@ -231,6 +232,11 @@ def test_play_sim_end_to_end_matches_the_offline_memory(tmp_path, generator):
             pose = np.asarray(g(jnp.asarray(v)))
             assert l["nmae8"] == pytest.approx(pose_nmae(pose, np.asarray(l["examiner_pose"])), abs=1e-6)
     assert int(mem.count) == 3
+    judged = [l["judge_deg"] for l in uses]
+    scores = [j for j in judged if j is not None]
+    assert len(scores) >= len(uses) // 2 and all(0.0 <= j <= 180.0 for j in scores)
+    assert s["use_judged"] == len(scores) and s["use_judge_deg_median"] == pytest.approx(np.median(scores))
+    assert not any("judge_deg" in l for l in stored)
     assert (out / "play.gif").stat().st_size > 1000
     assert all(0 <= x < 1.0 for x in s["latency_s"])
 

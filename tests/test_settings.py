@@ -44,7 +44,7 @@ RUNS = {
     "world": ((ContactSheetConfig,), []), "play": ((PlayConfig,), []),
     "teach": ((TeachConfig,), ["frames", "--poses", "p.csv", "--out", "m.npz"]),
     "answer": ((AnswerConfig,), ["m.npz", "frames", "--out", "a.csv"]),
-    "memory": ((), ["show", "m.npz"]),
+    "memory": ((), ["show", "m.npz"]), "pose-eval": ((BenchmarkSpec,), []),
 }
 
 
