@@ -12,7 +12,6 @@ onnxruntime's first run is timed apart as its warm-up. Prints a table and writes
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
@@ -39,14 +38,9 @@ def main(argv=None) -> None:
     from oneshot import io
     from oneshot.extractor import load_extractor
     from oneshot.person import person_crop
-    from scripts.benchutil import machine, print_table
+    from scripts.benchutil import best_of, image_bench_args, machine, print_table
 
-    p = argparse.ArgumentParser(prog="python -m scripts.bench_crop", description=__doc__.splitlines()[0])
-    p.add_argument("--images", type=int, default=32)
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--out", default="runs/bench/crop.json")
-    a = p.parse_args(argv)
-    out = io.check_output_file(a.out, "--out")
+    a, out = image_bench_args(argv, "python -m scripts.bench_crop", __doc__, "runs/bench/crop.json")
     images, parts = _images(a.images)
     f = load_extractor()
     t = time.perf_counter()
@@ -59,12 +53,7 @@ def main(argv=None) -> None:
                                                for im in images[i0:i1]],
         "crop, then F on the crop": lambda: [crop_features(f, images[i0:i1], bg, head) for i0, i1, bg in parts],
     }
-    best = {k: float("inf") for k in runs}
-    for _ in range(a.repeats):
-        for k, fn in runs.items():
-            t = time.perf_counter()
-            fn()
-            best[k] = min(best[k], time.perf_counter() - t)
+    best = best_of(runs, a.repeats)
     base = best["F on the whole image (baseline)"]
     rows = [{"view": k, "ms per image": f"{1e3 * v / len(images):.2f}", "ratio to baseline": f"{v / base:.3f}"}
             for k, v in best.items()]

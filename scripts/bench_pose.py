@@ -14,7 +14,6 @@ first image are timed apart: they are the cost a session pays once. Prints a tab
 
 from __future__ import annotations
 
-import argparse
 import time
 
 
@@ -24,14 +23,9 @@ def main(argv=None) -> None:
     from oneshot.extractor import load_extractor
     from oneshot.pose.blazepose import PoseDetector
     from scripts.bench_crop import _images
-    from scripts.benchutil import machine, print_table
+    from scripts.benchutil import best_of, image_bench_args, machine, print_table
 
-    p = argparse.ArgumentParser(prog="python -m scripts.bench_pose", description=__doc__.splitlines()[0])
-    p.add_argument("--images", type=int, default=32)
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--out", default="runs/bench/pose.json")
-    a = p.parse_args(argv)
-    out = io.check_output_file(a.out, "--out")
+    a, out = image_bench_args(argv, "python -m scripts.bench_pose", __doc__, "runs/bench/pose.json")
     images, parts = _images(a.images)
     t = time.perf_counter()
     det = PoseDetector()
@@ -55,12 +49,7 @@ def main(argv=None) -> None:
         t = time.perf_counter()
         fn()
         first[k] = time.perf_counter() - t
-    best = {k: float("inf") for k in runs}
-    for _ in range(a.repeats):
-        for k, fn in runs.items():
-            t = time.perf_counter()
-            fn()
-            best[k] = min(best[k], time.perf_counter() - t)
+    best = best_of(runs, a.repeats)
     base = best["F on the whole image (baseline)"]
     rows = [{"path": k, "first image [ms]": f"{1e3 * first[k]:.1f}", "ms per image": f"{1e3 * v / len(images):.2f}",
              "ratio to baseline": f"{v / base:.3f}"} for k, v in best.items()]

@@ -56,3 +56,30 @@ def print_table(rows: list[dict[str, Any]], columns: list[str]) -> None:
     print("-+-".join("-" * w for w in widths))
     for row in cells:
         print(" | ".join(v.ljust(w) for v, w in zip(row, widths)))
+
+
+def image_bench_args(argv, prog: str, doc: str, out: str):
+    """The options of a benchmark over eye images (``--images``, ``--repeats``, ``--out``), parsed,
+    and the checked output file."""
+    import argparse
+
+    from oneshot import io
+
+    p = argparse.ArgumentParser(prog=prog, description=doc.splitlines()[0])
+    p.add_argument("--images", type=int, default=32)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", default=out)
+    a = p.parse_args(argv)
+    return a, io.check_output_file(a.out, "--out")
+
+
+def best_of(runs: dict[str, Callable[[], Any]], repeats: int) -> dict[str, float]:
+    """{name: the best of ``repeats`` timings [s]} of each callable, the callables interleaved
+    within each repeat (so that they share the machine's noise)."""
+    best = {k: float("inf") for k in runs}
+    for _ in range(repeats):
+        for k, fn in runs.items():
+            t0 = time.perf_counter()
+            fn()
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return best

@@ -16,12 +16,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "default on selection conditions and the MLP's settings on validation "
                                    "conditions, then reports every method on every feature head on held-out "
                                    "people x rooms: NMAE8 with 95% cluster-bootstrap intervals.")
-    p.add_argument("--out", default="runs/benchmark", help="output folder (default: %(default)s)")
+    add_spec_options(p, "runs/benchmark")
+    p.set_defaults(func=run)
+
+
+def add_spec_options(p: argparse.ArgumentParser, out: str) -> None:
+    """``--out``, ``--quick``, ``--config``, one option per ``BenchmarkSpec`` field and ``--quiet``:
+    the options of a command that runs on the benchmark's spec (``benchmark``, ``pose-eval``)."""
+    from eval.benchmark import BenchmarkSpec
+
+    p.add_argument("--out", default=out, help="output folder (default: %(default)s)")
     settings.add_quick(p, "3 test conditions on the quick dataset (for tests)")
     settings.add_config(p, BenchmarkSpec)
     settings.add_fields(p, BenchmarkSpec)
     p.add_argument("--quiet", action="store_true", help="no progress bars (default: off)")
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -11,7 +11,7 @@ OUTPUT_FILES = ("pose_eval.json", "skeletons.png")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from eval.benchmark import BenchmarkSpec
+    from scripts.cmd_benchmark import add_spec_options
 
     p = sub.add_parser("pose-eval", help="the pose detector on the benchmark's held-out images: pixel error, "
                                          "the judge, the cost",
@@ -19,14 +19,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "condition at every level: the detected arm joints against the true ones (px), "
                                    "the judge (the detected arm directions against an answer's) against the "
                                    "truth, and ms an image. Writes pose_eval.json and skeletons.png.")
-    p.add_argument("--out", default="runs/pose_eval", help="output folder (default: %(default)s)")
-    settings.add_quick(p, "3 test conditions on the quick dataset (for tests)")
-    settings.add_config(p, BenchmarkSpec)
-    settings.add_fields(p, BenchmarkSpec)
+    add_spec_options(p, "runs/pose_eval")
     p.add_argument("--roi", default="room", choices=("room", "detector"),
                    help="the person's square: from the difference with the empty room, or from BlazePose's own "
                         "detector (default: %(default)s)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars (default: off)")
     p.set_defaults(func=run)
 
 
