@@ -93,7 +93,11 @@ class BenchmarkSpec:
       colours: every pool also holds the heads of the crop cut to the examiner's own colours
         (eval.views.COLOUR_HEADS), candidates for the default like the other heads.
       pose: every pool also holds the pose view's keys (eval.views.POSE_HEADS: BlazePose's arm
-        landmarks, no F) and the test tables the peer (the landmarks retargeted, no memory).
+        landmarks, no F; 11 ms an image, a third of F's cost) and every test table the peer (the
+        landmarks retargeted, no memory) and the memory on those keys; needs the pose extra.
+      pose_candidates: the pose view's heads are also candidates for the default (off: the default
+        is a head of F, which the live system runs; on, the full preset's selection picks
+        ``pose_dirs``, README "A pose detector").
       backend: what runs F: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on the GPU
         where JAX has one); jax pools are cached apart.
       dtype: F's matrix products under the jax backend: float32 or bfloat16.
@@ -118,7 +122,8 @@ class BenchmarkSpec:
     extractor: str = "dinov2-s14"
     mirror: bool = False
     colours: bool = True
-    pose: bool = False
+    pose: bool = True
+    pose_candidates: bool = False
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     dtype: str = dataclasses.field(default="float32", metadata={"choices": ("float32", "bfloat16")})
 
@@ -154,6 +159,9 @@ class BenchmarkSpec:
         if min(self.selection_conditions, self.validation_conditions, self.test_conditions) < 2:
             raise InputError(f"benchmark spec {self.name!r}: every set needs >= 2 base conditions (the "
                              "intervals resample them)")
+        if self.pose_candidates and not self.pose:
+            raise InputError(f"benchmark spec {self.name!r}: pose_candidates = True needs pose = True (the pose "
+                             "view's heads)")
         if self.tests_per_game > min(self.shown_tests, self.natural_tests):
             raise InputError(f"benchmark spec {self.name!r}: tests_per_game = {self.tests_per_game}, expected "
                              f"<= shown_tests and natural_tests ({self.shown_tests}, {self.natural_tests})")
@@ -172,8 +180,9 @@ class BenchmarkSpec:
         fields = dataclasses.asdict(self)
         if (self.backend, self.dtype) == ("onnx", "float32"):
             del fields["backend"], fields["dtype"]
-        if not self.pose:  # as before the pose view existed
-            del fields["pose"]
+        for name in ("pose", "pose_candidates"):
+            if not fields[name]:  # as before the pose view existed
+                del fields[name]
         return {"version": VERSION, **fields}
 
     def digest(self) -> str:

@@ -25,6 +25,8 @@ from eval import trials
 from eval.key_space import without_directions
 from eval.metrics import OPERATIONAL_NMAE
 from eval.peer import PEER_HEAD, peer_results
+from eval.views import POSE_HEADS
+from oneshot.errors import InputError
 from eval.pools import with_mirrored
 from eval.selection import choose_nuisance, select_default, validate_mlp
 from eval.stats import level_table, summarise as summarise_result
@@ -54,8 +56,11 @@ def models(spec: B.BenchmarkSpec, progress: bool, log):
     if spec.pose:
         from oneshot.pose.model import FILES, interpreter
 
-        for name in FILES:  # its files and runtime, or a one-line error with the hint
-            interpreter(name)
+        try:
+            for name in FILES:  # its files and runtime, or a one-line error with the hint
+                interpreter(name)
+        except InputError as e:
+            raise InputError(f"{e}; or --no-pose (no pose detector rows)") from None
     log(f"extractor: {spec.extractor} ({extractor.identity})")
     data = DatasetConfig.quick() if spec.dataset_quick else DatasetConfig()
     path, built = ensure_dataset(progress, data.step_mm, data.samples)
@@ -249,7 +254,8 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
     mirrored = {h[:-len(B.MIRRORED)]: pools["test"].pop(h) for h in list(pools["test"]) if h.endswith(B.MIRRORED)}
     t = time.perf_counter()
     with CompileCounter() as compiles:
-        head, config, choice = select_default(pools["selection"], spec, generator, evaluate)
+        candidates = {h: p for h, p in pools["selection"].items() if spec.pose_candidates or h not in POSE_HEADS}
+        head, config, choice = select_default(candidates, spec, generator, evaluate)
         log(f"default chosen on {choice.conditions} selection conditions x {choice.games // choice.conditions} "
             f"games: {choice.chosen} (best {choice.best}; {len(choice.ties)} within its interval)")
         mlps = validate_mlp(pools["validation"], spec, generator, evaluate=evaluate)

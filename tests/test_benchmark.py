@@ -282,7 +282,7 @@ def test_a_corrupt_cached_pool_is_said_and_rebuilt(tmp_path, monkeypatch):
             {"render_s": 0.0, "features_s": 0.0}
 
     monkeypatch.setattr(B, "build_pool", fake_build)
-    spec = dataclasses.replace(SPEC, mirror=False, colours=False)  # the whole image and the crop: two views
+    spec = dataclasses.replace(SPEC, mirror=False, colours=False, pose=False)  # the whole image and the crop: two views
     natural = np.zeros((8, 10), np.float32)
     path = B._cache_path(spec, "test", extractor, generator, world, natural)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -346,9 +346,9 @@ def test_views_missing_together_are_built_from_one_rendering(tmp_path, monkeypat
 
     monkeypatch.setattr(B, "build_pool", fake_build)
     natural = np.zeros((8, 10), np.float32)
-    heads = B.pool_heads(SPEC, "test")  # five views: the whole image, the crop, the colour crop, two mirrored
-    assert len(split_views(heads)) == 5
-    assert set(heads) == set(B.POOL_HEADS) | set(B.MIRRORED_HEADS) | set(B.COLOUR_HEADS)
+    heads = B.pool_heads(SPEC, "test")  # six views: the whole image, the crop, the colour crop, the pose, two mirrored
+    assert len(split_views(heads)) == 6
+    assert set(heads) == set(B.POOL_HEADS) | set(B.MIRRORED_HEADS) | set(B.COLOUR_HEADS) | set(B.POSE_HEADS)
     pools, kept, info = B.load_pool(SPEC, "test", world, extractor, generator, natural, False, keep_images=2)
     assert built == [tuple(heads)] and not info["cached"]  # one build for every view
     assert info["render_s"] == 1.0 and info["features_s"] == 2.0 and kept.shape[1] == 2
