@@ -387,10 +387,14 @@ def _load_view(spec, role, world, extractor, generator, natural, progress, keep_
     with build_lock(path):
         if path.exists():
             try:
-                return (*_read_pool(path, spec, role, heads), {"render_s": 0.0, "features_s": 0.0, "cached": True})
+                pools, kept = _read_pool(path, spec, role, heads)
+                if kept.shape[1] >= keep_images:
+                    return pools, kept[:, :keep_images], {"render_s": 0.0, "features_s": 0.0, "cached": True}
+                log(f"benchmark pool cache {path} keeps {kept.shape[1]} images a condition, {keep_images} asked for; "
+                    "rebuilding it")
             except Exception as e:  # noqa: BLE001 - any unreadable cache is rebuilt
                 log(f"benchmark pool cache {path} is unreadable ({type(e).__name__}: {e}); rebuilding it")
-                path.unlink(missing_ok=True)
+            path.unlink(missing_ok=True)
         pools, kept, seconds = build_pool(spec, role, world, extractor, generator, natural, progress, keep_images,
                                           heads=heads)
         write_pool_file(path, pools, kept)

@@ -326,6 +326,36 @@ def test_the_feature_model_comes_from_the_spec_and_a_bad_one_is_said_before_any_
     assert B.BenchmarkSpec().extractor == "dinov2-s14" and "extractor" in B.BenchmarkSpec().to_json()
 
 
+def test_a_cached_pool_without_the_images_asked_for_is_rebuilt(tmp_path, monkeypatch):
+    """A view cached by a run that kept no images (the benchmark) is rebuilt, and said, when a run
+    asks for pictures (the demo), never answered with an empty picture array."""
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from robots.scene import WorldConfig
+
+    monkeypatch.setenv("ONESHOT_CACHE", str(tmp_path))
+    world = SimpleNamespace(config=WorldConfig(threads=1))
+    extractor, generator = SimpleNamespace(identity="fake-F"), SimpleNamespace(folder=Path("vae-fake"))
+    built = []
+
+    def fake_build(spec, role, world, extractor, generator, natural, progress=True, keep_images=0, heads=B.HEADS):
+        built.append(keep_images)
+        return {h: synthetic_pool(spec, role, seed=i) for i, h in enumerate(heads)}, \
+            np.zeros((6, keep_images, 2, 2, 3), np.uint8), {"render_s": 0.0, "features_s": 0.0}
+
+    monkeypatch.setattr(B, "build_pool", fake_build)
+    spec = dataclasses.replace(SPEC, mirror=False, colours=False, pose=False)
+    natural, heads, said = np.zeros((8, 10), np.float32), {"cls": B.HEADS["cls"]}, []
+    _, kept, info = B.load_pool(spec, "test", world, extractor, generator, natural, False, keep_images=0, heads=heads)
+    assert kept.shape[1] == 0 and not info["cached"] and len(built) == 1
+    _, kept, info = B.load_pool(spec, "test", world, extractor, generator, natural, False, keep_images=2,
+                                log=said.append, heads=heads)
+    assert kept.shape[1] == 2 and not info["cached"] and len(built) == 2 and "keeps 0 images" in said[0]
+    _, kept, info = B.load_pool(spec, "test", world, extractor, generator, natural, False, keep_images=1, heads=heads)
+    assert kept.shape[1] == 1 and info["cached"] and len(built) == 2  # fewer than cached: read, not rebuilt
+
+
 def test_views_missing_together_are_built_from_one_rendering(tmp_path, monkeypatch):
     """With no view cached, one build (one rendering of the images) makes every view's pool, each
     written to its own file; the next load reads them all."""
