@@ -92,12 +92,9 @@ class BenchmarkSpec:
         Off in the full preset since it was measured and not adopted (README); on in the quick one.
       colours: every pool also holds the heads of the crop cut to the examiner's own colours
         (eval.views.COLOUR_HEADS), candidates for the default like the other heads.
-      pose: every pool also holds the pose view's keys (eval.views.POSE_HEADS: BlazePose's arm
-        landmarks, no F; 11 ms an image, a third of F's cost) and every test table the peer (the
-        landmarks retargeted, no memory) and the memory on those keys; needs the pose extra.
-      pose_candidates: the pose view's heads are also candidates for the default (off: the default
-        is a head of F, which the live system runs; on, the full preset's selection picks
-        ``pose_dirs``, README "A pose detector").
+      pose: pools hold the pose view's keys (eval.views.POSE_HEADS: BlazePose's arm landmarks, no
+        F; needs the pose extra), and every test table the peer (eval.peer) and the memory on them.
+      pose_candidates: the pose view's heads are candidates for the default too (README).
       backend: what runs F: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on the GPU
         where JAX has one); jax pools are cached apart.
       dtype: F's matrix products under the jax backend: float32 or bfloat16.
@@ -160,8 +157,7 @@ class BenchmarkSpec:
             raise InputError(f"benchmark spec {self.name!r}: every set needs >= 2 base conditions (the "
                              "intervals resample them)")
         if self.pose_candidates and not self.pose:
-            raise InputError(f"benchmark spec {self.name!r}: pose_candidates = True needs pose = True (the pose "
-                             "view's heads)")
+            raise InputError(f"benchmark spec {self.name!r}: pose_candidates = True, expected pose = True too")
         if self.tests_per_game > min(self.shown_tests, self.natural_tests):
             raise InputError(f"benchmark spec {self.name!r}: tests_per_game = {self.tests_per_game}, expected "
                              f"<= shown_tests and natural_tests ({self.shown_tests}, {self.natural_tests})")
@@ -175,15 +171,11 @@ class BenchmarkSpec:
         return self
 
     def to_json(self) -> dict:
-        """The spec as JSON; F's backend and dtype only where they are not onnxruntime's float32, so
-        that the digests of the runs before the JAX backend existed stay theirs."""
-        fields = dataclasses.asdict(self)
-        if (self.backend, self.dtype) == ("onnx", "float32"):
-            del fields["backend"], fields["dtype"]
-        for name in ("pose", "pose_candidates"):
-            if not fields[name]:  # as before the pose view existed
-                del fields[name]
-        return {"version": VERSION, **fields}
+        """The spec as JSON; F's backend and dtype only where they are not onnxruntime's float32, and
+        the pose fields only where on, so that the digests of the runs before them stay theirs."""
+        plain = (self.backend, self.dtype) == ("onnx", "float32")
+        drop = ({"backend", "dtype"} if plain else set()) | {k for k in ("pose", "pose_candidates") if not getattr(self, k)}
+        return {"version": VERSION, **{k: v for k, v in dataclasses.asdict(self).items() if k not in drop}}
 
     def digest(self) -> str:
         """12 hex digits naming this version and spec (its pools, its results)."""
@@ -390,8 +382,7 @@ def _load_view(spec, role, world, extractor, generator, natural, progress, keep_
                 pools, kept = _read_pool(path, spec, role, heads)
                 if kept.shape[1] >= keep_images:
                     return pools, kept[:, :keep_images], {"render_s": 0.0, "features_s": 0.0, "cached": True}
-                log(f"benchmark pool cache {path} keeps {kept.shape[1]} images a condition, {keep_images} asked for; "
-                    "rebuilding it")
+                log(f"benchmark pool cache {path} keeps {kept.shape[1]} images, {keep_images} asked for; rebuilding it")
             except Exception as e:  # noqa: BLE001 - any unreadable cache is rebuilt
                 log(f"benchmark pool cache {path} is unreadable ({type(e).__name__}: {e}); rebuilding it")
             path.unlink(missing_ok=True)
