@@ -413,9 +413,24 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
     return summary
 
 
+def _pose_renderer():
+    from robots.icub.model import PoseRenderer
+
+    return PoseRenderer("front", 240, 240)
+
+
+def _view_agents(view, capacity: int) -> list:
+    """The live view's agent where a server is given (``eval.live_view``), else none."""
+    if view is None:
+        return []
+    from eval.live_view import ViewAgent
+
+    return [ViewAgent(view.state, capacity, _pose_renderer)]
+
+
 def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | None = None,
             camera_fn: Callable | None = None, log=print, resume=None, meta: dict | None = None,
-            options: str = defaults.MEMORY) -> dict:
+            options: str = defaults.MEMORY, view=None) -> dict:
     """The scripted headless session (module docstring).
 
     Args:
@@ -428,6 +443,7 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
       meta: saved with the memory (``eval.session.memory_meta``).
       options: the memory option set of a new memory (``eval.session.memory_config``); a resumed
         one keeps its own, which the caller names here (``eval.session.recorded_setup``).
+      view: an ``eval.live_view.ViewServer`` to show the session on (None: no live view).
 
     Returns:
       The summary of ``run_system``.
@@ -467,7 +483,7 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
             ActionAgent(g, SimICub(spec.speed_deg_s), rest_pose=rest_pose(), settle_deg=1.0),
             ExaminerAgent(scene, audio, spec, use_poses),
             recorder,
-        ]
+        ] + _view_agents(view, int(memory.config.capacity))
         return run_system(agents, control, recorder, out, spec.seconds, log, pairs_requested=spec.pairs, meta=meta,
                           resumed=resumed, setup=setup)
 
@@ -475,7 +491,7 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
 def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extractor: Callable | None = None,
              seconds: float = 600.0, capacity: int = 64, camera_fps: float | None = None, seed: int = 0,
              log=print, resume=None, meta: dict | None = None, options: str = defaults.MEMORY,
-             judge: bool = False) -> dict:
+             judge: bool = False, view=None) -> dict:
     """The live system on a real set-up: a camera, whistles from ``audio``, a robot backend.
 
     Args:
@@ -491,6 +507,7 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
       options: the memory option set, as for :func:`run_sim`.
       judge: judge every USE answer (``eval.judge``, the person found by BlazePose's detector: the
         live system takes no picture of the empty room): ``judge_deg`` in the log.
+      view: an ``eval.live_view.ViewServer`` to show the session on (None: no live view).
 
     Returns:
       The summary of ``run_system``; the memory is saved whatever ended the session.
@@ -511,10 +528,10 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
         memory, resumed = _start_memory(capacity, key_dim, generator.latent_dim, resume, capacity, log, options)
         skip = 0 if resume is None else int(resume.memory.count)  # a resumed session shows the next latents
         control = ControlAgent(make_steps(generator.g), memory, prior_latents(skip + 256, generator.latent_dim, seed)[skip:])
-        recorder = RecorderAgent(generator.g, None, 0.0, None, Judge if judge else None)
+        recorder = RecorderAgent(generator.g, None, PlaySpec.gif_fps, _pose_renderer, Judge if judge else None)
         setup = _first_lines(recorder, extractor, options, resumed, log)
         agents = [CameraAgent(source), PerceptionAgent(extractor), WhistleAgent(audio), control,
-                  ActionAgent(generator.g, robot, rest_pose=rest_pose()), recorder]
+                  ActionAgent(generator.g, robot, rest_pose=rest_pose()), recorder] + _view_agents(view, int(memory.config.capacity))
         return run_system(agents, control, recorder, out, seconds, log, meta=meta, resumed=resumed, setup=setup)
     finally:
         robot.close()

@@ -55,6 +55,8 @@ class PlayConfig:
       judge: score every USE answer with no ground truth (BlazePose: the person's detected arms
         against the answer's; needs the pose extra): judge_deg in the log, the median in the
         summary, the detected arms and the score in the simulated session's GIF.
+      view: show the session live in the browser: a page on 127.0.0.1 (eval.live_view).
+      view_port: the live view's port (0: a free one; the URL is printed).
       dataset_step_mm: grid step of the natural-pose dataset G is trained on [mm].
       dataset_samples: poses in that dataset.
     """
@@ -78,6 +80,8 @@ class PlayConfig:
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     seed: int = PlaySpec.seed
     judge: bool = False
+    view: bool = False
+    view_port: int = 0
     dataset_step_mm: float = DatasetConfig.step_mm
     dataset_samples: int = DatasetConfig.samples
 
@@ -157,11 +161,8 @@ def run(args: argparse.Namespace) -> int:
 
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless unless the user chose otherwise
 
-    from eval import session
-    from eval.game import ensure_dataset, ensure_generator
-    from eval.play import OUTPUT_FILES, run_sim
+    from eval.play import OUTPUT_FILES
     from oneshot.io import check_output_dir
-    from oneshot.provenance import stamp
 
     cfg = settings.from_args(PlayConfig, args)
     given = getattr(args, settings.GIVEN, set())
@@ -169,6 +170,30 @@ def run(args: argparse.Namespace) -> int:
     if cfg.dry_run:
         return _dry_run(cfg)
     out = check_output_dir(args.out, "--out", OUTPUT_FILES)
+    view = _open_view(cfg)  # the port first: a taken one is said before any work
+    try:
+        return _run(cfg, given, out, view)
+    finally:
+        if view is not None:
+            view.close()
+
+
+def _open_view(cfg):
+    if not cfg.view:
+        return None
+    from eval.live_view import ViewServer
+
+    view = ViewServer(cfg.view_port)
+    print(f"play: live view at {view.url} (127.0.0.1 only)", flush=True)
+    return view
+
+
+def _run(cfg, given, out, view) -> int:
+    from eval import session
+    from eval.game import ensure_dataset, ensure_generator
+    from eval.play import run_sim
+    from oneshot.provenance import stamp
+
     if cfg.judge:  # the pose model and its runtime, before any work
         from oneshot.pose.model import FILES, interpreter
 
@@ -196,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
     if resume is not None:
         session.check_generator(resume.path, resume.memory, resume.meta, generator)
     meta = session.memory_meta(extractor, generator, cfg.dataset_step_mm, cfg.dataset_samples, options)
-    more = {"resume": resume, "meta": meta, "options": options}
+    more = {"resume": resume, "meta": meta, "options": options, "view": view}
     if spec is not None:
         summary = run_sim(spec, out, generator, extractor, **more)
     else:

@@ -1,14 +1,17 @@
 #!/usr/bin/env bash
 # Set up everything on a fresh Debian machine: system libraries for headless MuJoCo rendering and a
-# C++ compiler (the fused CPU kernel of USE is built on first use), then a virtual environment .venv
+# C++ compiler (the fused CPU kernel of USE is built on first use), headless chromium (the live
+# view's test), then a virtual environment .venv
 # with oneshot, its test extra and the pose extra (BlazePose's runtime and model files). Idempotent.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
-  if ! dpkg -s libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 g++ >/dev/null 2>&1; then
+  # chromium (headless) is what the live view's test loads the page with
+  if ! dpkg -s libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 g++ chromium fonts-dejavu-core >/dev/null 2>&1; then
     export DEBIAN_FRONTEND=noninteractive
     apt-get update -qq || true
-    apt-get install -y -qq --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 g++ >/dev/null
+    apt-get install -y -qq --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 g++ \
+      chromium fonts-dejavu-core >/dev/null
   fi
 fi
 [ -x .venv/bin/python ] || python3 -m venv .venv
