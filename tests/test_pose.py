@@ -219,3 +219,19 @@ def test_pose_eval_quick_end_to_end(tmp_path):
     assert img.shape == (2 * 480, 4 * 640, 3)  # a tile a level and the worst (320 x 240 at 2x), 4 a row
     tiles = figcheck.grid(img, 2, 4)
     assert figcheck.distinct_panels(tiles[:6]) == 6 and figcheck.ink(tiles[-1]).mean() == 0.0
+
+
+def test_without_the_empty_room_the_largest_person_is_the_examiner_in_a_crowd(scenes, detector):
+    """In a crowd, with the square from BlazePose's detector and ``pick="largest"`` (the default:
+    the person nearest the camera), the detected arms are the examiner's: a median error within
+    twice the bound above (measured here: 6.3 px over these 12 images, the best-scoring anchor 5.9;
+    on 120 training-split crowd images, ``scripts/probe_pose_pick.py``: 6.0 against 10.8 px, errors
+    over 20 px 11.7% against 40%). A pick that is neither is a one-line error."""
+    from oneshot.pose.blazepose import PoseConfig
+
+    assert detector.config.pick == "largest"
+    e = [np.median(np.linalg.norm(sk.xy[ARM] - t, axis=-1))
+         for images, _, truth in scenes["crowd"] for sk, t in zip(map(detector, images), truth) if sk.found]
+    assert len(e) >= 10 and np.median(e) <= 2 * MEDIAN_PX, e
+    with pytest.raises(InputError, match="pick 'nearest', expected 'largest' or 'score'"):
+        PoseConfig(pick="nearest")

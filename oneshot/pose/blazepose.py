@@ -7,11 +7,14 @@ Two steps, as the models were made to be run:
    (``oneshot.person.person_mask``: the largest figure), its bounding box grown by ``margin`` and
    made square, upright. Without one, BlazePose's detector finds it: the picture letterboxed to
    224 x 224 with values in [-1, 1]; of its 2,254 anchors (SSD anchors on 28 x 28, 14 x 14 and
-   7 x 7 grids, 2, 2 and 6 a cell, fixed size) the one of the highest score, if at least
-   ``min_detection``, gives the hips' centre and a point beyond the head; the ROI is centred on the
-   hips, its side 2 x their distance x ``roi_scale``, turned so that hips -> head points up. (Only
-   the best anchor is kept: one person is looked for; MediaPipe's own pipeline also blends
-   overlapping anchors.)
+   7 x 7 grids, 2, 2 and 6 a cell, fixed size) those scoring at least ``min_detection`` give
+   each a hips' centre and a point beyond the head, and one is kept (``pick``): by default the
+   largest, the person nearest the camera, who is the one playing; the ROI is centred on the hips,
+   its side 2 x their distance x ``roi_scale``, turned so that hips -> head points up. (One person
+   is looked for; MediaPipe's own pipeline keeps the best score and blends overlapping anchors.)
+   Measured on training-split conditions (``python -m scripts.probe_pose_pick``: 10 rooms x 12
+   poses, same and crowd), the largest against the best score: median joint error 4.5 against
+   4.8 px at same, 6.0 against 10.8 px in a crowd (errors over 20 px 11.7% against 40%).
 2. **The landmarks**: the ROI resampled to 256 x 256 RGB in [0, 1], the landmark model's 33 body
    landmarks (x, y in the crop's pixels, a relative depth z, visibility and presence as logits),
    its pose score, and 33 *world* landmarks (metres, centred between the hips, axes turned like the
@@ -73,6 +76,9 @@ class PoseConfig:
       refine: landmark passes after the first, each on the ROI the last one's landmarks give.
       facing_camera: the person faces the camera: a skeleton with the sides swapped (the left
         shoulder on the image's left) has its left and right landmarks swapped back.
+      pick: which of the detector's anchors scoring at least ``min_detection`` gives the person:
+        "largest" (the longest hips -> head axis: the person nearest the camera, the one playing)
+        or "score" (the best-scoring one).
     """
 
     min_detection: float = 0.5
@@ -82,11 +88,14 @@ class PoseConfig:
     threads: int = 1
     refine: int = 0
     facing_camera: bool = True
+    pick: str = "largest"
 
     def __post_init__(self):
         for name in ("min_detection", "min_pose"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise InputError(f"pose config: {name} = {getattr(self, name)}, expected 0..1")
+        if self.pick not in ("largest", "score"):
+            raise InputError(f"pose config: pick {self.pick!r}, expected 'largest' or 'score'")
         if not (0.5 <= self.roi_scale <= 4.0 and 0.0 <= self.margin <= 1.0 and self.threads >= 1):
             raise InputError(f"pose config: roi_scale {self.roi_scale} (expected 0.5..4), margin "
                              f"{self.margin} (0..1), threads {self.threads} (>= 1)")
@@ -196,13 +205,17 @@ class PoseDetector:
         self._det.set_tensor(inp, box[None])
         self._det.invoke()
         scores = _sigmoid(self._det.get_tensor(score_i)[0, :, 0])
-        best = int(np.argmax(scores))
-        if scores[best] < self.config.min_detection:
-            return None, float(scores[best])
-        raw = self._det.get_tensor(reg_i)[0, best]
-        kp = raw[4:8].reshape(2, 2) / DETECTOR_SIZE + self._anchors[best]  # hips' centre, head point
-        kp = (kp * DETECTOR_SIZE - [px, py]) / scale  # letterbox -> image pixels
-        return self._roi_of(kp), float(scores[best])
+        ok = np.flatnonzero(scores >= self.config.min_detection)
+        if not len(ok):
+            return None, float(scores.max())
+        raw = self._det.get_tensor(reg_i)[0, ok]
+        kps = raw[:, 4:8].reshape(-1, 2, 2) / DETECTOR_SIZE + self._anchors[ok][:, None]  # hips' centre, head point
+        if self.config.pick == "largest":  # the nearest person: the longest hips -> head axis
+            best = int(np.argmax(np.linalg.norm(kps[:, 1] - kps[:, 0], axis=-1)))
+        else:
+            best = int(np.argmax(scores[ok]))
+        kp = (kps[best] * DETECTOR_SIZE - [px, py]) / scale  # letterbox -> image pixels
+        return self._roi_of(kp), float(scores[ok][best])
 
     def roi_from_background(self, image: np.ndarray, background: np.ndarray, crop=None) -> Roi | None:
         """The upright ROI of the largest figure that differs from the empty room (None: nobody)."""
