@@ -54,11 +54,10 @@ def models(spec: B.BenchmarkSpec, progress: bool, log):
     # first: a missing or bad model is said before any work
     extractor = load_extractor(spec.extractor, backend=spec.backend, dtype=spec.dtype)
     if spec.pose:
-        from oneshot.pose.model import FILES, interpreter
+        from oneshot.pose.model import check
 
         try:
-            for name in FILES:  # its files and runtime, or a one-line error with the hint
-                interpreter(name)
+            check()  # its files and runtime, or a one-line error with the hint
         except InputError as e:
             raise InputError(f"{e}; or --no-pose (no pose detector rows)") from None
     log(f"extractor: {spec.extractor} ({extractor.identity})")

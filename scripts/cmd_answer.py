@@ -90,10 +90,9 @@ def _judge_inputs(args):
         raise InputError("--empty: only used with --judge; expected --judge too or no --empty")
     if not args.judge:
         return None
-    from oneshot.pose.model import FILES, interpreter
+    from oneshot.pose.model import check
 
-    for name in FILES:
-        interpreter(name)
+    check()
     if args.empty is None:
         return None
     import cv2

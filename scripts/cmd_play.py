@@ -195,10 +195,9 @@ def _run(cfg, given, out, view) -> int:
     from oneshot.provenance import stamp
 
     if cfg.judge:  # the pose model and its runtime, before any work
-        from oneshot.pose.model import FILES, interpreter
+        from oneshot.pose.model import check
 
-        for name in FILES:
-            interpreter(name)
+        check()
     spec = None
     if cfg.sim:  # the memory is sized to the pairs asked for (PlaySpec refuses less)
         spec = PlaySpec(pairs=cfg.pairs, use_poses=cfg.use_poses, seed=cfg.seed,

@@ -30,12 +30,11 @@ def run(args: argparse.Namespace) -> int:
     from eval.benchmark import BenchmarkSpec
     from eval.pose_eval import measure, print_summary, skeleton_sheet
     from oneshot import io
-    from oneshot.pose.model import FILES, interpreter
+    from oneshot.pose.model import check
 
     spec = settings.from_args(BenchmarkSpec, args).validate()
     out = io.check_output_dir(args.out, "--out", OUTPUT_FILES)
-    for name in FILES:  # the model and its runtime, before any work
-        interpreter(name)
+    check()  # the model and its runtime, before any work (also with --no-pose)
     summary, shots = measure(spec, progress=not args.quiet, roi=args.roi)
     print_summary(summary)
     io.write_json(out / "pose_eval.json", summary)
