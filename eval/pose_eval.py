@@ -81,17 +81,12 @@ def _judge(dirs: np.ndarray, true_dirs: np.ndarray, poses: np.ndarray, found: np
     return out
 
 
-def angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angles [deg] between unit vectors along the last axis, in float64."""
-    dot = np.sum(np.asarray(a, np.float64) * np.asarray(b, np.float64), axis=-1)
-    return np.degrees(np.arccos(np.clip(dot, -1.0, 1.0)))
-
-
 def _per_image(sks, truth: np.ndarray, true_dirs: np.ndarray) -> tuple:
     """Of one batch: found (N,), each image's median joint error [px] (inf where nobody was found),
     all found joints' errors [px], the detected directions (N, 2, 2, 3) (NaN where not found) and
     each image's mean direction error [deg] (NaN where not found)."""
     from oneshot.pose.blazepose import ARM, arm_directions
+    from robots.examiner.retarget import angles_deg
 
     found = np.array([s.found for s in sks])
     err = np.stack([np.linalg.norm(s.xy[ARM] - t, axis=-1) for s, t in zip(sks, truth)])  # (N, 2, 3)

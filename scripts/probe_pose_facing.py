@@ -36,10 +36,10 @@ def main(argv=None) -> None:
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless unless the user chose otherwise
-    from eval.pose_eval import angles_deg
     from oneshot import io
     from oneshot.pose.blazepose import PoseConfig, PoseDetector, arm_directions
     from robots.examiner.conditions import perturb, sample_conditions
+    from robots.examiner.retarget import angles_deg
     from robots.scene import World, WorldConfig, demo_poses
     from scripts.benchutil import print_table
 

@@ -323,9 +323,14 @@ def direction_errors_deg(directions, robot_pose_deg, mode: str = "mirror") -> np
         raise InputError(f"robot_pose_deg: expected finite numbers of shape ({len(unit)}, 10) [deg], "
                          f"got shape {pose.shape}" + ("" if pose.shape != (len(unit), 10) else " with non-finite values"))
     shown = np.asarray(imitate.targets_batch(pose.astype(np.float32), mode)[:, :, :2], np.float64)
-    shown /= np.linalg.norm(shown, axis=-1, keepdims=True)
-    cross = np.linalg.norm(np.cross(unit, shown), axis=-1)
-    return np.rad2deg(np.arctan2(cross, np.sum(unit * shown, axis=-1)))
+    return angles_deg(unit, shown / np.linalg.norm(shown, axis=-1, keepdims=True))
+
+
+def angles_deg(a, b) -> np.ndarray:
+    """Angles [deg] between unit vectors along the last axis, in float64 and accurate near 0 (atan2
+    of |a x b| and a . b), as the judge compares directions (the NumPy twin of the solver's)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return np.rad2deg(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
 
 
 def judge_score_deg(directions, robot_pose_deg, mode: str = "mirror") -> np.ndarray:
