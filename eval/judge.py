@@ -63,18 +63,35 @@ class Judge:
         return arm_directions(skeleton) if skeleton.found else None
 
 
-def draw_arms(image: np.ndarray, skeleton, score: float) -> np.ndarray:
-    """A copy of the BGR image with the person's detected arms drawn (their right red, left blue)
-    and the judge's score written at the bottom ("nobody found" where none)."""
+ARM_COLOURS = ((40, 40, 230), (230, 90, 30))
+"""BGR of the person's right arm (red) and left arm (blue) in every drawing of a skeleton."""
+
+
+def draw_skeleton_arms(image: np.ndarray, skeleton, scale: float = 1.0, width: int = 2,
+                       joints: bool = False) -> None:
+    """Draw the detected arms onto ``image`` (BGR, in place) of an image ``scale`` times smaller:
+    each arm's shoulder -> elbow -> wrist line in :data:`ARM_COLOURS`, and rings at the joints
+    where ``joints``; nothing where nobody was found."""
     import cv2
 
     from oneshot.pose.blazepose import ARM
 
+    if not skeleton.found:
+        return
+    for arm, colour in zip(ARM, ARM_COLOURS):
+        pts = np.round(scale * skeleton.xy[arm]).astype(np.int32)
+        cv2.polylines(image, [pts.reshape(-1, 1, 2)], False, colour, width)
+        for q in pts if joints else ():
+            cv2.circle(image, (int(q[0]), int(q[1])), 5, colour, 2)
+
+
+def draw_arms(image: np.ndarray, skeleton, score: float) -> np.ndarray:
+    """A copy of the BGR image with the person's detected arms drawn (:func:`draw_skeleton_arms`)
+    and the judge's score written at the bottom ("nobody found" where none)."""
+    import cv2
+
     out = image.copy()
-    if skeleton.found:
-        for arm, colour in zip(ARM, ((40, 40, 230), (230, 90, 30))):
-            pts = np.round(skeleton.xy[arm]).astype(np.int32)
-            cv2.polylines(out, [pts.reshape(-1, 1, 2)], False, colour, 2)
+    draw_skeleton_arms(out, skeleton)
     text = f"judge {score:.0f} deg" if np.isfinite(score) else "judge: nobody found"
     cv2.putText(out, text, (6, out.shape[0] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 255), 1, cv2.LINE_AA)
     return out

@@ -155,18 +155,13 @@ def _draw(image: np.ndarray, sk, truth: np.ndarray, label: str) -> np.ndarray:
     red, left in blue; "nobody found" written where none)."""
     import cv2
 
-    from oneshot.pose.blazepose import ARM
+    from eval.judge import draw_skeleton_arms
     from robots.scene import label_tile
 
     im = cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
     for p in truth.reshape(-1, 2):
         cv2.circle(im, (int(round(2 * p[0])), int(round(2 * p[1]))), 5, (0, 220, 0), -1)
-    if sk.found:
-        for arm, colour in zip(ARM, ((40, 40, 230), (230, 90, 30))):
-            pts = np.round(2 * sk.xy[arm]).astype(int)
-            cv2.polylines(im, [pts.reshape(-1, 1, 2)], False, colour, 3)
-            for q in pts:
-                cv2.circle(im, tuple(int(v) for v in q), 5, colour, 2)
+    draw_skeleton_arms(im, sk, scale=2.0, width=3, joints=True)
     return label_tile(im, label + ("" if sk.found else ": nobody found"), 0.8)
 
 
