@@ -217,6 +217,7 @@ class RecorderAgent(Agent):
         self._make_renderer = pose_renderer
         self._renderer = None
         self._make_judge, self.judge = judge, None
+        self._seen: tuple[int, object] | None = None  # (camera frame index, its skeleton)
 
     def setup(self) -> None:
         if self.take_gif and self._make_renderer is not None:
@@ -243,7 +244,8 @@ class RecorderAgent(Agent):
                 line["nmae8"] = None if line["pose"] is None else pose_nmae(np.asarray(line["pose"]), target)
             if self.judge is not None and line["event"] == "use" and line["pose"] is not None:
                 frame = self.read("camera")
-                score = NOBODY if frame is None else self.judge.score(frame.image, np.asarray(line["pose"]))
+                score = NOBODY if frame is None else self.judge.score_skeleton(self._skeleton(frame),
+                                                                               np.asarray(line["pose"]))
                 line["judge_deg"] = float(score) if np.isfinite(score) else None
             self.lines.append(line)
         if wake.timer and self.take_gif:
@@ -258,7 +260,7 @@ class RecorderAgent(Agent):
         eye = frame.image
         status = self.read("status")
         if self.judge is not None and status is not None and status.mode == USE:
-            sk = self.judge.skeleton(eye)
+            sk = self._skeleton(frame)
             eye = draw_arms(eye, sk, self.judge.score_skeleton(sk, robot.pose))
         h = eye.shape[0]
         if self._renderer is not None:
@@ -269,6 +271,13 @@ class RecorderAgent(Agent):
             cv2.putText(eye, f"{status.mode} pairs {status.pairs}", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                         (0, 0, 255), 1, cv2.LINE_AA)
         self.gif.append(eye[:, :, ::-1].copy())
+
+    def _skeleton(self, frame):
+        """The judge's skeleton of a camera frame, found once a frame (several answers and a GIF
+        frame may read the same one)."""
+        if self._seen is None or self._seen[0] != frame.index:
+            self._seen = (frame.index, self.judge.skeleton(frame.image))
+        return self._seen[1]
 
     def teardown(self) -> None:
         if self._renderer is not None:
