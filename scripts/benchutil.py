@@ -58,19 +58,24 @@ def print_table(rows: list[dict[str, Any]], columns: list[str]) -> None:
         print(" | ".join(v.ljust(w) for v, w in zip(row, widths)))
 
 
-def image_bench_args(argv, prog: str, doc: str, out: str):
-    """The options of a benchmark over eye images (``--images``, ``--repeats``, ``--out``), parsed,
-    and the checked output file."""
+def counted_args(argv, prog: str, doc: str, out: str, **counts: int):
+    """The options of a benchmark or probe: one integer option per ``counts`` item (its default) and
+    ``--out``, parsed, and the checked output file."""
     import argparse
 
     from oneshot import io
 
     p = argparse.ArgumentParser(prog=prog, description=doc.splitlines()[0])
-    p.add_argument("--images", type=int, default=32)
-    p.add_argument("--repeats", type=int, default=3)
+    for name, default in counts.items():
+        p.add_argument(f"--{name}", type=int, default=default)
     p.add_argument("--out", default=out)
     a = p.parse_args(argv)
     return a, io.check_output_file(a.out, "--out")
+
+
+def image_bench_args(argv, prog: str, doc: str, out: str):
+    """:func:`counted_args` of a benchmark over eye images: ``--images``, ``--repeats``, ``--out``."""
+    return counted_args(argv, prog, doc, out, images=32, repeats=3)
 
 
 def best_of(runs: dict[str, Callable[[], Any]], repeats: int) -> dict[str, float]:

@@ -13,7 +13,6 @@ Prints a table and writes JSON.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
 import numpy as np
@@ -41,14 +40,9 @@ def main(argv=None) -> None:
     from robots.examiner.conditions import perturb, sample_conditions
     from robots.examiner.retarget import angles_deg
     from robots.scene import World, WorldConfig, demo_poses
-    from scripts.benchutil import print_table
+    from scripts.benchutil import counted_args, print_table
 
-    p = argparse.ArgumentParser(prog="python -m scripts.probe_pose_facing", description=__doc__.splitlines()[0])
-    p.add_argument("--conditions", type=int, default=12)
-    p.add_argument("--poses", type=int, default=16)
-    p.add_argument("--out", default="runs/probe/pose_facing.json")
-    a = p.parse_args(argv)
-    out = io.check_output_file(a.out, "--out")
+    a, out = counted_args(argv, "python -m scripts.probe_pose_facing", __doc__, "runs/probe/pose_facing.json", conditions=12, poses=16)
     det = PoseDetector(PoseConfig(facing_camera=False))
     poses, rng = demo_poses(a.poses, seed=5), np.random.default_rng(0)
     errors, reversed_ = {}, 0

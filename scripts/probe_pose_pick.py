@@ -11,7 +11,6 @@ distance of the detected shoulders, elbows and wrists from the examiner's true j
 
 from __future__ import annotations
 
-import argparse
 import os
 
 import numpy as np
@@ -23,14 +22,9 @@ def main(argv=None) -> None:
     from oneshot.pose.blazepose import ARM, PoseConfig, PoseDetector
     from robots.examiner.conditions import perturb, sample_conditions
     from robots.scene import World, WorldConfig, demo_poses
-    from scripts.benchutil import print_table
+    from scripts.benchutil import counted_args, print_table
 
-    p = argparse.ArgumentParser(prog="python -m scripts.probe_pose_pick", description=__doc__.splitlines()[0])
-    p.add_argument("--conditions", type=int, default=10)
-    p.add_argument("--poses", type=int, default=12)
-    p.add_argument("--out", default="runs/probe/pose_pick.json")
-    a = p.parse_args(argv)
-    out = io.check_output_file(a.out, "--out")
+    a, out = counted_args(argv, "python -m scripts.probe_pose_pick", __doc__, "runs/probe/pose_pick.json", conditions=10, poses=12)
     detectors = {pick: PoseDetector(PoseConfig(pick=pick)) for pick in ("score", "largest")}
     poses, rng, errors = demo_poses(a.poses, seed=7), np.random.default_rng(1), {}
     with World(WorldConfig(threads=2)) as world:
