@@ -54,13 +54,13 @@ def _images(spec, world, generator, natural):
 
 
 def _answers(poses: np.ndarray, dirs: np.ndarray, rng) -> dict[str, np.ndarray]:
+    from eval.metrics import MOVING_JOINTS
     from eval.peer import peer_poses
     from robots.icub import constants as C
     from robots.icub.pose import project_to_limits
 
     noisy = poses.copy()
-    moving = [0, 1, 2, 3, 5, 6, 7, 8]
-    noisy[:, moving] += rng.normal(0.0, 10.0, (len(poses), len(moving)))
+    noisy[:, MOVING_JOINTS] += rng.normal(0.0, 10.0, (len(poses), len(MOVING_JOINTS)))
     noisy = np.clip(noisy, C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1])
     noisy = np.array([np.concatenate([project_to_limits(q[:5]), project_to_limits(q[5:])]) for q in noisy])
     return {"shown": poses, "noisy10": noisy, "peer": peer_poses(dirs.reshape(len(dirs), 12)),
