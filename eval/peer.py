@@ -4,7 +4,8 @@ kinematics (``robots.examiner.retarget``), with no learning and no taught pairs.
 
 It reads the ``pose_dirs`` head of a pool (``eval.views.POSE_HEADS``): the detected unit directions
 of both upper arms and forearms in the person's frame. Where nobody was found (a zero key) the peer
-answers the robot's rest pose, which is what it holds when it has no answer.
+answers the robot's rest pose (``robots.icub.sim.rest_pose``, the legal pose the live system holds
+when it has no answer).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import numpy as np
 
 from eval.pools import Games
 from eval.scoring import score
-from robots.icub import constants as C
+from robots.icub.sim import rest_pose
 
 PEER_HEAD = "pose_dirs"
 
@@ -25,8 +26,7 @@ def peer_poses(keys: np.ndarray) -> np.ndarray:
     keys = np.asarray(keys, np.float64)
     flat = keys.reshape(-1, 12)
     found = np.all(np.isfinite(flat), -1) & (np.linalg.norm(flat.reshape(-1, 4, 3), axis=-1).min(-1) > 0.5)
-    rest = np.concatenate([C.REST_DEG[:5], C.REST_DEG[:5]])
-    out = np.tile(rest, (len(flat), 1))
+    out = np.tile(rest_pose(), (len(flat), 1))
     if found.any():
         out[found] = robot_pose_from_directions(flat[found].reshape(-1, 2, 2, 3))
     return out.reshape(keys.shape[:-1] + (10,))

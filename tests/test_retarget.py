@@ -169,7 +169,10 @@ def test_the_peer_answers_the_pose_from_its_directions_and_rest_when_nobody_was_
     got = peer_poses(keys)
     assert got.shape == (40, 10) and _all_legal(got)
     assert float(np.mean(np.asarray(nmae(jnp.asarray(got), jnp.asarray(poses[:40]))))) < 0.005
-    rest = np.concatenate([C.REST_DEG[:5], C.REST_DEG[:5]])
+    from robots.icub.sim import rest_pose
+
+    rest = rest_pose()
     nobody = np.stack([np.zeros(12), np.full(12, np.nan)])
     np.testing.assert_array_equal(peer_poses(nobody), np.stack([rest, rest]))
+    assert _all_legal(peer_poses(nobody))  # the live system's rest, within every limit
     np.testing.assert_array_equal(peer_poses(np.stack([keys[0], np.zeros(12)]))[0], got[0])
