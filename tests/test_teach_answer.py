@@ -466,9 +466,13 @@ def test_answer_judge_scores_each_frame_and_has_no_score_where_nobody_is(tmp_pat
     header, rows = _read_answers(answers)
     assert header[-1] == "judge_deg" and len(rows) == P + 1 and rows[-1][-1] == ""
     judge = Judge(empty)
+    # The CSV holds the answered joints to 9 digits; the judge takes them to float32, where the
+    # rounded and the exact angle may land one ulp apart: each of a segment's <= 4 joints then turns
+    # its direction by eps32 x |q| <= eps32 x 180 deg, plus the CSV's own 9 digits of the score.
+    bound = 4 * float(np.finfo(np.float32).eps) * 180.0 + 180.0 * 1e-9
     for row, image in zip(rows[:P], _images(frames)):
         got = float(row[-1])
-        assert got == pytest.approx(judge.score(image, np.array(row[2:12], float)), rel=1e-8)
+        assert got == pytest.approx(judge.score(image, np.array(row[2:12], float)), abs=bound)
         assert 0.0 <= got <= 180.0
 
 
