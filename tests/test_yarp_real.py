@@ -86,5 +86,5 @@ def test_an_arm_found_through_the_real_name_server_moves_and_reads_back(yarpserv
             while not robot.arrived and time.monotonic() < deadline:
                 robot.advance(0.05)
                 time.sleep(0.02)
-            np.testing.assert_allclose(robot.read_pose(), pose, atol=1e-6)
+            np.testing.assert_allclose(robot.read_pose(), pose, atol=1e-9)  # exact decimals on the wire, float64
         assert any(line.startswith("set poss") for line in board.commands("/icubSim/right_arm/rpc:i"))
