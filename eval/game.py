@@ -237,17 +237,25 @@ def _check_in_view(images: np.ndarray, empty: np.ndarray, where: str) -> None:
                          "condition's distance and lateral offset")
 
 
+NOT_DRAWN = ("retarget.py",)
+"""Modules of ``robots/examiner/`` that draw nothing (the retargeting of a person's arm directions
+onto the robot, for the peer and the judge): left out of :func:`world_code_digest`, so that editing
+them keeps the cached pools; no module of the world imports them (tests/test_world.py)."""
+
+
 def world_code_digest() -> str:
     """Hash of the world's source (scene, examiner, robot model): a cached pool made by other code
     is never reused."""
+    return hashlib.sha256(b"".join(f.name.encode() + f.read_bytes() for f in world_code_files())).hexdigest()[:16]
+
+
+def world_code_files() -> list[Path]:
+    """The files :func:`world_code_digest` hashes, in order."""
     import robots
 
     root = Path(robots.__file__).parent
-    h = hashlib.sha256()
-    for f in sorted([root / "scene.py", *root.glob("examiner/*.py"), *root.glob("examiner/*.xml"),
-                     *root.glob("icub/*.xml")]):
-        h.update(f.name.encode() + f.read_bytes())
-    return h.hexdigest()[:16]
+    return sorted(f for f in [root / "scene.py", *root.glob("examiner/*.py"), *root.glob("examiner/*.xml"),
+                              *root.glob("icub/*.xml")] if f.name not in NOT_DRAWN)
 
 
 def pool_cache_key(spec: PoolSpec, extractor_identity: str, generator_folder: Path,

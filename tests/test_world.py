@@ -637,3 +637,20 @@ def test_the_crop_quality_probe_reports_every_setting_at_every_level(monkeypatch
         largest, joined = row["largest figure (join 0)"], row["parts joined (join 21, default)"]
         assert joined["recall"] >= largest["recall"] and joined["images"] == 1
     assert "| crowd |" in capsys.readouterr().out
+
+
+def test_the_world_digest_leaves_out_only_modules_the_world_never_imports():
+    """``eval.game.world_code_digest`` keys every cached pool; a module it leaves out (``NOT_DRAWN``)
+    must not be imported by any module it hashes, so that editing it cannot change an image."""
+    from eval.game import NOT_DRAWN, world_code_files
+
+    files = world_code_files()
+    assert files and not any(f.name in NOT_DRAWN for f in files)
+    for f in files:
+        if f.suffix != ".py":
+            continue
+        for node in ast.walk(ast.parse(f.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, (ast.Import, ast.ImportFrom)) else []
+            module = node.module or "" if isinstance(node, ast.ImportFrom) else ""
+            for name in names + [module]:
+                assert not any(name.split(".")[-1] == m[:-3] for m in NOT_DRAWN), (f.name, name)
