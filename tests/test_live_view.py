@@ -107,7 +107,10 @@ def test_a_session_s_page_in_headless_chromium_shows_the_frame_and_updating_numb
             url = found.group(1) if found else url
             assert line or proc.poll() is None, "play ended before serving the view"
         assert url is not None
-        time.sleep(2.0)  # the first frames through F
+        deadline = time.monotonic() + 120  # the server is up before F and G load: wait for the session
+        while json.loads(_get(url + "state.json")[2])["mode"] is None and time.monotonic() < deadline:
+            assert proc.poll() is None, "play ended before its session showed a mode"
+            time.sleep(0.2)
         first = _dom(url)
         time.sleep(1.0)
         second = _dom(url)
