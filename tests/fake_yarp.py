@@ -39,6 +39,8 @@ class FakeYarp:
       huge_reply: RPC ports answer every command with one line of this many bytes.
       registration: the name server answers every query with these raw bytes.
       mute_first: the RPC ports leave the first this many commands (all ports together) unanswered.
+      limits: {part: (dof, 2) ranges [deg]} that ``get llim J`` tells (``[is] llim MIN MAX [ok]``,
+        as YARP's control board wrapper answers); None: ``[fail]``, as YARP's fakeMotionControl.
 
     Attributes:
       port: the name server's TCP port (chosen by the OS).
@@ -52,10 +54,10 @@ class FakeYarp:
     def __init__(self, parts=("left_arm", "right_arm"), dof: int = C.YARP_ARM_DOF, prefix: str = "/icubSim",
                  welcome: bool = True, end_of_message: bool = True, silent: bool = False,
                  drip_s: float | None = None, welcome_flood: bool = False, huge_reply: int | None = None,
-                 registration: bytes | None = None, mute_first: int = 0):
+                 registration: bytes | None = None, mute_first: int = 0, limits: dict | None = None):
         self.dof, self.welcome, self.end_of_message, self.silent = dof, welcome, end_of_message, silent
         self.drip_s, self.welcome_flood, self.huge_reply = drip_s, welcome_flood, huge_reply
-        self.registration, self.mute_first = registration, mute_first
+        self.registration, self.mute_first, self.limits = registration, mute_first, limits
         self.times: list[float] = []
         self.connects: list[tuple[str, str]] = []
         rest = np.zeros(dof)
@@ -206,6 +208,9 @@ class FakeYarp:
                         return "[fail]\n"
                     state[:] = values
                     return "[ok]\n"
+                if words[:2] == ["get", "llim"] and len(words) == 3 and self.limits is not None:
+                    lo, hi = self.limits[part][int(words[2])]
+                    return f"[is] llim {lo:.6f} {hi:.6f} [ok]\n"
                 if words[:2] == ["set", "pos"] and len(words) == 4:
                     j, v = int(words[2]), float(words[3])
                     if not 0 <= j < self.dof:

@@ -159,7 +159,7 @@ def test_fail_reply_is_an_error_naming_port_and_command(fake):
 def test_no_reply_times_out():
     with FakeYarp(silent=True) as server:
         t0 = time.monotonic()
-        with pytest.raises(yarp.YarpError, match=r"/icubSim/right_arm/rpc:i at 127\.0\.0\.1:\d+: no reply within 0\.3 s to 'get encs'"):
+        with pytest.raises(yarp.YarpError, match=r"/icubSim/right_arm/rpc:i at 127\.0\.0\.1:\d+: no reply within 0\.3 s to 'get llim 0'"):
             yarp.ICubSim(f"yarp://127.0.0.1:{server.port}", timeout=0.3, retries=0)
         assert time.monotonic() - t0 < 2.0
 
@@ -290,16 +290,19 @@ def test_a_timeout_reconnects_with_backoff_and_says_so(caplog):
         finally:
             robot.close()
         assert [name for name, _ in server.connects].count(RIGHT) == 2  # the first connection dropped
-        (warning,) = [r.getMessage() for r in caplog.records]
-        assert re.search(r"YARP /icubSim/right_arm/rpc:i: .*no reply within 0\.3 s to 'get encs'; "
+        # the first command (asking the right arm for its ranges) goes unanswered; then the fake's
+        # boards, as YARP's fakeMotionControl, do not tell their ranges
+        warning, limits = [r.getMessage() for r in caplog.records]
+        assert re.search(r"YARP /icubSim/right_arm/rpc:i: .*no reply within 0\.3 s to 'get llim 0'; "
                          r"reconnecting in 0\.1 s \(attempt 1 of 2\)", warning), warning
+        assert "did not tell their ranges ('get llim'); keeping iCub_SIM's ranges" in limits
 
 
 def test_reconnect_attempts_are_bounded():
     timeout, retries = 0.2, 2
     with FakeYarp(silent=True) as server:
         t0 = time.monotonic()
-        with pytest.raises(yarp.YarpError, match=r"no reply within 0\.2 s to 'get encs'; gave up after 2 reconnect attempt\(s\)"):
+        with pytest.raises(yarp.YarpError, match=r"no reply within 0\.2 s to 'get llim 0'; gave up after 2 reconnect attempt\(s\)"):
             bounded(lambda: yarp.ICubSim(f"yarp://127.0.0.1:{server.port}", timeout=timeout, retries=retries), 5.0)
         elapsed = time.monotonic() - t0
     least = (retries + 1) * timeout + sum(yarp.BACKOFF_S * 2**i for i in range(retries))  # 0.9 s

@@ -89,11 +89,11 @@ def parse_pose(spec: str) -> dict[str, np.ndarray]:
 # -- the legal poses of joints 0-4 as a polytope A q <= b --------------------------------------------
 
 
-def _polytope() -> tuple[np.ndarray, np.ndarray]:
+def _polytope(ranges_deg: np.ndarray = C.LIMITS_DEG) -> tuple[np.ndarray, np.ndarray]:
     """(A (k, 5), b (k,)) with unit-norm rows: joints 0-4 are legal iff ``A q <= b``.
 
-    The rows are iKin's coupled shoulder limits (each finite side of ``constants``' rows) and
-    iCub_SIM's ranges of joints 0-4.
+    The rows are iKin's coupled shoulder limits (each finite side of ``constants``' rows) and the
+    ranges of joints 0-4 (``ranges_deg[:5]``; iCub_SIM's by default).
     """
     rows, lower, upper = C._COUPLED_ROWS, C._COUPLED_LOWER, C._COUPLED_UPPER
     a, b = [], []
@@ -105,8 +105,8 @@ def _polytope() -> tuple[np.ndarray, np.ndarray]:
     for j in range(N):
         e = np.zeros(N)
         e[j] = 1.0
-        a.append(e), b.append(C.LIMITS_DEG[j, 1])
-        a.append(-e), b.append(-C.LIMITS_DEG[j, 0])
+        a.append(e), b.append(ranges_deg[j, 1])
+        a.append(-e), b.append(-ranges_deg[j, 0])
     a, b = np.array(a), np.array(b)
     norm = np.linalg.norm(a, axis=1)
     return a / norm[:, None], b / norm
@@ -144,45 +144,66 @@ def _nnls(e: np.ndarray, f: np.ndarray) -> np.ndarray:
     return u
 
 
-def project_to_limits(q_deg) -> np.ndarray:
+def _limits_polytope(ranges_deg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, b, ranges (7, 2)) for joint ranges narrower than (or equal to) iCub_SIM's, e.g. a real
+    robot's; ``None``: iCub_SIM's own (built once)."""
+    if ranges_deg is None:
+        return _A, _B, C.LIMITS_DEG
+    r = np.asarray(ranges_deg, np.float64)
+    if r.ndim != 2 or r.shape[1] != 2 or not N <= r.shape[0] or not np.all(np.isfinite(r[:C.N_ARM])):
+        raise InputError(f"joint ranges: expected (k >= 5, 2) finite [min, max] degrees, got shape {r.shape}")
+    r = np.concatenate([r[:C.N_ARM], C.LIMITS_DEG[r.shape[0]:]]) if r.shape[0] < C.N_ARM else r[:C.N_ARM]
+    a, b = _polytope(r)
+    if not np.all(a @ _CENTRE < b - 1.0):
+        raise InputError(f"joint ranges {np.round(r[:N], 3).tolist()}: must hold the pose "
+                         f"{_CENTRE.tolist()} deg well inside (they are too narrow or not [min, max])")
+    return a, b, r
+
+
+def project_to_limits(q_deg, ranges_deg=None) -> np.ndarray:
     """The legal arm pose nearest to ``q_deg`` (Euclidean, in degrees).
 
-    Joints 0-4 are projected onto the polytope of iCub_SIM's ranges and iKin's coupled shoulder
+    Joints 0-4 are projected onto the polytope of the joint ranges and iKin's coupled shoulder
     limits (exactly: a least-distance program solved as a non-negative least-squares problem); joints
     5 and 6, when given, are clipped to their ranges. A legal pose comes back unchanged.
 
     Args:
       q_deg: (k,) with 5 <= k <= 7, one arm's joints 0.. [deg], finite.
+      ranges_deg: (>= 5, 2) [min, max] of joints 0.. [deg]: iCub_SIM's (``constants.LIMITS_DEG``)
+        when None; a real robot's (``robots.icub.yarp.ICUB_ARM_LIMITS_DEG``, or what it reports)
+        otherwise. They must hold the IK seed well inside.
 
     Returns:
-      (k,) a pose for which ``constants.within_limits`` holds.
+      (k,) a pose within the ranges and, with iCub_SIM's, one for which ``constants.within_limits``
+      holds.
 
     Raises:
-      InputError: not 5 to 7 finite numbers.
+      InputError: not 5 to 7 finite numbers, or ranges not of that form.
     """
     q = np.asarray(q_deg, np.float64).reshape(-1)
     if not N <= q.size <= C.N_ARM or not np.all(np.isfinite(q)):
         raise InputError(f"arm pose: expected 5 to 7 finite joint angles [deg], got {q.tolist()}")
+    a_rows, b_rows, ranges = _limits_polytope(ranges_deg)
     out = q.copy()
     if q.size > N:
-        out[N:] = np.clip(q[N:], C.LIMITS_DEG[N:q.size, 0], C.LIMITS_DEG[N:q.size, 1])
+        out[N:] = np.clip(q[N:], ranges[N:q.size, 0], ranges[N:q.size, 1])
     x0 = q[:N]
-    h = _A @ x0 - _B  # > 0 where x0 breaks a limit
+    h = a_rows @ x0 - b_rows  # > 0 where x0 breaks a limit
     if np.all(h <= 0):
         return out
     # min ||y|| s.t. -A y >= h  (y = x - x0): with E = [-A^T; h^T] and f = (0, ..., 0, 1), the NNLS
     # residual r = E u - f gives y = -r[:N] / r[N].
-    e = np.vstack([-_A.T, h[None, :]])
+    e = np.vstack([-a_rows.T, h[None, :]])
     f = np.zeros(N + 1)
     f[N] = 1.0
     r = e @ _nnls(e, f) - f
     x = x0 - r[:N] / r[N] if r[N] < -1e-12 else _CENTRE.copy()
     # Round-off can leave x a hair outside: pull it toward the centre just enough (exact for
     # linear limits, and a no-op when x is inside).
-    over = _A @ x - _B
+    over = a_rows @ x - b_rows
     if np.any(over > 0):
-        ac = _A @ _CENTRE
-        lam = np.min(np.where(over > 0, (_B - ac) / np.maximum(_A @ x - ac, 1e-300), 1.0))
+        ac = a_rows @ _CENTRE
+        lam = np.min(np.where(over > 0, (b_rows - ac) / np.maximum(a_rows @ x - ac, 1e-300), 1.0))
         x = _CENTRE + lam * (1.0 - 1e-12) * (x - _CENTRE)
     out[:N] = x
     return out

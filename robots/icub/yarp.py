@@ -28,8 +28,10 @@ address from the name server, a ``[fail]``.
 Robot safety. Every motion command that reaches the robot (``ICubSim.send_pose``, ``ArmPart.set_poss``,
 ``ArmPart.set_pos`` and the steps that ``advance`` sends) passes through ``ArmPart``, which keeps:
 
-- joint ranges: iCub_SIM's ranges of all 16 arm joints (``ARM_LIMITS_DEG``) and iKin's coupled
-  shoulder limits on joints 0-4. ``send_pose`` projects a pose onto the legal ones
+- joint ranges: iCub_SIM's ranges of all 16 arm joints (``ARM_LIMITS_DEG``) for ``/icubSim``,
+  narrowed on any other prefix (a real iCub) to the real iCubs' configured ranges
+  (``ICUB_ARM_LIMITS_DEG``) and, where the control board tells them (``get llim J``), to the robot's
+  own; and iKin's coupled shoulder limits on joints 0-4. ``send_pose`` projects a pose onto the legal ones
   (``robots.icub.pose.project_to_limits``: the nearest legal pose) and keeps the wrist and hand at
   the positions read at connection, clipped to their ranges; the low-level ``set_poss`` / ``set_pos``
   refuse (``InputError`` naming the joint or the coupled limit) a target outside them;
@@ -74,6 +76,8 @@ DEFAULT_PORT = 10000
 DEFAULT_TIMEOUT = 2.0
 CLIENT_NAME = "/oneshot"
 PREFIX = "/icubSim"
+BACKENDS = ("text", "official")
+"""The transports of ``ICubSim``: this module's own text-mode client, YARP's official bindings."""
 
 MAX_LINE = 64 * 1024
 """The longest reply line accepted [bytes]; a 16-joint ``get encs`` reply is about 250."""
@@ -104,7 +108,30 @@ HAND_LIMITS_DEG = np.array(
 """iCub_SIM's ranges of an arm's joints 7-15 [deg] (same for both arms)."""
 ARM_LIMITS_DEG = np.concatenate([C.LIMITS_DEG, HAND_LIMITS_DEG])
 """(16, 2) iCub_SIM's ranges of all joints of an arm part [deg]."""
+ICUB_ARM_LIMITS_DEG = np.array(
+    [[-95.5, 8.0], [15.0, 160.0], [-32.0, 80.0], [15.0, 106.0], [-60.0, 60.0], [-70.0, 0.0], [-15.0, 25.0],
+     [12.0, 54.0], [10.0, 90.0], [0.0, 90.0], [0.0, 180.0], [0.0, 90.0], [0.0, 180.0], [0.0, 90.0],
+     [0.0, 180.0], [2.0, 270.0]]
+)
+"""(16, 2) the real iCubs' configured ranges of an arm part [deg], both arms: the narrowest over every
+iCub in the robotology ``robots-configuration`` repository (19 robots, 38 arms, at its July 2026
+state): per joint the largest ``jntPosMin`` and the smallest ``jntPosMax`` of the ``LIMITS`` group
+of ``<robot>/hardware/motorControl/{left,right}_arm-eb*-j*-mc.xml``. These are the values a robot's
+control board enforces and reports (``get llim J``); they are narrower than iCub_SIM's on 13 of the
+16 joints (e.g. shoulder roll 15-160 against 0-160.8, prosup +-60 against +-90)."""
 
+
+def part_limits(prefix: str) -> tuple[np.ndarray, str]:
+    """The ranges an arm part's commands are held to, before the robot is asked: iCub_SIM's for
+    ``/icubSim``; for any other prefix (a real iCub) the narrower of iCub_SIM's and the real iCubs'
+    configured ranges (``ICUB_ARM_LIMITS_DEG``). Returns (16, 2) [deg] and where they come from."""
+    if prefix == PREFIX:
+        return ARM_LIMITS_DEG.copy(), "iCub_SIM's ranges"
+    return (np.stack([np.maximum(ARM_LIMITS_DEG[:, 0], ICUB_ARM_LIMITS_DEG[:, 0]),
+                      np.minimum(ARM_LIMITS_DEG[:, 1], ICUB_ARM_LIMITS_DEG[:, 1])], axis=1),
+            "iCub_SIM's ranges and the real iCubs' configured ranges (robots-configuration)")
+
+_LLIM = re.compile(r"\[?llim\]?\s+(\S+)\s+(\S+)")
 _SKIP = ("Welcome", "*** end of message")
 _END = "*** end of message"
 _HOST = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9.\-]{0,251}[A-Za-z0-9])?$|^[0-9A-Fa-f:.]{2,45}$")
@@ -584,8 +611,40 @@ class ArmPart:
         out = np.clip(values, self.limits[:, 0], self.limits[:, 1])
         if self.dof >= C.N_POSE_PER_ARM:
             k = min(self.dof, C.N_ARM)
-            out[:k] = project_to_limits(out[:k])
+            out[:k] = project_to_limits(out[:k], self.limits[:k])
         return out
+
+    def read_limits(self) -> np.ndarray | None:
+        """The robot's own ranges of the part's joints [deg] (``get llim J`` for each joint, answered
+        ``[is] llim MIN MAX [ok]`` by YARP's control board wrapper), or None when the board does not
+        tell (a ``[fail]``, as YARP's ``fakeMotionControl`` answers, or a reply without two numbers).
+
+        Raises:
+          YarpError: the robot's answer is not a range (min > max, or not finite).
+        """
+        out = np.empty((self.dof, 2))
+        for j in range(self.dof):
+            reply = self.rpc.call(f"get llim {j}")
+            m = _LLIM.search(reply.text) if reply.ok else None
+            if m is None:
+                return None
+            out[j] = float(m.group(1)), float(m.group(2))
+            if not np.all(np.isfinite(out[j])) or out[j, 0] > out[j, 1]:
+                raise YarpError(f"{self.rpc.where}: 'get llim {j}' gave {out[j].tolist()}, not a range [min, max] (reply: {reply.text!r})")
+        return out
+
+    def narrow_limits(self, ranges_deg: np.ndarray) -> None:
+        """Hold every later command to the overlap of the current ranges and ``ranges_deg``
+        (``(dof, 2)`` [deg]); an empty overlap, or one that leaves no room around the IK seed, is
+        refused (``InputError``) and the ranges stay as they were."""
+        r = np.asarray(ranges_deg, np.float64)
+        both = np.stack([np.maximum(self.limits[:, 0], r[:, 0]), np.minimum(self.limits[:, 1], r[:, 1])], axis=1)
+        for j in np.flatnonzero(both[:, 0] > both[:, 1]):
+            raise InputError(f"{self.rpc.where}: joint {j} ({self._names(j)}): the robot's range {r[j].tolist()} "
+                             f"does not overlap the project's {self.limits[j].tolist()} deg")
+        if self.dof >= C.N_POSE_PER_ARM:
+            project_to_limits(C.IK_SEED_DEG[: C.N_POSE_PER_ARM], both)  # checks room around the seed
+        self.limits = both
 
     # -- motion ------------------------------------------------------------------------------------
 
@@ -696,20 +755,21 @@ class ArmPart:
         return v
 
 
-def arm_command(pose_arm_deg: np.ndarray, base_deg: np.ndarray) -> np.ndarray:
-    """The 16 target values of an arm: its pose joints 0-4 projected onto the legal poses (iCub_SIM's
-    ranges and iKin's coupled shoulder limits), the rest from ``base`` clipped to their ranges.
+def arm_command(pose_arm_deg: np.ndarray, base_deg: np.ndarray, limits_deg: np.ndarray = ARM_LIMITS_DEG) -> np.ndarray:
+    """The 16 target values of an arm: its pose joints 0-4 projected onto the legal poses (the
+    part's ranges and iKin's coupled shoulder limits), the rest from ``base`` clipped to their ranges.
 
     Args:
       pose_arm_deg: (5,) shoulder pitch, roll, yaw, elbow, wrist prosup [deg].
       base_deg: (16,) positions of the arm's wrist and hand to keep (joints 5-15 are used) [deg].
+      limits_deg: (16, 2) the part's ranges (default iCub_SIM's, ``ARM_LIMITS_DEG``).
 
     Returns:
-      (16,) [deg], within ``ARM_LIMITS_DEG`` and ``constants.within_limits``.
+      (16,) [deg], within ``limits_deg`` and iKin's coupled shoulder limits.
     """
     n = C.N_POSE_PER_ARM
-    out = np.clip(np.array(base_deg, dtype=np.float64), ARM_LIMITS_DEG[:, 0], ARM_LIMITS_DEG[:, 1])
-    out[:n] = project_to_limits(pose_arm_deg)
+    out = np.clip(np.array(base_deg, dtype=np.float64), limits_deg[:, 0], limits_deg[:, 1])
+    out[:n] = project_to_limits(pose_arm_deg, limits_deg)
     return out
 
 
@@ -727,9 +787,15 @@ class ICubSim:
       clock, sleep: time source and interruptible sleep of the rate and speed limits (for tests).
       dry_run: compose and check every motion command but send none (``ArmPart.withheld``); the
         encoders are still read.
+      ask_limits: ask each arm for its own ranges (``ArmPart.read_limits``) and hold commands to the
+        overlap with the prefix's table (``part_limits``); a board that does not tell keeps the
+        table (logged as a warning).
+      backend: ``"text"``, this module's own client (no YARP install), or ``"official"``, YARP's
+        Python bindings as the transport (``robots.icub.yarp_official``); the limits are the same.
 
     Attributes:
       target: (10,) the (legal) pose last commanded [deg].
+      limits_source: where the arms' ranges come from, in words (for the session log).
 
     Raises:
       YarpError: the name server or an arm port is unreachable or unknown.
@@ -740,23 +806,45 @@ class ICubSim:
                  timeout: float = DEFAULT_TIMEOUT, client_name: str = CLIENT_NAME, *,
                  rate_hz: float = DEFAULT_RATE_HZ, max_speed_deg_s: float = DEFAULT_SPEED_DEG_S,
                  retries: int = DEFAULT_RETRIES, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], bool] | None = None, dry_run: bool = False):
+                 sleep: Callable[[float], bool] | None = None, dry_run: bool = False, ask_limits: bool = True,
+                 backend: str = "text"):
         host, port = parse_address(address)
+        if backend not in BACKENDS:
+            raise InputError(f"YARP backend {backend!r}: expected one of {', '.join(BACKENDS)}")
+        if backend == "official":
+            from robots.icub.yarp_official import OfficialRpcPort as port_class
+        else:
+            port_class = RpcPort
         self.address = f"yarp://{host}:{port}"
         _positive(rate_hz, "ICubSim rate_hz")
         _positive(max_speed_deg_s, "ICubSim max_speed_deg_s")
         self.arms: dict[str, ArmPart] = {}
+        limits, self.limits_source = part_limits(prefix)
         try:
             for side in C.SIDES:
-                rpc = RpcPort(f"{prefix}/{side}_arm/rpc:i", host, port, timeout, client_name, retries=retries)
-                self.arms[side] = ArmPart(rpc, rate_hz=rate_hz, max_speed_deg_s=max_speed_deg_s, clock=clock, sleep=sleep,
-                                          dry_run=dry_run)
+                rpc = port_class(f"{prefix}/{side}_arm/rpc:i", host, port, timeout, client_name, retries=retries)
+                self.arms[side] = ArmPart(rpc, limits_deg=limits, rate_hz=rate_hz, max_speed_deg_s=max_speed_deg_s,
+                                          clock=clock, sleep=sleep, dry_run=dry_run)
+            if ask_limits:
+                self.limits_source = self._ask_limits(self.limits_source)
             self._hold = {side: arm.sync() for side, arm in self.arms.items()}
         except BaseException:
             self.close()
             raise
         n = C.N_POSE_PER_ARM
         self.target = np.concatenate([self._hold[s][:n] for s in C.SIDES])
+
+    def _ask_limits(self, source: str) -> str:
+        told = {side: arm.read_limits() for side, arm in self.arms.items()}
+        silent = [side for side, own in told.items() if own is None]
+        for side, own in told.items():
+            if own is not None:
+                self.arms[side].narrow_limits(own)
+        if silent:
+            log.warning("YARP %s: the %s arm(s) did not tell their ranges ('get llim'); keeping %s",
+                        self.address, " and ".join(silent), source)
+            return source if len(silent) == len(told) else f"{source}; the robot's own where told ({', '.join(s for s in told if s not in silent)} arm)"
+        return f"{source}, narrowed to the robot's own ('get llim')"
 
     def read_pose(self) -> np.ndarray:
         """The current pose: (10,) right arm joints 0-4 then left arm joints 0-4 [deg]."""
@@ -778,7 +866,8 @@ class ICubSim:
         n = C.N_POSE_PER_ARM
         if pose.shape != (2 * n,):
             raise InputError(f"{self.address} pose: need {2 * n} values (right then left arm joints 0-4), got {pose.size}")
-        targets = [arm_command(pose[i * n:(i + 1) * n], self._hold[side]) for i, side in enumerate(C.SIDES)]
+        targets = [arm_command(pose[i * n:(i + 1) * n], self._hold[side], self.arms[side].limits)
+                   for i, side in enumerate(C.SIDES)]
         for side, target in zip(C.SIDES, targets):
             self.arms[side].move(target, f"{self.address} pose ({side} arm)")
         self.target = np.concatenate([t[:n] for t in targets])
