@@ -159,6 +159,7 @@ class ViewAgent(Agent):
         super().__init__("view", events=("whistle",), period=1.0 / fps, drain=False)
         self.state, self.capacity = state, capacity
         self._make_renderer, self._renderer = pose_renderer, None
+        self._drawn: tuple[np.ndarray, np.ndarray] | None = None  # (pose, its picture) last drawn
         self._whistle: tuple[str, float] | None = None  # (kind, blackboard time)
         self._frames: collections.deque = collections.deque(maxlen=30)  # (index, time) of frames seen
         self._updates: collections.deque = collections.deque(maxlen=30)
@@ -184,7 +185,10 @@ class ViewAgent(Agent):
             self._frames.append((frame.index, frame.time))
         picture = frame.image
         if self._renderer is not None and robot is not None:
-            body = self._renderer(robot.pose)
+            pose = np.asarray(robot.pose)
+            if self._drawn is None or not np.array_equal(self._drawn[0], pose):  # a still robot: drawn once
+                self._drawn = (pose.copy(), self._renderer(pose))
+            body = self._drawn[1]
             h = picture.shape[0]
             picture = np.concatenate([picture, cv2.resize(body, (round(body.shape[1] * h / body.shape[0]), h))], 1)
         self._updates.append(time.monotonic())

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import threading
 import time
 from pathlib import Path
@@ -422,9 +423,20 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
     return summary
 
 
+RENDER_NICE = 10
+"""How much lower than the session's the priority of the threads that draw the robot for the GIF and
+the live view is (Linux nice, per thread): made in the agent's own thread, the renderer's worker
+threads (Mesa's llvmpipe starts one per core) inherit it, so on a small machine F and the control
+loop get the cores first and the pictures wait."""
+
+
 def _pose_renderer():
     from robots.icub.model import PoseRenderer
 
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), min(19, os.getpriority(os.PRIO_PROCESS, 0) + RENDER_NICE))
+    except (AttributeError, OSError):  # no per-thread priorities here: draw at the session's
+        pass
     return PoseRenderer("front", 240, 240)
 
 
@@ -539,6 +551,9 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
         control = ControlAgent(make_steps(generator.g), memory, prior_latents(skip + 256, generator.latent_dim, seed)[skip:])
         recorder = RecorderAgent(generator.g, None, PlaySpec.gif_fps, _pose_renderer, Judge if judge else None)
         setup = _first_lines(recorder, extractor, options, resumed, log)
+        if getattr(robot, "limits_source", None):  # a YARP robot: where its joint ranges come from
+            setup = {**setup, "robot_limits": robot.limits_source}
+            log(f"play: joint ranges: {robot.limits_source}")
         agents = [CameraAgent(source), PerceptionAgent(extractor), WhistleAgent(audio), control,
                   ActionAgent(generator.g, robot, rest_pose=rest_pose()), recorder] + _view_agents(view, int(memory.config.capacity))
         return run_system(agents, control, recorder, out, seconds, log, meta=meta, resumed=resumed, setup=setup)

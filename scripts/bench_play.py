@@ -1,9 +1,11 @@
 """Benchmark of ``oneshot play --sim``: latency camera frame -> joint command, frames/s of each agent.
 
 Runs the scripted session twice in one process: with the real ONNX F (DINOv2-S/14) and with the
-pixel stand-in F as the baseline (the system's own overhead). Prints a table, writes JSON.
+pixel stand-in F as the baseline (the system's own overhead). ``--view`` adds a third run: DINOv2
+with the live view served (``eval.live_view``, on a free port, nobody polling: the view agent's own
+rendering and encoding is what it costs). Prints a table, writes JSON.
 
-    python -m scripts.bench_play [--pairs 2] [--out runs/bench_play]
+    python -m scripts.bench_play [--pairs 2] [--view] [--out runs/bench_play]
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--pairs", type=int, default=2)
     p.add_argument("--use-poses", type=int, default=2)
+    p.add_argument("--view", action="store_true", help="also a run with the live view on")
     p.add_argument("--out", default="runs/bench_play")
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -33,9 +36,20 @@ def main(argv=None) -> int:
     g, _ = ensure_generator(path, progress=False)
     spec = PlaySpec(pairs=args.pairs, use_poses=args.use_poses, hold_s=1.5, seconds=90, gif_fps=0.0)
     results = {}
-    for name, ex in (("pixels (baseline)", pixel_features), ("dinov2-s14", None)):
-        with tempfile.TemporaryDirectory() as tmp:
-            s = run_sim(spec, Path(tmp), g, extractor=ex, log=lambda *a: None)
+    runs = [("pixels (baseline)", pixel_features, False), ("dinov2-s14", None, False)]
+    runs += [("dinov2-s14 + view", None, True)] if args.view else []
+    for name, ex, with_view in runs:
+        view = None
+        if with_view:
+            from eval.live_view import ViewServer
+
+            view = ViewServer(0)
+        try:
+            with tempfile.TemporaryDirectory() as tmp:
+                s = run_sim(spec, Path(tmp), g, extractor=ex, log=lambda *a: None, view=view)
+        finally:
+            if view is not None:
+                view.close()
         lat = np.asarray(s["latency_s"][1:] or [np.nan])
         results[name] = {"latency_median_ms": float(np.median(lat) * 1e3),
                          "latency_p95_ms": float(np.percentile(lat, 95) * 1e3), "commands": len(lat),

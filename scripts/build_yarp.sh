@@ -11,11 +11,13 @@
 # bindings are built with SWIG for the interpreter of .venv. Needs cmake, ninja (or make), g++ and
 # Eigen 3 (Debian's libeigen3-dev, which scripts/setup.sh installs); YCM and SWIG come from PyPI into
 # a temporary folder (SWIG 4.2, the last that keeps the Python 2 names YARP 3.5's interface file uses,
-# e.g. PyInt_AsLong). Idempotent: a finished build (<cache>/yarp-build/DONE) is kept. It takes about
-# 9 minutes on a 2-core VM (README "A real YARP"); set ONESHOT_BUILD_YARP=0 for scripts/setup.sh to
-# skip it.
+# e.g. PyInt_AsLong). Idempotent: a finished build (<cache>/yarp-build/DONE) is kept. It took 232 s on
+# a 2-core AMD EPYC VM, download included (README "The live system"); ONESHOT_BUILD_YARP=0 makes
+# scripts/setup.sh skip it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# the whole script is one function, read before it runs (editing the file mid-build is harmless)
+main() {
 VERSION=3.5.1.dev316
 SHA=865c5dba165e52ad462fa4858decb6eb918f5abb63b4814fc1fdde2d4c381ef0
 URL=https://files.pythonhosted.org/packages/ee/50/71e84886e1b5622386b75fb978156e25fd5f4efe5fa1e4391bef4884c224/yarp_middleware-$VERSION.tar.gz
@@ -70,3 +72,5 @@ printf 'yarp-middleware %s from source, %s s on %s cores (%s)\n' "$VERSION" "$((
   "$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)" > "$DEST.part/DONE"
 rm -rf "$DEST" && mv "$DEST.part" "$DEST"
 cat "$DEST/DONE"
+}
+main "$@"

@@ -12,6 +12,7 @@ from eval.play import PlaySpec, run_live
 from eval.session import PERCEPTIONS, option_sets
 from robots.icub.yarp import DEFAULT_RATE_HZ as YARP_RATE_HZ
 from robots.icub.yarp import DEFAULT_SPEED_DEG_S as YARP_SPEED_DEG_S
+from robots.icub.yarp import BACKENDS as YARP_BACKENDS
 from robots.icub.yarp import PREFIX as YARP_PREFIX
 from scripts import settings
 from train.dataset import DatasetConfig
@@ -40,6 +41,8 @@ class PlayConfig:
       robot_prefix: the YARP robot's port prefix: /icubSim (the simulator), /icub (a real iCub).
       max_speed: the fastest a commanded joint moves over YARP [deg/s].
       rate: motion commands a second per arm over YARP, at most.
+      yarp_backend: the YARP transport: text (the project's own client, no YARP install) or
+        official (YARP's Python bindings, built by scripts/build_yarp.sh); the same limits either way.
       dry_run: connect to the YARP robot, print the first motion command of each arm (toward the
         rest pose, where every session starts) and exit without sending any.
       audio: whistles from 'mic', 'mic:DEVICE' or a WAV file (real set-up).
@@ -67,6 +70,7 @@ class PlayConfig:
     robot_prefix: str = dataclasses.field(default=YARP_PREFIX, metadata={"metavar": "/icubSim|/icub"})
     max_speed: float = YARP_SPEED_DEG_S
     rate: float = YARP_RATE_HZ
+    yarp_backend: str = dataclasses.field(default="text", metadata={"choices": YARP_BACKENDS})
     dry_run: bool = False
     audio: str = dataclasses.field(default="mic", metadata={"metavar": "mic|mic:DEVICE|FILE.wav"})
     seconds: float | None = dataclasses.field(default=None, metadata={"help": (
@@ -115,11 +119,13 @@ def _dry_run(cfg: PlayConfig) -> int:
     from robots.icub.yarp import ICubSim
 
     with ICubSim(cfg.robot, prefix=cfg.robot_prefix, rate_hz=cfg.rate, max_speed_deg_s=cfg.max_speed,
-                 dry_run=True) as robot:
+                 dry_run=True, backend=cfg.yarp_backend) as robot:
         start = robot.read_pose()
         robot.send_pose(rest_pose())
         print(f"play --dry-run: {cfg.robot} {cfg.robot_prefix}: pose now {[round(float(x), 2) for x in start]} deg")
         n = C.N_POSE_PER_ARM
+        ranges = {side: [[round(float(v), 2) for v in r] for r in arm.limits[:n]] for side, arm in robot.arms.items()}
+        print(f"play --dry-run: joint ranges ({robot.limits_source}), joints 0-4 [deg]: {ranges}")
         for k, (side, arm) in enumerate(robot.arms.items()):
             if np.any(C.coupled_margins(start[n * k:n * (k + 1)]) < -1e-6):
                 print(f"play --dry-run: the {side} arm starts outside iKin's coupled shoulder limits; its first "
@@ -152,6 +158,10 @@ def _check(cfg: PlayConfig, given: set[str]) -> None:
     if cfg.dry_run and (cfg.sim or not cfg.robot.startswith("yarp://")):
         raise InputError("--dry-run: give --camera SOURCE and --robot yarp://HOST:PORT (it prints a YARP robot's "
                          "first commands)")
+    if cfg.yarp_backend == "official" and cfg.robot.startswith("yarp://"):
+        from robots.icub.yarp_official import bindings
+
+        bindings()  # importable before any long work
     session.check_setup(cfg.head, cfg.memory_config)
     session.check_pixels_head(cfg.extractor, "head" in given)
 
@@ -231,7 +241,8 @@ def _run(cfg, given, out, view) -> int:
         else:
             from robots.icub.yarp import ICubSim
 
-            robot = ICubSim(cfg.robot, prefix=cfg.robot_prefix, rate_hz=cfg.rate, max_speed_deg_s=cfg.max_speed)
+            robot = ICubSim(cfg.robot, prefix=cfg.robot_prefix, rate_hz=cfg.rate, max_speed_deg_s=cfg.max_speed,
+                            backend=cfg.yarp_backend)
         summary = run_live(cfg.camera, robot, generator, out, audio=cfg.audio, extractor=extractor,
                            seconds=cfg.seconds or LIVE_SECONDS, seed=cfg.seed, judge=cfg.judge, **more)
     if (out / "summary.json").is_file():  # the session's summary: its settings beside the provenance

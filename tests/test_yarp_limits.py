@@ -117,3 +117,44 @@ def test_a_robot_s_impossible_ranges_are_refused_before_anything_moves(bad, mess
         with pytest.raises(InputError, match=message):
             Y.ICubSim(f"yarp://127.0.0.1:{board.port}")
         assert not [c for n, c in board.log if c.startswith("set")]
+
+
+def test_play_dry_run_names_the_ranges_of_a_real_icub(tmp_path, capsys):
+    """``oneshot play --robot-prefix /icub --dry-run`` prints where the ranges come from and those of
+    joints 0-4; an iCub that tells its own (a narrower elbow here) narrows them; nothing moves."""
+    from scripts.cli import main
+
+    own = Y.ICUB_ARM_LIMITS_DEG.copy()
+    own[3] = [20.0, 85.0]
+    with FakeYarp(prefix="/icub", limits={"right_arm": own, "left_arm": own}) as board:
+        rc = main(["play", "--camera", "0", "--robot", f"yarp://127.0.0.1:{board.port}", "--robot-prefix", "/icub",
+                   "--dry-run", "--out", str(tmp_path / "d")])
+        assert not [c for _, c in board.log if c.startswith("set")]
+    out = capsys.readouterr().out
+    assert rc == 0 and "nothing was sent" in out
+    line = next(x for x in out.splitlines() if "joint ranges" in x)
+    assert "the real iCubs' configured ranges (robots-configuration), narrowed to the robot's own" in line
+    assert "[20.0, 85.0]" in line and "[-60.0, 60.0]" in line
+
+
+def test_play_refuses_an_unknown_yarp_backend(tmp_path, capsys):
+    from scripts.cli import main
+
+    with pytest.raises(SystemExit) as e:  # argparse's choices: a one-line usage error
+        main(["play", "--camera", "0", "--robot", "yarp://127.0.0.1:10000", "--yarp-backend", "ros",
+              "--out", str(tmp_path / "d")])
+    assert e.value.code == 2
+    assert "invalid choice: 'ros' (choose from 'text', 'official')" in capsys.readouterr().err
+    with pytest.raises(InputError, match="YARP backend 'ros': expected one of text, official"):
+        Y.ICubSim("yarp://127.0.0.1:10000", backend="ros")
+
+
+def test_the_official_backend_without_its_bindings_is_a_one_line_error(tmp_path, monkeypatch):
+    import sys
+
+    from robots.icub import yarp_official
+
+    monkeypatch.setitem(sys.modules, "yarp", None)  # as if not importable
+    monkeypatch.setattr(yarp_official, "bindings_dir", lambda: tmp_path / "none")
+    with pytest.raises(InputError, match=r"YARP's Python bindings do not import .*'bash scripts/build_yarp.sh'"):
+        yarp_official.bindings()

@@ -1,8 +1,8 @@
 """The project's YARP client against the real YARP name server (``yarpserver`` of PyPI's
 yarp-middleware 3.5.1, fetched by ``scripts/setup_yarp.sh``): it registers ports and answers the
 client's lookups, and an arm found through it moves and reads its encoders back. The control board
-itself is the project's fake (``tests/fake_yarp.py``): the wheel's ``yarpdev`` lists no device, so
-``fakeMotionControl`` cannot run from it (README "The live system")."""
+here is the project's fake (``tests/fake_yarp.py``): the wheel's ``yarpdev`` lists no device. The
+real control board (YARP built from source) is ``tests/test_yarp_board.py``'s."""
 
 from __future__ import annotations
 

@@ -6,8 +6,10 @@ command as ``d\\n<command>\\n`` and reads one reply line. The name server answer
 with ``registration name /port ip X port N type tcp`` followed by a line ``*** end of message``
 (an unknown port gets the end line alone, or a registration with ``ip none``). The arm RPC ports
 ``/icubSim/<part>/rpc:i`` take ``set pos J V`` and ``set poss (V0 ... V15)`` in degrees (exactly 16
-values for an arm) and ``get encs``; replies end in ``[ok]`` or ``[fail]``, e.g.
-``[is] encs (v0 ... v15) [tsta] 10 1481555264.02 [ok]`` (the ``[tsta]`` stamp is optional).
+values for an arm), ``get encs`` and ``get llim J`` (a joint's range, ``[is] llim MIN MAX [ok]``);
+replies end in ``[ok]`` or ``[fail]``, e.g. ``[is] encs (v0 ... v15) [tsta] 10 1481555264.02 [ok]``
+(the ``[tsta]`` stamp is optional). Checked against YARP 3.5's own ``yarpserver`` and
+``controlboardwrapper2`` / ``fakeMotionControl`` (``tests/test_yarp_board.py``).
 
 Nothing here waits without bound:
 

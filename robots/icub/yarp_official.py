@@ -39,6 +39,25 @@ def bindings_dir():
     return cache_dir("yarp-build") / "lib" / f"python{v.major}.{v.minor}" / "site-packages"
 
 
+def bindings():
+    """The ``yarp`` module (from the path, else from ``bindings_dir()``), not yet started.
+
+    Raises:
+      InputError: it does not import; the message says how to build it.
+    """
+    try:
+        return importlib.import_module("yarp")
+    except ImportError:
+        where = bindings_dir()
+        if where.is_dir() and str(where) not in sys.path:
+            sys.path.append(str(where))
+        try:
+            return importlib.import_module("yarp")
+        except ImportError as e:
+            raise InputError(f"--yarp-backend official: YARP's Python bindings do not import ({e}); build "
+                             f"them with 'bash scripts/build_yarp.sh' (into {where})") from None
+
+
 def load(host: str, port: int):
     """Import the official bindings and start YARP's network with the name server at host:port.
 
@@ -54,17 +73,7 @@ def load(host: str, port: int):
                 raise InputError(f"official YARP bindings: this process uses the name server in "
                                  f"{os.environ.get('YARP_CONFIG_HOME')}, not {host}:{port}")
             return _YARP
-        try:
-            yarp = importlib.import_module("yarp")
-        except ImportError:
-            where = bindings_dir()
-            if where.is_dir() and str(where) not in sys.path:
-                sys.path.append(str(where))
-            try:
-                yarp = importlib.import_module("yarp")
-            except ImportError as e:
-                raise InputError(f"the official YARP bindings do not import ({e}); build them with "
-                                 f"'bash scripts/build_yarp.sh' (into {where})") from None
+        yarp = bindings()
         conf.mkdir(parents=True, exist_ok=True)
         tmp = conf / "yarp.conf.part"
         tmp.write_text(f"{host} {port} yarp\n")

@@ -1,0 +1,144 @@
+"""The project's YARP client against a real YARP control board: ``yarpserver`` and
+``yarpdev --device controlboardwrapper2 --subdevice fakeMotionControl`` (one per arm) of YARP 3.5
+built from PyPI's yarp-middleware source distribution (``scripts/build_yarp.sh``), on loopback.
+The client looks the arms up, moves them and reads the encoders back; the official Python bindings
+(``ICubSim(backend="official")``) do the same against the same boards, and each reads back what the
+other commanded."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from oneshot.paths import cache_dir
+from robots.icub import yarp as Y
+
+BUILD = cache_dir("yarp-build")
+DONE = BUILD / "DONE"
+pytestmark = pytest.mark.skipif(not DONE.is_file(), reason=f"no YARP build at {BUILD} "
+                                "(bash scripts/build_yarp.sh builds it, about 4 min on 2 cores; setup.sh runs it)")
+
+POSES = (np.array([-40.0, 60.0, 20.0, 70.0, 10.0, -80.0, 30.0, 0.0, 90.0, -5.0]),
+         np.array([-10.0, 40.0, 0.0, 30.0, -20.0, -60.0, 80.0, 10.0, 50.0, 15.0]))
+"""Legal poses (iCub_SIM's ranges and iKin's coupled limits): sent unchanged."""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env(home) -> dict[str, str]:
+    conf = home / "yarp-conf"
+    return {**os.environ, "HOME": str(home), "YARP_CONFIG_HOME": str(conf),
+            "LD_LIBRARY_PATH": str(BUILD / "lib"), "YARP_DATA_DIRS": str(BUILD / "share" / "yarp")}
+
+
+def _wait(what: str, ready, procs, seconds: float = 30.0) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        for p in procs:
+            assert p.poll() is None, f"{p.args[0]} ended: {p.stdout.read()}"
+        if ready():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{what} not ready within {seconds:g} s")
+
+
+def _listening(port: int) -> bool:
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+        return True
+    except OSError:
+        return False
+
+
+def _registered(name: str, port: int) -> bool:
+    try:
+        Y.query(name, "127.0.0.1", port, 1.0)
+        return True
+    except Y.YarpError:
+        return False
+
+
+@pytest.fixture(scope="module")
+def boards(tmp_path_factory):
+    """A real yarpserver and one fakeMotionControl board per arm; yields the name server's port."""
+    home = tmp_path_factory.mktemp("yarp-home")
+    port = _free_port()
+    env = _env(home)
+    (home / "yarp-conf").mkdir()
+    (home / "yarp-conf" / "yarp.conf").write_text(f"127.0.0.1 {port} yarp\n")
+    procs = []
+    try:
+        # --local: listen on loopback as given (YARP otherwise swaps loopback for the host's address)
+        procs.append(subprocess.Popen([str(BUILD / "bin" / "yarpserver"), "--local", "--ip", "127.0.0.1",
+                                       "--socket", str(port)], env=env, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, text=True))
+        _wait("yarpserver", lambda: _listening(port), procs)
+        for side in ("right", "left"):
+            procs.append(subprocess.Popen(
+                [str(BUILD / "bin" / "yarpdev"), "--device", "controlboardwrapper2", "--subdevice",
+                 "fakeMotionControl", "--name", f"/icubSim/{side}_arm", "--GENERAL::Joints", "16"],
+                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, text=True))
+        for side in ("right", "left"):
+            _wait(f"the {side} arm's board", lambda s=side: _registered(f"/icubSim/{s}_arm/rpc:i", port), procs)
+        yield port
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def _drive(robot, seconds: float = 20.0) -> None:
+    deadline = time.monotonic() + seconds
+    while not robot.arrived:
+        assert time.monotonic() < deadline, "the arms did not arrive"
+        robot.advance()
+        time.sleep(0.01)
+
+
+@pytest.mark.parametrize("backend", Y.BACKENDS)
+def test_the_client_moves_a_real_board_and_reads_it_back(boards, backend, caplog):
+    if backend == "official":
+        pytest.importorskip("robots.icub.yarp_official").load("127.0.0.1", boards)
+    with Y.ICubSim(f"yarp://127.0.0.1:{boards}", timeout=5.0, max_speed_deg_s=200.0, backend=backend) as robot:
+        # fakeMotionControl does not tell its ranges ('get llim' answers [fail]): the table stays
+        assert robot.limits_source == "iCub_SIM's ranges"
+        assert any("did not tell their ranges" in r.getMessage() for r in caplog.records)
+        for pose in POSES:
+            np.testing.assert_allclose(robot.send_pose(pose), pose)
+            _drive(robot)
+            # the board prints float64 with 16+ significant digits: what was sent comes back
+            np.testing.assert_allclose(robot.read_pose(), pose, rtol=0, atol=1e-9)
+        sent = [v for arm in robot.arms.values() for _, v in arm.sent]
+        lim = Y.ARM_LIMITS_DEG
+        assert sent and all(np.all((v >= lim[:, 0]) & (v <= lim[:, 1])) for v in sent)
+
+
+def test_each_backend_reads_what_the_other_commanded(boards):
+    pytest.importorskip("robots.icub.yarp_official").load("127.0.0.1", boards)
+    address = f"yarp://127.0.0.1:{boards}"
+    with Y.ICubSim(address, timeout=5.0, max_speed_deg_s=200.0) as text, \
+            Y.ICubSim(address, timeout=5.0, max_speed_deg_s=200.0, backend="official") as official:
+        for mover, reader in ((text, official), (official, text)):
+            for pose in POSES:
+                mover.send_pose(pose)
+                _drive(mover)
+                np.testing.assert_allclose(reader.read_pose(), pose, rtol=0, atol=1e-9)
+                # the same 16 encoders through both transports, to the last bit
+                np.testing.assert_array_equal(text.arms["right"].get_encs(), official.arms["right"].get_encs())
+        # a [fail] reads the same through both
+        for robot in (text, official):
+            reply = robot.arms["left"].rpc.call("get llim 0")
+            assert reply.ok is False and reply.values is None
