@@ -7,6 +7,7 @@ other commanded."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
@@ -28,10 +29,24 @@ POSES = (np.array([-40.0, 60.0, 20.0, 70.0, 10.0, -80.0, 30.0, 0.0, 90.0, -5.0])
 """Legal poses (iCub_SIM's ranges and iKin's coupled limits): sent unchanged."""
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _free_block(size: int = 64) -> int:
+    """A port whose next ``size`` ports are free too, below the ephemeral range: YARP's name server
+    hands out the ports after its own in turn, and one taken by a client's outgoing connection would
+    make a board fail to start."""
+    import random
+
+    lo = int(open("/proc/sys/net/ipv4/ip_local_port_range").read().split()[0]) if os.path.exists(
+        "/proc/sys/net/ipv4/ip_local_port_range") else 32768
+    for _ in range(100):
+        base = random.randrange(max(1024, lo - 12000), lo - size)
+        try:
+            for p in range(base, base + size):
+                with socket.socket() as s:
+                    s.bind(("127.0.0.1", p))
+            return base
+        except OSError:
+            continue
+    raise AssertionError("no block of free ports below the ephemeral range")
 
 
 def _env(home) -> dict[str, str]:
@@ -44,7 +59,7 @@ def _wait(what: str, ready, procs, seconds: float = 30.0) -> None:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         for p in procs:
-            assert p.poll() is None, f"{p.args[0]} ended: {p.stdout.read()}"
+            assert p.poll() is None, f"{p.args[0]} ended: {p.stdout.read() if p.stdout else p.returncode}"
         if ready():
             return
         time.sleep(0.1)
@@ -67,11 +82,11 @@ def _registered(name: str, port: int) -> bool:
         return False
 
 
-@pytest.fixture(scope="module")
-def boards(tmp_path_factory):
-    """A real yarpserver and one fakeMotionControl board per arm; yields the name server's port."""
-    home = tmp_path_factory.mktemp("yarp-home")
-    port = _free_port()
+@contextlib.contextmanager
+def _running(home):
+    """A real yarpserver and one fakeMotionControl board per arm, configured in ``home``; yields
+    (the name server's port, {side: the board's process})."""
+    port = _free_block()
     env = _env(home)
     (home / "yarp-conf").mkdir()
     (home / "yarp-conf" / "yarp.conf").write_text(f"127.0.0.1 {port} yarp\n")
@@ -82,14 +97,16 @@ def boards(tmp_path_factory):
                                        "--socket", str(port)], env=env, stdout=subprocess.PIPE,
                                       stderr=subprocess.STDOUT, text=True))
         _wait("yarpserver", lambda: _listening(port), procs)
+        boards = {}
         for side in ("right", "left"):
-            procs.append(subprocess.Popen(
+            boards[side] = subprocess.Popen(
                 [str(BUILD / "bin" / "yarpdev"), "--device", "controlboardwrapper2", "--subdevice",
                  "fakeMotionControl", "--name", f"/icubSim/{side}_arm", "--GENERAL::Joints", "16"],
-                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, text=True))
+                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            procs.append(boards[side])
         for side in ("right", "left"):
             _wait(f"the {side} arm's board", lambda s=side: _registered(f"/icubSim/{s}_arm/rpc:i", port), procs)
-        yield port
+        yield port, boards
     finally:
         for p in reversed(procs):
             p.terminate()
@@ -98,6 +115,13 @@ def boards(tmp_path_factory):
                 p.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+@pytest.fixture(scope="module")
+def boards(tmp_path_factory):
+    """The name server's port of a module's real boards (``_running``)."""
+    with _running(tmp_path_factory.mktemp("yarp-home")) as (port, _):
+        yield port
 
 
 def _drive(robot, seconds: float = 20.0) -> None:
@@ -142,3 +166,22 @@ def test_each_backend_reads_what_the_other_commanded(boards):
         for robot in (text, official):
             reply = robot.arms["left"].rpc.call("get llim 0")
             assert reply.ok is False and reply.values is None
+
+
+def test_a_board_that_vanishes_mid_session_is_a_one_line_error_and_nothing_more_is_sent(tmp_path):
+    """The right arm's yarpdev ends while the arm is on its way: the next step fails with one line
+    naming the port, after the bounded reconnect attempts, and later calls are refused."""
+    with _running(tmp_path) as (port, procs):
+        with Y.ICubSim(f"yarp://127.0.0.1:{port}", timeout=2.0, max_speed_deg_s=20.0, retries=1) as robot:
+            robot.send_pose(POSES[0])  # 20 deg/s: seconds on the way
+            procs["right"].terminate()
+            procs["right"].wait(timeout=10)
+            t0 = time.monotonic()
+            with pytest.raises(Y.YarpError) as e:
+                for _ in range(1000):
+                    robot.advance()
+                    time.sleep(0.02)
+            assert time.monotonic() - t0 < 15
+            message = str(e.value)
+            assert "\n" not in message and "/icubSim/right_arm/rpc:i" in message and "set poss" in message
+            assert not robot.arms["right"].arrived  # it stopped where it was: no further command went out
