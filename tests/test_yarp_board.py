@@ -55,11 +55,11 @@ def _env(home) -> dict[str, str]:
             "LD_LIBRARY_PATH": str(BUILD / "lib"), "YARP_DATA_DIRS": str(BUILD / "share" / "yarp")}
 
 
-def _wait(what: str, ready, procs, seconds: float = 30.0) -> None:
+def _wait(what: str, ready, procs, home, seconds: float = 30.0) -> None:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         for p in procs:
-            assert p.poll() is None, f"{p.args[0]} ended: {p.stdout.read() if p.stdout else p.returncode}"
+            assert p.poll() is None, f"{p.args[0]} ended ({p.returncode}); its log is in {home}"
         if ready():
             return
         time.sleep(0.1)
@@ -93,19 +93,22 @@ def _running(home):
     procs = []
     try:
         # --local: listen on loopback as given (YARP otherwise swaps loopback for the host's address)
+        log = open(home / "yarpserver.log", "w")
         procs.append(subprocess.Popen([str(BUILD / "bin" / "yarpserver"), "--local", "--ip", "127.0.0.1",
-                                       "--socket", str(port)], env=env, stdout=subprocess.PIPE,
-                                      stderr=subprocess.STDOUT, text=True))
-        _wait("yarpserver", lambda: _listening(port), procs)
+                                       "--socket", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT, text=True))
+        log.close()
+        _wait("yarpserver", lambda: _listening(port), procs, home)
         boards = {}
         for side in ("right", "left"):
+            log = open(home / f"yarpdev_{side}.log", "w")  # a file, not a pipe nobody drains
             boards[side] = subprocess.Popen(
                 [str(BUILD / "bin" / "yarpdev"), "--device", "controlboardwrapper2", "--subdevice",
                  "fakeMotionControl", "--name", f"/icubSim/{side}_arm", "--GENERAL::Joints", "16"],
-                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
+            log.close()
             procs.append(boards[side])
         for side in ("right", "left"):
-            _wait(f"the {side} arm's board", lambda s=side: _registered(f"/icubSim/{s}_arm/rpc:i", port), procs)
+            _wait(f"the {side} arm's board", lambda s=side: _registered(f"/icubSim/{s}_arm/rpc:i", port), procs, home)
         yield port, boards
     finally:
         for p in reversed(procs):
