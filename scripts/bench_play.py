@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     from eval.game import ensure_dataset, ensure_generator
     from eval.play import PlaySpec, pixel_features, run_sim
     from oneshot.io import write_json
-    from oneshot.provenance import cpu_model
+    from oneshot.provenance import cpu_model, run_info
     from train.dataset import DatasetConfig
 
     quick = DatasetConfig.quick()
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
     base, dino = results["pixels (baseline)"], results["dinov2-s14"]
     print(f"latency ratio dinov2/pixels: {dino['latency_median_ms'] / base['latency_median_ms']:.1f}x "
           "(agent columns: steps per second; latency excludes the first, compiling, command)")
-    write_json(Path(args.out) / "bench_play.json", {"spec": vars(args), "results": results})
+    write_json(Path(args.out) / "bench_play.json", {"spec": vars(args), "results": results, "run": run_info()})
     return 0
 
 
