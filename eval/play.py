@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import threading
 import time
 from pathlib import Path
@@ -423,20 +422,9 @@ def run_system(agents: list[Agent], control: ControlAgent, recorder: RecorderAge
     return summary
 
 
-RENDER_NICE = 10
-"""How much lower than the session's the priority of the threads that draw the robot for the GIF and
-the live view is (Linux nice, per thread): made in the agent's own thread, the renderer's worker
-threads (Mesa's llvmpipe starts one per core) inherit it, so on a small machine F and the control
-loop get the cores first and the pictures wait."""
-
-
 def _pose_renderer():
     from robots.icub.model import PoseRenderer
 
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), min(19, os.getpriority(os.PRIO_PROCESS, 0) + RENDER_NICE))
-    except (AttributeError, OSError):  # no per-thread priorities here: draw at the session's
-        pass
     return PoseRenderer("front", 240, 240)
 
 

@@ -3,8 +3,7 @@
 Runs the scripted session twice in one process: with the real ONNX F (DINOv2-S/14) and with the
 pixel stand-in F as the baseline (the system's own overhead). ``--view`` adds a third run: DINOv2
 with the live view served (``eval.live_view``, on a free port, its page open in headless Chromium
-where there is one, which polls it as a person's browser does), twice: its renderer at the session's priority (nice 0)
-and at the default lower one (``eval.play.RENDER_NICE``). Prints a table, writes JSON.
+where there is one, which polls it as a person's browser does). Prints a table, writes JSON.
 
     python -m scripts.bench_play [--pairs 2] [--view] [--out runs/bench_play]
 """
@@ -53,16 +52,13 @@ def main(argv=None) -> int:
     results = {}
     browser = None
     runs = [("pixels (baseline)", pixel_features, False), ("dinov2-s14", None, False)]
-    import eval.play as play
-
-    runs += [("dinov2-s14 + view nice 0", None, 0), (f"dinov2-s14 + view", None, play.RENDER_NICE)] if args.view else []
+    runs += [("dinov2-s14 + view", None, True)] if args.view else []
     for name, ex, with_view in runs:
         view = None
-        if with_view is not False:
+        if with_view:
             from eval.live_view import ViewServer
 
             view = ViewServer(0)
-            play.RENDER_NICE = with_view  # the renderer's priority: as the session's (0) or lower
             browser = _browser(view.url)
         try:
             with tempfile.TemporaryDirectory() as tmp:
@@ -78,7 +74,7 @@ def main(argv=None) -> int:
                          "latency_p95_ms": float(np.percentile(lat, 95) * 1e3), "commands": len(lat),
                          "steps_per_s": {a: v["steps_per_s"] for a, v in s["agents"].items()},
                          "mean_step_ms": {a: (v["mean_step_s"] or 0) * 1e3 for a, v in s["agents"].items()},
-                         "view": with_view is not False, "render_nice": with_view if with_view is not False else None,
+                         "view": with_view,
                          "browser_polling": view is not None and browser is not None, "cpu": cpu_model(),
                          "pairs": s["pairs"], "answers": s["answers"], "use_nmae8_mean": s.get("use_nmae8_mean")}
     agents = list(next(iter(results.values()))["steps_per_s"])
