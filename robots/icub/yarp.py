@@ -406,7 +406,31 @@ def query(name: str, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, timeout
     return ip, int(num)
 
 
-class RpcPort:
+class RpcTransport:
+    """What ``ArmPart`` needs of a port: ``call(command) -> Reply`` (subclasses), ``check``, an
+    interruptible ``wait`` and ``interrupt`` / ``close``; ``name``, ``where`` and ``_abort`` (a
+    ``threading.Event``) are set by subclasses."""
+
+    name: str
+    where: str
+    _abort: threading.Event
+
+    def call(self, command: str) -> Reply:
+        raise NotImplementedError
+
+    def wait(self, seconds: float) -> bool:
+        """Sleep up to ``seconds``; True (early) once ``interrupt()`` was called."""
+        return self._abort.wait(max(0.0, seconds))
+
+    def check(self, command: str) -> Reply:
+        """Send a command; raise ``YarpError`` unless the reply ends in ``[ok]``."""
+        reply = self.call(command)
+        if reply.ok is not True:
+            raise YarpError(f"{self.where}: {command!r} failed (reply: {reply.text!r})")
+        return reply
+
+
+class RpcPort(RpcTransport):
     """An RPC port found through the name server, reconnecting after a failed reply.
 
     Args:
@@ -448,10 +472,6 @@ class RpcPort:
     @property
     def where(self) -> str:
         return self._where
-
-    def wait(self, seconds: float) -> bool:
-        """Sleep up to ``seconds``; True (early) once ``interrupt()`` was called."""
-        return self._abort.wait(max(0.0, seconds))
 
     def _refuse_if_stopped(self, command: str) -> None:
         if self._abort.is_set():
@@ -497,13 +517,6 @@ class RpcPort:
                             self.name, e, delay, attempt, self.retries)
                 if self.wait(delay):
                     raise YarpError(f"{self.where}: interrupted ({command!r} not answered)") from None
-
-    def check(self, command: str) -> Reply:
-        """Send a command; raise ``YarpError`` unless the reply ends in ``[ok]``."""
-        reply = self.call(command)
-        if reply.ok is not True:
-            raise YarpError(f"{self.where}: {command!r} failed (reply: {reply.text!r})")
-        return reply
 
     def interrupt(self) -> None:
         """From any thread: end a call in progress (its reply or backoff) and refuse later calls."""

@@ -26,7 +26,7 @@ import threading
 
 from oneshot.errors import InputError
 from oneshot.paths import cache_dir
-from robots.icub.yarp import CLIENT_NAME, Reply, YarpError
+from robots.icub.yarp import CLIENT_NAME, Reply, RpcTransport, YarpError
 
 _YARP = None
 _COUNT = itertools.count()
@@ -113,7 +113,7 @@ def reply_of(yarp, bottle) -> Reply:
     return Reply(text, ok, values)
 
 
-class OfficialRpcPort:
+class OfficialRpcPort(RpcTransport):
     """An RPC port of YARP's own, with ``robots.icub.yarp.RpcPort``'s interface.
 
     Args:
@@ -140,9 +140,6 @@ class OfficialRpcPort:
             self._port.close()
             raise YarpError(f"{self.where}: could not connect {self.local} to it (is it registered?)")
 
-    def wait(self, seconds: float) -> bool:
-        return self._abort.wait(max(0.0, seconds))
-
     def call(self, command: str) -> Reply:
         if self._abort.is_set():
             raise YarpError(f"{self.where}: interrupted; not sending {command!r}")
@@ -152,12 +149,6 @@ class OfficialRpcPort:
         if not self._port.write(cmd, reply) or reply.size() == 0:
             raise YarpError(f"{self.where}: no reply to {command!r} within {self.timeout:g} s")
         return reply_of(yarp, reply)
-
-    def check(self, command: str) -> Reply:
-        reply = self.call(command)
-        if reply.ok is not True:
-            raise YarpError(f"{self.where}: {command!r} failed (reply: {reply.text!r})")
-        return reply
 
     def interrupt(self) -> None:
         self._abort.set()
