@@ -35,6 +35,7 @@ COMMANDS = [
     "cmd_answer",
     "cmd_memory",
     "cmd_pose_eval",
+    "cmd_mirror",
 ]
 
 

@@ -312,7 +312,10 @@ def test_play_cli_with_yarp_robot_stops_when_the_server_goes_away(tmp_path, gene
 
     chosen = _benchmark_default()["memory"]
     assert mem.config == dataclasses.replace(candidate_configs(mem.config.key_dim, 2)[chosen], capacity=64)
-    assert s["setup"] == {"extractor": "pixels", "head": None, "memory_options": chosen} == {
+    # a YARP robot's joint ranges are recorded with the setup (the fake's boards do not tell theirs)
+    assert s["setup"] == {"extractor": "pixels", "head": None, "memory_options": chosen,
+                          "robot_limits": "iCub_SIM's ranges"}
+    assert {k: v for k, v in s["setup"].items() if k != "robot_limits"} == {
         k: v for k, v in _lines(out)[0].items() if k != "event"}
     assert M.read_meta(out / "memory.npz")["memory_options"] == chosen
     assert any(c.startswith("set poss") for c in server.commands("/icubSim/right_arm/rpc:i"))

@@ -22,6 +22,7 @@ from oneshot import provenance
 from scripts import settings
 from helpers import cli_error
 from scripts.cli import build_parser, main
+from eval.mirror import MirrorSpec
 from scripts.cmd_features import FeaturesConfig
 from scripts.cmd_answer import AnswerConfig
 from scripts.cmd_play import PlayConfig
@@ -44,7 +45,7 @@ RUNS = {
     "world": ((ContactSheetConfig,), []), "play": ((PlayConfig,), []),
     "teach": ((TeachConfig,), ["frames", "--poses", "p.csv", "--out", "m.npz"]),
     "answer": ((AnswerConfig,), ["m.npz", "frames", "--out", "a.csv"]),
-    "memory": ((), ["show", "m.npz"]), "pose-eval": ((BenchmarkSpec,), []),
+    "memory": ((), ["show", "m.npz"]), "pose-eval": ((BenchmarkSpec,), []), "mirror": ((MirrorSpec,), []),
 }
 
 

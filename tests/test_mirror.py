@@ -1,0 +1,145 @@
+"""The robot at the mirror: the reflection's geometry against MuJoCo's own drawing, the mirror's
+conditions, and the mirror game end to end (``oneshot mirror --quick``) with measured quality."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from oneshot.errors import InputError
+from robots import mirror as R
+from robots.icub import constants as C
+
+LEFT_UP = np.concatenate([C.IDLE_DEG[:5], [-95.0, 40.0, 0.0, 20.0, 0.0]])
+"""The right arm at rest, the left arm raised forward and out."""
+
+
+@pytest.fixture(scope="module")
+def world():
+    with R.MirrorWorld() as w:
+        yield w
+
+
+def _body_pixels(world, seg: np.ndarray, body: str) -> np.ndarray:
+    m = world.model
+    ids = np.where(seg >= 0, m.geom_bodyid[np.maximum(seg, 0)], -1)
+    ys, xs = np.nonzero(ids == m.body(body).id)
+    return np.stack([xs, ys], 1).astype(float)
+
+
+def test_reflection_is_an_involution_that_flips_the_side_of_the_plane():
+    rng = np.random.default_rng(0)
+    m, n = R.mirror_plane(R.MirrorCondition(yaw_deg=7, pitch_deg=-4), np.array([0.1, -0.2, 1.0]))
+    assert np.linalg.norm(n) == pytest.approx(1.0)
+    p = rng.normal(size=(50, 3))
+    q = R.reflect_points(p, m, n)
+    np.testing.assert_allclose(R.reflect_points(q, m, n), p, atol=1e-12)
+    np.testing.assert_allclose((q - m) @ n, -((p - m) @ n), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(q - p, axis=1), 2 * np.abs((p - m) @ n), atol=1e-12)
+
+
+def test_the_left_arm_appears_on_the_left_of_what_the_robot_sees(world):
+    """As in any mirror: the robot's raised left hand is on the left of its image (a person facing
+    it raising their left hand would be on its right); the resting right hand lower and right."""
+    seg = world.render(LEFT_UP, R.MirrorCondition(), segmentation=True)
+    left = _body_pixels(world, seg, "left_wrist_yaw_link")
+    right = _body_pixels(world, seg, "right_wrist_yaw_link")
+    assert len(left) > 50 and len(right) > 50
+    assert left[:, 0].mean() < C.CAMERA_WIDTH / 2 < right[:, 0].mean()
+    assert left[:, 1].mean() < right[:, 1].mean()  # raised: higher in the image
+
+
+@pytest.mark.parametrize("condition", [R.MirrorCondition(), R.MirrorCondition(distance_m=0.9, yaw_deg=5, pitch_deg=-4),
+                                       R.MirrorCondition(distance_m=0.45, yaw_deg=-6, pitch_deg=6)])
+@pytest.mark.parametrize("pose", [LEFT_UP, np.array([-60.0, 40.0, 10.0, 60.0, 0.0, -30.0, 70.0, -10.0, 40.0, 0.0])])
+def test_a_reflected_hand_projected_by_the_eye_lands_on_the_drawn_hand(world, condition, pose):
+    """Each hand's centre reflected across the mirror and projected with the eye camera's pinhole
+    lands within 2 px of the centroid of the hand's pixels as MuJoCo draws them through the
+    reflected camera (the hand is a few pixels across; its visible centroid can shift by about a
+    pixel with the view)."""
+    seg = world.render(pose, condition, segmentation=True)
+    m = world.model
+    checked = 0
+    for side in C.SIDES:
+        bid = m.body(f"{side}_wrist_yaw_link").id
+        geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == bid and m.geom_group[g] == 2]
+        drawn = _body_pixels(world, seg, f"{side}_wrist_yaw_link")
+        projected = world.project(world.data.geom_xpos[geoms], condition).mean(0)
+        inside = 10 <= projected[0] <= C.CAMERA_WIDTH - 10 and 10 <= projected[1] <= C.CAMERA_HEIGHT - 10
+        if not inside:  # out of the mirror's view: then it is not drawn either
+            assert len(drawn) < 20, (side, projected, len(drawn))
+            continue
+        assert len(drawn) > 20, (side, projected)
+        assert np.linalg.norm(projected - drawn.mean(0)) < 2.0, (side, projected, drawn.mean(0))
+        checked += 1
+    assert checked >= 1
+
+
+def test_conditions_and_levels_change_what_they_name():
+    a, b = R.sample_conditions("train", 3, 0), R.sample_conditions("test", 3, 0)
+    assert a != b and R.sample_conditions("test", 3, 0) == b
+    base = b[0]
+    rng = np.random.default_rng(1)
+    assert R.perturb(base, "same", rng) == base
+    dirty = R.perturb(base, "dirty", rng)
+    assert dirty.smudge > 0 and dirty.distance_m == base.distance_m and dirty.wall_rgb == base.wall_rgb
+    tilt = R.perturb(base, "tilt", rng)
+    assert 3 <= abs(tilt.yaw_deg) <= 6 and tilt.tint == base.tint
+    assert R.perturb(base, "distance", rng).distance_m != base.distance_m
+    with pytest.raises(InputError, match="mirror level 'foggy'"):
+        R.perturb(base, "foggy", rng)
+    with pytest.raises(InputError, match="mirror distance_m 3"):
+        R.MirrorCondition(distance_m=3)
+
+
+def test_a_dirty_mirror_changes_the_picture_not_the_geometry(world):
+    clean = R.MirrorCondition()
+    dirty = R.MirrorCondition(tint=(0.85, 0.9, 1.0), smudge=0.7, seed=3)
+    a, b = world.render(LEFT_UP, clean), world.render(LEFT_UP, dirty)
+    assert np.abs(a.astype(int) - b.astype(int)).mean() > 3
+    np.testing.assert_array_equal(world.render(LEFT_UP, clean, segmentation=True),
+                                  world.render(LEFT_UP, dirty, segmentation=True))
+
+
+def test_the_spec_refuses_bad_sizes():
+    from eval.mirror import MirrorSpec
+
+    with pytest.raises(InputError, match="each must be in 0..teach"):
+        MirrorSpec(counts=(5, 100)).validate()
+    with pytest.raises(InputError, match="at least 2"):
+        MirrorSpec(bases=1).validate()
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    from scripts.cli import main
+
+    out = tmp_path_factory.mktemp("mirror")
+    assert main(["mirror", "--quick", "--out", str(out)]) == 0
+    return out, json.loads((out / "mirror.json").read_text())
+
+
+def test_oneshot_mirror_quick_writes_its_results_and_figures(quick_run):
+    out, s = quick_run
+    for name in ("mirror_game.png", "mirror_curves.png"):
+        assert (out / name).stat().st_size > 20_000
+    assert s["settle"]["max_error_deg"] <= 0.5 + 1e-9  # every pair stored after the encoders settled
+    r = s["heads"]["pixels"]
+    assert r["self"]["levels"] == list(R.LEVELS) and len(r["self"]["mean"]) == len(s["spec"]["counts"])
+    assert s["run"]["settings"]["MirrorSpec"]["bases"] == 2
+
+
+def test_self_imitation_at_the_mirror_learns(quick_run):
+    """Measured quality (the pixel stand-in for F, 2 mirror rooms): at level ``same`` the error
+    falls as mirror pairs are taught, and with all 14 it is well under the mean pose's on the person
+    (the same test poses); the mirror alone does not teach the person (above the mean pose)."""
+    _, s = quick_run
+    r = s["heads"]["pixels"]
+    same = [row[0] for row in r["self"]["mean"]]
+    assert same[-1] < same[0] - 3.0
+    assert same[-1] < 0.6 * r["mean_pose"]["mean"][0]
+    assert r["transfer"]["mean"][0] > r["mean_pose"]["mean"][0] - 1.0
+    ex = r["examiner"]["mean"]
+    assert ex[-1][0] < ex[1][0]  # examiner pairs teach the person
