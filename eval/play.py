@@ -80,6 +80,9 @@ class PlaySpec:
       judge: score every USE answer with no ground truth (``eval.judge``: BlazePose against the empty
         room's picture, which the simulated set-up has): ``judge_deg`` in the log beside ``nmae8``,
         the detected arms and the score in the GIF, ``use_judge_deg_median`` in the summary.
+      mirror: ACQUIRE at a mirror (``eval.play_mirror``): the robot sees itself, and each pair is
+        stored once its encoders say it has settled, with no examiner and no whistle; then the
+        examiner steps in for USE (what the robot taught itself, used on a person).
     """
 
     pairs: int = 5
@@ -93,6 +96,7 @@ class PlaySpec:
     seed: int = 0
     split: str = "test"
     judge: bool = False
+    mirror: bool = False
 
     def __post_init__(self):
         if self.capacity is None:
@@ -167,12 +171,16 @@ class ExaminerAgent(Agent):
         self._use_i = -1
         self._use_until = 0.0
 
+    def signal(self, kind: Whistle) -> None:
+        """Tell the control agent to store a pair (short) or change the mode (long): a whistle."""
+        self.audio.whistle(kind)
+
     def step(self, wake: Wake) -> None:
         status = self.read("status")
         pairs = status.pairs if status is not None else 0
         if self.phase == "acquire":
             if pairs >= self.spec.pairs:
-                self.audio.whistle(Whistle.LONG)
+                self.signal(Whistle.LONG)
                 self.phase = "toggle"
                 return
             act, robot = self.read("act"), self.read("robot")
@@ -185,7 +193,7 @@ class ExaminerAgent(Agent):
                 return
             feats = self.read("features")
             if self._first_frame is not None and feats is not None and feats.frame_index >= self._first_frame:
-                self.audio.whistle(Whistle.SHORT)
+                self.signal(Whistle.SHORT)
                 self._first_frame = None
         elif self.phase == "toggle":
             if self.read("mode") == USE:
@@ -472,8 +480,14 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
     use_poses = np.asarray(jax.jit(g)(jnp.asarray(prior_latents(spec.use_poses, generator.latent_dim, spec.seed + 1))),
                            np.float64)
     condition = sample_conditions(spec.split, 1, seed=spec.seed)[0]
+    robot = SimICub(spec.speed_deg_s)
     with World(WorldConfig(threads=1)) as world:
-        scene = SimScene(world, condition, rest_pose())
+        if spec.mirror:
+            from eval.play_mirror import MirrorScene, MirrorTeacher
+
+            scene = MirrorScene(world, condition, rest_pose(), robot, spec.seed)
+        else:
+            scene = SimScene(world, condition, rest_pose())
         key_dim = int(np.asarray(extractor(scene.world.render(rest_pose()[None], condition)[0])).size)
         memory, resumed = _start_memory(spec.capacity, key_dim, generator.latent_dim, resume, spec.pairs, log,
                                         options)
@@ -489,8 +503,8 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
             PerceptionAgent(extractor),
             WhistleAgent(audio),
             control,
-            ActionAgent(g, SimICub(spec.speed_deg_s), rest_pose=rest_pose(), settle_deg=1.0),
-            ExaminerAgent(scene, audio, spec, use_poses),
+            ActionAgent(g, robot, rest_pose=rest_pose(), settle_deg=1.0),
+            (MirrorTeacher if spec.mirror else ExaminerAgent)(scene, audio, spec, use_poses),
             recorder,
         ] + _view_agents(view, int(memory.config.capacity))
         return run_system(agents, control, recorder, out, spec.seconds, log, pairs_requested=spec.pairs, meta=meta,

@@ -58,6 +58,8 @@ class PlayConfig:
       judge: score every USE answer with no ground truth (BlazePose: the person's detected arms
         against the answer's; needs the pose extra): judge_deg in the log, the median in the
         summary, the detected arms and the score in the simulated session's GIF.
+      mirror: with --sim, ACQUIRE at a mirror: the robot sees itself and stores each pair once its
+        encoders say it has settled (no examiner, no whistle); then the examiner steps in for USE.
       view: show the session live in the browser: a page on 127.0.0.1 (eval.live_view).
       view_port: the live view's port (0: a free one; the URL is printed).
       dataset_step_mm: grid step of the natural-pose dataset G is trained on [mm].
@@ -84,6 +86,7 @@ class PlayConfig:
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     seed: int = PlaySpec.seed
     judge: bool = False
+    mirror: bool = False
     view: bool = False
     view_port: int = 0
     dataset_step_mm: float = DatasetConfig.step_mm
@@ -155,6 +158,8 @@ def _check(cfg: PlayConfig, given: set[str]) -> None:
     if not (0 < cfg.max_speed <= 200) or not (0 < cfg.rate <= 100):
         raise InputError(f"--max-speed {cfg.max_speed:g}, --rate {cfg.rate:g}: expected 0 < speed <= 200 deg/s "
                          "and 0 < rate <= 100 commands/s")
+    if cfg.mirror and not cfg.sim:
+        raise InputError("--mirror: needs --sim (the simulated robot at a simulated mirror)")
     if cfg.dry_run and (cfg.sim or not cfg.robot.startswith("yarp://")):
         raise InputError("--dry-run: give --camera SOURCE and --robot yarp://HOST:PORT (it prints a YARP robot's "
                          "first commands)")
@@ -211,7 +216,7 @@ def _run(cfg, given, out, view) -> int:
     spec = None
     if cfg.sim:  # the memory is sized to the pairs asked for (PlaySpec refuses less)
         spec = PlaySpec(pairs=cfg.pairs, use_poses=cfg.use_poses, seed=cfg.seed,
-                        seconds=cfg.seconds or PlaySpec.seconds, judge=cfg.judge)
+                        seconds=cfg.seconds or PlaySpec.seconds, judge=cfg.judge, mirror=cfg.mirror)
     # the memory to resume and F first, so that a memory of another F or options is said at once
     resume = session.SavedMemory.open(cfg.memory) if cfg.memory is not None else None
     if (out / "memory.npz").is_file():

@@ -143,3 +143,25 @@ def test_self_imitation_at_the_mirror_learns(quick_run):
     assert r["transfer"]["mean"][0] > r["mean_pose"]["mean"][0] - 1.0
     ex = r["examiner"]["mean"]
     assert ex[-1][0] < ex[1][0]  # examiner pairs teach the person
+
+
+def test_play_sim_mirror_teaches_itself_then_answers_the_examiner(tmp_path):
+    """``oneshot play --sim --mirror``: every pair stored at the mirror on the robot's own signal (the
+    simulated audio never whistles), one mode change, then USE answers the examiner's poses."""
+    from eval import play
+    from scripts.cli import main
+
+    whistled = []
+    original = play.SimulatedAudio.whistle
+    play.SimulatedAudio.whistle = lambda self, kind: whistled.append(kind) or original(self, kind)
+    try:
+        assert main(["play", "--sim", "--quick", "--mirror", "--extractor", "pixels", "--out", str(tmp_path / "p")]) == 0
+    finally:
+        play.SimulatedAudio.whistle = original
+    s = json.loads((tmp_path / "p" / "summary.json").read_text())
+    assert s["pairs"] == 5 and s["short_whistles"] == 5 and s["long_whistles"] == 1 and not s["errors"]
+    assert s["answers"] > 0 and whistled == []
+    assert (tmp_path / "p" / "play.gif").stat().st_size > 10_000
+    from scripts.cli import main as again
+
+    assert again(["play", "--camera", "0", "--mirror", "--out", str(tmp_path / "q")]) == 2  # --mirror needs --sim

@@ -135,6 +135,12 @@ class CallableSource(FrameSource):
     def read(self) -> np.ndarray | None:
         return self._fn()
 
+    def close(self) -> None:
+        """The function's own ``close`` where it has one (called in the camera's thread)."""
+        close = getattr(self._fn, "close", None)
+        if callable(close):
+            close()
+
 
 def open_source(source, fps: float | None = None) -> FrameSource:
     """A ``FrameSource`` for a webcam index, a video file, a folder, a callable or a ``FrameSource``.
