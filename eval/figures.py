@@ -45,13 +45,20 @@ def game_sheet(seen_bgr: np.ndarray, answered_bgr: np.ndarray, true_bgr: np.ndar
       titles: the three columns' titles.
       captions: (R, 3) text under each picture, or None.
     """
+    return image_rows((seen_bgr, answered_bgr, true_bgr), titles, labels, path, captions)
+
+
+def image_rows(columns: Sequence[np.ndarray], titles: Sequence[str], labels: Sequence[str], path: str | Path,
+               captions: Sequence[Sequence[str]] | None = None, title: str | None = None) -> Path:
+    """A grid of pictures: ``columns`` of (R, H, W, 3) uint8 BGR images (any sizes per column), one
+    title a column, one label a row, optional (R, C) captions under each and a figure title."""
     plt = _plt()
-    rows = len(seen_bgr)
-    fig, axes = plt.subplots(rows, 3, figsize=(9, 2.4 * rows), squeeze=False)
+    rows, cols = len(labels), len(columns)
+    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.4 * rows), squeeze=False)
     for r in range(rows):
-        for c, img in enumerate((seen_bgr[r], answered_bgr[r], true_bgr[r])):
+        for c in range(cols):
             ax = axes[r, c]
-            ax.imshow(img[..., ::-1])
+            ax.imshow(columns[c][r][..., ::-1])
             ax.set_xticks([])
             ax.set_yticks([])
             if r == 0:
@@ -59,5 +66,7 @@ def game_sheet(seen_bgr: np.ndarray, answered_bgr: np.ndarray, true_bgr: np.ndar
             if captions is not None and captions[r][c]:
                 ax.set_xlabel(captions[r][c], fontsize=8)
         axes[r, 0].set_ylabel(labels[r], fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=11)
     fig.tight_layout()
     return io.save_figure(fig, path)

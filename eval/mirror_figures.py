@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.figures import _plt, pair_count_axis
+from eval.figures import _plt, image_rows, pair_count_axis
 from oneshot import io
 
 
@@ -18,35 +18,26 @@ def game_figure(spec, summary: dict, data: dict, path: str | Path, rows: int = 3
     from robots.icub.model import PoseRenderer
     from robots.mirror import MirrorWorld
 
-    plt = _plt()
     cond = mirror_conditions(spec)[0]["same"]
     t = spec.teach
     answered, nmae8 = data["answers"], data["answer_nmae8"]
     draw = PoseRenderer("front", 240, 240)
-    fig, axes = plt.subplots(rows, 4, figsize=(12, 2.6 * rows), squeeze=False)
-    titles = ("the robot at its mirror (side)", "what the robot sees (the mirror)", "the pose it answered (front)",
-              "the true pose (front)")
+    columns: list[list[np.ndarray]] = [[], [], [], []]
     try:
         with MirrorWorld() as world:
             for r in range(rows):
                 arms = data["arms"][t + r]
-                pictures = (world.side_view(arms, cond), world.render(arms, cond), draw(answered[r]),
-                            draw(data["shown"][t + r]))
-                for c, img in enumerate(pictures):
-                    ax = axes[r, c]
-                    ax.imshow(img[..., ::-1])
-                    ax.set_xticks([])
-                    ax.set_yticks([])
-                    if r == 0:
-                        ax.set_title(titles[c], fontsize=10)
-                axes[r, 2].set_xlabel(f"NMAE8 {100 * nmae8[r]:.1f}%", fontsize=9)
-                axes[r, 0].set_ylabel(f"test pose {r + 1}", fontsize=9)
+                for c, img in enumerate((world.side_view(arms, cond), world.render(arms, cond), draw(answered[r]),
+                                         draw(data["shown"][t + r]))):
+                    columns[c].append(img)
     finally:
         draw.close()
     head = next(iter(summary["heads"]))
-    fig.suptitle(f"Self-imitation at the mirror: {t} mirror pairs, head {head}, a test mirror room", fontsize=11)
-    fig.tight_layout()
-    return io.save_figure(fig, path)
+    return image_rows(columns, ("the robot at its mirror (side)", "what the robot sees (the mirror)",
+                                "the pose it answered (front)", "the true pose (front)"),
+                      [f"test pose {r + 1}" for r in range(rows)], path,
+                      captions=[["", "", f"NMAE8 {100 * nmae8[r]:.1f}%", ""] for r in range(rows)],
+                      title=f"Self-imitation at the mirror: {t} mirror pairs, head {head}, a test mirror room")
 
 
 def _band(ax, x, block: dict, i=None, **kw):

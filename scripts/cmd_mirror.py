@@ -13,17 +13,13 @@ OUTPUT_FILES = ("mirror.json", "mirror_game.png", "mirror_curves.png")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("mirror", help="the robot teaches itself at a mirror: self-imitation, transfer to a person",
-                       description="The simulated iCub shows G(v) to a plane mirror, waits for its encoders to "
-                                   "settle and stores (F(its reflection), v); then self-imitation on new mirror "
-                                   "images per mirror level, the mirror-taught memory on the benchmark's held-out "
-                                   "people, and mirror pairs plus k examiner pairs against examiner pairs alone. "
-                                   "Writes mirror.json, mirror_game.png and mirror_curves.png.")
-    settings.add_quick(p, "2 base conditions, 24 poses, the pixel stand-in for F (seconds)")
-    settings.add_config(p, MirrorSpec)
-    settings.add_fields(p, MirrorSpec)
-    p.add_argument("--out", default="runs/mirror", help="output folder (default: %(default)s)")
-    p.set_defaults(func=run)
+    settings.add_command(
+        sub, "mirror", MirrorSpec, run, help="the robot teaches itself at a mirror: self-imitation, transfer to a person",
+        description="The simulated iCub shows G(v) to a plane mirror, waits for its encoders to settle and stores "
+                    "(F(its reflection), v); then self-imitation on new mirror images per mirror level, the "
+                    "mirror-taught memory on the benchmark's held-out people, and mirror pairs plus k examiner "
+                    "pairs against examiner pairs alone. Writes mirror.json, mirror_game.png and mirror_curves.png.",
+        quick="2 base conditions, 24 poses, the pixel stand-in for F (seconds)", out="runs/mirror")
 
 
 def run(args: argparse.Namespace) -> int:

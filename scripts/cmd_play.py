@@ -100,16 +100,12 @@ class PlayConfig:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "play", help="the live system: teach poses by whistling, then the robot imitates",
+    settings.add_command(
+        sub, "play", PlayConfig, run, help="the live system: teach poses by whistling, then the robot imitates",
         description="Run the live blackboard system. --sim plays a scripted headless session against the "
                     "simulated examiner (ACQUIRE N pairs, long whistle, USE on new poses) and writes a log, "
-                    "an animated GIF and the memory; --camera/--robot drive a real set-up.")
-    settings.add_quick(p, "the coarse dataset and its VAE (fast first run)")
-    settings.add_config(p, PlayConfig)
-    settings.add_fields(p, PlayConfig)
-    p.add_argument("--out", default="runs/play", help="output folder (default: %(default)s)")
-    p.set_defaults(func=run)
+                    "an animated GIF and the memory; --camera/--robot drive a real set-up.",
+        quick="the coarse dataset and its VAE (fast first run)", out="runs/play")
 
 
 def _dry_run(cfg: PlayConfig) -> int:

@@ -281,6 +281,19 @@ def add_config(parser: argparse.ArgumentParser, *classes) -> None:
                              "given on the command line override it (default: none, the preset)")
 
 
+def add_command(sub, name: str, cls, func, *, help: str, description: str, quick: str | None, out: str):
+    """A subcommand whose settings are ``cls``: ``--quick`` (when ``quick`` says what it is),
+    ``--config``, one option a field, ``--out`` (default ``out``); returns the parser."""
+    p = sub.add_parser(name, help=help, description=description)
+    if quick is not None:
+        add_quick(p, quick)
+    add_config(p, cls)
+    add_fields(p, cls)
+    p.add_argument("--out", default=out, help="output folder (default: %(default)s)")
+    p.set_defaults(func=func)
+    return p
+
+
 def add_quick(parser: argparse.ArgumentParser, what: str) -> None:
     parser.add_argument("--quick", action="store_true",
                         help=f"the quick preset: {what} (default: off, the full preset)")
