@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -202,43 +203,41 @@ def examiner_features(spec, perceptions, shown, log=print):
     return {h: np.stack(v) for h, v in feats.items()}, levels
 
 
-def _answer(method, keys, values, valid, queries, g, target) -> np.ndarray:
-    """(L,) NMAE8 of the answers to (L, T, n) queries, the mean over the T test poses."""
-    lat = method(jnp.asarray(keys), jnp.asarray(values), jnp.asarray(queries), jnp.asarray(valid))
-    return np.asarray(nmae(g(lat), jnp.asarray(target)[None]).mean(-1))
+def _played(method, g, target):
+    """One compiled program: (keys (B, P, n), values (P, m), queries (B, L, T, n), valid (K, P)) ->
+    (B, K, L) NMAE8 of every base condition and mask, the mean over the T test poses."""
+    def one(keys, values, queries, valid):
+        return nmae(g(method(keys, values, queries, valid)), target[None]).mean(-1)
+
+    over_masks = jax.vmap(one, in_axes=(None, None, None, 0))
+    return jax.jit(jax.vmap(over_masks, in_axes=(0, None, 0, None)))
 
 
 def games(spec: MirrorSpec, mirror: np.ndarray, person: np.ndarray, latents: np.ndarray, shown: np.ndarray, g) -> dict:
-    """Per base condition NMAE8 of every game of one head: self-imitation (B, counts, mirror levels),
-    transfer (B, person levels), mixed and examiner-only (B, examiner counts, person levels), and
-    the mean pose on the person (B, person levels)."""
+    """NMAE8 of every game of one head, per base condition, played vectorised (``jax.vmap`` over
+    base conditions and pair counts, one compilation a memory size): self-imitation (B, counts,
+    mirror levels), transfer (B, person levels), mixed and examiner-only (B, examiner counts,
+    person levels; examiner-only is NaN at 0 pairs), and the mean pose on the person (B, levels)."""
     from eval.trials import mean_latent, memory_method
 
     t = spec.teach
-    test = shown[t:]
+    test = jnp.asarray(shown[t:], jnp.float32)
     n, m = mirror.shape[-1], latents.shape[-1]
-    own = memory_method(session.memory_config(t, n, m, spec.memory))
-    both = memory_method(session.memory_config(2 * t, n, m, spec.memory))
-    out = {"self": [], "transfer": [], "mixed": [], "examiner": [], "mean_pose": []}
-    for b in range(spec.bases):
-        keys, q = mirror[b, 0, :t], mirror[b, :, t:]
-        out["self"].append([_answer(own, keys, latents[:t], np.arange(t) < k, q, g, test) for k in spec.counts])
-        pq = person[b, :, t:]
-        everything = np.ones(t, bool)
-        out["transfer"].append(_answer(own, keys, latents[:t], everything, pq, g, test))
-        mixed_keys = np.concatenate([keys, person[b, 0, :t]])
-        mixed_values = np.concatenate([latents[:t], latents[:t]])
-        mixed, alone = [], []
-        for k in spec.examiner_counts:
-            ex = np.arange(t) < k
-            mixed.append(_answer(both, mixed_keys, mixed_values, np.concatenate([everything, ex]), pq, g, test))
-            alone.append(_answer(own, person[b, 0, :t], latents[:t], ex, pq, g, test) if k else
-                         np.full(pq.shape[0], np.nan))
-        out["mixed"].append(mixed)
-        out["examiner"].append(alone)
-        lat = mean_latent(jnp.asarray(keys), jnp.asarray(latents[:t]), jnp.asarray(pq))
-        out["mean_pose"].append(np.asarray(nmae(g(lat), jnp.asarray(test)[None]).mean(-1)))
-    return {k: np.array(v) for k, v in out.items()}
+    own = _played(memory_method(session.memory_config(t, n, m, spec.memory)), g, test)
+    both = _played(memory_method(session.memory_config(2 * t, n, m, spec.memory)), g, test)
+    lat = jnp.asarray(latents[:t])
+    keys, person_keys = jnp.asarray(mirror[:, 0, :t]), jnp.asarray(person[:, 0, :t])
+    mirror_q, person_q = jnp.asarray(mirror[:, :, t:]), jnp.asarray(person[:, :, t:])
+    masks = lambda ks: jnp.asarray(np.arange(t)[None] < np.asarray(ks)[:, None])  # (K, t)
+    ex = masks(spec.examiner_counts)
+    mixed = both(jnp.concatenate([keys, person_keys], 1), jnp.concatenate([lat, lat]), person_q,
+                 jnp.concatenate([jnp.ones_like(ex), ex], 1))
+    alone = np.array(own(person_keys, lat, person_q, ex.at[:, 0].set(True)))  # k = 0 replaced below
+    alone[:, np.asarray(spec.examiner_counts) == 0] = np.nan
+    mean = jax.vmap(lambda k, q: nmae(g(mean_latent(k, lat, q)), test[None]).mean(-1))(keys, person_q)
+    return {"self": np.asarray(own(keys, lat, mirror_q, masks(spec.counts))),
+            "transfer": np.asarray(own(keys, lat, person_q, masks([t])))[:, 0],
+            "mixed": np.asarray(mixed), "examiner": alone, "mean_pose": np.asarray(mean)}
 
 
 def answer_poses(spec: MirrorSpec, mirror: np.ndarray, latents: np.ndarray, shown: np.ndarray, g):

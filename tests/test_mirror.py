@@ -165,3 +165,34 @@ def test_play_sim_mirror_teaches_itself_then_answers_the_examiner(tmp_path):
     from scripts.cli import main as again
 
     assert again(["play", "--camera", "0", "--mirror", "--out", str(tmp_path / "q")]) == 2  # --mirror needs --sim
+
+
+def test_the_vectorised_games_equal_each_game_played_alone():
+    """``eval.mirror.games`` (vmap over base conditions and masks, one compilation) against each
+    game played by itself: equal to float32 rounding. The answers pass through the memory's sums of
+    at most 2P = 12 weighted values and G; 1e-5 relative is ~100 float32 epsilons."""
+    import jax.numpy as jnp
+
+    from eval import session
+    from eval.metrics import nmae
+    from eval.mirror import MirrorSpec, games
+    from eval.trials import memory_method
+
+    rng = np.random.default_rng(0)
+    spec = MirrorSpec(bases=2, poses=10, teach=6, counts=(2, 6), examiner_counts=(0, 3), extractor="pixels")
+    B, L, K, n, m = 2, 3, 10, 8, 2
+    mirror, person = rng.normal(size=(B, L, K, n)).astype(np.float32), rng.normal(size=(B, L, K, n)).astype(np.float32)
+    latents = rng.normal(size=(K, m)).astype(np.float32)
+    w = rng.normal(size=(m, 10)).astype(np.float32)
+    g = lambda z: 30.0 * jnp.tanh(z @ w)  # a stand-in generator: latents -> 10 angles [deg]
+    shown = np.asarray(g(jnp.asarray(latents)))
+    out = games(spec, mirror, person, latents, shown, g)
+    method = memory_method(session.memory_config(6, n, m, spec.memory))
+    for b in range(B):
+        for i, k in enumerate(spec.counts):
+            valid = jnp.arange(6) < k
+            lat = method(jnp.asarray(mirror[b, 0, :6]), jnp.asarray(latents[:6]), jnp.asarray(mirror[b, :, 6:]), valid)
+            want = np.asarray(nmae(g(lat), jnp.asarray(shown[6:])[None]).mean(-1))
+            np.testing.assert_allclose(out["self"][b, i], want, rtol=1e-5)
+    assert out["self"].shape == (B, 2, L) and out["mixed"].shape == (B, 2, L)
+    assert np.all(np.isnan(out["examiner"][:, 0])) and np.all(np.isfinite(out["examiner"][:, 1]))
