@@ -51,7 +51,9 @@ class MirrorSpec:
       teach: the teach pool's size.
       counts: mirror pairs taught in self-imitation (each <= teach).
       examiner_counts: examiner pairs in the mixed and examiner-only curves (each <= teach).
-      heads: F's feature heads measured (names of ``eval.game.HEADS``); the first is the main one.
+      heads: F's feature heads measured (names of ``eval.game.HEADS`` or ``eval.views.CROP_HEADS``:
+        the crop of the figure, the person's found against the empty room, the robot's from its own
+        silhouette in the mirror); the first is the main one.
       memory: the memory option set (``eval.trials.candidate_configs``).
       extractor: ``dino`` (F) or ``pixels`` (a downsampled image: fast runs, the test suite).
       settle_deg: the robot takes its joints to have settled when every pose joint is this near
@@ -65,7 +67,7 @@ class MirrorSpec:
     teach: int = 60
     counts: tuple[int, ...] = (5, 10, 20, 40, 60)
     examiner_counts: tuple[int, ...] = (0, 2, 5, 10, 20, 40)
-    heads: tuple[str, ...] = (defaults.HEAD, defaults.PAPER_HEAD)
+    heads: tuple[str, ...] = (defaults.HEAD, defaults.PAPER_HEAD, "crop_pool4_relative")
     memory: str = defaults.MEMORY
     extractor: str = "dino"
     settle_deg: float = 0.5
@@ -90,8 +92,12 @@ class MirrorSpec:
             raise InputError("mirror counts: self-imitation needs at least 1 taught pair")
         if self.extractor not in ("dino", "pixels"):
             raise InputError(f"mirror extractor {self.extractor!r}: expected dino or pixels")
+        from eval.game import HEADS
+        from eval.views import CROP_HEADS
+
         for h in self.heads:
-            session.check_head(h)
+            if h not in HEADS and h not in CROP_HEADS:
+                raise InputError(f"mirror head {h!r}: expected one of {', '.join([*HEADS, *CROP_HEADS])}")
         return self
 
 
@@ -133,29 +139,54 @@ def mirror_conditions(spec: MirrorSpec) -> list[dict[str, R.MirrorCondition]]:
 
 
 class _Features:
-    """F of a batch of images under every head measured, from one run of the ViT (``heads``)."""
+    """F of a batch of images under every head measured: the whole-image heads from one run of the
+    ViT, the crop heads (``eval.views.CROP_HEADS``) from one run on the figure's crops: the
+    person's found against the empty room, the robot's from its own silhouette in the mirror
+    (``MirrorWorld.body_mask``)."""
 
     def __init__(self, spec: MirrorSpec):
+        from eval.game import HEADS
+        from eval.views import CROP_HEADS
+
         self.pixels = spec.extractor == "pixels"
         if self.pixels:
             self.perception = session.load_perception("pixels")
             self.names = ("pixels",)
-        else:
-            from eval.game import HEADS
-            from oneshot.extractor import load_extractor
+            return
+        from oneshot.extractor import load_extractor
 
-            self.extractor = load_extractor(session.extractor_config(spec.heads[0]))
-            self.names, self.specs = tuple(spec.heads), [HEADS[h] for h in spec.heads]
-            self.identity = self.extractor.identity
+        self.extractor = load_extractor(session.extractor_config(defaults.HEAD))
+        self.names = tuple(spec.heads)
+        self.whole = {h: HEADS[h] for h in spec.heads if h in HEADS}
+        self.crops = {h: CROP_HEADS[h] for h in spec.heads if h in CROP_HEADS}
+
+    @property
+    def needs_masks(self) -> bool:
+        return not self.pixels and bool(self.crops)
 
     def __iter__(self):
         return iter(self.names)
 
-    def __call__(self, images: np.ndarray) -> dict[str, np.ndarray]:
+    def __call__(self, images: np.ndarray, background: np.ndarray | None = None,
+                 masks: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """{head: (N, n)} of the images; the crops from the figures' ``masks`` (N, H, W) where given,
+        else against ``background``."""
         if self.pixels:
             return {"pixels": np.asarray(self.perception.batch(list(images)), np.float32)}
-        got = self.extractor.heads(list(images), self.specs)
-        return {n: np.asarray(got[s], np.float32) for n, s in zip(self.names, self.specs)}
+        out = {}
+        if self.whole:
+            got = self.extractor.heads(list(images), list(self.whole.values()))
+            out.update({n: np.asarray(got[s], np.float32) for n, s in self.whole.items()})
+        if self.crops:
+            from eval.views import CROP, crop_features, crop_heads
+            from oneshot.person import crop_from_mask
+
+            if masks is not None:
+                got = crop_heads(self.extractor, [crop_from_mask(i, k, CROP) for i, k in zip(images, masks)], self.crops)
+            else:
+                got = crop_features(self.extractor, images, background, self.crops, where="mirror game image")
+            out.update({n: np.asarray(v, np.float32) for n, v in got.items()})
+        return {n: out[n] for n in self.names}
 
 
 def mirror_features(spec, perceptions, arms, log=print):
@@ -166,7 +197,8 @@ def mirror_features(spec, perceptions, arms, log=print):
             per_level = {h: [] for h in perceptions}
             for lv in R.LEVELS:
                 images = np.stack([world.render(a, conds[lv]) for a in arms])
-                for h, f in perceptions(images).items():
+                masks = np.stack([world.body_mask(a, conds[lv]) for a in arms]) if perceptions.needs_masks else None
+                for h, f in perceptions(images, masks=masks).items():
                     per_level[h].append(f)
                 shots.append(images[spec.teach])  # the first test pose
             for h in perceptions:
@@ -195,7 +227,7 @@ def examiner_features(spec, perceptions, shown, log=print):
             per_level = {h: [] for h in perceptions}
             for i, lv in enumerate(levels):
                 images = world.render(shown, conds[lv], takes=np.full(len(shown), i), ids=ids)
-                for h, f in perceptions(images).items():
+                for h, f in perceptions(images, world.empty([conds[lv]])[0]).items():
                     per_level[h].append(f)
             for h in perceptions:
                 feats[h].append(np.stack(per_level[h]))

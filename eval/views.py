@@ -165,7 +165,11 @@ def crop_features(extractor, images, empty: np.ndarray, heads: dict, crop: CropC
     Raises:
       InputError: nobody in view in some image, or a background of another size.
     """
-    crops = person_crops(images, empty, crop, where, colours)
+    return crop_heads(extractor, person_crops(images, empty, crop, where, colours), heads)
+
+
+def crop_heads(extractor, crops, heads: dict) -> dict[str, np.ndarray]:
+    """{name: (N, n) float32} of crop heads from one run of F on ``crops`` (``oneshot.person.PersonCrop``)."""
     tokens = extractor.tokens(np.stack([c.image for c in crops]))
     weights = None
     out = {}

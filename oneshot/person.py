@@ -358,6 +358,13 @@ def person_crop(image: np.ndarray, background: np.ndarray, config: CropConfig = 
       InputError: as :func:`person_mask`.
     """
     mask, figures = person_mask(image, background, config, where, colours)
+    return crop_from_mask(image, mask, config, figures)
+
+
+def crop_from_mask(image: np.ndarray, mask: np.ndarray, config: CropConfig = CropConfig(), figures: int = 1) -> PersonCrop:
+    """The square crop of ``image`` around the figure of a (H, W) bool ``mask`` (however it was
+    found: against the empty room, or a body's own silhouette), framed, blanked and resampled as
+    :func:`person_crop` does."""
     x0, y0, side = torso_box(mask, config) if config.anchor == "torso" else square_box(mask, config.margin)
     s = config.size / side
     warp = np.array([[s, 0.0, -x0 * s], [0.0, s, -y0 * s]], np.float64)

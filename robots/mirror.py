@@ -248,6 +248,13 @@ class MirrorWorld:
         rgb = r.render()[:, ::-1]
         return _mirror_surface(np.ascontiguousarray(rgb[..., ::-1]), c)
 
+    def body_mask(self, arms_deg, c: MirrorCondition) -> np.ndarray:
+        """(height, width) bool: where the robot's own body is in the mirror image. What a robot
+        knows from a model of its body drawn in the mirror's geometry (here: MuJoCo's segmentation
+        through the reflected camera, every geom of a body other than the room's)."""
+        seg = self.render(arms_deg, c, segmentation=True)
+        return (seg >= 0) & (self.model.geom_bodyid[np.maximum(seg, 0)] != 0)
+
     def side_view(self, arms_deg, c: MirrorCondition, width: int = 320, height: int = 240) -> np.ndarray:
         """(height, width, 3) uint8 BGR: the robot and its mirror (drawn as tinted glass) from the side."""
         self.pose(arms_deg, c)
