@@ -445,6 +445,17 @@ def _view_agents(view, capacity: int) -> list:
     return [ViewAgent(view.state, capacity, _pose_renderer)]
 
 
+def _scene(spec: PlaySpec, world, condition, robot) -> tuple:
+    """(the simulated camera, the agent class of the script): the examiner's, or at the mirror."""
+    from robots.icub.sim import rest_pose
+
+    if spec.mirror:
+        from eval.play_mirror import MirrorScene, MirrorTeacher
+
+        return MirrorScene(world, condition, rest_pose(), robot, spec.seed), MirrorTeacher
+    return SimScene(world, condition, rest_pose()), ExaminerAgent
+
+
 def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | None = None,
             camera_fn: Callable | None = None, log=print, resume=None, meta: dict | None = None,
             options: str = defaults.MEMORY, view=None) -> dict:
@@ -482,12 +493,7 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
     condition = sample_conditions(spec.split, 1, seed=spec.seed)[0]
     robot = SimICub(spec.speed_deg_s)
     with World(WorldConfig(threads=1)) as world:
-        if spec.mirror:
-            from eval.play_mirror import MirrorScene, MirrorTeacher
-
-            scene = MirrorScene(world, condition, rest_pose(), robot, spec.seed)
-        else:
-            scene = SimScene(world, condition, rest_pose())
+        scene, teacher = _scene(spec, world, condition, robot)
         key_dim = int(np.asarray(extractor(scene.world.render(rest_pose()[None], condition)[0])).size)
         memory, resumed = _start_memory(spec.capacity, key_dim, generator.latent_dim, resume, spec.pairs, log,
                                         options)
@@ -504,7 +510,7 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
             WhistleAgent(audio),
             control,
             ActionAgent(g, robot, rest_pose=rest_pose(), settle_deg=1.0),
-            (MirrorTeacher if spec.mirror else ExaminerAgent)(scene, audio, spec, use_poses),
+            teacher(scene, audio, spec, use_poses),
             recorder,
         ] + _view_agents(view, int(memory.config.capacity))
         return run_system(agents, control, recorder, out, spec.seconds, log, pairs_requested=spec.pairs, meta=meta,
