@@ -101,12 +101,13 @@ class MirrorSpec:
         return self
 
 
-def settle(shown: np.ndarray, settle_deg: float, settle_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def settle(shown: np.ndarray, settle_deg: float, settle_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Show each pose in turn on the simulated robot and wait for its encoders to settle.
 
     Returns:
-      (arms (K, 2, 7) the joint angles read when settled [deg], seconds (K,) simulated time each
-      took, error (K,) the largest |read - commanded| over the pose joints [deg]).
+      (arms (K, 2, 7) the joint angles read at the end [deg], seconds (K,) simulated time each
+      took, error (K,) the largest |read - commanded| over the pose joints [deg], settled (K,)
+      bool: within ``settle_deg`` and still before ``settle_s``; a pose that is not is never stored).
     """
     from robots.icub.sim import SimICub
 
@@ -126,7 +127,23 @@ def settle(shown: np.ndarray, settle_deg: float, settle_s: float) -> tuple[np.nd
         arms.append(np.rad2deg(np.stack([q[robot.index.qpos[s]] for s in C.SIDES])))
         seconds.append(robot.time_s - t0)
         err.append(float(np.max(np.abs(robot.read_pose() - target))))
-    return np.array(arms), np.array(seconds), np.array(err)
+    err = np.array(err)
+    return np.array(arms), np.array(seconds), err, err <= settle_deg
+
+
+def keep_settled(spec: MirrorSpec, latents, shown, arms, ok: np.ndarray, log=print):
+    """The poses that settled, in order (the others skipped, each said; never stored).
+
+    Raises:
+      InputError: fewer than ``poses`` settled: the teach pool or the test poses would shrink.
+    """
+    for i in np.flatnonzero(~ok):
+        log(f"mirror: pose {i} did not settle within {spec.settle_s:g} s (to {spec.settle_deg:g} deg); skipped")
+    if not ok.all():
+        raise InputError(f"mirror: {int((~ok).sum())} of {len(ok)} poses did not settle within --settle-s "
+                         f"{spec.settle_s:g} (to --settle-deg {spec.settle_deg:g}); none is stored, and the game "
+                         f"needs all {spec.poses}: give a longer --settle-s")
+    return latents[ok], shown[ok], arms[ok]
 
 
 def mirror_conditions(spec: MirrorSpec) -> list[dict[str, R.MirrorCondition]]:
@@ -196,6 +213,7 @@ def mirror_features(spec, perceptions, arms, log=print):
         for b, conds in enumerate(mirror_conditions(spec)):
             per_level = {h: [] for h in perceptions}
             for lv in R.LEVELS:
+                world.check_in_view(arms[0], conds[lv], f"mirror base {b} level {lv}")
                 images = np.stack([world.render(a, conds[lv]) for a in arms])
                 masks = np.stack([world.body_mask(a, conds[lv]) for a in arms]) if perceptions.needs_masks else None
                 for h, f in perceptions(images, masks=masks).items():
@@ -319,7 +337,9 @@ def measure(spec: MirrorSpec, log=print) -> tuple[dict, dict]:
     gen, _ = ensure_generator(path, progress=False, log=log)
     latents = prior_latents(spec.poses, gen.latent_dim, spec.seed + 404)
     shown = np.asarray(gen(jnp.asarray(latents)), np.float64)
-    arms, secs, err = settle(shown, spec.settle_deg, spec.settle_s)
+    arms, secs, err, ok = settle(shown, spec.settle_deg, spec.settle_s)
+    latents, shown, arms = keep_settled(spec, latents, shown, arms, ok, log)
+    secs, err = secs[ok], err[ok]
     log(f"mirror: {len(shown)} poses shown and settled (median {np.median(secs):.2f} s simulated, "
         f"largest error {err.max():.2f} deg)")
     perceptions = _Features(spec)
@@ -327,7 +347,8 @@ def measure(spec: MirrorSpec, log=print) -> tuple[dict, dict]:
     person, levels = examiner_features(spec, perceptions, shown, log)
     per_head = {h: games(spec, mirror[h], person[h], latents, shown, gen) for h in perceptions}
     answers, answer_nmae8 = answer_poses(spec, mirror[next(iter(perceptions))][0], latents, shown, gen)
-    settled = {"median_s": float(np.median(secs)), "max_s": float(secs.max()), "max_error_deg": float(err.max())}
+    settled = {"median_s": float(np.median(secs)), "max_s": float(secs.max()), "max_error_deg": float(err.max()),
+               "skipped": int((~ok).sum())}
     summary = summarise(spec, per_head, levels, settled, time.monotonic() - t0)
     return summary, {"answers": answers, "answer_nmae8": answer_nmae8, "shots": shots, "arms": arms, "shown": shown, "latents": latents, "per_head": per_head,
                      "generator": gen, "mirror": mirror, "levels": levels}

@@ -73,8 +73,9 @@ class MirrorCondition:
     def __post_init__(self):
         if not 0.4 <= self.distance_m <= 2.0:
             raise InputError(f"mirror distance_m {self.distance_m}: expected 0.4..2.0 m")
-        if max(abs(self.yaw_deg), abs(self.pitch_deg)) > 20:
-            raise InputError(f"mirror tilt ({self.yaw_deg}, {self.pitch_deg}) deg: expected within +-20")
+        for name in ("yaw_deg", "pitch_deg"):
+            if not abs(getattr(self, name)) <= 20:
+                raise InputError(f"mirror {name} {getattr(self, name):g}: expected -20..20 deg")
         if not 0.0 <= self.smudge <= 1.0:
             raise InputError(f"mirror smudge {self.smudge}: expected 0..1")
 
@@ -254,6 +255,18 @@ class MirrorWorld:
         through the reflected camera, every geom of a body other than the room's)."""
         seg = self.render(arms_deg, c, segmentation=True)
         return (seg >= 0) & (self.model.geom_bodyid[np.maximum(seg, 0)] != 0)
+
+    MIN_BODY = 0.02
+    """The least share of the image the robot's body must cover for it to see itself."""
+
+    def check_in_view(self, arms_deg, c: MirrorCondition, where: str) -> None:
+        """Raise ``InputError`` when the robot does not see itself in the mirror of ``c`` (its body
+        covers less than ``MIN_BODY`` of the image: a mirror turned or placed out of its view)."""
+        share = float(self.body_mask(arms_deg, c).mean())
+        if share < self.MIN_BODY:
+            raise InputError(f"{where}: the robot does not see itself in the mirror (its body covers "
+                             f"{100 * share:.1f}% of the image, expected >= {100 * self.MIN_BODY:g}%): "
+                             f"distance_m {c.distance_m:g}, yaw_deg {c.yaw_deg:g}, pitch_deg {c.pitch_deg:g}")
 
     def side_view(self, arms_deg, c: MirrorCondition, width: int = 320, height: int = 240) -> np.ndarray:
         """(height, width, 3) uint8 BGR: the robot and its mirror (drawn as tinted glass) from the side."""

@@ -3,6 +3,7 @@ conditions, and the mirror game end to end (``oneshot mirror --quick``) with mea
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -196,3 +197,34 @@ def test_the_vectorised_games_equal_each_game_played_alone():
             np.testing.assert_allclose(out["self"][b, i], want, rtol=1e-5)
     assert out["self"].shape == (B, 2, L) and out["mixed"].shape == (B, 2, L)
     assert np.all(np.isnan(out["examiner"][:, 0])) and np.all(np.isfinite(out["examiner"][:, 1]))
+
+
+def test_a_mirror_the_robot_cannot_see_itself_in_is_a_one_line_error(world):
+    with pytest.raises(InputError, match=r"base 0 level tilt: the robot does not see itself in the mirror .*"
+                                         r"distance_m 2, yaw_deg 20, pitch_deg 20"):
+        world.check_in_view(LEFT_UP, R.MirrorCondition(distance_m=2.0, yaw_deg=20, pitch_deg=20), "base 0 level tilt")
+    world.check_in_view(LEFT_UP, R.MirrorCondition(), "base 0 level same")  # in view: no error
+    with pytest.raises(InputError, match=r"mirror yaw_deg 25: expected -20..20 deg"):
+        R.MirrorCondition(yaw_deg=25)
+    with pytest.raises(InputError, match=r"mirror pitch_deg -30: expected -20..20 deg"):
+        R.MirrorCondition(pitch_deg=-30)
+    with pytest.raises(InputError, match="mirror smudge 2"):
+        R.MirrorCondition(smudge=2)
+
+
+def test_a_pose_that_does_not_settle_is_skipped_and_never_stored():
+    """With no time to settle every pose times out: each is said and none stored, and the game
+    refuses to run on fewer poses than it was asked for."""
+    from eval.mirror import MirrorSpec, keep_settled, settle
+
+    shown = np.array([LEFT_UP, np.concatenate([C.IDLE_DEG[:5], C.IDLE_DEG[:5]])])
+    arms, secs, err, ok = settle(shown, settle_deg=0.5, settle_s=0.01)
+    assert not ok[0] and err[0] > 0.5  # 0.01 s is far too short to raise the arm
+    arms, secs, err, ok = settle(shown, settle_deg=0.5, settle_s=6.0)
+    assert ok.all() and err.max() <= 0.5
+    said = []
+    spec = MirrorSpec(bases=2, poses=2, teach=1, counts=(1,), examiner_counts=(0, 1), extractor="pixels")
+    with pytest.raises(InputError, match=r"1 of 2 poses did not settle within --settle-s 0.01"):
+        keep_settled(dataclasses.replace(spec, settle_s=0.01), np.zeros((2, 2)), shown, arms,
+                     np.array([False, True]), said.append)
+    assert said == ["mirror: pose 0 did not settle within 0.01 s (to 0.5 deg); skipped"]
