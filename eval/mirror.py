@@ -210,10 +210,13 @@ def mirror_features(spec, perceptions, arms, log=print):
     """{head: (B, L, K, n)} F of every mirror image, and one image per (base, level) for figures."""
     feats, shots = {h: [] for h in perceptions}, []
     with R.MirrorWorld() as world:
-        for b, conds in enumerate(mirror_conditions(spec)):
-            per_level = {h: [] for h in perceptions}
+        every = mirror_conditions(spec)
+        for b, conds in enumerate(every):  # every mirror in view before any image is drawn
             for lv in R.LEVELS:
                 world.check_in_view(arms[0], conds[lv], f"mirror base {b} level {lv}")
+        for b, conds in enumerate(every):
+            per_level = {h: [] for h in perceptions}
+            for lv in R.LEVELS:
                 images = np.stack([world.render(a, conds[lv]) for a in arms])
                 masks = np.stack([world.body_mask(a, conds[lv]) for a in arms]) if perceptions.needs_masks else None
                 for h, f in perceptions(images, masks=masks).items():
