@@ -51,9 +51,10 @@ class MirrorSpec:
       teach: the teach pool's size.
       counts: mirror pairs taught in self-imitation (each <= teach).
       examiner_counts: examiner pairs in the mixed and examiner-only curves (each <= teach).
-      heads: F's feature heads measured (names of ``eval.game.HEADS`` or ``eval.views.CROP_HEADS``:
-        the crop of the figure, the person's found against the empty room, the robot's from its own
-        silhouette in the mirror); the first is the main one.
+      heads: the keys measured: F's heads (``eval.game.HEADS``), its crop heads
+        (``eval.views.CROP_HEADS``: the person's crop found against the empty room, the robot's from
+        its own silhouette in the mirror) or BlazePose's (``eval.views.POSE_HEADS``, the square
+        found the same ways); the first is the main one.
       memory: the memory option set (``eval.trials.candidate_configs``).
       extractor: ``dino`` (F) or ``pixels`` (a downsampled image: fast runs, the test suite).
       settle_deg: the robot takes its joints to have settled when every pose joint is this near
@@ -93,11 +94,12 @@ class MirrorSpec:
         if self.extractor not in ("dino", "pixels"):
             raise InputError(f"mirror extractor {self.extractor!r}: expected dino or pixels")
         from eval.game import HEADS
-        from eval.views import CROP_HEADS
+        from eval.views import CROP_HEADS, POSE_HEADS
 
+        known = [*HEADS, *CROP_HEADS, *POSE_HEADS]
         for h in self.heads:
-            if h not in HEADS and h not in CROP_HEADS:
-                raise InputError(f"mirror head {h!r}: expected one of {', '.join([*HEADS, *CROP_HEADS])}")
+            if h not in known:
+                raise InputError(f"mirror head {h!r}: expected one of {', '.join(known)}")
         return self
 
 
@@ -163,23 +165,43 @@ class _Features:
 
     def __init__(self, spec: MirrorSpec):
         from eval.game import HEADS
-        from eval.views import CROP_HEADS
+        from eval.views import CROP_HEADS, POSE_HEADS
 
         self.pixels = spec.extractor == "pixels"
         if self.pixels:
             self.perception = session.load_perception("pixels")
             self.names = ("pixels",)
             return
-        from oneshot.extractor import load_extractor
-
-        self.extractor = load_extractor(session.extractor_config(defaults.HEAD))
         self.names = tuple(spec.heads)
         self.whole = {h: HEADS[h] for h in spec.heads if h in HEADS}
         self.crops = {h: CROP_HEADS[h] for h in spec.heads if h in CROP_HEADS}
+        self.poses = {h: POSE_HEADS[h] for h in spec.heads if h in POSE_HEADS}
+        if self.whole or self.crops:
+            from oneshot.extractor import load_extractor
+
+            self.extractor = load_extractor(session.extractor_config(defaults.HEAD))
 
     @property
     def needs_masks(self) -> bool:
-        return not self.pixels and bool(self.crops)
+        return not self.pixels and bool(self.crops or self.poses)
+
+    def _pose_keys(self, images, background, masks) -> dict[str, np.ndarray]:
+        """BlazePose's keys: the square from the figure's mask (the robot's own silhouette) where
+        given, else against ``background`` (the person's empty room)."""
+        from eval.views import detector, pose_key
+        from oneshot.person import square_box
+        from oneshot.pose.blazepose import Roi
+
+        det = detector()
+        if masks is None:
+            skeletons = [det(i, background) for i in images]
+        else:
+            skeletons = []
+            for i, k in zip(images, masks):
+                x0, y0, side = square_box(k, det.config.margin)
+                skeletons.append(det.landmarks(i, Roi((x0 + side / 2, y0 + side / 2), side)))
+        self.found = getattr(self, "found", []) + [float(np.mean([sk.found for sk in skeletons]))]
+        return {n: np.stack([pose_key(sk, h.kind) for sk in skeletons]) for n, h in self.poses.items()}
 
     def __iter__(self):
         return iter(self.names)
@@ -203,6 +225,8 @@ class _Features:
             else:
                 got = crop_features(self.extractor, images, background, self.crops, where="mirror game image")
             out.update({n: np.asarray(v, np.float32) for n, v in got.items()})
+        if self.poses:
+            out.update(self._pose_keys(images, background, masks))
         return {n: out[n] for n in self.names}
 
 
@@ -353,6 +377,10 @@ def measure(spec: MirrorSpec, log=print) -> tuple[dict, dict]:
     settled = {"median_s": float(np.median(secs)), "max_s": float(secs.max()), "max_error_deg": float(err.max()),
                "skipped": int((~ok).sum())}
     summary = summarise(spec, per_head, levels, settled, time.monotonic() - t0)
+    if getattr(perceptions, "found", None):  # BlazePose: the share of images with a skeleton found
+        n_mirror = spec.bases * len(R.LEVELS)
+        summary["pose_found"] = {"mirror": float(np.mean(perceptions.found[:n_mirror])),
+                                 "person": float(np.mean(perceptions.found[n_mirror:]))}
     return summary, {"answers": answers, "answer_nmae8": answer_nmae8, "shots": shots, "arms": arms, "shown": shown, "latents": latents, "per_head": per_head,
                      "generator": gen, "mirror": mirror, "levels": levels}
 
