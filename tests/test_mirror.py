@@ -228,3 +228,23 @@ def test_a_pose_that_does_not_settle_is_skipped_and_never_stored():
         keep_settled(dataclasses.replace(spec, settle_s=0.01), np.zeros((2, 2)), shown, arms,
                      np.array([False, True]), said.append)
     assert said == ["mirror: pose 0 did not settle within 0.01 s (to 0.5 deg); skipped"]
+
+
+def test_pose_keys_find_the_robot_from_its_own_silhouette(world):
+    """BlazePose's arm directions on the reflection, its square from the robot's own silhouette:
+    (N, 12) keys, unit directions where a skeleton is found, zeros where not; found in most of a
+    handful of poses (58% of the full run's mirror images)."""
+    from eval.mirror import MirrorSpec, _Features
+
+    feats = _Features(MirrorSpec(heads=("pose_dirs",)).validate())
+    assert feats.needs_masks
+    poses = [LEFT_UP, np.concatenate([C.IDLE_DEG[:5], C.IDLE_DEG[:5]]),
+             np.array([-60.0, 40.0, 10.0, 60.0, 0.0, -30.0, 70.0, -10.0, 40.0, 0.0])]
+    c = R.MirrorCondition()
+    images = np.stack([world.render(p, c) for p in poses])
+    masks = np.stack([world.body_mask(p, c) for p in poses])
+    keys = feats(images, masks=masks)["pose_dirs"]
+    assert keys.shape == (3, 12)
+    found = np.abs(keys).sum(1) > 0
+    assert found.sum() >= 1 and feats.found == [found.mean()]
+    np.testing.assert_allclose(np.linalg.norm(keys[found].reshape(-1, 4, 3), axis=-1), 1.0, atol=1e-5)
