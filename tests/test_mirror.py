@@ -234,9 +234,10 @@ def test_pose_keys_find_the_robot_from_its_own_silhouette(world):
     """BlazePose's arm directions on the reflection, its square from the robot's own silhouette:
     (N, 12) keys, unit directions where a skeleton is found, zeros where not; found in most of a
     handful of poses (58% of the full run's mirror images)."""
-    from eval.mirror import MirrorSpec, _Features
+    from eval.mirror import MirrorSpec
+    from eval.mirror_keys import MirrorKeys
 
-    feats = _Features(MirrorSpec(heads=("pose_dirs",)).validate())
+    feats = MirrorKeys(MirrorSpec(heads=("pose_dirs",)).validate())
     assert feats.needs_masks
     poses = [LEFT_UP, np.concatenate([C.IDLE_DEG[:5], C.IDLE_DEG[:5]]),
              np.array([-60.0, 40.0, 10.0, 60.0, 0.0, -30.0, 70.0, -10.0, 40.0, 0.0])]
