@@ -134,11 +134,12 @@ def settle(shown: np.ndarray, settle_deg: float, settle_s: float) -> tuple[np.nd
     return np.array(arms), np.array(seconds), err, err <= settle_deg
 
 
-def keep_settled(spec: MirrorSpec, latents, shown, arms, ok: np.ndarray, log=print):
-    """The poses that settled, in order (the others skipped, each said; never stored).
+def check_settled(spec: MirrorSpec, ok: np.ndarray, log=print) -> None:
+    """Say each pose that did not settle (``ok`` False): it is skipped, never stored.
 
     Raises:
-      InputError: fewer than ``poses`` settled: the teach pool or the test poses would shrink.
+      InputError: some did not: the teach pool or the test poses would shrink, so the game does
+        not run.
     """
     for i in np.flatnonzero(~ok):
         log(f"mirror: pose {i} did not settle within {spec.settle_s:g} s (to {spec.settle_deg:g} deg); skipped")
@@ -146,7 +147,6 @@ def keep_settled(spec: MirrorSpec, latents, shown, arms, ok: np.ndarray, log=pri
         raise InputError(f"mirror: {int((~ok).sum())} of {len(ok)} poses did not settle within --settle-s "
                          f"{spec.settle_s:g} (to --settle-deg {spec.settle_deg:g}); none is stored, and the game "
                          f"needs all {spec.poses}: give a longer --settle-s")
-    return latents[ok], shown[ok], arms[ok]
 
 
 def mirror_conditions(spec: MirrorSpec) -> list[dict[str, R.MirrorCondition]]:
@@ -293,8 +293,7 @@ def measure(spec: MirrorSpec, log=print) -> tuple[dict, dict]:
     latents = prior_latents(spec.poses, gen.latent_dim, spec.seed + 404)
     shown = np.asarray(gen(jnp.asarray(latents)), np.float64)
     arms, secs, err, ok = settle(shown, spec.settle_deg, spec.settle_s)
-    latents, shown, arms = keep_settled(spec, latents, shown, arms, ok, log)
-    secs, err = secs[ok], err[ok]
+    check_settled(spec, ok, log)
     log(f"mirror: {len(shown)} poses shown and settled (median {np.median(secs):.2f} s simulated, "
         f"largest error {err.max():.2f} deg)")
     perceptions = MirrorKeys(spec)
@@ -302,10 +301,9 @@ def measure(spec: MirrorSpec, log=print) -> tuple[dict, dict]:
     person, levels = examiner_features(spec, perceptions, shown, log)
     per_head = {h: games(spec, mirror[h], person[h], latents, shown, gen) for h in perceptions}
     answers, answer_nmae8 = answer_poses(spec, mirror[next(iter(perceptions))][0], latents, shown, gen)
-    settled = {"median_s": float(np.median(secs)), "max_s": float(secs.max()), "max_error_deg": float(err.max()),
-               "skipped": int((~ok).sum())}
+    settled = {"median_s": float(np.median(secs)), "max_s": float(secs.max()), "max_error_deg": float(err.max())}
     summary = summarise(spec, per_head, levels, settled, time.monotonic() - t0)
-    if getattr(perceptions, "found", None):  # BlazePose: the share of images with a skeleton found
+    if perceptions.found:  # BlazePose: the share of images with a skeleton found
         n_mirror = spec.bases * len(R.LEVELS)
         summary["pose_found"] = {"mirror": float(np.mean(perceptions.found[:n_mirror])),
                                  "person": float(np.mean(perceptions.found[n_mirror:]))}

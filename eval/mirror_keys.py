@@ -25,6 +25,7 @@ class MirrorKeys:
         from eval.views import CROP_HEADS, POSE_HEADS
 
         self.pixels = spec.extractor == "pixels"
+        self.found: list[float] = []  # BlazePose: the share of each batch with a skeleton found
         if self.pixels:
             self.perception = session.load_perception("pixels")
             self.names = ("pixels",)
@@ -57,7 +58,7 @@ class MirrorKeys:
             for i, k in zip(images, masks):
                 x0, y0, side = square_box(k, det.config.margin)
                 skeletons.append(det.landmarks(i, Roi((x0 + side / 2, y0 + side / 2), side)))
-        self.found = getattr(self, "found", []) + [float(np.mean([sk.found for sk in skeletons]))]
+        self.found.append(float(np.mean([sk.found for sk in skeletons])))
         return {n: np.stack([pose_key(sk, h.kind) for sk in skeletons]) for n, h in self.poses.items()}
 
     def __iter__(self):

@@ -50,13 +50,12 @@ class MirrorScene(SimScene):
         with self._lock:
             if not self.alive:
                 return None
-            q = self.robot.data.qpos.copy()
-            self._frames.append((self.robot.read_pose(), self._version))
+            q = self.robot.data.qpos.copy()  # one reading: the frame's pose and its picture agree
+            arms = np.rad2deg(np.stack([q[self.robot.index.qpos[s]] for s in C.SIDES]))
+            self._frames.append((arms[:, : C.N_POSE_PER_ARM].reshape(-1), self._version))
         if self._mirror is None:
             self._mirror = R.MirrorWorld()
-        arms = np.rad2deg(np.stack([q[self.robot.index.qpos[s]] for s in C.SIDES]))
         return self._mirror.render(arms, self.mirror_condition)
-
 
     def close(self) -> None:
         """Release the mirror's renderer (the camera agent calls this in its own thread)."""

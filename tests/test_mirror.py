@@ -170,8 +170,13 @@ def test_play_sim_mirror_teaches_itself_then_answers_the_examiner(tmp_path):
 
 def test_the_vectorised_games_equal_each_game_played_alone():
     """``eval.mirror.games`` (vmap over base conditions and masks, one compilation) against each
-    game played by itself: equal to float32 rounding. The answers pass through the memory's sums of
-    at most 2P = 12 weighted values and G; 1e-5 relative is ~100 float32 epsilons."""
+    game played by itself: equal to float32 rounding, whatever order either sums in.
+
+    The memory is the paper's rule (dot product over d = n^(1/3) = 2), so the bound is derived: a
+    logit q.k / d of n = 8 unit-normal features (|q||k| ~ 8) rounds by at most n u |q||k| / d ~ 2e-6
+    (u = 6e-8), which moves a softmax weight, and so the answer and its NMAE8 (here ~0.14, far from
+    0), by ~4e-6 relative at most: under 1e-5. (A cosine memory at temperature 0.05 would multiply
+    that by 1/0.05: no derived 1e-5 bound for it.)"""
     import jax.numpy as jnp
 
     from eval import session
@@ -180,7 +185,8 @@ def test_the_vectorised_games_equal_each_game_played_alone():
     from eval.trials import memory_method
 
     rng = np.random.default_rng(0)
-    spec = MirrorSpec(bases=2, poses=10, teach=6, counts=(2, 6), examiner_counts=(0, 3), extractor="pixels")
+    spec = MirrorSpec(bases=2, poses=10, teach=6, counts=(2, 6), examiner_counts=(0, 3), extractor="pixels",
+                      memory="paper")
     B, L, K, n, m = 2, 3, 10, 8, 2
     mirror, person = rng.normal(size=(B, L, K, n)).astype(np.float32), rng.normal(size=(B, L, K, n)).astype(np.float32)
     latents = rng.normal(size=(K, m)).astype(np.float32)
@@ -215,7 +221,7 @@ def test_a_mirror_the_robot_cannot_see_itself_in_is_a_one_line_error(world):
 def test_a_pose_that_does_not_settle_is_skipped_and_never_stored():
     """With no time to settle every pose times out: each is said and none stored, and the game
     refuses to run on fewer poses than it was asked for."""
-    from eval.mirror import MirrorSpec, keep_settled, settle
+    from eval.mirror import MirrorSpec, check_settled, settle
 
     shown = np.array([LEFT_UP, np.concatenate([C.IDLE_DEG[:5], C.IDLE_DEG[:5]])])
     arms, secs, err, ok = settle(shown, settle_deg=0.5, settle_s=0.01)
@@ -225,8 +231,7 @@ def test_a_pose_that_does_not_settle_is_skipped_and_never_stored():
     said = []
     spec = MirrorSpec(bases=2, poses=2, teach=1, counts=(1,), examiner_counts=(0, 1), extractor="pixels")
     with pytest.raises(InputError, match=r"1 of 2 poses did not settle within --settle-s 0.01"):
-        keep_settled(dataclasses.replace(spec, settle_s=0.01), np.zeros((2, 2)), shown, arms,
-                     np.array([False, True]), said.append)
+        check_settled(dataclasses.replace(spec, settle_s=0.01), np.array([False, True]), said.append)
     assert said == ["mirror: pose 0 did not settle within 0.01 s (to 0.5 deg); skipped"]
 
 

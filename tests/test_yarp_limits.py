@@ -4,6 +4,7 @@ configured ranges for any other prefix, and the robot's own where its control bo
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -158,3 +159,32 @@ def test_the_official_backend_without_its_bindings_is_a_one_line_error(tmp_path,
     monkeypatch.setattr(yarp_official, "bindings_dir", lambda: tmp_path / "none")
     with pytest.raises(InputError, match=r"YARP's Python bindings do not import .*'bash scripts/build_yarp.sh'"):
         yarp_official.bindings()
+
+
+class _Told(Y.RpcTransport):
+    """An RPC stand-in answering every ``get llim J`` with one reply text."""
+
+    name = where = "/stub/rpc:i"
+
+    def __init__(self, text: str):
+        self.text, self._abort = text, threading.Event()
+
+    def call(self, command: str):
+        return Y.parse_reply(self.text)
+
+
+@pytest.mark.parametrize("text, told", [
+    ("[is] llim -95.5 8 [ok]", [-95.5, 8.0]),
+    ("[is] llim -9.55e1 8.000000 [tsta] 3 1798076640.9 [ok]", [-95.5, 8.0]),
+    ("[is] llim (1 2) [ok]", None),  # not two numbers: the board does not tell
+    ("[is] llim 1 2x [ok]", None),
+    ("[fail]", None),
+])
+def test_read_limits_takes_two_numbers_or_nothing(text, told):
+    got = Y.ArmPart(_Told(text)).read_limits()
+    if told is None:
+        assert got is None
+    else:
+        np.testing.assert_array_equal(got, np.tile(told, (16, 1)))
+    with pytest.raises(Y.YarpError, match=r"'get llim 0' gave \[nan, 3\.0\], not a range"):
+        Y.ArmPart(_Told("[is] llim nan 3 [ok]")).read_limits()

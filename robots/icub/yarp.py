@@ -123,17 +123,24 @@ control board enforces and reports (``get llim J``); they are narrower than iCub
 16 joints (e.g. shoulder roll 15-160 against 0-160.8, prosup +-60 against +-90)."""
 
 
+def overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(k, 2) the overlap of two (k, 2) [min, max] ranges, joint by joint (min > max where none)."""
+    return np.stack([np.maximum(a[:, 0], b[:, 0]), np.minimum(a[:, 1], b[:, 1])], axis=1)
+
+
 def part_limits(prefix: str) -> tuple[np.ndarray, str]:
     """The ranges an arm part's commands are held to, before the robot is asked: iCub_SIM's for
     ``/icubSim``; for any other prefix (a real iCub) the narrower of iCub_SIM's and the real iCubs'
     configured ranges (``ICUB_ARM_LIMITS_DEG``). Returns (16, 2) [deg] and where they come from."""
     if prefix == PREFIX:
         return ARM_LIMITS_DEG.copy(), "iCub_SIM's ranges"
-    return (np.stack([np.maximum(ARM_LIMITS_DEG[:, 0], ICUB_ARM_LIMITS_DEG[:, 0]),
-                      np.minimum(ARM_LIMITS_DEG[:, 1], ICUB_ARM_LIMITS_DEG[:, 1])], axis=1),
+    return (overlap(ARM_LIMITS_DEG, ICUB_ARM_LIMITS_DEG),
             "iCub_SIM's ranges and the real iCubs' configured ranges (robots-configuration)")
 
-_LLIM = re.compile(r"\[?llim\]?\s+(\S+)\s+(\S+)")
+
+_NUMBER = r"([-+]?(?:nan|inf|[0-9]+\.?[0-9]*|\.[0-9]+)(?:e[-+]?[0-9]+)?)"
+"""A number as a reply writes it (``nan`` and ``inf`` included, so that ``read_limits`` refuses them)."""
+_LLIM = re.compile(r"\[?llim\]?\s+" + _NUMBER + r"\s+" + _NUMBER + r"(?!\S)", re.IGNORECASE)
 _SKIP = ("Welcome", "*** end of message")
 _END = "*** end of message"
 _HOST = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9.\-]{0,251}[A-Za-z0-9])?$|^[0-9A-Fa-f:.]{2,45}$")
@@ -653,7 +660,7 @@ class ArmPart:
         (``(dof, 2)`` [deg]); an empty overlap, or one that leaves no room around the IK seed, is
         refused (``InputError``) and the ranges stay as they were."""
         r = np.asarray(ranges_deg, np.float64)
-        both = np.stack([np.maximum(self.limits[:, 0], r[:, 0]), np.minimum(self.limits[:, 1], r[:, 1])], axis=1)
+        both = overlap(self.limits, r)
         for j in np.flatnonzero(both[:, 0] > both[:, 1]):
             raise InputError(f"{self.rpc.where}: joint {j} ({self._names(j)}): the robot's range {r[j].tolist()} "
                              f"does not overlap the project's {self.limits[j].tolist()} deg")
@@ -855,11 +862,12 @@ class ICubSim:
         for side, own in told.items():
             if own is not None:
                 self.arms[side].narrow_limits(own)
-        if silent:
-            log.warning("YARP %s: the %s arm(s) did not tell their ranges ('get llim'); keeping %s",
-                        self.address, " and ".join(silent), source)
-            return source if len(silent) == len(told) else f"{source}; the robot's own where told ({', '.join(s for s in told if s not in silent)} arm)"
-        return f"{source}, narrowed to the robot's own ('get llim')"
+        if not silent:
+            return f"{source}, narrowed to the robot's own ('get llim')"
+        log.warning("YARP %s: the %s arm(s) did not tell their ranges ('get llim'); keeping %s",
+                    self.address, " and ".join(silent), source)
+        telling = [side for side in told if side not in silent]
+        return f"{source}; the robot's own where told ({', '.join(telling)} arm)" if telling else source
 
     def read_pose(self) -> np.ndarray:
         """The current pose: (10,) right arm joints 0-4 then left arm joints 0-4 [deg]."""

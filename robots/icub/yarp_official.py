@@ -84,21 +84,21 @@ def load(host: str, port: int):
         return yarp
 
 
-def _token(yarp, v) -> str:
+def _token(v) -> str:
     """One value as YARP's text mode writes it (vocabs in brackets, lists in parentheses)."""
     if v.isVocab32():
         return f"[{v.toString()}]"
     if v.isList():
         b = v.asList()
-        return "(" + " ".join(_token(yarp, b.get(i)) for i in range(b.size())) + ")"
+        return "(" + " ".join(_token(b.get(i)) for i in range(b.size())) + ")"
     return v.toString()
 
 
-def reply_of(yarp, bottle) -> Reply:
+def reply_of(bottle) -> Reply:
     """The ``Reply`` of a reply bottle: its text as text mode writes it, ``ok`` from a final vocab
     ``ok`` / ``fail``, the numbers of its first list."""
     items = [bottle.get(i) for i in range(bottle.size())]
-    text = " ".join(_token(yarp, v) for v in items)
+    text = " ".join(_token(v) for v in items)
     last = items[-1] if items else None
     ok = None
     if last is not None and last.isVocab32():
@@ -148,7 +148,7 @@ class OfficialRpcPort(RpcTransport):
         cmd.fromString(command)
         if not self._port.write(cmd, reply) or reply.size() == 0:
             raise YarpError(f"{self.where}: no reply to {command!r} within {self.timeout:g} s")
-        return reply_of(yarp, reply)
+        return reply_of(reply)
 
     def interrupt(self) -> None:
         self._abort.set()
