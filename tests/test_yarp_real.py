@@ -35,8 +35,11 @@ def _free_port() -> int:
 def yarpserver(tmp_path):
     """A real yarpserver on loopback, its configuration in a fresh home; yields its port."""
     port = _free_port()
-    env = {**os.environ, "HOME": str(tmp_path),
-           "LD_LIBRARY_PATH": f"{ROOT / 'yarp_middleware.libs'}:{ROOT / 'yarp' / 'lib'}"}
+    # The official bindings (tests/test_yarp_board.py) set YARP_CONFIG_HOME for the whole process;
+    # a server started after them in the same worker must not inherit their yarp.conf.
+    env = {k: v for k, v in os.environ.items() if not k.startswith("YARP_")}
+    env.update(HOME=str(tmp_path), YARP_CONFIG_HOME=str(tmp_path / "yarp-conf"),
+               LD_LIBRARY_PATH=f"{ROOT / 'yarp_middleware.libs'}:{ROOT / 'yarp' / 'lib'}")
     proc = subprocess.Popen([str(SERVER), "--ip", "127.0.0.1", "--socket", str(port)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:

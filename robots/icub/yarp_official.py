@@ -61,6 +61,9 @@ def bindings():
 def load(host: str, port: int):
     """Import the official bindings and start YARP's network with the name server at host:port.
 
+    YARP reads its name server from ``YARP_CONFIG_HOME``, so this sets that variable for the whole
+    process (and for the processes it starts afterwards).
+
     Raises:
       InputError: the bindings are not importable (one line saying how to build them), or YARP
         runs already with another name server in this process.
