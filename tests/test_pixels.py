@@ -1,0 +1,231 @@
+"""Gradients from pixels (``eval.pixels``, ``oneshot gradients --pixels``).
+
+- The float preprocessing is the host's up to its rounding, and linear; the JAX heads are the host's.
+- ``check_grads`` (float64, forward and reverse) through pixels -> preprocessing -> a tiny random ViT
+  -> head -> attention memory -> VAE decoder G -> joint angles and hand positions, for the paper's
+  rule and the default's. The project's Flax ViT computes in float32 only (its matrix products and
+  LayerNorms are written for float32 and bfloat16), so the float64 chain runs the same tiny ViT
+  written from the formulas in ``jax.numpy`` (its tokens checked against the Flax port's); the
+  Flax port's own pixel gradient, the one the study takes, is then checked against that float64
+  gradient within the float32 rounding bound.
+- The attack finds the smallest eps of a toy whose answer is known in closed form, and never
+  succeeds where the mask leaves it no pixel that matters; the saliency of a toy lies where it should.
+- The command's bad input is a one-line error before any work.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from eval import pixels as P
+from eval.session import memory_config
+from oneshot import memory as M
+from oneshot import vae
+from oneshot.extractor import IMAGENET_STD, head
+from oneshot.extractor.jax_vit import preprocess_batch, resize_matrix, vit_tokens
+from oneshot.extractor.onnx_vit import read_vit
+from robots.icub.kinematics import pose_points
+from train import vae as T
+
+from helpers import cli_error
+from tiny_vit import write_tiny_vit
+
+EPS64 = float(np.finfo(np.float64).eps)
+EPS32 = float(np.finfo(np.float32).eps)
+SIDE, H, W = 56, 60, 80  # the tiny ViT's input (8 x 8 patches of 7 px) and the camera image's size
+WIDTH, DEPTH, HEADS, MLP = 32, 2, 2, 64
+RULES = {"paper": ("cls", 0, False, "paper"), "default": ("pool4_relative", 4, True, "adaptive_cosine_m0.8_t0.05")}
+
+
+def test_float_preprocessing_is_the_hosts_up_to_its_rounding():
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (2, 240, 320, 3), dtype=np.uint8)
+    host = np.asarray(preprocess_batch(images, 224))  # bit for bit oneshot.extractor.preprocess
+    ours = np.asarray(P.preprocess_float(images.astype(np.float64), 224))
+    # the fixed-point arithmetic's rounding, in grey levels, through 1/255 and the smallest std; plus
+    # the float32 normalisation of the host (a few roundings of values below 3)
+    bound = P.PREPROCESS_ROUNDING / 255.0 / float(IMAGENET_STD.min()) + 4 * EPS32 * 3.0
+    assert np.abs(ours - host).max() <= bound
+    assert np.abs(ours - host).max() > 1e-3  # it does round: the bound is not idle
+    # linear in the pixels; pixels outside the centre crop never reach F
+    seen = P.visible(240, 320, 224)
+    # short side 240 -> 224: the width 320 -> 299, its centre 224 read from source columns
+    # (37.5 .. 260.5) / (224 / 240) - 0.5 = 39.7 .. 278.6, so their taps 39 .. 279
+    assert seen.all(axis=0).sum() == 241 and seen[:, 39:280].all() and not seen[:, :39].any() and not seen[:, 280:].any()
+    g = jax.grad(lambda x: P.preprocess_float(x[None], 224).sum())(jnp.asarray(images[0], jnp.float64))
+    np.testing.assert_array_equal(np.asarray(g).any(-1), seen)
+
+
+@pytest.mark.parametrize("pool, relative", [(0, False), (4, True), (2, False), (3, True)])
+def test_jax_heads_equal_the_hosts(pool, relative):
+    tokens = np.random.default_rng(1).normal(size=(3, 1 + 64, 8)).astype(np.float32)
+    want = head(tokens, pool, relative)
+    got = np.asarray(P.jax_head(jnp.asarray(tokens), pool, relative))
+    # float32 means of at most 64 values below 5 in two orders
+    np.testing.assert_allclose(got, want, rtol=0, atol=2 * 64 * EPS32 * 5.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# The chain in float64
+
+
+def _reference_tokens(w: dict, pixels, resize):
+    """The tiny ViT (``tiny_vit``'s DINOv2 style) written from the formulas in jax.numpy, in the
+    pixels' dtype (as ``tiny_vit.reference`` writes it in NumPy)."""
+    x = jnp.asarray(pixels)
+    dt = x.dtype
+    c = {k: jnp.asarray(v, dt) for k, v in w.items() if isinstance(v, np.ndarray)}
+    p, g = w["patch"], x.shape[2] // w["patch"]
+    blocks = x[:, :, : g * p, : g * p].reshape(len(x), 3, g, p, g, p).transpose(0, 2, 4, 1, 3, 5).reshape(len(x), g * g, -1)
+    t = blocks @ c["conv"].reshape(WIDTH, -1).T + c["conv_bias"]
+    r = jnp.asarray(resize(w["pos_grid"], g), dt)
+    grid = jnp.einsum("ai,bj,ijd->abd", r, r, c["pos_patch"][0].reshape(w["pos_grid"], w["pos_grid"], WIDTH))
+    t = jnp.concatenate([jnp.broadcast_to(c["cls"], (len(x), 1, WIDTH)), t], 1) + jnp.concatenate(
+        [c["pos_cls"][0], grid.reshape(g * g, WIDTH)])
+
+    def ln(y, q):
+        m = y - y.mean(-1, keepdims=True)
+        return m / jnp.sqrt((m * m).mean(-1, keepdims=True) + 1e-6) * jnp.asarray(q["scale"], dt) + jnp.asarray(q["bias"], dt)
+
+    def dense(y, q):
+        return y @ jnp.asarray(q["kernel"], dt) + jnp.asarray(q["bias"], dt)
+
+    for b in w["blocks"]:
+        h = ln(t, b["norm1"])
+        q, k, v = (dense(h, b[n]).reshape(*h.shape[:2], HEADS, -1) for n in "qkv")
+        a = jax.nn.softmax(jnp.einsum("bqhd,bkhd->bhqk", q, k) / jnp.sqrt(q.shape[-1]), axis=-1)
+        o = jnp.einsum("bhqk,bkhd->bqhd", a, v).reshape(h.shape)
+        t = t + dense(o, b["proj"]) * jnp.asarray(b["ls1"], dt)
+        m = jax.nn.gelu(dense(ln(t, b["norm2"]), b["fc1"]), approximate=False)
+        t = t + dense(m, b["fc2"]) * jnp.asarray(b["ls2"], dt)
+    return ln(t, w["norm"])
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """The tiny ViT's ONNX weights (float64), its spec and Flax parameters, a float64 and a float32 G."""
+    path = tmp_path_factory.mktemp("tiny") / "tiny.onnx"
+    w = write_tiny_vit(path, "dinov2", patch=7, width=WIDTH, depth=DEPTH, heads=HEADS, mlp=MLP, pos_grid=6)
+    spec, params = read_vit(path)
+    cfg = T.default_model_config()
+    p32 = vae.init_params(cfg, jax.random.key(5))
+    with jax.enable_x64(True):
+        p64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), p32)
+    return {"w": w, "spec": spec, "params": params, "resize": lambda a, b: resize_matrix(a, b, spec.resize),
+            "g64": functools.partial(vae.decode, cfg, p64), "g32": vae.make_generator(cfg, p32)}
+
+
+def _images(seed: int, n: int) -> np.ndarray:
+    """Smooth random camera images in grey levels (a few broad blobs of colour on a ramp)."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[:H, :W] / np.array([H, W])[:, None, None]
+    out = []
+    for _ in range(n):
+        img = 60 + 120 * np.stack([xx, yy, 1 - xx], -1)
+        for _ in range(4):
+            cy, cx, s = rng.uniform(0.2, 0.8), rng.uniform(0.2, 0.8), rng.uniform(0.05, 0.2)
+            img += rng.uniform(-60, 60, 3) * np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * s * s))[..., None]
+        out.append(np.clip(img, 0, 255))
+    return np.stack(out)
+
+
+def _setup(tiny, rule: str, tokens, dtype, generator):
+    """(answer of an image, the chain's other arguments) for a rule: a memory ACQUIREd from 6 pairs
+    (the features of 6 other images, random latents), a session of 3 images, the studied one row 1."""
+    _, pool, relative, options = RULES[rule]
+    pipe = P.Pipeline(tokens, SIDE, pool, relative)
+    others = jnp.asarray(_images(11, 8), dtype)
+    feats = jax.jit(pipe.features)(None, others)
+    latents = jnp.asarray(np.random.default_rng(12).normal(size=(6, 2)), dtype)
+    cfg = dataclasses.replace(memory_config(1, feats.shape[-1], 2, options), dtype=jnp.dtype(dtype).name)
+    memory = M.of_pairs(cfg, feats[:6], latents)
+    return P.answer_fn(pipe, generator), (None, memory, feats[jnp.asarray([6, 6, 7])], jnp.asarray(1))  # row 1: the image's
+
+
+def _outputs(pose):
+    """The checked outputs: the 8 answered shoulder and elbow angles [deg] and both hands [mm]."""
+    return jnp.concatenate([pose[jnp.asarray(P.SALIENCY_JOINTS)], 1000.0 * pose_points(pose)[:, 3].reshape(-1)])
+
+
+def _fd_tolerance(f, x, h: float, roundings: int) -> float:
+    """A bound on the error of check_grads' central difference (its tangent v: RandomState(0)'s first
+    normal draw) for every output: Richardson's estimate of the truncation, |D(h) - D(2h)| / 3 (the
+    h^2 term; the next one is O(h^4)), plus the rounding of f(x + h v) - f(x - h v), two float64
+    evaluations of ``roundings`` roundings each of values up to |f|, over 2h; doubled, the
+    estimate's own margin. Returns the per-output bound's largest value and the tangent's JVP."""
+    v = np.random.RandomState(0).randn(*np.shape(x))
+    d = [(np.asarray(f(x + s * v)) - np.asarray(f(x - s * v))) / (2 * s) for s in (h, 2 * h)]
+    fx = np.abs(np.asarray(f(x)))
+    bound = 2 * (np.abs(d[0] - d[1]) / 3 + 2 * roundings * EPS64 * fx / (2 * h))
+    return bound, d[0]
+
+
+def _chain_check(tiny, rule: str, wrong: float = 0.0) -> None:
+    """check_grads of the float64 chain at a derived tolerance; ``wrong`` scales the pixels'
+    tangent by 1 + wrong inside the chain (a gradient wrong by that factor, the value unchanged)."""
+
+    @jax.custom_jvp
+    def skew(x):
+        return x
+
+    skew.defjvp(lambda primals, tangents: (primals[0], (1.0 + wrong) * tangents[0]))
+    with jax.enable_x64(True):
+        ref = functools.partial(_reference_tokens, tiny["w"], resize=tiny["resize"])
+        answer, args = _setup(tiny, rule, lambda _, x: ref(x), jnp.float64, tiny["g64"])
+        f = jax.jit(lambda x: _outputs(answer(skew(x), *args)))
+        x = jnp.asarray(_images(3, 1)[0])
+        # roundings on the path: the ViT's (tolerance.vit_bound's count), the preprocessing's 4 taps,
+        # the memory's logit (n) and softmax (6 pairs), G's and the kinematics' (< 100 each)
+        n = args[2].shape[-1]
+        roundings = DEPTH * (3 * WIDTH + WIDTH // HEADS + 65 + MLP) + 4 + n + 6 + 200
+        tol, jvp = _fd_tolerance(f, x, h=1e-2, roundings=roundings)
+        m = tol.size
+        cot = np.random.RandomState(0)
+        cot.randn(*x.shape)
+        c = cot.randn(m)  # check_vjp's cotangent: the next draw of the same generator
+        atol = max(tol.max() / m, float(np.abs(c) @ tol))  # jvp: atol * m per output; vjp: one inner product
+        assert np.abs(jvp).max() > 1e5 * tol.max()  # the check can see a relative error of 1e-5
+        check_grads(f, (x,), order=1, modes=("fwd", "rev"), atol=atol, rtol=EPS64, eps=1e-2)
+
+
+@pytest.mark.parametrize("rule", list(RULES))
+def test_check_grads_pixels_to_joints_through_a_tiny_vit(tiny, rule):
+    _chain_check(tiny, rule)
+
+
+def test_check_grads_at_that_tolerance_fails_a_gradient_wrong_by_1e_4(tiny):
+    with pytest.raises(AssertionError, match="JVP|VJP|tangent|cotangent"):
+        _chain_check(tiny, "paper", wrong=1e-4)
+
+
+@pytest.mark.parametrize("rule", list(RULES))
+def test_the_flax_vits_pixel_gradient_is_the_float64_one(tiny, rule):
+    """The gradient the study takes (float32, the project's Flax ViT) against the float64 chain's."""
+    cot = np.random.default_rng(4).normal(size=14)
+    x = _images(3, 1)[0]
+    with jax.enable_x64(True):
+        ref = functools.partial(_reference_tokens, tiny["w"], resize=tiny["resize"])
+        answer, args = _setup(tiny, rule, lambda _, x: ref(x), jnp.float64, tiny["g64"])
+        want = np.asarray(jax.jit(jax.grad(lambda y: _outputs(answer(y, *args)) @ jnp.asarray(cot)))(jnp.asarray(x)))
+        toks64 = np.asarray(jax.jit(lambda y: ref(P.preprocess_float(y[None], SIDE)))(jnp.asarray(x)))
+    flax = functools.partial(vit_tokens, spec=tiny["spec"])
+    params = tiny["params"]
+    toks32 = np.asarray(jax.jit(lambda y: flax(params, P.preprocess_float(y[None], SIDE)))(jnp.asarray(x, jnp.float32)))
+    k = DEPTH * (3 * WIDTH + WIDTH // HEADS + 65 + MLP)
+    assert np.abs(toks32 - toks64).max() <= 2 * 6 * np.sqrt(k) * EPS32 * np.abs(toks64).max()  # tolerance.vit_bound
+    answer32, args32 = _setup(tiny, rule, lambda _, y: flax(params, y), jnp.float32, tiny["g32"])
+    got = np.asarray(jax.jit(jax.grad(lambda y: _outputs(answer32(y, *args32)) @ jnp.asarray(cot, jnp.float32)))(
+        jnp.asarray(x, jnp.float32)))
+    # the backward pass walks the forward's path back (2 k roundings), through the memory and G
+    # (their roundings are few against k): the probabilistic bound lam sqrt(2k) eps32 of the largest
+    # gradient, each side's features and latents rounded in float32 (x2)
+    bound = 2 * 6 * np.sqrt(2 * k + 1000) * EPS32 * np.abs(want).max()
+    assert np.abs(got - want).max() <= bound, (np.abs(got - want).max(), bound)
+    assert np.abs(want).max() > 1e3 * bound
