@@ -213,7 +213,9 @@ def print_table(summary: dict, spec: B.BenchmarkSpec, head: str, log) -> None:
         header = f"{'method':28s} " + " ".join(f"{lv:>22s}" for lv in levels) + f" {'operational':>11s}"
         log(header)
         log("-" * len(header))
-        rows = [(f"{h}/{m}", r) for h, hs in s["heads"].items() for m, r in hs["novel"].items()]
+        # the paper's rule runs on F's features (named: not the paper's ViT-S/8 unless F is it)
+        rows = [(f"{h}/{m}" + (f" [{spec.extractor}]" if m == "paper" else ""), r)
+                for h, hs in s["heads"].items() for m, r in hs["novel"].items()]
         rows.append(("oracle G(E(p))", s["oracle"]))
         rows += [("peer (pose detector)", s["peer"])] if "peer" in s else []
         for name, r in rows:
@@ -283,9 +285,9 @@ def write_figures(m: Measured, out_dir: Path) -> list[Path]:
     """The per-condition scatter and the learning curves of a measured benchmark."""
     from eval.figures_benchmark import learning_curves, per_condition
 
-    summary = m.metrics["test"]
-    return [per_condition(summary, m.head, out_dir / "per_condition.png"),
-            learning_curves(summary, m.metrics["counts"], m.head, out_dir / "learning_curves.png")]
+    summary, backbone = m.metrics["test"], m.metrics["benchmark"]["extractor"]
+    return [per_condition(summary, m.head, out_dir / "per_condition.png", backbone),
+            learning_curves(summary, m.metrics["counts"], m.head, out_dir / "learning_curves.png", backbone)]
 
 
 def run(spec: B.BenchmarkSpec, out_dir: str | Path = "runs/benchmark", progress: bool = True, log=print,

@@ -129,10 +129,14 @@ def fit(loss: Callable, params0: dict, draws: trials.Games, steps: int, batch: i
       devices: split the seeds over this many devices (a ``seeds`` mesh axis; S must be a multiple
         of it); the pool is replicated. None: the default device.
 
+    Raises:
+      InputError: ``draws`` are games of test conditions (nothing is fitted on the test split).
+
     Returns:
       {"params": final (S, ...), "loss": (S, steps) training loss per step (penalty excluded),
        "trajectory": params per step (S, steps, ...)}.
     """
+    trials.refuse_test(draws, "differentiable.fit")
     s = jax.tree.leaves(params0)[0].shape[0]
     shape = (s, steps, batch)
     data = jax.tree.map(jnp.asarray, draws.pool)

@@ -31,35 +31,39 @@ COLOURS = {name: f"C{i}" for i, (name, _) in enumerate(ROWS + (("oracle", ""), (
 """One colour per method in every panel and figure."""
 
 
-def _label(name: str, head: str) -> str:
-    h = "cls" if name == "paper" else head
-    return dict(ROWS)[name] + f", {h} keys"
+def _label(name: str, head: str, backbone: str = "") -> str:
+    """A method's legend label; the paper's rule names its backbone (this project runs the rule on F's
+    features, by default DINOv2-S/14, not the paper's ViT-S/8)."""
+    if name == "paper":
+        return dict(ROWS)[name] + f", {backbone + ' ' if backbone else ''}cls keys"
+    return dict(ROWS)[name] + f", {head} keys"
 
 
-def _rows(kind_summary: dict, head: str) -> list[tuple[str, str, dict]]:
+def _rows(kind_summary: dict, head: str, backbone: str = "") -> list[tuple[str, str, dict]]:
     """(method, label, method summary) of the default's head, the paper's rule on CLS keys, and the oracle."""
     heads = kind_summary["heads"]
     out = []
     for name, _ in ROWS:
         h = "cls" if name == "paper" else head
         if name in heads.get(h, {}).get("novel", {}):
-            out.append((name, _label(name, head), heads[h]["novel"][name]))
+            out.append((name, _label(name, head, backbone), heads[h]["novel"][name]))
     out.append(("oracle", "oracle G(E(p))", kind_summary["oracle"]))
     if "peer" in kind_summary:  # the pose detector retargeted (BenchmarkSpec.pose)
         out.append(("peer", "peer: pose detector retargeted", kind_summary["peer"]))
     return out
 
 
-def per_condition(summary: dict, head: str, path: str | Path) -> Path:
+def per_condition(summary: dict, head: str, path: str | Path, backbone: str = "") -> Path:
     """One dot per held-out test condition (person x room) per level and method, at the largest pair
-    count, with the mean and its 95% cluster interval as a bar; one panel per kind of test pose."""
+    count, with the mean and its 95% cluster interval as a bar; one panel per kind of test pose.
+    ``backbone`` (F's name) labels the paper's row and the title."""
     plt = _plt()
     kinds = list(summary)
     fig, axes = plt.subplots(1, len(kinds), figsize=(7 * len(kinds), 4.6), sharey=True, squeeze=False,
                              layout="constrained")
     for ax, kind in zip(axes[0], kinds):
         s = summary[kind]
-        levels, rows = s["levels"], _rows(s, head)
+        levels, rows = s["levels"], _rows(s, head, backbone)
         width = 0.8 / len(rows)
         for r, (name, label, m) in enumerate(rows):
             for li, lv in enumerate(levels):
@@ -77,12 +81,16 @@ def per_condition(summary: dict, head: str, path: str | Path) -> Path:
         ax.grid(alpha=0.3, axis="y")
     axes[0, 0].set_ylabel("NMAE8 per test condition [%]")
     fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside lower center", ncol=3, fontsize=8)
-    fig.suptitle("Each dot: one held-out person x room; bars: mean and 95% cluster-bootstrap interval; "
-                 f"dotted: operational {100 * OPERATIONAL_NMAE:g}%", fontsize=10)
+    fig.suptitle(f"{_f(backbone)}Each dot: one held-out person x room; bars: mean and 95% cluster-bootstrap "
+                 f"interval; dotted: operational {100 * OPERATIONAL_NMAE:g}%", fontsize=10)
     return io.save_figure(fig, path)
 
 
-def learning_curves(summary: dict, counts: Sequence[int], head: str, path: str | Path) -> Path:
+def _f(backbone: str) -> str:
+    return f"F = {backbone}. " if backbone else ""
+
+
+def learning_curves(summary: dict, counts: Sequence[int], head: str, path: str | Path, backbone: str = "") -> Path:
     """NMAE8 on novel shown poses against taught pairs, one panel per level, 95% cluster bands; a
     last panel: taught poses seen again on another take of the same condition (never the taught image)."""
     from eval.figures import pair_count_axis
@@ -92,7 +100,7 @@ def learning_curves(summary: dict, counts: Sequence[int], head: str, path: str |
     levels = s["levels"]
     fig, axes = plt.subplots(1, len(levels) + 1, figsize=(3.6 * (len(levels) + 1), 3.8), sharey=True,
                              squeeze=False, layout="constrained")
-    panels = [(lv, [(name, label, m["nmae8"][lv]) for name, label, m in _rows(s, head)
+    panels = [(lv, [(name, label, m["nmae8"][lv]) for name, label, m in _rows(s, head, backbone)
                     if len(m["nmae8"][lv]["mean"]) == len(counts)]) for lv in levels]
     taught = s["heads"][head]["taught_retake"]
     panels.append(("taught poses, another take", [(n, _label(n, head), taught[n]["nmae8"]["retake"])
@@ -112,6 +120,6 @@ def learning_curves(summary: dict, counts: Sequence[int], head: str, path: str |
         for h, lab in zip(*ax.get_legend_handles_labels()):
             handles.setdefault(lab, h)
     fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncol=5, fontsize=8)
-    fig.suptitle(f"Held-out conditions ({s['conditions']}), shown poses: NMAE8 with 95% cluster-bootstrap "
-                 "bands", fontsize=10)
+    fig.suptitle(f"{_f(backbone)}Held-out conditions ({s['conditions']}), shown poses: NMAE8 with 95% "
+                 "cluster-bootstrap bands", fontsize=10)
     return io.save_figure(fig, path)

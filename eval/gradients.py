@@ -305,6 +305,10 @@ def _paired(a: np.ndarray, b: np.ndarray, levels, clusters: np.ndarray) -> dict:
 
 def temperature_study(mcfg, generator, error, train: trials.Games, held: trials.Games, sel: trials.Games,
                       cfg) -> dict:
+    """The memory's scale learned by gradient descent on ``train`` games, against the fixed scales,
+    reported on ``held``; ``train`` and ``sel`` may not be test games (InputError)."""
+    for games, who in ((train, "temperature_study (train)"), (sel, "temperature_study (sel)")):
+        trials.refuse_test(games, who)
     levels, clusters = held.pool.levels, np.asarray(held.condition)
     answer = answer_fn(mcfg)
     per_game = jax.jit(per_game_nmae(answer, generator))
@@ -340,6 +344,10 @@ def temperature_study(mcfg, generator, error, train: trials.Games, held: trials.
 
 def projection_study(mcfg, generator, error, train: trials.Games, held: trials.Games, sel: trials.Games, cfg,
                      train_features: np.ndarray, log) -> dict:
+    """A learned key map (nuisance directions removed, then fitted) on ``train`` games, its rank
+    chosen on ``sel``, reported on ``held``; ``train`` and ``sel`` may not be test games (InputError)."""
+    for games, who in ((train, "projection_study (train)"), (sel, "projection_study (sel)")):
+        trials.refuse_test(games, who)
     levels, clusters = held.pool.levels, np.asarray(held.condition)
     answer = answer_fn(mcfg)
     per_game = jax.jit(per_game_nmae(answer, generator))

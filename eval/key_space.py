@@ -67,7 +67,9 @@ def select_rank(per_game: Callable, features: np.ndarray, sel: trials.Games, ran
 
     With several training conditions the directions are estimated without the condition a game is
     played in (leave one condition out), so the choice is not fitted to its own games; with one
-    condition they come from the same condition (said in the returned text)."""
+    condition they come from the same condition (said in the returned text). Games of test
+    conditions are refused (InputError): the rank is a choice."""
+    trials.refuse_test(sel, "key_space.select_rank")
     b = features.shape[0]
     q = max(ranks)
     conds = np.asarray(sel.condition)

@@ -136,6 +136,33 @@ def test_selection_and_fitting_refuse_test_conditions():
             S.choose_nuisance(directions, ranks, SPEC, g, config)
 
 
+
+def test_the_gradient_studies_fitting_and_choices_refuse_test_conditions(monkeypatch):
+    """Every function of the gradient study that fits (``differentiable.fit``) or chooses (the
+    rank, ``key_space.select_rank``; the temperature and projection studies' training and
+    selection games) refuses games of test conditions before any work."""
+    from eval import differentiable as D
+    from eval import gradients as GR
+    from eval import key_space as KS
+
+    pool = synthetic_pool(SPEC, "test")
+    games = trials.draw_games(pool, 4, 3, 2, seed=0)
+    ok = trials.draw_games(synthetic_pool(SPEC, "selection"), 4, 3, 2, seed=0)
+
+    def no_work(*a, **k):
+        raise AssertionError("work began before the refusal")
+
+    monkeypatch.setattr(GR, "answer_fn", no_work)
+    with pytest.raises(InputError, match="differentiable.fit: refuses a pool of test conditions"):
+        D.fit(no_work, {"log_scale": jnp.zeros(1)}, games, 4, 1, None)
+    with pytest.raises(InputError, match="key_space.select_rank: refuses"):
+        KS.select_rank(no_work, np.zeros((2, 1, 3, 16)), games, (1,))
+    for study, extra in ((GR.temperature_study, ()), (GR.projection_study, (np.zeros((2, 1, 3, 16)), print))):
+        for train, sel, which in ((games, ok, "train"), (ok, games, "sel")):
+            with pytest.raises(InputError, match=rf"{study.__name__} \({which}\): refuses"):
+                study(None, None, None, train, ok, sel, None, *extra)
+
+
 PLANTED = np.linalg.qr(np.random.default_rng(7).normal(size=(64, 3)))[0]
 """Three orthonormal directions (64, 3) along which the planted nuisance moves the features."""
 

@@ -79,10 +79,12 @@ def test_benchmark_learning_curves_count_pairs_plainly_draw_the_cluster_band_and
 
     figs = figcheck.captured_figures(monkeypatch, write=False)
     s = _summary(np.random.default_rng(0))
-    FB.learning_curves(s, COUNTS, "pool4_relative", tmp_path / "curves.png")
+    FB.learning_curves(s, COUNTS, "pool4_relative", tmp_path / "curves.png", "dinov2-s14")
     (fig,) = figs
     names = ["default", "paper", "nearest", "mean", "default_nuisance", "default_mirrored"]
-    assert _legend_texts(fig) == [FB._label(n, "pool4_relative") for n in names]  # the MLP (1 count) has no curve
+    labels = _legend_texts(fig)
+    assert labels == [FB._label(n, "pool4_relative", "dinov2-s14") for n in names]  # the MLP (1 count) has no curve
+    assert "dinov2-s14 cls keys" in labels[1] and fig._suptitle.get_text().startswith("F = dinov2-s14.")
     for ax in fig.axes[:len(BENCH_LEVELS) + 1]:
         assert figcheck.tick_labels(ax) == [str(c) for c in COUNTS], ax.get_title()
     # the band of the default in the first panel is its interval's lo..hi
@@ -98,7 +100,8 @@ def test_benchmark_per_condition_shows_every_condition_and_hides_nothing(tmp_pat
     from eval import figures_benchmark as FB
 
     figs = figcheck.captured_figures(monkeypatch, write=False)
-    FB.per_condition(_summary(np.random.default_rng(1), conditions=5), "pool4_relative", tmp_path / "pc.png")
+    FB.per_condition(_summary(np.random.default_rng(1), conditions=5), "pool4_relative", tmp_path / "pc.png",
+                     "dinov2-s14")
     (fig,) = figs
     ax = fig.axes[0]
     dots = [c for c in ax.collections if len(c.get_offsets()) == 5]  # one dot per held-out condition
