@@ -73,11 +73,13 @@ def models(spec: B.BenchmarkSpec, progress: bool, log):
 
 
 def _pools(spec: B.BenchmarkSpec, extractor, generator, natural, progress: bool, log, keep: int = 0):
-    """{role: {head: FeaturePool}}, the kept test images, seconds spent."""
+    """{role: {head: FeaturePool}}, the kept test images, seconds spent, and the test images' hands
+    out of view (:func:`hands_out_of_view`)."""
     from robots.scene import World, WorldConfig
 
     pools, seconds, images = {}, {"render_s": 0.0, "features_s": 0.0}, None
     with World(WorldConfig()) as world:
+        hands = hands_out_of_view(spec, world, generator, natural)
         for role in ("selection", "validation", "test"):
             pools[role], kept, s = B.load_pool(spec, role, world, extractor, generator, natural, progress,
                                                keep if role == "test" else 0, log)
@@ -86,7 +88,25 @@ def _pools(spec: B.BenchmarkSpec, extractor, generator, natural, progress: bool,
                 seconds[k] += s[k]
             log(f"pool {role}: {'reused' if s['cached'] else 'built'} ({len(B.base_conditions(spec, role))} "
                 f"base conditions)")
-    return pools, images, seconds
+    return pools, images, seconds, hands
+
+
+def hands_out_of_view(spec: B.BenchmarkSpec, world, generator, natural, role: str = "test") -> dict:
+    """{kind of test pose: {level: share of the role's images with at least one of the examiner's
+    hands out of the frame}}: the very images the pools hold (their poses, conditions, takes and
+    pose ids), tested by projection (``World.hands_in_view``), not by rendering."""
+    plan, levels = B.pool_plan(spec, role), B.pool_levels(spec)
+    _, poses = B.pool_poses(spec, role, generator, natural)
+    ids, bases = B.role_pose_ids(spec, role, len(poses)), B.base_conditions(spec, role)
+    conds = [B.level_conditions(spec, base, b) for b, base in enumerate(bases)]
+    out = {}
+    for sec in (s for s in plan if s.name in ("shown", "natural")):
+        p, i = poses[sec.start:sec.stop], ids[sec.start:sec.stop]
+        for lv in sec.levels:
+            take = np.full(len(p), levels.index(lv))
+            seen = np.concatenate([world.hands_in_view(p, c[lv], take, i) for c in conds])
+            out.setdefault(sec.name, {})[lv] = float(np.mean(~seen.all(axis=1)))
+    return out
 
 
 def head_methods(n: int, default_config, mlp: trials.MLP) -> tuple[dict, dict]:
@@ -251,7 +271,9 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
     spec.validate()
     t0 = time.perf_counter()
     generator, extractor, natural = models(spec, progress, log)
-    pools, images, seconds = _pools(spec, extractor, generator, natural, progress, log, keep_images)
+    pools, images, seconds, hands = _pools(spec, extractor, generator, natural, progress, log, keep_images)
+    log("test images with a hand out of view: " + "; ".join(
+        f"{kind} " + ", ".join(f"{lv} {100 * v:.1f}%" for lv, v in lv_share.items()) for kind, lv_share in hands.items()))
     mirrored = {h[:-len(B.MIRRORED)]: pools["test"].pop(h) for h in list(pools["test"]) if h.endswith(B.MIRRORED)}
     t = time.perf_counter()
     with CompileCounter() as compiles:
@@ -276,7 +298,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
         "nuisance": {h: {"rank": int(np.shape(u)[1]), "selection": c.to_json()} for h, (u, c) in nuisance.items()},
         "operational_nmae8": OPERATIONAL_NMAE, "counts": list(spec.counts), "test": summary,
         "timings": {**seconds, "games_s": games_s, "compiled": compiles.compiled, "total_s": time.perf_counter() - t0},
-        "run": run_info(spec), "extractor": extractor.describe(),
+        "run": run_info(spec), "extractor": extractor.describe(), "hands_out_of_view": hands,
     }
     return Measured(metrics, head, pools["test"], images, config, generator, nuisance)
 

@@ -491,3 +491,41 @@ def test_each_pair_taught_mirrored_too_is_the_memory_of_both_and_helps_where_fea
     assert np.mean(both[0]) < 0.8 * np.mean(once[0])  # one pair: its mirror is a second pose
     assert np.mean(both[-1]) < np.mean(once[-1])
     print("NMAE8 taught once / mirrored too:", np.mean(once, (1, 2)), np.mean(both, (1, 2)))
+
+
+def test_hands_out_of_view_tests_the_very_images_the_test_pool_renders(monkeypatch):
+    """``hands_out_of_view`` asks the world about the same poses, conditions, takes and pose ids
+    that ``build_pool`` renders for the shown and natural test poses, and counts an image as out of
+    view when either hand is."""
+    from types import SimpleNamespace
+
+    from eval import benchmark_run
+
+    g = SimpleNamespace(latent_dim=2, g=LinearG(), encode_mean=lambda p: jnp.zeros((len(p), 2)))
+    natural = np.random.default_rng(3).uniform(-30, 30, size=(40, 10)).astype(np.float32)
+    rendered = []
+
+    def fake_render(world, extractor, poses, condition, take, heads, where, keep, seconds, bar, ids, colours=None):
+        rendered.append((poses.tobytes(), repr(condition), take, ids.tobytes()))
+        return {h: np.zeros((len(poses), 1), np.float32) for h in heads}
+
+    monkeypatch.setattr(B, "_render_and_extract", fake_render)
+    world = SimpleNamespace(config=SimpleNamespace(height=2, width=2))
+    B.build_pool(SPEC, "test", world, None, g, natural, progress=False, heads={"cls": B.HEADS["cls"]})
+    asked = []
+
+    def hands_in_view(poses, condition, takes, ids):
+        assert np.all(takes == takes[0])
+        asked.append((poses.tobytes(), repr(condition), int(takes[0]), ids.tobytes()))
+        return np.stack([np.arange(len(poses)) % 4 != 0, np.arange(len(poses)) % 4 != 1], axis=1)
+
+    world.hands_in_view = hands_in_view
+    out = benchmark_run.hands_out_of_view(SPEC, world, g, natural)
+    names = {s.name: s for s in B.pool_plan(SPEC, "test")}
+    want = {r for r in rendered if any(r[0] == g_poses for g_poses in
+            (B.pool_poses(SPEC, "test", g, natural)[1][names[k].start:names[k].stop].tobytes() for k in out))}
+    assert set(asked) == want and len(asked) == len(want) > 0
+    for kind, levels in out.items():
+        n = names[kind].stop - names[kind].start
+        assert set(levels) == set(names[kind].levels)
+        assert all(v == pytest.approx(np.mean(np.arange(n) % 4 < 2)) for v in levels.values())

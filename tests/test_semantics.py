@@ -231,6 +231,9 @@ class _Generator:
 
     g = __call__
 
+    def encode_mean(self, pose):
+        return jnp.zeros(pose.shape[:-1] + (2,))
+
     def oracle(self, pose):
         return pose
 
@@ -256,6 +259,9 @@ def _fake_environment(monkeypatch, rec):
 
         def render(self, poses, cond, takes=None, ids=None):
             return np.zeros((len(poses), 4, 4, 3), np.uint8)
+
+        def hands_in_view(self, poses, cond, takes=None, ids=None):
+            return np.ones((len(poses), 2), bool)
 
     monkeypatch.setattr(eval.game, "ensure_dataset", lambda *a, **k: (Path("poses.npz"), False))
     monkeypatch.setattr(eval.game, "ensure_generator", lambda *a, **k: (generator, False))
