@@ -48,10 +48,11 @@ def test_float_preprocessing_is_the_hosts_up_to_its_rounding():
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (2, 240, 320, 3), dtype=np.uint8)
     host = np.asarray(preprocess_batch(images, 224))  # bit for bit oneshot.extractor.preprocess
-    ours = np.asarray(P.preprocess_float(images.astype(np.float64), 224))
-    # the fixed-point arithmetic's rounding, in grey levels, through 1/255 and the smallest std; plus
-    # the float32 normalisation of the host (a few roundings of values below 3)
-    bound = P.PREPROCESS_ROUNDING / 255.0 / float(IMAGENET_STD.min()) + 4 * EPS32 * 3.0
+    ours = np.asarray(P.preprocess_float(images.astype(np.float32), 224))
+    # the fixed-point arithmetic's rounding in grey levels, and ours (float32 sums of 4 products of
+    # at most 255, twice), through 1/255 and the smallest std; plus the float32 normalisation on
+    # both sides (a few roundings of values below 3)
+    bound = (P.PREPROCESS_ROUNDING + 8 * 255 * EPS32) / 255.0 / float(IMAGENET_STD.min()) + 2 * 4 * EPS32 * 3.0
     assert np.abs(ours - host).max() <= bound
     assert np.abs(ours - host).max() > 1e-3  # it does round: the bound is not idle
     # linear in the pixels; pixels outside the centre crop never reach F
@@ -59,7 +60,7 @@ def test_float_preprocessing_is_the_hosts_up_to_its_rounding():
     # short side 240 -> 224: the width 320 -> 299, its centre 224 read from source columns
     # (37.5 .. 260.5) / (224 / 240) - 0.5 = 39.7 .. 278.6, so their taps 39 .. 279
     assert seen.all(axis=0).sum() == 241 and seen[:, 39:280].all() and not seen[:, :39].any() and not seen[:, 280:].any()
-    g = jax.grad(lambda x: P.preprocess_float(x[None], 224).sum())(jnp.asarray(images[0], jnp.float64))
+    g = jax.grad(lambda x: P.preprocess_float(x[None], 224).sum())(jnp.asarray(images[0], jnp.float32))
     np.testing.assert_array_equal(np.asarray(g).any(-1), seen)
 
 
@@ -229,3 +230,183 @@ def test_the_flax_vits_pixel_gradient_is_the_float64_one(tiny, rule):
     bound = 2 * 6 * np.sqrt(2 * k + 1000) * EPS32 * np.abs(want).max()
     assert np.abs(got - want).max() <= bound, (np.abs(got - want).max(), bound)
     assert np.abs(want).max() > 1e3 * bound
+
+
+# ------------------------------------------------------------------------------------------------
+# The attack and the saliency on toys whose answers are known
+
+
+def _toy(box: np.ndarray, gain_deg: np.ndarray, signs: np.ndarray):
+    """An answer linear in the pixels of ``box``: pose = 30 + gain * mean over the box of
+    signs * (pixel - 128); its largest change under |delta| <= eps on the box is max|gain| * eps,
+    reached at delta = eps * signs."""
+    w = jnp.asarray(box[..., None] * signs / box.sum() / 3, jnp.float32)
+
+    def answer(image, *_):
+        return 30.0 + jnp.asarray(gain_deg, jnp.float32) * jnp.sum(w * (image - 128.0))
+
+    return answer
+
+
+def _toy_attack(mask, epsilons=(1, 2, 4, 8), steps=4, gain=3.0):
+    rng = np.random.default_rng(0)
+    box = np.zeros((24, 32), bool)
+    box[5:15, 8:20] = True
+    signs = rng.choice([-1.0, 1.0], (24, 32, 3))
+    gains = np.zeros(10)
+    gains[[3, 8]] = [gain, -gain / 2]  # the elbows
+    answer = _toy(box, gains, signs)
+    image = rng.integers(20, 236, (24, 32, 3)).astype(np.float32)
+    reference = np.asarray(answer(image))
+
+    def confirm(u8):  # the exact pipeline here: the same toy on the uint8 image
+        return float(P.pose_change(np.asarray(answer(u8.astype(np.float32))), reference))
+
+    a = P.attack(P.objective_fn(answer), jax.jit(answer), confirm, image, mask(box)[..., None].astype(np.float32), (),
+                 reference, epsilons, steps, 10.0, np.random.default_rng(1))
+    return a, image, box, answer
+
+
+def test_the_attack_finds_the_smallest_eps_of_a_known_answer():
+    # max change = 3 deg x eps: 10 deg needs eps >= 3.34, so 4 of (1, 2, 4, 8), at 12 deg
+    a, image, box, _ = _toy_attack(lambda box: box)
+    assert a.smallest_eps == 4
+    assert a.change_deg[1] <= 3.0 + 1e-4 and a.change_deg[2] <= 6.0 + 1e-4
+    np.testing.assert_allclose(a.change_deg[4], 12.0, rtol=1e-5)  # the optimum, delta = 4 signs
+    diff = a.adversarial.astype(int) - image.astype(int)
+    assert np.abs(diff).max() <= 4 and not diff[~box].any()  # inside the ball and the mask
+    # a gain too small for the largest eps: never fooled, and the best change is the optimum
+    a, *_ = _toy_attack(lambda box: box, gain=1.0)
+    assert a.smallest_eps is None and set(a.change_deg) == {1, 2, 4, 8}
+    np.testing.assert_allclose(a.change_deg[8], 8.0, rtol=1e-5)
+
+
+def test_the_attack_never_succeeds_where_its_mask_holds_no_pixel_that_matters():
+    a, image, *_ = _toy_attack(lambda box: ~box)
+    assert a.smallest_eps is None and max(a.change_deg.values()) < 1e-3
+
+
+def test_the_saliency_of_a_toy_lies_on_its_pixels():
+    _, image, box, answer = _toy_attack(lambda box: box, epsilons=(1,), steps=1)
+    smap = np.asarray(jax.jit(functools.partial(P.saliency, answer))(jnp.asarray(image)))
+    assert P.mass_share(smap, box) == 1.0 and smap[box].min() > 0
+    # per pixel: sqrt(sum over the joints and channels of (gain_j / (3 |box|))^2)
+    np.testing.assert_allclose(smap[box], np.sqrt(3 * (3.0**2 + 1.5**2)) / (3 * box.sum()), rtol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------------
+# The command
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    import eval.gradients
+    import eval.pixels_run
+
+    def fail(*a, **k):
+        raise AssertionError("the command started its work before checking its input")
+
+    monkeypatch.setattr(eval.pixels_run, "run", fail)
+    monkeypatch.setattr(eval.gradients, "run", fail)
+
+
+@pytest.mark.parametrize("argv, said", [
+    (["--pixels", "--epsilons", "0,2"], "--epsilons 0,2: expected growing grey levels in 1..255"),
+    (["--pixels", "--epsilons", "4,2"], "--epsilons 4,2: expected growing grey levels in 1..255"),
+    (["--pixels", "--epsilons", "2,300"], "--epsilons 2,300: expected growing grey levels in 1..255"),
+    (["--pixels", "--images", "0"], "--images must be >= 1, got 0"),
+    (["--pixels", "--pgd-steps", "0"], "--pgd-steps must be >= 1, got 0"),
+    (["--pixels", "--threshold-deg", "-1"], "--threshold-deg must be in (0, 360) degrees, got -1"),
+    (["--pixels", "--steps", "3"], "--steps: a setting of the gradient study, not of --pixels"),
+    (["--pgd-steps", "3"], "--pgd-steps: a setting of --pixels; add --pixels"),
+])
+def test_bad_pixel_settings_are_one_line_errors_before_any_work(argv, said, capsys, no_work):
+    line = cli_error(capsys, ["gradients", *argv])
+    assert said in line, line
+
+
+def test_a_split_that_is_not_one_is_refused_by_the_parser(capsys):
+    from scripts.cli import build_parser
+
+    with pytest.raises(SystemExit) as e:
+        build_parser().parse_args(["gradients", "--pixels", "--split", "train"])
+    assert e.value.code == 2 and "argument --split: invalid choice: 'train'" in capsys.readouterr().err
+
+
+def test_pixels_out_is_checked_before_any_work(tmp_path, capsys, no_work):
+    afile = tmp_path / "results"
+    afile.write_text("x")
+    line = cli_error(capsys, ["gradients", "--pixels", "--out", str(afile)])
+    assert line.endswith(f"--out {afile}: is a file, expected a folder (new or existing) to write results into")
+    (tmp_path / "out" / "saliency.png").mkdir(parents=True)
+    line = cli_error(capsys, ["gradients", "--pixels", "--out", str(tmp_path / "out")])
+    assert f"{tmp_path / 'out' / 'saliency.png'} is a folder, expected a file there" in line
+
+
+def test_pixels_quick_end_to_end(tmp_path):
+    """``oneshot gradients --pixels --quick``: one held-out image of the quick demo, two steps at
+    eps 8; what it writes holds together."""
+    import json
+    import subprocess
+    import sys
+
+    from tests import figcheck
+
+    out = tmp_path / "px"
+    proc = subprocess.run([sys.executable, "-m", "scripts.cli", "gradients", "--pixels", "--quick", "--quiet",
+                           "--out", str(out)], capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "paper image 1/1" in proc.stdout and "default image 1/1" in proc.stdout
+    r = json.loads((out / "pixels.json").read_text())
+    assert r["run"]["settings"]["PixelsConfig"]["quick"] is True and r["split"] == "test"
+    for name, rule in r["rules"].items():
+        (row,) = rule["images"]
+        # the image re-rendered as the pool rendered it, through the same onnxruntime F
+        assert row["pool_feature_rel_diff"] <= 1e-5
+        assert 0 < row["body_area_share"] < 1 and 0 < row["shirt_area_share"] < row["body_area_share"]
+        assert 0 <= row["saliency_shirt_share"] <= row["saliency_body_share"] <= 1
+        for v, a in row["attack"].items():
+            assert set(a["change_deg"]) == {"8"} and a["steps"] <= 2
+            fooled = a["change_deg"]["8"] >= 10.0
+            assert (a["smallest_eps"] == 8) == fooled and r["summary"][name][v]["success_rate"]["8"] == float(fooled)
+            moved = np.max(np.abs(np.subtract(a["adversarial_answer_deg"], row["clean_answer_deg"]))[[0, 1, 2, 3, 5, 6, 7, 8]])
+            np.testing.assert_allclose(moved, a["change_deg"]["8"], rtol=1e-6)
+        assert rule["head"] == {"paper": "cls", "default": "pool4_relative"}[name]
+    for lv in ("mild", "strong", "stranger", "crowd"):
+        assert 0 <= r["natural_changes"]["paper"][lv]["share_moved"] <= 1
+    for png in ("saliency.png", "adversarial.png"):
+        figcheck.check_figure(out / png, min_hues=3)
+
+
+def test_the_figures_are_readable(tmp_path, monkeypatch):
+    """Both figures on synthetic results: no text over another, no legend over data, colour."""
+    from eval import figures_pixels as FP
+    from eval.pixels_run import PixelsConfig, _Image
+    from tests import figcheck
+
+    figs = figcheck.captured_figures(monkeypatch)
+    rng = np.random.default_rng(0)
+    cfg = PixelsConfig()
+    img = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    body = np.zeros((240, 320), bool)
+    body[40:220, 130:190] = True
+    shirt = body & (np.arange(240)[:, None] < 120)
+    images = [_Image(c, 0, 0, 3 + c, img, body, shirt) for c in range(2)]
+    row = {"saliency_body_share": 0.4, "body_area_share": 0.12, "attack": {
+        "image": {"smallest_eps": 1, "change_deg": {"1": 30.0}},
+        "shirt": {"smallest_eps": None, "change_deg": {str(e): 2.0 * e / 8 for e in cfg.epsilons}}}}
+    summary = {"images": 16, **{v: {"success_rate": {str(e): min(1.0, e / 8) for e in cfg.epsilons},
+                                    "random_control_share_moved": 0.25} for v in ("image", "shirt")}}
+    results = {"rules": {n: {"head": h, "memory_options": o, "images": [row, row]}
+                         for n, h, o in (("paper", "cls", "paper"), ("default", "pool4_relative", "adaptive"))},
+               "summary": {"paper": summary, "default": summary},
+               "natural_changes": {n: {lv: {"share_moved": 0.5} for lv in ("mild", "strong", "stranger", "crowd")}
+                                   for n in ("paper", "default")}}
+    maps = {n: {"saliency": [rng.random((240, 320)) for _ in images]} for n in results["rules"]}
+    FP.saliency_figure(images, maps, results, tmp_path / "s.png")
+    adv = {n: {v: img for v in ("image", "shirt")} for n in results["rules"]}
+    FP.adversarial_figure(results, cfg, img, adv, tmp_path / "a.png")
+    for fig, path in zip(figs, ("s.png", "a.png")):
+        assert not figcheck.overlapping_texts(fig), (path, figcheck.overlapping_texts(fig))
+        assert not figcheck.hidden_by_legends(fig), (path, figcheck.hidden_by_legends(fig))
+        figcheck.check_figure(tmp_path / path, min_hues=3)
