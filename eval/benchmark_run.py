@@ -29,7 +29,7 @@ from eval.views import POSE_HEADS
 from oneshot.errors import InputError
 from eval.pools import with_mirrored
 from eval.selection import choose_nuisance, select_default, validate_mlp
-from eval.stats import level_table, summarise as summarise_result
+from eval.stats import crossed_bootstrap, level_table, summarise as summarise_result
 from oneshot import io
 from oneshot.compilation import CompileCounter
 from oneshot.provenance import run_info
@@ -145,13 +145,13 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
             curve, top = head_methods(int(np.shape(pool.features)[-1]), default_config, mlps[head][0])
             g = games.on(pool)
             # the taught poses seen again are measured in every game (one program for both kinds)
-            res = evaluate(g, curve, list(spec.counts), generator, taught=True)
+            res = evaluate(g, curve, list(spec.counts), generator, taught=True, per_pose=("nmae8",))
             few = B.first_games(g, spec.mlp_games_per_condition, spec.games_per_condition)
             last = evaluate(few, top, [spec.counts[-1]], generator, taught=False)
             res["novel"].update(last["novel"])
             if head in removed:
                 extra = evaluate(g.on(removed[head]), {"default_nuisance": curve["default"]}, list(spec.counts),
-                                 generator, taught=True)
+                                 generator, taught=True, per_pose=("nmae8",))
                 for part in ("novel", "taught"):
                     res[part].update(extra[part])
             if mirrored and head in mirrored:
@@ -160,7 +160,8 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
                                              [2 * k for k in spec.counts], generator, taught=False)["novel"])
             heads[head] = res
         oracle = evaluate(games, {}, [spec.counts[-1]], generator, oracle=generator.oracle, taught=False)
-        out[kind] = {"clusters": np.asarray(games.condition), "heads": heads, "oracle": oracle["novel"]["oracle"],
+        out[kind] = {"clusters": np.asarray(games.condition), "tests": np.asarray(games.test), "heads": heads,
+                     "oracle": oracle["novel"]["oracle"],
                      "mlp_clusters": np.asarray(B.first_games(games, spec.mlp_games_per_condition,
                                                               spec.games_per_condition).condition)}
         if PEER_HEAD in pools:  # the detector retargeted, no memory: on the same games' test poses
@@ -168,12 +169,20 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
     return out
 
 
-def summarise_method(r: dict, clusters: np.ndarray, levels: tuple, tested: tuple, seed: int) -> dict:
+def summarise_method(r: dict, clusters: np.ndarray, levels: tuple, tested: tuple, seed: int,
+                     tests: np.ndarray | None = None) -> dict:
     """{metric: {level: {mean, lo, hi, between_sd} lists over counts}, "joint_err": {level: (10,)
-    at the largest count}, "per_condition": {level: cluster means at the largest count}}."""
+    at the largest count}, "per_condition": {level: cluster means at the largest count}}. Where the
+    result holds NMAE8 per test pose ("nmae8_poses") and ``tests`` (G, T) names the games' test
+    poses, NMAE8's levels also get "lo_poses" and "hi_poses": the interval that resamples the test
+    poses as well as the conditions (``eval.stats.crossed_bootstrap``)."""
     idx = [levels.index(lv) for lv in tested]
     out = summarise_result({m: np.asarray(r[m])[:, idx] for m in SCALAR_METRICS}, clusters, tested,
                            range(np.shape(r["nmae8"])[0]), seed=seed)
+    if "nmae8_poses" in r and tests is not None and len(np.unique(clusters)) > 1:
+        lo, hi = crossed_bootstrap(np.asarray(r["nmae8_poses"])[:, idx], tests, clusters, seed=seed)
+        for i, lv in enumerate(tested):
+            out["nmae8"][lv].update(lo_poses=lo[:, i].tolist(), hi_poses=hi[:, i].tolist())
     if "joint_err" in r:
         j = np.asarray(r["joint_err"])  # (C, L, J, G)
         out["joint_err"] = {lv: j[-1, levels.index(lv)].mean(-1).tolist() for lv in tested}
@@ -200,7 +209,8 @@ def summarise(results: dict, pools: dict, seed: int) -> dict:
         if "peer" in res:
             out[kind]["peer"] = summarise_method(res["peer"], c, levels, tested, seed)
         for head, r in res["heads"].items():
-            novel = {m: summarise_method(v, res["mlp_clusters"] if m == "mlp" else c, levels, tested, seed)
+            novel = {m: summarise_method(v, res["mlp_clusters"] if m == "mlp" else c, levels, tested, seed,
+                                         None if m == "mlp" else res.get("tests"))
                      for m, v in r["novel"].items()}
             taught = {m: summarise_method(v, c, levels, (B.RETAKE,), seed) for m, v in r["taught"].items()}
             out[kind]["heads"][head] = {"novel": novel, "taught_retake": taught}
@@ -223,8 +233,9 @@ def _cell(s: dict, level: str, i: int = -1) -> str:
     return f"{100 * s[level]['mean'][i]:5.2f} [{100 * s[level]['lo'][i]:5.2f}, {100 * s[level]['hi'][i]:5.2f}]"
 
 
-def print_table(summary: dict, spec: B.BenchmarkSpec, head: str, log) -> None:
-    """NMAE8 mean [95% cluster interval] per level at the largest count, per kind of test pose."""
+def print_table(summary: dict, spec: B.BenchmarkSpec, head: str, log, tests: dict | None = None) -> None:
+    """NMAE8 mean [95% cluster interval] per level at the largest count, per kind of test pose; with
+    ``tests`` ({kind: (G, T) test poses}) the default's interval resampling the poses too."""
     for kind, s in summary.items():
         levels = s["levels"]
         log(f"\n{kind} test poses, F = {spec.extractor}: {s['conditions']} held-out base conditions, {s['games']} games, "
@@ -243,6 +254,13 @@ def print_table(summary: dict, spec: B.BenchmarkSpec, head: str, log) -> None:
             mark = " *" if name == f"{head}/default" else "  "
             log(f"{name + mark:28s} " + " ".join(f"{_cell(r['nmae8'], lv):>22s}" for lv in levels)
                 + f" {100 * op:10.1f}%")
+        n_poses = len(np.unique(tests[kind])) if tests is not None else 0
+        for name, r in ((f"{h}/{m}", hs["novel"][m]) for h, hs in s["heads"].items() for m in ("default", "default_nuisance")
+                        if "lo_poses" in hs["novel"].get(m, {}).get("nmae8", {}).get(levels[0], {})):
+            iv = r["nmae8"]
+            log(f"{name + ', ' + str(n_poses) + ' poses too':28s} " + " ".join(
+                f"{'':5s} [{100 * iv[lv]['lo_poses'][-1]:5.2f}, {100 * iv[lv]['hi_poses'][-1]:5.2f}]" for lv in levels)
+                + "  (the interval resampling the test poses as well: they are shared by every condition)")
         for h, hs in s["heads"].items():
             for name, d in ((n, hs[n]) for n in PAIRED if n in hs):
                 log(f"{h + ' ' + name.split('_')[0] + ' - default':28s} " + " ".join(
@@ -290,7 +308,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
     games_s = time.perf_counter() - t
     log(f"games: {games_s:.1f} s ({compiles.describe()})")
     summary = summarise(results, pools["test"], spec.seed)
-    print_table(summary, spec, head, log)
+    print_table(summary, spec, head, log, {k: r["tests"] for k, r in results.items()})
     metrics = {
         "benchmark": spec.to_json(), "digest": spec.digest(),
         "default": {"head": head, "memory": choice.chosen.split("/", 1)[1], "selection": choice.to_json()},

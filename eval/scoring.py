@@ -72,7 +72,8 @@ def _padded(x: Array, n: int) -> Array:
 
 
 def score(latents: Array, target: Array, generator: Callable[[Array], Array],
-          mask: Array | None = None, target_points: Array | None = None, blocks: bool = True) -> dict:
+          mask: Array | None = None, target_points: Array | None = None, blocks: bool = True,
+          per_pose: tuple[str, ...] = ()) -> dict:
     """Answered latents (G, L, T, m) and true poses (G, T, J) -> per-game metrics, games last: the
     mean over the T test poses, or over those with ``mask`` (T,) True. A scalar metric of
     ``eval.metrics.pose_metrics`` gives (L, G); "joint_err" (one value per pose number) gives
@@ -83,13 +84,19 @@ def score(latents: Array, target: Array, generator: Callable[[Array], Array],
     scored by
     :func:`pose_scores` in blocks of :data:`SCORE_BUCKET` poses, or as they are when not
     ``blocks`` (a loop of calls of one shape: one program, no padding); the means are summed in
-    float64 and given in the poses' dtype."""
+    float64 and given in the poses' dtype. Each scalar metric named in ``per_pose`` is also given
+    per test pose, as "<metric>_poses" (L, T, G), before the mean (for intervals that resample the
+    test poses too, ``eval.stats.crossed_bootstrap``)."""
     g, n_levels, t, _ = latents.shape
     n = g * n_levels * t
     target = jnp.asarray(target)
     points = arm_points(target.reshape(g * t, -1)).reshape((g, t) + pose_points_shape) \
         if target_points is None else jnp.asarray(target_points)
     w = np.ones(t) if mask is None else np.asarray(mask, np.float64)
+
+    def each_pose(x):
+        x = np.asarray(x)[:n]
+        return np.moveaxis(x.reshape(g, n_levels, t), 0, -1)  # (L, T, G)
 
     def per_game(x):
         x = np.asarray(x)[:n]
@@ -99,10 +106,14 @@ def score(latents: Array, target: Array, generator: Callable[[Array], Array],
 
     flat, goal, goal_points = _per_pose(latents, target, points, _bucket(n) if blocks else n)
     if not blocks:
-        return {k: per_game(v) for k, v in pose_scores(flat, goal, generator, goal_points).items()}
-    flat, goal, goal_points = (np.asarray(a) for a in (flat, goal, goal_points))  # blocks cut on the host
-    parts = [pose_scores(*b, generator, p) for *b, p in zip(_blocks(flat), _blocks(goal), _blocks(goal_points))]
-    return {k: per_game(np.concatenate([np.asarray(p[k]) for p in parts])) for k in parts[0]}
+        rows = pose_scores(flat, goal, generator, goal_points)
+    else:
+        flat, goal, goal_points = (np.asarray(a) for a in (flat, goal, goal_points))  # blocks cut on the host
+        parts = [pose_scores(*b, generator, p) for *b, p in zip(_blocks(flat), _blocks(goal), _blocks(goal_points))]
+        rows = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
+    out = {k: per_game(v) for k, v in rows.items()}
+    out.update({f"{k}_poses": each_pose(rows[k]) for k in per_pose})
+    return out
 
 
 @functools.partial(jax.jit, static_argnames=("size",))

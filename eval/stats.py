@@ -153,6 +153,52 @@ def cluster_bootstrap(values, clusters, n_boot: int = 2000, level: float = 0.95,
                            n_games=int(v.shape[-1]), level=float(level), n_boot=int(n_boot))
 
 
+def crossed_bootstrap(values, poses, clusters, n_boot: int = 2000, level: float = 0.95,
+                      seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The percentile interval of the mean when the test poses are a second random factor, shared
+    by the conditions: conditions and games are resampled as in :func:`cluster_bootstrap`, and the
+    distinct test poses are resampled too, independently, with replacement (a crossed, "pigeonhole"
+    bootstrap). A resample's statistic is the weighted mean of every (game, test pose) value, the
+    weight the game's times its pose's.
+
+    Every game of the benchmark tests some of one small set of poses (12 of each kind in the full
+    preset), the same under every condition; an interval over conditions alone says how the mean
+    would move with other people and rooms on the same poses, not with other poses. This one
+    covers both. With equal games per condition and equal test poses per game its centre is the
+    mean of :func:`cluster_bootstrap`.
+
+    Args:
+      values: (..., T, G) one number per test pose of each game (any leading axes), finite.
+      poses: (G, T) the id of each game's test poses (pool indices).
+      clusters: (G,) each game's base condition; at least 2 distinct.
+      n_boot, level, seed: as for :func:`cluster_bootstrap` (its game resamples for the same seed).
+
+    Returns:
+      (lo, hi), each (...,).
+
+    Raises:
+      InputError: mismatched shapes, fewer than 2 clusters or 2 distinct poses, non-finite values.
+    """
+    v = np.asarray(values, np.float64)
+    ids, pose = np.asarray(clusters), np.asarray(poses)
+    if v.ndim < 2 or pose.shape != v.shape[-1:] + v.shape[-2:-1]:
+        raise InputError(f"crossed bootstrap: values (..., T, G) and poses (G, T) disagree: {v.shape} "
+                         f"and {pose.shape}")
+    _check(v, ids, n_boot, level)
+    unique, which = np.unique(pose, return_inverse=True)
+    if len(np.unique(ids)) < 2 or len(unique) < 2:
+        raise InputError(f"crossed bootstrap: needs >= 2 conditions and >= 2 distinct poses, got "
+                         f"{len(np.unique(ids))} and {len(unique)}")
+    w_games = bootstrap_weights(ids, int(n_boot), seed)  # (R, G)
+    drawn = np.random.default_rng([seed, 1]).integers(0, len(unique), (int(n_boot), len(unique)))
+    w_poses = np.stack([np.bincount(d, minlength=len(unique)) for d in drawn]).astype(np.float64)  # (R, U)
+    w = w_games[:, :, None] * w_poses[:, which.reshape(pose.shape)]  # (R, G, T)
+    total = w.sum(axis=(1, 2))
+    stats = np.einsum("...tg,rgt->...r", v, w) / np.where(total > 0, total, np.nan)
+    lo, hi = np.nanquantile(stats, [(1.0 - level) / 2.0, (1.0 + level) / 2.0], axis=-1)
+    return lo, hi
+
+
 def summarise(result: Mapping[str, np.ndarray], clusters, levels: Sequence[str], counts: Sequence[int],
               n_boot: int = 2000, level: float = 0.95, seed: int = 0) -> dict:
     """A JSON-ready clustered summary of one method's ``eval.trials.evaluate`` result.

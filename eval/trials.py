@@ -211,7 +211,8 @@ def answers(games: Games, method: Method, count: Array, taught: bool = True,
 
 def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
              generator: Callable[[Array], Array], oracle: Callable[[Array], Array] | None = None,
-             batch_games: int | None = None, taught: bool = True, placement=None) -> dict:
+             batch_games: int | None = None, taught: bool = True, placement=None,
+             per_pose: tuple[str, ...] = ()) -> dict:
     """Run every game with every method at every number of taught pairs.
 
     Args:
@@ -226,6 +227,8 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
         checks; k more queries per level and game).
       placement: where the arrays live (one device when None; ``eval.sharded`` splits the games
         over a mesh).
+      per_pose: scalar metrics also given per novel test pose, "<metric>_poses" (len(counts), L,
+        T, G): the T test poses of each game in ``games.test`` order.
 
     Returns:
       {"novel": {method: {metric: (len(counts), L, G) per-game means over test poses}},
@@ -246,7 +249,7 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
             if points is None:  # a span keeps the poses: their arm points are made once
                 points = arm_points(poses)
         per_count = [_evaluate_count(games, placed[span], points, method, int(k), generator, taught, where,
-                                     batch_games) for k in counts]
+                                     batch_games, per_pose) for k in counts]
         for part in out:
             if per_count[0][part]:
                 out[part][name] = {m: np.stack([c[part][m] for c in per_count]) for m in per_count[0][part]}
@@ -282,7 +285,7 @@ def _span(pool: FeaturePool) -> FeaturePool:
 
 
 def _evaluate_count(games: Games, pool: FeaturePool, points: Array, method: Method, k: int, generator,
-                    taught: bool, where, batch_games: int | None) -> dict:
+                    taught: bool, where, batch_games: int | None, per_pose: tuple[str, ...] = ()) -> dict:
     """{"novel"/"taught": {metric: (L, G)}} of every game at k taught pairs, in batches; ``points``
     are the arm points of the pool's poses (:func:`arm_points`)."""
     n_games = len(games)
@@ -298,7 +301,7 @@ def _evaluate_count(games: Games, pool: FeaturePool, points: Array, method: Meth
         cond, teach, test = (pad_rows(a[s:e], batch) for a in (games.condition, games.teach, games.test))
         v_novel, v_taught = answers(Games(pool, *(where.games(a, batch) for a in (cond, teach, test))), *args)
         chunks["novel"].append(where.results(score(v_novel, poses[test], generator,
-                                                   target_points=points[test]), e - s))
+                                                   target_points=points[test], per_pose=per_pose), e - s))
         if taught:
             chunks["taught"].append(where.results(score(v_taught, poses[teach], generator, mask,
                                                         target_points=points[teach]), e - s))

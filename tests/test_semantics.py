@@ -177,7 +177,7 @@ class _Recorder:
         return pools, images, {"render_s": 0.0, "features_s": 0.0, "cached": True}
 
     def evaluate(self, games, methods, counts, generator, oracle=None, batch_games=None, taught=True,
-                 placement=None):
+                 placement=None, per_pose=()):
         pool = games.pool
         where = pool.role or self.spec_of[id(pool)].split
         self.evaluations.append((where, games, tuple(methods)))

@@ -199,3 +199,69 @@ def test_summarise_an_evaluate_result_per_level_and_count():
         summarise(result, clusters, levels[:2], counts)
     with pytest.raises(InputError, match="finite"):
         summarise({"nmae8": np.full((2, 3, g), np.nan)}, np.zeros(g, int), levels, counts)
+
+
+# The crossed bootstrap: conditions and test poses, two random factors ---------------------------
+
+def _crossed_expected(c: int, p: int, sa: float, sb: float, draws: int = 200_000) -> tuple[float, float]:
+    """(coverage of the crossed and of the conditions-only 95% interval) in the model
+    y_cgt = mu + a_c + b_p(t) + e (every game tests all P poses, e negligible): given the data the
+    crossed resample's variance is sa'^2 / C + sb'^2 / P with sa'^2 = (1/C) sum (a_c - abar)^2 =
+    sa^2 X1 / C, X1 ~ chi2(C-1), and sb'^2 likewise with X2 ~ chi2(P-1); the conditions-only one
+    has the first term alone. The truth's variance is V = sa^2 / C + sb^2 / P, so each interval
+    covers mu with probability E[P(|Z| <= 1.96 sqrt(Var* / V))]."""
+    erf = np.vectorize(math.erf)
+    rng = np.random.default_rng(0)
+    x1, x2 = rng.chisquare(c - 1, draws), rng.chisquare(p - 1, draws)
+    v = sa**2 / c + sb**2 / p
+    crossed = (sa**2 * x1 / c**2 + sb**2 * x2 / p**2) / v
+    alone = (sa**2 * x1 / c**2) / v
+    cover = lambda r: float(np.mean(erf(Z95 * np.sqrt(r) / math.sqrt(2))))  # P(|Z| <= 1.96 sqrt(r))
+    return cover(crossed), cover(alone)
+
+
+def test_crossed_bootstrap_covers_the_pose_draw_that_the_conditions_alone_miss():
+    """Poses shared by every condition, as in the benchmark: with sb (the poses' spread) as large
+    as sa the conditions-only interval covers mu far less often than 95%, and the crossed one at
+    its derived coverage (within the binomial band, plus 0.02 for the noise and second stage the
+    derivation leaves out: se^2 / (C n P) is under 0.1% of V here)."""
+    from eval.stats import crossed_bootstrap
+
+    c, n, p, sa, sb, se, datasets = 16, 4, 12, 0.02, 0.04, 0.005, 400
+    rng = np.random.default_rng(11)
+    clusters = np.repeat(np.arange(c), n)
+    poses = np.tile(np.arange(p), (c * n, 1))  # (G, T): every game tests every pose
+    a = rng.normal(0, sa, (datasets, 1, c))[..., clusters]  # (D, 1, G)
+    b = rng.normal(0, sb, (datasets, p, 1))  # (D, T, 1)
+    values = MU + a + b + rng.normal(0, se, (datasets, p, c * n))  # (D, T, G)
+    lo, hi = crossed_bootstrap(values, poses, clusters, n_boot=1000, seed=0)
+    alone = cluster_bootstrap(values.mean(-2), clusters, n_boot=1000, seed=0)
+    p_crossed, p_alone = _crossed_expected(c, p, sa, sb)
+    band = 4 * math.sqrt(p_crossed * (1 - p_crossed) / datasets)
+    covered = np.mean((lo <= MU) & (MU <= hi))
+    covered_alone = np.mean((alone.lo <= MU) & (MU <= alone.hi))
+    assert p_alone < 0.6 < 0.85 < p_crossed  # the derivation: the pose draw is most of the variance
+    assert abs(covered - p_crossed) <= band + 0.02, (covered, p_crossed)
+    assert abs(covered_alone - p_alone) <= 4 * math.sqrt(p_alone * (1 - p_alone) / datasets) + 0.02
+    # centred where the conditions-only interval is: the crossed interval only widens it
+    assert np.all(lo <= alone.mean) and np.all(alone.mean <= hi)
+
+
+def test_crossed_bootstrap_with_games_testing_some_poses_and_bad_input():
+    """Games that test 3 of 8 poses each (ids in any order): without a pose effect the interval is
+    about the conditions-only one; shapes that disagree are one-line errors."""
+    from eval.stats import crossed_bootstrap
+
+    rng = np.random.default_rng(5)
+    c, n, t = 10, 6, 3
+    clusters = np.repeat(np.arange(c), n)
+    poses = np.stack([rng.choice(np.arange(100, 108), t, replace=False) for _ in range(c * n)])
+    values = 0.1 + rng.normal(0, 0.02, c)[clusters][None] + rng.normal(0, 0.002, (t, c * n))  # (T, G)
+    lo, hi = crossed_bootstrap(values, poses, clusters, n_boot=4000, seed=1)
+    ci = cluster_bootstrap(values.mean(0), clusters, n_boot=4000, seed=1)
+    assert abs((hi - lo) / (ci.hi - ci.lo) - 1) < 0.1
+    for bad, match in ((values[:, :5], "disagree"), (values[:1], "disagree"),):
+        with pytest.raises(InputError, match=match):
+            crossed_bootstrap(bad, poses, clusters)
+    with pytest.raises(InputError, match="2 distinct poses"):
+        crossed_bootstrap(values, np.zeros_like(poses), clusters)
