@@ -31,8 +31,8 @@ def saliency_figure(images: list, maps: dict, results: dict, path: str | Path) -
     its share on the examiner's pixels against their share of the pixels F reads."""
     plt = _plt()
     rules = list(results["rules"])
-    fig, axes = plt.subplots(len(images), 1 + len(rules), figsize=(4.2 * (1 + len(rules)), 3.4 * len(images) + 0.6),
-                             squeeze=False)
+    fig, axes = plt.subplots(len(images), 1 + len(rules), figsize=(4.2 * (1 + len(rules)), 3.9 * len(images) + 0.8),
+                             squeeze=False, layout="constrained")
     for r, img in enumerate(images):
         ax = axes[r, 0]
         ax.imshow(img.image[..., ::-1])
@@ -52,8 +52,11 @@ def saliency_figure(images: list, maps: dict, results: dict, path: str | Path) -
     for ax in axes.ravel():
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.suptitle("|d(answered shoulder and elbow angles) / d(pixel)|, 8 joints and 3 channels combined", fontsize=12)
-    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    summary = results["summary"]
+    shares = ", ".join(f"{n} {100 * summary[n]['saliency_body_share_median']:.0f}%" for n in rules)
+    fig.suptitle("|d(answered shoulder and elbow angles) / d(pixel)|, 8 joints and 3 channels combined\n"
+                 f"median share on the examiner over N = {summary[rules[0]]['images']} images: {shares} (the examiner: "
+                 f"{100 * summary[rules[0]]['body_area_share_median']:.0f}% of the pixels F reads)", fontsize=12)
     return io.save_figure(fig, path)
 
 
@@ -75,7 +78,7 @@ def _success_panel(ax, results: dict, cfg) -> None:
     ax.set_title(f"projected gradient attack, {cfg.pgd_steps} steps per eps, N = {results['summary']['paper']['images']}",
                  fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=9)
+    ax.legend(fontsize=9, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.16))  # under the axes: hides no point
 
 
 def _context_panel(ax, results: dict, cfg) -> None:
@@ -84,7 +87,7 @@ def _context_panel(ax, results: dict, cfg) -> None:
     rules = list(results["summary"])
     natural = results["natural_changes"]
     levels = [lv for lv in natural[rules[0]] if lv != "images"]
-    labels = levels + [f"random +-{cfg.epsilons[-1]}", f"attack {cfg.epsilons[-1]}/255", f"shirt attack {cfg.epsilons[-1]}/255"]
+    labels = levels + [f"random +-{cfg.epsilons[-1]}/255", f"attack {cfg.epsilons[-1]}/255", f"shirt attack {cfg.epsilons[-1]}/255"]
     x = np.arange(len(labels))
     for i, name in enumerate(rules):
         s = results["summary"][name]

@@ -68,7 +68,7 @@ class PixelsConfig:
       quick: use the quick demo's dataset and pools (set by the quick preset).
     """
 
-    images: int = 16
+    images: int = 24
     split: str = dataclasses.field(default="test", metadata={"choices": ("test", "selection")})
     pgd_steps: int = 6
     epsilons: tuple[int, ...] = (1, 2, 4, 8)

@@ -395,7 +395,7 @@ def test_the_figures_are_readable(tmp_path, monkeypatch):
     row = {"saliency_body_share": 0.4, "body_area_share": 0.12, "attack": {
         "image": {"smallest_eps": 1, "change_deg": {"1": 30.0}},
         "shirt": {"smallest_eps": None, "change_deg": {str(e): 2.0 * e / 8 for e in cfg.epsilons}}}}
-    summary = {"images": 16, **{v: {"success_rate": {str(e): min(1.0, e / 8) for e in cfg.epsilons},
+    summary = {"images": 16, "saliency_body_share_median": 0.3, "body_area_share_median": 0.12, **{v: {"success_rate": {str(e): min(1.0, e / 8) for e in cfg.epsilons},
                                     "random_control_share_moved": 0.25} for v in ("image", "shirt")}}
     results = {"rules": {n: {"head": h, "memory_options": o, "images": [row, row]}
                          for n, h, o in (("paper", "cls", "paper"), ("default", "pool4_relative", "adaptive"))},
