@@ -254,13 +254,16 @@ def print_table(summary: dict, spec: B.BenchmarkSpec, head: str, log, tests: dic
             mark = " *" if name == f"{head}/default" else "  "
             log(f"{name + mark:28s} " + " ".join(f"{_cell(r['nmae8'], lv):>22s}" for lv in levels)
                 + f" {100 * op:10.1f}%")
-        n_poses = len(np.unique(tests[kind])) if tests is not None else 0
-        for name, r in ((f"{h}/{m}", hs["novel"][m]) for h, hs in s["heads"].items() for m in ("default", "default_nuisance")
-                        if "lo_poses" in hs["novel"].get(m, {}).get("nmae8", {}).get(levels[0], {})):
-            iv = r["nmae8"]
-            log(f"{name + ', ' + str(n_poses) + ' poses too':28s} " + " ".join(
-                f"{'':5s} [{100 * iv[lv]['lo_poses'][-1]:5.2f}, {100 * iv[lv]['hi_poses'][-1]:5.2f}]" for lv in levels)
-                + "  (the interval resampling the test poses as well: they are shared by every condition)")
+        novel = s["heads"].get(head, {}).get("novel", {})
+        crossed = [(m, novel[m]["nmae8"]) for m in ("default", "default_nuisance")
+                   if "lo_poses" in novel.get(m, {}).get("nmae8", {}).get(levels[0], {})]
+        if crossed and tests is not None:
+            log(f"the {len(np.unique(tests[kind]))} {kind} test poses are shared by every condition; resampled "
+                "as well, the intervals of the default's rows are:")
+        for m, iv in crossed:
+            log(f"{head + '/' + m + ' *':28s} " + " ".join(
+                f"{_cell({lv: {'mean': iv[lv]['mean'], 'lo': iv[lv]['lo_poses'], 'hi': iv[lv]['hi_poses']}}, lv):>22s}"
+                for lv in levels))
         for h, hs in s["heads"].items():
             for name, d in ((n, hs[n]) for n in PAIRED if n in hs):
                 log(f"{h + ' ' + name.split('_')[0] + ' - default':28s} " + " ".join(

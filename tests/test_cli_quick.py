@@ -49,6 +49,8 @@ def test_demo_quick_end_to_end(tmp_path):
             assert len(cell["mean"]) == len(spec["counts"]) and len(novel["default"]["per_condition"][lvl]) == 3
             # float64 means of values < 1 in two summation orders
             assert all(lo - 1e-12 <= m <= hi + 1e-12 for lo, m, hi in zip(cell["lo"], cell["mean"], cell["hi"]))
+            # the interval that resamples the shared test poses as well holds the same mean
+            assert all(lo - 1e-12 <= m <= hi + 1e-12 for lo, m, hi in zip(cell["lo_poses"], cell["mean"], cell["hi_poses"]))
             assert len(novel["default"]["joint_err"][lvl]) == 10
     # Measured, not assumed: on shown poses the oracle G(E(p)) bounds every method from below and the
     # default, at its most pairs, beats its own first pair where nothing but the pose changes (under
