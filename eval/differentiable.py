@@ -122,15 +122,12 @@ def fit(loss: Callable, params0: dict, draws: trials.Games, steps: int, batch: i
       loss: the batch loss (see ``batch_loss``).
       params0: initial params with a leading seed axis S on every leaf.
       draws: S * steps * batch training games (seed-major) on the training pool, each step's batch
-        disjoint in draw.
+        disjoint in draw; games of test conditions are refused (InputError).
       steps, batch: optimisation steps and games per step.
       optimizer: the Optax transformation.
       penalty: params -> () added to the loss (e.g. a pull towards the start).
       devices: split the seeds over this many devices (a ``seeds`` mesh axis; S must be a multiple
         of it); the pool is replicated. None: the default device.
-
-    Raises:
-      InputError: ``draws`` are games of test conditions (nothing is fitted on the test split).
 
     Returns:
       {"params": final (S, ...), "loss": (S, steps) training loss per step (penalty excluded),
