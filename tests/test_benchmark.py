@@ -529,3 +529,21 @@ def test_hands_out_of_view_tests_the_very_images_the_test_pool_renders(monkeypat
         n = names[kind].stop - names[kind].start
         assert set(levels) == set(names[kind].levels)
         assert all(v == pytest.approx(np.mean(np.arange(n) % 4 < 2)) for v in levels.values())
+
+
+def test_joined_keys_weigh_the_two_cosines_and_keep_the_pools_nans():
+    """``scripts.probe_joined_keys.join``: the joined key's inner product is cos_a + w cos_b, and
+    a (level, pose) that either part did not render stays NaN."""
+    from scripts.probe_joined_keys import add_joined, join, joined_name
+
+    a, b = synthetic_pool(SPEC, "selection", n=16, seed=1), synthetic_pool(SPEC, "selection", n=12, seed=2)
+    j = join(a, b, 2.0)
+    fa, fb, fj = (np.asarray(p.features, np.float64) for p in (a, b, j))
+    ok = np.isfinite(fa[..., 0])
+    x, y = fj[ok][:5], fj[ok][5:10]
+    cos = lambda u, v: np.sum(u * v, -1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(v, axis=-1)
+    want = cos(fa[ok][:5], fa[ok][5:10]) + 2.0 * cos(fb[ok][:5], fb[ok][5:10])
+    np.testing.assert_allclose(np.sum(x * y, -1), want, rtol=0, atol=3 * 28 * np.finfo(np.float32).eps)
+    assert np.array_equal(np.isnan(fj[..., 0]), ~ok) and fj.shape[-1] == 28 and j.sections == a.sections
+    pools = add_joined({"selection": {"crop_pool4_relative": a, "pose_dirs": b}}, (0.5, 1.0))
+    assert set(pools["selection"]) == {"crop_pool4_relative", "pose_dirs", joined_name(0.5), joined_name(1.0)}
