@@ -210,7 +210,11 @@ def project_default(world, extractor, generator, quick: bool = False, progress: 
     selection conditions of ``eval.benchmark.DemoSpec`` (its quick preset when ``quick``), whose
     pool is shared with the demo's cache. For the studies that reuse the default (gradients,
     protocol)."""
+    from eval.views import POSE_HEADS
+
     spec = B.DemoSpec.quick() if quick else B.DemoSpec()
     pools, _, _ = B.load_pool(spec, "selection", world, extractor, generator, np.zeros((0, 10)), progress)
-    head, config, _ = select_default(pools, spec, generator)
+    # the candidates the demo chooses among: the pose detector's heads only where the spec makes them candidates
+    head, config, _ = select_default({h: p for h, p in pools.items() if spec.pose_candidates or h not in POSE_HEADS},
+                                     spec, generator)
     return head, config
