@@ -71,10 +71,14 @@ class PoseHead:
     near the mean of its values)."""
 
     kind: str
+    colours: bool = False  # the examiner alone: other figures' pixels painted over with the empty room's
 
     def __post_init__(self):
         if self.kind not in ("dirs", "xy"):
             raise InputError(f"pose head kind {self.kind!r}: expected 'dirs' or 'xy'")
+
+    def __repr__(self) -> str:  # the text of the pools' cache keys: the same as before ``colours``
+        return f"PoseHead(kind={self.kind!r}" + (", colours=True)" if self.colours else ")")
 
 
 POSE_HEADS = {"pose_dirs": PoseHead("dirs"), "pose_xy": PoseHead("xy")}
@@ -119,13 +123,13 @@ def view_of(spec) -> str:
     """The view a head reads: "full", "crop", "crop_colours", "pose", or one of the first three
     mirrored ("..._flip")."""
     if isinstance(spec, PoseHead):
-        return "pose"
+        return "pose_colours" if spec.colours else "pose"
     inner = spec.of if isinstance(spec, Flipped) else spec
     view = ("crop_colours" if inner.colours else "crop") if is_crop(inner) else "full"
     return view + ("_flip" if isinstance(spec, Flipped) else "")
 
 
-VIEWS = ("full", "crop", "crop_colours", "pose", "full_flip", "crop_flip", "crop_colours_flip")
+VIEWS = ("full", "crop", "crop_colours", "pose", "pose_colours", "full_flip", "crop_flip", "crop_colours_flip")
 
 
 def split_views(heads: dict) -> dict[str, dict]:
@@ -205,6 +209,8 @@ def features(extractor, images, empty: np.ndarray, heads: dict, where: str = "im
         out.update(crop_features(extractor, images, empty, views["crop_colours"], CROP_COLOURS, where, colours))
     if "pose" in views:
         out.update(pose_features(images, empty, views["pose"]))
+    if "pose_colours" in views:
+        out.update(pose_features(images, empty, views["pose_colours"], colours))
     return {n: out[n] for n in heads}
 
 
@@ -233,18 +239,51 @@ def pose_key(skeleton, kind: str) -> np.ndarray:
     return ((p - mid) / max(width, 1e-6)).reshape(12).astype(np.float32)
 
 
-def pose_features(images, empty: np.ndarray, heads: dict) -> dict[str, np.ndarray]:
+def examiner_alone(image: np.ndarray, empty: np.ndarray, colours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the image with every changed pixel outside the examiner's colour mask painted over with the
+    empty room's, the examiner's mask): what the robot would see were the examiner alone, for a
+    detector that takes the most prominent person. The mask is the colour crop's
+    (``CROP_COLOURS``), grown by the crop's closing so that the examiner's own edges stay."""
+    import cv2
+
+    from oneshot.person import changed_mask, person_mask
+
+    mask, _ = person_mask(image, empty, CROP_COLOURS, colours=colours)
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (CROP_COLOURS.close, CROP_COLOURS.close))
+    keep = cv2.dilate(mask.astype(np.uint8), grow).astype(bool)
+    other = changed_mask(image, empty, CROP_COLOURS) & ~keep
+    return np.where(other[..., None], empty, image), mask
+
+
+def _skeleton_alone(det, image: np.ndarray, empty: np.ndarray, colours: np.ndarray):
+    """BlazePose on :func:`examiner_alone` of the image, its square the examiner's mask's."""
+    from oneshot.person import square_box
+    from oneshot.pose.blazepose import Roi, Skeleton
+
+    try:
+        alone, mask = examiner_alone(image, empty, colours)
+    except InputError:
+        return Skeleton.nobody(0.0)
+    x0, y0, side = square_box(mask, det.config.margin)
+    return det.landmarks(alone, Roi((x0 + side / 2, y0 + side / 2), side))
+
+
+def pose_features(images, empty: np.ndarray, heads: dict, colours: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """{name: (N, 12) float32} of :class:`PoseHead` heads from one run of BlazePose on each image,
-    the person's square found against the empty room ``empty``."""
+    the person's square found against the empty room ``empty``; with the examiner's ``colours``
+    (heads of the ``pose_colours`` view), on :func:`examiner_alone` of each image."""
     det = detector()
-    skeletons = [det(im, empty) for im in images]
+    if colours is not None:
+        skeletons = [_skeleton_alone(det, im, empty, colours) for im in images]
+    else:
+        skeletons = [det(im, empty) for im in images]
     return {n: np.stack([pose_key(sk, h.kind) for sk in skeletons]) if skeletons else np.zeros((0, 12), np.float32)
             for n, h in heads.items()}
 
 
 def needs_colours(heads: dict) -> bool:
-    """Whether some head reads the colour crop (then its caller needs :func:`reference_colours`)."""
-    return any("crop_colours" in view_of(s) for s in heads.values())
+    """Whether some head reads the examiner's colours (then its caller needs :func:`reference_colours`)."""
+    return any("colours" in view_of(s) for s in heads.values())
 
 
 def reference_colours(world, condition) -> np.ndarray:

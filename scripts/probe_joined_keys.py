@@ -51,12 +51,31 @@ def join(a, b, w: float):
     return dataclasses.replace(a, features=f)
 
 
-def add_joined(pools: dict, weights) -> dict:
+ALONE = "pose_dirs_alone"
+"""The detector's arm directions on the examiner alone (``eval.views.examiner_alone``: the other
+figures' pixels painted over with the empty room's), the ``--alone`` option's pose part."""
+
+
+def add_joined(pools: dict, weights, pose: str = POSE) -> dict:
     """{role: {head: pool}} with the joined heads added to every role (the same parts in each)."""
     first = next(h for h in APPEARANCE if all(h in heads for heads in pools.values()))
     for heads in pools.values():
         for w in weights:
-            heads[joined_name(w)] = join(heads[first], heads[POSE], w)
+            heads[joined_name(w)] = join(heads[first], heads[pose], w)
+    return pools
+
+
+def add_alone(pools: dict, spec, extractor, generator, natural, progress: bool) -> dict:
+    """Every role's pools with :data:`ALONE` added (rendered and detected once, then cached)."""
+    from eval import benchmark as B
+    from eval.views import PoseHead
+    from robots.scene import World, WorldConfig
+
+    with World(WorldConfig()) as world:
+        for role, heads in pools.items():
+            got, _, _ = B.load_pool(spec, role, world, extractor, generator, natural, progress,
+                                    heads={ALONE: PoseHead("dirs", colours=True)})
+            heads[ALONE] = got[ALONE]
     return pools
 
 
@@ -65,6 +84,9 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", choices=("full", "demo"), default="full")
     ap.add_argument("--weights", type=float, nargs="+", default=[0.5, 1.0, 2.0])
     ap.add_argument("--out", default="runs/joined")
+    ap.add_argument("--alone", action="store_true",
+                    help="also the detector on the examiner alone (other figures painted over with the empty "
+                    "room), as a head of its own and as the joined keys' pose part")
     a = ap.parse_args(argv)
     if any(not w > 0 for w in a.weights):
         ap.error(f"--weights {a.weights}: each weight must be > 0")
@@ -77,9 +99,11 @@ def main(argv=None) -> int:
     spec = B.BenchmarkSpec.full() if a.preset == "full" else B.DemoSpec()
     original = benchmark_run._pools
 
-    def pools_with_joined(*args, **kwargs):
-        pools, images, seconds, hands = original(*args, **kwargs)
-        return add_joined(pools, a.weights), images, seconds, hands
+    def pools_with_joined(spec_, extractor, generator, natural, progress, *rest, **kwargs):
+        pools, images, seconds, hands = original(spec_, extractor, generator, natural, progress, *rest, **kwargs)
+        if a.alone:
+            add_alone(pools, spec_, extractor, generator, natural, progress)
+        return add_joined(pools, a.weights, ALONE if a.alone else POSE), images, seconds, hands
 
     benchmark_run._pools = pools_with_joined
     try:

@@ -285,3 +285,28 @@ def test_the_colour_crop_is_its_own_view_and_needs_the_examiners_colours():
     assert "colours=True" in repr(heads["k4"]) and "colours" not in repr(heads["c4"])  # old cache names kept
     with pytest.raises(InputError, match="picture of them alone"):
         views.features(f, np.stack([crowd]), room, heads)
+
+
+def test_the_examiner_alone_paints_a_touching_bystander_over_with_the_empty_room():
+    """``views.examiner_alone``: a bystander in other clothes who touches the examiner becomes the
+    empty room, pixel for pixel, beyond the mask's closing; the examiner's pixels stay; the pose
+    view that reads it is its own view, needs the colours, and leaves the plain pose head's name
+    (its pools' cache keys) as it was."""
+    from eval import views
+    from oneshot.person import examiner_colours
+
+    room = _room()
+    alone = _with_box(room, 30, 90, 60, 90)
+    crowd = _with_box(alone, 40, 80, 90, 110, colour=(90, 20, 220))
+    colours = examiner_colours(alone, room)
+    out, mask = views.examiner_alone(crowd, room, colours)
+    examiner = np.zeros(room.shape[:2], bool)
+    examiner[30:90, 60:90] = True
+    assert np.array_equal(mask, examiner)
+    np.testing.assert_array_equal(out[examiner], crowd[examiner])
+    far = np.zeros(room.shape[:2], bool)
+    far[40:80, 90 + views.CROP_COLOURS.close:110] = True  # the bystander beyond the grown mask
+    np.testing.assert_array_equal(out[far], room[far])
+    heads = {"p": views.PoseHead("dirs"), "q": views.PoseHead("dirs", colours=True)}
+    assert list(views.split_views(heads)) == ["pose", "pose_colours"] and views.needs_colours({"q": heads["q"]})
+    assert not views.needs_colours({"p": heads["p"]}) and repr(heads["p"]) == "PoseHead(kind='dirs')"
