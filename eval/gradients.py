@@ -143,7 +143,7 @@ def run(out_dir: str | Path = "runs/gradients", cfg: GradientsConfig = Gradients
         figs = _figures(results, check, held, data, world, out_dir)
     results["timings"] = {**data.timings, "total_s": time.perf_counter() - t0}
     results["run"] = run_info(cfg)
-    io.write_json(out_dir / "gradients.json", _jsonable(results))
+    io.write_json(out_dir / "gradients.json", io.jsonable(results))
     log(f"wrote {out_dir / 'gradients.json'}, " + ", ".join(str(f) for f in figs))
     return results
 
@@ -264,18 +264,6 @@ def _figures(results: dict, check: dict, infl: trials.Games, data: _StudyData, w
     figs.append(F.influence_figure(images, check["bias"][g], check["delta"][g], check["summary"],
                                    out_dir / "influence.png"))
     return figs
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.ndarray, jax.Array)):
-        return _jsonable(np.asarray(x).tolist())
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    return x
 
 
 def _scale_grid(mcfg: M.MemoryConfig, points: int) -> np.ndarray:

@@ -150,7 +150,7 @@ def run(out_dir: str | Path = "runs/gradients", cfg: PixelsConfig = PixelsConfig
                                   out_dir / "adversarial.png")]
     results["timings"] = {**timings, "total_s": time.perf_counter() - t0}
     results["run"] = run_info(cfg)
-    io.write_json(out_dir / "pixels.json", _jsonable(results))
+    io.write_json(out_dir / "pixels.json", io.jsonable(results))
     log(f"wrote {out_dir / 'pixels.json'}, " + ", ".join(str(f) for f in figs))
     return results
 
@@ -366,13 +366,3 @@ def _summary(results: dict, cfg: PixelsConfig) -> dict:
     return out
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.ndarray, jax.Array)):
-        return _jsonable(np.asarray(x).tolist())
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    return x

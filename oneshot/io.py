@@ -306,6 +306,20 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = 120) -> Path:
     return Path(path)
 
 
+def jsonable(x: Any) -> Any:
+    """``x`` with mapping keys as text and arrays (NumPy, JAX, their scalars) as lists and numbers:
+    what ``json`` writes (nested dicts, lists and tuples are walked)."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    if hasattr(x, "__array__") and not isinstance(x, (str, bytes)):
+        return jsonable(np.asarray(x).tolist())
+    return x
+
+
 def _json_default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()

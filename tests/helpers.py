@@ -84,3 +84,14 @@ def cli_error(capsys, argv) -> str:
     lines = err.strip().splitlines()
     assert len(lines) == 1, err
     return lines[0]
+
+
+def forbid_runs(monkeypatch, *modules) -> None:
+    """Make each module's ``run`` fail: a command that starts its work before checking its input
+    then fails the test."""
+
+    def fail(*a, **k):
+        raise AssertionError("the command started its work before checking its input")
+
+    for m in modules:
+        monkeypatch.setattr(m, "run", fail)

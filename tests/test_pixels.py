@@ -302,12 +302,9 @@ def test_the_saliency_of_a_toy_lies_on_its_pixels():
 def no_work(monkeypatch):
     import eval.gradients
     import eval.pixels_run
+    from tests.helpers import forbid_runs
 
-    def fail(*a, **k):
-        raise AssertionError("the command started its work before checking its input")
-
-    monkeypatch.setattr(eval.pixels_run, "run", fail)
-    monkeypatch.setattr(eval.gradients, "run", fail)
+    forbid_runs(monkeypatch, eval.pixels_run, eval.gradients)
 
 
 @pytest.mark.parametrize("argv, said", [

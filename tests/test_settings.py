@@ -151,12 +151,9 @@ def test_option_values_are_parsed_by_the_field_types(capsys):
 def no_work(monkeypatch):
     import eval.demo
     import eval.gradients
+    from tests.helpers import forbid_runs
 
-    def fail(*a, **k):
-        raise AssertionError("the command started its work")
-
-    monkeypatch.setattr(eval.demo, "run", fail)
-    monkeypatch.setattr(eval.gradients, "run", fail)
+    forbid_runs(monkeypatch, eval.demo, eval.gradients)
 
 
 def _variant(cls):
