@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from oneshot.extractor import BACKENDS, DTYPES, ExtractorConfig
+from oneshot.extractor import BACKENDS, DTYPES, QUANTIZE, ExtractorConfig
 from scripts import settings
 
 
@@ -24,6 +24,8 @@ class FeaturesConfig:
       backend: what runs the ViT: onnx (onnxruntime on the CPU) or jax (the same network read from
         the ONNX file into JAX; on the GPU where JAX has one, else the CPU).
       dtype: the matrix products under --backend jax: float32 or bfloat16.
+      quantize: none (float32) or int8: onnxruntime runs the model's dynamically quantised twin
+        (int8 weights), made once into the model cache; its features are cached apart.
     """
 
     model: str = dataclasses.field(default=ExtractorConfig.model,
@@ -36,6 +38,8 @@ class FeaturesConfig:
     threads: int = ExtractorConfig.threads
     backend: str = dataclasses.field(default=ExtractorConfig.backend, metadata={"choices": BACKENDS})
     dtype: str = dataclasses.field(default=ExtractorConfig.dtype, metadata={"choices": DTYPES})
+    # no argparse choices: a bad value is the extractor's one-line InputError, before any image is read
+    quantize: str = dataclasses.field(default=ExtractorConfig.quantize, metadata={"metavar": "|".join(QUANTIZE)})
 
     def extractor_config(self) -> ExtractorConfig:
         return ExtractorConfig(**dataclasses.asdict(self))
@@ -103,6 +107,9 @@ def run(args: argparse.Namespace) -> int:
 
         check_output_file(args.out, "--out")
 
+    cfg = settings.from_args(FeaturesConfig, args)
+    config = cfg.extractor_config()  # a bad option (from --config too) is said before any image is read
+
     import cv2
 
     images = []
@@ -115,8 +122,7 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"{path}: not an image OpenCV can read; expected a PNG/JPEG colour image")
         images.append(check_image(image, str(path)))  # its size, before the model loads
 
-    cfg = settings.from_args(FeaturesConfig, args)
-    extractor = load_extractor(cfg.extractor_config())
+    extractor = load_extractor(config)
     cache = None if args.no_cache else FeatureCache(cache_dir("features"))
     features = extractor(images, cache=cache)
     finite = np.all(np.isfinite(features.reshape(len(images), -1)), axis=1)

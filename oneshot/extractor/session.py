@@ -2,7 +2,9 @@
 
 ``load_extractor`` resolves the model (``oneshot.extractor.model``) and opens its session;
 ``Extractor`` preprocesses (``oneshot.extractor.preprocess``), runs the model and applies the heads
-(``oneshot.extractor.heads``), through a ``FeatureCache`` when given.
+(``oneshot.extractor.heads``), through a ``FeatureCache`` when given. With ``quantize="int8"`` the
+session runs the model's int8 twin (``oneshot.extractor.model.int8_model_path``), made once into the
+model cache.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import numpy as np
 
 from oneshot.errors import InputError
 from oneshot.extractor.heads import head
-from oneshot.extractor.model import ModelSpec, resolve_model, sha256_file
+from oneshot.extractor.model import QUANTIZE, ModelSpec, int8_model_path, resolve_model, sha256_file
 from oneshot.extractor.preprocess import PREPROCESSING, check_image, preprocess
 from oneshot.features_cache import FeatureCache, image_key
 
@@ -44,6 +46,12 @@ class ExtractorConfig:
         network read from the ONNX file into JAX, ``oneshot.extractor.jax_vit``: on the GPU where
         JAX has one, else the CPU).
       dtype: the JAX backend's matrix products, "float32" or "bfloat16" (onnxruntime runs float32).
+      quantize: "none" (the float32 graph) or "int8": onnxruntime runs the model's dynamically
+        quantised twin (int8 weights, activations quantised at run time; ``model.INT8_RECIPE``),
+        made once into the model cache. The backend onnx only. Each image runs alone (the range of
+        an activation is measured over the whole tensor it quantises, so in a batch an image's
+        features would depend on the other images in it): a call of several images runs ``threads``
+        of them at a time, each on one thread; a call of one image runs it on ``threads`` threads.
     """
 
     model: str = "dinov2-s14"
@@ -56,12 +64,18 @@ class ExtractorConfig:
     rgb: bool = False
     backend: str = "onnx"
     dtype: str = "float32"
+    quantize: str = "none"
 
     def __post_init__(self):
         if self.backend not in BACKENDS:
             raise InputError(f"backend: expected one of {', '.join(BACKENDS)}, got {self.backend!r}")
         if self.dtype not in DTYPES:
             raise InputError(f"dtype: expected one of {', '.join(DTYPES)}, got {self.dtype!r}")
+        if self.quantize not in QUANTIZE:
+            raise InputError(f"quantize: expected one of {', '.join(QUANTIZE)}, got {self.quantize!r}")
+        if self.quantize != "none" and self.backend != "onnx":
+            raise InputError(f"quantize {self.quantize}: runs under onnxruntime only; expected backend onnx, "
+                             f"got {self.backend!r}")
         if self.backend == "onnx" and self.dtype != "float32":
             raise InputError(f"dtype {self.dtype}: onnxruntime runs float32; {self.dtype} needs backend jax")
         if self.pool < 0:
@@ -90,22 +104,19 @@ class Extractor:
     """
 
     def __init__(self, path: Path, config: ExtractorConfig, spec: ModelSpec | None = None, sha256: str | None = None):
-        import onnxruntime as ort
-
         self.path = Path(path)
         self.config = config
         self.spec = spec
         self.threads = config.threads or len(os.sched_getaffinity(0))
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = self.threads
-        options.inter_op_num_threads = 1
-        options.log_severity_level = 3
-        try:
-            self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
-        except Exception as e:
-            reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-            raise InputError(f"{self.path}: not a valid ONNX model ({reason})") from None
-        self.sha256 = sha256 or sha256_file(self.path)
+        if config.quantize != "none" and not self.path.is_file():
+            raise InputError(f"{self.path}: no such ONNX file")
+        self.sha256 = sha256 or (sha256_file(self.path) if config.quantize != "none" else None)
+        # the file the session runs: the model itself, or its int8 twin (self.path stays the model)
+        self.session_path, self.quantized_sha256 = self.path, None
+        if config.quantize == "int8":
+            self.session_path, self.quantized_sha256 = int8_model_path(self.path, self.sha256)
+        self._open_sessions()
+        self.sha256 = self.sha256 or sha256_file(self.path)
         self.images_run = 0
 
         inputs = self.session.get_inputs()
@@ -126,6 +137,10 @@ class Extractor:
             raise InputError(f"input_size {config.input_size}: {self.path} takes {fixed}x{fixed} images")
         self.input_size = int(fixed or wanted or 224)
         self.fixed_batch = dims[0]
+        if config.quantize != "none" and self.fixed_batch not in (None, 1):
+            raise InputError(f"quantize {config.quantize}: {self.path} takes batches of exactly {self.fixed_batch}; "
+                             "int8 runs each image alone (a batch shares its quantisation range), so it needs a "
+                             "free or unit batch dimension")
 
         outputs = {o.name: o for o in self.session.get_outputs()}
         name = config.output_name or (spec.output_name if spec else None) or self.session.get_outputs()[0].name
@@ -142,6 +157,26 @@ class Extractor:
         self._out_dims = out_dims
         self.jax = self._open_jax() if config.backend == "jax" else None
 
+    def _open_sessions(self) -> None:
+        """``session`` on ``threads`` intra-op threads; for int8 also ``session_one_thread``, on which
+        several images run at once, one thread each (``_run_alone``)."""
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = self.threads
+        options.inter_op_num_threads = 1
+        options.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(self.session_path), options, providers=["CPUExecutionProvider"])
+            self.session_one_thread = self.session
+            if self.config.quantize != "none" and self.threads > 1:
+                options.intra_op_num_threads = 1
+                self.session_one_thread = ort.InferenceSession(str(self.session_path), options,
+                                                               providers=["CPUExecutionProvider"])
+        except Exception as e:
+            reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+            raise InputError(f"{self.path}: not a valid ONNX model ({reason})") from None
+
     def _open_jax(self):
         """The JAX twin of the session (the backend "jax"): the same graph's ViT, checked to be one."""
         from oneshot.extractor.jax_vit import JaxViT
@@ -152,8 +187,9 @@ class Extractor:
 
     @property
     def identity(self) -> str:
-        """A short hash of the model file, output, input size, head, colour order and preprocessing, and
-        of the backend and dtype where the backend is not onnxruntime."""
+        """A short hash of the model file, output, input size, head, colour order and preprocessing, of
+        the backend and dtype where the backend is not onnxruntime, and of the quantisation (the int8
+        file's SHA-256) where there is one."""
         facts = {
             "model_sha256": self.sha256,
             "output": self.output_name,
@@ -165,6 +201,8 @@ class Extractor:
         }
         if self.config.backend != "onnx":  # only then: the features cached under onnxruntime keep their names
             facts.update(backend=self.config.backend, dtype=self.config.dtype)
+        if self.config.quantize != "none":  # likewise: float32's identity is the one it always had
+            facts.update(quantize=self.config.quantize, quantized_sha256=self.quantized_sha256)
         return hashlib.sha256(json.dumps(facts, sort_keys=True).encode()).hexdigest()[:32]
 
     @property
@@ -192,6 +230,9 @@ class Extractor:
             "rgb": self.config.rgb,
             "backend": self.config.backend,
             "dtype": self.config.dtype,
+            "quantize": self.config.quantize,
+            **({"quantized_path": str(self.session_path), "quantized_sha256": self.quantized_sha256}
+               if self.quantized_sha256 else {}),
             **({"device": str(self.jax.device)} if self.jax is not None else {}),
             "identity": self.identity,
         }
@@ -209,6 +250,8 @@ class Extractor:
             out = self.jax(blob)
             self.images_run += blob.shape[0]
             return out
+        if self.config.quantize != "none":
+            return self._run_alone(blob)
         step = self.fixed_batch or self.config.batch_size
         outs = []
         for start in range(0, blob.shape[0], step):
@@ -221,6 +264,25 @@ class Extractor:
             outs.append(np.asarray(out)[:real])
             self.images_run += real
         return np.concatenate(outs) if outs else np.zeros((0,), np.float32)
+
+    def _run_alone(self, blob: np.ndarray) -> np.ndarray:
+        """Each image on its own (int8): one image on ``threads`` threads; several, ``threads`` at a
+        time, each on one thread (onnxruntime lets go of the GIL while it runs)."""
+        one = lambda i: self.session.run([self.output_name], {self.input_name: blob[i : i + 1]})[0][0]  # noqa: E731
+        single = lambda i: self.session_one_thread.run([self.output_name], {self.input_name: blob[i : i + 1]})[0][0]  # noqa: E731
+        outs = []
+        step = self.config.batch_size
+        for start in range(0, blob.shape[0], step):
+            idx = range(start, min(start + step, blob.shape[0]))
+            if len(idx) == 1 or self.threads == 1:
+                outs.extend(one(i) for i in idx)
+            else:
+                from concurrent.futures import ThreadPoolExecutor
+
+                with ThreadPoolExecutor(min(self.threads, len(idx))) as pool:
+                    outs.extend(pool.map(single, idx))
+            self.images_run += len(idx)
+        return np.stack(outs) if outs else np.zeros((0,), np.float32)
 
     def _batch(self, images) -> tuple[list[np.ndarray], bool]:
         if isinstance(images, np.ndarray) and images.ndim == 4:
