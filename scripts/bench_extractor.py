@@ -10,14 +10,20 @@ shared and noisy: compare the ratios). Prints a table and writes JSON.
 With ``--jax`` it also times F's JAX twin (``oneshot.extractor.jax_vit``) on whatever JAX runs on
 (a GPU where there is one, else the CPU), model only: preprocessed pixels on the device in, tokens
 out, for each batch size of ``--jax-batch-sizes`` (default 64 ... 4096 on an accelerator, 1, 4, 16
-on the CPU) in float32 and bfloat16, each compiled once before timing (the compile time is its own
-column). Beside it, in the same run: onnxruntime on the same pixels at the same batch sizes (model
-only, on the CPU), a large matrix product in each dtype (its rate is what the ViT's FLOP rate is
-measured against; the ViT's FLOPs are counted from its shapes, ``ViTSpec.flops``), and the JAX
-outputs' distance from onnxruntime's (float32: max |diff| / max |token|; bfloat16: the CLS token's
-cosine).
+on the CPU) in each of ``--dtypes`` (float32 only up to ``--float32-max-batch``: its full-precision
+products run ~10x slower and each size compiles for ~40 s on an H100), each compiled once before
+timing (the compile time is its own column). A timing is a run of back-to-back calls lasting about
+``--target-s``, divided by the calls; the table gives the median of ``--repeats`` such runs, the
+configurations interleaved. Beside it, in the same run: onnxruntime on the same pixels (model only,
+on the CPU, batches up to ``--onnx-max-batch``), large matrix products (float32 at full precision;
+bfloat16 with a float32 and with a bfloat16 result: "of matmul" is the ViT's FLOP rate over the
+faster bfloat16 one, its FLOPs counted from its shapes, ``ViTSpec.flops``), and the JAX outputs'
+distance from onnxruntime's on the workload's images (float32: max |diff| / max |token|; bfloat16:
+the CLS token's cosine), run through the smallest batch's compiled function. ``XLA_FLAGS`` and the
+attention chosen are recorded.
 
-    python scripts/bench_extractor.py --jax [--jax-batch-sizes 64,256,1024,4096] [--matmul-size 8192]
+    python scripts/bench_extractor.py --jax [--jax-batch-sizes 64,256,1024,4096] [--dtypes float32,bfloat16]
+        [--float32-max-batch 1024] [--attention auto] [--matmul-size 8192] [--target-s 0.25]
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import platform
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -69,26 +76,42 @@ def image_by_image(session, input_name: str, output_name: str, images, size: int
 
 # -- the JAX twin ------------------------------------------------------------------------------------
 
-def matmul_rate(dtype: str, n: int, repeats: int) -> float:
-    """FLOP/s of an n x n by n x n product in ``dtype`` as the ViT forms its products (float32 at full
-    precision; bfloat16 operands accumulated into float32), best of ``repeats`` calls."""
+def _time(run, *args, target_s: float) -> tuple[Callable, float]:
+    """A timer of ``run(*args)``: how many back-to-back calls last about ``target_s`` (from one timed
+    call after a warm-up), and ``timing()``, the mean seconds a call over that many."""
+    import jax
+
+    jax.block_until_ready(run(*args))
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(*args))
+    calls = max(1, int(np.ceil(target_s / (time.perf_counter() - t0))))
+
+    def timing() -> float:
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            out = run(*args)
+        jax.block_until_ready(out)
+        return (time.perf_counter() - t0) / calls
+
+    return timing, calls
+
+
+def matmul_rate(dtype: str, n: int, repeats: int, target_s: float, out: str | None = None) -> float:
+    """FLOP/s of an n x n by n x n product with operands in ``dtype`` and an ``out`` result (default:
+    float32; float32 at full precision, bfloat16 accumulated in float32 whatever the result), the
+    median of ``repeats`` timings of back-to-back calls."""
     import jax
     import jax.numpy as jnp
 
     from oneshot.extractor.jax_vit import DTYPES, _dot
 
-    dt = DTYPES[dtype]
+    dt, out_dt = DTYPES[dtype], DTYPES[out or "float32"]
     key = jax.random.PRNGKey(0)
     a = jax.random.normal(key, (n, n), jnp.float32).astype(dt)
     b = jax.random.normal(jax.random.fold_in(key, 1), (n, n), jnp.float32).astype(dt)
-    product = jax.jit(lambda x, y: _dot(x, y, dt)).lower(a, b).compile()
-    jax.block_until_ready(product(a, b))
-    best = np.inf
-    for _ in range(max(repeats, 3)):
-        t0 = time.perf_counter()
-        jax.block_until_ready(product(a, b))
-        best = min(best, time.perf_counter() - t0)
-    return 2 * n**3 / best
+    product = jax.jit(lambda x, y: _dot(x, y, dt, out_dt)).lower(a, b).compile()
+    timing, _ = _time(product, a, b, target_s=target_s)
+    return 2 * n**3 / float(np.median([timing() for _ in range(max(repeats, 3))]))
 
 
 def _device_pixels(blob: np.ndarray, batch: int, device):
@@ -99,10 +122,10 @@ def _device_pixels(blob: np.ndarray, batch: int, device):
     return jax.device_put(blob[np.arange(batch) % blob.shape[0]], device)
 
 
-def _accuracy(vit, fn, blob: np.ndarray, reference: np.ndarray, dtype: str) -> float:
+def _accuracy(out, reference: np.ndarray, dtype: str) -> float:
     """float32: the worst max |diff| / max |token| over the images; bfloat16: the worst cosine of
     the CLS token (or the output vector) against onnxruntime's."""
-    out = np.asarray(fn(vit.params, _device_pixels(blob, blob.shape[0], vit.device)), np.float64)
+    out = np.asarray(out, np.float64)[: reference.shape[0]]
     ref = np.asarray(reference, np.float64)
     axes = tuple(range(1, ref.ndim))
     if dtype == "float32":
@@ -115,63 +138,80 @@ def jax_rows(base, blob: np.ndarray, args) -> tuple[list[dict], dict]:
     """Rows of the JAX twin and of onnxruntime on the same pixels, and the run's facts."""
     import jax
 
-    from oneshot.extractor.jax_vit import JaxViT, tokens_fn
+    from oneshot.extractor.jax_vit import JaxViT, resolve_attention, tokens_fn
 
+    started = time.perf_counter()
     vit = JaxViT(base.path, base.output_name)
     accelerated = vit.device.platform != "cpu"
     sizes = [int(b) for b in (args.jax_batch_sizes or ("64,256,1024,4096" if accelerated else "1,4,16")).split(",")]
     dtypes = args.dtypes.split(",")
     flops = vit.spec.flops(base.input_size)
     n = args.matmul_size or (8192 if accelerated else 1024)
-    rates = {dt: matmul_rate(dt, n, args.repeats) for dt in dtypes}
+    rates = {dt: matmul_rate(dt, n, args.repeats, args.target_s) for dt in ("float32", "bfloat16")}
+    rates["bfloat16 (bfloat16 result)"] = matmul_rate("bfloat16", n, args.repeats, args.target_s, "bfloat16")
+    best_rate = {"float32": rates["float32"], "bfloat16": max(rates["bfloat16"], rates["bfloat16 (bfloat16 result)"])}
     reference = base.run_blob(blob)
-    configs, rows = [], []
+    configs, rows, attention = [], [], {}
     for dt in dtypes:
-        fn = tokens_fn(vit.spec, dt, args.attention)
+        attention[dt] = resolve_attention(args.attention, dt, vit.device)
+        fn = tokens_fn(vit.spec, dt, attention[dt])
+        first = None
         for b in sizes:
+            if dt == "float32" and b > args.float32_max_batch:
+                continue
             x = _device_pixels(blob, b, vit.device)
             t0 = time.perf_counter()
             compiled = fn.lower(vit.params, x).compile()
             compile_s = time.perf_counter() - t0
-            jax.block_until_ready(compiled(vit.params, x))  # warm-up
-            configs.append({"dtype": dt, "batch": b, "run": compiled, "x": x, "compile_s": compile_s, "best": np.inf})
-        accuracy = _accuracy(vit, fn, blob, reference, dt)  # after: its compilation is not timed as one above
+            timing, calls = _time(compiled, vit.params, x, target_s=args.target_s)
+            c = {"dtype": dt, "batch": b, "timing": timing, "calls": calls, "compile_s": compile_s, "times": []}
+            if first is None:  # the accuracy pass through the smallest batch's function: no compilation of its own
+                first = c
+                chunks = [blob[i : i + b] for i in range(0, blob.shape[0], b)]
+                outs = [np.asarray(compiled(vit.params, _device_pixels(ch, b, vit.device)))[: len(ch)] for ch in chunks]
+                c["accuracy"] = _accuracy(np.concatenate(outs), reference, dt)
+            configs.append(c)
         for c in configs:
-            c.setdefault("accuracy", accuracy)
-    onnx = {b: {"best": np.inf, "x": blob[np.arange(b) % blob.shape[0]]} for b in sizes if b <= args.onnx_max_batch}
+            c.setdefault("accuracy", first["accuracy"] if first else None)
+    onnx = {b: {"times": [], "x": blob[np.arange(b) % blob.shape[0]]} for b in sizes if b <= args.onnx_max_batch}
     for _ in range(args.repeats):
         for c in configs:
-            t0 = time.perf_counter()
-            jax.block_until_ready(c["run"](vit.params, c["x"]))
-            c["best"] = min(c["best"], time.perf_counter() - t0)
+            c["times"].append(c["timing"]())
         for b, o in onnx.items():
             t0 = time.perf_counter()
             base.session.run([base.output_name], {base.input_name: o["x"]})
-            o["best"] = min(o["best"], time.perf_counter() - t0)
+            o["times"].append(time.perf_counter() - t0)
     for b, o in onnx.items():
-        ips = b / o["best"]
+        ips = b / float(np.median(o["times"]))
+        o["ips"] = ips
         rows.append({"config": f"onnxruntime float32 (CPU, {base.threads} threads)", "dtype": "float32", "batch": b,
-                     "images_per_s": ips, "ms_per_image": 1e3 / ips, "gflop_s": ips * flops / 1e9,
-                     "of_matmul": ips * flops / rates["float32"] if "float32" in rates else None, "ratio": 1.0})
+                     "images_per_s": ips, "images_per_s_best": b / min(o["times"]), "ms_per_image": 1e3 / ips,
+                     "gflop_s": ips * flops / 1e9, "of_matmul": ips * flops / best_rate["float32"], "ratio": 1.0})
     for c in configs:
-        ips = c["batch"] / c["best"]
-        base_ips = onnx[c["batch"]]["best"] if c["batch"] in onnx else None
-        rows.append({"config": f"jax {c['dtype']} ({vit.device.platform})", "dtype": c["dtype"], "batch": c["batch"],
-                     "images_per_s": ips, "ms_per_image": 1e3 / ips, "gflop_s": ips * flops / 1e9,
-                     "of_matmul": ips * flops / rates[c["dtype"]], "compile_s": c["compile_s"],
-                     "ratio": ips / (c["batch"] / base_ips) if base_ips else None, "accuracy": c["accuracy"]})
+        ips = c["batch"] / float(np.median(c["times"]))
+        base_ips = onnx[c["batch"]]["ips"] if c["batch"] in onnx else None
+        rows.append({"config": f"jax {c['dtype']} {attention[c['dtype']]} ({vit.device.platform})", "dtype": c["dtype"],
+                     "batch": c["batch"], "images_per_s": ips, "images_per_s_best": c["batch"] / min(c["times"]),
+                     "ms_per_image": 1e3 / ips, "gflop_s": ips * flops / 1e9, "of_matmul": ips * flops / best_rate[c["dtype"]],
+                     "compile_s": c["compile_s"], "calls_per_timing": c["calls"], "seconds_per_call": c["times"],
+                     "ratio": ips / base_ips if base_ips else None, "accuracy": c["accuracy"]})
     facts = {"device": str(vit.device), "device_kind": getattr(vit.device, "device_kind", vit.device.platform),
              "platform": vit.device.platform, "jax": jax.__version__, "gflop_per_image": flops / 1e9,
              "matmul_size": n, "matmul_tflop_s": {k: v / 1e12 for k, v in rates.items()},
-             "attention": args.attention, "spec": dataclasses.asdict(vit.spec)}
+             "of_matmul_against_tflop_s": {k: v / 1e12 for k, v in best_rate.items()},
+             "attention": attention, "attention_asked": args.attention, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+             "float32_max_batch": args.float32_max_batch, "target_s": args.target_s, "repeats": args.repeats,
+             "accuracy_images": int(blob.shape[0]), "wall_s": time.perf_counter() - started,
+             "spec": dataclasses.asdict(vit.spec)}
     return rows, facts
 
 
 def print_jax(rows: list[dict], facts: dict) -> None:
-    rates = ", ".join(f"{k} {v:.3g} TFLOP/s" for k, v in facts["matmul_tflop_s"].items())
+    rates = ", ".join(f"{k} {v:.3g}" for k, v in facts["matmul_tflop_s"].items())
     print(f"\nmodel only (preprocessed pixels in, tokens out); JAX {facts['jax']} on {facts['device_kind']} "
           f"({facts['device']}); ViT {facts['gflop_per_image']:.2f} GFLOP an image; measured "
-          f"{facts['matmul_size']}^2 matmul: {rates}")
+          f"{facts['matmul_size']}^2 matmul TFLOP/s: {rates}; XLA_FLAGS {facts['xla_flags'] or '(none)'}; "
+          f"median of {facts['repeats']} timings of ~{facts['target_s']} s; JAX part {facts['wall_s']:.0f} s")
     print(f"{'configuration':37s} {'batch':>6s} {'images/s':>10s} {'ms/image':>9s} {'GFLOP/s':>9s} "
           f"{'of matmul':>9s} {'compile s':>9s} {'vs onnx':>8s} {'accuracy':>10s}")
     for r in rows:
@@ -181,7 +221,9 @@ def print_jax(rows: list[dict], facts: dict) -> None:
         print(f"{r['config']:37s} {r['batch']:6d} {cell('images_per_s', '.1f', 10)} {cell('ms_per_image', '.2f', 9)} "
               f"{cell('gflop_s', '.1f', 9)} {cell('of_matmul', '.1%', 9)} {cell('compile_s', '.2f', 9)} "
               f"{cell('ratio', '.2f', 7)}{'x' if r.get('ratio') is not None else ' '} {accuracy}")
-    print("accuracy: float32, worst max|diff| / max|token| against onnxruntime; bfloat16, worst CLS cosine")
+    print(f"of matmul: against float32 {facts['of_matmul_against_tflop_s']['float32']:.3g}, bfloat16 "
+          f"{facts['of_matmul_against_tflop_s']['bfloat16']:.3g} TFLOP/s; accuracy over {facts['accuracy_images']} images: "
+          "float32, worst max|diff| / max|token| against onnxruntime; bfloat16, worst CLS cosine")
 
 
 def main(argv=None) -> int:
@@ -196,7 +238,12 @@ def main(argv=None) -> int:
     parser.add_argument("--jax-batch-sizes", default=None,
                         help="batch sizes of the JAX twin (default: 64,256,1024,4096 on an accelerator, else 1,4,16)")
     parser.add_argument("--dtypes", default="float32,bfloat16", help="the JAX twin's dtypes")
-    parser.add_argument("--attention", default="xla", choices=("xla", "cudnn"), help="the JAX twin's attention")
+    parser.add_argument("--float32-max-batch", type=int, default=1024,
+                        help="largest batch the JAX twin runs in float32 (slow products, ~40 s to compile a size on a GPU)")
+    parser.add_argument("--attention", default="auto", choices=("auto", "xla", "cudnn"),
+                        help="the JAX twin's attention (auto: cuDNN's for bfloat16 on an NVIDIA GPU, else XLA's)")
+    parser.add_argument("--target-s", type=float, default=0.25,
+                        help="seconds of back-to-back calls that one JAX timing lasts (about)")
     parser.add_argument("--matmul-size", type=int, default=None,
                         help="side of the matmul whose rate is measured (default: 8192 on an accelerator, else 1024)")
     parser.add_argument("--onnx-max-batch", type=int, default=64,

@@ -351,12 +351,35 @@ def test_the_benchmark_script_times_the_jax_twin(tmp_path):
 
     path, _ = _tiny(tmp_path, "dino")
     out = tmp_path / "bench.json"
-    argv = ["--model", str(path), "--images", "2", "--repeats", "1", "--batch-sizes", "1", "--jax",
-            "--jax-batch-sizes", "2", "--matmul-size", "64", "--out", str(out)]
+    argv = ["--model", str(path), "--images", "3", "--repeats", "1", "--batch-sizes", "1", "--jax",
+            "--jax-batch-sizes", "2,4", "--float32-max-batch", "2", "--matmul-size", "64", "--target-s", "0.01",
+            "--out", str(out)]
     assert bench_extractor.main(argv) == 0
     data = json.loads(out.read_text())
-    rows = {(r["config"].split()[0], r["dtype"]): r for r in data["jax_rows"]}
-    assert set(rows) == {("onnxruntime", "float32"), ("jax", "float32"), ("jax", "bfloat16")}
-    assert rows["jax", "float32"]["accuracy"] <= 1e-4 and rows["jax", "bfloat16"]["accuracy"] >= 0.999
+    rows = {(r["config"].split()[0], r["dtype"], r["batch"]): r for r in data["jax_rows"]}
+    # float32 only up to --float32-max-batch; the accuracy pass (3 images through the batch-2 function) shared
+    assert set(rows) == {("onnxruntime", "float32", 2), ("onnxruntime", "float32", 4), ("jax", "float32", 2),
+                         ("jax", "bfloat16", 2), ("jax", "bfloat16", 4)}
+    assert rows["jax", "float32", 2]["accuracy"] <= 1e-4
+    assert rows["jax", "bfloat16", 2]["accuracy"] == rows["jax", "bfloat16", 4]["accuracy"] >= 0.999
     assert data["jax"]["gflop_per_image"] == read_vit(path)[0].flops(32) / 1e9
+    assert data["jax"]["attention"] == {"float32": "xla", "bfloat16": "xla"}  # auto, on the CPU
+    assert set(data["jax"]["matmul_tflop_s"]) == {"float32", "bfloat16", "bfloat16 (bfloat16 result)"}
     assert all(r["images_per_s"] > 0 and r["compile_s"] > 0 for k, r in rows.items() if k[0] == "jax")
+
+
+def test_attention_auto_takes_cudnn_only_for_bfloat16_on_an_nvidia_gpu():
+    from types import SimpleNamespace
+
+    from oneshot.extractor.jax_vit import resolve_attention
+
+    gpu = SimpleNamespace(platform="gpu", compute_capability="9.0")
+    assert resolve_attention("auto", "bfloat16", gpu) == "cudnn"
+    assert resolve_attention("auto", "float32", gpu) == "xla"
+    assert resolve_attention("auto", "bfloat16", SimpleNamespace(platform="gpu", compute_capability="7.5")) == "xla"
+    assert resolve_attention("auto", "bfloat16", SimpleNamespace(platform="cpu")) == "xla"
+    assert resolve_attention("xla", "bfloat16", gpu) == "xla"
+    with pytest.raises(InputError, match="cuDNN's fused attention takes bfloat16"):
+        resolve_attention("cudnn", "float32", gpu)
+    with pytest.raises(InputError, match="attention 'flash': expected one of auto, xla, cudnn"):
+        resolve_attention("flash", "bfloat16")

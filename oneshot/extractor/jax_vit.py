@@ -9,10 +9,19 @@ returns the same tokens as ``Extractor.tokens`` on the same preprocessed pixels,
 one file's parameters on a device and runs preprocessed blobs in fixed batches (one compilation).
 
 Precision. ``dtype="float32"`` multiplies at full float32 precision (``Precision.HIGHEST``: on a GPU
-the default would be TF32, whose 10-bit mantissa is far from onnxruntime); ``"bfloat16"`` rounds
-the operands of every matrix product to bfloat16 and accumulates in float32, while LayerNorm,
-softmax, GELU and the residual stream stay float32 (mixed precision: the products are where the time
-goes, the rest is where precision is lost).
+the default would be TF32, whose 10-bit mantissa is far from onnxruntime) and keeps every tensor in
+float32. ``"bfloat16"`` keeps the tensors between operations in bfloat16: the residual stream, the
+products' operands and results (each product accumulated in float32 inside, then rounded once),
+q, k, v and the attention's output; LayerNorm's statistics, the softmax and GELU are computed in
+float32 inside their fused kernels, and the last LayerNorm gives float32 tokens. ViT-S is narrow
+(D = 384): much of its time is element-wise passes over stored tensors, so halving their bytes is
+what makes it fast. On DINOv2-S/14 (12 images, on the CPU) its worst CLS cosine against
+onnxruntime is 0.99991, the pooled and relative heads' 0.99974 or more.
+
+Attention. ``"xla"`` spells it out (the (T, T) logits in float32, softmax, product); ``"cudnn"``
+is cuDNN's fused (flash) attention through ``jax.nn.dot_product_attention``, which never stores the
+logits (bfloat16 only, NVIDIA GPUs); ``"auto"`` (the default) takes cuDNN for bfloat16 on an
+NVIDIA GPU of compute capability 8.0 or more and XLA otherwise.
 
 ``preprocess_batch`` is the project's preprocessing (``oneshot.extractor.preprocess``: OpenCV's
 fixed-point bilinear crop and resize, then ImageNet mean/std) written in JAX for a batch of images of
@@ -39,7 +48,7 @@ from oneshot.extractor.preprocess import IMAGENET_MEAN, IMAGENET_STD, _linear_ta
 log = logging.getLogger("oneshot.extractor")
 
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
-ATTENTION = ("xla", "cudnn")
+ATTENTION = ("auto", "xla", "cudnn")
 
 
 # -- the position grid's resize, as the graph's Resize node computes it --------------------------------
@@ -90,10 +99,28 @@ def resize_matrix(n_in: int, n_out: int, resize: tuple, scale: float | None = No
 
 # -- the network ------------------------------------------------------------------------------------------
 
-def _dot(x, w, dtype):
-    """x @ w with operands in ``dtype`` and a float32 result (full float32 precision for float32)."""
+def _dot(x, w, dtype, out=jnp.float32):
+    """x @ w with operands in ``dtype`` and an ``out`` result (full float32 precision for float32;
+    bfloat16 operands are accumulated in float32 inside the product whatever ``out`` is)."""
     precision = lax.Precision.HIGHEST if dtype == jnp.float32 else None
-    return jnp.matmul(x.astype(dtype), w.astype(dtype), precision=precision, preferred_element_type=jnp.float32)
+    return jnp.matmul(x.astype(dtype), w.astype(dtype), precision=precision, preferred_element_type=out)
+
+
+def _dense(x, kernel, bias, dtype):
+    """x @ kernel + bias in ``dtype``: float32 at full precision; bfloat16 operands, product and sum
+    (the product accumulated in float32, then rounded once to bfloat16 and the bias added)."""
+    return _dot(x, kernel, dtype, dtype) + bias.astype(dtype)
+
+
+def _gelu(x, approximate: bool, dtype):
+    """GELU of float32 ``x``: the tanh form where the graph has it; else, for a float32 network,
+    ``jax.nn.gelu``'s exact form (0.5 x erfc(-x / sqrt 2)), and for bfloat16 0.5 x (1 + erf(x / sqrt 2))
+    through ``lax.erf``, whose rational approximation costs a fraction of erfc's (an exp, a division
+    and two polynomials a value): in erfc form this one fused loop took 26% of the bfloat16 ViT's
+    time on an H200 at batch 1,024. The two differ by far less than bfloat16's rounding of the result."""
+    if approximate or dtype == jnp.float32:
+        return jax.nn.gelu(x, approximate=approximate)
+    return jnp.float32(0.5) * x * (jnp.float32(1) + lax.erf(x * jnp.float32(np.sqrt(0.5))))
 
 
 class DenseParams(nn.Module):
@@ -108,21 +135,26 @@ class DenseParams(nn.Module):
 
 
 class LayerNorm(nn.Module):
-    """LayerNorm over the last axis in float32, as the graph spells it: (x - mean) / sqrt(var + eps)."""
+    """LayerNorm over the last axis, as the graph spells it: (x - mean) / sqrt(var + eps), computed in
+    float32 whatever the input's dtype, the result given in ``dtype``."""
 
     eps: float
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
         n = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (n,))
         bias = self.param("bias", nn.initializers.zeros, (n,))
+        x = x.astype(jnp.float32)
         c = x - x.mean(-1, keepdims=True)
-        return c / jnp.sqrt((c * c).mean(-1, keepdims=True) + jnp.float32(self.eps)) * scale + bias
+        y = c / jnp.sqrt((c * c).mean(-1, keepdims=True) + jnp.float32(self.eps)) * scale + bias
+        return y.astype(self.dtype)
 
 
 class Block(nn.Module):
-    """One pre-norm transformer block: x + ls1 * attn(norm1(x)), then + ls2 * mlp(norm2(.))."""
+    """One pre-norm transformer block: x + ls1 * attn(norm1(x)), then + ls2 * mlp(norm2(.)), every
+    tensor between the LayerNorms and the residual adds in ``dtype``."""
 
     spec: ViTSpec
     dtype: Any
@@ -134,36 +166,37 @@ class Block(nn.Module):
         qkv = [DenseParams((d, d), name=n)() for n in ("query", "key", "value")]
         kernel = jnp.concatenate([k for k, _ in qkv], axis=1)  # one (D, 3D) product instead of three
         bias = jnp.concatenate([b for _, b in qkv])
-        q, k, v = jnp.split((_dot(h, kernel, dt) + bias).reshape(*h.shape[:2], 3 * s.heads, -1), 3, axis=2)
+        # (B, T, 3, heads, D / heads): q, k and v in the (batch, token, head, feature) layout that
+        # both attentions read, so no head is transposed
+        q, k, v = (t[:, :, 0] for t in jnp.split(_dense(h, kernel, bias, dt).reshape(*h.shape[:2], 3, s.heads, -1), 3, axis=2))
         if self.attention == "cudnn":
-            o = jax.nn.dot_product_attention(q.astype(dt), k.astype(dt), v.astype(dt), scale=s.scale,
-                                             implementation="cudnn")
+            o = jax.nn.dot_product_attention(q, k, v, scale=s.scale, implementation="cudnn")
         else:
             precision = lax.Precision.HIGHEST if dt == jnp.float32 else None
-            logits = jnp.einsum("bqhd,bkhd->bhqk", (q * jnp.float32(s.scale)).astype(dt), k.astype(dt),
+            logits = jnp.einsum("bqhd,bkhd->bhqk", q * jnp.asarray(s.scale, dt), k,
                                 precision=precision, preferred_element_type=jnp.float32)
             p = jax.nn.softmax(logits, axis=-1)
-            o = jnp.einsum("bhqk,bkhd->bqhd", p.astype(dt), v.astype(dt), precision=precision,
-                           preferred_element_type=jnp.float32)
+            o = jnp.einsum("bhqk,bkhd->bqhd", p.astype(dt), v, precision=precision, preferred_element_type=dt)
         kernel, bias = DenseParams((d, d), name="proj")()
-        return _dot(o.reshape(h.shape).astype(jnp.float32), kernel, dt) + bias
+        return _dense(o.reshape(h.shape), kernel, bias, dt)
 
     def _mlp(self, h):
-        s = self.spec
+        s, dt = self.spec, self.dtype
         k1, b1 = DenseParams((s.width, s.mlp), name="fc1")()
         k2, b2 = DenseParams((s.mlp, s.width), name="fc2")()
-        return _dot(jax.nn.gelu(_dot(h, k1, self.dtype) + b1, approximate=s.gelu == "tanh"), k2, self.dtype) + b2
+        g = _gelu(_dense(h, k1, b1, dt).astype(jnp.float32), s.gelu == "tanh", dt)
+        return _dense(g.astype(dt), k2, b2, dt)
 
     @nn.compact
     def __call__(self, x):
-        s = self.spec
-        a = self._attend(LayerNorm(s.eps, name="norm1")(x))
+        s, dt = self.spec, self.dtype
+        a = self._attend(LayerNorm(s.eps, dt, name="norm1")(x))
         if s.layer_scale:
-            a = a * self.param("ls1", nn.initializers.ones, (s.width,))
+            a = a * self.param("ls1", nn.initializers.ones, (s.width,)).astype(dt)
         x = x + a
-        m = self._mlp(LayerNorm(s.eps, name="norm2")(x))
+        m = self._mlp(LayerNorm(s.eps, dt, name="norm2")(x))
         if s.layer_scale:
-            m = m * self.param("ls2", nn.initializers.ones, (s.width,))
+            m = m * self.param("ls2", nn.initializers.ones, (s.width,)).astype(dt)
         return x + m
 
 
@@ -184,6 +217,7 @@ class ViT(nn.Module):
     spec: ViTSpec
     dtype: Any = jnp.float32
     attention: str = "xla"
+    residual: Any = None  # the residual stream's dtype; None: ``dtype`` (float32 under bfloat16: 4% slower on an H200)
 
     def _position(self, g: int):
         s = self.spec
@@ -205,12 +239,14 @@ class ViT(nn.Module):
         if pixels.ndim != 4 or pixels.shape[1] != s.channels or pixels.shape[2] != pixels.shape[3]:
             raise InputError(f"pixels: shape {pixels.shape}, expected (batch, {s.channels}, S, S)")
         g = s.grid(pixels.shape[2])
+        dt = self.dtype
         kernel, bias = DenseParams((s.channels * s.patch**2, s.width), name="patch")()
-        x = _dot(patches(pixels.astype(jnp.float32), s.patch), kernel, self.dtype) + bias
+        x = _dense(patches(pixels.astype(dt), s.patch), kernel, bias, dt).astype(jnp.float32)
         cls = self.param("cls", nn.initializers.zeros, (s.width,))
         x = jnp.concatenate([jnp.broadcast_to(cls, (x.shape[0], 1, s.width)), x], axis=1) + self._position(g)
+        x = x.astype(self.residual or dt)
         for i in range(s.depth):
-            x = Block(s, self.dtype, self.attention, name=f"block_{i}")(x)
+            x = Block(s, dt, self.attention, name=f"block_{i}")(x)
         x = LayerNorm(s.eps, name="norm")(x)
         return x[:, 0] if s.output == "cls" else x
 
@@ -223,7 +259,8 @@ def vit_tokens(params, pixels, spec: ViTSpec, dtype: str = "float32", attention:
       pixels: (B, C, S, S) float32, as ``oneshot.extractor.preprocess`` makes them.
       spec: the network's shape (static under jit).
       dtype: "float32" or "bfloat16", the matrix products' operands (static).
-      attention: "xla" (einsum and softmax) or "cudnn" (cuDNN's fused attention; GPU, bfloat16).
+      attention: "xla" (einsum and softmax) or "cudnn" (cuDNN's fused attention; GPU, bfloat16);
+        "auto" is resolved by ``tokens_fn``, not here.
 
     Returns:
       (B, T, D) float32 tokens (token 0 the CLS token), or (B, D) where the graph gives the CLS row.
@@ -231,14 +268,32 @@ def vit_tokens(params, pixels, spec: ViTSpec, dtype: str = "float32", attention:
     return ViT(spec, DTYPES[dtype], attention).apply({"params": params}, pixels)
 
 
-def tokens_fn(spec: ViTSpec, dtype: str = "float32", attention: str = "xla") -> Callable:
-    """``tokens(params, pixels)``, jitted, for one network shape, dtype and attention."""
-    if dtype not in DTYPES:
-        raise InputError(f"dtype {dtype!r}: expected one of {', '.join(DTYPES)}")
+def resolve_attention(attention: str, dtype: str, device=None) -> str:
+    """"xla" or "cudnn" for ``attention`` ("auto": cuDNN's fused attention for bfloat16 on an NVIDIA
+    GPU of compute capability 8.0 or more, where cuDNN has it, else XLA's), on ``device`` (JAX's
+    first by default)."""
     if attention not in ATTENTION:
         raise InputError(f"attention {attention!r}: expected one of {', '.join(ATTENTION)}")
     if attention == "cudnn" and dtype == "float32":
         raise InputError("attention cudnn: cuDNN's fused attention takes bfloat16, not float32; use xla")
+    if attention != "auto":
+        return attention
+    if dtype != "bfloat16":
+        return "xla"
+    try:
+        device = device or jax.devices()[0]
+        capability = float(getattr(device, "compute_capability", "0") or 0)
+    except (RuntimeError, ValueError, TypeError):
+        return "xla"
+    return "cudnn" if device.platform == "gpu" and capability >= 8.0 else "xla"
+
+
+def tokens_fn(spec: ViTSpec, dtype: str = "float32", attention: str = "auto", device=None) -> Callable:
+    """``tokens(params, pixels)``, jitted, for one network shape, dtype and attention (``"auto"``
+    resolved for ``device`` by ``resolve_attention``)."""
+    if dtype not in DTYPES:
+        raise InputError(f"dtype {dtype!r}: expected one of {', '.join(DTYPES)}")
+    attention = resolve_attention(attention, dtype, device)
     return jax.jit(functools.partial(vit_tokens, spec=spec, dtype=dtype, attention=attention))
 
 
@@ -270,14 +325,16 @@ class JaxViT:
       spec: the network's shape.
       dtype: "float32" or "bfloat16".
       device: where it runs (``compute_device``).
+      attention: "xla" or "cudnn", as ``resolve_attention`` chose it.
       params: the parameters, on ``device``.
     """
 
     def __init__(self, path: str | Path, output_name: str | None = None, dtype: str = "float32",
-                 batch_size: int = 16, attention: str = "xla"):
+                 batch_size: int = 16, attention: str = "auto"):
         self.spec, params = read_vit(path, output_name)
-        self._tokens = tokens_fn(self.spec, dtype, attention)
         self.dtype, self.batch_size, self.device = dtype, int(batch_size), compute_device()
+        self.attention = resolve_attention(attention, dtype, self.device)
+        self._tokens = tokens_fn(self.spec, dtype, self.attention)
         self.params = jax.device_put(params, self.device)
 
     def check_size(self, size: int, path) -> None:
