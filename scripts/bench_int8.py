@@ -4,6 +4,9 @@ intra-op thread count, all in one run so that the ratios share the machine's noi
 
     python -m scripts.bench_int8 [--images 32] [--fidelity-images 64] [--repeats 3] [--batches 1,4,16]
         [--threads 1,2] [--recipes] [--out runs/bench/int8.json]
+    python -m scripts.bench_int8 --nmae [--out runs/bench/int8_nmae.json]
+
+``--nmae`` measures what int8 does to the demo's held-out NMAE8 instead (``nmae``: minutes).
 
 The images are the simulated world's eye images (320x240) of the examiner on held-out (test-palette)
 conditions at every level of change, poses drawn from the canonical ones and jittered. Timed is the
@@ -109,6 +112,78 @@ class Batched:
                                for i in range(0, blob.shape[0], b)])
 
 
+def nmae(out, log=print) -> dict:
+    """The demo's games (``eval.benchmark.DemoSpec``) with int8 features against float32's: the whole
+    demo run twice (``eval.benchmark_run.measure``: pools, selection, held-out games), float32 from
+    its cached pools and int8 from pools built with the int8 extractor (cached apart, its identity
+    names them), then float32's default (head and memory, chosen on float32's selection conditions)
+    replayed on both test pools on the same games, with the paired difference int8 - float32 of
+    NMAE8 and its 95% cluster-bootstrap interval over the held-out conditions."""
+    from eval import benchmark as B
+    from eval import benchmark_run as R
+    from eval import trials
+    from eval.stats import level_table
+    from oneshot import io
+    from oneshot.extractor import load_extractor
+
+    spec = B.DemoSpec().validate()
+    t = time.perf_counter()
+    m32 = R.measure(spec, progress=False, log=lambda x: log(f"[float32] {x}"))
+    s32 = time.perf_counter() - t
+    models = R.models
+
+    def models_int8(spec, progress, log):
+        said = []
+        generator, _, natural = models(spec, progress, said.append)
+        extractor = load_extractor(spec.extractor, quantize="int8")
+        for line in said:  # the line naming float32's extractor names the int8 one instead
+            log(f"extractor: {spec.extractor} int8 ({extractor.identity})" if line.startswith("extractor:") else line)
+        return generator, extractor, natural
+
+    R.models = models_int8
+    try:
+        t = time.perf_counter()
+        m8 = R.measure(spec, progress=False, log=lambda x: log(f"[int8] {x}"))
+        s8 = time.perf_counter() - t
+    finally:
+        R.models = models
+    head = m32.head
+    n = int(np.shape(m32.pools[head].features)[-1])
+    method = {"default": trials.memory_method(dataclasses.replace(m32.config, key_dim=n))}
+    paired = {}
+    for kind in ("shown", "natural"):
+        first = m32.pools[head]
+        games = B.draw_games(first, kind, spec.teach_poses, spec.tests_per_game, spec.games_per_condition, spec.seed + 17)
+        res = {name: trials.evaluate(games.on(m.pools[head]), method, list(spec.counts), m32.generator, taught=False,
+                                     per_pose=("nmae8",))["novel"]["default"] for name, m in (("float32", m32), ("int8", m8))}
+        levels, tested, c = first.levels, first.section(kind).levels, np.asarray(games.condition)
+        idx = [levels.index(lv) for lv in tested]
+        rows = {name: level_table(np.asarray(r["nmae8"])[-1][idx], tested, c, spec.seed) for name, r in res.items()}
+        diff = R.paired_difference(res["int8"]["nmae8"], res["float32"]["nmae8"], c, levels, tested, spec.seed)
+        paired[kind] = {"levels": list(tested), "games": int(len(c)), "conditions": int(len(np.unique(c))),
+                        **rows, "int8_minus_float32": diff}
+        log(f"\n{kind} test poses: float32's default ({head}/{m32.metrics['default']['memory']}) on both test pools, "
+            f"{len(c)} games on {len(np.unique(c))} held-out conditions, {spec.counts[-1]} pairs; NMAE8 % [95% interval]")
+        log(f"{'level':10s} {'float32':>22s} {'int8':>22s} {'int8 - float32':>24s}")
+        for lv in list(tested) + ["all"]:
+            cell = lambda r: f"{100 * r['mean']:5.2f} [{100 * r['lo']:5.2f}, {100 * r['hi']:5.2f}]"  # noqa: E731
+            f, i, d = rows["float32"][lv], rows["int8"][lv], diff[lv]
+            log(f"{lv:10s} {cell(f):>22s} {cell(i):>22s} "
+                f"{100 * d['mean']:+6.2f} [{100 * d['lo']:+6.2f}, {100 * d['hi']:+6.2f}]")
+    result = {
+        "spec": spec.to_json(), "float32": {"identity": m32.metrics["extractor"]["identity"], "default": m32.metrics["default"],
+                                            "timings": m32.metrics["timings"], "seconds": s32},
+        "int8": {"identity": m8.metrics["extractor"]["identity"], "default": m8.metrics["default"],
+                 "timings": m8.metrics["timings"], "seconds": s8, "extractor": m8.metrics["extractor"]},
+        "paired": paired, "test_float32": m32.metrics["test"], "test_int8": m8.metrics["test"],
+    }
+    log(f"\nint8's own demo chose {m8.metrics['default']['head']}/{m8.metrics['default']['memory']} "
+        f"(float32's: {head}/{m32.metrics['default']['memory']}); int8 run {s8:.0f} s (pools: render "
+        f"{m8.metrics['timings']['render_s']:.0f} s, F {m8.metrics['timings']['features_s']:.0f} s), float32 run {s32:.0f} s")
+    io.write_json(out, result)
+    return result
+
+
 def main(argv=None) -> None:
     from oneshot import io
     from oneshot.extractor import INT8_RECIPE, Extractor, load_extractor, quantize_model
@@ -121,9 +196,16 @@ def main(argv=None) -> None:
     p.add_argument("--batches", default="1,4,16")
     p.add_argument("--threads", default="1,2", help="intra-op thread counts (0: all cores, the default)")
     p.add_argument("--recipes", action="store_true", help="also time and measure other ways of quantising")
-    p.add_argument("--out", default="runs/bench/int8.json")
+    p.add_argument("--nmae", action="store_true",
+                   help="instead: the demo's NMAE8 with int8 features against float32's on the same games (minutes)")
+    p.add_argument("--out", default=None, help="JSON (default: runs/bench/int8.json, with --nmae runs/bench/int8_nmae.json)")
     a = p.parse_args(argv)
-    out = io.check_output_file(a.out, "--out")
+    out = io.check_output_file(a.out or ("runs/bench/int8_nmae.json" if a.nmae else "runs/bench/int8.json"), "--out")
+    if a.nmae:
+        t = time.perf_counter()
+        nmae(out)
+        print(f"wrote {out} ({time.perf_counter() - t:.0f} s)")
+        return
     batches = [int(x) for x in a.batches.split(",")]
     cores = len(os.sched_getaffinity(0))
     threads = sorted({int(x) or cores for x in a.threads.split(",")} | {cores})

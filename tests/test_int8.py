@@ -3,11 +3,11 @@ identity, features close to float32's, and bad input said before any work.
 
 The fidelity bound. ``scripts/bench_int8.py`` measured int8 against float32 on 64 eye images of the
 examiner on held-out conditions at every level of change (``docs/bench/extractor_int8_cpu.json``):
-the smallest cosine was 0.9962 for the CLS token and 0.9979 for the pooled relative head. The test
-asks 0.99 of both on the world's images here, 2.6 and 4.7 times the measured worst distance (1 -
-cosine), and, so that the bound means something for what F is for, that int8's distance from float32
-stays under a twentieth of the distance (1 - cosine) between the float32 features of two
-different images.
+the smallest cosine was 0.99824 for the CLS token and 0.99660 for the pooled relative head (1 -
+cosine 0.0018 and 0.0034). The test asks 0.99 of both on the world's images here, 5.7 and 2.9 times
+the measured worst distance, and, so that the bound means something for what F is for, that int8's
+distance from float32 stays under a twentieth of the distance (1 - cosine) between the float32
+features of two different images.
 """
 
 from __future__ import annotations

@@ -237,9 +237,12 @@ class Int8Recipe:
 
 
 INT8_RECIPE = Int8Recipe()
-"""The recipe of ``quantize="int8"``, chosen by ``scripts/bench_int8.py`` on the 2-core CPU (README,
-Performance): signed weights with a scale per column, the MatMuls only (quantising the patch Conv
-made it slower than float32's Conv), the position grid's resize folded."""
+"""The recipe of ``quantize="int8"``, chosen by ``scripts/bench_int8.py --recipes`` on the 2-core AMD
+EPYC VM (``docs/bench/extractor_int8_cpu.txt``): signed weights (unsigned ran 1.5-1.8x float32, signed
+2.4-2.9x), a scale per column (a scale per matrix: as fast, CLS cosine 0.9917 against 0.9982), the
+MatMuls only (onnxruntime's default set also quantises the patch Conv, whose ConvInteger ran slower
+than float32's Conv), and the position grid's Resize folded (without it 1.5-1.7x: each image runs
+alone, so the graph's resize of the grid would run once an image)."""
 
 
 def _value_infos(model) -> dict:
