@@ -75,17 +75,42 @@ def _listening(port: int) -> bool:
 
 
 def _registered(name: str, port: int) -> bool:
+    """Whether ``name`` is registered in the name server at ``port`` and its own port listens: a
+    board registers its name before it accepts connections (seen once in CI: a connection refused
+    right after the registration)."""
     try:
-        Y.query(name, "127.0.0.1", port, 1.0)
-        return True
+        host, at = Y.query(name, "127.0.0.1", port, 1.0)
     except Y.YarpError:
         return False
+    return _listening(at)
 
 
 @contextlib.contextmanager
-def _running(home):
+def _running(home, attempts: int = 3):
     """A real yarpserver and one fakeMotionControl board per arm, configured in ``home``; yields
-    (the name server's port, {side: the board's process})."""
+    (the name server's port, {side: the board's process}). A board that ends while starting (seen
+    once in CI: "Aborting" as it opened a port the name server had handed it, taken in between by
+    something else) is started again on a fresh block of ports, up to ``attempts`` times."""
+    for attempt in range(attempts):
+        where = home / f"try{attempt}"
+        where.mkdir()
+        try:
+            started = _start(where)
+            port, boards, procs = next(started)
+        except AssertionError:
+            if attempt == attempts - 1:
+                raise
+            continue
+        try:
+            yield port, boards
+        finally:
+            started.close()
+        return
+
+
+def _start(home):
+    """The generator behind :func:`_running`: starts the servers, yields (port, boards, processes)
+    once they are ready, stops them when closed (or when starting fails)."""
     port = _free_block()
     env = _env(home)
     (home / "yarp-conf").mkdir()
@@ -109,7 +134,7 @@ def _running(home):
             procs.append(boards[side])
         for side in ("right", "left"):
             _wait(f"the {side} arm's board", lambda s=side: _registered(f"/icubSim/{s}_arm/rpc:i", port), procs, home)
-        yield port, boards
+        yield port, boards, procs
     finally:
         for p in reversed(procs):
             p.terminate()
