@@ -95,3 +95,19 @@ def forbid_runs(monkeypatch, *modules) -> None:
 
     for m in modules:
         monkeypatch.setattr(m, "run", fail)
+
+
+@contextlib.contextmanager
+def private_cache(root):
+    """``ONESHOT_CACHE`` pointed at ``root`` for the duration, then given back as it was."""
+    import os
+
+    old = os.environ.get("ONESHOT_CACHE")
+    os.environ["ONESHOT_CACHE"] = str(root)
+    try:
+        yield root
+    finally:
+        if old is None:
+            os.environ.pop("ONESHOT_CACHE", None)
+        else:
+            os.environ["ONESHOT_CACHE"] = old

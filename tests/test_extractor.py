@@ -123,14 +123,10 @@ def examiner(pose_index: int, appearance: str) -> np.ndarray:
 @pytest.fixture(scope="module", autouse=True)
 def cache_root(tmp_path_factory):
     """A private ONESHOT_CACHE for this module: the cut is made here once."""
-    root = tmp_path_factory.mktemp("oneshot-cache")
-    old = os.environ.get("ONESHOT_CACHE")
-    os.environ["ONESHOT_CACHE"] = str(root)
-    yield root
-    if old is None:
-        os.environ.pop("ONESHOT_CACHE", None)
-    else:
-        os.environ["ONESHOT_CACHE"] = old
+    from tests.helpers import private_cache
+
+    with private_cache(tmp_path_factory.mktemp("oneshot-cache")) as root:
+        yield root
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,6 @@ features of two different images.
 from __future__ import annotations
 
 import json
-import os
 
 import numpy as np
 import onnx
@@ -41,14 +40,10 @@ COSINE_BOUND = 0.99
 @pytest.fixture(scope="module")
 def cache_root(tmp_path_factory):
     """A private ONESHOT_CACHE for this module: the cut and its int8 twin are made here once."""
-    root = tmp_path_factory.mktemp("oneshot-cache")
-    old = os.environ.get("ONESHOT_CACHE")
-    os.environ["ONESHOT_CACHE"] = str(root)
-    yield root
-    if old is None:
-        os.environ.pop("ONESHOT_CACHE", None)
-    else:
-        os.environ["ONESHOT_CACHE"] = old
+    from tests.helpers import private_cache
+
+    with private_cache(tmp_path_factory.mktemp("oneshot-cache")) as root:
+        yield root
 
 
 @pytest.fixture(scope="module")
