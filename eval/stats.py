@@ -102,8 +102,7 @@ def bootstrap_weights(clusters: np.ndarray, n_boot: int, seed: int = 0, within: 
     _, inverse, sizes = np.unique(clusters, return_inverse=True, return_counts=True)
     c = len(sizes)
     rng = np.random.default_rng(seed)
-    drawn = rng.integers(0, c, (n_boot, c))
-    times = np.bincount((drawn + c * np.arange(n_boot)[:, None]).ravel(), minlength=n_boot * c).reshape(n_boot, c)
+    times = _times_drawn(rng.integers(0, c, (n_boot, c)), c)
     w = np.zeros((n_boot, len(clusters)))
     for k, n_k in enumerate(sizes):
         members = np.flatnonzero(inverse == k)
@@ -113,6 +112,12 @@ def bootstrap_weights(clusters: np.ndarray, n_boot: int, seed: int = 0, within: 
             picks = np.repeat(times[:, k:k + 1], n_k, axis=1)
         w[:, members] = picks / (n_k * c)
     return w
+
+
+def _times_drawn(drawn: np.ndarray, c: int) -> np.ndarray:
+    """(n_boot, c) how many times each of c units was drawn in each row of ``drawn`` (n_boot, k)."""
+    n_boot = drawn.shape[0]
+    return np.bincount((drawn + c * np.arange(n_boot)[:, None]).ravel(), minlength=n_boot * c).reshape(n_boot, c)
 
 
 def cluster_bootstrap(values, clusters, n_boot: int = 2000, level: float = 0.95, seed: int = 0,
@@ -191,7 +196,7 @@ def crossed_bootstrap(values, poses, clusters, n_boot: int = 2000, level: float 
                          f"{len(np.unique(ids))} and {len(unique)}")
     w_games = bootstrap_weights(ids, int(n_boot), seed)  # (R, G)
     drawn = np.random.default_rng([seed, 1]).integers(0, len(unique), (int(n_boot), len(unique)))
-    w_poses = np.stack([np.bincount(d, minlength=len(unique)) for d in drawn]).astype(np.float64)  # (R, U)
+    w_poses = _times_drawn(drawn, len(unique)).astype(np.float64)  # (R, U)
     w = w_games[:, :, None] * w_poses[:, which.reshape(pose.shape)]  # (R, G, T)
     total = w.sum(axis=(1, 2))
     stats = np.einsum("...tg,rgt->...r", v, w) / np.where(total > 0, total, np.nan)

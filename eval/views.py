@@ -257,15 +257,13 @@ def examiner_alone(image: np.ndarray, empty: np.ndarray, colours: np.ndarray) ->
 
 def _skeleton_alone(det, image: np.ndarray, empty: np.ndarray, colours: np.ndarray):
     """BlazePose on :func:`examiner_alone` of the image, its square the examiner's mask's."""
-    from oneshot.person import square_box
-    from oneshot.pose.blazepose import Roi, Skeleton
+    from oneshot.pose.blazepose import Skeleton
 
     try:
         alone, mask = examiner_alone(image, empty, colours)
     except InputError:
         return Skeleton.nobody(0.0)
-    x0, y0, side = square_box(mask, det.config.margin)
-    return det.landmarks(alone, Roi((x0 + side / 2, y0 + side / 2), side))
+    return det.landmarks(alone, det.roi_from_mask(mask))
 
 
 def pose_features(images, empty: np.ndarray, heads: dict, colours: np.ndarray | None = None) -> dict[str, np.ndarray]:

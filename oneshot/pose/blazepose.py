@@ -219,7 +219,7 @@ class PoseDetector:
 
     def roi_from_background(self, image: np.ndarray, background: np.ndarray, crop=None) -> Roi | None:
         """The upright ROI of the largest figure that differs from the empty room (None: nobody)."""
-        from oneshot.person import CropConfig, person_mask, square_box
+        from oneshot.person import CropConfig, person_mask
 
         try:
             mask, _ = person_mask(image, background, crop or CropConfig())
@@ -227,6 +227,12 @@ class PoseDetector:
             if "nobody" in str(e) or "no person" in str(e) or "too small" in str(e):
                 return None
             raise
+        return self.roi_from_mask(mask)
+
+    def roi_from_mask(self, mask: np.ndarray) -> Roi:
+        """The upright ROI of a person's (H, W) bool mask: its square box grown by the margin."""
+        from oneshot.person import square_box
+
         x0, y0, side = square_box(mask, self.config.margin)
         return Roi((x0 + side / 2, y0 + side / 2), side)
 
