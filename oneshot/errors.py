@@ -6,3 +6,10 @@ class InputError(ValueError):
 
     The message names the problem in one line; the CLI prints it and exits with code 2.
     """
+
+
+def first_line(e: BaseException, limit: int = 200) -> str:
+    """The first line of an exception's message (at most ``limit`` characters), or its type's name
+    where it has none: a library's error, quoted inside a one-line ``InputError``."""
+    text = str(e).strip()
+    return text.splitlines()[0][:limit] if text else type(e).__name__

@@ -217,7 +217,6 @@ class ViT(nn.Module):
     spec: ViTSpec
     dtype: Any = jnp.float32
     attention: str = "xla"
-    residual: Any = None  # the residual stream's dtype; None: ``dtype`` (float32 under bfloat16: 4% slower on an H200)
 
     def _position(self, g: int):
         s = self.spec
@@ -244,7 +243,7 @@ class ViT(nn.Module):
         x = _dense(patches(pixels.astype(dt), s.patch), kernel, bias, dt).astype(jnp.float32)
         cls = self.param("cls", nn.initializers.zeros, (s.width,))
         x = jnp.concatenate([jnp.broadcast_to(cls, (x.shape[0], 1, s.width)), x], axis=1) + self._position(g)
-        x = x.astype(self.residual or dt)
+        x = x.astype(dt)  # the residual stream in ``dtype`` (float32 under bfloat16 ran 4% slower on an H200)
         for i in range(s.depth):
             x = Block(s, dt, self.attention, name=f"block_{i}")(x)
         x = LayerNorm(s.eps, name="norm")(x)

@@ -21,7 +21,7 @@ import warnings
 from pathlib import Path
 from typing import Mapping, Sequence
 
-from oneshot.errors import InputError
+from oneshot.errors import InputError, first_line
 from oneshot.io import atomic_path, write_json
 from oneshot.paths import build_lock, cache_dir
 
@@ -364,7 +364,7 @@ def quantize_model(source: str | os.PathLike, dest: str | os.PathLike, recipe: I
                              per_channel=recipe.per_channel, weight_type=getattr(QuantType, recipe.weight_type),
                              extra_options={"MatMulConstBOnly": True})
         except Exception as e:
-            reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+            reason = first_line(e)
             raise InputError(f"{source}: onnxruntime could not quantise it ({reason})") from None
         finally:
             logging.disable(level)

@@ -18,7 +18,7 @@ from typing import Iterable
 
 import numpy as np
 
-from oneshot.errors import InputError
+from oneshot.errors import InputError, first_line
 from oneshot.extractor.heads import head
 from oneshot.extractor.model import QUANTIZE, ModelSpec, int8_model_path, resolve_model, sha256_file
 from oneshot.extractor.preprocess import PREPROCESSING, check_image, preprocess
@@ -174,7 +174,7 @@ class Extractor:
                 self.session_one_thread = ort.InferenceSession(str(self.session_path), options,
                                                                providers=["CPUExecutionProvider"])
         except Exception as e:
-            reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+            reason = first_line(e)
             raise InputError(f"{self.path}: not a valid ONNX model ({reason})") from None
 
     def _open_jax(self):
