@@ -267,18 +267,29 @@ def _toy_attack(mask, epsilons=(1, 2, 4, 8), steps=4, gain=3.0):
     return a, image, box, answer
 
 
+def _toy_change_bound(image, box, gain: float) -> float:
+    """The float32 rounding bound of a change of the toy's answer: two evaluations, each a sum of
+    image.size terms plus the offset, at the probabilistic bound lambda sqrt(n) eps (lambda = 6, as
+    ``tolerance.vit_bound``) relative to the offset plus the sum of |terms| (the pixels' distance
+    from 128 grown by the largest eps, 8). A single box entry off its optimal sign moves the change
+    by gain * 2 eps / (3 |box|), 0.033 deg here: far above this bound (about 0.01 deg)."""
+    terms = gain * (np.abs(image[box] - 128.0) + 8).sum() / (3 * box.sum())
+    return 2 * 6 * np.sqrt(image.size + 2) * EPS32 * (30.0 + terms)
+
+
 def test_the_attack_finds_the_smallest_eps_of_a_known_answer():
     # max change = 3 deg x eps: 10 deg needs eps >= 3.34, so 4 of (1, 2, 4, 8), at 12 deg
     a, image, box, _ = _toy_attack(lambda box: box)
     assert a.smallest_eps == 4
     assert a.change_deg[1] <= 3.0 + 1e-4 and a.change_deg[2] <= 6.0 + 1e-4
-    np.testing.assert_allclose(a.change_deg[4], 12.0, rtol=1e-5)  # the optimum, delta = 4 signs
+    np.testing.assert_allclose(a.change_deg[4], 12.0, rtol=0, atol=_toy_change_bound(image, box, 3.0))  # the optimum, delta = 4 signs
     diff = a.adversarial.astype(int) - image.astype(int)
     assert np.abs(diff).max() <= 4 and not diff[~box].any()  # inside the ball and the mask
+    assert np.all(np.abs(diff[box]) == 4)  # the optimum moves every entry of the box by eps, exactly
     # a gain too small for the largest eps: never fooled, and the best change is the optimum
-    a, *_ = _toy_attack(lambda box: box, gain=1.0)
+    a, image, box, _ = _toy_attack(lambda box: box, gain=1.0)
     assert a.smallest_eps is None and set(a.change_deg) == {1, 2, 4, 8}
-    np.testing.assert_allclose(a.change_deg[8], 8.0, rtol=1e-5)
+    np.testing.assert_allclose(a.change_deg[8], 8.0, rtol=0, atol=_toy_change_bound(image, box, 1.0))
 
 
 def test_the_attack_never_succeeds_where_its_mask_holds_no_pixel_that_matters():
@@ -290,8 +301,11 @@ def test_the_saliency_of_a_toy_lies_on_its_pixels():
     _, image, box, answer = _toy_attack(lambda box: box, epsilons=(1,), steps=1)
     smap = np.asarray(jax.jit(functools.partial(P.saliency, answer))(jnp.asarray(image)))
     assert P.mass_share(smap, box) == 1.0 and smap[box].min() > 0
-    # per pixel: sqrt(sum over the joints and channels of (gain_j / (3 |box|))^2)
-    np.testing.assert_allclose(smap[box], np.sqrt(3 * (3.0**2 + 1.5**2)) / (3 * box.sum()), rtol=1e-5)
+    # per pixel: sqrt(sum over the joints and channels of (gain_j / (3 |box|))^2); each Jacobian entry
+    # is w (rounded once to float32) times an exact gain, rounded: its square within 5 eps, their sum
+    # over the J x 3 entries within (J x 3) eps more, half of that after the square root
+    n = 3 * len(P.SALIENCY_JOINTS)
+    np.testing.assert_allclose(smap[box], np.sqrt(3 * (3.0**2 + 1.5**2)) / (3 * box.sum()), rtol=(n + 5) * EPS32)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -367,7 +381,10 @@ def test_pixels_quick_end_to_end(tmp_path):
             fooled = a["change_deg"]["8"] >= 10.0
             assert (a["smallest_eps"] == 8) == fooled and r["summary"][name][v]["success_rate"]["8"] == float(fooled)
             moved = np.max(np.abs(np.subtract(a["adversarial_answer_deg"], row["clean_answer_deg"]))[[0, 1, 2, 3, 5, 6, 7, 8]])
-            np.testing.assert_allclose(moved, a["change_deg"]["8"], rtol=1e-6)
+            # both from the same uint8 image through the same pipeline in this run; they differ by the
+            # float32 rounding of one subtraction (eps / 2), recomputed here in float64: 8 eps leaves
+            # room for the pipeline's second call of the same image
+            np.testing.assert_allclose(moved, a["change_deg"]["8"], rtol=8 * EPS32)
         assert rule["head"] == {"paper": "cls", "default": "pool4_relative"}[name]
     for lv in ("mild", "strong", "stranger", "crowd"):
         assert 0 <= r["natural_changes"]["paper"][lv]["share_moved"] <= 1

@@ -90,7 +90,9 @@ def test_the_memory_beats_the_mean_guess_over_conditions_and_one_condition_has_n
     # its taught poses operational under every condition, the mean guess none.
     assert memory["nmae8"]["hi"][-1] < 0.12 < 0.2 < mean["nmae8"]["lo"][-1]
     assert memory["operational_taught"]["lo"][-1] >= 0.6 and mean["operational_taught"]["hi"][-1] <= 0.2
-    # one pair taught: every method answers its latent, so step 1 is the same for both
+    # one pair taught: every method answers its latent, so step 1 is the same for both (the softmax of
+    # one valid slot is exactly 1 and the mean of one value is that value: the same latent bit for
+    # bit, hence the same NMAE8; the tolerance only covers the means over poses, summed alike)
     np.testing.assert_allclose(np.asarray(memory["nmae8"]["per_condition"])[:, 0],
                                np.asarray(mean["nmae8"]["per_condition"])[:, 0], rtol=1e-5)
     one = protocol.summarise(_per_condition(trials.mean_latent)[:1])
