@@ -42,9 +42,13 @@ from oneshot.errors import InputError
 from oneshot.paths import build_lock, cache_dir
 from robots.examiner.conditions import LEVELS, perturb, sample_conditions
 
-VERSION = "1"
+VERSION = "2"
 """The benchmark's version: it changes whenever what a spec means changes (levels, pose kinds,
-condition draws), so results of two versions are never compared as if they were one."""
+condition draws), so results of two versions are never compared as if they were one. Version 2:
+a selection or validation pool holds ``select_candidates`` teach candidates and each of its games
+teaches ``select_teach_poses`` of them (in version 1 every game taught all of them, so the games of
+one condition differed only in order and test poses; ``--select-candidates`` equal to
+``--select-teach-poses`` gives version 1's pools)."""
 
 RETAKE = "retake"
 """A pool level that is not a change of condition: the base condition, the examiner's next take."""
@@ -71,7 +75,11 @@ class BenchmarkSpec:
       validation_conditions: base conditions for fitting learned parts (training palette).
       test_conditions: held-out base conditions for reporting.
       teach_poses: candidates to teach per test game (the largest pair count).
-      select_teach_poses: candidates to teach per selection or validation game.
+      select_teach_poses: poses taught per selection or validation game.
+      select_candidates: teach candidates in a selection or validation pool, of which each game
+        draws its own ``select_teach_poses`` (at 40 of 120 two games share 13 taught poses on
+        average, so the games of a condition are distinct memories, not one memory tested on other
+        poses).
       shown_tests: shown test poses in a pool (G(v), v from the prior).
       natural_tests: natural test poses in a test pool (the dataset's held-out part).
       tests_per_game: test poses per game, drawn from a pool's test poses of one kind.
@@ -106,6 +114,7 @@ class BenchmarkSpec:
     test_conditions: int = 16
     teach_poses: int = 100
     select_teach_poses: int = 40
+    select_candidates: int = 120
     shown_tests: int = 12
     natural_tests: int = 12
     tests_per_game: int = 8
@@ -138,14 +147,14 @@ class BenchmarkSpec:
     def quick(cls) -> "BenchmarkSpec":
         """A small run on the quick dataset for the test suite (about a minute on 2 cores)."""
         return cls(name="quick", selection_conditions=2, validation_conditions=2, test_conditions=3,
-                   teach_poses=6, select_teach_poses=6, shown_tests=3, natural_tests=3, tests_per_game=3,
+                   teach_poses=6, select_teach_poses=6, select_candidates=12, shown_tests=3, natural_tests=3, tests_per_game=3,
                    games_per_condition=2, select_games_per_condition=4, mlp_games_per_condition=1, counts=(1, 3, 6),
                    dataset_quick=True, mirror=True)
 
     def validate(self) -> "BenchmarkSpec":
         """Check that the spec can be met; InputError naming the first field that cannot."""
         for f in ("selection_conditions", "validation_conditions", "test_conditions", "teach_poses",
-                  "select_teach_poses", "shown_tests", "natural_tests", "tests_per_game",
+                  "select_teach_poses", "select_candidates", "shown_tests", "natural_tests", "tests_per_game",
                   "games_per_condition", "select_games_per_condition", "mlp_games_per_condition"):
             v = getattr(self, f)
             if not (isinstance(v, int) and v >= 1):
@@ -153,6 +162,9 @@ class BenchmarkSpec:
         if self.mlp_games_per_condition > min(self.games_per_condition, self.select_games_per_condition):
             raise InputError(f"benchmark spec {self.name!r}: mlp_games_per_condition = {self.mlp_games_per_condition}, "
                              "expected <= games_per_condition and select_games_per_condition")
+        if self.select_candidates < self.select_teach_poses:
+            raise InputError(f"benchmark spec {self.name!r}: select_candidates = {self.select_candidates}, "
+                             f"expected >= select_teach_poses ({self.select_teach_poses})")
         if min(self.selection_conditions, self.validation_conditions, self.test_conditions) < 2:
             raise InputError(f"benchmark spec {self.name!r}: every set needs >= 2 base conditions (the "
                              "intervals resample them)")
@@ -197,6 +209,7 @@ class DemoSpec(BenchmarkSpec):
     test_conditions: int = 8
     teach_poses: int = 30
     select_teach_poses: int = 20
+    select_candidates: int = 60
     shown_tests: int = 6
     natural_tests: int = 6
     tests_per_game: int = 6
@@ -238,7 +251,7 @@ def pool_plan(spec: BenchmarkSpec, role: str) -> list[Section]:
         sizes = [("teach", spec.teach_poses, ("same", RETAKE)), ("shown", spec.shown_tests, tested),
                  ("natural", spec.natural_tests, tested)]
     else:
-        sizes = [("teach", spec.select_teach_poses, ("same",)), ("shown", spec.shown_tests, tested)]
+        sizes = [("teach", spec.select_candidates, ("same",)), ("shown", spec.shown_tests, tested)]
     out, start = [], 0
     for name, n, levels in sizes:
         out.append(Section(name, start, start + n, levels))

@@ -84,10 +84,11 @@ class Choice:
         return dataclasses.asdict(self)
 
 
-def _game_scores(pool, methods: Mapping, teach: int, spec: B.BenchmarkSpec, generator,
+def _game_scores(pool, methods: Mapping, spec: B.BenchmarkSpec, generator,
                  evaluate: Callable | None, per_condition: int | None = None) -> tuple[dict, np.ndarray]:
     """({name: (G,) per-game NMAE8 over the tested levels}, clusters (G,)) on ``pool``'s shown poses,
     in the first ``per_condition`` selection games of each condition (all when None)."""
+    teach = spec.select_teach_poses  # of the pool's select_candidates: each game its own
     games = B.draw_games(pool, "shown", teach, spec.tests_per_game, spec.select_games_per_condition,
                          spec.seed + 5)
     if per_condition is not None:
@@ -142,10 +143,9 @@ def select_default(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpe
         trials.refuse_test(pool, "select_default")
     scores, configs, clusters = {}, {}, None
     for head, pool in pools.items():
-        teach = pool.section("teach").stop - pool.section("teach").start
         cands = trials.candidate_configs(int(np.shape(pool.features)[-1]))
         per_game, clusters = _game_scores(pool, {n: trials.memory_method(c) for n, c in cands.items()},
-                                          teach, spec, generator, evaluate)
+                                          spec, generator, evaluate)
         for n, v in per_game.items():
             scores[f"{head}/{n}"], configs[f"{head}/{n}"] = v, (head, cands[n])
     choice = choose(scores, clusters, lambda n: complexity(*configs[n]), spec.seed, equivalence)
@@ -160,9 +160,8 @@ def validate_mlp(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec,
     out = {}
     for head, pool in pools.items():
         trials.refuse_test(pool, "validate_mlp")
-        teach = pool.section("teach").stop - pool.section("teach").start
         named = {f"mlp_h{m.hidden}_s{m.steps}_lr{m.lr:g}": m for m in grid}
-        scores, clusters = _game_scores(pool, named, teach, spec, generator, evaluate,
+        scores, clusters = _game_scores(pool, named, spec, generator, evaluate,
                                         spec.mlp_games_per_condition)
         choice = choose(scores, clusters, lambda n: complexity("cls", mlp=named[n]), spec.seed)
         out[head] = (named[choice.chosen], choice)
@@ -193,11 +192,10 @@ def choose_nuisance(directions: Mapping[str, trials.FeaturePool], rank_pools: Ma
         trials.refuse_test(directions[head], "choose_nuisance")
         u, _ = key_space.within_pose_directions(key_space.shown_features(directions[head]))
         usable = [r for r in ranks if r <= u.shape[1]]
-        teach = pool.section("teach").stop - pool.section("teach").start
         method = {"default": trials.memory_method(dataclasses.replace(config, key_dim=int(np.shape(pool.features)[-1])))}
         scores, clusters = {}, None
         for r in usable:
-            per_game, clusters = _game_scores(key_space.without_directions(pool, u[:, :r]), method, teach, spec,
+            per_game, clusters = _game_scores(key_space.without_directions(pool, u[:, :r]), method, spec,
                                               generator, evaluate)
             scores[f"r{r}"] = per_game["default"]
         choice = choose(scores, clusters, lambda n: (int(n[1:]),), spec.seed)

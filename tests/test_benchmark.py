@@ -60,7 +60,8 @@ def synthetic_pool(spec: B.BenchmarkSpec, role: str, n: int = 16, noise: float =
 def test_spec_refuses_what_cannot_be_met_with_one_line_errors():
     for change, field in [({"test_conditions": 0}, "test_conditions"), ({"selection_conditions": 1}, ">= 2"),
                           ({"tests_per_game": 4}, "tests_per_game"), ({"counts": (1, 7)}, "counts"),
-                          ({"levels": ("same", "windy")}, "levels"), ({"teach_poses": 0}, "teach_poses")]:
+                          ({"levels": ("same", "windy")}, "levels"), ({"teach_poses": 0}, "teach_poses"),
+                          ({"select_candidates": 5}, "select_candidates = 5, expected >= select_teach_poses")]:
         with pytest.raises(InputError, match=field) as e:
             dataclasses.replace(SPEC, **change).validate()
         assert "\n" not in str(e.value)
@@ -71,6 +72,26 @@ def test_spec_refuses_what_cannot_be_met_with_one_line_errors():
     assert full.selection_conditions * full.select_games_per_condition >= 64
     assert demo.selection_conditions * demo.select_games_per_condition >= 64
     assert len({p.digest() for p in (full, demo, SPEC)}) == 3 and full.digest() == B.BenchmarkSpec().digest()
+    # the selection games of a condition are distinct memories: each draws its taught poses from
+    # at least twice as many candidates
+    assert full.select_candidates >= 2 * full.select_teach_poses and demo.select_candidates >= 2 * demo.select_teach_poses
+
+
+def test_selection_games_of_one_condition_teach_sets_of_their_own():
+    """Each selection game teaches select_teach_poses of the pool's select_candidates; two games of a
+    condition share about teach^2 / candidates of them (hypergeometric), not all (version 1)."""
+    spec = dataclasses.replace(B.BenchmarkSpec.full(), selection_conditions=2)
+    pool = synthetic_pool(spec, "selection")
+    teach = pool.section("teach")
+    assert teach.stop - teach.start == spec.select_candidates
+    g = B.draw_games(pool, "shown", spec.select_teach_poses, spec.tests_per_game, spec.select_games_per_condition,
+                     spec.seed + 5)
+    assert g.teach.shape == (2 * spec.select_games_per_condition, spec.select_teach_poses)
+    sets = [set(t.tolist()) for t, c in zip(g.teach, g.condition) if c == 0]
+    shared = [len(a & b) for i, a in enumerate(sets) for b in sets[i + 1:]]
+    expected = spec.select_teach_poses ** 2 / spec.select_candidates  # 13.3 of 40
+    # the mean of 120 pairs' overlaps: the hypergeometric sd is about 2.2, so 4 sd of the mean is < 2
+    assert abs(np.mean(shared) - expected) < 2 and max(shared) < spec.select_teach_poses
 
 
 def test_three_condition_sets_are_disjoint_and_only_test_is_held_out():
@@ -199,7 +220,8 @@ def test_nuisance_directions_are_found_on_validation_and_help_on_held_out_condit
     is chosen on selection conditions (at least the 3 planted); on held-out conditions the default
     with them removed beats the default on the raw features at every changed level."""
     g = LinearG()
-    spec = dataclasses.replace(SPEC, select_games_per_condition=8)
+    # every candidate taught (version 1's layout): the planted shift, not the draw of 6 of 12, decides
+    spec = dataclasses.replace(SPEC, select_games_per_condition=8, select_candidates=SPEC.select_teach_poses)
     config = trials.candidate_configs(64)["centred_dot_d1"]
     val, sel = {"cls": nuisance_pool(spec, "validation", 2)}, {"cls": nuisance_pool(spec, "selection", 1)}
     (u, choice), = S.choose_nuisance(val, sel, spec, g, config).values()
@@ -249,7 +271,8 @@ def test_choice_rule_takes_the_simpler_of_tied_candidates_and_the_best_when_sepa
 
 def test_report_on_synthetic_pools_is_finite_clustered_and_learns():
     g = LinearG()
-    spec = dataclasses.replace(SPEC, select_games_per_condition=8)
+    # every candidate taught, as these synthetic pools were drawn for (the report is the test, not the draw)
+    spec = dataclasses.replace(SPEC, select_games_per_condition=8, select_candidates=SPEC.select_teach_poses)
     sel = {"cls": synthetic_pool(spec, "selection", seed=1)}
     head, config, choice = S.select_default(sel, spec, g)
     assert head == "cls" and choice.games == 16 and choice.conditions == 2
