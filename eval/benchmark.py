@@ -20,6 +20,9 @@ attempt, for the one-shot check on a taught pose's other image), and the test po
 of change. Test poses come in two kinds, reported apart: ``shown``, G(v) with v from the prior (what
 ACQUIRE sees), and ``natural``, poses of the natural-pose dataset's held-out part, which the VAE never
 trained on (what a person shows at USE time; there the oracle G(E(p)) is a real bound).
+
+One concept: the frozen specification and the pools it defines (their plan, poses, conditions and
+cache). It stays one file so that everything that fixes a benchmark number is read in one place.
 """
 
 from __future__ import annotations
