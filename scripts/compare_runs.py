@@ -20,8 +20,11 @@ from oneshot.errors import InputError
 
 
 def _load(path: str) -> dict:
+    """A run's JSON, plain or gzipped (``.json.gz``: how the committed results are kept small)."""
+    import gzip
+
     try:
-        with open(path) as f:
+        with (gzip.open(path, "rt") if str(path).endswith(".gz") else open(path)) as f:
             r = json.load(f)
     except (OSError, ValueError) as e:
         raise InputError(f"{path}: cannot read a run's JSON ({e})") from None

@@ -41,3 +41,16 @@ def test_runs_of_other_specs_are_refused():
     b["benchmark"]["seed"] = 1
     with pytest.raises(InputError, match="different specs"):
         compare(_run(), b)
+
+
+def test_a_gzipped_run_reads_as_the_plain_one(tmp_path):
+    import gzip
+    import json
+
+    from scripts.compare_runs import _load
+
+    plain, packed = tmp_path / "benchmark.json", tmp_path / "benchmark.json.gz"
+    plain.write_text(json.dumps(_run()))
+    with gzip.open(packed, "wt") as f:
+        json.dump(_run(), f)
+    assert _load(str(packed)) == _load(str(plain)) == _run()
