@@ -53,6 +53,11 @@ teaches ``select_teach_poses`` of them (in version 1 every game taught all of th
 one condition differed only in order and test poses; ``--select-candidates`` equal to
 ``--select-teach-poses`` gives version 1's pools)."""
 
+POOL_VERSION = "1"
+"""What a cached pool's content means (its plan, poses, conditions and heads are in its name too):
+apart from :data:`VERSION`, so that a new spec version whose pools hold the same images reuses them
+(version 2 changed the selection games, not what a pool of a given plan holds)."""
+
 RETAKE = "retake"
 """A pool level that is not a change of condition: the base condition, the examiner's next take."""
 
@@ -338,7 +343,7 @@ def role_pose_ids(spec: BenchmarkSpec, role: str, k: int) -> np.ndarray:
 def _cache_path(spec: BenchmarkSpec, role: str, extractor, generator, world, natural: np.ndarray,
                 heads: dict = HEADS) -> Path:
     """Named by what fixes the pool's content only (not the games, counts or name of the spec)."""
-    what = {"version": VERSION, "seed": spec.seed, "conditions": getattr(spec, f"{role}_conditions"),
+    what = {"version": POOL_VERSION, "seed": spec.seed, "conditions": getattr(spec, f"{role}_conditions"),
             "levels": list(pool_levels(spec)), "plan": [dataclasses.astuple(s) for s in pool_plan(spec, role)]}
     text = json.dumps({"pool": what, "role": role, "extractor": extractor.identity,
                        "generator": generator.folder.name, "world": repr(world.config),
