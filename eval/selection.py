@@ -9,6 +9,8 @@ Every choice is made by code, by one rule, on games stratified over base conditi
   bootstrap interval (over base conditions, then games) of their paired score difference lies
   within +-:data:`EQUIVALENCE` (shown to be as good, not merely not shown to be worse: with few
   conditions the interval is wide, and "reaches 0" made nearly every candidate a tie);
+- a candidate whose mean score is within :data:`REPRODUCIBLE` of the best's ties with it too (no
+  CPU reproduces a smaller difference);
 - among the best and its ties the simplest is taken (:func:`complexity`: fewest departures from
   the paper's rule, then the lower mean score), and the margin to the best other candidate is
   reported with its interval.
@@ -36,6 +38,14 @@ EQUIVALENCE = 0.005
 Set in the sixth round after the full benchmark's selection, under the old rule (a tie when the
 interval reaches 0), took CLS keys among 11 "ties" and was at chance on held-out conditions
 (README, "The selection rule")."""
+
+REPRODUCIBLE = 0.0005
+"""Mean scores closer than this (0.05 points of NMAE8) are a tie too, whatever their interval: a
+difference no larger than what two CPUs reproduce decides nothing. Measured: the full benchmark's
+selection margin was +0.183 pt on an AMD EPYC and +0.179 pt on an Intel Xeon (README, "On two
+CPUs"), a change of 0.004 pt; the 64-game selection scores of one candidate differ by as much
+between the two. Set in version 2 of the benchmark, whose best two candidates differed by
+0.0008 pt (README, "The selection rule")."""
 
 MLP_GRID = tuple(trials.MLP(hidden=h, steps=s, lr=lr) for h in (32, 64) for s in (100, 300)
                  for lr in (1e-3, 1e-2))
@@ -65,7 +75,7 @@ class Choice:
       chosen: the candidate's name.
       best: the lowest-scoring candidate's name (differs from ``chosen`` when a simpler one tied).
       ties: the candidates whose paired difference from the best has its 95% interval within
-        +-``EQUIVALENCE``.
+        +-``EQUIVALENCE``, or its mean within +-``REPRODUCIBLE``.
       scores: {name: {"mean", "lo", "hi"}} per candidate, NMAE8.
       margin: {"mean", "lo", "hi"} of (runner-up - chosen): the runner-up is the best candidate
         that is neither the chosen one nor a tie of it; NaN when every candidate tied.
@@ -113,7 +123,8 @@ def choose(scores: dict, clusters: np.ndarray, rank: Callable[[str], tuple], see
     if equivalence is None:  # the previous round's rule, kept to measure the change: not shown worse
         ties = tuple(n for n, d in diff.items() if d["lo"] <= 0.0)
     else:
-        ties = tuple(n for n, d in diff.items() if -equivalence <= d["lo"] and d["hi"] <= equivalence)
+        ties = tuple(n for n, d in diff.items() if -equivalence <= d["lo"] and d["hi"] <= equivalence
+                     or abs(d["mean"]) <= REPRODUCIBLE)
     chosen = min((best,) + ties, key=lambda n: (rank(n), stats[n]["mean"]))
     others = [n for n in scores if n != chosen and n not in ties and n != best]
     if others:

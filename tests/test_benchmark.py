@@ -267,6 +267,16 @@ def test_choice_rule_takes_the_simpler_of_tied_candidates_and_the_best_when_sepa
     old = S.choose({"noisy_simple": noisy, "fancy": simple}, clusters, {"noisy_simple": (0,), "fancy": (2,)}.get,
                    equivalence=None)  # the previous round's rule takes the noisy simple one
     assert old.ties == ("noisy_simple",) and old.chosen == "noisy_simple"
+    # means closer than two CPUs reproduce tie whatever the interval: the simpler is taken whichever
+    # of the two is ahead by 0.01 pt, and at 0.1 pt ahead the better one is
+    level = noisy - np.mean(noisy - simple)  # the same mean as "fancy", its wide interval kept
+    for ahead in (+1e-4, -1e-4):
+        c = S.choose({"noisy_simple": level + ahead, "fancy": simple}, clusters,
+                     {"noisy_simple": (0,), "fancy": (2,)}.get)
+        assert c.chosen == "noisy_simple" and (c.ties or c.best == "noisy_simple")
+    c = S.choose({"noisy_simple": level + 1e-3, "fancy": simple}, clusters,
+                 {"noisy_simple": (0,), "fancy": (2,)}.get)
+    assert c.chosen == c.best == "fancy" and not c.ties
 
 
 def test_report_on_synthetic_pools_is_finite_clustered_and_learns():
@@ -534,7 +544,7 @@ def test_hands_out_of_view_tests_the_very_images_the_test_pool_renders(monkeypat
 
     monkeypatch.setattr(B, "_render_and_extract", fake_render)
     world = SimpleNamespace(config=SimpleNamespace(height=2, width=2))
-    B.build_pool(SPEC, "test", world, None, g, natural, progress=False, heads={"cls": B.HEADS["cls"]})
+    B.build_pool(SPEC, "test", world, None, g, natural, progress=False, heads={"cls": B.HEADS["cls"]}, workers=0)
     asked = []
 
     def hands_in_view(poses, condition, takes, ids):
