@@ -294,42 +294,53 @@ def pool_poses(spec: BenchmarkSpec, role: str, generator, natural: np.ndarray) -
 
 
 def build_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natural: np.ndarray,
-               progress: bool = True, keep_images: int = 0, heads: dict = HEADS) -> tuple[dict, np.ndarray, dict]:
-    """Render and extract the pools (one per head in ``heads``) of one role.
+               progress: bool = True, keep_images: int = 0, heads: dict = HEADS,
+               workers: int | None = None) -> tuple[dict, np.ndarray, dict]:
+    """Render and extract the pools (one per head in ``heads``) of one role, rendering in ``workers``
+    processes beside F (``eval.render_pool``; default ``render_workers()``, 0: here, serially).
 
     Returns:
       ({head: FeaturePool}, kept images (L, keep, H, W, 3) BGR of the first shown test poses under
-      the first base condition, {"render_s", "features_s"}).
+      the first base condition, {"render_s", "features_s", "pose_s", "wait_s"}).
     """
+    import contextlib
+
     from tqdm import tqdm
 
+    from eval.render_pool import Unit, extract_units, render_workers
+
+    workers = render_workers() if workers is None else workers  # a bad setting is said before any work
     plan, levels = pool_plan(spec, role), pool_levels(spec)
     latents, poses = pool_poses(spec, role, generator, natural)
     bases = base_conditions(spec, role)
     ids = role_pose_ids(spec, role, len(poses))
     feats = {h: None for h in heads}
     kept = np.zeros((len(levels), keep_images, world.config.height, world.config.width, 3), np.uint8)
-    seconds = {"render_s": 0.0, "features_s": 0.0}
+    seconds = {"render_s": 0.0, "features_s": 0.0, "pose_s": 0.0, "wait_s": 0.0}
     plans = {h: head_plan(plan, s) for h, s in heads.items()}
     wanted = [(sec, lv, hs) for i, sec in enumerate(plan) for lv in sec.levels  # what no head reads is not rendered
               if (hs := {h: s for h, s in heads.items() if lv in plans[h][i].levels})]
     total = len(bases) * sum(sec.stop - sec.start for sec, _, _ in wanted)
-    with tqdm(total=total, desc=f"render + features ({role} conditions)", unit="image",
-              disable=not progress, leave=False) as bar:
+
+    def units():  # made as they are rendered, so their errors come where the serial path meets them
         for b, base in enumerate(bases):
             conds = level_conditions(spec, base, b)
             colours = reference_colours(world, conds["same"]) if needs_colours(heads) else None
             for sec, lv, sec_heads in wanted:
                 li = levels.index(lv)
                 keep = kept[li] if (b == 0 and sec.name == "shown") else kept[li, :0]
-                out = _render_and_extract(world, extractor, poses[sec.start:sec.stop], conds[lv], li,
-                                          sec_heads, f"{role} condition {b}, level {lv}, {sec.name} poses",
-                                          keep, seconds, bar, ids[sec.start:sec.stop], colours)
-                for h, x in out.items():
-                    if feats[h] is None:
-                        feats[h] = np.full((len(bases), len(levels), len(poses), x.shape[-1]), np.nan,
-                                           np.float32)
-                    feats[h][b, li, sec.start:sec.stop] = x
+                yield Unit((b, li, sec), poses[sec.start:sec.stop], conds[lv], li, sec_heads,
+                           f"{role} condition {b}, level {lv}, {sec.name} poses", keep, ids[sec.start:sec.stop], colours)
+
+    with tqdm(total=total, desc=f"render + features ({role} conditions)", unit="image",
+              disable=not progress, leave=False) as bar, \
+            contextlib.closing(extract_units(world, extractor, units(), seconds, bar, workers,
+                                             _render_and_extract)) as outs:
+        for (b, li, sec), out in outs:
+            for h, x in out.items():
+                if feats[h] is None:
+                    feats[h] = np.full((len(bases), len(levels), len(poses), x.shape[-1]), np.nan, np.float32)
+                feats[h][b, li, sec.start:sec.stop] = x
     pools = {h: FeaturePool(f, latents, poses, levels, plans[h], role) for h, f in feats.items()}
     return pools, kept, seconds
 
@@ -366,7 +377,7 @@ def load_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natur
         spec, role, world, extractor, generator, natural, progress, keep_images if keep else 0, log, vheads))
     if built is None:
         return pools, kept, seconds
-    return pools, kept, {n: seconds[n] + built[n] for n in built} | {"cached": False}
+    return pools, kept, {n: seconds.get(n, 0.0) + built[n] for n in built} | {"cached": False}
 
 
 def _build_views_together(spec, role, world, extractor, generator, natural, progress, keep_images,

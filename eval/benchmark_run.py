@@ -73,11 +73,14 @@ def models(spec: B.BenchmarkSpec, progress: bool, log):
 
 
 def _pools(spec: B.BenchmarkSpec, extractor, generator, natural, progress: bool, log, keep: int = 0):
-    """{role: {head: FeaturePool}}, the kept test images, seconds spent, and the test images' hands
-    out of view (:func:`hands_out_of_view`)."""
+    """{role: {head: FeaturePool}}, the kept test images, seconds spent (``eval.render_pool``), and
+    the test images' hands out of view (:func:`hands_out_of_view`)."""
+    from eval.render_pool import render_workers
     from robots.scene import World, WorldConfig
 
-    pools, seconds, images = {}, {"render_s": 0.0, "features_s": 0.0}, None
+    pools, images = {}, None
+    seconds = {"render_s": 0.0, "features_s": 0.0, "pose_s": 0.0, "wait_s": 0.0}
+    workers = render_workers()
     with World(WorldConfig()) as world:
         hands = hands_out_of_view(spec, world, generator, natural)
         for role in ("selection", "validation", "test"):
@@ -85,9 +88,13 @@ def _pools(spec: B.BenchmarkSpec, extractor, generator, natural, progress: bool,
                                                keep if role == "test" else 0, log)
             images = kept if role == "test" else images
             for k in seconds:
-                seconds[k] += s[k]
-            log(f"pool {role}: {'reused' if s['cached'] else 'built'} ({len(B.base_conditions(spec, role))} "
-                f"base conditions)")
+                seconds[k] += s.get(k, 0.0)
+            how = "reused" if s["cached"] else (
+                f"built, rendering {s['render_s']:.1f} s " + (f"in {workers} worker processes" if workers else
+                "in this process") + f", pose view {s.get('pose_s', 0.0):.1f} s, F {s['features_s']:.1f} s, "
+                f"waiting for images {s.get('wait_s', 0.0):.1f} s")
+            log(f"pool {role}: {how} ({len(B.base_conditions(spec, role))} base conditions)")
+    seconds["render_workers"] = workers
     return pools, images, seconds, hands
 
 
@@ -289,7 +296,10 @@ class Measured:
 def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: Callable | None = None,
             keep_images: int = 0) -> Measured:
     """The benchmark's stages (module docstring), printing its table; nothing is written."""
+    from eval.render_pool import render_workers
+
     spec.validate()
+    render_workers()  # a bad ONESHOT_RENDER_WORKERS is said before any work
     t0 = time.perf_counter()
     generator, extractor, natural = models(spec, progress, log)
     pools, images, seconds, hands = _pools(spec, extractor, generator, natural, progress, log, keep_images)

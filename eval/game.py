@@ -152,7 +152,7 @@ def build_pools(spec: PoolSpec, world, extractor, generator: VAEGenerator,
 
     Returns:
       ({head name: FeaturePool}, kept images (B, L, keep, H, W, 3) BGR, the conditions (B, L),
-       {"render_s", "features_s"} seconds spent in each).
+       {"render_s", "features_s", "pose_s"} seconds spent in each).
 
     Raises:
       InputError: the examiner is out of the robot's view in some image (it would teach nothing).
@@ -165,7 +165,7 @@ def build_pools(spec: PoolSpec, world, extractor, generator: VAEGenerator,
     ids = pose_ids(f"{spec.split}/{spec.seed}", len(poses))
     kept = np.zeros((spec.n_conditions, len(spec.levels), keep_images, world.config.height,
                      world.config.width, 3), np.uint8)
-    seconds = {"render_s": 0.0, "features_s": 0.0}
+    seconds = {"render_s": 0.0, "features_s": 0.0, "pose_s": 0.0}
     feats = {name: [[None] * len(spec.levels) for _ in range(spec.n_conditions)] for name in heads}
     total = spec.n_conditions * len(spec.levels) * spec.n_poses
     with tqdm(total=total, desc=f"render + features ({spec.split} conditions)", unit="image",
@@ -198,14 +198,17 @@ def _render_and_extract(world, extractor, poses, condition, take: int, heads: di
                         colours: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Every pose under one condition, rendered and through F in batches: {head: (K, n)}; the
     first ``len(kept)`` images are copied into ``kept``; ``ids`` (K,) name the poses
-    (:func:`pose_ids`); ``colours``: the examiner's, for heads of the colour crop."""
+    (:func:`pose_ids`); ``colours``: the examiner's, for heads of the colour crop. F's heads count
+    in ``seconds["features_s"]``, the pose view's (no F, ``eval.render_pool.split_cpu``) in "pose_s"."""
     import time
 
     from eval import views
+    from eval.render_pool import split_cpu
 
     chunks = {name: [] for name in heads}
     background = world.empty([condition])[0]
     empty = background.astype(np.int16)
+    f_heads, cpu_heads = split_cpu(heads)
     for s in range(0, len(poses), _RENDER_BATCH):
         p = poses[s:s + _RENDER_BATCH]
         t0 = time.perf_counter()
@@ -213,8 +216,11 @@ def _render_and_extract(world, extractor, poses, condition, take: int, heads: di
         seconds["render_s"] += time.perf_counter() - t0
         _check_in_view(images, empty, f"{where}, poses {s}..{s + len(p) - 1}")
         t0 = time.perf_counter()
-        out = views.features(extractor, images, background, heads, f"{where}, pose", colours)
+        out = views.features(extractor, images, background, f_heads, f"{where}, pose", colours)
         seconds["features_s"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        out.update(views.features(None, images, background, cpu_heads, f"{where}, pose", colours))
+        seconds["pose_s"] = seconds.get("pose_s", 0.0) + time.perf_counter() - t0
         for name in heads:
             chunks[name].append(out[name])
         if s < len(kept):

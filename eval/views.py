@@ -142,14 +142,15 @@ def split_views(heads: dict) -> dict[str, dict]:
 def load_by_view(heads: dict, load_view) -> tuple[dict, object, dict]:
     """Pools of ``heads``, each view's from ``load_view(view_heads, keep)`` (keep: whether this view
     keeps the images; the first does): ({head: pool} in the order of ``heads``, the first view's
-    kept images, {"render_s", "features_s" summed, "cached": every view was cached})."""
+    kept images, {"render_s", "features_s" and any other seconds summed, "cached": every view was
+    cached})."""
     pools, kept, seconds, cached = {}, None, {"render_s": 0.0, "features_s": 0.0}, True
     for vheads in split_views(heads).values():
         p, k, s = load_view(vheads, kept is None)
         pools.update(p)
         kept = k if kept is None else kept
         cached = cached and s["cached"]
-        seconds = {n: seconds[n] + s[n] for n in seconds}
+        seconds = {n: seconds.get(n, 0.0) + s.get(n, 0.0) for n in {**seconds, **s} if n != "cached"}
     return {h: pools[h] for h in heads}, kept, {**seconds, "cached": cached}
 
 
