@@ -12,10 +12,14 @@ silently). The README's section "The imitation game, measured" gives the numbers
   similarity at temperature 0.05, keys centred on their mean, each query on the running mean of the
   queries seen (momentum 0.8 a query, starting at the keys' mean).
 
-A later full run with the colour crop among the candidates (``docs/results/benchmark_colours``,
-``--no-mirror``) chose ``crop_colours_pool4_relative`` with ``centred_cosine_t0.1``: a crop head,
-which needs the pictures of the empty room and of the person alone that the live system does not
-take yet, so the live system keeps this whole-image default (README, "Not done yet").
+The run recorded is version 2 of the benchmark (each selection game teaching its own 40 of 120
+candidates), with the colour crop and the pose detector's heads in the pools. Version 1's run of
+the same pools (``docs/results/benchmark_colours``, ``docs/results/benchmark_pose``), whose 16
+selection games of a condition all taught the same 40 pairs, chose ``crop_colours_pool4_relative``
+with ``centred_cosine_t0.1`` instead: a crop head, which needs the pictures of the empty room and of
+the person alone. Version 2 chose this whole-image default again: it has the best mean, the colour
+crop's best set (centred cosine, t = 0.02) is 0.0008 points behind and ties with it, and the
+runner-up is +0.17 points [-0.11, +0.51] worse (README, "The selection rule").
 
 ``oneshot play``, ``teach`` and ``answer`` build F and the memory from these names through
 ``eval.session`` (``extractor_config``, ``memory_config``); ``--head`` and ``--memory-config`` name
@@ -39,5 +43,6 @@ PAPER = "paper"
 PAPER_HEAD = "cls"
 """The paper's feature head: the CLS token."""
 
-RECORD = Path(__file__).resolve().parent.parent / "docs" / "results" / "benchmark_full" / "benchmark.json"
-"""The committed full benchmark run that chose :data:`HEAD` and :data:`MEMORY` (its ``"default"``)."""
+RECORD = Path(__file__).resolve().parent.parent / "docs" / "results" / "benchmark_full" / "benchmark.json.gz"
+"""The committed full benchmark run that chose :data:`HEAD` and :data:`MEMORY` (its ``"default"``;
+gzipped JSON)."""

@@ -325,13 +325,15 @@ _FAKE_G = __import__("types").SimpleNamespace(folder=__import__("pathlib").Path(
 """What a test that never plays needs of G: the name and latent size a memory file records."""
 
 
-BENCHMARK_RECORD = __import__("pathlib").Path(__file__).resolve().parents[1] / "docs/results/benchmark_full/benchmark.json"
+BENCHMARK_RECORD = __import__("pathlib").Path(__file__).resolve().parents[1] / "docs/results/benchmark_full/benchmark.json.gz"
 """The committed full benchmark run, whose ``default`` the project's default must be."""
 
 
 def _benchmark_default() -> dict:
     """The ``default`` the full benchmark recorded: {"head", "memory", "selection"}."""
-    return json.loads(BENCHMARK_RECORD.read_text())["default"]
+    import gzip
+
+    return json.loads(gzip.decompress(BENCHMARK_RECORD.read_bytes()))["default"]
 
 
 def test_the_default_is_the_one_the_full_benchmark_chose():
