@@ -66,6 +66,10 @@ def _success_panel(ax, results: dict, cfg) -> None:
         for v in VARIANT_TITLES:
             rate = [100 * s[v]["success_rate"][str(e)] for e in eps]
             wide = name == "paper"  # drawn under the default's, wider, so that equal curves both show
+            band = [s[v].get("success_rate_interval", {}).get(str(e)) for e in eps]
+            if all(b is not None for b in band):  # the conditions' 95% cluster interval
+                ax.fill_between(eps, [100 * b["lo"] for b in band], [100 * b["hi"] for b in band],
+                                color=_COLOURS[(name, v)], alpha=0.12, lw=0)
             ax.plot(eps, rate, "-" if v == "image" else "--", marker="o" if v == "image" else "s",
                     lw=4.5 if wide else 1.8, ms=9 if wide else 5, color=_COLOURS[(name, v)], zorder=1 if wide else 2,
                     label=f"{name}, {VARIANT_TITLES[v]}")

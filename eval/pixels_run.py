@@ -332,6 +332,19 @@ def _natural_changes(data: _Data, cfg: PixelsConfig) -> dict:
     return out
 
 
+def _rate_intervals(eps: np.ndarray, conditions: np.ndarray, epsilons) -> dict:
+    """{eps: {"lo", "hi"}}: the 95% two-stage cluster-bootstrap interval of the share of images
+    fooled at each eps, the base condition (person x room) the unit (``eval.stats``); the share
+    itself is the plain mean over images, as ``success_rate``. None with fewer than 2 conditions."""
+    from eval.stats import cluster_bootstrap
+
+    if len(np.unique(conditions)) < 2:
+        return {str(e): None for e in epsilons}
+    fooled = np.stack([(eps <= e).astype(np.float64) for e in epsilons])  # (E, N)
+    r = cluster_bootstrap(fooled, conditions, seed=0)
+    return {str(e): {"lo": float(lo), "hi": float(hi)} for e, lo, hi in zip(epsilons, r.lo, r.hi)}
+
+
 def _summary(results: dict, cfg: PixelsConfig) -> dict:
     """Per rule: the saliency shares' medians, and per attack variant the success rate at each eps,
     the median smallest eps (the lower median, the smallest eps that fools at least half of the
@@ -341,6 +354,7 @@ def _summary(results: dict, cfg: PixelsConfig) -> dict:
     out = {}
     for name, rule in results["rules"].items():
         rows = rule["images"]
+        conditions = np.array([r["condition"] for r in rows])
         s = {"images": len(rows)}
         for part in ("body", "shirt"):
             share = np.array([r[f"saliency_{part}_share"] for r in rows])
@@ -357,6 +371,7 @@ def _summary(results: dict, cfg: PixelsConfig) -> dict:
             clean = np.array([r["clean_answer_deg"] for r in rows])
             attacked = np.array([r["attack"][v]["adversarial_answer_deg"] for r in rows])
             s[v] = {"success_rate": {str(e): float(np.mean(eps <= e)) for e in cfg.epsilons},
+                    "success_rate_interval": _rate_intervals(eps, conditions, cfg.epsilons),
                     "largest_error_vs_truth_median_deg": {"clean": float(np.median(P.pose_change(clean, truth))),
                                                           "attacked": float(np.median(P.pose_change(attacked, truth)))},
                     "median_smallest_eps": median if np.isfinite(median) else None,

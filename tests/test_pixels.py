@@ -424,3 +424,21 @@ def test_the_figures_are_readable(tmp_path, monkeypatch):
         assert not figcheck.overlapping_texts(fig), (path, figcheck.overlapping_texts(fig))
         assert not figcheck.hidden_by_legends(fig), (path, figcheck.hidden_by_legends(fig))
         figcheck.check_figure(tmp_path / path, min_hues=3)
+
+
+def test_the_attacks_success_rates_carry_intervals_over_conditions():
+    """The rate's interval resamples people x rooms: conditions fooled wholly or not at all leave it
+    wide (the 24 images are 8 units, not 24), every image fooled gives [1, 1], and it is the
+    cluster bootstrap of the per-image outcomes."""
+    from eval.pixels_run import _rate_intervals
+    from eval.stats import cluster_bootstrap
+
+    conditions = np.repeat(np.arange(8), 3)
+    split = np.where(conditions < 4, 1.0, np.inf)  # smallest eps fooling: 1/255 in half the conditions, never in the rest
+    got = _rate_intervals(split, conditions, (1, 8))
+    want = cluster_bootstrap((split <= 1).astype(float), conditions, seed=0)
+    assert got["1"] == {"lo": float(want.lo), "hi": float(want.hi)} and got["1"] == got["8"]
+    assert got["1"]["lo"] < 0.25 and got["1"]["hi"] > 0.75  # 4 of 8 units: a binomial over 24 images would give ~[0.3, 0.7]
+    every = _rate_intervals(np.ones(24), conditions, (1,))["1"]  # means of thirds: a few float64 ulps off 1
+    assert every == pytest.approx({"lo": 1.0, "hi": 1.0}, rel=0, abs=8 * np.finfo(np.float64).eps)
+    assert _rate_intervals(np.ones(3), np.zeros(3, int), (1,)) == {"1": None}
