@@ -168,9 +168,10 @@ def _fd_tolerance(f, x, h: float, roundings: int) -> float:
     return bound, d[0]
 
 
-def _chain_check(tiny, rule: str, wrong: float = 0.0) -> None:
+def _chain_check(tiny, rule: str, wrong: float = 0.0, flax: bool = False) -> None:
     """check_grads of the float64 chain at a derived tolerance; ``wrong`` scales the pixels'
-    tangent by 1 + wrong inside the chain (a gradient wrong by that factor, the value unchanged)."""
+    tangent by 1 + wrong inside the chain (a gradient wrong by that factor, the value unchanged);
+    ``flax``: F is the project's Flax port run in float64, not the ``jax.numpy`` reference."""
 
     @jax.custom_jvp
     def skew(x):
@@ -178,7 +179,11 @@ def _chain_check(tiny, rule: str, wrong: float = 0.0) -> None:
 
     skew.defjvp(lambda primals, tangents: (primals[0], (1.0 + wrong) * tangents[0]))
     with jax.enable_x64(True):
-        ref = functools.partial(_reference_tokens, tiny["w"], resize=tiny["resize"])
+        if flax:
+            params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), tiny["params"])
+            ref = functools.partial(vit_tokens, params, spec=tiny["spec"], dtype="float64")
+        else:
+            ref = functools.partial(_reference_tokens, tiny["w"], resize=tiny["resize"])
         answer, args = _setup(tiny, rule, lambda _, x: ref(x), jnp.float64, tiny["g64"])
         f = jax.jit(lambda x: _outputs(answer(skew(x), *args)))
         x = jnp.asarray(_images(3, 1)[0])
@@ -199,6 +204,30 @@ def _chain_check(tiny, rule: str, wrong: float = 0.0) -> None:
 @pytest.mark.parametrize("rule", list(RULES))
 def test_check_grads_pixels_to_joints_through_a_tiny_vit(tiny, rule):
     _chain_check(tiny, rule)
+
+
+@pytest.mark.parametrize("rule", list(RULES))
+def test_check_grads_pixels_to_joints_through_the_flax_port_in_float64(tiny, rule):
+    """The same chain with F the project's own Flax ViT (``jax_vit``, dtype float64)."""
+    _chain_check(tiny, rule, flax=True)
+
+
+def test_the_flax_port_in_float64_is_the_float64_reference(tiny):
+    """Its tokens against the ``jax.numpy`` reference, both float64 on the file's float32 weights:
+    within the float64 rounding bound of tolerance.vit_bound's count (k roundings of the largest
+    token, lambda sqrt(k) eps64), where one float32 rounding left inside would cost 1e-7."""
+    x = P.preprocess_float(jnp.asarray(_images(5, 2)), SIDE)
+    with jax.enable_x64(True):
+        params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), tiny["params"])
+        got = np.asarray(vit_tokens(params, jnp.asarray(x, jnp.float64), tiny["spec"], dtype="float64"))
+        w32 = jax.tree.map(lambda v: v.astype(np.float32).astype(np.float64) if isinstance(v, np.ndarray) else v,
+                           tiny["w"])  # the weights as the ONNX file holds them, float32
+        spec = tiny["spec"]  # the position grid resized with the scale the graph gives, as the port does
+        want = np.asarray(_reference_tokens(w32, jnp.asarray(x, jnp.float64),
+                                            resize=lambda a, b: resize_matrix(a, b, spec.resize, spec.resize_scale)))
+    assert got.dtype == np.float64
+    k = DEPTH * (3 * WIDTH + WIDTH // HEADS + 65 + MLP)
+    assert np.abs(got - want).max() <= 2 * 6 * np.sqrt(k) * EPS64 * np.abs(want).max()
 
 
 def test_check_grads_at_that_tolerance_fails_a_gradient_wrong_by_1e_4(tiny):

@@ -47,7 +47,21 @@ from oneshot.extractor.preprocess import IMAGENET_MEAN, IMAGENET_STD, _linear_ta
 
 log = logging.getLogger("oneshot.extractor")
 
-DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float64": jnp.float64}
+"""The network's dtypes. ``float64`` (every tensor, product and sum in float64; needs
+``jax.enable_x64``) is for checks, not for F: the gradient from pixels through this port is held
+to finite differences in float64 (``tests/test_pixels.py``)."""
+
+
+def _wide(dtype):
+    """The dtype sums, LayerNorms, logits and the GELU are computed in: float64 for a float64
+    network, else float32 (for bfloat16 too)."""
+    return jnp.float64 if dtype == jnp.float64 else jnp.float32
+
+
+def _precision(dtype):
+    """Full precision for float32 and float64 products (on a GPU float32 would else run as TF32)."""
+    return None if dtype == jnp.bfloat16 else lax.Precision.HIGHEST
 ATTENTION = ("auto", "xla", "cudnn")
 
 
@@ -99,11 +113,12 @@ def resize_matrix(n_in: int, n_out: int, resize: tuple, scale: float | None = No
 
 # -- the network ------------------------------------------------------------------------------------------
 
-def _dot(x, w, dtype, out=jnp.float32):
-    """x @ w with operands in ``dtype`` and an ``out`` result (full float32 precision for float32;
-    bfloat16 operands are accumulated in float32 inside the product whatever ``out`` is)."""
-    precision = lax.Precision.HIGHEST if dtype == jnp.float32 else None
-    return jnp.matmul(x.astype(dtype), w.astype(dtype), precision=precision, preferred_element_type=out)
+def _dot(x, w, dtype, out=None):
+    """x @ w with operands in ``dtype`` and an ``out`` result (default :func:`_wide`; full precision
+    for float32 and float64; bfloat16 operands are accumulated in float32 inside the product
+    whatever ``out`` is)."""
+    out = _wide(dtype) if out is None else out
+    return jnp.matmul(x.astype(dtype), w.astype(dtype), precision=_precision(dtype), preferred_element_type=out)
 
 
 def _dense(x, kernel, bias, dtype):
@@ -118,7 +133,7 @@ def _gelu(x, approximate: bool, dtype):
     through ``lax.erf``, whose rational approximation costs a fraction of erfc's (an exp, a division
     and two polynomials a value): in erfc form this one fused loop took 26% of the bfloat16 ViT's
     time on an H200 at batch 1,024. The two differ by far less than bfloat16's rounding of the result."""
-    if approximate or dtype == jnp.float32:
+    if approximate or dtype != jnp.bfloat16:
         return jax.nn.gelu(x, approximate=approximate)
     return jnp.float32(0.5) * x * (jnp.float32(1) + lax.erf(x * jnp.float32(np.sqrt(0.5))))
 
@@ -146,9 +161,10 @@ class LayerNorm(nn.Module):
         n = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (n,))
         bias = self.param("bias", nn.initializers.zeros, (n,))
-        x = x.astype(jnp.float32)
+        wide = _wide(self.dtype)
+        x = x.astype(wide)
         c = x - x.mean(-1, keepdims=True)
-        y = c / jnp.sqrt((c * c).mean(-1, keepdims=True) + jnp.float32(self.eps)) * scale + bias
+        y = c / jnp.sqrt((c * c).mean(-1, keepdims=True) + wide(self.eps)) * scale.astype(wide) + bias.astype(wide)
         return y.astype(self.dtype)
 
 
@@ -172,9 +188,9 @@ class Block(nn.Module):
         if self.attention == "cudnn":
             o = jax.nn.dot_product_attention(q, k, v, scale=s.scale, implementation="cudnn")
         else:
-            precision = lax.Precision.HIGHEST if dt == jnp.float32 else None
+            precision = _precision(dt)
             logits = jnp.einsum("bqhd,bkhd->bhqk", q * jnp.asarray(s.scale, dt), k,
-                                precision=precision, preferred_element_type=jnp.float32)
+                                precision=precision, preferred_element_type=_wide(dt))
             p = jax.nn.softmax(logits, axis=-1)
             o = jnp.einsum("bhqk,bkhd->bqhd", p.astype(dt), v, precision=precision, preferred_element_type=dt)
         kernel, bias = DenseParams((d, d), name="proj")()
@@ -184,7 +200,7 @@ class Block(nn.Module):
         s, dt = self.spec, self.dtype
         k1, b1 = DenseParams((s.width, s.mlp), name="fc1")()
         k2, b2 = DenseParams((s.mlp, s.width), name="fc2")()
-        g = _gelu(_dense(h, k1, b1, dt).astype(jnp.float32), s.gelu == "tanh", dt)
+        g = _gelu(_dense(h, k1, b1, dt).astype(_wide(dt)), s.gelu == "tanh", dt)
         return _dense(g.astype(dt), k2, b2, dt)
 
     @nn.compact
@@ -227,8 +243,8 @@ class ViT(nn.Module):
                 raise InputError(f"input of {g * s.patch} px: this graph adds a position embedding for "
                                  f"{s.pos_grid}x{s.pos_grid} patches only ({s.pos_grid * s.patch} px)")
         else:
-            r = jnp.asarray(resize_matrix(s.pos_grid, g, s.resize, s.resize_scale), jnp.float32)
-            grid = jnp.einsum("ai,bj,ijd->abd", r, r, grid.reshape(s.pos_grid, s.pos_grid, s.width),
+            r = jnp.asarray(resize_matrix(s.pos_grid, g, s.resize, s.resize_scale), _wide(self.dtype))
+            grid = jnp.einsum("ai,bj,ijd->abd", r, r, grid.reshape(s.pos_grid, s.pos_grid, s.width).astype(r.dtype),
                               precision=lax.Precision.HIGHEST).reshape(g * g, s.width)
         return jnp.concatenate([cls[None], grid])
 
@@ -240,13 +256,13 @@ class ViT(nn.Module):
         g = s.grid(pixels.shape[2])
         dt = self.dtype
         kernel, bias = DenseParams((s.channels * s.patch**2, s.width), name="patch")()
-        x = _dense(patches(pixels.astype(dt), s.patch), kernel, bias, dt).astype(jnp.float32)
-        cls = self.param("cls", nn.initializers.zeros, (s.width,))
+        x = _dense(patches(pixels.astype(dt), s.patch), kernel, bias, dt).astype(_wide(dt))
+        cls = self.param("cls", nn.initializers.zeros, (s.width,)).astype(x.dtype)
         x = jnp.concatenate([jnp.broadcast_to(cls, (x.shape[0], 1, s.width)), x], axis=1) + self._position(g)
         x = x.astype(dt)  # the residual stream in ``dtype`` (float32 under bfloat16 ran 4% slower on an H200)
         for i in range(s.depth):
             x = Block(s, dt, self.attention, name=f"block_{i}")(x)
-        x = LayerNorm(s.eps, name="norm")(x)
+        x = LayerNorm(s.eps, _wide(dt), name="norm")(x)
         return x[:, 0] if s.output == "cls" else x
 
 
@@ -257,7 +273,8 @@ def vit_tokens(params, pixels, spec: ViTSpec, dtype: str = "float32", attention:
       params: the parameters ``read_vit`` gives (numpy or JAX arrays).
       pixels: (B, C, S, S) float32, as ``oneshot.extractor.preprocess`` makes them.
       spec: the network's shape (static under jit).
-      dtype: "float32" or "bfloat16", the matrix products' operands (static).
+      dtype: "float32" or "bfloat16", the matrix products' operands (static); "float64" for checks
+        (under ``jax.enable_x64``: every tensor in float64, float64 tokens).
       attention: "xla" (einsum and softmax) or "cudnn" (cuDNN's fused attention; GPU, bfloat16);
         "auto" is resolved by ``tokens_fn``, not here.
 
@@ -273,8 +290,8 @@ def resolve_attention(attention: str, dtype: str, device=None) -> str:
     first by default)."""
     if attention not in ATTENTION:
         raise InputError(f"attention {attention!r}: expected one of {', '.join(ATTENTION)}")
-    if attention == "cudnn" and dtype == "float32":
-        raise InputError("attention cudnn: cuDNN's fused attention takes bfloat16, not float32; use xla")
+    if attention == "cudnn" and dtype != "bfloat16":
+        raise InputError(f"attention cudnn: cuDNN's fused attention takes bfloat16, not {dtype}; use xla")
     if attention != "auto":
         return attention
     if dtype != "bfloat16":
