@@ -142,20 +142,19 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
     evaluate = evaluate or trials.evaluate
     # made once per head: both kinds of test pose then share the pool (and its spans)
     removed = {h: without_directions(p, nuisance[h][0]) for h, p in pools.items()} if nuisance is not None else {}
+    first = next(iter(pools.values()))
+    drawn = {kind: B.draw_games(first, kind, spec.teach_poses, spec.tests_per_game, spec.games_per_condition,
+                                spec.seed + 17) for kind in KINDS}
+    top = _mlp_results(pools, drawn, spec, generator, mlps, evaluate)
     out = {}
-    for kind in ("shown", "natural"):
-        first = next(iter(pools.values()))
-        games = B.draw_games(first, kind, spec.teach_poses, spec.tests_per_game, spec.games_per_condition,
-                             spec.seed + 17)
+    for kind, games in drawn.items():
         heads = {}
         for head, pool in pools.items():
-            curve, top = head_methods(int(np.shape(pool.features)[-1]), default_config, mlps[head][0])
+            curve, _ = head_methods(int(np.shape(pool.features)[-1]), default_config, mlps[head][0])
             g = games.on(pool)
             # the taught poses seen again are measured in every game (one program for both kinds)
             res = evaluate(g, curve, list(spec.counts), generator, taught=True, per_pose=("nmae8",))
-            few = B.first_games(g, spec.mlp_games_per_condition, spec.games_per_condition)
-            last = evaluate(few, top, [spec.counts[-1]], generator, taught=False)
-            res["novel"].update(last["novel"])
+            res["novel"].update(top[kind][head])
             if head in removed:
                 extra = evaluate(g.on(removed[head]), {"default_nuisance": curve["default"]}, list(spec.counts),
                                  generator, taught=True, per_pose=("nmae8",))
@@ -173,6 +172,34 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
                                                               spec.games_per_condition).condition)}
         if PEER_HEAD in pools:  # the detector retargeted, no memory: on the same games' test poses
             out[kind]["peer"] = peer_results(games.on(pools[PEER_HEAD]))
+    return out
+
+
+KINDS = ("shown", "natural")
+"""The kinds of held-out test pose, each its own games (the same conditions and taught pairs)."""
+
+
+def _mlp_results(pools: dict, drawn: dict, spec: B.BenchmarkSpec, generator, mlps: dict,
+                 evaluate: Callable) -> dict:
+    """{kind: {head: {"mlp": {metric: (1, L, G_mlp)}}}}: the MLP of each head at the largest count on
+    the first ``mlp_games_per_condition`` games of each condition. The kinds' games teach the same
+    pairs (``eval.pools.draw_games_of_kind`` draws the taught poses first), so each MLP is trained
+    once and answers every kind's test poses; games that differ are played apart."""
+    few = {kind: B.first_games(g, spec.mlp_games_per_condition, spec.games_per_condition) for kind, g in drawn.items()}
+    lead, *rest = KINDS
+    shared = all(np.array_equal(few[k].condition, few[lead].condition) and np.array_equal(few[k].teach, few[lead].teach)
+                 for k in rest)
+    out = {kind: {} for kind in KINDS}
+    for head, pool in pools.items():
+        top = {"mlp": mlps[head][0]}
+        if shared:
+            r = evaluate(few[lead].on(pool), top, [spec.counts[-1]], generator, taught=False,
+                         extra_tests={k: few[k].test for k in rest})
+            for kind in KINDS:
+                out[kind][head] = r["novel" if kind == lead else kind]
+        else:
+            for kind in KINDS:
+                out[kind][head] = evaluate(few[kind].on(pool), top, [spec.counts[-1]], generator, taught=False)["novel"]
     return out
 
 

@@ -28,11 +28,12 @@ def evaluate(games: trials.Games, methods: Mapping[str, trials.Method],
              counts: Sequence[int], generator: Callable[[Array], Array],
              oracle: Callable[[Array], Array] | None = None, batch_games: int | None = None,
              taught: bool = True, devices: int | Sequence[jax.Device] | None = None,
-             per_pose: tuple[str, ...] = ()) -> dict:
+             per_pose: tuple[str, ...] = (), extra_tests: dict | None = None) -> dict:
     """:func:`eval.trials.evaluate` with the games split over ``devices``.
 
     Args:
-      games, methods, counts, generator, oracle, taught, per_pose: as for :func:`eval.trials.evaluate`.
+      games, methods, counts, generator, oracle, taught, per_pose, extra_tests: as for
+        :func:`eval.trials.evaluate`.
       batch_games: games per jitted call over all devices together (all when None); rounded up
         to a multiple of the device count D.
       devices: D (the first D of ``jax.devices()``), a device list, or None for every device.
@@ -42,7 +43,8 @@ def evaluate(games: trials.Games, methods: Mapping[str, trials.Method],
       (len(counts), L, G)}}}, NumPy on every process.
     """
     return trials.evaluate(games, methods, counts, generator, oracle, batch_games, taught,
-                           placement=_GamesSplit(make_mesh(devices, GAMES)), per_pose=per_pose)
+                           placement=_GamesSplit(make_mesh(devices, GAMES)), per_pose=per_pose,
+                           extra_tests=extra_tests)
 
 
 class _GamesSplit:

@@ -28,10 +28,10 @@ from typing import Callable, Mapping, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jax import Array
 
 from eval.metrics import pose_metrics
+from eval.mlp import MLP, mlp_method  # noqa: F401 (re-exported)
 from eval.scoring import SCORE_BUCKET, arm_points, pose_points_shape, pose_scores, score  # noqa: F401 (re-exported)
 from eval.pools import ROLES, FeaturePool, Games, Section, _rendered, condition_span, draw_games, refuse_test  # noqa: F401 (re-exported)
 from oneshot import memory as M
@@ -75,57 +75,6 @@ def mean_latent(keys: Array, values: Array, queries: Array, valid: Array | None 
     w = _all_valid(keys, valid).astype(values.dtype)
     mean = (w @ values) / jnp.sum(w)
     return jnp.broadcast_to(mean, queries.shape[:-1] + values.shape[-1:])
-
-
-@dataclasses.dataclass(frozen=True)
-class MLP:
-    """A small MLP (standardised features -> hidden -> latent) trained with Adam on the valid
-    taught pairs: the gradual learner. Full-batch Adam steps in a loop; invalid pairs carry zero
-    weight in the standardisation and the loss."""
-
-    hidden: int = 64
-    steps: int = 300
-    lr: float = 3e-3
-    seed: int = 0
-
-    def __call__(self, keys: Array, values: Array, queries: Array, valid: Array | None = None,
-                 log_scale: Array | None = None, steps: Array | None = None) -> Array:
-        """Train on the valid pairs, answer the queries. ``log_scale`` (the log of the learning
-        rate) and ``steps`` (the number of Adam steps), when given, are data (``compiled_form``:
-        settings that differ only in them share a program)."""
-        w = _all_valid(keys, valid).astype(keys.dtype)[:, None]
-        count = jnp.sum(w)
-        mu = jnp.sum(w * keys, 0) / count
-        sd = jnp.sqrt(jnp.sum(w * (keys - mu) ** 2, 0) / count) + 1e-3
-        x = (keys - mu) / sd
-        params = self._init(keys.shape[-1], values.shape[-1])
-        opt = optax.adam(self.lr if log_scale is None else jnp.exp(log_scale))
-
-        def loss(p):
-            return jnp.sum(w * (self._f(p, x) - values) ** 2) / (count * values.shape[-1])
-
-        def step(_, carry):
-            p, s = carry
-            u, s = opt.update(jax.grad(loss)(p), s, p)
-            return optax.apply_updates(p, u), s
-
-        # a Python number of steps is a scan; a traced one a while loop (the same steps)
-        params, _ = jax.lax.fori_loop(0, self.steps if steps is None else steps, step,
-                                      (params, opt.init(params)))
-        return self._f(params, (queries - mu) / sd)
-
-    def _init(self, n: int, m: int) -> dict:
-        k1, k2 = jax.random.split(jax.random.PRNGKey(self.seed))
-        return {"w1": jax.random.normal(k1, (n, self.hidden)) / jnp.sqrt(n), "b1": jnp.zeros(self.hidden),
-                "w2": jax.random.normal(k2, (self.hidden, m)) / jnp.sqrt(self.hidden), "b2": jnp.zeros(m)}
-
-    @staticmethod
-    def _f(p: dict, x: Array) -> Array:
-        return jnp.tanh(x @ p["w1"] + p["b1"]) @ p["w2"] + p["b2"]
-
-
-def mlp_method(hidden: int = 64, steps: int = 300, lr: float = 3e-3, seed: int = 0) -> MLP:
-    return MLP(hidden, steps, lr, seed)
 
 
 def paper_config(key_dim: int = 384, value_dim: int = 2) -> M.MemoryConfig:
@@ -192,27 +141,41 @@ def compiled_form(method: Method) -> tuple[Method, dict | None]:
 
 @functools.partial(jax.jit, static_argnames=("method", "taught"))
 def answers(games: Games, method: Method, count: Array, taught: bool = True,
-            numbers: dict | None = None) -> tuple[Array, Array]:
-    """Every game, vmapped: the answered latents of the novel (G, L, T, m) and, when ``taught``,
-    the taught poses seen again (G, L, P, m; only the first ``count`` were taught) after teaching
-    the first ``count`` pairs. Compiled once per method, game batch shape and ``taught``; the
-    count and a method's ``numbers`` (keyword arguments, see :func:`compiled_form`) are data."""
+            numbers: dict | None = None, extra_tests: tuple[Array, ...] = ()) -> tuple[Array, Array, tuple]:
+    """Every game, vmapped: the answered latents of the novel (G, L, T, m), when ``taught`` the
+    taught poses seen again (G, L, P, m; only the first ``count`` were taught), and of each of
+    ``extra_tests`` ((G, T') more test poses of the same games: (G, L, T', m) each), after teaching
+    the first ``count`` pairs; a method that fits (the MLP) fits once for all the test poses.
+    Compiled once per method, game batch shape, ``taught`` and extra test sets; the count and a
+    method's ``numbers`` (keyword arguments, see :func:`compiled_form`) are data."""
     pool = games.pool
-    if numbers:
-        method = functools.partial(method, **numbers)
+    numbers = numbers or {}
 
-    def one(cond, teach, test):
-        novel = play(pool.features, pool.latents, teach, test, method, count, cond)
-        again = play(pool.features, pool.latents, teach, teach, method, count, cond) if taught else jnp.zeros(())
-        return novel, again
+    def one(cond, teach, test, *more):
+        novel = _play_sets(pool.features, pool.latents, teach, (test,) + more, method, count, cond, numbers)
+        again = play(pool.features, pool.latents, teach, teach, functools.partial(method, **numbers), count,
+                     cond) if taught else jnp.zeros(())
+        return novel[0], again, novel[1:]
 
-    return jax.vmap(one)(games.condition, games.teach, games.test)
+    return jax.vmap(one)(games.condition, games.teach, games.test, *extra_tests)
+
+
+def _play_sets(features: Array, latents: Array, teach: Array, tests: tuple[Array, ...], method: Method,
+               count: Array, cond: Array, numbers: dict) -> tuple[Array, ...]:
+    """One game's answers (L, T_i, m) to each set of test poses ``tests`` after one teaching
+    (:func:`oneshot.game.play` for each set; the MLP fitted once)."""
+    if not isinstance(method, MLP) or len(tests) == 1:
+        return tuple(play(features, latents, teach, t, functools.partial(method, **numbers), count, cond)
+                     for t in tests)
+    keys, values, _ = game_arrays(features, latents, teach, tests[0], cond)
+    fitted = method.fit(keys, values, jnp.arange(teach.shape[-1]) < count, **numbers)
+    return tuple(method.answer(fitted, game_arrays(features, latents, teach, t, cond)[2]) for t in tests)
 
 
 def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
              generator: Callable[[Array], Array], oracle: Callable[[Array], Array] | None = None,
              batch_games: int | None = None, taught: bool = True, placement=None,
-             per_pose: tuple[str, ...] = ()) -> dict:
+             per_pose: tuple[str, ...] = (), extra_tests: Mapping[str, np.ndarray] | None = None) -> dict:
     """Run every game with every method at every number of taught pairs.
 
     Args:
@@ -229,17 +192,23 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
         over a mesh).
       per_pose: scalar metrics also given per novel test pose, "<metric>_poses" (len(counts), L,
         T, G): the T test poses of each game in ``games.test`` order.
+      extra_tests: {name: (G, T') pose indices}: more test poses of the same games, answered after
+        the same teaching (the MLP fits once for all of them), each reported as "novel" is.
 
     Returns:
       {"novel": {method: {metric: (len(counts), L, G) per-game means over test poses}},
-       "taught": same layout, for the taught poses seen again at each level (when ``taught``)}.
+       "taught": same layout, for the taught poses seen again at each level (when ``taught``),
+       and each name of ``extra_tests``: the same layout as "novel"}.
     """
     p = int(np.shape(games.teach)[1])
     if any(not 1 <= int(k) <= p for k in counts):
         raise InputError(f"pair counts must be 1..{p} (the games teach {p} pairs), got {list(counts)}")
+    extra_tests = dict(extra_tests or {})
+    if {"novel", "taught"} & set(extra_tests):
+        raise InputError(f"extra test sets may not be called 'novel' or 'taught': {list(extra_tests)}")
     where = placement or _OneDevice()
     placed, points = {}, None
-    out = {"novel": {}, "taught": {}}
+    out = {"novel": {}, "taught": {}, **{name: {} for name in extra_tests}}
     for name, method in methods.items():
         span = inner_product_only(method)
         if span not in placed:  # a method that sees only inner products plays on the conditions' spans
@@ -249,7 +218,7 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
             if points is None:  # a span keeps the poses: their arm points are made once
                 points = arm_points(poses)
         per_count = [_evaluate_count(games, placed[span], points, method, int(k), generator, taught, where,
-                                     batch_games, per_pose) for k in counts]
+                                     batch_games, per_pose, extra_tests) for k in counts]
         for part in out:
             if per_count[0][part]:
                 out[part][name] = {m: np.stack([c[part][m] for c in per_count]) for m in per_count[0][part]}
@@ -285,23 +254,29 @@ def _span(pool: FeaturePool) -> FeaturePool:
 
 
 def _evaluate_count(games: Games, pool: FeaturePool, points: Array, method: Method, k: int, generator,
-                    taught: bool, where, batch_games: int | None, per_pose: tuple[str, ...] = ()) -> dict:
-    """{"novel"/"taught": {metric: (L, G)}} of every game at k taught pairs, in batches; ``points``
-    are the arm points of the pool's poses (:func:`arm_points`)."""
+                    taught: bool, where, batch_games: int | None, per_pose: tuple[str, ...] = (),
+                    extra_tests: Mapping[str, np.ndarray] | None = None) -> dict:
+    """{"novel"/"taught"/each extra test set: {metric: (L, G)}} of every game at k taught pairs, in
+    batches; ``points`` are the arm points of the pool's poses (:func:`arm_points`)."""
     n_games = len(games)
     whole = padded_batch(n_games)
     batch = where.batch(min(batch_games or whole, whole))
     mask = np.arange(np.shape(games.teach)[1]) < k
-    args = _args(method, k, taught, int(np.shape(pool.features)[-1]))
+    compiled, count, _, numbers = _args(method, k, taught, int(np.shape(pool.features)[-1]))
     # the true poses and their points are gathered on the host (eager gathers compile programs)
     poses, points = np.asarray(pool.poses), np.asarray(points)
-    chunks = {"novel": [], "taught": []}
+    extra = dict(extra_tests or {})
+    chunks = {"novel": [], "taught": [], **{name: [] for name in extra}}
     for s in range(0, n_games, batch):
         e = min(s + batch, n_games)
         cond, teach, test = (pad_rows(a[s:e], batch) for a in (games.condition, games.teach, games.test))
-        v_novel, v_taught = answers(Games(pool, *(where.games(a, batch) for a in (cond, teach, test))), *args)
-        chunks["novel"].append(where.results(score(v_novel, poses[test], generator,
-                                                   target_points=points[test], per_pose=per_pose), e - s))
+        more = [pad_rows(np.asarray(t)[s:e], batch) for t in extra.values()]
+        v_novel, v_taught, v_more = answers(Games(pool, *(where.games(a, batch) for a in (cond, teach, test))),
+                                            compiled, count, taught, numbers,
+                                            tuple(where.games(t, batch) for t in more))
+        for name, v, t in zip(["novel", *extra], [v_novel, *v_more], [test, *more]):
+            chunks[name].append(where.results(score(v, poses[t], generator, target_points=points[t],
+                                                    per_pose=per_pose), e - s))
         if taught:
             chunks["taught"].append(where.results(score(v_taught, poses[teach], generator, mask,
                                                         target_points=points[teach]), e - s))
@@ -371,7 +346,7 @@ def evaluate_one_by_one(games: Games, method: Method, k: int, generator: Callabl
     rows = []
     for g in range(len(games)):
         one = Games(pool, *(jnp.asarray(a[g:g + 1]) for a in (games.condition, games.teach, games.test)))
-        v, _ = answers(one, *args)
+        v, _, _ = answers(one, *args)
         test = games.test[g:g + 1]
         rows.append(score(v, poses[test], generator, target_points=points[test], blocks=False))
     return {m: np.concatenate([r[m] for r in rows], -1) for m in rows[0]}

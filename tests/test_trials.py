@@ -124,6 +124,22 @@ def test_mlp_baseline_learns_its_pairs(setup):
     assert out["taught"]["mlp"]["nmae8"][0, 0].mean() < 0.5 * out["novel"]["mlp"]["nmae8"][0, 0].mean() + 0.01
 
 
+def test_extra_test_sets_answer_as_games_of_their_own(setup):
+    """More test poses of the same games (``extra_tests``; the MLP fits once for all of them) are
+    answered to the bit as games that test them alone, by a fitting method and a memory."""
+    pool, generator, games = setup
+    other = trials.Games(pool, games.condition, games.teach, games.test[:, ::-1])
+    methods = {"mlp": trials.mlp_method(steps=20), "cosine": trials.baseline_methods()["cosine"]}
+    both = trials.evaluate(games, methods, [30], generator, taught=False, extra_tests={"other": other.test})
+    for name, g in (("novel", games), ("other", other)):
+        alone = trials.evaluate(g, methods, [30], generator, taught=False)["novel"]
+        for m in methods:
+            for metric, v in alone[m].items():
+                np.testing.assert_array_equal(both[name][m][metric], v)
+    with pytest.raises(InputError, match="may not be called"):
+        trials.evaluate(games, methods, [30], generator, extra_tests={"taught": other.test})
+
+
 def test_bad_pools_and_games_are_clear_errors(setup):
     pool, _, _ = setup
     with pytest.raises(InputError, match="needs 70 \\+ 20 poses but the pool has 80"):
