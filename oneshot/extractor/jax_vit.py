@@ -26,6 +26,9 @@ NVIDIA GPU of compute capability 8.0 or more and XLA otherwise.
 ``preprocess_batch`` is the project's preprocessing (``oneshot.extractor.preprocess``: OpenCV's
 fixed-point bilinear crop and resize, then ImageNet mean/std) written in JAX for a batch of images of
 one size, equal to the host's bit for bit.
+
+One concept: F's ViT in JAX (its network, its precision and attention choices, and the host-side
+runner), kept in one file so that the numerics that must equal onnxruntime's are read in one place.
 """
 
 from __future__ import annotations
