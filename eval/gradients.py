@@ -27,13 +27,15 @@ Parts:
 
 1. Temperature: a sweep of held-out NMAE8 against d (dot) or t (cosine), and log d learned with
    Adam on training games, several initial values (seeds) vmapped under one ``jit``, the training
-   loop in ``lax.scan``.
+   loop in ``lax.scan``; Adam's step size chosen by code from ``lr_scales`` on the selection games
+   (``eval.tuning``).
 2. Key space: a linear map T(x) = x + (x A) B^T of rank q. The closed form removes the directions
    along which features of one pose move when only the conditions change (top eigenvectors of the
    within-pose scatter: A = -U_r, B = U_r, so T = I - U_r U_r^T), r chosen on training games
    leaving each training condition out. The learned map trains A and B through the memory (metric
    learning through attention) from the identity (or from the closed form: ``learn_from``), with
-   a weak pull towards its start.
+   a weak pull towards its start; its step size and the pull's weight chosen by code from
+   ``lr_projs`` x ``penalties`` on the selection games (``eval.tuning``).
 3. Influence: for each held-out game, dL/db_i for per-pair log-weights b (softmax(s/d + b); removing
    pair i is b_i -> -inf, so the pair with the largest dL/db_i is predicted the most harmful),
    dL/dk_i and dL/dv_i, and the Jacobian of the answered pose with respect to the query; checked
@@ -67,6 +69,7 @@ from eval.influence import query_jacobian_sizes as _jacobians
 from eval.key_space import nuisance_params, select_rank, within_pose_directions
 from eval.key_space import transform  # noqa: F401 (re-exported)
 from eval.stats import level_table as _level_table  # one table for every study
+from eval.tuning import check_grids, choose_setting, search_rows
 from oneshot import memory as M
 from oneshot.errors import InputError
 from oneshot.provenance import run_info
@@ -82,11 +85,14 @@ class GradientsConfig:
       steps: Adam steps of each learned quantity.
       batch: training games per step.
       seeds: runs vmapped at once.
-      lr_scale: Adam step size of the learned temperature (its log).
-      lr_proj: Adam step size of the learned key transform.
+      lr_scales: Adam step sizes of the learned temperature (its log) tried, one chosen per loss on
+        the selection games (``eval.tuning``; one value: no search).
+      lr_projs: Adam step sizes of the learned key transform tried (with each of ``penalties``).
       rank: q, the rank of the learned part of the key transform.
       ranks: ranks r of the closed-form nuisance map tried (chosen on training games).
-      penalty: weight of ||A - A0||^2 + ||B - B0||^2.
+      penalties: weights of ||A - A0||^2 + ||B - B0||^2 tried (with each of ``lr_projs``).
+      search_seeds: seeds of each candidate's fit in the search (the full ``steps``; the final fit
+        uses ``seeds``).
       learn_from: start of the learned transform: identity or nuisance (the closed form).
       devices: split the seeds over this many devices (the seed count must be a multiple of it;
         none: the default device).
@@ -101,11 +107,12 @@ class GradientsConfig:
     steps: int = 150
     batch: int = 8  # training games per step
     seeds: int = 4
-    lr_scale: float = 0.05
-    lr_proj: float = 2e-3
+    lr_scales: tuple[float, ...] = dataclasses.field(default=(0.01, 0.05, 0.2), metadata={"metavar": "X"})
+    lr_projs: tuple[float, ...] = dataclasses.field(default=(5e-4, 2e-3, 8e-3), metadata={"metavar": "X"})
     rank: int = 16  # q, the rank of the learned part of the key transform
     ranks: tuple[int, ...] = (0, 1, 2, 4, 8, 16, 32, 64)  # r of the closed-form map, chosen on training games
-    penalty: float = 1e-3  # weight of ||A - A0||^2 + ||B - B0||^2
+    penalties: tuple[float, ...] = dataclasses.field(default=(1e-4, 1e-3, 1e-2), metadata={"metavar": "X"})
+    search_seeds: int = 2  # seeds of each candidate's fit in the search
     learn_from: str = dataclasses.field(default="identity", metadata={"choices": ("identity", "nuisance")})
     devices: int | None = None  # split the seeds over this many devices (None: the default device)
     sweep_points: int = 25
@@ -118,6 +125,7 @@ class GradientsConfig:
         """The quick preset (``--quick``; named small because a field is named quick): a version
         that fits in a test (reuses the quick demo's pools)."""
         return cls(train_poses=16, train_conditions=1, steps=25, batch=4, seeds=2, ranks=(0, 2, 4), rank=4,
+                   lr_scales=(0.05, 0.2), lr_projs=(2e-3, 8e-3), penalties=(1e-3,), search_seeds=1,
                    sweep_points=5, influence_games=8, quick=True)
 
 
@@ -131,6 +139,7 @@ def run(out_dir: str | Path = "runs/gradients", cfg: GradientsConfig = Gradients
     from robots.scene import World, WorldConfig
 
     error_fn(cfg.loss)
+    check_grids(cfg)
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
     with World(WorldConfig()) as world:
@@ -286,6 +295,11 @@ def _reference_scales(mcfg: M.MemoryConfig) -> dict[str, float]:
     return out
 
 
+def _starts(ref: float, seeds: int) -> np.ndarray:
+    """Initial log d (or log t) of ``seeds`` runs, spread around the fixed value by a factor e^-1 .. e^1."""
+    return math.log(ref) + np.linspace(-1.0, 1.0, seeds) if seeds > 1 else np.array([math.log(ref)])
+
+
 def _paired(a: np.ndarray, b: np.ndarray, levels, clusters: np.ndarray) -> dict:
     """Per-game difference a - b (L, G) as a level table (negative: a is better)."""
     return _level_table(a - b, levels, clusters)
@@ -293,8 +307,9 @@ def _paired(a: np.ndarray, b: np.ndarray, levels, clusters: np.ndarray) -> dict:
 
 def temperature_study(mcfg, generator, error, train: trials.Games, held: trials.Games, sel: trials.Games,
                       cfg) -> dict:
-    """The memory's scale learned by gradient descent on ``train`` games, against the fixed scales,
-    reported on ``held``; ``train`` and ``sel`` may not be test games (InputError)."""
+    """The memory's scale learned by gradient descent on ``train`` games (Adam's step size chosen on
+    ``sel`` per loss), against the fixed scales, reported on ``held``; ``train`` and ``sel`` may not
+    be test games (InputError)."""
     for games, who in ((train, "temperature_study (train)"), (sel, "temperature_study (sel)")):
         trials.refuse_test(games, who)
     levels, clusters = held.pool.levels, np.asarray(held.condition)
@@ -306,21 +321,25 @@ def temperature_study(mcfg, generator, error, train: trials.Games, held: trials.
     train_sweep = np.asarray(sweep({"log_scale": jnp.log(jnp.asarray(grid, jnp.float32))}, sel))
     refs = _reference_scales(mcfg)
     ref_name, ref = next(iter(refs.items()))
-    # seeds start spread around the fixed value, a factor e^-1 .. e^1
-    starts = math.log(ref) + np.linspace(-1.0, 1.0, cfg.seeds) if cfg.seeds > 1 else np.array([math.log(ref)])
     out = {"grid": grid, "held_out_sweep_nmae": held_sweep.mean(axis=(1, 2)),
            "train_sweep_nmae": train_sweep.mean(axis=(1, 2)), "references": refs, "losses": {}}
     fixed = {nm: np.asarray(per_game({"log_scale": jnp.float32(math.log(v))}, held)) for nm, v in refs.items()}
     out["fixed"] = {nm: _level_table(v, levels, clusters) for nm, v in fixed.items()}
     for loss_name in LOSSES if not cfg.quick else (cfg.loss,):
-        one = game_loss(answer, generator, error_fn(loss_name))
-        fitted = fit(batch_loss(one), {"log_scale": jnp.asarray(starts, jnp.float32)}, train, cfg.steps,
-                     cfg.batch, optax.adam(cfg.lr_scale), devices=cfg.devices)
+        def fit_scale(lr, seeds, draws, one=game_loss(answer, generator, error_fn(loss_name))):
+            return fit(batch_loss(one), {"log_scale": jnp.asarray(_starts(ref, seeds), jnp.float32)}, draws,
+                       cfg.steps, cfg.batch, optax.adam(lr), devices=cfg.devices)
+
+        lr, search = choose_setting(lambda v: fit_scale(v, cfg.search_seeds, search_rows(train, cfg))["params"],
+                                    per_game, sel, {f"lr{v:g}": v for v in cfg.lr_scales}, lambda v: (v,),
+                                    "temperature_study (search)")
+        fitted = fit_scale(lr, cfg.seeds, train)
         learned = np.asarray(fitted["params"]["log_scale"])
         per_seed = np.stack([np.asarray(per_game({"log_scale": jnp.float32(v)}, held)) for v in learned])  # (S, L, G)
         avg = per_seed.mean(0)
         out["losses"][loss_name] = {
-            "start_scale": np.exp(starts), "learned_scale": np.exp(learned),
+            "lr": lr, "lr_search": search,
+            "start_scale": np.exp(_starts(ref, cfg.seeds)), "learned_scale": np.exp(learned),
             "trajectory_scale": np.exp(np.asarray(fitted["trajectory"]["log_scale"])),
             "train_loss": np.asarray(fitted["loss"]),
             "held_out": _level_table(avg, levels, clusters),
@@ -332,8 +351,8 @@ def temperature_study(mcfg, generator, error, train: trials.Games, held: trials.
 
 def projection_study(mcfg, generator, error, train: trials.Games, held: trials.Games, sel: trials.Games, cfg,
                      train_features: np.ndarray, log) -> dict:
-    """A learned key map (nuisance directions removed, then fitted) on ``train`` games, its rank
-    chosen on ``sel``, reported on ``held``; ``train`` and ``sel`` may not be test games (InputError)."""
+    """A learned key map (nuisance directions removed, then fitted) on ``train`` games, its rank and
+    Adam's step and pull chosen on ``sel``, reported on ``held``; ``train`` and ``sel`` may not be test games (InputError)."""
     for games, who in ((train, "projection_study (train)"), (sel, "projection_study (sel)")):
         trials.refuse_test(games, who)
     levels, clusters = held.pool.levels, np.asarray(held.condition)
@@ -347,27 +366,26 @@ def projection_study(mcfg, generator, error, train: trials.Games, held: trials.G
     if cfg.learn_from not in ("identity", "nuisance"):
         raise InputError(f"learn_from must be 'identity' or 'nuisance', got {cfg.learn_from!r}")
     r_start = r_best if cfg.learn_from == "nuisance" else 0
-    p0 = nuisance_params(u, r_start, cfg.rank, seed=0)
-    # seeds: the same start up to small random columns, and different training game draws
-    starts = [nuisance_params(u, r_start, cfg.rank, seed=s) for s in range(cfg.seeds)]
-    params0 = jax.tree.map(lambda *x: jnp.stack(x), *starts)
-    q = params0["A"].shape[-1]
-
-    def penalty_fn(p):  # a pull towards the closed-form start
-        return cfg.penalty * sum(jnp.sum((p[k] - p0[k]) ** 2) for k in ("A", "B"))
-
     one = game_loss(answer, generator, error)
-    fitted = fit(batch_loss(one), params0, train, cfg.steps, cfg.batch, optax.adam(cfg.lr_proj), penalty_fn,
-                 devices=cfg.devices)
+
+    def fit_map(setting, seeds, draws):
+        return _fit_transform(one, u, r_start, cfg, setting, seeds, draws)
+
+    grid = {f"lr{a:g}_pen{b:g}": (a, b) for a in cfg.lr_projs for b in cfg.penalties}
+    (lr, pen), search = choose_setting(lambda v: fit_map(v, cfg.search_seeds, search_rows(train, cfg))["params"],
+                                       per_game, sel, grid, lambda v: (v[0], -v[1]), "projection_study (search)")
+    fitted = fit_map((lr, pen), cfg.seeds, train)
+    q = fitted["params"]["A"].shape[-1]
     per_seed = np.stack([np.asarray(per_game(jax.tree.map(lambda x: x[s], fitted["params"]), held))
                          for s in range(cfg.seeds)])
     learned = per_seed.mean(0)
     log(f"  key space: r = {r_best} nuisance directions removed (chosen from {sorted(sel_scores)} {how}); "
-        f"learned rank-{q} correction from {cfg.learn_from}")
+        f"learned rank-{q} correction from {cfg.learn_from}, step {lr:g}, pull {pen:g} (chosen from "
+        f"{len(grid)} on the selection games)")
     return {
         "rank_chosen": r_best, "selection_train_nmae": sel_scores, "selection": how,
         "within_pose_variance": var[:64],
-        "learned_rank": q, "learned_from": cfg.learn_from,
+        "learned_rank": q, "learned_from": cfg.learn_from, "lr": lr, "penalty": pen, "search": search,
         "raw": _level_table(raw, levels, clusters),
         "nuisance": _level_table(nuis, levels, clusters), "nuisance_minus_raw": _paired(nuis, raw, levels, clusters),
         "learned": _level_table(learned, levels, clusters), "learned_minus_raw": _paired(learned, raw, levels, clusters),
@@ -377,11 +395,28 @@ def projection_study(mcfg, generator, error, train: trials.Games, held: trials.G
     }
 
 
+def _fit_transform(one, u: np.ndarray, r_start: int, cfg, setting: tuple[float, float], seeds: int,
+                   draws: trials.Games) -> dict:
+    """T fitted from its start (r_start nuisance directions removed) with Adam step and pull
+    ``setting`` = (lr, penalty), ``seeds`` runs: the same start up to small random columns, and
+    different training game draws (``draws`` holds seeds x steps x batch games)."""
+    lr, pen = setting
+    p0 = nuisance_params(u, r_start, cfg.rank, seed=0)
+    params0 = jax.tree.map(lambda *x: jnp.stack(x), *[nuisance_params(u, r_start, cfg.rank, seed=s)
+                                                       for s in range(seeds)])
+
+    def penalty_fn(p):  # a pull towards the closed-form start
+        return pen * sum(jnp.sum((p[k] - p0[k]) ** 2) for k in ("A", "B"))
+
+    return fit(batch_loss(one), params0, draws, cfg.steps, cfg.batch, optax.adam(lr), penalty_fn,
+               devices=cfg.devices)
+
+
 def _log_study(name: str, r: dict, log) -> None:
     t = r["temperature"]
     for loss_name, lr in t["losses"].items():
         d = lr["held_out_minus_fixed"]["all"]
-        log(f"  temperature ({loss_name} loss): learned {', '.join(f'{v:.3g}' for v in lr['learned_scale'])} -> held-out NMAE8 "
+        log(f"  temperature ({loss_name} loss, step {lr['lr']:g}): learned {', '.join(f'{v:.3g}' for v in lr['learned_scale'])} -> held-out NMAE8 "
             f"{100 * lr['held_out']['all']['mean']:.2f}% ({100 * d['mean']:+.2f} [{100 * d['lo']:+.2f}, {100 * d['hi']:+.2f}] vs fixed)")
     p = r["projection"]
     for part in ("raw", "nuisance", "learned"):

@@ -161,8 +161,8 @@ def test_selection_and_fitting_refuse_test_conditions():
 
 def test_the_gradient_studies_fitting_and_choices_refuse_test_conditions(monkeypatch):
     """Every function of the gradient study that fits (``differentiable.fit``) or chooses (the
-    rank, ``key_space.select_rank``; the temperature and projection studies' training and
-    selection games) refuses games of test conditions before any work."""
+    rank, ``key_space.select_rank``; Adam's step sizes and the pull, ``tuning.choose_setting``; the
+    temperature and projection studies' training and selection games) refuses games of test conditions before any work."""
     from eval import differentiable as D
     from eval import gradients as GR
     from eval import key_space as KS
@@ -179,6 +179,10 @@ def test_the_gradient_studies_fitting_and_choices_refuse_test_conditions(monkeyp
         D.fit(no_work, {"log_scale": jnp.zeros(1)}, games, 4, 1, None)
     with pytest.raises(InputError, match="key_space.select_rank: refuses"):
         KS.select_rank(no_work, np.zeros((2, 1, 3, 16)), games, (1,))
+    from eval import tuning as TU
+
+    with pytest.raises(InputError, match="tuning.choose_setting: refuses"):  # the step sizes and the pull
+        TU.choose_setting(no_work, no_work, games, {"a": 1.0, "b": 2.0}, lambda v: (v,), "tuning.choose_setting")
     for study, extra in ((GR.temperature_study, ()), (GR.projection_study, (np.zeros((2, 1, 3, 16)), print))):
         for train, sel, which in ((games, ok, "train"), (ok, games, "sel")):
             with pytest.raises(InputError, match=rf"{study.__name__} \({which}\): refuses"):

@@ -250,3 +250,69 @@ def test_within_pose_directions_recover_the_nuisance_subspace():
 def test_bad_loss_name_is_a_clear_error():
     with pytest.raises(InputError, match="loss must be one of"):
         GR.error_fn("huber")
+
+
+def _fourier_games(decoder32, b=2, k=24, n=24, seed=7):
+    """A pool whose features are a smooth function of the latent (the held-out loss is lowest near d = 10)."""
+    rng = np.random.default_rng(seed)
+    latents = rng.normal(size=(k, 2)).astype(np.float32)
+    om, ph = rng.normal(size=(2, n)) * 1.5, rng.uniform(0, 2 * np.pi, n)
+    emb = 4.0 * np.cos(latents @ om + ph)
+    feats = np.stack([[emb + 0.3 * rng.normal(size=(k, n)) for _ in range(2)] for _ in range(b)]).astype(np.float32)
+    return trials.FeaturePool(feats, latents, np.asarray(decoder32(jnp.asarray(latents))), levels=("same", "mild"),
+                              role="validation")
+
+
+def test_the_step_size_is_chosen_on_the_selection_games_and_is_the_best(decoder32):
+    """Adam on log d from d = 100 and 300 for 40 steps: a step of 1e-4 leaves d where it started, 0.1
+    brings it near 10, where the loss is lowest. ``choose_setting`` fits both on the training games,
+    scores them only on the selection games (other draws), and takes 0.1, whose selection score is
+    the lowest; the record holds every candidate's score."""
+    from eval import tuning
+
+    pool = _fourier_games(decoder32)
+    steps, batch = 40, 4
+    train = trials.draw_games(pool, 2 * steps * batch, 14, 8, seed=1)
+    sel = trials.draw_games(pool, 16, 14, 8, seed=2)
+    mcfg = M.MemoryConfig(1, 24, 2, scale=60.0)
+    loss = GR.batch_loss(GR.game_loss(GR.answer_fn(mcfg), decoder32, GR.icub_joint_error))
+    nmae_fn = jax.jit(GR.per_game_nmae(GR.answer_fn(mcfg), decoder32))
+    seen = []
+
+    def per_game(params, games):
+        seen.append(games)
+        return nmae_fn(params, games)
+
+    def fit_one(lr):
+        return GR.fit(loss, {"log_scale": jnp.log(jnp.asarray([100.0, 300.0]))}, train, steps, batch,
+                      optax.adam(lr))["params"]
+
+    lr, rec = tuning.choose_setting(fit_one, per_game, sel, {"lr0.0001": 1e-4, "lr0.1": 0.1}, lambda v: (v,), "t")
+    assert seen and all(g is sel for g in seen)
+    means = {n: s["mean"] for n, s in rec["scores"].items()}
+    assert set(means) == {"lr0.0001", "lr0.1"} and rec["searched"] and rec["games"] == 16
+    assert rec["conditions"] == 2 and rec["clusters"] == "base conditions"
+    assert lr == 0.1 and rec["chosen"] == "lr0.1" == min(means, key=means.get)
+    assert means["lr0.1"] < means["lr0.0001"] - 0.005  # not a tie: the margin is real
+    # one value: no choice, nothing fitted or scored
+    one, rec1 = tuning.choose_setting(None, None, sel, {"lr0.05": 0.05}, lambda v: (v,), "t")
+    assert one == 0.05 and rec1 == {"grid": ["lr0.05"], "searched": False, "chosen": "lr0.05"}
+
+
+def test_the_search_refuses_test_games_and_bad_grids_before_any_work():
+    from eval import tuning
+
+    rng = np.random.default_rng(9)
+    pool = trials.FeaturePool(rng.normal(size=(2, 1, 8, 4)).astype(np.float32), np.zeros((8, 2), np.float32),
+                              np.zeros((8, 10), np.float32), role="test")
+    games = trials.draw_games(pool, 4, 3, 2, seed=0)
+
+    def no_work(*a, **k):
+        raise AssertionError("work began before the refusal")
+
+    with pytest.raises(InputError, match="search: refuses a pool of test conditions"):
+        tuning.choose_setting(no_work, no_work, games, {"a": 1.0, "b": 2.0}, lambda v: (v,), "search")
+    for bad, match in (({"lr_scales": ()}, "--lr-scales"), ({"lr_projs": (1e-3, 0.0)}, "--lr-projs"),
+                       ({"penalties": (-1.0,)}, "--penalties"), ({"search_seeds": 5}, "--search-seeds")):
+        with pytest.raises(InputError, match=match):
+            GR.run("/nonexistent/never", dataclasses.replace(GR.GradientsConfig(), **bad), log=no_work)
