@@ -177,7 +177,7 @@ class _Recorder:
         return pools, images, {"render_s": 0.0, "features_s": 0.0, "cached": True}
 
     def evaluate(self, games, methods, counts, generator, oracle=None, batch_games=None, taught=True,
-                 placement=None, per_pose=()):
+                 placement=None, per_pose=(), extra_tests=None):
         pool = games.pool
         where = pool.role or self.spec_of[id(pool)].split
         self.evaluations.append((where, games, tuple(methods)))
@@ -189,6 +189,8 @@ class _Recorder:
         out = {"novel": {n: res[n] for n in methods}, "taught": {n: res[n] for n in methods} if taught else {}}
         if oracle is not None:
             out["novel"]["oracle"] = res[names[0]]
+        for name in extra_tests or {}:  # more test poses of the same games: laid out as "novel"
+            out[name] = {n: res[n] for n in methods}
         return out
 
     def spec_of_split(self, split):
@@ -312,7 +314,7 @@ def test_gradient_study_selects_and_fits_on_training_conditions_only(monkeypatch
 
     def temperature_study(mcfg, generator, error, train, held, sel, cfg):
         calls.append(("temperature", train, held, sel, None))
-        return {"losses": {cfg.loss: {"learned_scale": [1.0], "held_out": {"all": level},
+        return {"losses": {cfg.loss: {"lr": 0.05, "learned_scale": [1.0], "held_out": {"all": level},
                                       "held_out_minus_fixed": {"all": level}}}}
 
     def projection_study(mcfg, generator, error, train, held, sel, cfg, train_features, log):
