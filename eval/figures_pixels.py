@@ -79,8 +79,8 @@ def _success_panel(ax, results: dict, cfg) -> None:
     ax.set_ylim(-3, 103)
     ax.set_xlabel("L-infinity budget eps")
     ax.set_ylabel(f"images fooled (%): answer moved >= {cfg.threshold_deg:g} deg")
-    ax.set_title(f"projected gradient attack, {cfg.pgd_steps} steps per eps, N = {results['summary']['paper']['images']}",
-                 fontsize=10)
+    ax.set_title(f"projected gradient attack, {cfg.pgd_steps} steps per eps, N = {results['summary']['paper']['images']}"
+                 "\nshaded: 95% cluster-bootstrap interval over the people x rooms", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=9, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.16))  # under the axes: hides no point
 
