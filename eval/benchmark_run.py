@@ -116,8 +116,9 @@ def hands_out_of_view(spec: B.BenchmarkSpec, world, generator, natural, role: st
     return out
 
 
-def head_methods(n: int, default_config, mlp: trials.MLP) -> tuple[dict, dict]:
-    """(methods at every count, methods at the largest count) for a head of n features."""
+def head_methods(n: int, default_config) -> dict:
+    """The methods played at every count for a head of n features (the MLP, at the largest count
+    only, is :func:`_mlp_results`')."""
     base = trials.paper_config(n)
     curve = {
         "paper": trials.memory_method(base),
@@ -127,7 +128,7 @@ def head_methods(n: int, default_config, mlp: trials.MLP) -> tuple[dict, dict]:
         "cosine": trials.memory_method(dataclasses.replace(base, similarity="cosine", temperature=0.05)),
         "mean": trials.mean_latent,
     }
-    return curve, {"mlp": mlp}
+    return curve
 
 
 def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_config, mlps: dict,
@@ -146,11 +147,12 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
     drawn = {kind: B.draw_games(first, kind, spec.teach_poses, spec.tests_per_game, spec.games_per_condition,
                                 spec.seed + 17) for kind in KINDS}
     top = _mlp_results(pools, drawn, spec, generator, mlps, evaluate)
+    curves = {h: head_methods(int(np.shape(p.features)[-1]), default_config) for h, p in pools.items()}
     out = {}
     for kind, games in drawn.items():
         heads = {}
         for head, pool in pools.items():
-            curve, _ = head_methods(int(np.shape(pool.features)[-1]), default_config, mlps[head][0])
+            curve = curves[head]
             g = games.on(pool)
             # the taught poses seen again are measured in every game (one program for both kinds)
             res = evaluate(g, curve, list(spec.counts), generator, taught=True, per_pose=("nmae8",))
