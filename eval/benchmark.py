@@ -37,8 +37,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval.game import HEADS, _render_and_extract, pose_ids, prior_latents, world_code_digest
-from eval.views import (COLOUR_HEADS, CROP_HEADS, MIRRORED, POSE_HEADS, describe, head_plan, load_by_view,
-                        mirrored_heads, needs_colours, reference_colours, split_views)
+from eval.views import (AUGMENTED, COLOUR_HEADS, CROP_HEADS, MIRRORED, POSE_HEADS, augmented_heads, augmented_of,  # noqa: F401 (AUGMENTED, augmented_of: the benchmark's names)
+                        describe, head_plan, load_by_view, mirrored_heads, needs_colours, reference_colours,
+                        split_views)
+from oneshot.augment import AugmentConfig
 from eval.pools import FeaturePool, Games, Section, first_games, write_pool_file  # noqa: F401 (first_games: the benchmark's name)
 from eval.pools import draw_games_of_kind as draw_games  # noqa: F401 (the benchmark's stratified games)
 from oneshot.errors import InputError
@@ -106,6 +108,12 @@ class BenchmarkSpec:
       mirror: also measure the default taught each pair twice, as shown and mirrored left to right
         (the row default_mirrored; the test pool holds the mirrored views of the teach candidates).
         Off in the full preset since it was measured and not adopted (README); on in the quick one.
+      augment: augmented copies of each taught crop (``oneshot.augment``: the person's colours, build
+        and place changed; 0: none): the selection and test pools hold F of each copy of the teach
+        candidates' crops, for every crop head; whether the copies help the default is measured on
+        selection conditions (``eval.selection.choose_augment``), and the test rows default_augmented
+        (and default_nuisance_augmented) teach each pair with its copies' keys too. ``augment`` more
+        runs of F per teach candidate and crop view.
       colours: every pool also holds the heads of the crop cut to the examiner's own colours
         (eval.views.COLOUR_HEADS), candidates for the default like the other heads.
       pose: pools hold the pose view's keys (eval.views.POSE_HEADS: BlazePose's arm landmarks, no
@@ -135,6 +143,7 @@ class BenchmarkSpec:
     dataset_quick: bool = False
     extractor: str = "dinov2-s14"
     mirror: bool = False
+    augment: int = 0
     colours: bool = True
     pose: bool = True
     pose_candidates: bool = False
@@ -157,7 +166,7 @@ class BenchmarkSpec:
         return cls(name="quick", selection_conditions=2, validation_conditions=2, test_conditions=3,
                    teach_poses=6, select_teach_poses=6, select_candidates=12, shown_tests=3, natural_tests=3, tests_per_game=3,
                    games_per_condition=2, select_games_per_condition=4, mlp_games_per_condition=1, counts=(1, 3, 6),
-                   dataset_quick=True, mirror=True)
+                   dataset_quick=True, mirror=True, augment=1)
 
     def validate(self) -> "BenchmarkSpec":
         """Check that the spec can be met; InputError naming the first field that cannot."""
@@ -176,6 +185,8 @@ class BenchmarkSpec:
         if min(self.selection_conditions, self.validation_conditions, self.test_conditions) < 2:
             raise InputError(f"benchmark spec {self.name!r}: every set needs >= 2 base conditions (the "
                              "intervals resample them)")
+        if not (isinstance(self.augment, int) and 0 <= self.augment <= 64):
+            raise InputError(f"benchmark spec {self.name!r}: augment = {self.augment!r}, expected an integer in 0..64")
         if self.pose_candidates and not self.pose:
             raise InputError(f"benchmark spec {self.name!r}: pose_candidates = True, expected pose = True too")
         if self.tests_per_game > min(self.shown_tests, self.natural_tests):
@@ -194,7 +205,8 @@ class BenchmarkSpec:
         """The spec as JSON; F's backend and dtype only where they are not onnxruntime's float32, and
         the pose fields only where on, so that the digests of the runs before them stay theirs."""
         plain = (self.backend, self.dtype) == ("onnx", "float32")
-        drop = ({"backend", "dtype"} if plain else set()) | {k for k in ("pose", "pose_candidates") if not getattr(self, k)}
+        drop = ({"backend", "dtype"} if plain else set()) | {k for k in ("pose", "pose_candidates", "augment")
+                                                              if not getattr(self, k)}
         return {"version": VERSION, **{k: v for k, v in dataclasses.asdict(self).items() if k not in drop}}
 
     def digest(self) -> str:
@@ -231,8 +243,8 @@ class DemoSpec(BenchmarkSpec):
 
     @classmethod
     def quick(cls) -> "DemoSpec":
-        """The benchmark's quick preset as the demo plays it: without the mirrored row."""
-        return dataclasses.replace(super().quick(), mirror=False)
+        """The benchmark's quick preset as the demo plays it: without the mirrored and augmented rows."""
+        return dataclasses.replace(super().quick(), mirror=False, augment=0)
 
 
 def base_conditions(spec: BenchmarkSpec, role: str) -> list:
@@ -271,9 +283,12 @@ def pool_plan(spec: BenchmarkSpec, role: str) -> list[Section]:
 
 def pool_heads(spec: BenchmarkSpec, role: str) -> dict:
     """The heads of a pool of ``role``: :data:`POOL_HEADS`, the colour crop's and the pose view's where
-    the spec asks (``colours``, ``pose``), and on test conditions the mirrored twins (``mirror``)."""
-    return {**POOL_HEADS, **(COLOUR_HEADS if spec.colours else {}), **(POSE_HEADS if spec.pose else {}),
-            **(MIRRORED_HEADS if spec.mirror and role == "test" else {})}
+    the spec asks (``colours``, ``pose``), on test conditions the mirrored twins (``mirror``), and on
+    selection and test conditions the crop heads' augmented copies (``augment``)."""
+    heads = {**POOL_HEADS, **(COLOUR_HEADS if spec.colours else {}), **(POSE_HEADS if spec.pose else {})}
+    return {**heads, **(MIRRORED_HEADS if spec.mirror and role == "test" else {}),
+            **(augmented_heads(heads, AugmentConfig(copies=spec.augment)) if spec.augment and role != "validation"
+               else {})}
 
 
 def pool_poses(spec: BenchmarkSpec, role: str, generator, natural: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

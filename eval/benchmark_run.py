@@ -22,13 +22,13 @@ import numpy as np
 
 from eval import benchmark as B
 from eval import trials
+from eval.copy_rows import copy_rows, split_copies
 from eval.key_space import without_directions
 from eval.metrics import OPERATIONAL_NMAE
 from eval.peer import PEER_HEAD, peer_results
 from eval.views import POSE_HEADS
 from oneshot.errors import InputError
-from eval.pools import with_mirrored
-from eval.selection import choose_nuisance, select_default, validate_mlp
+from eval.selection import choose_augment, choose_nuisance, select_default, validate_mlp
 from eval.stats import crossed_bootstrap, level_table, summarise as summarise_result
 from oneshot import io
 from oneshot.compilation import CompileCounter
@@ -38,7 +38,8 @@ OUTPUT_FILES = ("benchmark.json", "per_condition.png", "learning_curves.png")
 """What :func:`run` writes into its output folder."""
 
 SCALAR_METRICS = ("nmae8", "nmae10", "elbow_mm", "wrist_mm", "operational")
-CURVE_METHODS = ("paper", "default", "nearest", "sqrt_n", "cosine", "mean", "default_nuisance", "default_mirrored")
+CURVE_METHODS = ("paper", "default", "nearest", "sqrt_n", "cosine", "mean", "default_nuisance", "default_mirrored",
+                 "default_augmented", "default_nuisance_augmented")
 """Methods run at every pair count; the MLP runs at the largest only (its 100s of Adam steps per
 game and count are most of a run's time), the oracle needs no pairs."""
 
@@ -132,14 +133,18 @@ def head_methods(n: int, default_config) -> dict:
 
 
 def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_config, mlps: dict,
-                 evaluate: Callable | None = None, nuisance: dict | None = None, mirrored: dict | None = None) -> dict:
+                 evaluate: Callable | None = None, nuisance: dict | None = None, mirrored: dict | None = None,
+                 augmented: dict | None = None) -> dict:
     """{kind: {"clusters": (G,), "heads": {head: {"novel"/"taught": {method: {metric: (C, L, G)}}}},
     "oracle": {metric: (1, L, G)}, "mlp_clusters": (G_mlp,)}} on the same test games for every head
     and method (the MLP on the first ``mlp_games_per_condition`` of each condition's games).
     ``nuisance`` ({head: (U, Choice)} of ``eval.selection.choose_nuisance``) adds the method
     ``default_nuisance``: the default on the head's features with U's directions removed.
     ``mirrored`` ({head: its mirrored twin pool}) adds ``default_mirrored``: the default taught each
-    pair twice, as shown and mirrored (``eval.pools.with_mirrored``), at every count of pairs shown."""
+    pair twice, as shown and mirrored (``eval.pools.with_mirrored``), at every count of pairs shown.
+    ``augmented`` ({head: [its augmented copies' pools]}) adds ``default_augmented`` (and, with
+    ``nuisance``, ``default_nuisance_augmented``): each taught pair stored with its copies' keys too
+    (``eval.pools.with_taught_copies``), at every count of pairs shown."""
     evaluate = evaluate or trials.evaluate
     # made once per head: both kinds of test pose then share the pool (and its spans)
     removed = {h: without_directions(p, nuisance[h][0]) for h, p in pools.items()} if nuisance is not None else {}
@@ -162,10 +167,9 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
                                  generator, taught=True, per_pose=("nmae8",))
                 for part in ("novel", "taught"):
                     res[part].update(extra[part])
-            if mirrored and head in mirrored:
-                twice = with_mirrored(g, mirrored[head], generator.encode_mean)
-                res["novel"].update(evaluate(twice, {"default_mirrored": curve["default"]},
-                                             [2 * k for k in spec.counts], generator, taught=False)["novel"])
+            res["novel"].update(copy_rows(g, (mirrored or {}).get(head), (augmented or {}).get(head),
+                                          removed.get(head), nuisance[head][0] if head in removed else None,
+                                          curve["default"], spec.counts, generator, evaluate))
             heads[head] = res
         oracle = evaluate(games, {}, [spec.counts[-1]], generator, oracle=generator.oracle, taught=False)
         out[kind] = {"clusters": np.asarray(games.condition), "tests": np.asarray(games.test), "heads": heads,
@@ -228,8 +232,11 @@ def summarise_method(r: dict, clusters: np.ndarray, levels: tuple, tested: tuple
     return out
 
 
-PAIRED = {"nuisance_minus_default": "default_nuisance", "mirrored_minus_default": "default_mirrored"}
-"""Rows reported with their paired difference from the default on the same games: {name: row}."""
+PAIRED = {"nuisance_minus_default": ("default_nuisance", "default"),
+          "mirrored_minus_default": ("default_mirrored", "default"),
+          "augmented_minus_default": ("default_augmented", "default"),
+          "nuisance_augmented_minus_nuisance": ("default_nuisance_augmented", "default_nuisance")}
+"""Rows reported with their paired difference from another row on the same games: {name: (row, baseline)}."""
 
 
 def summarise(results: dict, pools: dict, seed: int) -> dict:
@@ -250,10 +257,10 @@ def summarise(results: dict, pools: dict, seed: int) -> dict:
                      for m, v in r["novel"].items()}
             taught = {m: summarise_method(v, c, levels, (B.RETAKE,), seed) for m, v in r["taught"].items()}
             out[kind]["heads"][head] = {"novel": novel, "taught_retake": taught}
-            for name, row in PAIRED.items():
+            for name, (row, baseline) in PAIRED.items():
                 if row in r["novel"]:
                     out[kind]["heads"][head][name] = paired_difference(
-                        r["novel"][row]["nmae8"], r["novel"]["default"]["nmae8"], c, levels, tested, seed)
+                        r["novel"][row]["nmae8"], r["novel"][baseline]["nmae8"], c, levels, tested, seed)
     return out
 
 
@@ -302,7 +309,7 @@ def print_table(summary: dict, spec: B.BenchmarkSpec, head: str, log, tests: dic
                 for lv in levels))
         for h, hs in s["heads"].items():
             for name, d in ((n, hs[n]) for n in PAIRED if n in hs):
-                log(f"{h + ' ' + name.split('_')[0] + ' - default':28s} " + " ".join(
+                log(f"{h + ' ' + name.replace('_minus_', ' - ').replace('_', ' '):28s} " + " ".join(
                     f"{100 * d[lv]['mean']:+5.2f} [{100 * d[lv]['lo']:+5.2f}, {100 * d[lv]['hi']:+5.2f}]" for lv in levels)
                     + f"  all {100 * d['all']['mean']:+.2f} [{100 * d['all']['lo']:+.2f}, {100 * d['all']['hi']:+.2f}]")
 
@@ -334,7 +341,8 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
     pools, images, seconds, hands = _pools(spec, extractor, generator, natural, progress, log, keep_images)
     log("test images with a hand out of view: " + "; ".join(
         f"{kind} " + ", ".join(f"{lv} {100 * v:.1f}%" for lv, v in lv_share.items()) for kind, lv_share in hands.items()))
-    mirrored = {h[:-len(B.MIRRORED)]: pools["test"].pop(h) for h in list(pools["test"]) if h.endswith(B.MIRRORED)}
+    mirrored, augmented = split_copies(pools["test"])
+    _, selection_copies = split_copies(pools["selection"])
     t = time.perf_counter()
     with CompileCounter() as compiles:
         candidates = {h: p for h, p in pools["selection"].items() if spec.pose_candidates or h not in POSE_HEADS}
@@ -346,7 +354,13 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
         nuisance = choose_nuisance(pools["validation"], pools["selection"], spec, generator, config, evaluate=evaluate)
         log("nuisance directions (from validation conditions) removed, chosen on selection conditions: "
             + ", ".join(f"{h} {c.chosen}" for h, (_, c) in nuisance.items()))
-        results = held_out_results(pools["test"], spec, generator, config, mlps, evaluate, nuisance, mirrored)
+        augment = choose_augment(pools["selection"], selection_copies, spec, generator, config, nuisance, evaluate)
+        if augment:
+            log("augmented copies on selection conditions (raw or augmented, the default's option set): " + ", ".join(
+                f"{h} {c.chosen} ({100 * c.scores['raw']['mean']:.2f} -> {100 * c.scores['augmented']['mean']:.2f}%)"
+                for h, c in augment.items()))
+        results = held_out_results(pools["test"], spec, generator, config, mlps, evaluate, nuisance, mirrored,
+                                   augmented)
     games_s = time.perf_counter() - t
     log(f"games: {games_s:.1f} s ({compiles.describe()})")
     summary = summarise(results, pools["test"], spec.seed)
@@ -356,6 +370,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
         "default": {"head": head, "memory": choice.chosen.split("/", 1)[1], "selection": choice.to_json()},
         "mlp": {h: {"settings": dataclasses.asdict(m), "validation": c.to_json()} for h, (m, c) in mlps.items()},
         "nuisance": {h: {"rank": int(np.shape(u)[1]), "selection": c.to_json()} for h, (u, c) in nuisance.items()},
+        **({"augment": {h: c.to_json() for h, c in augment.items()}} if augment else {}),
         "operational_nmae8": OPERATIONAL_NMAE, "counts": list(spec.counts), "test": summary,
         "timings": {**seconds, "games_s": games_s, "compiled": compiles.compiled, "total_s": time.perf_counter() - t0},
         "run": run_info(spec), "extractor": extractor.describe(), "hands_out_of_view": hands,

@@ -15,7 +15,9 @@ ROWS = (("default", "default (chosen on selection conditions)"), ("paper", "pape
         ("mlp", "MLP (settings chosen on validation conditions)"), ("nearest", "nearest neighbour"),
         ("mean", "mean taught latent"),
         ("default_nuisance", "default, nuisance directions removed (from validation conditions)"),
-        ("default_mirrored", "default, each pair also taught mirrored"))
+        ("default_mirrored", "default, each pair also taught mirrored"),
+        ("default_augmented", "default, each pair also taught as augmented copies"),
+        ("default_nuisance_augmented", "default, augmented copies, nuisance directions removed"))
 
 
 def _plt():

@@ -220,17 +220,43 @@ def with_mirrored(games: Games, mirrored: FeaturePool, encode) -> Games:
     """
     from robots.icub.kinematics import mirror_pose
 
+    sec = games.pool.section("teach")
+    poses = np.asarray(mirror_pose(np.asarray(games.pool.poses)[sec.start:sec.stop]), np.float32)
+    return with_taught_copies(games, [mirrored], "mirrored", poses, np.asarray(encode(poses), np.float32))
+
+
+def with_taught_copies(games: Games, copies: list[FeaturePool], name: str, poses: np.ndarray | None = None,
+                       latents: np.ndarray | None = None) -> Games:
+    """The same games, each taught pair followed by one more pair from each pool of ``copies``.
+
+    Args:
+      games: games on a pool with a ``teach`` section of P candidates.
+      copies: pools of the same poses and conditions whose teach candidates at the first level hold
+        other keys of the taught images (F of their mirrored or augmented copies).
+      name: the appended sections' name (``name`` for one copy, ``name0``, ``name1``, ... for more).
+      poses, latents: (P, J) and (P, m), the copies' values, the same for every copy (default: the
+        teach candidates' own, as for augmented copies of one image).
+
+    Returns:
+      Games on a pool of K + A P poses (A = len(copies); each copy's teach candidates appended as a
+      section at the first level only), teaching (G, (1 + A) P): each taught pose, then its copies
+      in order. The first (1 + A) k taught are the first k pairs and their copies, so a count of
+      (1 + A) k plays k pairs.
+    """
     pool, sec = games.pool, games.pool.section("teach")
-    k = int(np.shape(pool.features)[2])
-    extra = np.asarray(mirrored.features)[:, :, sec.start:sec.stop]
-    poses = np.asarray(mirror_pose(np.asarray(pool.poses)[sec.start:sec.stop]), np.float32)
-    latents = np.asarray(encode(poses), np.float32)
-    grown = FeaturePool(np.concatenate([np.asarray(pool.features), extra], 2),
-                        np.concatenate([np.asarray(pool.latents), latents]), np.concatenate([np.asarray(pool.poses), poses]),
-                        pool.levels, pool.sections + (Section("mirrored", k, k + len(poses), pool.levels[:1]),), pool.role)
+    k, n = int(np.shape(pool.features)[2]), sec.stop - sec.start
+    poses = np.asarray(pool.poses)[sec.start:sec.stop] if poses is None else np.asarray(poses, np.float32)
+    latents = np.asarray(pool.latents)[sec.start:sec.stop] if latents is None else np.asarray(latents, np.float32)
+    extra = [np.asarray(c.features)[:, :, sec.start:sec.stop] for c in copies]
+    names = [name] if len(copies) == 1 else [f"{name}{j}" for j in range(len(copies))]
+    grown = FeaturePool(np.concatenate([np.asarray(pool.features), *extra], 2),
+                        np.concatenate([np.asarray(pool.latents)] + [latents] * len(copies)),
+                        np.concatenate([np.asarray(pool.poses)] + [poses] * len(copies)),
+                        pool.levels, pool.sections + tuple(Section(s, k + j * n, k + (j + 1) * n, pool.levels[:1])
+                                                           for j, s in enumerate(names)), pool.role)
     teach = np.asarray(games.teach)
-    both = np.stack([teach, k + teach - sec.start], -1).reshape(len(teach), -1)
-    return Games(grown, games.condition, both, games.test)
+    every = np.stack([teach] + [k + j * n + teach - sec.start for j in range(len(copies))], -1)
+    return Games(grown, games.condition, every.reshape(len(teach), -1), games.test)
 
 
 def draw_games_of_kind(pool: FeaturePool, kind: str, teach: int, tests: int, per_condition: int, seed: int) -> Games:

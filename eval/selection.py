@@ -214,6 +214,39 @@ def choose_nuisance(directions: Mapping[str, trials.FeaturePool], rank_pools: Ma
     return out
 
 
+def choose_augment(pools: Mapping[str, trials.FeaturePool], copies: Mapping[str, list], spec: B.BenchmarkSpec,
+                   generator, config: M.MemoryConfig, nuisance: Mapping | None = None,
+                   evaluate: Callable | None = None) -> dict[str, Choice]:
+    """Whether ACQUIRE with augmentation (each taught pair stored with its augmented copies' keys,
+    ``oneshot.augment``) helps the default on selection conditions: per head of ``copies`` ({head:
+    [its copies' selection pools]}), {head: Choice over "raw" and "augmented"}, and with ``nuisance``
+    ({head: (U, Choice)}, :func:`choose_nuisance`) {head + "/nuisance": the same with U's directions
+    removed from keys and queries}. The simpler is without copies. A test pool raises InputError."""
+    from eval.pools import with_taught_copies
+
+    out = {}
+    for head, extra in copies.items():
+        for pool in (pools[head], *extra):
+            trials.refuse_test(pool, "choose_augment")
+        method = {"default": trials.memory_method(dataclasses.replace(config, key_dim=int(np.shape(pools[head].features)[-1])))}
+        u = nuisance[head][0] if nuisance and head in nuisance else None
+        for name, strip in ((head, None), *(((f"{head}/nuisance", u),) if u is not None else ())):
+            pool, more = pools[head], list(extra)
+            if strip is not None:
+                pool, more = key_space.without_directions(pool, strip), [key_space.without_directions(c, strip) for c in more]
+            games = B.draw_games(pool, "shown", spec.select_teach_poses, spec.tests_per_game,
+                                 spec.select_games_per_condition, spec.seed + 5)  # the selection's own games
+            tested = [pool.levels.index(lv) for lv in pool.section("shown").levels]
+            scores = {}
+            for label, g, k in (("raw", games, spec.select_teach_poses),
+                                ("augmented", with_taught_copies(games, more, "augmented"),
+                                 (1 + len(more)) * spec.select_teach_poses)):
+                r = (evaluate or trials.evaluate)(g, method, [k], generator, taught=False)["novel"]["default"]
+                scores[label] = np.asarray(r["nmae8"])[0, tested].mean(0)
+            out[name] = choose(scores, games.condition, lambda n: (int(n == "augmented"),), spec.seed)
+    return out
+
+
 def project_default(world, extractor, generator, quick: bool = False, progress: bool = True):
     """(head, memory config) of the project's default, as ``oneshot demo`` chooses it: on the
     selection conditions of ``eval.benchmark.DemoSpec`` (its quick preset when ``quick``), whose

@@ -18,6 +18,7 @@ import numpy as np
 
 from oneshot.errors import InputError
 from oneshot.extractor.heads import head, masked_head, patch_weights
+from oneshot.augment import AugmentConfig, augment_crop
 from oneshot.person import CropConfig, person_crops
 
 
@@ -106,30 +107,65 @@ def mirrored_heads(heads: dict) -> dict:
     return {f"{h}{MIRRORED}": Flipped(s) for h, s in heads.items()}
 
 
+@dataclasses.dataclass(frozen=True)
+class Augmented:
+    """A crop head on copy ``copy`` of the augmented copies of the examiner's crop
+    (``oneshot.augment``: the person's colours, build and place changed): one example, several
+    keys, each stored with the taught value (``eval.pools.with_taught_copies``)."""
+
+    of: CropHead
+    copy: int
+    config: AugmentConfig
+
+    def __post_init__(self):
+        if not isinstance(self.of, CropHead) or not 0 <= self.copy < self.config.copies:
+            raise InputError(f"augmented head of {self.of!r}, copy {self.copy}: expected a crop head and a copy "
+                             f"in 0..{self.config.copies - 1}")
+
+
+AUGMENTED = "_aug"
+"""Infix of a head's augmented copies: ``{head}_aug{j}``, F of copy j of the taught images' crops."""
+
+
+def augmented_heads(heads: dict, config: AugmentConfig) -> dict:
+    """{name + AUGMENTED + j: Augmented(head, j, config)} of every crop head, for each copy j."""
+    return {f"{h}{AUGMENTED}{j}": Augmented(s, j, config) for h, s in heads.items() if isinstance(s, CropHead)
+            for j in range(config.copies)}
+
+
+def augmented_of(name: str) -> tuple[str, int] | None:
+    """(the head, the copy) of an augmented copy's head name, or None for any other head."""
+    head, sep, j = name.rpartition(AUGMENTED)
+    return (head, int(j)) if sep and head and j.isdigit() else None
+
+
 def head_plan(plan, spec) -> tuple:
     """The sections (``eval.pools.Section``) of one head's features in a pool of sections ``plan``: a
-    :class:`Flipped` head holds the teach candidates at ``same`` only (what ACQUIRE sees), every
-    other head the whole plan."""
-    if not isinstance(spec, Flipped):
+    :class:`Flipped` or :class:`Augmented` head holds the teach candidates at ``same`` only (what
+    ACQUIRE sees), every other head the whole plan."""
+    if not isinstance(spec, (Flipped, Augmented)):
         return tuple(plan)
     return tuple(dataclasses.replace(s, levels=("same",) if s.name == "teach" else ()) for s in plan)
 
 
 def is_crop(spec) -> bool:
-    return isinstance(spec.of if isinstance(spec, Flipped) else spec, CropHead)
+    return isinstance(spec.of if isinstance(spec, (Flipped, Augmented)) else spec, CropHead)
 
 
 def view_of(spec) -> str:
-    """The view a head reads: "full", "crop", "crop_colours", "pose", or one of the first three
-    mirrored ("..._flip")."""
+    """The view a head reads: "full", "crop", "crop_colours", "pose", one of the first three
+    mirrored ("..._flip"), or a crop's augmented copies ("..._aug")."""
     if isinstance(spec, PoseHead):
         return "pose_colours" if spec.colours else "pose"
+    if isinstance(spec, Augmented):
+        return view_of(spec.of) + "_aug"
     inner = spec.of if isinstance(spec, Flipped) else spec
     view = ("crop_colours" if inner.colours else "crop") if is_crop(inner) else "full"
     return view + ("_flip" if isinstance(spec, Flipped) else "")
 
 
-VIEWS = ("full", "crop", "crop_colours", "pose", "pose_colours", "full_flip", "crop_flip", "crop_colours_flip")
+VIEWS = ("full", "crop", "crop_colours", "pose", "pose_colours", "full_flip", "crop_flip", "crop_colours_flip",
+         "crop_aug", "crop_colours_aug")
 
 
 def split_views(heads: dict) -> dict[str, dict]:
@@ -192,9 +228,10 @@ def crop_heads(extractor, crops, heads: dict) -> dict[str, np.ndarray]:
 def features(extractor, images, empty: np.ndarray, heads: dict, where: str = "image",
              colours: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """{name: (N, n) float32} of any heads: the whole-image ones from one run of F on the images,
-    the crop ones from one run on the crops, and :class:`Flipped` ones the same on the mirrored
-    images (the crop found in the mirrored image is the crop of the image, mirrored). ``colours``:
-    the examiner's colours, for the heads of the colour crop."""
+    the crop ones from one run on the crops, :class:`Flipped` ones the same on the mirrored
+    images (the crop found in the mirrored image is the crop of the image, mirrored), and
+    :class:`Augmented` ones from one run on each copy of the crops. ``colours``: the examiner's
+    colours, for the heads of the colour crop."""
     views = split_views(heads)
     out = {}
     mirrored = {n: s.of for v in VIEWS if v.endswith("_flip") for n, s in views.get(v, {}).items()}
@@ -208,11 +245,32 @@ def features(extractor, images, empty: np.ndarray, heads: dict, where: str = "im
         out.update(crop_features(extractor, images, empty, views["crop"], CROP, where))
     if "crop_colours" in views:
         out.update(crop_features(extractor, images, empty, views["crop_colours"], CROP_COLOURS, where, colours))
+    for v, crop in (("crop_aug", CROP), ("crop_colours_aug", CROP_COLOURS)):
+        if v in views:
+            out.update(augmented_features(extractor, images, empty, views[v], crop, where,
+                                          colours if crop.colours else None))
     if "pose" in views:
         out.update(pose_features(images, empty, views["pose"]))
     if "pose_colours" in views:
         out.update(pose_features(images, empty, views["pose_colours"], colours))
     return {n: out[n] for n in heads}
+
+
+def augmented_features(extractor, images, empty: np.ndarray, heads: dict, crop: CropConfig = CROP,
+                       where: str = "image", colours: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """{name: (N, n) float32} of :class:`Augmented` heads (one config for all): the examiner's
+    crops found once, then one run of F on each copy of them (``oneshot.augment.augment_crop``)."""
+    configs = {s.config for s in heads.values()}
+    if len(configs) != 1:
+        raise InputError(f"augmented heads: expected one augmentation config, got {len(configs)}")
+    augs = next(iter(configs)).augmentations()
+    crops = person_crops(images, empty, crop, where, colours)
+    out = {}
+    for j in sorted({s.copy for s in heads.values()}):
+        copies = [augment_crop(c, augs[j], crop.fill) for c in crops]
+        got = crop_heads(extractor, copies, {n: s.of for n, s in heads.items() if s.copy == j})
+        out.update(got)
+    return out
 
 
 _DETECTORS = threading.local()
@@ -300,91 +358,10 @@ def describe(heads: dict) -> str:
     """Stable text naming heads and, where any is a crop head, the crop (for cache keys)."""
     text = repr(heads)
     text += " " + CROP.describe() if any(is_crop(s) for s in heads.values()) else ""
+    text += "".join(sorted({" " + s.config.describe() for s in heads.values() if isinstance(s, Augmented)}))
     if any(isinstance(s, PoseHead) for s in heads.values()):
         from oneshot.pose.blazepose import PoseConfig
         from oneshot.pose.model import FILES
 
         text += f" {PoseConfig()} {sorted(sha for _, sha in FILES.values())}"
     return text + (" " + CROP_COLOURS.describe() if needs_colours(heads) else "")
-
-
-def crop_sheet(world, pose_deg, conditions, labels, crop: CropConfig = CROP) -> np.ndarray:
-    """What the crop view looks at, a row per condition: the eye image with the examiner's square
-    drawn (green), the examiner's mask against the empty room (white; other figures, a bystander,
-    grey), and the crop F is given (background and bystanders blanked), scaled to the image height.
-
-    Args:
-      world: the renderer (``robots.scene.World``).
-      pose_deg: (10,) the robot's pose [deg], which the examiner copies.
-      conditions: R conditions (e.g. one base condition under every level).
-      labels: R labels, written on the eye images.
-      crop: how the examiner is found and cropped.
-
-    Returns:
-      (R h, 2 w + h, 3) uint8 BGR, h x w the eye image's size.
-    """
-    import cv2
-
-    from oneshot.person import changed_mask, person_crop, person_mask
-    from robots.scene import label_tile
-
-    conditions = list(conditions)
-    if len(labels) != len(conditions) or not conditions:
-        raise InputError(f"crop sheet: expected a label per condition, got {len(conditions)} conditions "
-                         f"and {len(labels)} labels")
-    eyes = world.render(np.tile(np.asarray(pose_deg, float), (len(conditions), 1)), conditions)
-    empties = world.empty(conditions)
-    rows = []
-    for eye, empty, text in zip(eyes, empties, labels):
-        where = f"crop sheet, {text}"
-        found = person_crop(eye, empty, crop, where)
-        chosen, _ = person_mask(eye, empty, crop, where)
-        everyone = changed_mask(eye, empty, crop)
-        mask = np.where(chosen, 255, np.where(everyone, 96, 0)).astype(np.uint8)
-        x0, y0, side = found.box
-        boxed = eye.copy()
-        cv2.rectangle(boxed, (round(x0), round(y0)), (round(x0 + side), round(y0 + side)), (0, 200, 0), 2)
-        h = eye.shape[0]
-        rows.append(np.concatenate([label_tile(boxed, text), np.repeat(mask[..., None], 3, -1),
-                                    cv2.resize(found.image, (h, h), interpolation=cv2.INTER_AREA)], axis=1))
-    return np.concatenate(rows, axis=0)
-
-
-def figure_quality(world, poses_deg, conditions, configs: dict, per_condition: int) -> dict:
-    """How well each crop setting finds the examiner, against the simulator's true silhouette
-    (``World.examiner_masks``).
-
-    Args:
-      world: the renderer.
-      poses_deg: (len(conditions) * per_condition, 10) robot poses [deg], ``per_condition`` for each
-        condition in turn.
-      conditions: the conditions.
-      configs: {name: CropConfig}.
-      per_condition: poses per condition.
-
-    Returns:
-      {name: {"recall": (N,), "precision": (N,)}}: of each image, the share of the examiner's true
-      pixels inside the chosen figure, and the share of the chosen figure that is the examiner (a
-      bystander or the room in it lowers it); 0 and 0 where nobody was found.
-    """
-    from oneshot.person import person_mask
-
-    conditions = list(conditions)
-    poses = np.asarray(poses_deg, np.float64)
-    if len(poses) != len(conditions) * per_condition or not len(poses):
-        raise InputError(f"figure quality: {len(poses)} poses for {len(conditions)} conditions x "
-                         f"{per_condition}; expected one pose per image")
-    each = [c for c in conditions for _ in range(per_condition)]
-    eyes, truth, empties = world.render(poses, each), world.examiner_masks(poses, each), world.empty(conditions)
-    out = {}
-    for name, cfg in configs.items():
-        recall, precision = np.zeros(len(eyes)), np.zeros(len(eyes))
-        for i, (eye, true) in enumerate(zip(eyes, truth)):
-            try:
-                mask, _ = person_mask(eye, empties[i // per_condition], cfg)
-            except InputError:
-                continue
-            both = np.count_nonzero(mask & true)
-            recall[i], precision[i] = both / max(np.count_nonzero(true), 1), both / np.count_nonzero(mask)
-        out[name] = {"recall": recall, "precision": precision}
-    return out

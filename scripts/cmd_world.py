@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     from oneshot.provenance import run_info
     from robots.examiner.conditions import LEVELS, sample_conditions
     from robots.scene import CANONICAL_POSES, World, WorldConfig, condition_sheet, contact_sheet, demo_poses
-    from eval.views import crop_sheet
+    from eval.crop_pictures import augment_sheet, crop_sheet
 
     cfg = settings.from_args(ContactSheetConfig, args)
     if not 1 <= cfg.poses <= 64:
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= cfg.level_rows <= 8:
         raise InputError(f"--level-rows {cfg.level_rows}: expected 1..8")
     out = io.check_output_dir(args.out, "--out", ("contact_sheet.png", "contact_sheet.json", "levels_sheet.png",
-                                                  "crop_sheet.png"))
+                                                  "crop_sheet.png", "augment_sheet.png"))
     poses = demo_poses(cfg.poses, cfg.seed)
     conditions = sample_conditions(cfg.split, cfg.conditions, cfg.seed)
     config = WorldConfig(imitation=ImitationConfig(mode=cfg.mode, noise_deg=cfg.noise))
@@ -77,9 +77,11 @@ def run(args: argparse.Namespace) -> int:
         sheet = contact_sheet(world, poses, conditions)
         levels = condition_sheet(world, CANONICAL_POSES[1], rows, labels)
         crops = crop_sheet(world, CANONICAL_POSES[1], rows[0], labels[0])
+        copies = augment_sheet(world, CANONICAL_POSES[1], rows, labels)
     png = io.write_png(out / "contact_sheet.png", sheet)
     levels_png = io.write_png(out / "levels_sheet.png", levels)
     crops_png = io.write_png(out / "crop_sheet.png", crops)
+    copies_png = io.write_png(out / "augment_sheet.png", copies)
     meta = io.write_json(out / "contact_sheet.json", {
         "poses_deg": poses, "conditions": [c.to_dict() for c in conditions],
         "mode": cfg.mode, "noise_deg": cfg.noise, "seed": cfg.seed, "split": cfg.split,
@@ -91,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {png} ({sheet.shape[1]}x{sheet.shape[0]}: {len(poses)} poses x "
           f"{len(conditions)} {cfg.split} conditions, {cfg.mode} copy, noise {cfg.noise:g} deg), "
           f"{levels_png} ({levels.shape[1]}x{levels.shape[0]}: {len(rows)} {cfg.split} conditions x "
-          f"{len(LEVELS)} levels), {crops_png} (what the crop view sees of the first, at every level) and {meta}")
+          f"{len(LEVELS)} levels), {crops_png} (what the crop view sees of the first, at every level), "
+          f"{copies_png} (the augmented copies of each taught crop, beside the crops of its other levels) and {meta}")
     return 0
 
 

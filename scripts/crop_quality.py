@@ -31,7 +31,7 @@ def settings() -> dict:
 
 
 def run(split: str, n_conditions: int, per_condition: int, seed: int, log=print) -> dict:
-    from eval.views import figure_quality
+    from eval.crop_pictures import figure_quality
     from robots.examiner.conditions import perturb, sample_conditions
     from robots.icub import constants as C
     from robots.scene import World, WorldConfig

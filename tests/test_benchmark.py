@@ -156,6 +156,10 @@ def test_selection_and_fitting_refuse_test_conditions():
                               ({"cls": synthetic_pool(SPEC, "validation")}, test_pools)):
         with pytest.raises(InputError, match="choose_nuisance: refuses"):
             S.choose_nuisance(directions, ranks, SPEC, g, config)
+    for pools, copies in ((test_pools, [synthetic_pool(SPEC, "selection")]), ({"cls": synthetic_pool(SPEC, "selection")},
+                                                                               [synthetic_pool(SPEC, "test")])):
+        with pytest.raises(InputError, match="choose_augment: refuses"):
+            S.choose_augment(pools, {"cls": copies}, SPEC, g, config)
 
 
 
@@ -200,6 +204,45 @@ def nuisance_pool(spec, role, seed, amplitude=2.0):
     b, n_levels = np.shape(pool.features)[:2]
     shift = np.random.default_rng(seed + 50).normal(size=(b, n_levels, 1, 3)) * amplitude @ PLANTED.T
     return dataclasses.replace(pool, features=(pool.features + shift).astype(np.float32))
+
+
+def copies_of(pool, copies: int, seed: int, amplitude=2.0):
+    """Augmented copies of a :func:`nuisance_pool`'s teach candidates: each copy one more random
+    shift along :data:`PLANTED` (one look, the same for every image, as ``oneshot.augment`` draws
+    them), NaN where a copy pool holds nothing (every section but the teach candidates at ``same``)."""
+    rng = np.random.default_rng(seed)
+    sec = pool.section("teach")
+    out = []
+    for _ in range(copies):
+        f = np.full(np.shape(pool.features), np.nan, np.float32)
+        look = (rng.normal(size=3) * amplitude) @ PLANTED.T
+        f[:, 0, sec.start:sec.stop] = pool.features[:, 0, sec.start:sec.stop] + look
+        plan = tuple(dataclasses.replace(x, levels=("same",) if x.name == "teach" else ()) for x in pool.sections)
+        out.append(dataclasses.replace(pool, features=f, sections=plan))
+    return out
+
+
+def test_augmented_copies_that_span_the_nuisance_are_chosen_on_selection_and_help_held_out():
+    """Where the copies' looks move the features as a new room or wardrobe does (along the planted
+    directions), the selection takes them, and on held-out conditions the default taught each pair
+    with its copies beats the default taught the pair once at every changed level (and is the same
+    games: its paired difference is reported)."""
+    g = LinearG()
+    spec = dataclasses.replace(SPEC, select_games_per_condition=8, select_candidates=SPEC.select_teach_poses)
+    config = trials.candidate_configs(64)["cosine_t0.05"]
+    sel = nuisance_pool(spec, "selection", 1, amplitude=8.0)  # a nuisance larger than the poses' spread
+    choice = S.choose_augment({"cls": sel}, {"cls": copies_of(sel, 6, 1, 8.0)}, spec, g, config)["cls"]
+    assert choice.chosen == "augmented" and set(choice.scores) == {"raw", "augmented"}
+    test = {"cls": nuisance_pool(spec, "test", 3, amplitude=8.0)}
+    mlps = {"cls": (S.MLP_GRID[0], None)}
+    out = held_out_results(test, spec, g, config, mlps, augmented={"cls": copies_of(test["cls"], 6, 2, 8.0)})
+    summary = summarise(out, test, seed=0)
+    shown = summary["shown"]["heads"]["cls"]
+    changed = summary["shown"]["levels"][1:]
+    copied, once = ([shown["novel"][m]["nmae8"][lv]["mean"][-1] for lv in changed] for m in ("default_augmented", "default"))
+    assert all(a < b for a, b in zip(copied, once)), (copied, once)
+    d = shown["augmented_minus_default"]
+    assert d["all"]["hi"] < 0 and set(d) == set(changed) | {"same", "all"}
 
 
 def test_without_directions_removes_exactly_the_span_of_u():
@@ -347,7 +390,7 @@ def test_a_corrupt_cached_pool_is_said_and_rebuilt(tmp_path, monkeypatch):
             {"render_s": 0.0, "features_s": 0.0}
 
     monkeypatch.setattr(B, "build_pool", fake_build)
-    spec = dataclasses.replace(SPEC, mirror=False, colours=False, pose=False)  # the whole image and the crop: two views
+    spec = dataclasses.replace(SPEC, mirror=False, colours=False, pose=False, augment=0)  # the whole image and the crop: two views
     natural = np.zeros((8, 10), np.float32)
     path = B._cache_path(spec, "test", extractor, generator, world, natural)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -441,9 +484,14 @@ def test_views_missing_together_are_built_from_one_rendering(tmp_path, monkeypat
 
     monkeypatch.setattr(B, "build_pool", fake_build)
     natural = np.zeros((8, 10), np.float32)
-    heads = B.pool_heads(SPEC, "test")  # six views: the whole image, the crop, the colour crop, the pose, two mirrored
-    assert len(split_views(heads)) == 6
-    assert set(heads) == set(B.POOL_HEADS) | set(B.MIRRORED_HEADS) | set(B.COLOUR_HEADS) | set(B.POSE_HEADS)
+    heads = B.pool_heads(SPEC, "test")  # eight views: the whole image, the crop, the colour crop, the pose, two
+    assert len(split_views(heads)) == 8  # mirrored, and the augmented copies of the two crops
+    copies = B.augmented_heads({**B.POOL_HEADS, **B.COLOUR_HEADS}, B.AugmentConfig(copies=SPEC.augment))
+    assert set(copies) == {"crop_pool4_relative_aug0", "crop_colours_pool4_relative_aug0"}
+    assert set(heads) == set(B.POOL_HEADS) | set(B.MIRRORED_HEADS) | set(B.COLOUR_HEADS) | set(B.POSE_HEADS) | set(copies)
+    # the copies on selection conditions too (choose_augment), not on validation ones; no mirrored twins
+    assert set(B.pool_heads(SPEC, "selection")) == set(B.POOL_HEADS) | set(B.COLOUR_HEADS) | set(B.POSE_HEADS) | set(copies)
+    assert set(B.pool_heads(SPEC, "validation")) == set(B.POOL_HEADS) | set(B.COLOUR_HEADS) | set(B.POSE_HEADS)
     pools, kept, info = B.load_pool(SPEC, "test", world, extractor, generator, natural, False, keep_images=2)
     assert built == [tuple(heads)] and not info["cached"]  # one build for every view
     assert info["render_s"] == 1.0 and info["features_s"] == 2.0 and kept.shape[1] == 2

@@ -4,6 +4,7 @@ oneshot.extractor.heads.masked_head), each against a small reference built by ha
 import numpy as np
 import pytest
 
+from eval.pools import Section
 from oneshot.errors import InputError
 from oneshot.extractor.heads import head, masked_head, patch_weights
 from oneshot.person import (IMAGENET_MEAN_BGR, CropConfig, changed_mask, person_crop, person_mask, square_box,
@@ -235,6 +236,34 @@ def test_mirrored_heads_are_the_heads_of_the_mirrored_view():
         np.testing.assert_array_equal(got[f"{name}_m"], mirrored[name])
         assert np.abs(got[f"{name}_m"] - got[name]).max() > 1e-3
     assert list(views.split_views(heads)) == ["full", "crop", "full_flip", "crop_flip"]
+
+
+def test_augmented_heads_are_the_crop_heads_of_each_augmented_copy_of_the_crop():
+    """An Augmented head is its crop head on copy j of the examiner's crop (``oneshot.augment``), the
+    copies one view per crop, held (like the mirrored twins) for the teach candidates only."""
+    from eval import views
+    from oneshot.augment import AugmentConfig, augment_crop
+
+    room = _room()
+    imgs = np.stack([_with_box(room, 30, 90, 70, 100), _with_box(room, 20, 100, 40, 90, colour=(90, 20, 220))])
+    f, cfg = _TokenF(), AugmentConfig(copies=2)
+    heads = {"c4": views.CropHead(4, True), "whole": (4, True)}
+    copies = views.augmented_heads(heads, cfg)  # crop heads only: the whole image's room would move too
+    assert list(copies) == ["c4_aug0", "c4_aug1"] and views.augmented_of("c4_aug1") == ("c4", 1)
+    assert views.augmented_of("c4") is None and views.augmented_of("pool4_relative") is None
+    got = views.features(f, imgs, room, {**heads, **copies})
+    crops = [person_crop(im, room, views.CROP) for im in imgs]
+    for j, aug in enumerate(cfg.augmentations()):
+        want = head(f.tokens(np.stack([augment_crop(c, aug).image for c in crops])), 4, True)
+        np.testing.assert_array_equal(got[f"c4_aug{j}"], want)
+        assert np.abs(got[f"c4_aug{j}"] - got["c4"]).max() > 1e-3
+    assert list(views.split_views({**heads, **copies})) == ["full", "crop", "crop_aug"]
+    plan = views.head_plan([Section("teach", 0, 4, ("same", "retake")), Section("shown", 4, 6, ("same", "mild"))],
+                           copies["c4_aug0"])
+    assert [(s.name, s.levels) for s in plan] == [("teach", ("same",)), ("shown", ())]
+    assert "augment(n2" in views.describe(copies)  # the copies' settings name their cached pools
+    with pytest.raises(InputError, match="copy"):
+        views.Augmented(views.CropHead(4, True), 2, cfg)
 
 
 def test_the_examiners_colours_cut_a_touching_bystander_and_new_clothes_keep_the_figure():

@@ -267,7 +267,7 @@ def test_the_crop_finds_an_examiner_whose_shirt_matches_the_room(world):
     legs, the same for every pose. With the parts joined (the default) the figure holds the examiner
     (found where the quick demo's default was the crop: its keys of this condition were all equal)."""
     from eval import benchmark as B
-    from eval.views import figure_quality
+    from eval.crop_pictures import figure_quality
     from oneshot.person import CropConfig
 
     cond = B.base_conditions(B.DemoSpec.quick(), "test")[1]
@@ -448,6 +448,15 @@ def test_cli_writes_a_contact_sheet(tmp_path, capsys):
     assert np.mean(masks[4 * 240:] == 96) < np.mean(masks[4 * 240:] > 0)  # with a bystander: still mostly the examiner
     crop_tiles = [crops[240 * r:240 * (r + 1), 640:].astype(int) for r in range(5)]
     assert np.mean(np.abs(crop_tiles[0] - crop_tiles[2]) > 12) > 0.05  # strong: other clothes, same blank
+    # The augmented copies: a row per base condition, the taught crop, its 3 copies (other colours, size
+    # and width), then the same pose's crops at the other levels, which no copy saw.
+    copies = figcheck.check_figure(tmp_path / "augment_sheet.png", size=((2 * 224, 2 * 224), (8 * 224, 8 * 224)),
+                                   min_hues=3)
+    tiles = figcheck.grid(copies, 2, 8)
+    figcheck.check_panels(tiles, count=16, name="augment sheet")
+    for row in (tiles[:8], tiles[8:]):
+        for k in (1, 2, 3):  # every copy differs from the taught crop in much of the figure
+            assert np.mean(np.abs(row[k].astype(int) - row[0]) > 12) > 0.03
     assert main(["world", "--poses", "0", "--out", str(tmp_path)]) == 2
     assert "--poses 0" in capsys.readouterr().err
     assert main(["world", "--level-rows", "9", "--out", str(tmp_path)]) == 2
