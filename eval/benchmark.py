@@ -114,6 +114,8 @@ class BenchmarkSpec:
         selection conditions (``eval.selection.choose_augment``), and the test rows default_augmented
         (and default_nuisance_augmented) teach each pair with its copies' keys too. ``augment`` more
         runs of F per teach candidate and crop view.
+      augment_moves: the copies also change the examiner's size, width and place (False: their
+        colours only).
       colours: every pool also holds the heads of the crop cut to the examiner's own colours
         (eval.views.COLOUR_HEADS), candidates for the default like the other heads.
       pose: pools hold the pose view's keys (eval.views.POSE_HEADS: BlazePose's arm landmarks, no
@@ -144,6 +146,7 @@ class BenchmarkSpec:
     extractor: str = "dinov2-s14"
     mirror: bool = False
     augment: int = 0
+    augment_moves: bool = True
     colours: bool = True
     pose: bool = True
     pose_candidates: bool = False
@@ -207,6 +210,7 @@ class BenchmarkSpec:
         plain = (self.backend, self.dtype) == ("onnx", "float32")
         drop = ({"backend", "dtype"} if plain else set()) | {k for k in ("pose", "pose_candidates", "augment")
                                                               if not getattr(self, k)}
+        drop |= {"augment_moves"} if self.augment_moves or not self.augment else set()
         return {"version": VERSION, **{k: v for k, v in dataclasses.asdict(self).items() if k not in drop}}
 
     def digest(self) -> str:
@@ -287,8 +291,14 @@ def pool_heads(spec: BenchmarkSpec, role: str) -> dict:
     selection and test conditions the crop heads' augmented copies (``augment``)."""
     heads = {**POOL_HEADS, **(COLOUR_HEADS if spec.colours else {}), **(POSE_HEADS if spec.pose else {})}
     return {**heads, **(MIRRORED_HEADS if spec.mirror and role == "test" else {}),
-            **(augmented_heads(heads, AugmentConfig(copies=spec.augment)) if spec.augment and role != "validation"
-               else {})}
+            **(augmented_heads(heads, augment_config(spec)) if spec.augment and role != "validation" else {})}
+
+
+def augment_config(spec: BenchmarkSpec) -> AugmentConfig:
+    """The augmented copies a spec asks for: ``augment`` copies, moved or in their colours only."""
+    if spec.augment_moves:
+        return AugmentConfig(copies=spec.augment)
+    return AugmentConfig(copies=spec.augment, scale=(1.0, 1.0), stretch=(1.0, 1.0), shift=0.0)
 
 
 def pool_poses(spec: BenchmarkSpec, role: str, generator, natural: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,6 +1,7 @@
-"""Cost per image of each view of F: the whole eye image, and the examiner's crop against the empty
-room (finding the person, cropping, then F on the crop), in one run so that the ratios share the
-machine's noise.
+"""Cost per image of each view of F: the whole eye image, the examiner's crop against the empty
+room (finding the person, cropping, then F on the crop), and the keys ACQUIRE stores with
+augmentation (the crop and its augmented copies, ``oneshot.augment``), in one run so that the
+ratios share the machine's noise.
 
     python -m scripts.bench_crop [--images 32] [--repeats 3] [--out runs/bench/crop.json]
 
@@ -34,7 +35,8 @@ def _images(n: int):
 
 
 def main(argv=None) -> None:
-    from eval.views import CROP, CropHead, crop_features
+    from eval.views import CROP, CropHead, augmented_features, augmented_heads, crop_features
+    from oneshot.augment import AugmentConfig, augmented_copies
     from oneshot import io
     from oneshot.extractor import load_extractor
     from oneshot.person import person_crop
@@ -47,11 +49,18 @@ def main(argv=None) -> None:
     f.heads(list(images[:1]), [(4, True)])
     warm_up = time.perf_counter() - t
     head = {"crop_pool4_relative": CropHead(4, True)}
+    config = AugmentConfig()  # ACQUIRE's copies of a taught crop (oneshot.augment)
+    copies = augmented_heads(head, config)
+    crops = [person_crop(im, bg, CROP) for i0, i1, bg in parts for im in images[i0:i1]]
     runs = {
         "F on the whole image (baseline)": lambda: f.heads(list(images), [(4, True)]),
         "find and crop the examiner": lambda: [person_crop(im, bg, CROP) for i0, i1, bg in parts
                                                for im in images[i0:i1]],
         "crop, then F on the crop": lambda: [crop_features(f, images[i0:i1], bg, head) for i0, i1, bg in parts],
+        f"make the {config.copies} augmented copies of each crop": lambda: augmented_copies(crops, config),
+        f"ACQUIRE's keys with augmentation: crop, F on the crop and on its {config.copies} copies": lambda: [
+            (crop_features(f, images[i0:i1], bg, head), augmented_features(f, images[i0:i1], bg, copies))
+            for i0, i1, bg in parts],
     }
     best = best_of(runs, a.repeats)
     base = best["F on the whole image (baseline)"]
