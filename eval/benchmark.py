@@ -71,7 +71,7 @@ MIRRORED_HEADS = mirrored_heads(POOL_HEADS)
 """The mirrored twins of :data:`POOL_HEADS`, which a test pool holds where its spec asks
 (``BenchmarkSpec.mirror``): two more runs of F per teach candidate (``eval.views.head_plan``)."""
 
-ROLE_SEEDS = {"selection": 1000, "validation": 2000, "test": 3000}
+ROLE_SEEDS = {"selection": 1000, "validation": 2000, "test": 3000, "adapter": 4000}
 """Base-condition draws are seeded by role (and the spec's seed), so the three sets never share one."""
 
 
@@ -116,6 +116,11 @@ class BenchmarkSpec:
         runs of F per teach candidate and crop view.
       augment_moves: the copies also change the examiner's size, width and place (False: their
         colours only).
+      adapter_conditions: base conditions of the training palette (a fourth set, apart from the
+        other three; 0: none) whose shown poses, at every level, give the key adapter's nuisance
+        directions (``eval.adapter``: learned on many people); its rank is chosen on the validation
+        conditions, and the test rows default_adapted and the adapter's learning curve over the
+        number of training people report it.
       colours: every pool also holds the heads of the crop cut to the examiner's own colours
         (eval.views.COLOUR_HEADS), candidates for the default like the other heads.
       pose: pools hold the pose view's keys (eval.views.POSE_HEADS: BlazePose's arm landmarks, no
@@ -147,6 +152,7 @@ class BenchmarkSpec:
     mirror: bool = False
     augment: int = 0
     augment_moves: bool = True
+    adapter_conditions: int = 0
     colours: bool = True
     pose: bool = True
     pose_candidates: bool = False
@@ -169,7 +175,7 @@ class BenchmarkSpec:
         return cls(name="quick", selection_conditions=2, validation_conditions=2, test_conditions=3,
                    teach_poses=6, select_teach_poses=6, select_candidates=12, shown_tests=3, natural_tests=3, tests_per_game=3,
                    games_per_condition=2, select_games_per_condition=4, mlp_games_per_condition=1, counts=(1, 3, 6),
-                   dataset_quick=True, mirror=True, augment=1)
+                   dataset_quick=True, mirror=True, augment=1, adapter_conditions=4)
 
     def validate(self) -> "BenchmarkSpec":
         """Check that the spec can be met; InputError naming the first field that cannot."""
@@ -188,6 +194,10 @@ class BenchmarkSpec:
         if min(self.selection_conditions, self.validation_conditions, self.test_conditions) < 2:
             raise InputError(f"benchmark spec {self.name!r}: every set needs >= 2 base conditions (the "
                              "intervals resample them)")
+        if not (isinstance(self.adapter_conditions, int) and (self.adapter_conditions == 0
+                                                               or 2 <= self.adapter_conditions <= 512)):
+            raise InputError(f"benchmark spec {self.name!r}: adapter_conditions = {self.adapter_conditions!r}, "
+                             "expected 0 (none) or an integer in 2..512")
         if not (isinstance(self.augment, int) and 0 <= self.augment <= 64):
             raise InputError(f"benchmark spec {self.name!r}: augment = {self.augment!r}, expected an integer in 0..64")
         if self.pose_candidates and not self.pose:
@@ -211,6 +221,7 @@ class BenchmarkSpec:
         drop = ({"backend", "dtype"} if plain else set()) | {k for k in ("pose", "pose_candidates", "augment")
                                                               if not getattr(self, k)}
         drop |= {"augment_moves"} if self.augment_moves or not self.augment else set()
+        drop |= set() if self.adapter_conditions else {"adapter_conditions"}
         return {"version": VERSION, **{k: v for k, v in dataclasses.asdict(self).items() if k not in drop}}
 
     def digest(self) -> str:
@@ -247,8 +258,8 @@ class DemoSpec(BenchmarkSpec):
 
     @classmethod
     def quick(cls) -> "DemoSpec":
-        """The benchmark's quick preset as the demo plays it: without the mirrored and augmented rows."""
-        return dataclasses.replace(super().quick(), mirror=False, augment=0)
+        """The benchmark's quick preset as the demo plays it: without the mirrored, augmented and adapted rows."""
+        return dataclasses.replace(super().quick(), mirror=False, augment=0, adapter_conditions=0)
 
 
 def base_conditions(spec: BenchmarkSpec, role: str) -> list:
@@ -276,6 +287,8 @@ def pool_plan(spec: BenchmarkSpec, role: str) -> list[Section]:
     if role == "test":
         sizes = [("teach", spec.teach_poses, ("same", RETAKE)), ("shown", spec.shown_tests, tested),
                  ("natural", spec.natural_tests, tested)]
+    elif role == "adapter":  # what a pose's features do when only the person, room or light change
+        sizes = [("shown", spec.shown_tests, tested)]
     else:
         sizes = [("teach", spec.select_candidates, ("same",)), ("shown", spec.shown_tests, tested)]
     out, start = [], 0
@@ -287,9 +300,11 @@ def pool_plan(spec: BenchmarkSpec, role: str) -> list[Section]:
 
 def pool_heads(spec: BenchmarkSpec, role: str) -> dict:
     """The heads of a pool of ``role``: :data:`POOL_HEADS`, the colour crop's and the pose view's where
-    the spec asks (``colours``, ``pose``), on test conditions the mirrored twins (``mirror``), and on
+    the spec asks (``colours``, ``pose``; an adapter pool holds F's heads only), on test conditions the mirrored twins (``mirror``), and on
     selection and test conditions the crop heads' augmented copies (``augment``)."""
     heads = {**POOL_HEADS, **(COLOUR_HEADS if spec.colours else {}), **(POSE_HEADS if spec.pose else {})}
+    if role == "adapter":  # F's heads only (the pose heads' nuisance rank is chosen 0 on validation conditions)
+        return {**POOL_HEADS, **(COLOUR_HEADS if spec.colours else {})}
     return {**heads, **(MIRRORED_HEADS if spec.mirror and role == "test" else {}),
             **(augmented_heads(heads, augment_config(spec)) if spec.augment and role != "validation" else {})}
 

@@ -22,9 +22,11 @@ import numpy as np
 
 from eval import benchmark as B
 from eval import trials
+from eval.adapter import adapted_rows, curve_summary, fit_adapters
+from eval.benchmark_table import PAIRED, print_table
 from eval.copy_rows import copy_rows, split_copies
 from eval.key_space import without_directions
-from eval.metrics import OPERATIONAL_NMAE
+from eval.metrics import OPERATIONAL_NMAE  # noqa: F401 (the benchmark's name)
 from eval.peer import PEER_HEAD, peer_results
 from eval.views import POSE_HEADS
 from oneshot.errors import InputError
@@ -84,7 +86,7 @@ def _pools(spec: B.BenchmarkSpec, extractor, generator, natural, progress: bool,
     workers = render_workers()
     with World(WorldConfig()) as world:
         hands = hands_out_of_view(spec, world, generator, natural)
-        for role in ("selection", "validation", "test"):
+        for role in ("selection", "validation", "test") + (("adapter",) if spec.adapter_conditions else ()):
             pools[role], kept, s = B.load_pool(spec, role, world, extractor, generator, natural, progress,
                                                keep if role == "test" else 0, log)
             images = kept if role == "test" else images
@@ -134,7 +136,7 @@ def head_methods(n: int, default_config) -> dict:
 
 def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_config, mlps: dict,
                  evaluate: Callable | None = None, nuisance: dict | None = None, mirrored: dict | None = None,
-                 augmented: dict | None = None) -> dict:
+                 augmented: dict | None = None, adapters: dict | None = None) -> dict:
     """{kind: {"clusters": (G,), "heads": {head: {"novel"/"taught": {method: {metric: (C, L, G)}}}},
     "oracle": {metric: (1, L, G)}, "mlp_clusters": (G_mlp,)}} on the same test games for every head
     and method (the MLP on the first ``mlp_games_per_condition`` of each condition's games).
@@ -144,7 +146,9 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
     pair twice, as shown and mirrored (``eval.pools.with_mirrored``), at every count of pairs shown.
     ``augmented`` ({head: [its augmented copies' pools]}) adds ``default_augmented`` (and, with
     ``nuisance``, ``default_nuisance_augmented``): each taught pair stored with its copies' keys too
-    (``eval.pools.with_taught_copies``), at every count of pairs shown."""
+    (``eval.pools.with_taught_copies``), at every count of pairs shown. ``adapters`` ({head: {N: (U,
+    Choice)}}, ``eval.adapter.fit_adapters``) adds ``default_adapted`` and its learning curve over
+    training people (``eval.adapter.adapted_rows``)."""
     evaluate = evaluate or trials.evaluate
     # made once per head: both kinds of test pose then share the pool (and its spans)
     removed = {h: without_directions(p, nuisance[h][0]) for h, p in pools.items()} if nuisance is not None else {}
@@ -170,9 +174,12 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
             res["novel"].update(copy_rows(g, (mirrored or {}).get(head), (augmented or {}).get(head),
                                           removed.get(head), nuisance[head][0] if head in removed else None,
                                           curve["default"], spec.counts, generator, evaluate))
+            if adapters and head in adapters:
+                res["novel"].update(adapted_rows(g, adapters[head], curve["default"], spec.counts, generator, evaluate))
             heads[head] = res
         oracle = evaluate(games, {}, [spec.counts[-1]], generator, oracle=generator.oracle, taught=False)
         out[kind] = {"clusters": np.asarray(games.condition), "tests": np.asarray(games.test), "heads": heads,
+                     "adapter_people": max((max(f) for f in (adapters or {}).values()), default=0),
                      "oracle": oracle["novel"]["oracle"],
                      "mlp_clusters": np.asarray(B.first_games(games, spec.mlp_games_per_condition,
                                                               spec.games_per_condition).condition)}
@@ -232,13 +239,6 @@ def summarise_method(r: dict, clusters: np.ndarray, levels: tuple, tested: tuple
     return out
 
 
-PAIRED = {"nuisance_minus_default": ("default_nuisance", "default"),
-          "mirrored_minus_default": ("default_mirrored", "default"),
-          "augmented_minus_default": ("default_augmented", "default"),
-          "nuisance_augmented_minus_nuisance": ("default_nuisance_augmented", "default_nuisance")}
-"""Rows reported with their paired difference from another row on the same games: {name: (row, baseline)}."""
-
-
 def summarise(results: dict, pools: dict, seed: int) -> dict:
     """The JSON-ready summary of :func:`held_out_results`."""
     first = next(iter(pools.values()))
@@ -257,8 +257,10 @@ def summarise(results: dict, pools: dict, seed: int) -> dict:
                      for m, v in r["novel"].items()}
             taught = {m: summarise_method(v, c, levels, (B.RETAKE,), seed) for m, v in r["taught"].items()}
             out[kind]["heads"][head] = {"novel": novel, "taught_retake": taught}
+            if res.get("adapter_people"):
+                out[kind]["heads"][head]["adapter_curve"] = curve_summary(novel, res["adapter_people"], tested)
             for name, (row, baseline) in PAIRED.items():
-                if row in r["novel"]:
+                if row in r["novel"] and baseline in r["novel"]:
                     out[kind]["heads"][head][name] = paired_difference(
                         r["novel"][row]["nmae8"], r["novel"][baseline]["nmae8"], c, levels, tested, seed)
     return out
@@ -270,48 +272,6 @@ def paired_difference(a: np.ndarray, b: np.ndarray, clusters: np.ndarray, levels
     (``eval.stats.level_table``; negative: a is better)."""
     d = np.asarray(a)[-1] - np.asarray(b)[-1]  # (L, G)
     return level_table(d[[levels.index(lv) for lv in tested]], tested, clusters, seed)
-
-
-def _cell(s: dict, level: str, i: int = -1) -> str:
-    return f"{100 * s[level]['mean'][i]:5.2f} [{100 * s[level]['lo'][i]:5.2f}, {100 * s[level]['hi'][i]:5.2f}]"
-
-
-def print_table(summary: dict, spec: B.BenchmarkSpec, head: str, log, tests: dict | None = None) -> None:
-    """NMAE8 mean [95% cluster interval] per level at the largest count, per kind of test pose; with
-    ``tests`` ({kind: (G, T) test poses}) the default's interval resampling the poses too."""
-    for kind, s in summary.items():
-        levels = s["levels"]
-        log(f"\n{kind} test poses, F = {spec.extractor}: {s['conditions']} held-out base conditions, {s['games']} games, "
-            f"{spec.counts[-1]} taught pairs (MLP: {spec.counts[-1]}); NMAE8 % mean [95% cluster-bootstrap "
-            f"interval]; operational = NMAE8 <= {100 * OPERATIONAL_NMAE:g}%")
-        header = f"{'method':28s} " + " ".join(f"{lv:>22s}" for lv in levels) + f" {'operational':>11s}"
-        log(header)
-        log("-" * len(header))
-        # the paper's rule runs on F's features (named: not the paper's ViT-S/8 unless F is it)
-        rows = [(f"{h}/{m}" + (f" [{spec.extractor}]" if m == "paper" else ""), r)
-                for h, hs in s["heads"].items() for m, r in hs["novel"].items()]
-        rows.append(("oracle G(E(p))", s["oracle"]))
-        rows += [("peer (pose detector)", s["peer"])] if "peer" in s else []
-        for name, r in rows:
-            op = np.mean([r["operational"][lv]["mean"][-1] for lv in levels])
-            mark = " *" if name == f"{head}/default" else "  "
-            log(f"{name + mark:28s} " + " ".join(f"{_cell(r['nmae8'], lv):>22s}" for lv in levels)
-                + f" {100 * op:10.1f}%")
-        novel = s["heads"].get(head, {}).get("novel", {})
-        crossed = [(m, novel[m]["nmae8"]) for m in ("default", "default_nuisance")
-                   if "lo_poses" in novel.get(m, {}).get("nmae8", {}).get(levels[0], {})]
-        if crossed and tests is not None:
-            log(f"the {len(np.unique(tests[kind]))} {kind} test poses are shared by every condition; resampled "
-                "as well, the intervals of the default's rows are:")
-        for m, iv in crossed:
-            log(f"{head + '/' + m + ' *':28s} " + " ".join(
-                f"{_cell({lv: {'mean': iv[lv]['mean'], 'lo': iv[lv]['lo_poses'], 'hi': iv[lv]['hi_poses']}}, lv):>22s}"
-                for lv in levels))
-        for h, hs in s["heads"].items():
-            for name, d in ((n, hs[n]) for n in PAIRED if n in hs):
-                log(f"{h + ' ' + name.replace('_minus_', ' - ').replace('_', ' '):28s} " + " ".join(
-                    f"{100 * d[lv]['mean']:+5.2f} [{100 * d[lv]['lo']:+5.2f}, {100 * d[lv]['hi']:+5.2f}]" for lv in levels)
-                    + f"  all {100 * d['all']['mean']:+.2f} [{100 * d['all']['lo']:+.2f}, {100 * d['all']['hi']:+.2f}]")
 
 
 @dataclasses.dataclass
@@ -359,8 +319,13 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
             log("augmented copies on selection conditions (raw or augmented, the default's option set): " + ", ".join(
                 f"{h} {c.chosen} ({100 * c.scores['raw']['mean']:.2f} -> {100 * c.scores['augmented']['mean']:.2f}%)"
                 for h, c in augment.items()))
+        adapters = fit_adapters(pools["adapter"], pools["validation"], spec, generator, config, evaluate) \
+            if "adapter" in pools else {}
+        if adapters:
+            log(f"key adapter fitted on {spec.adapter_conditions} training people x rooms, its rank chosen on "
+                "validation conditions: " + ", ".join(f"{h} r{f[max(f)][0].shape[1]}" for h, f in adapters.items()))
         results = held_out_results(pools["test"], spec, generator, config, mlps, evaluate, nuisance, mirrored,
-                                   augmented)
+                                   augmented, adapters)
     games_s = time.perf_counter() - t
     log(f"games: {games_s:.1f} s ({compiles.describe()})")
     summary = summarise(results, pools["test"], spec.seed)
@@ -371,6 +336,8 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
         "mlp": {h: {"settings": dataclasses.asdict(m), "validation": c.to_json()} for h, (m, c) in mlps.items()},
         "nuisance": {h: {"rank": int(np.shape(u)[1]), "selection": c.to_json()} for h, (u, c) in nuisance.items()},
         **({"augment": {h: c.to_json() for h, c in augment.items()}} if augment else {}),
+        **({"adapter": {h: {str(k): {"rank": int(np.shape(u)[1]), "selection": c.to_json()} for k, (u, c) in f.items()}
+                        for h, f in adapters.items()}} if adapters else {}),
         "operational_nmae8": OPERATIONAL_NMAE, "counts": list(spec.counts), "test": summary,
         "timings": {**seconds, "games_s": games_s, "compiled": compiles.compiled, "total_s": time.perf_counter() - t0},
         "run": run_info(spec), "extractor": extractor.describe(), "hands_out_of_view": hands,

@@ -37,7 +37,7 @@ class Section:
         return np.arange(self.start, self.stop)
 
 
-ROLES = ("selection", "validation", "test", "")
+ROLES = ("selection", "validation", "adapter", "test", "")
 """What a pool's base conditions are for: choosing options, fitting learned parts, reporting; ""
 for a pool made outside the benchmark (its conditions' split says where they come from)."""
 

@@ -96,16 +96,20 @@ def test_selection_games_of_one_condition_teach_sets_of_their_own():
 
 
 def test_three_condition_sets_are_disjoint_and_only_test_is_held_out():
-    spec = B.BenchmarkSpec.full()
+    spec = dataclasses.replace(B.BenchmarkSpec.full(), adapter_conditions=64)  # and the key adapter's set
     sets = {role: B.base_conditions(spec, role) for role in B.ROLE_SEEDS}
-    assert [len(sets[r]) for r in ("selection", "validation", "test")] == [4, 4, 16]
-    assert {c.split for r in ("selection", "validation") for c in sets[r]} == {"train"}
+    assert [len(sets[r]) for r in ("selection", "validation", "test", "adapter")] == [4, 4, 16, 64]
+    assert {c.split for r in ("selection", "validation", "adapter") for c in sets[r]} == {"train"}
     assert {c.split for c in sets["test"]} == {"test"}
     everything = [c for cs in sets.values() for c in cs]
     assert len(set(everything)) == len(everything)  # no base condition in two sets
     assert B.base_conditions(spec, "test") == sets["test"]  # a pure function of the spec
     with pytest.raises(InputError, match="role"):
         B.base_conditions(spec, "train")
+    assert B.BenchmarkSpec.full().to_json() == {k: v for k, v in spec.to_json().items() if k != "adapter_conditions"}
+    for bad in (1, -2, 1.5):
+        with pytest.raises(InputError, match="adapter_conditions"):
+            dataclasses.replace(spec, adapter_conditions=bad).validate()
 
 
 def test_pool_levels_change_the_condition_except_same_and_retake():
@@ -243,6 +247,39 @@ def test_augmented_copies_that_span_the_nuisance_are_chosen_on_selection_and_hel
     assert all(a < b for a, b in zip(copied, once)), (copied, once)
     d = shown["augmented_minus_default"]
     assert d["all"]["hi"] < 0 and set(d) == set(changed) | {"same", "all"}
+
+
+def test_the_key_adapter_learned_on_many_people_spans_the_nuisance_and_helps_held_out():
+    """The adapter's directions, from the shown poses of many training people x rooms (a set of its
+    own), span the planted nuisance; its rank is chosen on validation conditions (at least the 3
+    planted); on held-out conditions the default with them removed beats the raw default at every
+    changed level, and its learning curve over training people has a point per count."""
+    from eval.adapter import fit_adapters, people_counts
+
+    g = LinearG()
+    spec = dataclasses.replace(SPEC, select_games_per_condition=8, select_candidates=SPEC.select_teach_poses,
+                               adapter_conditions=16)
+    assert people_counts(16) == [4, 8, 16] and people_counts(20) == [4, 8, 16, 20]
+    config = trials.candidate_configs(64)["centred_dot_d1"]
+    adapter, val = {"cls": nuisance_pool(spec, "adapter", 5)}, {"cls": nuisance_pool(spec, "validation", 2)}
+    assert adapter["cls"].features.shape[0] == 16 and [x.name for x in adapter["cls"].sections] == ["shown"]
+    fitted = fit_adapters(adapter, val, spec, g, config)["cls"]
+    assert sorted(fitted) == [4, 8, 16]
+    u, choice = fitted[16]
+    assert u.shape[1] >= 3 and choice.chosen == f"r{u.shape[1]}"
+    assert np.linalg.norm(u.T @ PLANTED, axis=0).min() > 0.95  # each planted direction inside span(U)
+    test = {"cls": nuisance_pool(spec, "test", 3)}
+    out = held_out_results(test, spec, g, config, {"cls": (S.MLP_GRID[0], None)}, adapters={"cls": fitted})
+    summary = summarise(out, test, seed=0)
+    shown = summary["shown"]["heads"]["cls"]
+    changed = summary["shown"]["levels"][1:]
+    adapted, raw = ([shown["novel"][m]["nmae8"][lv]["mean"][-1] for lv in changed] for m in ("default_adapted", "default"))
+    assert all(a < b for a, b in zip(adapted, raw)), (adapted, raw)
+    assert sorted(shown["adapter_curve"]) == [4, 8, 16]
+    assert shown["adapter_curve"][16]["mild"]["mean"] == shown["novel"]["default_adapted"]["nmae8"]["mild"]["mean"][-1]
+    assert shown["adapted_minus_default"]["all"]["hi"] < 0
+    with pytest.raises(InputError, match="choose_nuisance: refuses"):  # its rank is never chosen on test conditions
+        fit_adapters(adapter, test, spec, g, config)
 
 
 def test_without_directions_removes_exactly_the_span_of_u():

@@ -291,7 +291,9 @@ def test_benchmark_chooses_on_selection_fits_on_validation_and_reports_on_test(m
     assert len(rec.evaluations) == sum(map(len, by_role.values()))  # every evaluation has a benchmark role
     # on selection pools: the candidates, and the default with r nuisance directions removed (r chosen)
     assert {frozenset(ms) for ms in by_role["selection"]} == {frozenset(candidates), frozenset({"default"})}
-    assert by_role["validation"] and all(ms == grid for ms in by_role["validation"])
+    # on validation pools: the MLP's grid, and the default with the key adapter's r directions removed
+    # (the adapter's directions come from the adapter pool, which no game is played on)
+    assert {frozenset(ms) for ms in by_role["validation"]} == {frozenset(grid), frozenset({"default"})}
     assert by_role["test"] and not set().union(*by_role["test"]) & (candidates | grid)
     for role, games, _ in rec.evaluations:  # the games' conditions are the pool's, one set per role
         assert np.asarray(games.condition).max() < len(B.base_conditions(B.BenchmarkSpec.quick(), role))
