@@ -36,7 +36,7 @@ from oneshot import io
 from oneshot.compilation import CompileCounter
 from oneshot.provenance import run_info
 
-OUTPUT_FILES = ("benchmark.json", "per_condition.png", "learning_curves.png")
+OUTPUT_FILES = ("benchmark.json", "per_condition.png", "learning_curves.png", "adapter_curve.png")
 """What :func:`run` writes into its output folder."""
 
 SCALAR_METRICS = ("nmae8", "nmae10", "elbow_mm", "wrist_mm", "operational")
@@ -346,12 +346,16 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
 
 
 def write_figures(m: Measured, out_dir: Path) -> list[Path]:
-    """The per-condition scatter and the learning curves of a measured benchmark."""
-    from eval.figures_benchmark import learning_curves, per_condition
+    """The per-condition scatter and the learning curves of a measured benchmark, and the key
+    adapter's curve over training people where it was fitted."""
+    from eval.figures_benchmark import adapter_curve, learning_curves, per_condition
 
     summary, backbone = m.metrics["test"], m.metrics["benchmark"]["extractor"]
-    return [per_condition(summary, m.head, out_dir / "per_condition.png", backbone),
-            learning_curves(summary, m.metrics["counts"], m.head, out_dir / "learning_curves.png", backbone)]
+    out = [per_condition(summary, m.head, out_dir / "per_condition.png", backbone),
+           learning_curves(summary, m.metrics["counts"], m.head, out_dir / "learning_curves.png", backbone)]
+    if "adapter" in m.metrics:
+        out.append(adapter_curve(summary, out_dir / "adapter_curve.png", backbone))
+    return out
 
 
 def run(spec: B.BenchmarkSpec, out_dir: str | Path = "runs/benchmark", progress: bool = True, log=print,

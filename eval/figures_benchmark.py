@@ -125,3 +125,42 @@ def learning_curves(summary: dict, counts: Sequence[int], head: str, path: str |
     fig.suptitle(f"{_f(backbone)}Held-out conditions ({s['conditions']}), shown poses: NMAE8 with 95% "
                  "cluster-bootstrap bands", fontsize=10)
     return io.save_figure(fig, path)
+
+
+def adapter_curve(summary: dict, path: str | Path, backbone: str = "") -> Path:
+    """The key adapter's learning curve: held-out NMAE8 on shown poses at the largest pair count
+    against the number of training people x rooms it was fitted on, one panel per head that has one,
+    a line per level with its 95% cluster band; dashed, the same head's default on raw keys and with
+    the validation conditions' nuisance directions removed (averaged over the levels)."""
+    plt = _plt()
+    s = summary["shown"]
+    heads = [h for h, hs in s["heads"].items() if hs.get("adapter_curve")]
+    if not heads:
+        raise ValueError("adapter curve: no head has one (the benchmark ran without adapter_conditions)")
+    levels = s["levels"]
+    fig, axes = plt.subplots(1, len(heads), figsize=(4.2 * len(heads), 3.9), sharey=True, squeeze=False,
+                             layout="constrained")
+    for ax, head in zip(axes[0], heads):
+        curve, novel = s["heads"][head]["adapter_curve"], s["heads"][head]["novel"]
+        people = sorted(int(k) for k in curve)
+        for i, lv in enumerate(levels):
+            pts = [curve[k if k in curve else str(k)][lv] for k in people]
+            ax.plot(people, [100 * p["mean"] for p in pts], marker="o", ms=3, color=f"C{i}", label=lv)
+            ax.fill_between(people, [100 * p["lo"] for p in pts], [100 * p["hi"] for p in pts], color=f"C{i}",
+                            alpha=0.12)
+        for name, style, label in (("default", "--", "raw keys, mean over levels"),
+                                   ("default_nuisance", "-.", "validation's nuisance removed, mean")):
+            if name in novel:
+                ax.axhline(100 * np.mean([novel[name]["nmae8"][lv]["mean"][-1] for lv in levels]), color="0.3",
+                           ls=style, lw=1, label=label)
+        ax.axhline(100 * OPERATIONAL_NMAE, color="k", lw=0.8, ls=":")
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(people, [str(k) for k in people])
+        ax.set_xlabel("training people x rooms")
+        ax.set_title(head, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("held-out NMAE8 [%]")
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside lower center", ncol=4, fontsize=8)
+    fig.suptitle(f"{_f(backbone)}Key adapter (nuisance directions of many people, rank chosen on validation "
+                 f"conditions): {s['conditions']} held-out conditions, shown poses, 95% cluster bands", fontsize=10)
+    return io.save_figure(fig, path)

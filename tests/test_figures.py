@@ -209,3 +209,26 @@ def test_gradient_figures_legends_hide_nothing_and_name_the_operational_line(tmp
 def _close_figures():
     yield
     plt.close("all")
+
+
+def test_the_adapter_curve_has_a_line_per_level_on_a_people_axis_and_hides_nothing(tmp_path, monkeypatch):
+    from eval import figures_benchmark as FB
+
+    figs = figcheck.captured_figures(monkeypatch, write=False)
+    s = _summary(np.random.default_rng(2))
+    people = [4, 8, 16, 32, 64]
+    for kind in s.values():
+        kind["heads"]["pool4_relative"]["adapter_curve"] = {
+            k: {lv: {"mean": 0.08 - 0.005 * i, "lo": 0.07 - 0.005 * i, "hi": 0.09 - 0.005 * i} for lv in BENCH_LEVELS}
+            for i, k in enumerate(people)}
+    FB.adapter_curve(s, tmp_path / "adapter.png", "dinov2-s14")
+    (fig,) = figs
+    assert len(fig.axes) == 1 and fig.axes[0].get_title() == "pool4_relative"  # only the head that has one
+    lines = [ln for ln in fig.axes[0].get_lines() if len(ln.get_xdata()) == len(people)]
+    assert len(lines) == len(BENCH_LEVELS)
+    np.testing.assert_allclose(lines[0].get_ydata(), [8.0, 7.5, 7.0, 6.5, 6.0])
+    assert figcheck.tick_labels(fig.axes[0]) == [str(k) for k in people]
+    assert figcheck.hidden_by_legends(fig) == [] and figcheck.overlapping_texts(fig) == []
+    del s["shown"]["heads"]["pool4_relative"]["adapter_curve"]
+    with pytest.raises(ValueError, match="no head"):
+        FB.adapter_curve(s, tmp_path / "none.png")
