@@ -22,7 +22,7 @@ import numpy as np
 
 from eval import benchmark as B
 from eval import trials
-from eval.adapter import adapted_rows, curve_summary, fit_adapters
+from eval.adapter import adapted_rows, curve_summary, fit_adapters, learn_adapters
 from eval.benchmark_table import PAIRED, print_table
 from eval.copy_rows import copy_rows, split_copies
 from eval.key_space import without_directions
@@ -136,7 +136,7 @@ def head_methods(n: int, default_config) -> dict:
 
 def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_config, mlps: dict,
                  evaluate: Callable | None = None, nuisance: dict | None = None, mirrored: dict | None = None,
-                 augmented: dict | None = None, adapters: dict | None = None) -> dict:
+                 augmented: dict | None = None, adapters: dict | None = None, learned: dict | None = None) -> dict:
     """{kind: {"clusters": (G,), "heads": {head: {"novel"/"taught": {method: {metric: (C, L, G)}}}},
     "oracle": {metric: (1, L, G)}, "mlp_clusters": (G_mlp,)}} on the same test games for every head
     and method (the MLP on the first ``mlp_games_per_condition`` of each condition's games).
@@ -175,7 +175,8 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
                                           removed.get(head), nuisance[head][0] if head in removed else None,
                                           curve["default"], spec.counts, generator, evaluate))
             if adapters and head in adapters:
-                res["novel"].update(adapted_rows(g, adapters[head], curve["default"], spec.counts, generator, evaluate))
+                res["novel"].update(adapted_rows(g, adapters[head], curve["default"], spec.counts, generator, evaluate,
+                                                 (learned or {}).get(head, (None,))[0]))
             heads[head] = res
         oracle = evaluate(games, {}, [spec.counts[-1]], generator, oracle=generator.oracle, taught=False)
         out[kind] = {"clusters": np.asarray(games.condition), "tests": np.asarray(games.test), "heads": heads,
@@ -321,11 +322,15 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
                 for h, c in augment.items()))
         adapters = fit_adapters(pools["adapter"], pools["validation"], spec, generator, config, evaluate) \
             if "adapter" in pools else {}
+        learned = learn_adapters(pools["adapter"], pools["validation"], adapters, spec, generator, config) \
+            if adapters else {}
         if adapters:
             log(f"key adapter fitted on {spec.adapter_conditions} training people x rooms, its rank chosen on "
-                "validation conditions: " + ", ".join(f"{h} r{f[max(f)][0].shape[1]}" for h, f in adapters.items()))
+                "validation conditions: " + ", ".join(f"{h} r{f[max(f)][0].shape[1]}" for h, f in adapters.items())
+                + "; trained through the memory, its step and pull chosen there: "
+                + ", ".join(f"{h} {rec['chosen']}" for h, (_, rec) in learned.items()))
         results = held_out_results(pools["test"], spec, generator, config, mlps, evaluate, nuisance, mirrored,
-                                   augmented, adapters)
+                                   augmented, adapters, learned)
     games_s = time.perf_counter() - t
     log(f"games: {games_s:.1f} s ({compiles.describe()})")
     summary = summarise(results, pools["test"], spec.seed)
@@ -337,7 +342,8 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
         "nuisance": {h: {"rank": int(np.shape(u)[1]), "selection": c.to_json()} for h, (u, c) in nuisance.items()},
         **({"augment": {h: c.to_json() for h, c in augment.items()}} if augment else {}),
         **({"adapter": {h: {str(k): {"rank": int(np.shape(u)[1]), "selection": c.to_json()} for k, (u, c) in f.items()}
-                        for h, f in adapters.items()}} if adapters else {}),
+                        for h, f in adapters.items()},
+            "learned_adapter": {h: rec for h, (_, rec) in learned.items()}} if adapters else {}),
         "operational_nmae8": OPERATIONAL_NMAE, "counts": list(spec.counts), "test": summary,
         "timings": {**seconds, "games_s": games_s, "compiled": compiles.compiled, "total_s": time.perf_counter() - t0},
         "run": run_info(spec), "extractor": extractor.describe(), "hands_out_of_view": hands,

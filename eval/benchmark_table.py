@@ -15,6 +15,7 @@ PAIRED = {"nuisance_minus_default": ("default_nuisance", "default"),
           "augmented_minus_default": ("default_augmented", "default"),
           "adapted_minus_default": ("default_adapted", "default"),
           "adapted_minus_nuisance": ("default_adapted", "default_nuisance"),
+          "learned_adapter_minus_adapted": ("default_learned_adapter", "default_adapted"),
           "nuisance_augmented_minus_nuisance": ("default_nuisance_augmented", "default_nuisance")}
 """Rows reported with their paired difference from another row on the same games: {name: (row, baseline)}."""
 

@@ -17,7 +17,9 @@ ROWS = (("default", "default (chosen on selection conditions)"), ("paper", "pape
         ("default_nuisance", "default, nuisance directions removed (from validation conditions)"),
         ("default_mirrored", "default, each pair also taught mirrored"),
         ("default_augmented", "default, each pair also taught as augmented copies"),
-        ("default_nuisance_augmented", "default, augmented copies, nuisance directions removed"))
+        ("default_nuisance_augmented", "default, augmented copies, nuisance directions removed"),
+        ("default_adapted", "default, key adapter of many people"),
+        ("default_learned_adapter", "default, key adapter trained through the memory"))
 
 
 def _plt():
@@ -29,7 +31,11 @@ def _plt():
     return plt
 
 
-COLOURS = {name: f"C{i}" for i, (name, _) in enumerate(ROWS + (("oracle", ""), ("peer", "")))}
+PALETTE = ("C0", "C1", "C2", "C3", "C4", "C5", "C6", "C7", "C8", "C9",
+           "#aec7e8", "#ffbb78", "#98df8a", "#ff9896", "#c5b0d5", "#c49c94")
+"""Matplotlib's ten default colours, then the light ones of its tab20 (more methods than ten)."""
+
+COLOURS = {name: PALETTE[i] for i, (name, _) in enumerate(ROWS + (("oracle", ""), ("peer", "")))}
 """One colour per method in every panel and figure."""
 
 

@@ -670,3 +670,31 @@ def test_joined_keys_weigh_the_two_cosines_and_keep_the_pools_nans():
     assert np.array_equal(np.isnan(fj[..., 0]), ~ok) and fj.shape[-1] == 28 and j.sections == a.sections
     pools = add_joined({"selection": {"crop_pool4_relative": a, "pose_dirs": b}}, (0.5, 1.0))
     assert set(pools["selection"]) == {"crop_pool4_relative", "pose_dirs", joined_name(0.5), joined_name(1.0)}
+
+
+def test_the_adapter_trained_through_the_memory_starts_from_the_closed_form_and_learns_what_it_missed():
+    """Started from a closed form that removes one of the three planted directions, the adapter
+    trained through the memory on the training people's games removes more of the nuisance: on
+    held-out conditions it beats its start at the changed levels; its step and pull are chosen on
+    validation conditions; a test pool is refused before any work."""
+    from eval.adapter import LEARN_EXTRA, learn_adapter, transformed
+    from eval.key_space import without_directions
+
+    g = LinearG()
+    spec = dataclasses.replace(SPEC, shown_tests=12, natural_tests=12, tests_per_game=3, select_games_per_condition=8,
+                               select_candidates=SPEC.select_teach_poses, adapter_conditions=16)
+    config = trials.candidate_configs(64)["centred_dot_d1"]
+    adapter, val = nuisance_pool(spec, "adapter", 5), nuisance_pool(spec, "validation", 2)
+    u = PLANTED[:, :1].astype(np.float32)
+    params, record = learn_adapter(adapter, val, u, spec, g, config, steps=60)
+    assert params["A"].shape == (64, 1 + LEARN_EXTRA) and record["chosen"] in record["grid"]
+    test = nuisance_pool(spec, "test", 3)
+    start, learned = without_directions(test, u), transformed(test, params)
+    games = B.draw_games(test, "shown", spec.teach_poses, spec.tests_per_game, 4, 0)
+    method = {"d": trials.memory_method(config)}
+    before, after = (trials.evaluate(games.on(p), method, [spec.teach_poses], g, taught=False)["novel"]["d"]["nmae8"]
+                     for p in (start, learned))
+    changed = [test.levels.index(lv) for lv in test.section("shown").levels[1:]]
+    assert np.mean(np.asarray(after)[0, changed]) < np.mean(np.asarray(before)[0, changed])
+    with pytest.raises(InputError, match="learn_adapter: refuses"):
+        learn_adapter(adapter, test, u, spec, g, config, steps=2)

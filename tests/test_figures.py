@@ -66,7 +66,7 @@ def _summary(rng, conditions=4) -> dict:
     def kind():
         heads = {h: {"novel": {m: method(0.02 + 0.02 * i, rising=bool(i % 2)) for i, m in enumerate(
             ["default", "paper", "nearest", "mean", "default_nuisance", "default_mirrored",
-             "default_augmented", "default_nuisance_augmented"])} | {"mlp": method(0.05, counts=1)},
+             "default_augmented", "default_nuisance_augmented", "default_adapted", "default_learned_adapter"])} | {"mlp": method(0.05, counts=1)},
             "taught_retake": {m: method(0.03 + 0.01 * i, rising=True) for i, m in enumerate(["default", "nearest", "mean"])}}
             for h in ("cls", "pool4_relative")}
         return {"levels": BENCH_LEVELS, "conditions": conditions, "games": 4 * conditions, "heads": heads,
@@ -83,7 +83,7 @@ def test_benchmark_learning_curves_count_pairs_plainly_draw_the_cluster_band_and
     FB.learning_curves(s, COUNTS, "pool4_relative", tmp_path / "curves.png", "dinov2-s14")
     (fig,) = figs
     names = ["default", "paper", "nearest", "mean", "default_nuisance", "default_mirrored",
-             "default_augmented", "default_nuisance_augmented"]
+             "default_augmented", "default_nuisance_augmented", "default_adapted", "default_learned_adapter"]
     labels = _legend_texts(fig)
     assert labels == [FB._label(n, "pool4_relative", "dinov2-s14") for n in names]  # the MLP (1 count) has no curve
     assert "dinov2-s14 cls keys" in labels[1] and fig._suptitle.get_text().startswith("F = dinov2-s14.")
