@@ -686,7 +686,7 @@ def test_the_adapter_trained_through_the_memory_starts_from_the_closed_form_and_
     config = trials.candidate_configs(64)["centred_dot_d1"]
     adapter, val = nuisance_pool(spec, "adapter", 5), nuisance_pool(spec, "validation", 2)
     u = PLANTED[:, :1].astype(np.float32)
-    params, record = learn_adapter(adapter, val, u, spec, g, config, steps=60)
+    params, record = learn_adapter(adapter, val, u, spec, g, config, steps=30)
     assert params["A"].shape == (64, 1 + LEARN_EXTRA) and record["chosen"] in record["grid"]
     test = nuisance_pool(spec, "test", 3)
     start, learned = without_directions(test, u), transformed(test, params)
