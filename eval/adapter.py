@@ -124,9 +124,9 @@ def learn_adapter(adapter_pool: trials.FeaturePool, rank_pool: trials.FeaturePoo
                   config, grid=LEARN_GRID, steps: int = LEARN_STEPS, batch: int = LEARN_BATCH) -> tuple[dict, dict]:
     """The key adapter trained through the memory: T(x) = x + (x A) B^T, started from the closed
     form I - U Uᵀ (``u``: the chosen directions), trained with Adam on games of the adapter pool
-    (each teaching :data:`LEARN_TEACH` of its shown poses at ``same``, at most two thirds, and testing the rest at every
-    level; the joint error of G's answer, the default ``config``'s memory), with a pull towards the
-    start; Adam's step and the pull chosen on ``rank_pool``'s games (validation conditions) by the
+    (each teaching :data:`LEARN_TEACH` of its shown poses at ``same``, at most two thirds, and
+    testing the rest at every level; the joint error of G's answer, the default ``config``'s
+    memory), with a pull towards the start; Adam's step and the pull chosen on ``rank_pool``'s games (validation conditions) by the
     selection rule. Returns ({"A", "B"} (n, q) float32, the choice's record); a test pool raises."""
     import jax
     import jax.numpy as jnp
