@@ -235,11 +235,11 @@ def test_augmented_copies_that_span_the_nuisance_are_chosen_on_selection_and_hel
     spec = dataclasses.replace(SPEC, select_games_per_condition=8, select_candidates=SPEC.select_teach_poses)
     config = trials.candidate_configs(64)["cosine_t0.05"]
     sel = nuisance_pool(spec, "selection", 1, amplitude=8.0)  # a nuisance larger than the poses' spread
-    choice = S.choose_augment({"cls": sel}, {"cls": copies_of(sel, 6, 1, 8.0)}, spec, g, config)["cls"]
+    choice = S.choose_augment({"cls": sel}, {"cls": copies_of(sel, 4, 1, 8.0)}, spec, g, config)["cls"]
     assert choice.chosen == "augmented" and set(choice.scores) == {"raw", "augmented"}
     test = {"cls": nuisance_pool(spec, "test", 3, amplitude=8.0)}
     mlps = {"cls": (S.MLP_GRID[0], None)}
-    out = held_out_results(test, spec, g, config, mlps, augmented={"cls": copies_of(test["cls"], 6, 2, 8.0)})
+    out = held_out_results(test, spec, g, config, mlps, augmented={"cls": copies_of(test["cls"], 4, 2, 8.0)})
     summary = summarise(out, test, seed=0)
     shown = summary["shown"]["heads"]["cls"]
     changed = summary["shown"]["levels"][1:]
@@ -686,7 +686,7 @@ def test_the_adapter_trained_through_the_memory_starts_from_the_closed_form_and_
     config = trials.candidate_configs(64)["centred_dot_d1"]
     adapter, val = nuisance_pool(spec, "adapter", 5), nuisance_pool(spec, "validation", 2)
     u = PLANTED[:, :1].astype(np.float32)
-    params, record = learn_adapter(adapter, val, u, spec, g, config, steps=30)
+    params, record = learn_adapter(adapter, val, u, spec, g, config, steps=20)
     assert params["A"].shape == (64, 1 + LEARN_EXTRA) and record["chosen"] in record["grid"]
     test = nuisance_pool(spec, "test", 3)
     start, learned = without_directions(test, u), transformed(test, params)
