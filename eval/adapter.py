@@ -22,8 +22,8 @@ from typing import Callable
 import numpy as np
 
 from eval import trials
-from eval.key_space import without_directions
-from eval.selection import choose_nuisance
+from eval.key_space import transform, without_directions
+from eval.selection import choose_nuisance, selection_games
 
 ADAPTER_PEOPLE = (4, 8, 16, 32, 64, 128, 256, 512)
 """The learning curve's numbers of training people x rooms (those up to ``adapter_conditions``, and
@@ -126,13 +126,13 @@ def learn_adapter(adapter_pool: trials.FeaturePool, rank_pool: trials.FeaturePoo
     form I - U Uᵀ (``u``: the chosen directions), trained with Adam on games of the adapter pool
     (each teaching :data:`LEARN_TEACH` of its shown poses at ``same``, at most two thirds, and
     testing the rest at every level; the joint error of G's answer, the default ``config``'s
-    memory), with a pull towards the start; Adam's step and the pull chosen on ``rank_pool``'s games (validation conditions) by the
-    selection rule. Returns ({"A", "B"} (n, q) float32, the choice's record); a test pool raises."""
+    memory), with a pull towards the start; Adam's step and the pull chosen on ``rank_pool``'s games
+    (validation conditions) by the selection rule. Returns ({"A", "B"} (n, q) float32, the choice's
+    record); a test pool raises."""
     import jax
     import jax.numpy as jnp
     import optax
 
-    from eval import benchmark as B
     from eval.differentiable import answer_fn, batch_loss, error_fn, fit, game_loss, per_game_nmae
     from eval.key_space import nuisance_params
     from eval.tuning import choose_setting
@@ -147,31 +147,32 @@ def learn_adapter(adapter_pool: trials.FeaturePool, rank_pool: trials.FeaturePoo
     order = np.argsort(rng.random((total, len(shown))), axis=1)
     draws = trials.Games(train, rng.integers(0, np.shape(train.features)[0], total),
                          np.asarray(shown)[order[:, :teach]], np.asarray(shown)[order[:, teach:]])
-    val = rendered_levels(rank_pool)
-    sel = B.draw_games(val, "shown", spec.select_teach_poses, spec.tests_per_game, spec.select_games_per_condition,
-                       spec.seed + 5)  # the selection's own games, on validation conditions
+    sel = selection_games(rendered_levels(rank_pool), spec)  # on validation conditions
     answer = answer_fn(dataclasses.replace(config, key_dim=int(np.shape(train.features)[-1])))
     one = batch_loss(game_loss(answer, generator, error_fn("joint")))
     r = int(np.shape(u)[1])
     start = nuisance_params(u, r, r + LEARN_EXTRA, noise=0.0)
 
+    fitted = {}  # setting -> params: the chosen setting's fit is the search's, not fitted again
+
     def fit_one(setting):
-        lr, pen = setting
-        p0 = {k: v[None] for k, v in start.items()}
+        if setting not in fitted:
+            lr, pen = setting
 
-        def pull(p):
-            return pen * sum(jnp.sum((p[k] - start[k]) ** 2) for k in ("A", "B"))
+            def pull(p):
+                return pen * sum(jnp.sum((p[k] - start[k]) ** 2) for k in ("A", "B"))
 
-        return fit(one, p0, draws, steps, batch, optax.adam(lr), pull)["params"]
+            fitted[setting] = fit(one, {k: v[None] for k, v in start.items()}, draws, steps, batch,
+                                  optax.adam(lr), pull)["params"]
+        return fitted[setting]
 
     named = {f"lr{a:g}_pen{b:g}": (a, b) for a, b in grid}
     chosen, record = choose_setting(fit_one, jax.jit(per_game_nmae(answer, generator)), sel, named,
                                     lambda v: (v[0], -v[1]), "learn_adapter")
-    params = fit_one(chosen)
-    return {k: np.asarray(v[0], np.float32) for k, v in params.items()}, record
+    return {k: np.asarray(v[0], np.float32) for k, v in fit_one(chosen).items()}, record
 
 
 def transformed(pool: trials.FeaturePool, params: dict) -> trials.FeaturePool:
     """The pool with T(x) = x + (x A) B^T applied to every feature (keys and queries alike)."""
     f = np.asarray(pool.features)
-    return dataclasses.replace(pool, features=(f + (f @ params["A"]) @ params["B"].T).astype(f.dtype))
+    return dataclasses.replace(pool, features=np.asarray(transform(params, f), f.dtype))

@@ -37,12 +37,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval.game import HEADS, _render_and_extract, pose_ids, prior_latents, world_code_digest
-from eval.views import (AUGMENTED, COLOUR_HEADS, CROP_HEADS, MIRRORED, POSE_HEADS, augmented_heads, augmented_of,  # noqa: F401 (AUGMENTED, augmented_of: the benchmark's names)
-                        describe, head_plan, load_by_view, mirrored_heads, needs_colours, reference_colours,
-                        split_views)
-from oneshot.augment import AugmentConfig
+from eval.views import (COLOUR_HEADS, CROP_HEADS, MIRRORED, POSE_HEADS, augmented_heads, describe, head_plan,
+                        load_by_view, mirrored_heads, needs_colours, reference_colours, split_views)
 from eval.pools import FeaturePool, Games, Section, first_games, write_pool_file  # noqa: F401 (first_games: the benchmark's name)
 from eval.pools import draw_games_of_kind as draw_games  # noqa: F401 (the benchmark's stratified games)
+from oneshot.augment import AugmentConfig
 from oneshot.errors import InputError
 from oneshot.paths import build_lock, cache_dir
 from robots.examiner.conditions import LEVELS, perturb, sample_conditions
@@ -300,11 +299,13 @@ def pool_plan(spec: BenchmarkSpec, role: str) -> list[Section]:
 
 def pool_heads(spec: BenchmarkSpec, role: str) -> dict:
     """The heads of a pool of ``role``: :data:`POOL_HEADS`, the colour crop's and the pose view's where
-    the spec asks (``colours``, ``pose``; an adapter pool holds F's heads only), on test conditions the mirrored twins (``mirror``), and on
-    selection and test conditions the crop heads' augmented copies (``augment``)."""
-    heads = {**POOL_HEADS, **(COLOUR_HEADS if spec.colours else {}), **(POSE_HEADS if spec.pose else {})}
+    the spec asks (``colours``, ``pose``; an adapter pool holds F's heads only), on test conditions
+    the mirrored twins (``mirror``), and on selection and test conditions the crop heads' augmented
+    copies (``augment``)."""
+    f_heads = {**POOL_HEADS, **(COLOUR_HEADS if spec.colours else {})}
     if role == "adapter":  # F's heads only (the pose heads' nuisance rank is chosen 0 on validation conditions)
-        return {**POOL_HEADS, **(COLOUR_HEADS if spec.colours else {})}
+        return f_heads
+    heads = {**f_heads, **(POSE_HEADS if spec.pose else {})}
     return {**heads, **(MIRRORED_HEADS if spec.mirror and role == "test" else {}),
             **(augmented_heads(heads, augment_config(spec)) if spec.augment and role != "validation" else {})}
 

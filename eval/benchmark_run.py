@@ -26,7 +26,7 @@ from eval.adapter import adapted_rows, curve_summary, fit_adapters, learn_adapte
 from eval.benchmark_table import PAIRED, print_table
 from eval.copy_rows import copy_rows, split_copies
 from eval.key_space import without_directions
-from eval.metrics import OPERATIONAL_NMAE  # noqa: F401 (the benchmark's name)
+from eval.metrics import OPERATIONAL_NMAE
 from eval.peer import PEER_HEAD, peer_results
 from eval.views import POSE_HEADS
 from oneshot.errors import InputError
@@ -148,7 +148,8 @@ def held_out_results(pools: dict, spec: B.BenchmarkSpec, generator, default_conf
     ``nuisance``, ``default_nuisance_augmented``): each taught pair stored with its copies' keys too
     (``eval.pools.with_taught_copies``), at every count of pairs shown. ``adapters`` ({head: {N: (U,
     Choice)}}, ``eval.adapter.fit_adapters``) adds ``default_adapted`` and its learning curve over
-    training people (``eval.adapter.adapted_rows``)."""
+    training people, and ``learned`` ({head: ({"A", "B"}, record)}, ``eval.adapter.learn_adapters``)
+    ``default_learned_adapter`` (``eval.adapter.adapted_rows``)."""
     evaluate = evaluate or trials.evaluate
     # made once per head: both kinds of test pose then share the pool (and its spans)
     removed = {h: without_directions(p, nuisance[h][0]) for h, p in pools.items()} if nuisance is not None else {}

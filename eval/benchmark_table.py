@@ -20,9 +20,12 @@ PAIRED = {"nuisance_minus_default": ("default_nuisance", "default"),
 """Rows reported with their paired difference from another row on the same games: {name: (row, baseline)}."""
 
 
+def _point(r: dict) -> str:
+    return f"{100 * r['mean']:5.2f} [{100 * r['lo']:5.2f}, {100 * r['hi']:5.2f}]"
+
 
 def _cell(s: dict, level: str, i: int = -1) -> str:
-    return f"{100 * s[level]['mean'][i]:5.2f} [{100 * s[level]['lo'][i]:5.2f}, {100 * s[level]['hi'][i]:5.2f}]"
+    return _point({q: s[level][q][i] for q in ("mean", "lo", "hi")})
 
 
 def print_table(summary: dict, spec, head: str, log, tests: dict | None = None) -> None:
@@ -66,9 +69,4 @@ def print_table(summary: dict, spec, head: str, log, tests: dict | None = None) 
                 log(f"{h}: the key adapter fitted on N training people x rooms (its rank chosen on validation "
                     "conditions), NMAE8 % at the largest count")
                 for k, row in hs["adapter_curve"].items():
-                    log(f"{'  N = ' + str(k):28s} " + " ".join(f"{_point(row[lv]):>22s}"
-                                                           for lv in levels))
-
-
-def _point(r: dict) -> str:
-    return f"{100 * r['mean']:5.2f} [{100 * r['lo']:5.2f}, {100 * r['hi']:5.2f}]"
+                    log(f"{'  N = ' + str(k):28s} " + " ".join(f"{_point(row[lv]):>22s}" for lv in levels))

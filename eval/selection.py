@@ -94,18 +94,30 @@ class Choice:
         return dataclasses.asdict(self)
 
 
-def _game_scores(pool, methods: Mapping, spec: B.BenchmarkSpec, generator,
-                 evaluate: Callable | None, per_condition: int | None = None) -> tuple[dict, np.ndarray]:
-    """({name: (G,) per-game NMAE8 over the tested levels}, clusters (G,)) on ``pool``'s shown poses,
-    in the first ``per_condition`` selection games of each condition (all when None)."""
-    teach = spec.select_teach_poses  # of the pool's select_candidates: each game its own
-    games = B.draw_games(pool, "shown", teach, spec.tests_per_game, spec.select_games_per_condition,
+def selection_games(pool, spec: B.BenchmarkSpec, per_condition: int | None = None) -> trials.Games:
+    """The games every choice on selection or validation conditions plays on ``pool``: each teaches
+    ``select_teach_poses`` of the pool's ``select_candidates`` (each game its own) and tests
+    ``tests_per_game`` shown poses; the first ``per_condition`` of each condition's (all when None)."""
+    games = B.draw_games(pool, "shown", spec.select_teach_poses, spec.tests_per_game, spec.select_games_per_condition,
                          spec.seed + 5)
     if per_condition is not None:
         games = B.first_games(games, per_condition, spec.select_games_per_condition)
-    out = (evaluate or trials.evaluate)(games, methods, [teach], generator, taught=False)
+    return games
+
+
+def _level_means(novel: Mapping, pool) -> dict:
+    """{name: (G,) NMAE8 at the first count, averaged over ``pool``'s tested levels}: a game's score."""
     tested = [pool.levels.index(lv) for lv in pool.section("shown").levels]
-    return {n: np.asarray(r["nmae8"])[0, tested].mean(0) for n, r in out["novel"].items()}, games.condition
+    return {n: np.asarray(r["nmae8"])[0, tested].mean(0) for n, r in novel.items()}
+
+
+def _game_scores(pool, methods: Mapping, spec: B.BenchmarkSpec, generator,
+                 evaluate: Callable | None, per_condition: int | None = None) -> tuple[dict, np.ndarray]:
+    """({name: (G,) per-game NMAE8 over the tested levels}, clusters (G,)) on ``pool``'s shown poses,
+    in :func:`selection_games`."""
+    games = selection_games(pool, spec, per_condition)
+    out = (evaluate or trials.evaluate)(games, methods, [spec.select_teach_poses], generator, taught=False)
+    return _level_means(out["novel"], pool), games.condition
 
 
 def _interval(values: np.ndarray, clusters: np.ndarray, seed: int) -> dict:
@@ -229,20 +241,19 @@ def choose_augment(pools: Mapping[str, trials.FeaturePool], copies: Mapping[str,
         for pool in (pools[head], *extra):
             trials.refuse_test(pool, "choose_augment")
         method = {"default": trials.memory_method(dataclasses.replace(config, key_dim=int(np.shape(pools[head].features)[-1])))}
-        u = nuisance[head][0] if nuisance and head in nuisance else None
-        for name, strip in ((head, None), *(((f"{head}/nuisance", u),) if u is not None else ())):
+        variants = {head: None}
+        if nuisance and head in nuisance:
+            variants[f"{head}/nuisance"] = nuisance[head][0]
+        for name, u in variants.items():
             pool, more = pools[head], list(extra)
-            if strip is not None:
-                pool, more = key_space.without_directions(pool, strip), [key_space.without_directions(c, strip) for c in more]
-            games = B.draw_games(pool, "shown", spec.select_teach_poses, spec.tests_per_game,
-                                 spec.select_games_per_condition, spec.seed + 5)  # the selection's own games
-            tested = [pool.levels.index(lv) for lv in pool.section("shown").levels]
+            if u is not None:
+                pool, more = key_space.without_directions(pool, u), [key_space.without_directions(c, u) for c in more]
+            games, k = selection_games(pool, spec), spec.select_teach_poses
             scores = {}
-            for label, g, k in (("raw", games, spec.select_teach_poses),
-                                ("augmented", with_taught_copies(games, more, "augmented"),
-                                 (1 + len(more)) * spec.select_teach_poses)):
-                r = (evaluate or trials.evaluate)(g, method, [k], generator, taught=False)["novel"]["default"]
-                scores[label] = np.asarray(r["nmae8"])[0, tested].mean(0)
+            for label, g, count in (("raw", games, k), ("augmented", with_taught_copies(games, more, "augmented"),
+                                                        (1 + len(more)) * k)):
+                r = (evaluate or trials.evaluate)(g, method, [count], generator, taught=False)["novel"]
+                scores[label] = _level_means(r, pool)["default"]
             out[name] = choose(scores, games.condition, lambda n: (int(n == "augmented"),), spec.seed)
     return out
 
