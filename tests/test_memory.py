@@ -483,7 +483,8 @@ def test_observe_is_the_sequential_moving_mean():
     assert np.all(np.abs(np.asarray(batched.query_mean, np.float64) - np.asarray(seq.query_mean, np.float64)) <= bound)
     # 0.8^6 in float64, rounded to float32, times the decay 1.0: within one float32 rounding
     np.testing.assert_allclose(batched.query_decay, 0.8**6, rtol=F32)
-    np.testing.assert_allclose(M.query_centre(mem), M.key_mean(mem), rtol=1e-6)
+    # before any query the centre is 0 + 1.0 mu_K: exactly mu_K, in any order of operations
+    np.testing.assert_array_equal(M.query_centre(mem), M.key_mean(mem))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -523,8 +523,14 @@ def test_synthetic_dataset_is_legal_and_balanced():
     np.testing.assert_array_equal(np.bincount(ds.kind), [100] * 4)
     sym = ds.kind == T.KIND_NAMES.index("symmetric")
     np.testing.assert_array_equal(ds.joints_deg[sym, :5], ds.joints_deg[sym, 5:])
-    one = pose_points(jnp.asarray(ds.joints_deg[7]))
-    np.testing.assert_allclose(ds.points_m[7], np.asarray(one), atol=1e-6)
+    # the dataset's float32 points against the chain in float64: within one side's float32 rounding
+    # of a kinematic chain (tests/test_icub_kinematics.chain_bound), whatever the CPU's vector code
+    from test_icub_kinematics import chain_bound
+
+    with jax.enable_x64(True):
+        exact = np.asarray(pose_points(jnp.asarray(ds.joints_deg[7], jnp.float64)))
+    assert exact.dtype == np.float64
+    np.testing.assert_allclose(ds.points_m[7], exact, rtol=0, atol=chain_bound(np.float32))
 
 
 # ---------------------------------------------------------------------------------------------
