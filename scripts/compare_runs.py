@@ -1,8 +1,9 @@
 """Do two runs of `oneshot demo` or `oneshot benchmark` agree? (e.g. the same code on two CPUs)
 
-    python -m scripts.compare_runs A/metrics.json B/benchmark.json [--out runs/compare.json]
+    python -m scripts.compare_runs A/metrics.json B/benchmark.json [--across-backends] [--out runs/compare.json]
 
-Both must be runs of one spec. It says whether they chose the same default, MLP settings and
+Both must be runs of one spec; ``--across-backends`` allows F's backend and dtype to differ (the
+spec's ``backend`` and ``dtype``: onnxruntime against the JAX port, the comparison's subject). It says whether they chose the same default, MLP settings and
 nuisance ranks, and for every method x head x level of the held-out table at the largest pair
 count, |Δ NMAE8| in points and as a share of A's 95% cluster interval's half-width. It prints a
 line per kind of test pose and every cell beyond its half-width, and writes JSON. Cells whose
@@ -35,10 +36,17 @@ def _load(path: str) -> dict:
     return r
 
 
-def compare(a: dict, b: dict) -> dict:
-    """The agreement of run b with run a (see the module docstring)."""
-    if a["benchmark"] != b["benchmark"]:
-        raise InputError("the two runs are of different specs (field 'benchmark' differs)")
+BACKEND_FIELDS = ("backend", "dtype")
+"""The spec's fields of F's implementation, which ``--across-backends`` lets differ."""
+
+
+def compare(a: dict, b: dict, ignore: tuple[str, ...] = ()) -> dict:
+    """The agreement of run b with run a (see the module docstring); the spec's fields in ``ignore``
+    may differ."""
+    differ = sorted(k for k in set(a["benchmark"]) | set(b["benchmark"])
+                    if k not in ignore and a["benchmark"].get(k) != b["benchmark"].get(k))
+    if differ:
+        raise InputError(f"the two runs are of different specs (field 'benchmark' differs in {', '.join(differ)})")
     choices = {"default": a["default"]["selection"]["chosen"] == b["default"]["selection"]["chosen"],
                "margins_pt": [100 * a["default"]["selection"]["margin"]["mean"],
                               100 * b["default"]["selection"]["margin"]["mean"]],
@@ -72,10 +80,12 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("a")
     ap.add_argument("b")
+    ap.add_argument("--across-backends", action="store_true",
+                    help="allow F's backend and dtype to differ (e.g. onnxruntime on a CPU against JAX on a GPU)")
     ap.add_argument("--out", default="runs/compare.json")
     args = ap.parse_args(argv)
     try:
-        out = compare(_load(args.a), _load(args.b))
+        out = compare(_load(args.a), _load(args.b), BACKEND_FIELDS if args.across_backends else ())
     except InputError as e:
         raise SystemExit(f"error: {e}") from None
     c = out["choices"]

@@ -39,8 +39,21 @@ def test_a_run_agrees_with_itself_and_a_moved_cell_is_named():
 def test_runs_of_other_specs_are_refused():
     b = _run()
     b["benchmark"]["seed"] = 1
-    with pytest.raises(InputError, match="different specs"):
+    with pytest.raises(InputError, match="different specs.*seed"):
         compare(_run(), b)
+
+
+def test_runs_of_two_backends_compare_only_when_asked():
+    from scripts.compare_runs import BACKEND_FIELDS
+
+    b = _run()
+    b["benchmark"].update(backend="jax", dtype="float32")
+    with pytest.raises(InputError, match="differs in backend, dtype"):
+        compare(_run(), b)
+    assert compare(_run(), b, BACKEND_FIELDS)["kinds"]["shown"]["max_abs_pt"] == 0
+    b["benchmark"]["seed"] = 1  # any other field still refuses
+    with pytest.raises(InputError, match="differs in seed"):
+        compare(_run(), b, BACKEND_FIELDS)
 
 
 def test_a_gzipped_run_reads_as_the_plain_one(tmp_path):
