@@ -72,7 +72,27 @@ def models(spec: B.BenchmarkSpec, progress: bool, log):
     log(said[0] if said and not built else f"generator: {'trained' if built else 'reused'} {generator.folder}")
     tcfg = TrainConfig()
     _, held_out = split_dataset(load_pose_dataset(path), tcfg.test_fraction, tcfg.seed)
-    return generator, extractor, held_out.joints_deg
+    return generator, extractor, natural_poses(generator, held_out.joints_deg, log)
+
+
+def natural_poses(generator, local: np.ndarray, log) -> np.ndarray:
+    """The natural test poses: the embedded generator's own held-out part (``eval.game.HELD_OUT_FILE``)
+    where it ships one, else ``local`` (this machine's dataset's); says which, and whether this
+    machine's held-out part is the same."""
+    from eval.game import embedded_held_out
+
+    embedded = embedded_held_out(generator)
+    if embedded is None:
+        log(f"natural test poses: this machine's dataset's held-out part ({len(local)} poses)")
+        return local
+    if embedded.shape == np.shape(local):
+        n = int(np.sum(np.any(embedded != local, axis=-1)))
+        same = "the same as this machine's" if n == 0 else f"this machine's differs in {n} of {len(local)} poses"
+    else:
+        same = f"this machine's has {len(local)} poses"
+    log(f"natural test poses: the held-out part the generator was trained apart from ({len(embedded)} poses, "
+        f"train/embedded; {same})")
+    return embedded
 
 
 def _pools(spec: B.BenchmarkSpec, extractor, generator, natural, progress: bool, log, keep: int = 0):

@@ -74,6 +74,31 @@ same everywhere. ``oneshot train-vae`` retrains; each folder's ``metrics.json`` 
 trained and how well it does."""
 
 
+HELD_OUT_FILE = "held_out.npz"
+"""Beside an embedded generator: the held-out part of the dataset it was trained on (``joints_deg``
+(N, 10) float32, ``train.poses.split_dataset`` with the training settings' fraction and seed), the
+natural poses it never saw. The dataset itself is rebuilt on each machine, and its inverse
+kinematics (float32, iterated, a tolerance test on each target) lands on other solutions on
+another CPU or a GPU: the Xeon and H200 hosts' held-out parts differed from the one the generator
+trained on (their natural-pose oracles 14.01% and 13.50% against 13.65%). The benchmark's natural
+test poses come from this file, so every machine tests the same poses and they are held out for
+real."""
+
+
+def embedded_held_out(generator) -> np.ndarray | None:
+    """The held-out natural poses (N, 10) deg of ``generator`` where it is an embedded checkpoint,
+    unchanged (its parameters byte-equal to the embedded ones) and shipped with them
+    (:data:`HELD_OUT_FILE`); None otherwise (a generator trained here: its own dataset's split)."""
+    src = EMBEDDED_MODELS / Path(generator.folder).name
+    try:
+        if (Path(generator.folder) / vae.PARAMS_FILE).read_bytes() != (src / vae.PARAMS_FILE).read_bytes():
+            return None
+        with np.load(src / HELD_OUT_FILE) as z:
+            return np.asarray(z["joints_deg"], np.float32)
+    except FileNotFoundError:
+        return None
+
+
 def generator_digest(dataset_path: Path) -> str:
     """Names the default VAE of a dataset: its file name (its settings' digest) and the training settings."""
     from train import vae as train_vae

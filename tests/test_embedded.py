@@ -58,3 +58,48 @@ def test_empty_cache_gets_the_embedded_generator_without_training(tmp_path, monk
     g2, trained = game.ensure_generator(path, progress=False, log=said.append)
     assert not trained and (g2.folder / "params.npz").read_bytes() == (game.EMBEDDED_MODELS / name / "params.npz").read_bytes()
     assert not [p for p in Path(tmp_path / "models").iterdir() if p.name.startswith(".")]  # no temporary left
+
+
+@pytest.mark.parametrize("config", [DatasetConfig(), DatasetConfig.quick()], ids=["default", "quick"])
+def test_the_shipped_held_out_poses_are_the_generator_s_own_test_set(config):
+    """The held-out poses beside each embedded generator are the ones its metrics were measured on:
+    its reconstruction RMSE on them equals metrics.json's, to float32 rounding of the encoder and
+    decoder (derived: layers x widest layer x eps x the largest |angle|), and they keep iCub's limits."""
+    from train.dataset import default_path
+
+    folder = game.EMBEDDED_MODELS / f"vae-{game.generator_digest(default_path(config))}"
+    cfg, params = vae.load_checkpoint(folder)
+    m = json.loads((folder / "metrics.json").read_text())
+    with np.load(folder / game.HELD_OUT_FILE) as z:
+        x = z["joints_deg"]
+    assert x.shape == (m["n_test"], 10) and x.dtype == np.float32
+    lim = np.asarray(C.POSE_LIMITS_DEG, np.float64)
+    assert np.all(x >= lim[:, 0] - 1e-3) and np.all(x <= lim[:, 1] + 1e-3)
+    g = game.VAEGenerator(cfg, params, folder)
+    r = np.asarray(g.g(g.encode_mean(jnp.asarray(x))), np.float64)
+    rmse = float(np.sqrt(np.mean((r - x) ** 2)))
+    widths = (*cfg.encoder_widths, *cfg.decoder_widths, 10)
+    layers = len(cfg.encoder_widths) + len(cfg.decoder_widths) + 2
+    tol = layers * max(widths) * np.finfo(np.float32).eps * float(np.abs(x).max())
+    assert abs(rmse - m["test_rmse_deg"]) <= tol, (rmse, m["test_rmse_deg"], tol)
+
+
+def test_the_benchmark_tests_the_shipped_natural_poses_and_says_so(tmp_path):
+    from eval.benchmark_run import natural_poses
+
+    name = "vae-338e7c1bc616"
+    src = game.EMBEDDED_MODELS / name
+    folder = tmp_path / name
+    folder.mkdir()
+    (folder / vae.PARAMS_FILE).write_bytes((src / vae.PARAMS_FILE).read_bytes())
+    gen = type("G", (), {"folder": folder})()
+    with np.load(src / game.HELD_OUT_FILE) as z:
+        shipped = z["joints_deg"]
+    said = []
+    assert np.array_equal(natural_poses(gen, shipped.copy(), said.append), shipped) and "the same" in said[-1]
+    other = shipped.copy()
+    other[[3, 70, 900]] += 1.0  # another machine's inverse kinematics
+    assert np.array_equal(natural_poses(gen, other, said.append), shipped) and "differs in 3 of 10000" in said[-1]
+    # a generator trained here (other parameters) tests its own dataset's held-out part
+    (folder / vae.PARAMS_FILE).write_bytes(b"retrained")
+    assert natural_poses(gen, other, said.append) is other and "this machine's dataset" in said[-1]
