@@ -344,7 +344,7 @@ def build_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natu
 
     Returns:
       ({head: FeaturePool}, kept images (L, keep, H, W, 3) BGR of the first shown test poses under
-      the first base condition, {"render_s", "features_s", "pose_s", "wait_s"}).
+      the first base condition, {"render_s", "features_s", "pose_s", "crop_s", "wait_s"}).
     """
     import contextlib
 
@@ -359,7 +359,7 @@ def build_pool(spec: BenchmarkSpec, role: str, world, extractor, generator, natu
     ids = role_pose_ids(spec, role, len(poses))
     feats = {h: None for h in heads}
     kept = np.zeros((len(levels), keep_images, world.config.height, world.config.width, 3), np.uint8)
-    seconds = {"render_s": 0.0, "features_s": 0.0, "pose_s": 0.0, "wait_s": 0.0}
+    seconds = {"render_s": 0.0, "features_s": 0.0, "pose_s": 0.0, "crop_s": 0.0, "wait_s": 0.0}
     plans = {h: head_plan(plan, s) for h, s in heads.items()}
     wanted = [(sec, lv, hs) for i, sec in enumerate(plan) for lv in sec.levels  # what no head reads is not rendered
               if (hs := {h: s for h, s in heads.items() if lv in plans[h][i].levels})]

@@ -102,7 +102,7 @@ def _pools(spec: B.BenchmarkSpec, extractor, generator, natural, progress: bool,
     from robots.scene import World, WorldConfig
 
     pools, images = {}, None
-    seconds = {"render_s": 0.0, "features_s": 0.0, "pose_s": 0.0, "wait_s": 0.0}
+    seconds = {"render_s": 0.0, "features_s": 0.0, "pose_s": 0.0, "crop_s": 0.0, "wait_s": 0.0}
     workers = render_workers()
     with World(WorldConfig()) as world:
         hands = hands_out_of_view(spec, world, generator, natural)
@@ -114,7 +114,9 @@ def _pools(spec: B.BenchmarkSpec, extractor, generator, natural, progress: bool,
                 seconds[k] += s.get(k, 0.0)
             how = "reused" if s["cached"] else (
                 f"built, rendering {s['render_s']:.1f} s " + (f"in {workers} worker processes" if workers else
-                "in this process") + f", pose view {s.get('pose_s', 0.0):.1f} s, F {s['features_s']:.1f} s, "
+                "in this process") + f", pose view {s.get('pose_s', 0.0):.1f} s, "
+                + (f"crops found in the workers {s.get('crop_s', 0.0):.1f} s, " if workers else "")
+                + f"F {s['features_s']:.1f} s, "
                 f"waiting for images {s.get('wait_s', 0.0):.1f} s")
             log(f"pool {role}: {how} ({len(B.base_conditions(spec, role))} base conditions)")
     seconds["render_workers"] = workers

@@ -5,15 +5,18 @@ A pool is built from units, each one condition's poses (``eval.benchmark.build_p
 and put through F in batches of ``eval.game._RENDER_BATCH``. With workers (:func:`render_workers`),
 each worker process makes its own ``robots.scene.World`` from the main world's picklable config once
 (a MuJoCo model and an EGL context do not survive a fork, nor does JAX: the workers are spawned),
-and for each batch renders the images, checks that the examiner is in view, and computes the heads
-that need no F (the pose view's: BlazePose on the CPU). The main process keeps about two batches
-per worker in flight and takes them back in order, running only F's heads (whole image, crop,
-colour crop) on each: the same batches, the same calls in the same order as the serial path, so
-the pool is bit-identical to it, its errors the same one-line errors, raised at the same batch.
+and for each batch renders the images, checks that the examiner is in view, computes the heads
+that need no F (the pose view's: BlazePose on the CPU) and finds the examiner's crops that F's crop
+heads read (``eval.views.find_crops``: the person's mask, the colour crop; on a GPU host they were
+most of the main process's time). The main process keeps about two batches per worker in flight and
+takes them back in order, running only F on each (whole image, crop, colour crop): the same
+batches, the same calls in the same order as the serial path, so the pool is bit-identical to it,
+its errors the same one-line errors, raised at the same batch.
 
 Timings (summed into the benchmark's "timings"): ``render_s``, rendering summed over the workers;
-``pose_s``, the pose view's heads (in the workers); ``features_s``, F in the main process;
-``wait_s``, the main process blocked waiting for a batch (0 when serial).
+``pose_s``, the pose view's heads and ``crop_s``, finding the crops (in the workers, summed);
+``features_s``, F in the main process; ``wait_s``, the main process blocked waiting for a batch
+(0 when serial).
 """
 
 from __future__ import annotations
@@ -97,7 +100,8 @@ class Unit:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class _Batch:
-    """What a worker renders (poses of one condition and take) and its CPU heads' inputs."""
+    """What a worker renders (poses of one condition and take), its CPU heads' inputs, and F's heads
+    (``f_heads``), whose crops it finds."""
 
     poses: np.ndarray
     condition: object
@@ -108,13 +112,14 @@ class _Batch:
     check_where: str
     where: str
     colours: np.ndarray | None
+    f_heads: dict
 
 
 def extract_units(world, extractor, units: Iterable[Unit], seconds: dict, bar, workers: int,
                   serial: Callable) -> Iterator[tuple[object, dict]]:
     """(unit key, {head: (K, n) float32}) of each unit in turn, as ``serial`` (``eval.game.
     _render_and_extract``) gives them; with ``workers`` >= 1, rendered in that many processes
-    (:class:`RenderPool`). Adds to ``seconds``' "render_s", "features_s", "pose_s" and "wait_s"."""
+    (:class:`RenderPool`). Adds to ``seconds``' "render_s", "features_s", "pose_s", "crop_s" and "wait_s"."""
     if workers == 0:
         for u in units:
             yield u.key, serial(world, extractor, u.poses, u.condition, u.take, u.heads, u.where, u.kept,
@@ -131,11 +136,11 @@ def _batches(world, units: Iterator[Unit]):
 
     for u in units:
         background = world.empty([u.condition])[0]
-        cpu = split_cpu(u.heads)[1]
+        f_heads, cpu = split_cpu(u.heads)
         for s in range(0, len(u.poses), _RENDER_BATCH):
             p = u.poses[s:s + _RENDER_BATCH]
             yield u, s, _Batch(p, u.condition, u.take, u.ids[s:s + _RENDER_BATCH], background, cpu,
-                            f"{u.where}, poses {s}..{s + len(p) - 1}", f"{u.where}, pose", u.colours), \
+                            f"{u.where}, poses {s}..{s + len(p) - 1}", f"{u.where}, pose", u.colours, f_heads), \
                 s + _RENDER_BATCH >= len(u.poses)
 
 
@@ -146,7 +151,7 @@ def _pipelined(pool: "RenderPool", world, extractor, units: Iterator[Unit], seco
     from eval import views
 
     jobs, inflight, deferred = _batches(world, units), collections.deque(), []
-    for k in ("render_s", "features_s", "pose_s", "wait_s"):
+    for k in ("render_s", "features_s", "pose_s", "crop_s", "wait_s"):
         seconds.setdefault(k, 0.0)
 
     def fill():
@@ -166,13 +171,14 @@ def _pipelined(pool: "RenderPool", world, extractor, units: Iterator[Unit], seco
     while inflight:
         u, s, batch, last, future = inflight.popleft()
         t0 = time.perf_counter()
-        images, cpu_out, render_s, pose_s = pool.result(future)
+        images, cpu_out, found, render_s, pose_s, crop_s = pool.result(future)
         seconds["wait_s"] += time.perf_counter() - t0
         fill()  # the workers draw the next batches while F runs on this one
         seconds["render_s"] += render_s
         seconds["pose_s"] += pose_s
+        seconds["crop_s"] += crop_s
         t0 = time.perf_counter()
-        out = views.features(extractor, images, batch.background, split_cpu(u.heads)[0], batch.where, u.colours)
+        out = views.features(extractor, images, batch.background, batch.f_heads, batch.where, u.colours, found)
         seconds["features_s"] += time.perf_counter() - t0
         if isinstance(cpu_out, InputError):  # where the serial path raises it: after F's heads
             raise type(cpu_out)(*cpu_out.args) from None
@@ -280,8 +286,9 @@ def _start_worker(config, cache: bool) -> None:
 
 
 def _render_batch(batch: _Batch):
-    """(images (B, H, W, 3) uint8, {CPU head: (B, n)} or the InputError computing them raised,
-    seconds rendering, seconds on the CPU heads), as ``eval.game._render_and_extract`` does them."""
+    """(images (B, H, W, 3) uint8, {CPU head: (B, n)} or the InputError computing them raised, the
+    crops of F's heads (``eval.views.find_crops``), seconds rendering, on the CPU heads, finding the
+    crops), as ``eval.game._render_and_extract`` does them."""
     from eval import views
     from eval.game import _check_in_view
 
@@ -297,4 +304,6 @@ def _render_batch(batch: _Batch):
         out = views.features(None, images, batch.background, batch.heads, batch.where, batch.colours)
     except InputError as e:
         out = e
-    return images, out, render_s, time.perf_counter() - t0
+    pose_s, t0 = time.perf_counter() - t0, time.perf_counter()
+    found = views.find_crops(images, batch.background, batch.f_heads, batch.where, batch.colours)
+    return images, out, found, render_s, pose_s, time.perf_counter() - t0

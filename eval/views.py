@@ -191,7 +191,8 @@ def load_by_view(heads: dict, load_view) -> tuple[dict, object, dict]:
 
 
 def crop_features(extractor, images, empty: np.ndarray, heads: dict, crop: CropConfig = CROP,
-                  where: str = "image", colours: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                  where: str = "image", colours: np.ndarray | None = None,
+                  crops: list | None = None) -> dict[str, np.ndarray]:
     """{name: (N, n) float32} of crop heads, from one run of F on the examiner's crops.
 
     Args:
@@ -203,10 +204,13 @@ def crop_features(extractor, images, empty: np.ndarray, heads: dict, crop: CropC
       where: names the images in errors.
       colours: the examiner's colours (``oneshot.person.examiner_colours``), where ``crop`` keeps them.
 
+      crops: the crops :func:`oneshot.person.person_crops` gives for these arguments, where they were
+        found already (:func:`find_crops`, in a render worker); None: found here.
+
     Raises:
       InputError: nobody in view in some image, or a background of another size.
     """
-    return crop_heads(extractor, person_crops(images, empty, crop, where, colours), heads)
+    return crop_heads(extractor, person_crops(images, empty, crop, where, colours) if crops is None else crops, heads)
 
 
 def crop_heads(extractor, crops, heads: dict) -> dict[str, np.ndarray]:
@@ -226,29 +230,32 @@ def crop_heads(extractor, crops, heads: dict) -> dict[str, np.ndarray]:
 
 
 def features(extractor, images, empty: np.ndarray, heads: dict, where: str = "image",
-             colours: np.ndarray | None = None) -> dict[str, np.ndarray]:
+             colours: np.ndarray | None = None, found: dict | None = None) -> dict[str, np.ndarray]:
     """{name: (N, n) float32} of any heads: the whole-image ones from one run of F on the images,
     the crop ones from one run on the crops, :class:`Flipped` ones the same on the mirrored
     images (the crop found in the mirrored image is the crop of the image, mirrored), and
     :class:`Augmented` ones from one run on each copy of the crops. ``colours``: the examiner's
-    colours, for the heads of the colour crop."""
-    views = split_views(heads)
+    colours, for the heads of the colour crop. ``found``: the examiner's crops found already
+    (:func:`find_crops` of the same arguments; the render workers find them beside the rendering),
+    else found here."""
+    views, found = split_views(heads), found or {}
     out = {}
     mirrored = {n: s.of for v in VIEWS if v.endswith("_flip") for n, s in views.get(v, {}).items()}
     if mirrored:  # the same heads on the mirrored images and empty room
         out.update(features(extractor, np.asarray(images)[:, :, ::-1], np.asarray(empty)[:, ::-1], mirrored, where,
-                            colours))
+                            colours, found.get("flipped")))
     if "full" in views:
         got = extractor.heads(list(images), list(views["full"].values()))
         out.update({n: np.asarray(got[s], np.float32) for n, s in views["full"].items()})
     if "crop" in views:
-        out.update(crop_features(extractor, images, empty, views["crop"], CROP, where))
+        out.update(crop_features(extractor, images, empty, views["crop"], CROP, where, crops=found.get("crop")))
     if "crop_colours" in views:
-        out.update(crop_features(extractor, images, empty, views["crop_colours"], CROP_COLOURS, where, colours))
+        out.update(crop_features(extractor, images, empty, views["crop_colours"], CROP_COLOURS, where, colours,
+                                 found.get("crop_colours")))
     for v, crop in (("crop_aug", CROP), ("crop_colours_aug", CROP_COLOURS)):
         if v in views:
             out.update(augmented_features(extractor, images, empty, views[v], crop, where,
-                                          colours if crop.colours else None))
+                                          colours if crop.colours else None, found.get(v[:-4])))
     if "pose" in views:
         out.update(pose_features(images, empty, views["pose"]))
     if "pose_colours" in views:
@@ -256,15 +263,40 @@ def features(extractor, images, empty: np.ndarray, heads: dict, where: str = "im
     return {n: out[n] for n in heads}
 
 
+def find_crops(images, empty: np.ndarray, heads: dict, where: str = "image",
+               colours: np.ndarray | None = None) -> dict:
+    """The examiner's crops that :func:`features` of these arguments would find, as its ``found``:
+    {"crop" / "crop_colours": [PersonCrop], "flipped": the same of the mirrored images}, each only
+    where a head reads it. Finding them costs more on the host than F on a GPU (about 8 and 11 ms an
+    image on one core), so the render workers find them beside the rendering. An error (nobody in
+    view) leaves that crop out: :func:`features` then finds it itself and raises the error in its
+    place, as the serial path does."""
+    views = split_views(heads)
+    out = {}
+    mirrored = {n: s.of for v in VIEWS if v.endswith("_flip") for n, s in views.get(v, {}).items()}
+    if mirrored:
+        out["flipped"] = find_crops(np.asarray(images)[:, :, ::-1], np.asarray(empty)[:, ::-1], mirrored, where,
+                                    colours)
+    for name, crop in (("crop", CROP), ("crop_colours", CROP_COLOURS)):
+        if name in views or f"{name}_aug" in views:
+            try:
+                out[name] = person_crops(images, empty, crop, where, colours if crop.colours else None)
+            except InputError:
+                pass
+    return out
+
+
 def augmented_features(extractor, images, empty: np.ndarray, heads: dict, crop: CropConfig = CROP,
-                       where: str = "image", colours: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                       where: str = "image", colours: np.ndarray | None = None,
+                       crops: list | None = None) -> dict[str, np.ndarray]:
     """{name: (N, n) float32} of :class:`Augmented` heads (one config for all): the examiner's
-    crops found once, then one run of F on each copy of them (``oneshot.augment.augment_crop``)."""
+    crops found once (or given: ``crops``, as :func:`crop_features` takes them), then one run of F
+    on each copy of them (``oneshot.augment.augment_crop``)."""
     configs = {s.config for s in heads.values()}
     if len(configs) != 1:
         raise InputError(f"augmented heads: expected one augmentation config, got {len(configs)}")
     augs = next(iter(configs)).augmentations()
-    crops = person_crops(images, empty, crop, where, colours)
+    crops = person_crops(images, empty, crop, where, colours) if crops is None else crops
     out = {}
     for j in sorted({s.copy for s in heads.values()}):
         copies = [augment_crop(c, augs[j], crop.fill) for c in crops]

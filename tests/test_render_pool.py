@@ -80,7 +80,36 @@ def test_a_pool_rendered_in_two_workers_is_the_serial_pool_to_the_last_bit(world
     assert kept0.shape[1] == 2 and kept0.any() and np.array_equal(kept0, kept2)
     assert s0["wait_s"] == 0 and s0["pose_s"] > 0 and s0["render_s"] > 0
     assert s2["render_s"] > 0 and s2["pose_s"] > 0 and s2["features_s"] > 0 and s2["wait_s"] > 0  # in workers
+    assert s2["crop_s"] > 0 and s0["crop_s"] == 0  # the crops found in the workers, not here
     assert not multiprocessing.active_children()  # the workers are gone
+
+
+def test_crops_found_beforehand_are_the_ones_f_reads_and_nobody_in_view_stays_the_serial_error(world, monkeypatch):
+    """``eval.views.find_crops`` (what a worker sends back) gives ``features`` every crop it needs:
+    the same heads to the last bit with the finding switched off here; where nobody is in view it
+    leaves the crop out, and ``features`` raises the serial path's error itself."""
+    from eval import views
+
+    heads = {h: s for h, s in {**B.pool_heads(SPEC, "selection"), **B.MIRRORED_HEADS}.items()
+             if views.view_of(s).startswith("crop")}
+    assert {"crop_pool4_relative", "crop_colours_pool4_relative", "crop_pool4_relative_mirrored"} <= set(heads)
+    cond = B.base_conditions(SPEC, "selection")[0]
+    images, empty = world.render(np.zeros((2, 10)), cond), world.empty([cond])[0]
+    colours = views.reference_colours(world, cond)
+    found = views.find_crops(images, empty, heads, "test image", colours)
+    assert set(found) == {"crop", "crop_colours", "flipped"} and set(found["flipped"]) == {"crop"}
+    want = views.features(PixelF(), images, empty, heads, "test image", colours)
+    monkeypatch.setattr(views, "person_crops", lambda *a, **k: pytest.fail("a crop found twice"))
+    got = views.features(PixelF(), images, empty, heads, "test image", colours, found)
+    assert list(got) == list(heads) and all(np.array_equal(got[h], want[h]) for h in heads)
+    monkeypatch.undo()
+    nobody = np.repeat(empty[None], 2, axis=0)
+    assert views.find_crops(nobody, empty, heads, "test image", colours) == {"flipped": {}}
+    with pytest.raises(InputError) as serial:
+        views.features(PixelF(), nobody, empty, heads, "test image", colours)
+    with pytest.raises(InputError) as after:
+        views.features(PixelF(), nobody, empty, heads, "test image", colours, {"flipped": {}})
+    assert str(after.value) == str(serial.value) and "\n" not in str(serial.value)
 
 
 def test_an_examiner_out_of_view_in_a_worker_is_the_serial_one_line_error(world, monkeypatch):
