@@ -243,9 +243,9 @@ class DemoSpec(BenchmarkSpec):
     test_conditions: int = 8
     teach_poses: int = 30
     select_teach_poses: int = 20
-    # every candidate taught, version 1's layout (README, "A limit of this preset": measured at 60, the
-    # demo chose another default, and the studies that take the demo's choice were not re-run)
-    select_candidates: int = 20
+    # each selection game teaches its own 20 of 60 candidates (version 2's layout, as the full preset's);
+    # until the nineteenth session 20 (every game of a condition taught the same pairs)
+    select_candidates: int = 60
     shown_tests: int = 6
     natural_tests: int = 6
     tests_per_game: int = 6

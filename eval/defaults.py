@@ -22,7 +22,9 @@ crop's best set (centred cosine, t = 0.02) is 0.0008 points behind and ties with
 runner-up is +0.17 points [-0.11, +0.51] worse (README, "The selection rule").
 
 ``oneshot play``, ``teach`` and ``answer`` build F and the memory from these names through
-``eval.session`` (``extractor_config``, ``memory_config``); ``--head`` and ``--memory-config`` name
+``eval.session`` (``extractor_config``, ``memory_config``), and the gradient study and the offline
+protocol take them through ``eval.selection.project_default``; ``oneshot demo`` reports its own
+selection on its fewer conditions (which need not agree); ``--head`` and ``--memory-config`` name
 others, :data:`PAPER` the paper's own rule (the CLS token, ``cls``, with the dot product over
 d = n^(1/3), what every session used before these names existed).
 """

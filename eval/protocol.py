@@ -15,7 +15,7 @@ the full spec, whose first 8 are the demo's), each with its own ten poses from t
 mild variants. Each curve point (the operational fraction, the mean NMAE8, ... after each step) is
 reported as the mean over conditions with a 95% cluster-bootstrap interval (``eval.stats``), the
 condition the unit. Nothing is selected or fitted here: the option set is the benchmark's default,
-chosen on its selection conditions (``selection.project_default``).
+chosen on its selection conditions (``selection.project_default``, from ``eval.defaults``).
 """
 
 from __future__ import annotations
@@ -309,8 +309,8 @@ def run(out_dir: str | Path = "runs/protocol", cfg: ProtocolConfig = ProtocolCon
     generator, _ = ensure_generator(path, progress, log=lambda s: None)
     extractor = load_extractor(backend=cfg.backend, dtype=cfg.dtype)
     with World(WorldConfig()) as world:
-        head, default = project_default(world, extractor, generator, progress=progress)
-        known = pool_heads(DemoSpec(), "selection")  # every head project_default chooses among
+        head, default = project_default()
+        known = pool_heads(DemoSpec(), "selection")  # the heads a demo pool holds: the default's among them
         heads = {h: known[h] for h in dict.fromkeys(("cls", head))}
         data = []
         for k, c in enumerate(conds):

@@ -258,16 +258,12 @@ def choose_augment(pools: Mapping[str, trials.FeaturePool], copies: Mapping[str,
     return out
 
 
-def project_default(world, extractor, generator, quick: bool = False, progress: bool = True):
-    """(head, memory config) of the project's default, as ``oneshot demo`` chooses it: on the
-    selection conditions of ``eval.benchmark.DemoSpec`` (its quick preset when ``quick``), whose
-    pool is shared with the demo's cache. For the studies that reuse the default (gradients,
-    protocol)."""
-    from eval.views import POSE_HEADS
+def project_default() -> tuple[str, M.MemoryConfig]:
+    """(head, memory option set) of the project's default, from ``eval.defaults``: the full
+    benchmark's choice on its selection conditions, the one place every command takes it from (the
+    live system, and the studies that reuse it: gradients, protocol). Until the nineteenth session
+    the studies took the demo's own choice, whose selection games then all taught the same pairs.
+    The option set comes at the CLS size; callers set ``key_dim`` to their head's."""
+    from eval import defaults
 
-    spec = B.DemoSpec.quick() if quick else B.DemoSpec()
-    pools, _, _ = B.load_pool(spec, "selection", world, extractor, generator, np.zeros((0, 10)), progress)
-    # the candidates the demo chooses among: the pose detector's heads only where the spec makes them candidates
-    head, config, _ = select_default({h: p for h, p in pools.items() if spec.pose_candidates or h not in POSE_HEADS},
-                                     spec, generator)
-    return head, config
+    return defaults.HEAD, trials.candidate_configs()[defaults.MEMORY]

@@ -73,9 +73,9 @@ def test_spec_refuses_what_cannot_be_met_with_one_line_errors():
     assert demo.selection_conditions * demo.select_games_per_condition >= 64
     assert len({p.digest() for p in (full, demo, SPEC)}) == 3 and full.digest() == B.BenchmarkSpec().digest()
     # the full preset's selection games of a condition are distinct memories: each draws its taught
-    # poses from at least twice as many candidates (the demo keeps version 1's layout, README)
+    # poses from at least twice as many candidates
     assert full.select_candidates >= 2 * full.select_teach_poses
-    assert B.DemoSpec().select_candidates == B.DemoSpec().select_teach_poses
+    assert B.DemoSpec().select_candidates >= 2 * B.DemoSpec().select_teach_poses  # the demo's games differ too
 
 
 def test_selection_games_of_one_condition_teach_sets_of_their_own():

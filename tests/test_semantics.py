@@ -350,10 +350,15 @@ def test_gradient_study_selects_and_fits_on_training_conditions_only(monkeypatch
         assert np.asarray(train.condition).max() < spec.n_conditions
         if train_features is not None:  # the within-pose directions come from the training pool
             np.testing.assert_array_equal(train_features, pool.features)
-    # the default, which the study reuses, was chosen by the benchmark on selection conditions only
+    # the default, which the study reuses, is the project's (eval/defaults.py: the full benchmark's
+    # choice on its selection conditions, tests/test_play.py holds it to that run's record); the study
+    # plays no selection of option sets of its own, on any pool
     candidates = set(trials.candidate_configs())
-    chosen_on = {e[0] for e in rec.evaluations if set(e[2]) == candidates}
-    assert chosen_on == {"selection"}
+    assert not [e for e in rec.evaluations if set(e[2]) == candidates]
+    from eval import defaults
+    from eval.selection import project_default
+
+    assert project_default() == (defaults.HEAD, trials.candidate_configs()[defaults.MEMORY])
     assert [c for c in calls if c[0] == "influence"]
     for call in calls:
         if call[0] == "influence":  # the influence check measures held-out games
