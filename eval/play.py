@@ -9,7 +9,8 @@ frame. The camera renders the examiner through ``robots.scene.World`` in the pos
 Written to ``out``: ``log.jsonl`` (every stored pair and every USE answer, with its NMAE8 against the
 pose the examiner was copying), ``play.gif`` (robot eye view | robot pose), ``memory.npz``
 (``oneshot.memory.save``, also when a source dies; an earlier session's ``memory.npz`` there is
-kept as ``memory.1.npz``, ``memory.2.npz``, ...) and ``summary.json``. The memory holds at least
+kept as ``memory.1.npz``, ``memory.2.npz``, ...), ``summary.json`` and, for a session that looked
+at the empty room (a head on the examiner's crop, ``eval.look``), ``empty.png``. The memory holds at least
 ``pairs`` pairs (``PlaySpec.capacity``); a whistle that stores no pair is always said.
 
 F and the memory's options come from ``eval.session``, by the names of ``eval.defaults`` unless the
@@ -56,7 +57,10 @@ from oneshot.provenance import run_info
 DEFAULT_CAPACITY = 64
 """Memory capacity of a session that does not ask for more (a simulated one sizes it to its pairs)."""
 
-OUTPUT_FILES = ("memory.npz", "log.jsonl", "play.gif", "summary.json")
+USE_LEVELS = ("same", "stranger")
+"""Who a simulated session's USE shows (``PlaySpec.use_level``): levels that keep the room and light."""
+
+OUTPUT_FILES = ("memory.npz", "log.jsonl", "play.gif", "summary.json", "empty.png")
 """What a session writes into its output folder."""
 
 
@@ -83,6 +87,9 @@ class PlaySpec:
       mirror: ACQUIRE at a mirror (``eval.play_mirror``): the robot sees itself, and each pair is
         stored once its encoders say it has settled, with no examiner and no whistle; then the
         examiner steps in for USE (what the robot taught itself, used on a person).
+      use_level: who is in view in USE: "same" (the examiner who taught) or "stranger" (another
+        person in the same room and light, ``robots.examiner.conditions.perturb``: a robot taught
+        by one person, used by another; the empty room stays the one looked at).
     """
 
     pairs: int = 5
@@ -97,8 +104,14 @@ class PlaySpec:
     split: str = "test"
     judge: bool = False
     mirror: bool = False
+    use_level: str = "same"
 
     def __post_init__(self):
+        if self.use_level not in USE_LEVELS:
+            raise InputError(f"play: use level {self.use_level!r}; expected one of {', '.join(USE_LEVELS)}")
+        if self.mirror and self.use_level != "same":
+            raise InputError(f"play: use level {self.use_level!r} with the mirror; expected 'same' (the mirror's "
+                             "session has its own examiner in USE)")
         if self.capacity is None:
             object.__setattr__(self, "capacity", max(DEFAULT_CAPACITY, int(self.pairs)))
         if self.capacity < self.pairs:
@@ -149,13 +162,18 @@ class SimScene:
         with self._lock:
             return self._frames[index][0]
 
+    def step_in(self, condition) -> None:
+        """Another person (``condition``, the same room) is in view from the next frame on."""
+        with self._lock:
+            self.condition = condition
+
     def __call__(self) -> np.ndarray | None:
         with self._lock:
             if not self.alive:
                 return None
-            pose = self._pose
+            pose, condition = self._pose, self.condition
             self._frames.append((pose, self._version))
-        return self.world.render(pose[None], self.condition)[0]
+        return self.world.render(pose[None], condition)[0]
 
 
 class ExaminerAgent(Agent):
@@ -198,6 +216,10 @@ class ExaminerAgent(Agent):
         elif self.phase == "toggle":
             if self.read("mode") == USE:
                 self.phase = "use"
+                if self.spec.use_level != "same":  # another person steps in for USE
+                    from robots.examiner.conditions import perturb
+
+                    self.scene.step_in(perturb(self.scene.condition, self.spec.use_level, self.spec.seed + 2))
         elif self.phase == "use":
             now = time.monotonic()
             if now >= self._use_until:
@@ -357,10 +379,14 @@ def _start_memory(capacity: int, key_dim: int, value_dim: int, resume, room: int
     return memory, resumed
 
 
-def _first_lines(recorder: RecorderAgent, extractor, options: str, resumed: dict | None, log) -> dict:
-    """The log's first lines: what the session runs with (``"event": "setup"``), then the resumption
-    when there is one; returns the setup (``eval.session.setup_record``), which is also said."""
+def _first_lines(recorder: RecorderAgent, extractor, options: str, resumed: dict | None, log,
+                 empty: str | None = None) -> dict:
+    """The log's first lines: what the session runs with (``"event": "setup"``; ``empty``: where the
+    empty room's picture came from, for a session that has one), then the resumption when there is
+    one; returns the setup (``eval.session.setup_record``), which is also said."""
     setup = session.setup_record(extractor, options)
+    if empty:
+        setup["empty"] = empty
     recorder.lines.append({"event": "setup", **setup})
     if resumed:
         recorder.lines.append({"event": "resumed", **resumed})
@@ -456,6 +482,40 @@ def _scene(spec: PlaySpec, world, condition, robot) -> tuple:
     return SimScene(world, condition, rest_pose()), ExaminerAgent
 
 
+def _looking_at(extractor, empty: np.ndarray, frame: np.ndarray, out: Path, where: str, log):
+    """F of a session that has the empty room's picture (``eval.look``): the picture checked
+    against a frame of the session (its size, nobody in it) and kept as ``out/empty.png``."""
+    from eval.look import check_empty, save_empty
+
+    check_empty(empty, frame, where)
+    log(f"play: the empty room ({where}) kept as {save_empty(out, empty)}")
+    return extractor.looking_at(empty) if hasattr(extractor, "looking_at") else extractor
+
+
+def _empty_of(empty, source, extractor, look: dict | None, log) -> tuple[np.ndarray | None, str]:
+    """(the empty room's picture or None, what it is called in messages): the file or picture
+    given, else, where F needs one, the robot's look at the room (``eval.look.look_first``)."""
+    from eval.look import look_first, read_empty
+
+    if isinstance(empty, (str, Path)):
+        return read_empty(empty), f"--empty {empty}"
+    if empty is not None:
+        return empty, "--empty"
+    if getattr(extractor, "needs_empty", False):
+        return look_first(source, log=log, **(look or {})), "the look at the empty room"
+    return None, ""
+
+
+def _sim_perception(extractor, empty: np.ndarray, first: np.ndarray, out: Path, log):
+    """(F, where its empty room came from or None, the key size) of a simulated session: an F that
+    needs the empty room looks at the simulated one before the examiner steps in."""
+    looked = None
+    if getattr(extractor, "needs_empty", False):
+        looked = "the simulated empty room"
+        extractor = _looking_at(extractor, empty, first, out, looked, log)
+    return extractor, looked, int(np.asarray(extractor(first)).size)
+
+
 def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | None = None,
             camera_fn: Callable | None = None, log=print, resume=None, meta: dict | None = None,
             options: str = defaults.MEMORY, view=None) -> dict:
@@ -494,16 +554,17 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
     robot = SimICub(spec.speed_deg_s)
     with World(WorldConfig(threads=1)) as world:
         scene, teacher = _scene(spec, world, condition, robot)
-        key_dim = int(np.asarray(extractor(scene.world.render(rest_pose()[None], condition)[0])).size)
+        empty = world.empty([condition])[0]
+        extractor, looked, key_dim = _sim_perception(extractor, empty, world.render(rest_pose()[None], condition)[0],
+                                                     out, log)
         memory, resumed = _start_memory(spec.capacity, key_dim, generator.latent_dim, resume, spec.pairs, log,
                                         options)
         control = ControlAgent(make_steps(g), memory, latents)
         audio = SimulatedAudio(level=0.01, seed=spec.seed)
-        empty = world.empty([condition])[0]
         recorder = RecorderAgent(g, scene.frame_pose, spec.gif_fps,
                                  (lambda: PoseRenderer("front", 240, 240)) if spec.gif_fps else None,
                                  (lambda: Judge(empty)) if spec.judge else None)
-        setup = _first_lines(recorder, extractor, options, resumed, log)
+        setup = _first_lines(recorder, extractor, options, resumed, log, looked)
         agents = [
             CameraAgent(camera_fn(scene) if camera_fn else scene, fps=spec.camera_fps),
             PerceptionAgent(extractor),
@@ -520,7 +581,7 @@ def run_sim(spec: PlaySpec, out: str | Path, generator, extractor: Callable | No
 def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extractor: Callable | None = None,
              seconds: float = 600.0, capacity: int = 64, camera_fps: float | None = None, seed: int = 0,
              log=print, resume=None, meta: dict | None = None, options: str = defaults.MEMORY,
-             judge: bool = False, view=None) -> dict:
+             judge: bool = False, view=None, empty=None, look: dict | None = None) -> dict:
     """The live system on a real set-up: a camera, whistles from ``audio``, a robot backend.
 
     Args:
@@ -534,9 +595,16 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
       resume: an ``eval.session.SavedMemory``: continue its memory (with room for ``capacity`` more pairs).
       meta: saved with the memory (``eval.session.memory_meta``).
       options: the memory option set, as for :func:`run_sim`.
-      judge: judge every USE answer (``eval.judge``, the person found by BlazePose's detector: the
-        live system takes no picture of the empty room): ``judge_deg`` in the log.
+      judge: judge every USE answer (``eval.judge``): ``judge_deg`` in the log; the person is found
+        from the difference with the empty room where the session has its picture, else by
+        BlazePose's detector.
       view: an ``eval.live_view.ViewServer`` to show the session on (None: no live view).
+      empty: a picture of the empty room taken earlier with this camera: (H, W, 3) uint8, or the
+        path of an image file (``eval.look.read_empty``).
+        Where F needs one (a head on the examiner's crop) and none is given, the robot looks at the
+        room first (``eval.look.look_first``, with the keywords of ``look``). Either is checked
+        (``eval.look.check_empty``) and kept as ``out/empty.png``.
+      look: keywords of ``eval.look.look_first`` (``frames``, ``delay_s``).
 
     Returns:
       The summary of ``run_system``; the memory is saved whatever ended the session.
@@ -550,15 +618,18 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
         source = open_source(camera, camera_fps)
         if extractor is None:
             extractor = session.load_perception()
-        first = source.read()
-        if first is None:
+        empty, where = _empty_of(empty, source, extractor, look, log)
+        if (first := source.read()) is None:
             raise StopAgent(f"{source.description}: gave no frame")
-        key_dim = int(np.asarray(extractor(first)).size)
+        if empty is not None:
+            extractor = _looking_at(extractor, empty, first, out, where, log)
+        key_dim = int(getattr(extractor, "size", 0) or np.asarray(extractor(first)).size)
         memory, resumed = _start_memory(capacity, key_dim, generator.latent_dim, resume, capacity, log, options)
         skip = 0 if resume is None else int(resume.memory.count)  # a resumed session shows the next latents
         control = ControlAgent(make_steps(generator.g), memory, prior_latents(skip + 256, generator.latent_dim, seed)[skip:])
-        recorder = RecorderAgent(generator.g, None, PlaySpec.gif_fps, _pose_renderer, Judge if judge else None)
-        setup = _first_lines(recorder, extractor, options, resumed, log)
+        recorder = RecorderAgent(generator.g, None, PlaySpec.gif_fps, _pose_renderer,
+                                 (lambda: Judge(empty)) if judge else None)
+        setup = _first_lines(recorder, extractor, options, resumed, log, where if empty is not None else None)
         if getattr(robot, "limits_source", None):  # a YARP robot: where its joint ranges come from
             setup = {**setup, "robot_limits": robot.limits_source}
             log(f"play: joint ranges: {robot.limits_source}")

@@ -43,22 +43,40 @@ PIXELS_IDENTITY = "pixels/16x12-grey-standardised"
 META_FORMAT = "oneshot.session/1"
 
 
-def check_head(head: str) -> str:
-    """``head`` when it names a head of F on the whole image (``eval.game.HEADS``); else InputError."""
+def check_head(head: str, crop: bool = True) -> str:
+    """``head`` when it names a head of F on the whole image (``eval.game.HEADS``) or, with ``crop``
+    (the live system, which looks at the empty room first), on the examiner's crop
+    (``eval.views.CROP_HEADS``); else InputError."""
     from eval.views import CROP_HEADS
 
-    if head in HEADS:
+    if head in HEADS or (crop and head in CROP_HEADS):
         return head
     if head in CROP_HEADS:
-        raise InputError(f"--head {head}: a head on the examiner's crop needs the room's empty picture, which the "
-                         f"live system does not take yet; expected a head on the whole image: {', '.join(HEADS)}")
-    raise InputError(f"--head {head}: expected one of {', '.join(HEADS)} (the heads on the whole image)")
+        raise InputError(f"--head {head}: a head on the examiner's crop needs the room's empty picture, which "
+                         f"oneshot play takes (it looks at the room first) and this command does not; expected a head "
+                         f"on the whole image: {', '.join(HEADS)}")
+    names = ", ".join([*HEADS, *CROP_HEADS]) if crop else ", ".join(HEADS)
+    where = "the heads on the whole image and on the examiner's crop" if crop else "the heads on the whole image"
+    raise InputError(f"--head {head}: expected one of {names} ({where})")
+
+
+def is_crop_head(head: str | None) -> bool:
+    """Whether ``head`` names a head on the examiner's crop (it needs the empty room's picture)."""
+    from eval.views import CROP_HEADS
+
+    return head in CROP_HEADS
 
 
 def extractor_config(head: str = defaults.HEAD) -> ExtractorConfig:
     """F of a session: the registry's default model with the head ``head`` (``eval.game.HEADS``:
-    a pool grid, 0 for the CLS token, or a pair (grid, relative))."""
-    spec = HEADS[check_head(head)]
+    a pool grid, 0 for the CLS token, or a pair (grid, relative); a crop head of
+    ``eval.views.CROP_HEADS`` takes the grid and ``relative`` of its ``CropHead``)."""
+    from eval.views import CROP_HEADS
+
+    check_head(head)
+    if head in CROP_HEADS:
+        return ExtractorConfig(pool=int(CROP_HEADS[head].pool), relative=bool(CROP_HEADS[head].relative))
+    spec = HEADS[head]
     pool, relative = spec if isinstance(spec, tuple) else (spec, False)
     return ExtractorConfig(pool=int(pool), relative=bool(relative))
 
@@ -91,30 +109,51 @@ def memory_config(capacity: int, key_dim: int, value_dim: int, options: str = de
     return dataclasses.replace(sets[options], capacity=int(capacity))
 
 
-def check_setup(head: str, options: str) -> None:
-    """InputError (one line) unless ``head`` and ``options`` name a whole-image head and an option set."""
-    check_head(head)
+def check_setup(head: str, options: str, crop: bool = True) -> None:
+    """InputError (one line) unless ``head`` and ``options`` name a head (on the whole image, or with
+    ``crop`` on the examiner's crop) and an option set."""
+    check_head(head, crop)
     memory_config(1, 1, 1, options)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Perception:
     """F as a session runs it: ``batch`` maps a list of (H, W, 3) uint8 BGR images to (N, size)
-    features; calling it maps one image to (size,). ``record`` is what a memory file keeps of it."""
+    features; calling it maps one image to (size,). ``record`` is what a memory file keeps of it.
+
+    A head on the examiner's crop looks at the room first: ``looks_at`` makes ``batch`` from the
+    empty room's picture, and :meth:`looking_at` gives the F of a session that has one (``empty``).
+    Until then ``batch`` refuses; an image with nobody in view raises ``NobodyInView``."""
 
     name: str
     size: int
     record: dict
     batch: Callable[[list], np.ndarray]
+    looks_at: Callable[[np.ndarray], Callable[[list], np.ndarray]] | None = None
+    empty: np.ndarray | None = None
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         return np.asarray(self.batch([image]))[0]
+
+    @property
+    def needs_empty(self) -> bool:
+        """Whether this F needs the empty room's picture (a head on the examiner's crop)."""
+        return self.looks_at is not None
+
+    def looking_at(self, empty: np.ndarray) -> "Perception":
+        """This F in a room whose empty picture is ``empty`` ((H, W, 3) uint8 BGR); itself when it
+        needs none."""
+        if self.looks_at is None:
+            return self
+        return dataclasses.replace(self, batch=self.looks_at(empty), empty=empty)
 
 
 def load_perception(name: str = "dino", head: str | None = None, backend: str = "onnx") -> Perception:
     """The F named ``name`` (one of :data:`PERCEPTIONS`), loaded (the ONNX model opened); ``dino``
     with the feature head ``head`` (none: ``defaults.HEAD``), which ``pixels`` has not, run by
-    ``backend`` (onnx, or jax: the same ViT in JAX; its identity, and so the memory's record, names it)."""
+    ``backend`` (onnx, or jax: the same ViT in JAX; its identity, and so the memory's record, names it).
+    A head on the examiner's crop (``eval.views.CROP_HEADS``) gives an F that needs the empty room
+    (:meth:`Perception.looking_at`); its record names the crop, and its identity includes it."""
     if name == "pixels":
         from eval.play import pixel_features
 
@@ -127,10 +166,44 @@ def load_perception(name: str = "dino", head: str | None = None, backend: str = 
 
     head = head or defaults.HEAD
     ex = load_extractor(dataclasses.replace(extractor_config(head), backend=backend))
-    size = ex.feature_size or int(np.asarray(ex(np.zeros((224, 224, 3), np.uint8))).size)
     record = {"name": "dino", "model": ex.config.model, "head": head, "pool": ex.config.pool,
               "relative": ex.config.relative, "identity": ex.identity}
+    if is_crop_head(head):
+        return _crop_perception(ex, head, record)
+    size = ex.feature_size or int(np.asarray(ex(np.zeros((224, 224, 3), np.uint8))).size)
     return Perception("dino", int(size), record, lambda images: np.asarray(ex(list(images)), np.float32))
+
+
+def _crop_perception(ex, head: str, record: dict) -> Perception:
+    """F on the examiner's crop (``eval.views.CROP``) of each image against the empty room."""
+    from eval.views import CROP, CROP_HEADS, crop_heads
+    from oneshot.person import person_crops
+
+    heads = {head: CROP_HEADS[head]}
+    crop = CROP.describe()
+    record = {**record, "crop": crop, "identity": f"{record['identity']}/{crop}"}
+
+    def looks_at(empty: np.ndarray) -> Callable[[list], np.ndarray]:
+        def batch(images: list) -> np.ndarray:
+            crops = person_crops(np.stack(images), empty, CROP, "camera frame")
+            return np.asarray(crop_heads(ex, crops, heads)[head], np.float32)
+        return batch
+
+    def unseen(images: list) -> np.ndarray:
+        raise InputError(f"--head {head}: F on the examiner's crop needs the empty room's picture; expected a "
+                         "session that looks at the room first (or --empty IMAGE)")
+
+    size = int(crop_heads(ex, [_blank_crop()], heads)[head].shape[-1])
+    return Perception("dino", size, record, unseen, looks_at)
+
+
+def _blank_crop():
+    """A crop of nothing (F's input size, mask all ones): sizes a crop head's features."""
+    from eval.views import CROP
+    from oneshot.person import PersonCrop
+
+    side = CROP.size
+    return PersonCrop(np.zeros((side, side, 3), np.uint8), np.ones((side, side), np.float32), (0.0, 0.0, side), 1)
 
 
 def check_pixels_head(extractor: str, head_given: bool) -> None:
@@ -260,8 +333,11 @@ def _recorded_head(path, features: dict, head: str | None, options: str) -> str 
             raise InputError(f"{path}: fields 'meta.features.pool', 'meta.features.relative' are {features['pool']!r}, "
                              f"{features.get('relative')!r}; expected a head of {', '.join(HEADS)}")
     if named is not None:
-        if named not in HEADS:
-            raise InputError(f"{path}: field 'meta.features.head' is {named!r}; expected one of {', '.join(HEADS)}")
+        if named not in HEADS and not is_crop_head(named):
+            from eval.views import CROP_HEADS
+
+            raise InputError(f"{path}: field 'meta.features.head' is {named!r}; expected one of "
+                             f"{', '.join([*HEADS, *CROP_HEADS])}")
         if head is not None and head != named:
             raise InputError(f"--head {head}: {path} was taught with the head {named!r} (field 'meta.features.head'); "
                              "expected that or no option")

@@ -13,3 +13,10 @@ def first_line(e: BaseException, limit: int = 200) -> str:
     where it has none: a library's error, quoted inside a one-line ``InputError``."""
     text = str(e).strip()
     return text.splitlines()[0][:limit] if text else type(e).__name__
+
+
+class NobodyInView(InputError):
+    """No person in a picture: the examiner's mask is empty or too small (``oneshot.person``).
+
+    The live system stores no pair and gives no answer for such a frame (``oneshot.agents``).
+    """

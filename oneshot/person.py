@@ -26,7 +26,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-from oneshot.errors import InputError
+from oneshot.errors import InputError, NobodyInView
 
 IMAGENET_MEAN_BGR = (104, 116, 124)
 """The ImageNet mean colour (0.485, 0.456, 0.406) x 255 as BGR uint8: zero after F's normalisation."""
@@ -180,7 +180,7 @@ def _figure(closed: np.ndarray, config: CropConfig, where: str) -> tuple[np.ndar
     need = config.min_fraction * closed.shape[0] * closed.shape[1]
     if n < 2 or areas.max() < need:
         biggest = 0.0 if n < 2 else 100.0 * areas.max() / (closed.shape[0] * closed.shape[1])
-        raise InputError(f"{where}: nobody in view (the largest figure that differs from the empty room "
+        raise NobodyInView(f"{where}: nobody in view (the largest figure that differs from the empty room "
                          f"covers {biggest:.2f}% of the image; expected >= {100 * config.min_fraction:g}%)")
     big = 1 + int(np.argmax(areas))
     parts = join_parts(closed, labels, stats, big, config.join, need / 10) if config.join else np.array([big])

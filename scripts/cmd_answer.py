@@ -67,6 +67,10 @@ def _setup(args, cfg: AnswerConfig, saved):
 
     path, meta = saved.path, saved.meta
     head, options = session.recorded_setup(path, saved.memory, meta, cfg.head, cfg.memory_config)
+    if session.is_crop_head(head):
+        raise InputError(f"{path}: field 'meta.features.head' is {head!r}, a head on the examiner's crop, which needs "
+                         "the empty room (oneshot play looks at it first); expected a memory of a head on the whole "
+                         "image for oneshot answer")
     recorded = ((meta or {}).get("features") or {}).get("name")
     if recorded is not None and recorded not in PERCEPTIONS:
         raise InputError(f"{path}: field 'meta.features.name' is {recorded!r}; expected one of {', '.join(PERCEPTIONS)}")
@@ -111,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
     from oneshot.io import check_output_dir, check_output_file, write_keeping_previous
 
     cfg = settings.from_args(AnswerConfig, args)
-    session.check_setup(cfg.head or defaults.HEAD, cfg.memory_config or defaults.MEMORY)  # the names, at once
+    session.check_setup(cfg.head or defaults.HEAD, cfg.memory_config or defaults.MEMORY, crop=False)  # at once
     out = check_output_file(args.out, "--out")
     render = None
     if args.render is not None:

@@ -8,7 +8,9 @@ import inspect
 
 from eval import defaults
 from eval.game import HEADS
-from eval.play import PlaySpec, run_live
+from eval.look import LOOK_DELAY_S, LOOK_FRAMES
+from eval.views import CROP_HEADS
+from eval.play import USE_LEVELS, PlaySpec, run_live
 from eval.session import PERCEPTIONS, option_sets
 from robots.icub.yarp import DEFAULT_RATE_HZ as YARP_RATE_HZ
 from robots.icub.yarp import DEFAULT_SPEED_DEG_S as YARP_SPEED_DEG_S
@@ -19,7 +21,11 @@ from train.dataset import DatasetConfig
 
 HEAD_HELP = (f"F's feature head, on the whole image (dino only): {', '.join(HEADS)} (eval.game.HEADS; "
              f"{defaults.HEAD}, the project's default, was chosen by the full benchmark, eval/defaults.py)")
-"""The help of ``--head`` (``play``, ``teach``)."""
+"""The help of ``--head`` (``teach``; ``play``'s adds the crop heads)."""
+
+PLAY_HEAD_HELP = (HEAD_HELP + f"; or on the examiner's crop: {', '.join(CROP_HEADS)} (eval.views.CROP_HEADS: "
+                  "the session looks at the empty room first, or takes --empty IMAGE)")
+"""The help of ``play --head``."""
 
 OPTIONS_HELP = (f"the memory option set: {defaults.PAPER} (the paper's rule: dot product, d = n^(1/3)) or one of "
                 f"eval.trials.candidate_configs: {', '.join(option_sets()[1:])} ({defaults.MEMORY}, the project's "
@@ -48,6 +54,8 @@ class PlayConfig:
       audio: whistles from 'mic', 'mic:DEVICE' or a WAV file (real set-up).
       pairs: pairs taught in the simulated session.
       use_poses: new poses shown in USE (simulated session).
+      use_level: who shows them (simulated session): the examiner who taught (same) or another
+        person in the same room and light (stranger).
       extractor: F: the ONNX DINOv2 (dino) or 'pixels', a downsampled image (fast smoke runs).
       memory: resume this saved memory (a memory.npz of play or teach): its pairs come first, new pairs
         append; it must hold features of this F and latents of this G, and the session takes the head
@@ -60,6 +68,12 @@ class PlayConfig:
         summary, the detected arms and the score in the simulated session's GIF.
       mirror: with --sim, ACQUIRE at a mirror: the robot sees itself and stores each pair once its
         encoders say it has settled (no examiner, no whistle); then the examiner steps in for USE.
+      empty: a picture of the empty room taken earlier with this camera (real set-up); none: a
+        session whose head is on the examiner's crop looks at the room first (everyone out of
+        view for --look-delay seconds, then --look-frames frames, their median); the judge finds
+        the person against the empty room wherever the session has its picture.
+      look_frames: frames of the look at the empty room (their per-pixel median is its picture).
+      look_delay: seconds to step out of view before the look at the empty room [s].
       view: show the session live in the browser: a page on 127.0.0.1 (eval.live_view).
       view_port: the live view's port (0: a free one; the URL is printed).
       dataset_step_mm: grid step of the natural-pose dataset G is trained on [mm].
@@ -79,14 +93,18 @@ class PlayConfig:
         f"end the session after this long [s] (none: {PlaySpec.seconds:g} simulated, {LIVE_SECONDS:g} live)")})
     pairs: int = PlaySpec.pairs
     use_poses: int = PlaySpec.use_poses
+    use_level: str = dataclasses.field(default=PlaySpec.use_level, metadata={"choices": USE_LEVELS})
     extractor: str = dataclasses.field(default="dino", metadata={"choices": PERCEPTIONS})
-    head: str = dataclasses.field(default=defaults.HEAD, metadata={"metavar": "NAME", "help": HEAD_HELP})
+    head: str = dataclasses.field(default=defaults.HEAD, metadata={"metavar": "NAME", "help": PLAY_HEAD_HELP})
     memory_config: str = dataclasses.field(default=defaults.MEMORY, metadata={"metavar": "NAME", "help": OPTIONS_HELP})
     memory: str | None = dataclasses.field(default=None, metadata={"metavar": "FILE.npz"})
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     seed: int = PlaySpec.seed
     judge: bool = False
     mirror: bool = False
+    empty: str | None = dataclasses.field(default=None, metadata={"metavar": "IMAGE"})
+    look_frames: int = LOOK_FRAMES
+    look_delay: float = LOOK_DELAY_S
     view: bool = False
     view_port: int = 0
     dataset_step_mm: float = DatasetConfig.step_mm
@@ -154,6 +172,8 @@ def _check(cfg: PlayConfig, given: set[str]) -> None:
     if not (0 < cfg.max_speed <= 200) or not (0 < cfg.rate <= 100):
         raise InputError(f"--max-speed {cfg.max_speed:g}, --rate {cfg.rate:g}: expected 0 < speed <= 200 deg/s "
                          "and 0 < rate <= 100 commands/s")
+    if cfg.use_level != "same" and (not cfg.sim or cfg.mirror):
+        raise InputError(f"--use-level {cfg.use_level}: needs --sim without --mirror (a scripted session's USE)")
     if cfg.mirror and not cfg.sim:
         raise InputError("--mirror: needs --sim (the simulated robot at a simulated mirror)")
     if cfg.dry_run and (cfg.sim or not cfg.robot.startswith("yarp://")):
@@ -165,6 +185,19 @@ def _check(cfg: PlayConfig, given: set[str]) -> None:
         bindings()  # importable before any long work
     session.check_setup(cfg.head, cfg.memory_config)
     session.check_pixels_head(cfg.extractor, "head" in given)
+    if cfg.mirror and session.is_crop_head(cfg.head):
+        raise InputError(f"--head {cfg.head}: a head on the examiner's crop needs the empty room, which the mirror's "
+                         "session does not picture; expected a head on the whole image with --mirror")
+    if not 1 <= cfg.look_frames <= 100 or not 0 <= cfg.look_delay <= 60:
+        raise InputError(f"--look-frames {cfg.look_frames}, --look-delay {cfg.look_delay:g}: expected 1..100 frames "
+                         "and 0..60 s")
+    if cfg.empty is not None:
+        if cfg.sim:
+            raise InputError("--empty: the simulated session pictures its own empty room; expected --camera SOURCE "
+                             "with --empty")
+        from eval.look import read_empty
+
+        read_empty(cfg.empty)  # a readable picture, before any work (its size and emptiness once the camera runs)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -212,7 +245,8 @@ def _run(cfg, given, out, view) -> int:
     spec = None
     if cfg.sim:  # the memory is sized to the pairs asked for (PlaySpec refuses less)
         spec = PlaySpec(pairs=cfg.pairs, use_poses=cfg.use_poses, seed=cfg.seed,
-                        seconds=cfg.seconds or PlaySpec.seconds, judge=cfg.judge, mirror=cfg.mirror)
+                        seconds=cfg.seconds or PlaySpec.seconds, judge=cfg.judge, mirror=cfg.mirror,
+                        use_level=cfg.use_level)
     # the memory to resume and F first, so that a memory of another F or options is said at once
     resume = session.SavedMemory.open(cfg.memory) if cfg.memory is not None else None
     if (out / "memory.npz").is_file():
@@ -245,7 +279,8 @@ def _run(cfg, given, out, view) -> int:
             robot = ICubSim(cfg.robot, prefix=cfg.robot_prefix, rate_hz=cfg.rate, max_speed_deg_s=cfg.max_speed,
                             backend=cfg.yarp_backend)
         summary = run_live(cfg.camera, robot, generator, out, audio=cfg.audio, extractor=extractor,
-                           seconds=cfg.seconds or LIVE_SECONDS, seed=cfg.seed, judge=cfg.judge, **more)
+                           seconds=cfg.seconds or LIVE_SECONDS, seed=cfg.seed, judge=cfg.judge, empty=cfg.empty,
+                           look={"frames": cfg.look_frames, "delay_s": cfg.look_delay}, **more)
     if (out / "summary.json").is_file():  # the session's summary: its settings beside the provenance
         stamp(out / "summary.json", cfg)
     refused = f", {summary['refused']} whistles refused" if summary.get("refused") else ""

@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     from oneshot.io import check_output_file, write_keeping_previous
 
     cfg = settings.from_args(TeachConfig, args)
-    session.check_setup(cfg.head, cfg.memory_config)
+    session.check_setup(cfg.head, cfg.memory_config, crop=False)
     session.check_pixels_head(cfg.extractor, "head" in getattr(args, settings.GIVEN, set()))
     out = check_output_file(args.out, "--out")
     images = offline.open_images(args.images)

@@ -395,7 +395,9 @@ def test_play_builds_the_default_head_and_memory_and_the_papers_by_name(tmp_path
 
 
 @pytest.mark.parametrize("command", ["play", "teach", "answer"])
-def test_a_crop_head_or_an_unknown_name_is_one_line_before_any_work(tmp_path, capsys, monkeypatch, command):
+def test_a_crop_head_off_play_or_an_unknown_name_is_one_line_before_any_work(tmp_path, capsys, monkeypatch, command):
+    """``play`` takes the crop heads (it looks at the empty room first, ``tests/test_look.py``);
+    ``teach`` and ``answer``, which picture no empty room, refuse them."""
     from eval import game, session
     from helpers import cli_error
 
@@ -407,11 +409,14 @@ def test_a_crop_head_or_an_unknown_name_is_one_line_before_any_work(tmp_path, ca
     base = {"play": ["play", "--sim", "--out", str(tmp_path / "p")],
             "teach": ["teach", str(tmp_path), "--poses", str(tmp_path / "p.csv"), "--out", str(tmp_path / "m.npz")],
             "answer": ["answer", str(tmp_path / "m.npz"), str(tmp_path), "--out", str(tmp_path / "a.csv")]}[command]
-    assert cli_error(capsys, base + ["--head", "crop_pool4_relative"]) == (
-        f"oneshot {command}: error: --head crop_pool4_relative: a head on the examiner's crop needs the room's empty "
-        "picture, which the live system does not take yet; expected a head on the whole image: cls, pool4_relative")
-    assert cli_error(capsys, base + ["--head", "pool8"]).endswith(
-        "--head pool8: expected one of cls, pool4_relative (the heads on the whole image)")
+    if command != "play":
+        assert cli_error(capsys, base + ["--head", "crop_pool4_relative"]) == (
+            f"oneshot {command}: error: --head crop_pool4_relative: a head on the examiner's crop needs the room's "
+            "empty picture, which oneshot play takes (it looks at the room first) and this command does not; "
+            "expected a head on the whole image: cls, pool4_relative")
+    heads = "cls, pool4_relative, crop_pool4_relative (the heads on the whole image and on the examiner's crop)" \
+        if command == "play" else "cls, pool4_relative (the heads on the whole image)"
+    assert cli_error(capsys, base + ["--head", "pool8"]).endswith(f"--head pool8: expected one of {heads}")
     assert cli_error(capsys, base + ["--memory-config", "cosine"]).startswith(
         f"oneshot {command}: error: --memory-config cosine: expected one of paper, cosine_t0.01, ")
     assert list(tmp_path.iterdir()) == []

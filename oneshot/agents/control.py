@@ -5,8 +5,9 @@ current ``features``, v) with the jitted ACQUIRE step and shows the next latent.
 ``features`` q gives v = A(q, K, V) with the jitted USE step, written to ``act``. A LONG whistle
 toggles the mode. Whistles arrive through ``events`` (every one, in order, none lost); features
 through a trigger (the newest only). A pair that ACQUIRE refuses (a full memory, the novelty gate,
-or features with a NaN or an infinity) is said in ``status``; after non-finite features the same
-latent stays shown. An empty memory in USE keeps the robot at rest (``act`` with
+features with a NaN or an infinity, or a frame with nobody in view) is said in ``status``; after
+non-finite features or an empty frame the same latent stays shown. In USE a frame with nobody in
+view gets no answer: the robot holds its last pose, and ``status`` says so. An empty memory in USE keeps the robot at rest (``act`` with
 no latent) and says so in ``status``; it never crashes.
 
 Blocks written: ``act`` (``Act``), ``mode`` ("ACQUIRE" / "USE"), ``status`` (``Status``) and
@@ -105,6 +106,7 @@ class ControlAgent(Agent):
         self.short_whistles = 0
         self.long_whistles = 0
         self.refused = 0
+        self.absent = 0
         self._acts = 0
         self._last_frame = -1
 
@@ -153,6 +155,12 @@ class ControlAgent(Agent):
             self.refused += 1
             self._status("ACQUIRE: whistle ignored, no features yet")
             return
+        if feats.q is None:  # nobody in view: nothing is stored, the same latent stays shown
+            self.refused += 1
+            self._status(f"ACQUIRE: pair refused, nobody in view in frame {feats.frame_index} ({feats.absent}); "
+                         f"still showing latent {np.round(self.shown, 3).tolist()}, whistle again "
+                         f"({self.pairs} pairs stored)")
+            return
         # ACQUIRE says whether it stored the pair by ``written`` growing (``count`` stays put when
         # a full ring memory overwrites its oldest pair).
         before = int(self.memory.written)
@@ -190,6 +198,11 @@ class ControlAgent(Agent):
         if feats is None or feats.frame_index <= self._last_frame:
             return
         self._last_frame = feats.frame_index
+        if feats.q is None:  # nobody in view: no answer, the robot holds its last pose
+            self.absent += 1
+            self._status(f"USE: nobody in view in frame {feats.frame_index}, no answer; the robot holds its pose "
+                         f"({feats.absent})")
+            return
         out = self.steps.use(self.memory, jnp.asarray(feats.q))
         self.memory = out.memory
         self.answers += 1
