@@ -78,15 +78,9 @@ def look_first(source, frames: int = LOOK_FRAMES, delay_s: float = LOOK_DELAY_S,
 
 def read_empty(path: str | Path) -> np.ndarray:
     """The picture of the empty room in the image file ``path`` (BGR uint8), or InputError."""
-    import cv2
+    from oneshot.io import read_image
 
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"--empty {path}: no such file; expected a picture of the empty room taken with this camera")
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise InputError(f"--empty {path}: not an image OpenCV can read; expected a picture of the empty room")
-    return image
+    return read_image(path, f"--empty {path}", "a picture of the empty room taken with this camera")
 
 
 def check_empty(empty: np.ndarray, frame: np.ndarray, where: str = "the empty room", detector=None) -> np.ndarray:

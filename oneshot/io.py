@@ -346,3 +346,24 @@ def read_npz(path: str | os.PathLike, what: str = "file", hint: str = "") -> dic
             return {k: f[k] for k in f.files}
     except Exception as e:  # zipfile, OSError, ValueError...: all mean an unreadable file
         raise InputError(f"{path}: not a readable .npz {what} ({type(e).__name__}: {e})") from None
+
+
+def read_image(path: str | os.PathLike, name: str, expected: str) -> np.ndarray:
+    """The colour image (H, W, 3) uint8 BGR in the file ``path``, read with OpenCV.
+
+    Args:
+      path: the image file.
+      name: how messages name it (the path, or the option and the path).
+      expected: what it should be, for the messages ("a picture of the empty room").
+
+    Raises:
+      InputError: one line, when the file is missing or OpenCV cannot read it.
+    """
+    import cv2
+
+    if not Path(path).is_file():
+        raise InputError(f"{name}: no such file; expected {expected}")
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise InputError(f"{name}: not an image OpenCV can read; expected {expected}")
+    return image

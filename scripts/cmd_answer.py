@@ -99,12 +99,9 @@ def _judge_inputs(args):
     check()
     if args.empty is None:
         return None
-    import cv2
+    from eval.look import read_empty
 
-    empty = cv2.imread(args.empty, cv2.IMREAD_COLOR)
-    if empty is None:
-        raise InputError(f"--empty {args.empty}: not an image OpenCV can read; expected a picture of the empty room")
-    return empty
+    return read_empty(args.empty)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -110,16 +110,12 @@ def run(args: argparse.Namespace) -> int:
     cfg = settings.from_args(FeaturesConfig, args)
     config = cfg.extractor_config()  # a bad option (from --config too) is said before any image is read
 
-    import cv2
+    from oneshot.io import read_image
 
     images = []
     for name in args.images:
         path = Path(name)
-        if not path.is_file():
-            raise InputError(f"{path}: no such image file")
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise InputError(f"{path}: not an image OpenCV can read; expected a PNG/JPEG colour image")
+        image = read_image(path, str(path), "a PNG/JPEG colour image")
         images.append(check_image(image, str(path)))  # its size, before the model loads
 
     extractor = load_extractor(config)

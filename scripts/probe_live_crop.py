@@ -8,7 +8,8 @@ Each session is one test condition (its seed): the examiner teaches ``--pairs`` 
 ``--poses`` new poses, either themself (``same``) or another person in the same room and light
 steps in (``stranger``). A session's error is the mean NMAE8 of its answers to the new poses; the
 interval is over conditions (one session each, the independent unit), the crop's difference paired
-by condition. Also the time F takes a frame in the session (the perception agent's mean step).
+by condition. The reference that sees no image: each new pose answered with the mean of the poses
+taught. Also the time F takes a frame in the session (the perception agent's mean step).
 The sessions run in real time: answers depend on the frames the camera delivered, so two runs
 agree within the interval, not to the bit. Prints a table and writes JSON.
 """
@@ -32,6 +33,21 @@ def session_error(out: Path, use_poses: np.ndarray) -> float:
     errs = [l["nmae8"] for l in lines if l["event"] == "use" and l.get("nmae8") is not None
             and np.min(np.abs(np.asarray(l["examiner_pose"]) - use_poses).max(-1)) < 1e-9]
     return 100.0 * float(np.mean(errs))
+
+
+def mean_guess_error(generator, pairs: int, poses: int, seed: int) -> float:
+    """NMAE8 [%] of answering every USE pose of a session with the mean of the poses it taught
+    (G of the latents shown, as ``run_sim`` draws them): the guess that sees no image."""
+    import jax
+    import jax.numpy as jnp
+
+    from eval.game import prior_latents
+    from eval.play import pose_nmae
+
+    g = jax.jit(generator.g)
+    taught = np.asarray(g(jnp.asarray(prior_latents(pairs + 64, generator.latent_dim, seed)[:pairs])), np.float64)
+    use = np.asarray(g(jnp.asarray(prior_latents(poses, generator.latent_dim, seed + 1))), np.float64)
+    return 100.0 * float(np.mean([pose_nmae(taught.mean(0), p) for p in use]))
 
 
 def main(argv=None) -> None:
@@ -66,9 +82,13 @@ def main(argv=None) -> None:
                     print(f"session {s} {h} {level}: NMAE8 {err[i, j, s]:.2f}%, F {step[i, j, s]:.0f} ms a frame, "
                           f"{summary['pairs']} pairs, {summary['answers']} answers", flush=True)
     ids = np.arange(a.sessions)
+    guess = np.array([mean_guess_error(generator, a.pairs, a.poses, s) for s in range(a.sessions)])
     rows, record = [], {"machine": machine(), "sessions": a.sessions, "pairs": a.pairs, "poses": a.poses,
                         "memory": defaults.MEMORY, "heads": list(HEADS), "levels": list(LEVELS),
-                        "nmae8": err.tolist(), "f_ms": step.tolist(), "summary": {}}
+                        "nmae8": err.tolist(), "f_ms": step.tolist(), "mean_guess": guess.tolist(), "summary": {}}
+    ci = cluster_bootstrap(guess, ids)
+    rows.append({"level": "any", "head": "mean of the taught poses", "NMAE8 %": f"{ci.mean:.2f} [{ci.lo:.2f}, {ci.hi:.2f}]"})
+    record["summary"]["mean_guess"] = {"mean": ci.mean, "lo": ci.lo, "hi": ci.hi}
     for j, level in enumerate(LEVELS):
         for i, h in enumerate(HEADS):
             ci = cluster_bootstrap(err[i, j], ids)

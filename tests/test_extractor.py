@@ -607,7 +607,8 @@ def test_cli_features_saves_what_the_extractor_gives(examiner_tokens, tmp_path, 
 
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"\x89PNG but not really")
-    for argv, msg in (([str(tmp_path / "none.png")], "no such image file"), ([str(bad)], "not an image OpenCV can read")):
+    for argv, msg in (([str(tmp_path / "none.png")], "no such file; expected a PNG/JPEG colour image"),
+                      ([str(bad)], "not an image OpenCV can read")):
         args = _features_parser().parse_args(["features", *argv])
         with pytest.raises(InputError, match=msg):
             args.func(args)

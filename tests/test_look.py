@@ -86,7 +86,8 @@ def test_the_empty_rooms_picture_is_checked_for_size_and_for_a_person(room, tmp_
     with pytest.raises(InputError, match=r"^--empty .*nothing\.png: no such file; expected a picture of the empty room"):
         read_empty(tmp_path / "nothing.png")
     (tmp_path / "bad.png").write_bytes(b"not a png")
-    with pytest.raises(InputError, match=r"bad\.png: not an image OpenCV can read; expected a picture of the empty room$"):
+    with pytest.raises(InputError, match=r"bad\.png: not an image OpenCV can read; expected a picture of the empty "
+                                         r"room taken with this camera$"):
         read_empty(tmp_path / "bad.png")
 
 
