@@ -128,6 +128,9 @@ class BenchmarkSpec:
       backend: what runs F: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on the GPU
         where JAX has one); jax pools are cached apart.
       dtype: F's matrix products under the jax backend: float32 or bfloat16.
+      quantize: none (F in float32) or int8: onnxruntime runs the model's dynamically quantised
+        twin (``oneshot.extractor.model.quantize_model``; the onnx backend only); its pools are
+        cached apart (F's identity names it).
     """
 
     name: str = "full"
@@ -157,6 +160,7 @@ class BenchmarkSpec:
     pose_candidates: bool = False
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     dtype: str = dataclasses.field(default="float32", metadata={"choices": ("float32", "bfloat16")})
+    quantize: str = dataclasses.field(default="none", metadata={"choices": ("none", "int8")})
 
     @classmethod
     def full(cls) -> "BenchmarkSpec":
@@ -199,6 +203,9 @@ class BenchmarkSpec:
                              "expected 0 (none) or an integer in 2..512")
         if not (isinstance(self.augment, int) and 0 <= self.augment <= 64):
             raise InputError(f"benchmark spec {self.name!r}: augment = {self.augment!r}, expected an integer in 0..64")
+        if self.quantize != "none" and self.backend != "onnx":
+            raise InputError(f"benchmark spec {self.name!r}: quantize = {self.quantize!r} with backend = "
+                             f"{self.backend!r}; expected backend 'onnx' (int8 runs under onnxruntime only)")
         if self.pose_candidates and not self.pose:
             raise InputError(f"benchmark spec {self.name!r}: pose_candidates = True, expected pose = True too")
         if self.tests_per_game > min(self.shown_tests, self.natural_tests):
@@ -214,13 +221,14 @@ class BenchmarkSpec:
         return self
 
     def to_json(self) -> dict:
-        """The spec as JSON; F's backend and dtype only where they are not onnxruntime's float32, and
-        the pose fields only where on, so that the digests of the runs before them stay theirs."""
+        """The spec as JSON; F's backend, dtype and quantisation only where they are not onnxruntime's
+        float32, and the pose fields only where on, so that the digests of the runs before them stay theirs."""
         plain = (self.backend, self.dtype) == ("onnx", "float32")
         drop = ({"backend", "dtype"} if plain else set()) | {k for k in ("pose", "pose_candidates", "augment")
                                                               if not getattr(self, k)}
         drop |= {"augment_moves"} if self.augment_moves or not self.augment else set()
         drop |= set() if self.adapter_conditions else {"adapter_conditions"}
+        drop |= {"quantize"} if self.quantize == "none" else set()
         return {"version": VERSION, **{k: v for k, v in dataclasses.asdict(self).items() if k not in drop}}
 
     def digest(self) -> str:

@@ -55,7 +55,7 @@ def models(spec: B.BenchmarkSpec, progress: bool, log):
     from train.vae import TrainConfig
 
     # first: a missing or bad model is said before any work
-    extractor = load_extractor(spec.extractor, backend=spec.backend, dtype=spec.dtype)
+    extractor = load_extractor(spec.extractor, backend=spec.backend, dtype=spec.dtype, quantize=spec.quantize)
     if spec.pose:
         from oneshot.pose.model import check
 

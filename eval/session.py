@@ -7,7 +7,9 @@ here, by the names of ``eval.defaults``: DINOv2 ViT-S/14 (``dinov2-s14``) with t
 ``defaults.HEAD`` (:func:`extractor_config`) and the memory option set ``defaults.MEMORY``
 (:func:`memory_config`), unless ``--head`` and ``--memory-config`` name others. ``pixels``
 (``eval.play.pixel_features``, a downsampled grey image) stands in for F in smoke runs and tests; it
-has no head.
+has no head. ``oneshot play`` also takes the heads on the examiner's crop (``eval.views.CROP_HEADS``):
+their F needs the empty room's picture (``Perception.looking_at``; ``eval.look`` takes it), which
+``teach`` and ``answer`` do not have, so they refuse those heads.
 
 A memory file's ``meta`` (``oneshot.memory.save``) holds :func:`memory_meta`: ``features`` (which F
 made the keys: its name, model, head and ``identity``, the hash of everything that fixes the
@@ -148,10 +150,12 @@ class Perception:
         return dataclasses.replace(self, batch=self.looks_at(empty), empty=empty)
 
 
-def load_perception(name: str = "dino", head: str | None = None, backend: str = "onnx") -> Perception:
+def load_perception(name: str = "dino", head: str | None = None, backend: str = "onnx",
+                    quantize: str = "none") -> Perception:
     """The F named ``name`` (one of :data:`PERCEPTIONS`), loaded (the ONNX model opened); ``dino``
     with the feature head ``head`` (none: ``defaults.HEAD``), which ``pixels`` has not, run by
-    ``backend`` (onnx, or jax: the same ViT in JAX; its identity, and so the memory's record, names it).
+    ``backend`` (onnx, or jax: the same ViT in JAX; its identity, and so the memory's record, names it)
+    and, under onnx, ``quantize`` (none, or int8: the model's dynamically quantised twin).
     A head on the examiner's crop (``eval.views.CROP_HEADS``) gives an F that needs the empty room
     (:meth:`Perception.looking_at`); its record names the crop, and its identity includes it."""
     if name == "pixels":
@@ -165,7 +169,7 @@ def load_perception(name: str = "dino", head: str | None = None, backend: str = 
     from oneshot.extractor import load_extractor
 
     head = head or defaults.HEAD
-    ex = load_extractor(dataclasses.replace(extractor_config(head), backend=backend))
+    ex = load_extractor(dataclasses.replace(extractor_config(head), backend=backend, quantize=quantize))
     record = {"name": "dino", "model": ex.config.model, "head": head, "pool": ex.config.pool,
               "relative": ex.config.relative, "identity": ex.identity}
     if is_crop_head(head):

@@ -62,6 +62,8 @@ class PlayConfig:
         and memory options it records (none: start empty).
       backend: what runs the DINOv2: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on
         the GPU where JAX has one, else the CPU).
+      quantize: none (the DINOv2 in float32) or int8: onnxruntime runs its dynamically quantised
+        twin (the onnx backend only; the memory's record names it).
       seed: seeds the latents shown, the new poses and the condition.
       judge: score every USE answer with no ground truth (BlazePose: the person's detected arms
         against the answer's; needs the pose extra): judge_deg in the log, the median in the
@@ -99,6 +101,7 @@ class PlayConfig:
     memory_config: str = dataclasses.field(default=defaults.MEMORY, metadata={"metavar": "NAME", "help": OPTIONS_HELP})
     memory: str | None = dataclasses.field(default=None, metadata={"metavar": "FILE.npz"})
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
+    quantize: str = dataclasses.field(default="none", metadata={"choices": ("none", "int8")})
     seed: int = PlaySpec.seed
     judge: bool = False
     mirror: bool = False
@@ -185,6 +188,9 @@ def _check(cfg: PlayConfig, given: set[str]) -> None:
         bindings()  # importable before any long work
     session.check_setup(cfg.head, cfg.memory_config)
     session.check_pixels_head(cfg.extractor, "head" in given)
+    if cfg.quantize != "none" and (cfg.backend != "onnx" or cfg.extractor != "dino"):
+        raise InputError(f"--quantize {cfg.quantize}: the DINOv2 under onnxruntime only; expected --backend onnx "
+                         "and --extractor dino")
     if cfg.mirror and session.is_crop_head(cfg.head):
         raise InputError(f"--head {cfg.head}: a head on the examiner's crop needs the empty room, which the mirror's "
                          "session does not picture; expected a head on the whole image with --mirror")
@@ -257,7 +263,7 @@ def _run(cfg, given, out, view) -> int:
                                                head if "head" in given else None,
                                                options if "memory_config" in given else None)
         cfg = dataclasses.replace(cfg, head=head or cfg.head, memory_config=options)  # as the summary records them
-    extractor = session.load_perception(cfg.extractor, head, backend=cfg.backend)
+    extractor = session.load_perception(cfg.extractor, head, backend=cfg.backend, quantize=cfg.quantize)
     if resume is not None:
         session.check_features(resume.path, resume.memory, resume.meta, extractor)
     dataset, _ = ensure_dataset(progress=False, step_mm=cfg.dataset_step_mm, samples=cfg.dataset_samples)

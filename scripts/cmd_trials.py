@@ -24,6 +24,7 @@ class TrialsConfig:
       backend: what runs F: onnx (onnxruntime on the CPU) or jax (the same ViT in JAX, on the GPU
         where JAX has one, else the CPU).
       dtype: F's matrix products under the jax backend: float32 or bfloat16.
+      quantize: none (F in float32) or int8 (onnxruntime on the model's dynamically quantised twin).
     """
 
     games: int = 64
@@ -34,6 +35,7 @@ class TrialsConfig:
     devices: int | None = None
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     dtype: str = dataclasses.field(default="float32", metadata={"choices": ("float32", "bfloat16")})
+    quantize: str = dataclasses.field(default="none", metadata={"choices": ("none", "int8")})
 
     def __post_init__(self):
         object.__setattr__(self, "pairs", tuple(sorted(set(self.pairs))))
@@ -50,7 +52,8 @@ class TrialsConfig:
         return DemoSpec(test_conditions=self.conditions, teach_poses=max(self.pairs), counts=self.pairs,
                         tests_per_game=self.tests, shown_tests=max(6, self.tests), natural_tests=max(6, self.tests),
                         games_per_condition=self.games // self.conditions, seed=self.seed,
-                        devices=self.devices, backend=self.backend, dtype=self.dtype).validate()
+                        devices=self.devices, backend=self.backend, dtype=self.dtype,
+                        quantize=self.quantize).validate()
 
 
 def check_devices(devices: int | None) -> None:

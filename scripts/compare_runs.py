@@ -2,8 +2,9 @@
 
     python -m scripts.compare_runs A/metrics.json B/benchmark.json [--across-backends] [--out runs/compare.json]
 
-Both must be runs of one spec; ``--across-backends`` allows F's backend and dtype to differ (the
-spec's ``backend`` and ``dtype``: onnxruntime against the JAX port, the comparison's subject). It says whether they chose the same default, MLP settings and
+Both must be runs of one spec; ``--across-backends`` allows F's implementation to differ (the
+spec's ``backend``, ``dtype`` and ``quantize``: onnxruntime against the JAX port, or float32 against
+int8, the comparison's subject). It says whether they chose the same default, MLP settings and
 nuisance ranks, and for every method x head x level of the held-out table at the largest pair
 count, |Δ NMAE8| in points and as a share of A's 95% cluster interval's half-width. It prints a
 line per kind of test pose and every cell beyond its half-width, and writes JSON. Cells whose
@@ -36,7 +37,7 @@ def _load(path: str) -> dict:
     return r
 
 
-BACKEND_FIELDS = ("backend", "dtype")
+BACKEND_FIELDS = ("backend", "dtype", "quantize")
 """The spec's fields of F's implementation, which ``--across-backends`` lets differ."""
 
 
@@ -81,7 +82,8 @@ def main(argv=None) -> None:
     ap.add_argument("a")
     ap.add_argument("b")
     ap.add_argument("--across-backends", action="store_true",
-                    help="allow F's backend and dtype to differ (e.g. onnxruntime on a CPU against JAX on a GPU)")
+                    help="allow F's backend, dtype and quantisation to differ (e.g. onnxruntime on a CPU against JAX "
+                         "on a GPU, or float32 against int8)")
     ap.add_argument("--out", default="runs/compare.json")
     args = ap.parse_args(argv)
     try:

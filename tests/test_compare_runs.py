@@ -51,6 +51,11 @@ def test_runs_of_two_backends_compare_only_when_asked():
     with pytest.raises(InputError, match="differs in backend, dtype"):
         compare(_run(), b)
     assert compare(_run(), b, BACKEND_FIELDS)["kinds"]["shown"]["max_abs_pt"] == 0
+    c = _run()
+    c["benchmark"]["quantize"] = "int8"  # float32 against int8 onnxruntime: another implementation of F
+    with pytest.raises(InputError, match="differs in quantize"):
+        compare(_run(), c)
+    assert compare(_run(), c, BACKEND_FIELDS)["kinds"]["shown"]["max_abs_pt"] == 0
     b["benchmark"]["seed"] = 1  # any other field still refuses
     with pytest.raises(InputError, match="differs in seed"):
         compare(_run(), b, BACKEND_FIELDS)

@@ -342,6 +342,11 @@ def test_the_benchmark_s_runs_keep_their_digests_and_pass_the_backend_on():
     assert "backend" not in spec.to_json() and "dtype" not in spec.to_json()
     jax_spec = dataclasses.replace(spec, backend="jax", dtype="bfloat16")
     assert jax_spec.to_json()["backend"] == "jax" and jax_spec.digest() != spec.digest()
+    assert "quantize" not in spec.to_json()  # the digests of float32 runs stay theirs
+    int8 = dataclasses.replace(spec, quantize="int8").validate()
+    assert int8.to_json()["quantize"] == "int8" and int8.digest() not in (spec.digest(), jax_spec.digest())
+    with pytest.raises(InputError, match="quantize = 'int8' with backend = 'jax'; expected backend 'onnx'"):
+        dataclasses.replace(jax_spec, quantize="int8").validate()
     assert TrialsConfig(backend="jax").demo_config() == dataclasses.replace(DemoSpec(), backend="jax")
     assert ProtocolConfig().backend == "onnx"
 
