@@ -43,6 +43,7 @@ from eval.pools import FeaturePool, Games, Section, first_games, write_pool_file
 from eval.pools import draw_games_of_kind as draw_games  # noqa: F401 (the benchmark's stratified games)
 from oneshot.augment import AugmentConfig
 from oneshot.errors import InputError
+from oneshot.extractor import QUANTIZE
 from oneshot.paths import build_lock, cache_dir
 from robots.examiner.conditions import LEVELS, perturb, sample_conditions
 
@@ -160,7 +161,7 @@ class BenchmarkSpec:
     pose_candidates: bool = False
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     dtype: str = dataclasses.field(default="float32", metadata={"choices": ("float32", "bfloat16")})
-    quantize: str = dataclasses.field(default="none", metadata={"choices": ("none", "int8")})
+    quantize: str = dataclasses.field(default="none", metadata={"choices": QUANTIZE})
 
     @classmethod
     def full(cls) -> "BenchmarkSpec":

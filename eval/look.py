@@ -111,7 +111,6 @@ def save_empty(out: Path, empty: np.ndarray) -> Path:
     from oneshot.io import atomic_path
 
     path = Path(out) / EMPTY_FILE
-    path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path, suffix=".png") as tmp:
         if not cv2.imwrite(str(tmp), empty):
             raise InputError(f"{path}: OpenCV could not write the empty room's picture")

@@ -629,7 +629,7 @@ def run_live(camera, robot, generator, out: str | Path, *, audio="mic", extracto
         control = ControlAgent(make_steps(generator.g), memory, prior_latents(skip + 256, generator.latent_dim, seed)[skip:])
         recorder = RecorderAgent(generator.g, None, PlaySpec.gif_fps, _pose_renderer,
                                  (lambda: Judge(empty)) if judge else None)
-        setup = _first_lines(recorder, extractor, options, resumed, log, where if empty is not None else None)
+        setup = _first_lines(recorder, extractor, options, resumed, log, where)
         if getattr(robot, "limits_source", None):  # a YARP robot: where its joint ranges come from
             setup = {**setup, "robot_limits": robot.limits_source}
             log(f"play: joint ranges: {robot.limits_source}")

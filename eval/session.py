@@ -172,16 +172,17 @@ def load_perception(name: str = "dino", head: str | None = None, backend: str = 
     ex = load_extractor(dataclasses.replace(extractor_config(head), backend=backend, quantize=quantize))
     record = {"name": "dino", "model": ex.config.model, "head": head, "pool": ex.config.pool,
               "relative": ex.config.relative, "identity": ex.identity}
+    # a crop head pools the crop's tokens as the whole image's head of the same grid pools the image's
+    size = int(ex.feature_size or np.asarray(ex(np.zeros((224, 224, 3), np.uint8))).size)
     if is_crop_head(head):
-        return _crop_perception(ex, head, record)
-    size = ex.feature_size or int(np.asarray(ex(np.zeros((224, 224, 3), np.uint8))).size)
-    return Perception("dino", int(size), record, lambda images: np.asarray(ex(list(images)), np.float32))
+        return _crop_perception(ex, head, record, size)
+    return Perception("dino", size, record, lambda images: np.asarray(ex(list(images)), np.float32))
 
 
-def _crop_perception(ex, head: str, record: dict) -> Perception:
-    """F on the examiner's crop (``eval.views.CROP``) of each image against the empty room."""
-    from eval.views import CROP, CROP_HEADS, crop_heads
-    from oneshot.person import person_crops
+def _crop_perception(ex, head: str, record: dict, size: int) -> Perception:
+    """F on the examiner's crop (``eval.views.CROP``) of each image against the empty room, as the
+    benchmark's pools compute it (``eval.views.crop_features``)."""
+    from eval.views import CROP, CROP_HEADS, crop_features
 
     heads = {head: CROP_HEADS[head]}
     crop = CROP.describe()
@@ -189,25 +190,14 @@ def _crop_perception(ex, head: str, record: dict) -> Perception:
 
     def looks_at(empty: np.ndarray) -> Callable[[list], np.ndarray]:
         def batch(images: list) -> np.ndarray:
-            crops = person_crops(np.stack(images), empty, CROP, "camera frame")
-            return np.asarray(crop_heads(ex, crops, heads)[head], np.float32)
+            return np.asarray(crop_features(ex, np.stack(images), empty, heads, CROP, "camera frame")[head], np.float32)
         return batch
 
     def unseen(images: list) -> np.ndarray:
         raise InputError(f"--head {head}: F on the examiner's crop needs the empty room's picture; expected a "
                          "session that looks at the room first (or --empty IMAGE)")
 
-    size = int(crop_heads(ex, [_blank_crop()], heads)[head].shape[-1])
     return Perception("dino", size, record, unseen, looks_at)
-
-
-def _blank_crop():
-    """A crop of nothing (F's input size, mask all ones): sizes a crop head's features."""
-    from eval.views import CROP
-    from oneshot.person import PersonCrop
-
-    side = CROP.size
-    return PersonCrop(np.zeros((side, side, 3), np.uint8), np.ones((side, side), np.float32), (0.0, 0.0, side), 1)
 
 
 def check_pixels_head(extractor: str, head_given: bool) -> None:

@@ -12,6 +12,7 @@ from eval.look import LOOK_DELAY_S, LOOK_FRAMES
 from eval.views import CROP_HEADS
 from eval.play import USE_LEVELS, PlaySpec, run_live
 from eval.session import PERCEPTIONS, option_sets
+from oneshot.extractor import QUANTIZE
 from robots.icub.yarp import DEFAULT_RATE_HZ as YARP_RATE_HZ
 from robots.icub.yarp import DEFAULT_SPEED_DEG_S as YARP_SPEED_DEG_S
 from robots.icub.yarp import BACKENDS as YARP_BACKENDS
@@ -101,7 +102,7 @@ class PlayConfig:
     memory_config: str = dataclasses.field(default=defaults.MEMORY, metadata={"metavar": "NAME", "help": OPTIONS_HELP})
     memory: str | None = dataclasses.field(default=None, metadata={"metavar": "FILE.npz"})
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
-    quantize: str = dataclasses.field(default="none", metadata={"choices": ("none", "int8")})
+    quantize: str = dataclasses.field(default="none", metadata={"choices": QUANTIZE})
     seed: int = PlaySpec.seed
     judge: bool = False
     mirror: bool = False
@@ -159,6 +160,7 @@ def _check(cfg: PlayConfig, given: set[str]) -> None:
     """Every option checked before any work: a bad one is one line (InputError)."""
     from eval import session
     from oneshot.errors import InputError
+    from oneshot.extractor import ExtractorConfig
 
     if cfg.sim == (cfg.camera is not None):
         raise InputError("give one of --sim (a scripted simulated session) or --camera SOURCE (a real set-up)")
@@ -188,9 +190,9 @@ def _check(cfg: PlayConfig, given: set[str]) -> None:
         bindings()  # importable before any long work
     session.check_setup(cfg.head, cfg.memory_config)
     session.check_pixels_head(cfg.extractor, "head" in given)
-    if cfg.quantize != "none" and (cfg.backend != "onnx" or cfg.extractor != "dino"):
-        raise InputError(f"--quantize {cfg.quantize}: the DINOv2 under onnxruntime only; expected --backend onnx "
-                         "and --extractor dino")
+    if cfg.quantize != "none" and cfg.extractor != "dino":
+        raise InputError(f"--quantize {cfg.quantize}: quantises the DINOv2; expected --extractor dino")
+    ExtractorConfig(backend=cfg.backend, quantize=cfg.quantize)  # its one-line error for another backend
     if cfg.mirror and session.is_crop_head(cfg.head):
         raise InputError(f"--head {cfg.head}: a head on the examiner's crop needs the empty room, which the mirror's "
                          "session does not picture; expected a head on the whole image with --mirror")

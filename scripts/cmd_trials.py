@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
+from oneshot.extractor import QUANTIZE
 from scripts import settings
 
 
@@ -35,7 +36,7 @@ class TrialsConfig:
     devices: int | None = None
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     dtype: str = dataclasses.field(default="float32", metadata={"choices": ("float32", "bfloat16")})
-    quantize: str = dataclasses.field(default="none", metadata={"choices": ("none", "int8")})
+    quantize: str = dataclasses.field(default="none", metadata={"choices": QUANTIZE})
 
     def __post_init__(self):
         object.__setattr__(self, "pairs", tuple(sorted(set(self.pairs))))

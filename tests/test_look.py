@@ -278,8 +278,12 @@ def _silence(tmp_path):
     (["--sim", "--mirror", "--head", "crop_pool4_relative"],
      "--head crop_pool4_relative: a head on the examiner's crop needs the empty room, which the mirror's session "
      "does not picture; expected a head on the whole image with --mirror"),
+    (["--sim", "--quantize", "int8", "--backend", "jax"],
+     "quantize int8: runs under onnxruntime only; expected backend onnx, got 'jax'"),
+    (["--sim", "--quantize", "int8", "--extractor", "pixels"],
+     "--quantize int8: quantises the DINOv2; expected --extractor dino"),
 ])
-def test_play_checks_the_look_options_before_any_work(tmp_path, capsys, monkeypatch, extra, line):
+def test_play_checks_its_new_options_before_any_work(tmp_path, capsys, monkeypatch, extra, line):
     from eval import game, session
     from helpers import cli_error
 
