@@ -41,7 +41,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-from oneshot.errors import InputError
+from oneshot.errors import InputError, NobodyInView
 
 NAMES = ("nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
          "right_eye_outer", "left_ear", "right_ear", "mouth_left", "mouth_right", "left_shoulder",
@@ -223,10 +223,8 @@ class PoseDetector:
 
         try:
             mask, _ = person_mask(image, background, crop or CropConfig())
-        except InputError as e:
-            if "nobody" in str(e) or "no person" in str(e) or "too small" in str(e):
-                return None
-            raise
+        except NobodyInView:  # any other bad input (a background of another size) is said
+            return None
         return self.roi_from_mask(mask)
 
     def roi_from_mask(self, mask: np.ndarray) -> Roi:
