@@ -139,11 +139,12 @@ def test_a_frame_with_nobody_in_view_stores_no_pair_and_gets_no_answer():
 
     person = np.full((4, 4, 3), 3, np.uint8)
     nobody = np.zeros((4, 4, 3), np.uint8)
-    frames = Frames([person] + [nobody] * 200)
     control = ControlAgent(make_steps(linear_g), M.init(8, 4, 2), np.full((10, 2), 0.5, np.float32))
     perception = PerceptionAgent(f)
     board = Blackboard()
-    for agent in (CameraAgent(frames.read, fps=50.0), perception, control):
+    # the examiner until F has seen them once (a frame can be coalesced away under load), then nobody
+    camera = CameraAgent(lambda: person if perception.processed == 0 else nobody, fps=50.0)
+    for agent in (camera, perception, control):
         board.add(agent)
     with board:
         wait_until(lambda: perception.absent >= 1 and board.read("features").q is None and board.read("act"))
@@ -158,7 +159,7 @@ def test_a_frame_with_nobody_in_view_stores_no_pair_and_gets_no_answer():
         assert "whistle again (0 pairs stored)" in status
         assert control.pairs == 0 and int(control.memory.count) == 0 and int(control.memory.written) == 0
         np.testing.assert_array_equal(board.read("act").latent, shown)  # the same latent stays shown
-    assert perception.processed == 1 and not board.errors
+    assert perception.processed >= 1 and not board.errors
 
     # USE: one answer for the frame with the examiner, none for the frame without
     control = ControlAgent(make_steps(linear_g), M.acquire(M.init(8, 4, 2), np.ones(4, np.float32),
@@ -167,7 +168,8 @@ def test_a_frame_with_nobody_in_view_stores_no_pair_and_gets_no_answer():
     board.add(control)
     with board:
         board.write("features", _features(np.ones(4, np.float32), 0))
-        wait_until(lambda: control.answers == 1)
+        # the answer's act on the board (answers counts it just before writing it)
+        wait_until(lambda: control.answers == 1 and getattr(board.read("act"), "frame_index", None) == 0)
         acts = board.version("act")
         board.write("features", dataclasses.replace(_features(None, 1), absent="camera frame: nobody in view"))
         wait_until(lambda: control.absent == 1)
