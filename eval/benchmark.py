@@ -47,13 +47,16 @@ from oneshot.extractor import QUANTIZE
 from oneshot.paths import build_lock, cache_dir
 from robots.examiner.conditions import LEVELS, perturb, sample_conditions
 
-VERSION = "2"
+VERSION = "3"
 """The benchmark's version: it changes whenever what a spec means changes (levels, pose kinds,
 condition draws), so results of two versions are never compared as if they were one. Version 2:
 a selection or validation pool holds ``select_candidates`` teach candidates and each of its games
 teaches ``select_teach_poses`` of them (in version 1 every game taught all of them, so the games of
 one condition differed only in order and test poses; ``--select-candidates`` equal to
-``--select-teach-poses`` gives version 1's pools)."""
+``--select-teach-poses`` gives version 1's pools). Version 3: the colour crop keeps the examiner's
+colours where half of the figure has them (``eval.views.CROP_COLOURS``; 0.6 before), and its heads
+are reported but are candidates for the default only with ``colour_candidates`` (they were
+before): they need a picture of the person alone, which the live system does not take."""
 
 POOL_VERSION = "1"
 """What a cached pool's content means (its plan, poses, conditions and heads are in its name too):
@@ -122,7 +125,10 @@ class BenchmarkSpec:
         conditions, and the test rows default_adapted and the adapter's learning curve over the
         number of training people report it.
       colours: every pool also holds the heads of the crop cut to the examiner's own colours
-        (eval.views.COLOUR_HEADS), candidates for the default like the other heads.
+        (eval.views.COLOUR_HEADS), reported beside the other heads.
+      colour_candidates: the colour crop's heads are candidates for the default too (off: the
+        default must be a head that every command, the live system included, can run; the colour
+        crop needs a picture of the person alone).
       pose: pools hold the pose view's keys (eval.views.POSE_HEADS: BlazePose's arm landmarks, no
         F; needs the pose extra), and every test table the peer (eval.peer) and the memory on them.
       pose_candidates: the pose view's heads are candidates for the default too (README).
@@ -157,6 +163,7 @@ class BenchmarkSpec:
     augment_moves: bool = True
     adapter_conditions: int = 0
     colours: bool = True
+    colour_candidates: bool = False
     pose: bool = True
     pose_candidates: bool = False
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
@@ -207,6 +214,8 @@ class BenchmarkSpec:
         if self.quantize != "none" and self.backend != "onnx":
             raise InputError(f"benchmark spec {self.name!r}: quantize = {self.quantize!r} with backend = "
                              f"{self.backend!r}; expected backend 'onnx' (int8 runs under onnxruntime only)")
+        if self.colour_candidates and not self.colours:
+            raise InputError(f"benchmark spec {self.name!r}: colour_candidates = True, expected colours = True too")
         if self.pose_candidates and not self.pose:
             raise InputError(f"benchmark spec {self.name!r}: pose_candidates = True, expected pose = True too")
         if self.tests_per_game > min(self.shown_tests, self.natural_tests):
@@ -225,7 +234,7 @@ class BenchmarkSpec:
         """The spec as JSON; F's backend, dtype and quantisation only where they are not onnxruntime's
         float32, and the pose fields only where on, so that the digests of the runs before them stay theirs."""
         plain = (self.backend, self.dtype) == ("onnx", "float32")
-        drop = ({"backend", "dtype"} if plain else set()) | {k for k in ("pose", "pose_candidates", "augment")
+        drop = ({"backend", "dtype"} if plain else set()) | {k for k in ("pose", "pose_candidates", "colour_candidates", "augment")
                                                               if not getattr(self, k)}
         drop |= {"augment_moves"} if self.augment_moves or not self.augment else set()
         drop |= set() if self.adapter_conditions else {"adapter_conditions"}

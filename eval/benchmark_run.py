@@ -28,9 +28,8 @@ from eval.copy_rows import copy_rows, split_copies
 from eval.key_space import without_directions
 from eval.metrics import OPERATIONAL_NMAE
 from eval.peer import PEER_HEAD, peer_results
-from eval.views import POSE_HEADS
 from oneshot.errors import InputError
-from eval.selection import choose_augment, choose_nuisance, select_default, validate_mlp
+from eval.selection import choose_augment, choose_nuisance, default_candidates, select_default, validate_mlp
 from eval.stats import crossed_bootstrap, level_table, summarise as summarise_result
 from oneshot import io
 from oneshot.compilation import CompileCounter
@@ -329,7 +328,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
     _, selection_copies = split_copies(pools["selection"])
     t = time.perf_counter()
     with CompileCounter() as compiles:
-        candidates = {h: p for h, p in pools["selection"].items() if spec.pose_candidates or h not in POSE_HEADS}
+        candidates = default_candidates(pools["selection"], spec)
         head, config, choice = select_default(candidates, spec, generator, evaluate)
         log(f"default chosen on {choice.conditions} selection conditions x {choice.games // choice.conditions} "
             f"games: {choice.chosen} (best {choice.best}; {len(choice.ties)} within its interval)")

@@ -31,6 +31,7 @@ import numpy as np
 from eval import benchmark as B
 from eval import key_space, trials
 from eval.stats import cluster_bootstrap
+from eval.views import COLOUR_HEADS, POSE_HEADS
 from oneshot import memory as M
 
 EQUIVALENCE = 0.005
@@ -145,6 +146,15 @@ def choose(scores: dict, clusters: np.ndarray, rank: Callable[[str], tuple], see
     else:
         margin = {"runner_up": None, "mean": float("nan"), "lo": float("nan"), "hi": float("nan")}
     return Choice(chosen, best, ties, stats, margin, int(len(clusters)), int(len(np.unique(clusters))))
+
+
+def default_candidates(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec) -> dict:
+    """The heads of ``pools`` that may become the default: every head of F the live system can run
+    (the whole image; the crop, after its look at the empty room), the pose view's only with
+    ``spec.pose_candidates`` and the colour crop's only with ``spec.colour_candidates`` (it needs a
+    picture of the person alone too). Other heads a probe adds (joined keys) stay candidates."""
+    return {h: p for h, p in pools.items()
+            if (spec.pose_candidates or h not in POSE_HEADS) and (spec.colour_candidates or h not in COLOUR_HEADS)}
 
 
 def select_default(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec, generator,

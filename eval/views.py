@@ -44,12 +44,14 @@ its bounding box grown by 8% and made square, background and bystanders blanked 
 mean colour. Kept after a probe on validation conditions (README, "Invariant keys"): the torso
 anchor, the parting of touching people and grey levels were measured there and dropped."""
 
-CROP_COLOURS = dataclasses.replace(CROP, colours=0.1, colour_share=0.6)
+CROP_COLOURS = dataclasses.replace(CROP, colours=0.1, colour_share=0.5)
 """The crop that keeps the examiner's own colours (``oneshot.person.examiner_colours`` of a picture of
 them alone, the session's first look at them; :func:`reference_colours`): the pixels at least 0.1 as
-likely as their most frequent colour, where at least 0.6 of the figure has them. A bystander touching
-the examiner in other clothes leaves the figure; an examiner in new clothes keeps theirs. Chosen on
-validation conditions (``scripts/probe_crops.py``, README "Invariant keys") from six settings."""
+likely as their most frequent colour, where at least half of the figure has them. A bystander touching
+the examiner in other clothes leaves the figure, also one nearly as large as the examiner (a step
+behind them); an examiner in new clothes keeps theirs. Chosen on validation conditions
+(``scripts/probe_crops.py``, README "Invariant keys"): from six settings at first (share 0.6), then
+the share from 0.6, 0.5 and 0.4 (benchmark version 3: 0.5 and 0.4 tied, the nearer one kept)."""
 
 COLOUR_HEADS = {"crop_colours_pool4_relative": CropHead(4, True, colours=True)}
 """Heads of the colour crop's view (``BenchmarkSpec.colours``)."""

@@ -29,6 +29,8 @@ SETTINGS = {
     "box, examiner's colours where 0.6 of the figure has them": CropConfig(colours=0.05, colour_share=0.6),
     "box, examiner's colours where 0.7 of the figure has them": CropConfig(colours=0.05, colour_share=0.7),
     "box, examiner's colours (likelihood 0.1) where 0.6 of the figure has them": CropConfig(colours=0.1, colour_share=0.6),
+    "box, examiner's colours (likelihood 0.1) where 0.5 of the figure has them": CropConfig(colours=0.1, colour_share=0.5),
+    "box, examiner's colours (likelihood 0.1) where 0.4 of the figure has them": CropConfig(colours=0.1, colour_share=0.4),
 }
 """The settings probed (``--only`` picks some). The examiner's colours come from a picture of them
 alone: the base condition at ``same``, the robot (and the examiner) in the rest pose."""

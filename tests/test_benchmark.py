@@ -78,6 +78,28 @@ def test_spec_refuses_what_cannot_be_met_with_one_line_errors():
     assert B.DemoSpec().select_candidates >= 2 * B.DemoSpec().select_teach_poses  # the demo's games differ too
 
 
+def test_the_default_is_chosen_among_heads_every_command_can_run():
+    """``selection.default_candidates``: the colour crop's and the pose view's heads are reported but
+    are candidates for the default only when the spec says so (the live system takes no picture of
+    the person alone and runs no detector into its memory); the whole image's and the crop's heads,
+    and heads a probe adds, always are. The flag is in the spec's JSON (its digest) only when on,
+    and needs the colour view."""
+    from eval.views import COLOUR_HEADS, CROP_HEADS, POSE_HEADS
+    from eval.game import HEADS
+
+    pools = {h: object() for h in (*HEADS, *CROP_HEADS, *COLOUR_HEADS, *POSE_HEADS, "joined_w1")}
+    full = B.BenchmarkSpec.full()
+    assert set(S.default_candidates(pools, full)) == {*HEADS, *CROP_HEADS, "joined_w1"}
+    assert set(S.default_candidates(pools, dataclasses.replace(full, colour_candidates=True))) == (
+        {*HEADS, *CROP_HEADS, *COLOUR_HEADS, "joined_w1"})
+    assert set(S.default_candidates(pools, dataclasses.replace(full, pose_candidates=True))) == (
+        {*HEADS, *CROP_HEADS, *POSE_HEADS, "joined_w1"})
+    assert "colour_candidates" not in full.to_json() and full.to_json()["version"] == B.VERSION
+    assert dataclasses.replace(full, colour_candidates=True).to_json()["colour_candidates"] is True
+    with pytest.raises(InputError, match="colour_candidates = True, expected colours = True too"):
+        dataclasses.replace(full, colours=False, colour_candidates=True).validate()
+
+
 def test_selection_games_of_one_condition_teach_sets_of_their_own():
     """Each selection game teaches select_teach_poses of the pool's select_candidates; two games of a
     condition share about teach^2 / candidates of them (hypergeometric), not all (version 1)."""

@@ -1,6 +1,8 @@
 """The examiner's crop against the empty room (oneshot.person) and the heads on it (eval.views,
 oneshot.extractor.heads.masked_head), each against a small reference built by hand."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -295,6 +297,33 @@ def test_the_examiners_colours_cut_a_touching_bystander_and_new_clothes_keep_the
         person_mask(crowd, room, cfg)
     with pytest.raises(InputError, match="crop colours 2"):
         CropConfig(colours=2.0)
+
+
+def test_the_colour_crop_cuts_a_bystander_nearly_as_large_as_the_examiner():
+    """``views.CROP_COLOURS``: a bystander in other clothes nearly as large as the examiner (one step
+    behind them; here 1,400 px against the examiner's 1,800, so 0.56 of the joined figure has the
+    examiner's colours) leaves the colour crop's mask; at the share of 0.6 the setting had before
+    it the figure stayed whole (both in the crop). Where under half of the figure has the colours
+    (new clothes) it stays whole."""
+    from eval import views
+    from oneshot.person import examiner_colours
+
+    room = _room()
+    alone = _with_box(room, 30, 90, 60, 90)  # the examiner: 60 x 30 px
+    colours = examiner_colours(alone, room)
+    crowd = _with_box(alone, 34, 90, 90, 115, colour=(90, 20, 220))  # 56 x 25 px, touching them
+    examiner = np.zeros(room.shape[:2], bool)
+    examiner[30:90, 60:90] = True
+    whole, _ = person_mask(crowd, room, CropConfig())
+    assert 0.5 <= examiner.sum() / whole.sum() < 0.6
+    bystander = np.zeros(room.shape[:2], bool)
+    bystander[34:90, 90:115] = True
+    cut, _ = person_mask(crowd, room, views.CROP_COLOURS, colours=colours)
+    assert cut[examiner].all() and not cut[bystander].any()
+    before = dataclasses.replace(views.CROP_COLOURS, colour_share=0.6)
+    assert np.array_equal(person_mask(crowd, room, before, colours=colours)[0], whole)
+    changed = _with_box(_with_box(room, 30, 90, 60, 90, colour=(20, 200, 60)), 34, 90, 90, 115, colour=(90, 20, 220))
+    assert np.array_equal(person_mask(changed, room, views.CROP_COLOURS, colours=colours)[0], person_mask(changed, room)[0])
 
 
 def test_the_colour_crop_is_its_own_view_and_needs_the_examiners_colours():

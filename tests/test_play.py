@@ -346,6 +346,13 @@ def test_the_default_is_the_one_the_full_benchmark_chose():
     assert chosen["selection"]["chosen"] == f"{defaults.HEAD}/{defaults.MEMORY}"
     assert defaults.RECORD == BENCHMARK_RECORD
     assert defaults.HEAD in HEADS and defaults.MEMORY in candidate_configs()
+    # the record is a run of the benchmark as the code defines it now
+    from eval.benchmark import VERSION, BenchmarkSpec
+
+    import gzip
+
+    record = json.loads(gzip.decompress(BENCHMARK_RECORD.read_bytes()))
+    assert record["benchmark"] == json.loads(json.dumps(BenchmarkSpec.full().to_json())) and record["benchmark"]["version"] == VERSION
 
 
 class _FakeExtractor:
