@@ -1,0 +1,82 @@
+"""Probe of a way to speed up F's bfloat16 ViT on a GPU (the DINOv2-S/14 weights): images/s at batches
+1,024 and 4,096 of the network as it is (the baseline, in the same process) and with the exact GELU
+swapped for its tanh form (``ViTSpec.gelu``; cuBLASLt can fuse that form into the matrix product's
+epilogue), each compiled apart (its own column), then timed interleaved: the median of 5 timings of
+back-to-back calls lasting ~0.3 s each. Beside each, the worst CLS cosine against the float32 network
+on the same 16 pixel blobs. Run it once as it is and once with cuBLASLt on:
+
+    OUT=runs python scripts/probe_vit_speed.py default
+    XLA_FLAGS=--xla_gpu_enable_cublaslt=true OUT=runs python scripts/probe_vit_speed.py cublaslt
+
+Prints a table and writes ``$OUT/vitspeed_<tag>.json`` (``XLA_FLAGS`` recorded). Measured on the
+device's H200 (README, "Performance"): neither the tanh form nor cuBLASLt makes it faster.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+BATCHES = (1024, 4096)
+
+
+def _cosine(a: np.ndarray, r: np.ndarray) -> float:
+    """The worst row cosine of a against r."""
+    return float(((a * r).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(r, axis=1)).min())
+
+
+def main(argv=None) -> int:
+    import jax
+    import jax.numpy as jnp
+
+    from oneshot.extractor.jax_vit import tokens_fn
+    from oneshot.extractor.onnx_vit import read_vit
+    from oneshot.extractor.session import load_extractor
+    from scripts.bench_extractor import _time
+
+    tag = (argv or sys.argv[1:] or ["default"])[0]
+    base = load_extractor("dinov2-s14")
+    spec, params = read_vit(base.path, base.output_name)
+    params = jax.device_put(params)
+    x16 = np.random.default_rng(0).normal(size=(16, 3, 224, 224)).astype(np.float32)
+    reference = np.asarray(tokens_fn(spec, "float32", "xla")(params, jnp.asarray(x16)))[:, 0].astype(np.float64)
+    variants = {"base": spec, "tanh": dataclasses.replace(spec, gelu="tanh")}
+    runs = {}
+    for b in BATCHES:
+        x = jnp.asarray(np.tile(x16, (b // 16, 1, 1, 1)))
+        for name, sp in variants.items():
+            t0 = time.perf_counter()
+            compiled = tokens_fn(sp, "bfloat16", "auto").lower(params, x).compile()
+            compile_s = time.perf_counter() - t0
+            cls = np.asarray(compiled(params, x)[:16, 0], np.float64)
+            timing, _ = _time(compiled, params, x, target_s=0.3)
+            runs[(name, b)] = {"timing": timing, "times": [], "compile_s": compile_s,
+                               "cls_cos_vs_f32": _cosine(cls, reference)}
+    for _ in range(5):
+        for r in runs.values():
+            r["times"].append(r["timing"]())
+    rows = []
+    print(f"{'tag':10s} {'variant':7s} {'batch':>5s} {'images/s':>9s} {'compile s':>9s} {'CLS cos':>9s}")
+    for (name, b), r in runs.items():
+        ips = b / float(np.median(r["times"]))
+        rows.append({"variant": name, "batch": b, "images_per_s": ips, "compile_s": r["compile_s"],
+                     "cls_cos_vs_f32": r["cls_cos_vs_f32"]})
+        print(f"{tag:10s} {name:7s} {b:5d} {ips:9.1f} {r['compile_s']:9.1f} {r['cls_cos_vs_f32']:9.6f}")
+    out = Path(os.environ.get("OUT", "runs"))
+    out.mkdir(parents=True, exist_ok=True)
+    result = {"tag": tag, "xla_flags": os.environ.get("XLA_FLAGS", ""), "device": str(jax.devices()[0].device_kind),
+              "rows": rows}
+    (out / f"vitspeed_{tag}.json").write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
