@@ -377,14 +377,15 @@ def needs_colours(heads: dict) -> bool:
     return any("colours" in view_of(s) for s in heads.values())
 
 
-def reference_colours(world, condition) -> np.ndarray:
+def reference_colours(world, condition, crop: CropConfig = CROP_COLOURS) -> np.ndarray:
     """The examiner's colours in ``condition`` from a picture of them alone: the session's first look
-    at the person, who stands in the rest pose (as the robot does) before anyone else steps in."""
+    at the person, who stands in the rest pose (as the robot does) before anyone else steps in
+    (histogram axes as ``crop`` asks)."""
     from oneshot.person import examiner_colours
     from robots.icub import constants as C
 
     rest = np.concatenate([C.REST_DEG[:5], C.REST_DEG[:5]])[None]
-    return examiner_colours(world.render(rest, condition)[0], world.empty([condition])[0], CROP_COLOURS,
+    return examiner_colours(world.render(rest, condition)[0], world.empty([condition])[0], crop,
                             "the picture of the examiner alone")
 
 

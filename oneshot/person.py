@@ -57,14 +57,17 @@ class CropConfig:
       join: the reach [px] within which thin figures (limbs) join the examiner, and whether the
         examiner's parts are joined at all (:func:`join_parts`; 0: the largest figure alone).
       colours: with the examiner's colours known (:func:`examiner_colours`), keep only the figure's
-        pixels whose hue and saturation are at least this likely under them (0..1 of the most
-        likely; 0: colours unused), then the largest figure of those; a bystander in other clothes
+        pixels whose hue and saturation (and lightness, with ``value_bins``) are at least this
+        likely under them (0..1 of the most likely; 0: colours unused), then the largest figure of
+        those; a bystander in other clothes
         leaves it. Where under ``colour_share`` of the figure, or under ``min_fraction`` of the
         image, keeps the colours (the examiner changed clothes, or the light moved them), the figure
         stays as it is.
       colour_share: see ``colours``.
       regrow: [px] the examiner's figure of their own colours grows back by this much inside the
         changed pixels (their shadows and the colours the light moved; 0: their colours only).
+      value_bins: the examiner's colours also by lightness, in this many bins of HSV's value
+        (0: hue and saturation only; greys of any lightness then look alike).
     """
 
     threshold: int = 24
@@ -82,6 +85,7 @@ class CropConfig:
     colours: float = 0.0
     regrow: int = 0
     colour_share: float = 0.5
+    value_bins: int = 0
 
     def __post_init__(self):
         if not 0 <= self.threshold < 255:
@@ -97,6 +101,8 @@ class CropConfig:
         if not 0.0 <= self.colours < 1.0 or not 0 <= self.regrow <= 100 or not 0.0 <= self.colour_share <= 1.0:
             raise InputError(f"crop colours {self.colours}, regrow {self.regrow}, colour_share {self.colour_share}: "
                              "expected a likelihood in 0..1 (0: off), 0..100 pixels and a share in 0..1")
+        if not (isinstance(self.value_bins, int) and 0 <= self.value_bins <= 64):
+            raise InputError(f"crop value_bins {self.value_bins!r}: expected an integer in 0..64 (0: hue and saturation only)")
         if not 0.0 < self.min_fraction < 1.0:
             raise InputError(f"crop min_fraction {self.min_fraction}: expected a fraction in (0, 1)")
 
@@ -106,7 +112,8 @@ class CropConfig:
                 f"{'blank' if self.blank else 'keep'},{'-'.join(map(str, self.fill))},f{self.min_fraction:g},"
                 f"p{self.split:g}{',gray' if self.gray else ''},{self.anchor}{self.torso_sides:g}"
                 f"{f',j{self.join}' if self.join else ''}"
-                f"{f',col{self.colours:g}r{self.regrow}s{self.colour_share:g}' if self.colours else ''})")
+                f"{f',col{self.colours:g}r{self.regrow}s{self.colour_share:g}' if self.colours else ''}"
+                f"{f'v{self.value_bins}' if self.colours and self.value_bins else ''})")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,23 +221,46 @@ COLOUR_BINS = (30, 32)
 def examiner_colours(image: np.ndarray, background: np.ndarray, config: CropConfig = CropConfig(),
                      where: str = "picture of the examiner") -> np.ndarray:
     """The examiner's colours, from a picture of them alone (the session's first look at the person,
-    before anyone else steps in): the hue x saturation histogram of their figure, blurred over
-    neighbouring bins (light moves colours a little) and scaled to 1 at its most frequent.
+    before anyone else steps in): the hue x saturation histogram of their figure (x lightness, in
+    ``config.value_bins`` bins, where it has them), blurred over neighbouring bins (light moves
+    colours a little) and scaled to 1 at its most frequent.
 
     Returns:
-      :data:`COLOUR_BINS` float32 in [0, 1].
+      :data:`COLOUR_BINS` (+ ``(config.value_bins,)``) float32 in [0, 1].
     """
     mask, _ = person_mask(image, background, dataclasses.replace(config, colours=0.0, split=0.0), where)
     hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
-    hist = cv2.calcHist([hsv], [0, 1], mask.astype(np.uint8), list(COLOUR_BINS), [0, 180, 0, 256])
-    hist = cv2.GaussianBlur(hist, (3, 3), 0)
+    v = config.value_bins
+    if not v:
+        hist = cv2.calcHist([hsv], [0, 1], mask.astype(np.uint8), list(COLOUR_BINS), [0, 180, 0, 256])
+        hist = cv2.GaussianBlur(hist, (3, 3), 0)
+        return (hist / hist.max()).astype(np.float32)
+    # with lightness: OpenCV takes a 3-d array for a 2-d one of several channels, so the histogram is
+    # counted here over the same uniform bins, blurred over neighbouring hue x saturation bins in each
+    # lightness (as above), then over neighbouring lightness bins
+    hist = np.zeros((*COLOUR_BINS, v), np.float32)
+    np.add.at(hist, _hsv_bins(hsv, v, mask), 1.0)
+    hist = np.stack([cv2.GaussianBlur(np.ascontiguousarray(hist[..., k]), (3, 3), 0) for k in range(v)], -1)
+    padded = np.pad(hist, ((0, 0), (0, 0), (1, 1)), mode="reflect" if v > 1 else "edge")
+    hist = 0.25 * padded[..., :-2] + 0.5 * padded[..., 1:-1] + 0.25 * padded[..., 2:]
     return (hist / hist.max()).astype(np.float32)
 
 
+def _hsv_bins(hsv: np.ndarray, value_bins: int, mask: np.ndarray | None = None) -> tuple:
+    """Each pixel's (hue, saturation, value) bin of the examiner's histogram (OpenCV's uniform bins:
+    floor(x * bins / range)), for the pixels of ``mask`` where one is given."""
+    px = hsv[mask] if mask is not None else hsv.reshape(-1, 3)
+    px = px.astype(np.int32)
+    return (px[:, 0] * COLOUR_BINS[0] // 180, px[:, 1] * COLOUR_BINS[1] // 256, px[:, 2] * value_bins // 256)
+
+
 def colour_likelihood(image: np.ndarray, colours: np.ndarray) -> np.ndarray:
-    """(H, W) float32 in [0, 1]: each pixel's hue and saturation under the examiner's colours
-    (:func:`examiner_colours`; OpenCV's back-projection)."""
+    """(H, W) float32 in [0, 1]: each pixel's hue and saturation (and lightness, where the colours
+    have it) under the examiner's colours (:func:`examiner_colours`; OpenCV's back-projection)."""
     hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+    if colours.ndim == 3:
+        # rounded to 1/255 as OpenCV's back-projection (scale 255, into uint8) rounds the 2-d one
+        return (np.rint(colours[_hsv_bins(hsv, colours.shape[2])] * 255.0) / 255.0).reshape(hsv.shape[:2]).astype(np.float32)
     return cv2.calcBackProject([hsv], [0, 1], colours, [0, 180, 0, 256], 255.0).astype(np.float32) / 255.0
 
 

@@ -31,6 +31,8 @@ SETTINGS = {
     "box, examiner's colours (likelihood 0.1) where 0.6 of the figure has them": CropConfig(colours=0.1, colour_share=0.6),
     "box, examiner's colours (likelihood 0.1) where 0.5 of the figure has them": CropConfig(colours=0.1, colour_share=0.5),
     "box, examiner's colours (likelihood 0.1) where 0.4 of the figure has them": CropConfig(colours=0.1, colour_share=0.4),
+    "box, examiner's colours and lightness (4 bins; 0.1, half)": CropConfig(colours=0.1, colour_share=0.5, value_bins=4),
+    "box, examiner's colours and lightness (8 bins; 0.1, half)": CropConfig(colours=0.1, colour_share=0.5, value_bins=8),
 }
 """The settings probed (``--only`` picks some). The examiner's colours come from a picture of them
 alone: the base condition at ``same``, the robot (and the examiner) in the rest pose."""
@@ -63,14 +65,15 @@ def render_pools(spec, generator, extractor, natural, progress=print, settings=S
     with World(WorldConfig()) as world:
         for b, base in enumerate(bases):
             conds = B.level_conditions(spec, base, b)
-            colours = reference_colours(world, conds["same"])  # the examiner's, for the colour settings
+            # the examiner's colours, for the colour settings (each with its histogram's axes)
+            colours = {n: reference_colours(world, conds["same"], c) for n, c in settings.items() if c and c.colours}
             for sec in plan:
                 for lv in sec.levels:
                     li = levels.index(lv)
                     images = world.render(poses[sec.start:sec.stop], conds[lv], takes=np.full(sec.stop - sec.start, li))
                     empty = world.empty([conds[lv]])[0]
                     for setting, crop in settings.items():
-                        for h, f in _features(extractor, images, empty, crop, colours).items():
+                        for h, f in _features(extractor, images, empty, crop, colours.get(setting)).items():
                             arr = feats.setdefault((setting, h), np.full((len(bases), len(levels), len(poses),
                                                                           f.shape[-1]), np.nan, np.float32))
                             arr[b, li, sec.start:sec.stop] = f

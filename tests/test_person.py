@@ -326,6 +326,47 @@ def test_the_colour_crop_cuts_a_bystander_nearly_as_large_as_the_examiner():
     assert np.array_equal(person_mask(changed, room, views.CROP_COLOURS, colours=colours)[0], person_mask(changed, room)[0])
 
 
+def test_lightness_bins_tell_a_bystander_in_darker_grey_from_the_examiner():
+    """``CropConfig.value_bins``: greys of any lightness share a hue x saturation bin, so a touching
+    bystander in darker grey has the examiner's colours and stays in the figure; with lightness bins
+    the bystander leaves it. The histogram gains the lightness axis, and a bad bin count is a
+    one-line error."""
+    from oneshot.person import colour_likelihood, examiner_colours
+
+    room = _room()
+    alone = _with_box(room, 30, 90, 60, 90, colour=(200, 200, 200))  # the examiner in light grey
+    crowd = _with_box(alone, 40, 80, 90, 110, colour=(110, 110, 110))  # a bystander in darker grey
+    examiner = np.zeros(room.shape[:2], bool)
+    examiner[30:90, 60:90] = True
+    bystander = np.zeros(room.shape[:2], bool)
+    bystander[40:80, 90:110] = True
+    flat, tone = CropConfig(colours=0.1), CropConfig(colours=0.1, value_bins=8)
+    hs, hsv = examiner_colours(alone, room, flat), examiner_colours(alone, room, tone)
+    assert hs.shape == (30, 32) and hsv.shape == (30, 32, 8) and hsv.max() == 1.0
+    assert colour_likelihood(crowd, hs)[bystander].min() > 0.1  # the same grey to hue and saturation
+    assert colour_likelihood(crowd, hsv)[bystander].max() < 0.1 < colour_likelihood(crowd, hsv)[examiner].min()
+    assert person_mask(crowd, room, flat, colours=hs)[0][bystander].all()
+    cut, _ = person_mask(crowd, room, tone, colours=hsv)
+    assert cut[examiner].all() and not cut[bystander].any()
+    assert "v8" in tone.describe() and "v" not in flat.describe().split("col")[1]
+    # the lightness histogram's bins are OpenCV's: on a random image, hue x saturation counted and
+    # looked up through them equal cv2.calcHist and cv2.calcBackProject exactly
+    import cv2
+
+    from oneshot.person import COLOUR_BINS, _hsv_bins
+
+    hsv_img = cv2.cvtColor(np.random.default_rng(1).integers(0, 256, (60, 80, 3)).astype(np.uint8), cv2.COLOR_BGR2HSV)
+    h, sat, _ = _hsv_bins(hsv_img, 8)
+    counts = np.zeros(COLOUR_BINS, np.float32)
+    np.add.at(counts, (h, sat), 1.0)
+    np.testing.assert_array_equal(counts, cv2.calcHist([hsv_img], [0, 1], None, list(COLOUR_BINS), [0, 180, 0, 256]))
+    table = np.random.default_rng(2).random(COLOUR_BINS).astype(np.float32)
+    np.testing.assert_array_equal(np.rint(table[h, sat] * 255.0).reshape(hsv_img.shape[:2]),
+                                  cv2.calcBackProject([hsv_img], [0, 1], table, [0, 180, 0, 256], 255.0))
+    with pytest.raises(InputError, match="value_bins 100"):
+        CropConfig(value_bins=100)
+
+
 def test_the_colour_crop_is_its_own_view_and_needs_the_examiners_colours():
     from eval import views
     from oneshot.person import examiner_colours
