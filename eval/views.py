@@ -45,13 +45,12 @@ mean colour. Kept after a probe on validation conditions (README, "Invariant key
 anchor, the parting of touching people and grey levels were measured there and dropped."""
 
 CROP_COLOURS = dataclasses.replace(CROP, colours=0.1, colour_share=0.5)
-"""The crop that keeps the examiner's own colours (``oneshot.person.examiner_colours`` of a picture of
-them alone, the session's first look at them; :func:`reference_colours`): the pixels at least 0.1 as
-likely as their most frequent colour, where at least half of the figure has them. A bystander touching
-the examiner in other clothes leaves the figure, also one nearly as large as the examiner (a step
-behind them); an examiner in new clothes keeps theirs. Chosen on validation conditions
-(``scripts/probe_crops.py``, README "Invariant keys"): from six settings at first (share 0.6), then
-the share from 0.6, 0.5 and 0.4 (benchmark version 3: 0.5 and 0.4 tied, the nearer one kept)."""
+"""The crop that keeps the examiner's own colours (``oneshot.colours.examiner_colours`` of a picture of
+them alone: :func:`reference_colours`): the pixels at least 0.1 as likely as their most frequent
+colour, where half of the figure has them. A bystander in other clothes touching the examiner, even
+one nearly their size, leaves the figure; an examiner in new clothes keeps theirs. Chosen on
+validation conditions (``scripts/probe_crops.py``, README "Invariant keys"): six settings (share
+0.6), then the share from 0.6, 0.5, 0.4 (version 3: 0.5 and 0.4 tied, the nearer one kept)."""
 
 COLOUR_HEADS = {"crop_colours_pool4_relative": CropHead(4, True, colours=True)}
 """Heads of the colour crop's view (``BenchmarkSpec.colours``)."""
@@ -204,7 +203,7 @@ def crop_features(extractor, images, empty: np.ndarray, heads: dict, crop: CropC
       heads: {name: CropHead}.
       crop: how the examiner is found and cropped.
       where: names the images in errors.
-      colours: the examiner's colours (``oneshot.person.examiner_colours``), where ``crop`` keeps them.
+      colours: the examiner's colours (``oneshot.colours.examiner_colours``), where ``crop`` keeps them.
 
       crops: the crops :func:`oneshot.person.person_crops` gives for these arguments, where they were
         found already (:func:`find_crops`, in a render worker); None: found here.
@@ -378,10 +377,9 @@ def needs_colours(heads: dict) -> bool:
 
 
 def reference_colours(world, condition, crop: CropConfig = CROP_COLOURS) -> np.ndarray:
-    """The examiner's colours in ``condition`` from a picture of them alone: the session's first look
-    at the person, who stands in the rest pose (as the robot does) before anyone else steps in
-    (histogram axes as ``crop`` asks)."""
-    from oneshot.person import examiner_colours
+    """The examiner's colours in ``condition`` (histogram axes as ``crop`` asks) from a picture of them
+    alone: the first look at the person, in the rest pose (as the robot) before anyone else steps in."""
+    from oneshot.colours import examiner_colours
     from robots.icub import constants as C
 
     rest = np.concatenate([C.REST_DEG[:5], C.REST_DEG[:5]])[None]

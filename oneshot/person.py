@@ -56,7 +56,7 @@ class CropConfig:
       torso_sides: the side of a torso-anchored crop in torso widths.
       join: the reach [px] within which thin figures (limbs) join the examiner, and whether the
         examiner's parts are joined at all (:func:`join_parts`; 0: the largest figure alone).
-      colours: with the examiner's colours known (:func:`examiner_colours`), keep only the figure's
+      colours: with the examiner's colours known (:func:`oneshot.colours.examiner_colours`), keep only the figure's
         pixels whose hue and saturation (and lightness, with ``value_bins``) are at least this
         likely under them (0..1 of the most likely; 0: colours unused), then the largest figure of
         those; a bystander in other clothes
@@ -156,7 +156,7 @@ def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = 
       background: (H, W, 3) uint8, the same view with nobody in it.
       config: the crop's settings.
       where: names the image in errors.
-      colours: the examiner's colours (:func:`examiner_colours`); needed when ``config.colours``.
+      colours: the examiner's colours (:func:`oneshot.colours.examiner_colours`); needed when ``config.colours``.
 
     Returns:
       ((H, W) bool mask of the largest figure, the number of figures in view).
@@ -168,7 +168,7 @@ def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = 
     check_background(background, image)
     if config.colours and colours is None:
         raise InputError(f"{where}: the crop keeps the examiner's colours (colours = {config.colours:g}); "
-                         "expected their colours from a picture of them alone (oneshot.person.examiner_colours)")
+                         "expected their colours from a picture of them alone (oneshot.colours.examiner_colours)")
     changed = changed_mask(image, background, config).astype(np.uint8)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.close, config.close))
     mask, figures = _figure(cv2.morphologyEx(changed, cv2.MORPH_CLOSE, kernel), config, where)
@@ -201,6 +201,8 @@ def _own_colours(mask: np.ndarray, image: np.ndarray, colours: np.ndarray, confi
     grown back by ``config.regrow`` inside the mask; the mask as it is where under
     ``config.colour_share`` of it has those colours (new clothes: no cue) or that figure covers under
     ``config.min_fraction`` of the image (the light moved the colours)."""
+    from oneshot.colours import colour_likelihood
+
     own = (mask & (colour_likelihood(image, colours) >= config.colours)).astype(np.uint8)
     if np.count_nonzero(own) < config.colour_share * np.count_nonzero(mask):
         return mask
@@ -212,56 +214,6 @@ def _own_colours(mask: np.ndarray, image: np.ndarray, colours: np.ndarray, confi
         return mask & mine
     grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * config.regrow + 1,) * 2)
     return mask & cv2.dilate(mine.astype(np.uint8), grow).astype(bool)
-
-
-COLOUR_BINS = (30, 32)
-"""Bins of the examiner's colour histogram: hue (OpenCV's 0..180) x saturation (0..255)."""
-
-
-def examiner_colours(image: np.ndarray, background: np.ndarray, config: CropConfig = CropConfig(),
-                     where: str = "picture of the examiner") -> np.ndarray:
-    """The examiner's colours, from a picture of them alone (the session's first look at the person,
-    before anyone else steps in): the hue x saturation histogram of their figure (x lightness, in
-    ``config.value_bins`` bins, where it has them), blurred over neighbouring bins (light moves
-    colours a little) and scaled to 1 at its most frequent.
-
-    Returns:
-      :data:`COLOUR_BINS` (+ ``(config.value_bins,)``) float32 in [0, 1].
-    """
-    mask, _ = person_mask(image, background, dataclasses.replace(config, colours=0.0, split=0.0), where)
-    hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
-    v = config.value_bins
-    if not v:
-        hist = cv2.calcHist([hsv], [0, 1], mask.astype(np.uint8), list(COLOUR_BINS), [0, 180, 0, 256])
-        hist = cv2.GaussianBlur(hist, (3, 3), 0)
-        return (hist / hist.max()).astype(np.float32)
-    # with lightness: OpenCV takes a 3-d array for a 2-d one of several channels, so the histogram is
-    # counted here over the same uniform bins, blurred over neighbouring hue x saturation bins in each
-    # lightness (as above), then over neighbouring lightness bins
-    hist = np.zeros((*COLOUR_BINS, v), np.float32)
-    np.add.at(hist, _hsv_bins(hsv, v, mask), 1.0)
-    hist = np.stack([cv2.GaussianBlur(np.ascontiguousarray(hist[..., k]), (3, 3), 0) for k in range(v)], -1)
-    padded = np.pad(hist, ((0, 0), (0, 0), (1, 1)), mode="reflect" if v > 1 else "edge")
-    hist = 0.25 * padded[..., :-2] + 0.5 * padded[..., 1:-1] + 0.25 * padded[..., 2:]
-    return (hist / hist.max()).astype(np.float32)
-
-
-def _hsv_bins(hsv: np.ndarray, value_bins: int, mask: np.ndarray | None = None) -> tuple:
-    """Each pixel's (hue, saturation, value) bin of the examiner's histogram (OpenCV's uniform bins:
-    floor(x * bins / range)), for the pixels of ``mask`` where one is given."""
-    px = hsv[mask] if mask is not None else hsv.reshape(-1, 3)
-    px = px.astype(np.int32)
-    return (px[:, 0] * COLOUR_BINS[0] // 180, px[:, 1] * COLOUR_BINS[1] // 256, px[:, 2] * value_bins // 256)
-
-
-def colour_likelihood(image: np.ndarray, colours: np.ndarray) -> np.ndarray:
-    """(H, W) float32 in [0, 1]: each pixel's hue and saturation (and lightness, where the colours
-    have it) under the examiner's colours (:func:`examiner_colours`; OpenCV's back-projection)."""
-    hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
-    if colours.ndim == 3:
-        # rounded to 1/255 as OpenCV's back-projection (scale 255, into uint8) rounds the 2-d one
-        return (np.rint(colours[_hsv_bins(hsv, colours.shape[2])] * 255.0) / 255.0).reshape(hsv.shape[:2]).astype(np.float32)
-    return cv2.calcBackProject([hsv], [0, 1], colours, [0, 180, 0, 256], 255.0).astype(np.float32) / 255.0
 
 
 def join_parts(closed: np.ndarray, labels: np.ndarray, stats: np.ndarray, big: int, reach: int,

@@ -273,7 +273,7 @@ def test_the_examiners_colours_cut_a_touching_bystander_and_new_clothes_keep_the
     touches them leaves the figure (the mask is the examiner's box exactly); an examiner in new
     clothes (too little of the figure in their colours) keeps the whole figure; a crop asked to keep
     colours without them is a one-line error."""
-    from oneshot.person import colour_likelihood, examiner_colours
+    from oneshot.colours import colour_likelihood, examiner_colours
 
     room = _room()
     alone = _with_box(room, 30, 90, 60, 90)  # the examiner, BGR (200, 180, 40)
@@ -306,7 +306,7 @@ def test_the_colour_crop_cuts_a_bystander_nearly_as_large_as_the_examiner():
     it the figure stayed whole (both in the crop). Where under half of the figure has the colours
     (new clothes) it stays whole."""
     from eval import views
-    from oneshot.person import examiner_colours
+    from oneshot.colours import examiner_colours
 
     room = _room()
     alone = _with_box(room, 30, 90, 60, 90)  # the examiner: 60 x 30 px
@@ -331,7 +331,7 @@ def test_lightness_bins_tell_a_bystander_in_darker_grey_from_the_examiner():
     bystander in darker grey has the examiner's colours and stays in the figure; with lightness bins
     the bystander leaves it. The histogram gains the lightness axis, and a bad bin count is a
     one-line error."""
-    from oneshot.person import colour_likelihood, examiner_colours
+    from oneshot.colours import colour_likelihood, examiner_colours
 
     room = _room()
     alone = _with_box(room, 30, 90, 60, 90, colour=(200, 200, 200))  # the examiner in light grey
@@ -353,7 +353,7 @@ def test_lightness_bins_tell_a_bystander_in_darker_grey_from_the_examiner():
     # looked up through them equal cv2.calcHist and cv2.calcBackProject exactly
     import cv2
 
-    from oneshot.person import COLOUR_BINS, _hsv_bins
+    from oneshot.colours import COLOUR_BINS, _hsv_bins
 
     hsv_img = cv2.cvtColor(np.random.default_rng(1).integers(0, 256, (60, 80, 3)).astype(np.uint8), cv2.COLOR_BGR2HSV)
     h, sat, _ = _hsv_bins(hsv_img, 8)
@@ -369,7 +369,7 @@ def test_lightness_bins_tell_a_bystander_in_darker_grey_from_the_examiner():
 
 def test_the_colour_crop_is_its_own_view_and_needs_the_examiners_colours():
     from eval import views
-    from oneshot.person import examiner_colours
+    from oneshot.colours import examiner_colours
 
     room = _room()
     alone = _with_box(room, 30, 90, 60, 90)
@@ -392,7 +392,7 @@ def test_the_examiner_alone_paints_a_touching_bystander_over_with_the_empty_room
     view that reads it is its own view, needs the colours, and leaves the plain pose head's name
     (its pools' cache keys) as it was."""
     from eval import views
-    from oneshot.person import examiner_colours
+    from oneshot.colours import examiner_colours
 
     room = _room()
     alone = _with_box(room, 30, 90, 60, 90)
