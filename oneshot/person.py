@@ -56,13 +56,12 @@ class CropConfig:
       torso_sides: the side of a torso-anchored crop in torso widths.
       join: the reach [px] within which thin figures (limbs) join the examiner, and whether the
         examiner's parts are joined at all (:func:`join_parts`; 0: the largest figure alone).
-      colours: with the examiner's colours known (:func:`oneshot.colours.examiner_colours`), keep only the figure's
-        pixels whose hue and saturation (and lightness, with ``value_bins``) are at least this
-        likely under them (0..1 of the most likely; 0: colours unused), then the largest figure of
-        those; a bystander in other clothes
-        leaves it. Where under ``colour_share`` of the figure, or under ``min_fraction`` of the
-        image, keeps the colours (the examiner changed clothes, or the light moved them), the figure
-        stays as it is.
+      colours: with the examiner's colours known (:func:`oneshot.colours.examiner_colours`), keep
+        only the figure's pixels whose hue and saturation (and lightness, with ``value_bins``) are
+        at least this likely under them (0..1 of the most likely; 0: colours unused), then the
+        largest figure of those; a bystander in other clothes leaves it. Where under
+        ``colour_share`` of the figure, or under ``min_fraction`` of the image, keeps the colours
+        (the examiner changed clothes, or the light moved them), the figure stays as it is.
       colour_share: see ``colours``.
       regrow: [px] the examiner's figure of their own colours grows back by this much inside the
         changed pixels (their shadows and the colours the light moved; 0: their colours only).
