@@ -47,7 +47,7 @@ from oneshot.extractor import QUANTIZE
 from oneshot.paths import build_lock, cache_dir
 from robots.examiner.conditions import LEVELS, perturb, sample_conditions
 
-VERSION = "3"
+VERSION = "4"
 """The benchmark's version: it changes whenever what a spec means changes (levels, pose kinds,
 condition draws), so results of two versions are never compared as if they were one. Version 2:
 a selection or validation pool holds ``select_candidates`` teach candidates and each of its games
@@ -56,7 +56,10 @@ one condition differed only in order and test poses; ``--select-candidates`` equ
 ``--select-teach-poses`` gives version 1's pools). Version 3: the colour crop keeps the examiner's
 colours where half of the figure has them (``eval.views.CROP_COLOURS``; 0.6 before), and its heads
 are reported but are candidates for the default only with ``colour_candidates`` (they were
-before): they need a picture of the person alone, which the live system does not take."""
+before): they need a picture of the person alone, which the live system does not take. Version 4:
+the crop view's crop (``eval.views.CROP``) cuts the figure to the colours of its front person, found
+in each image itself (``oneshot.colours.front_colours``), so that a bystander touching the examiner
+leaves the crop without any picture of the examiner alone."""
 
 POOL_VERSION = "1"
 """What a cached pool's content means (its plan, poses, conditions and heads are in its name too):

@@ -38,19 +38,19 @@ class CropHead:
         return f"CropHead(pool={self.pool}, relative={self.relative}, masked={self.masked}{more})"
 
 
-CROP = CropConfig()
-"""The crop of every crop head: the examiner (the largest figure that differs from the empty room),
-its bounding box grown by 8% and made square, background and bystanders blanked to the ImageNet
-mean colour. Kept after a probe on validation conditions (README, "Invariant keys"): the torso
-anchor, the parting of touching people and grey levels were measured there and dropped."""
+CROP = CropConfig(colours=0.1, colour_share=0.5, colours_from="front")
+"""The crop of every crop head: the examiner (the largest figure that differs from the empty room,
+cut to the colours of its front person, the one reaching lowest in the image, where half of the
+figure has them: ``oneshot.colours.front_colours``), its bounding box grown by 8% and made square,
+background and bystanders blanked to the ImageNet mean colour. A probe on validation conditions
+(README, "Invariant keys") dropped the torso anchor, the parting of touching people and grey
+levels, and in version 4 took the front person's colours (crowd 10.96 -> 6.04%, the rest alike)."""
 
-CROP_COLOURS = dataclasses.replace(CROP, colours=0.1, colour_share=0.5)
-"""The crop that keeps the examiner's own colours (``oneshot.colours.examiner_colours`` of a picture of
-them alone: :func:`reference_colours`): the pixels at least 0.1 as likely as their most frequent
-colour, where half of the figure has them. A bystander in other clothes touching the examiner, even
-one nearly their size, leaves the figure; an examiner in new clothes keeps theirs. Chosen on
-validation conditions (``scripts/probe_crops.py``, README "Invariant keys"): six settings (share
-0.6), then the share from 0.6, 0.5, 0.4 (version 3: 0.5 and 0.4 tied, the nearer one kept)."""
+CROP_COLOURS = dataclasses.replace(CROP, colours_from="picture")
+"""The crop with the examiner's colours from a picture of them alone (:func:`reference_colours`):
+the pixels at least 0.1 as likely as their most frequent colour, where half of the figure has them.
+Chosen on validation conditions (``scripts/probe_crops.py``, README "Invariant keys"): six settings
+(share 0.6), then the share from 0.6, 0.5, 0.4 (version 3: 0.5 and 0.4 tied, the nearer one kept)."""
 
 COLOUR_HEADS = {"crop_colours_pool4_relative": CropHead(4, True, colours=True)}
 """Heads of the colour crop's view (``BenchmarkSpec.colours``)."""
@@ -256,7 +256,7 @@ def features(extractor, images, empty: np.ndarray, heads: dict, where: str = "im
     for v, crop in (("crop_aug", CROP), ("crop_colours_aug", CROP_COLOURS)):
         if v in views:
             out.update(augmented_features(extractor, images, empty, views[v], crop, where,
-                                          colours if crop.colours else None, found.get(v[:-4])))
+                                          colours if crop.colours_from == "picture" else None, found.get(v[:-4])))
     if "pose" in views:
         out.update(pose_features(images, empty, views["pose"]))
     if "pose_colours" in views:
@@ -281,7 +281,7 @@ def find_crops(images, empty: np.ndarray, heads: dict, where: str = "image",
     for name, crop in (("crop", CROP), ("crop_colours", CROP_COLOURS)):
         if name in views or f"{name}_aug" in views:
             try:
-                out[name] = person_crops(images, empty, crop, where, colours if crop.colours else None)
+                out[name] = person_crops(images, empty, crop, where, colours if crop.colours_from == "picture" else None)
             except InputError:
                 pass
     return out

@@ -21,16 +21,56 @@ COLOUR_BINS = (30, 32)
 def examiner_colours(image: np.ndarray, background: np.ndarray, config: CropConfig = CropConfig(),
                      where: str = "picture of the examiner") -> np.ndarray:
     """The examiner's colours, from a picture of them alone (the session's first look at the person,
-    before anyone else steps in): the hue x saturation histogram of their figure (x lightness, in
-    ``config.value_bins`` bins, where it has them), blurred over neighbouring bins (light moves
-    colours a little) and scaled to 1 at its most frequent.
+    before anyone else steps in): :func:`figure_colours` of their figure.
 
     Returns:
       :data:`COLOUR_BINS` (+ ``(config.value_bins,)``) float32 in [0, 1].
     """
     mask, _ = person_mask(image, background, dataclasses.replace(config, colours=0.0, split=0.0), where)
+    return figure_colours(image, mask, config.value_bins)
+
+
+FRONT_DEPTH = 0.5
+""":func:`front_colours`: a body is the pixels at least this share of the figure's greatest depth
+inside it (its distance transform): torsos, and heads near the camera; arms and legs are thinner."""
+
+
+def front_colours(image: np.ndarray, figure: np.ndarray, value_bins: int = 0) -> np.ndarray:
+    """The colours of the person nearest the robot, from the image itself: no picture of them alone.
+
+    A bystander behind the examiner may touch them in the image, so the changed pixels are one
+    figure of two people. Everyone stands on the floor, and a camera above it sees the floor the
+    lower the nearer it is: the examiner is the body (:data:`FRONT_DEPTH`) whose columns of the
+    figure reach lowest (bodies reaching the same row, the image's bottom edge: the larger body).
+    Their colours are those of the figure's pixels in that body's columns (head, shirt, trousers
+    and what of the arms crosses them), as :func:`figure_colours` counts them.
+
+    Args:
+      image: (H, W, 3) uint8 BGR.
+      figure: (H, W) bool, the figure that differs from the empty room (``person_mask``'s, before
+        its colours are used).
+      value_bins: as ``CropConfig.value_bins``.
+    """
+    dist = cv2.distanceTransform(figure.astype(np.uint8), cv2.DIST_L2, 5)
+    n, _, stats, _ = cv2.connectedComponentsWithStats((dist >= FRONT_DEPTH * dist.max()).astype(np.uint8),
+                                                      connectivity=8)
+    rows = np.arange(figure.shape[0])[:, None]
+    lowest = np.where(figure, rows, -1).max(axis=0)  # each column's lowest pixel of the figure (-1: none)
+    area = stats[1:, cv2.CC_STAT_AREA]
+    x0, x1 = stats[1:, cv2.CC_STAT_LEFT], stats[1:, cv2.CC_STAT_LEFT] + stats[1:, cv2.CC_STAT_WIDTH]
+    reach = np.array([lowest[a:b].max() for a, b in zip(x0, x1)])
+    body = max((k for k in range(n - 1) if area[k] >= 0.1 * area.max()), key=lambda k: (reach[k], area[k]))
+    strip = np.zeros_like(figure, dtype=bool)
+    strip[:, x0[body]:x1[body]] = figure[:, x0[body]:x1[body]]
+    return figure_colours(image, strip, value_bins)
+
+
+def figure_colours(image: np.ndarray, mask: np.ndarray, value_bins: int = 0) -> np.ndarray:
+    """The hue x saturation histogram of the pixels of ``mask`` (x lightness, in ``value_bins``
+    bins, where asked), blurred over neighbouring bins (light moves colours a little) and scaled to
+    1 at its most frequent: :data:`COLOUR_BINS` (+ ``(value_bins,)``) float32 in [0, 1]."""
     hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
-    v = config.value_bins
+    v = value_bins
     if not v:
         hist = cv2.calcHist([hsv], [0, 1], mask.astype(np.uint8), list(COLOUR_BINS), [0, 180, 0, 256])
         hist = cv2.GaussianBlur(hist, (3, 3), 0)

@@ -63,6 +63,10 @@ class CropConfig:
         ``colour_share`` of the figure, or under ``min_fraction`` of the image, keeps the colours
         (the examiner changed clothes, or the light moved them), the figure stays as it is.
       colour_share: see ``colours``.
+      colours_from: where the examiner's colours come from: "picture", a picture of them alone
+        (passed to :func:`person_mask`), or "front", the image itself: the figure's pixels in the
+        columns of the body that reaches lowest in the image, the person nearest the robot
+        (:func:`oneshot.colours.front_colours`; no picture needed, so the live system can run it).
       regrow: [px] the examiner's figure of their own colours grows back by this much inside the
         changed pixels (their shadows and the colours the light moved; 0: their colours only).
       value_bins: the examiner's colours also by lightness, in this many bins of HSV's value
@@ -85,6 +89,7 @@ class CropConfig:
     regrow: int = 0
     colour_share: float = 0.5
     value_bins: int = 0
+    colours_from: str = "picture"
 
     def __post_init__(self):
         if not 0 <= self.threshold < 255:
@@ -102,6 +107,8 @@ class CropConfig:
                              "expected a likelihood in 0..1 (0: off), 0..100 pixels and a share in 0..1")
         if not (isinstance(self.value_bins, int) and 0 <= self.value_bins <= 64):
             raise InputError(f"crop value_bins {self.value_bins!r}: expected an integer in 0..64 (0: hue and saturation only)")
+        if self.colours_from not in ("picture", "front"):
+            raise InputError(f"crop colours_from {self.colours_from!r}: expected 'picture' or 'front'")
         if not 0.0 < self.min_fraction < 1.0:
             raise InputError(f"crop min_fraction {self.min_fraction}: expected a fraction in (0, 1)")
 
@@ -112,7 +119,8 @@ class CropConfig:
                 f"p{self.split:g}{',gray' if self.gray else ''},{self.anchor}{self.torso_sides:g}"
                 f"{f',j{self.join}' if self.join else ''}"
                 f"{f',col{self.colours:g}r{self.regrow}s{self.colour_share:g}' if self.colours else ''}"
-                f"{f'v{self.value_bins}' if self.colours and self.value_bins else ''})")
+                f"{f'v{self.value_bins}' if self.colours and self.value_bins else ''}"
+                f"{',front' if self.colours and self.colours_from == 'front' else ''})")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,7 +163,8 @@ def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = 
       background: (H, W, 3) uint8, the same view with nobody in it.
       config: the crop's settings.
       where: names the image in errors.
-      colours: the examiner's colours (:func:`oneshot.colours.examiner_colours`); needed when ``config.colours``.
+      colours: the examiner's colours (:func:`oneshot.colours.examiner_colours`); needed when
+        ``config.colours`` takes them from a picture (``colours_from="picture"``), unused otherwise.
 
     Returns:
       ((H, W) bool mask of the largest figure, the number of figures in view).
@@ -165,13 +174,17 @@ def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = 
         crop uses colours and none are given.
     """
     check_background(background, image)
-    if config.colours and colours is None:
+    if config.colours and config.colours_from == "picture" and colours is None:
         raise InputError(f"{where}: the crop keeps the examiner's colours (colours = {config.colours:g}); "
                          "expected their colours from a picture of them alone (oneshot.colours.examiner_colours)")
     changed = changed_mask(image, background, config).astype(np.uint8)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.close, config.close))
     mask, figures = _figure(cv2.morphologyEx(changed, cv2.MORPH_CLOSE, kernel), config, where)
     if config.colours:
+        if config.colours_from == "front":
+            from oneshot.colours import front_colours
+
+            colours = front_colours(image, mask, config.value_bins)
         mask = _own_colours(mask, image, colours, config, kernel)
     if config.split > 0:
         mask, parted = split_figure(mask, config.split)

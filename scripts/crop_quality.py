@@ -25,9 +25,10 @@ LEVELS = ("same", "mild", "strong", "stranger", "crowd")
 def settings() -> dict:
     from oneshot.person import CropConfig
 
-    return {"largest figure (join 0)": CropConfig(join=0), "parts joined (join 21, default)": CropConfig(),
+    return {"largest figure (join 0)": CropConfig(join=0), "parts joined (join 21)": CropConfig(),
             "parts joined, people parted (split 0.25)": CropConfig(split=0.25),
-            "parts joined, people parted (split 0.4)": CropConfig(split=0.4)}
+            "parts joined, people parted (split 0.4)": CropConfig(split=0.4),
+            "the front person's colours (0.1, half; the crop view's since version 4)": CropConfig(colours=0.1, colour_share=0.5, colours_from="front")}
 
 
 def run(split: str, n_conditions: int, per_condition: int, seed: int, log=print) -> dict:

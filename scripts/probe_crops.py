@@ -33,9 +33,11 @@ SETTINGS = {
     "box, examiner's colours (likelihood 0.1) where 0.4 of the figure has them": CropConfig(colours=0.1, colour_share=0.4),
     "box, examiner's colours and lightness (4 bins; 0.1, half)": CropConfig(colours=0.1, colour_share=0.5, value_bins=4),
     "box, examiner's colours and lightness (8 bins; 0.1, half)": CropConfig(colours=0.1, colour_share=0.5, value_bins=8),
+    "box, the front person's colours (0.1, half)": CropConfig(colours=0.1, colour_share=0.5, colours_from="front"),
 }
 """The settings probed (``--only`` picks some). The examiner's colours come from a picture of them
-alone: the base condition at ``same``, the robot (and the examiner) in the rest pose."""
+alone: the base condition at ``same``, the robot (and the examiner) in the rest pose; the front
+person's, from each image itself."""
 HEADS = {"cls": (0, False, False), "pool4_relative": (4, True, False), "pool8_relative": (8, True, False),
          "mask4_relative": (4, True, True)}
 
@@ -66,7 +68,8 @@ def render_pools(spec, generator, extractor, natural, progress=print, settings=S
         for b, base in enumerate(bases):
             conds = B.level_conditions(spec, base, b)
             # the examiner's colours, for the colour settings (each with its histogram's axes)
-            colours = {n: reference_colours(world, conds["same"], c) for n, c in settings.items() if c and c.colours}
+            colours = {n: reference_colours(world, conds["same"], c) for n, c in settings.items()
+                       if c and c.colours and c.colours_from == "picture"}
             for sec in plan:
                 for lv in sec.levels:
                     li = levels.index(lv)

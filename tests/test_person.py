@@ -91,9 +91,10 @@ def test_patch_weights_average_the_mask_over_each_patch():
     np.testing.assert_allclose(patch_weights(m, 2), [[1.0, 0.0, 0.0, 0.5]])
 
 
-def _body(img, cx, top, height, colour):
-    """A stick person: head, torso, legs and two arms out sideways, ``height`` px tall."""
-    w = height // 5
+def _body(img, cx, top, height, colour, width=None):
+    """A stick person: head, torso, legs and two arms out sideways, ``height`` px tall, its torso
+    ``width`` px wide (``height`` / 5 when None)."""
+    w = width or height // 5
     img[top:top + w, cx - w // 3:cx + w // 3] = colour  # head
     img[top + w:top + 3 * w, cx - w // 2:cx + w // 2] = colour  # torso
     img[top + 3 * w:top + height, cx - w // 2:cx - w // 6] = colour  # legs
@@ -227,7 +228,9 @@ def test_mirrored_heads_are_the_heads_of_the_mirrored_view():
 
     room = _room()
     imgs = np.stack([_with_box(room, 30, 90, 70, 100), _with_box(room, 20, 100, 40, 90, colour=(90, 20, 220))])
-    imgs[:, 35:45, 100:120] = (40, 200, 90)  # an arm to one side: neither figure is its own mirror
+    # an arm to one side, in the figure's own colour (the crop keeps its front person's colours):
+    # neither figure is its own mirror
+    imgs[0, 35:45, 100:120], imgs[1, 35:45, 100:120] = (200, 180, 40), (90, 20, 220)
     f = _TokenF()
     heads = {"whole": (4, True), "c4": views.CropHead(4, True),
              "whole_m": views.Flipped((4, True)), "c4_m": views.Flipped(views.CropHead(4, True))}
@@ -324,6 +327,36 @@ def test_the_colour_crop_cuts_a_bystander_nearly_as_large_as_the_examiner():
     assert np.array_equal(person_mask(crowd, room, before, colours=colours)[0], whole)
     changed = _with_box(_with_box(room, 30, 90, 60, 90, colour=(20, 200, 60)), 34, 90, 90, 115, colour=(90, 20, 220))
     assert np.array_equal(person_mask(changed, room, views.CROP_COLOURS, colours=colours)[0], person_mask(changed, room)[0])
+
+
+def test_the_front_persons_colours_cut_a_bystander_behind_with_no_picture_of_the_examiner():
+    """``CropConfig(colours_from="front")`` (the crop view's, ``views.CROP``): the colours come from
+    the image itself, from the body whose columns reach lowest (the person nearest the robot), so a
+    touching bystander in other clothes standing behind (feet higher in the image) leaves the mask,
+    also when their body is the larger one, as a picture of the examiner alone would have done."""
+    from eval import views
+    from oneshot.colours import examiner_colours, front_colours
+
+    room = _room(160, 200)
+    alone = _body(room.copy(), 70, 30, 130, (200, 180, 40))  # the examiner: feet at the bottom edge
+    lone, _ = person_mask(alone, room, CropConfig())
+    # behind (feet at rows 128 and 118), arms at the examiner's arms' rows; the second one's torso is
+    # the wider (28 px against 26: its body, not the examiner's, is the figure's deepest)
+    for cx, top, height, width in ((140, 38, 90, None), (150, 28, 90, 28)):
+        crowd = _body(alone.copy(), cx, top, height, (40, 60, 220), width)
+        whole, _ = person_mask(crowd, room, CropConfig())
+        assert whole.sum() > 1.5 * lone.sum()  # one figure of both without colours
+        own = front_colours(crowd, whole)
+        np.testing.assert_allclose(own, examiner_colours(alone, room), atol=0.05)  # the examiner's, not theirs
+        cut, _ = person_mask(crowd, room, views.CROP)
+        shown = lone & (crowd == (200, 180, 40)).all(-1)  # the examiner's pixels the bystander left in view
+        assert cut[shown].all()
+        bystander = whole & ~lone
+        assert cut[bystander].sum() <= 0.05 * bystander.sum()
+    # alone, the front person is the examiner and the crop keeps their figure
+    assert np.array_equal(person_mask(alone, room, views.CROP)[0], lone)
+    with pytest.raises(InputError, match="colours_from 'side'"):
+        CropConfig(colours=0.1, colours_from="side")
 
 
 def test_lightness_bins_tell_a_bystander_in_darker_grey_from_the_examiner():

@@ -206,10 +206,10 @@ def test_check_grads_pixels_to_joints_through_a_tiny_vit(tiny, rule):
     _chain_check(tiny, rule)
 
 
-@pytest.mark.parametrize("rule", list(RULES))
-def test_check_grads_pixels_to_joints_through_the_flax_port_in_float64(tiny, rule):
-    """The same chain with F the project's own Flax ViT (``jax_vit``, dtype float64)."""
-    _chain_check(tiny, rule, flax=True)
+def test_check_grads_pixels_to_joints_through_the_flax_port_in_float64(tiny):
+    """The same chain with F the project's own Flax ViT (``jax_vit``, dtype float64), under the
+    default's rule (the paper's differs from it only after F, and the chain above checks both)."""
+    _chain_check(tiny, "default", flax=True)
 
 
 def test_the_flax_port_in_float64_is_the_float64_reference(tiny):
@@ -235,9 +235,10 @@ def test_check_grads_at_that_tolerance_fails_a_gradient_wrong_by_1e_4(tiny):
         _chain_check(tiny, "paper", wrong=1e-4)
 
 
-@pytest.mark.parametrize("rule", list(RULES))
-def test_the_flax_vits_pixel_gradient_is_the_float64_one(tiny, rule):
-    """The gradient the study takes (float32, the project's Flax ViT) against the float64 chain's."""
+def test_the_flax_vits_pixel_gradient_is_the_float64_one(tiny):
+    """The gradient the study takes (float32, the project's Flax ViT) against the float64 chain's,
+    under the default's rule (the paper's differs only after F; the float64 chain checks both)."""
+    rule = "default"
     cot = np.random.default_rng(4).normal(size=14)
     x = _images(3, 1)[0]
     with jax.enable_x64(True):

@@ -640,10 +640,10 @@ def test_the_crop_quality_probe_reports_every_setting_at_every_level(monkeypatch
 
     crop_quality.main(["--conditions", "1", "--poses", "1", "--out", str(tmp_path / "q.json")])
     r = json.loads((tmp_path / "q.json").read_text())
-    assert list(r["levels"]) == list(crop_quality.LEVELS) and len(r["settings"]) == 4
+    assert list(r["levels"]) == list(crop_quality.LEVELS) and len(r["settings"]) == len(crop_quality.settings())
     for row in r["levels"].values():
         assert all(0 <= c[k] <= 1 for c in row.values() for k in ("missed", "recall", "precision"))
-        largest, joined = row["largest figure (join 0)"], row["parts joined (join 21, default)"]
+        largest, joined = row["largest figure (join 0)"], row["parts joined (join 21)"]
         assert joined["recall"] >= largest["recall"] and joined["images"] == 1
     assert "| crowd |" in capsys.readouterr().out
 
