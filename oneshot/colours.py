@@ -65,6 +65,17 @@ def front_colours(image: np.ndarray, figure: np.ndarray, value_bins: int = 0) ->
     return figure_colours(image, strip, value_bins)
 
 
+def takes_a_body(figure: np.ndarray, kept: np.ndarray) -> bool:
+    """Whether the pixels of ``figure`` (H, W) bool that ``kept`` leaves out hold a body: some pixel
+    at least :data:`FRONT_DEPTH` of the figure's greatest depth inside it. A bystander cut away
+    takes their body with them; where only thin parts would go (the examiner's own arms, in a shirt
+    the colour of the wall, which then leaves only its outline in the figure), the cut is no
+    bystander's and the crop keeps the figure whole."""
+    dist = cv2.distanceTransform(figure.astype(np.uint8), cv2.DIST_L2, 5)
+    gone = figure & ~kept
+    return bool(gone.any() and dist[gone].max() >= FRONT_DEPTH * dist.max())
+
+
 def figure_colours(image: np.ndarray, mask: np.ndarray, value_bins: int = 0) -> np.ndarray:
     """The hue x saturation histogram of the pixels of ``mask`` (x lightness, in ``value_bins``
     bins, where asked), blurred over neighbouring bins (light moves colours a little) and scaled to

@@ -66,7 +66,8 @@ class CropConfig:
       colours_from: where the examiner's colours come from: "picture", a picture of them alone
         (passed to :func:`person_mask`), or "front", the image itself: the figure's pixels in the
         columns of the body that reaches lowest in the image, the person nearest the robot
-        (:func:`oneshot.colours.front_colours`; no picture needed, so the live system can run it).
+        (:func:`oneshot.colours.front_colours`; no picture needed, so the live system can run it),
+        where the cut takes a body away (:func:`oneshot.colours.takes_a_body`).
       regrow: [px] the examiner's figure of their own colours grows back by this much inside the
         changed pixels (their shadows and the colours the light moved; 0: their colours only).
       value_bins: the examiner's colours also by lightness, in this many bins of HSV's value
@@ -180,11 +181,12 @@ def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = 
     changed = changed_mask(image, background, config).astype(np.uint8)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.close, config.close))
     mask, figures = _figure(cv2.morphologyEx(changed, cv2.MORPH_CLOSE, kernel), config, where)
-    if config.colours:
-        if config.colours_from == "front":
-            from oneshot.colours import front_colours
+    if config.colours and config.colours_from == "front":
+        from oneshot.colours import front_colours, takes_a_body
 
-            colours = front_colours(image, mask, config.value_bins)
+        cut = _own_colours(mask, image, front_colours(image, mask, config.value_bins), config, kernel)
+        mask = cut if takes_a_body(mask, cut) else mask
+    elif config.colours:
         mask = _own_colours(mask, image, colours, config, kernel)
     if config.split > 0:
         mask, parted = split_figure(mask, config.split)

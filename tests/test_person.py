@@ -359,6 +359,37 @@ def test_the_front_persons_colours_cut_a_bystander_behind_with_no_picture_of_the
         CropConfig(colours=0.1, colours_from="side")
 
 
+def test_the_front_persons_colours_never_cut_the_examiners_own_arms_away():
+    """``takes_a_body``: where the examiner's shirt is the wall's colour, only the outline of their
+    arms and their trousers, head and hands differ from the room; the trousers are the figure's
+    deepest part and their colours would leave only the legs. The cut takes no body away (only thin
+    arms), so the crop keeps the figure whole; a cut that takes a torso away is a bystander's."""
+    import cv2
+
+    from eval import views
+    from oneshot.colours import front_colours, takes_a_body
+    from oneshot.person import _own_colours
+
+    room = _room(160, 200)
+    img = room.copy()
+    img[100:160, 62:70], img[100:160, 74:82] = (20, 20, 30), (20, 20, 30)  # trousers, two legs 8 px wide
+    img[20:36, 66:78] = (60, 90, 140)  # the head
+    # both arms held out sideways, their outlines only (sleeves the wall's colour), 3 px thick
+    img[44:47, 20:60], img[44:47, 86:126] = (170, 40, 40), (170, 40, 40)
+    fig, _ = person_mask(img, room, CropConfig())
+    assert fig[44:47, 20:60].all() and fig[44:47, 86:126].all()  # the arms are the examiner's (joined)
+    own = front_colours(img, fig)  # the legs' columns: trousers and head, not the arms
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (views.CROP.close,) * 2)
+    unguarded = _own_colours(fig, img, own, views.CROP, k)
+    assert not unguarded[44:47, 20:60].any()  # the colours alone would cut both arms away
+    cut, _ = person_mask(img, room, views.CROP)
+    assert np.array_equal(cut, fig)
+    assert not takes_a_body(fig, fig & ~(np.arange(200)[None, :] < 60))  # the left arm alone: thin
+    thick = np.zeros_like(fig)
+    thick[40:100, 100:140] = True  # a torso, 40 px wide, beside a thin figure
+    assert takes_a_body(fig | thick, fig)
+
+
 def test_lightness_bins_tell_a_bystander_in_darker_grey_from_the_examiner():
     """``CropConfig.value_bins``: greys of any lightness share a hue x saturation bin, so a touching
     bystander in darker grey has the examiner's colours and stays in the figure; with lightness bins
