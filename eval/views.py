@@ -19,7 +19,7 @@ import numpy as np
 from oneshot.errors import InputError
 from oneshot.extractor.heads import head, masked_head, patch_weights
 from oneshot.augment import AugmentConfig, augment_crop
-from oneshot.person import CropConfig, person_crops
+from oneshot.person import CropConfig, code_digest, person_crops
 
 
 @dataclasses.dataclass(frozen=True, repr=False)
@@ -388,13 +388,13 @@ def reference_colours(world, condition, crop: CropConfig = CROP_COLOURS) -> np.n
 
 
 def describe(heads: dict) -> str:
-    """Stable text naming heads and, where any is a crop head, the crop (for cache keys)."""
+    """Stable text naming heads and, where any finds the person, the crop and its code (cache keys)."""
     text = repr(heads)
-    text += " " + CROP.describe() if any(is_crop(s) for s in heads.values()) else ""
+    text += f" {CROP.describe()} {code_digest()}" if any(is_crop(s) for s in heads.values()) else ""
     text += "".join(sorted({" " + s.config.describe() for s in heads.values() if isinstance(s, Augmented)}))
     if any(isinstance(s, PoseHead) for s in heads.values()):
         from oneshot.pose.blazepose import PoseConfig
         from oneshot.pose.model import FILES
 
-        text += f" {PoseConfig()} {sorted(sha for _, sha in FILES.values())}"
+        text += f" {PoseConfig()} {sorted(sha for _, sha in FILES.values())} {code_digest()}"
     return text + (" " + CROP_COLOURS.describe() if needs_colours(heads) else "")

@@ -136,6 +136,17 @@ class PersonCrop:
     figures: int
 
 
+def code_digest() -> str:
+    """Hash of the code that finds and cuts the person (this module, colours.py, augment.py): it names
+    the cached features of every view that finds the person, so none made by other code is reused."""
+    import hashlib
+    from pathlib import Path
+
+    here = Path(__file__).parent
+    return hashlib.sha256(b"".join(f.encode() + (here / f).read_bytes()
+                                   for f in ("person.py", "colours.py", "augment.py"))).hexdigest()[:16]
+
+
 def check_background(background: object, image: np.ndarray, where: str = "background") -> np.ndarray:
     """The background picture as (H, W, 3) uint8, the image's size; InputError otherwise."""
     if not isinstance(background, np.ndarray) or background.dtype != np.uint8 or background.ndim != 3 \

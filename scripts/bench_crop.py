@@ -39,7 +39,7 @@ def main(argv=None) -> None:
     from oneshot.augment import AugmentConfig, augmented_copies
     from oneshot import io
     from oneshot.extractor import load_extractor
-    from oneshot.person import person_crop
+    from oneshot.person import CropConfig, person_crop
     from scripts.benchutil import best_of, image_bench_args, machine, print_table
 
     a, out = image_bench_args(argv, "python -m scripts.bench_crop", __doc__, "runs/bench/crop.json")
@@ -49,6 +49,7 @@ def main(argv=None) -> None:
     f.heads(list(images[:1]), [(4, True)])
     warm_up = time.perf_counter() - t
     head = {"crop_pool4_relative": CropHead(4, True)}
+    plain = CropConfig()  # the crop view's crop before it kept its front person's colours
     config = AugmentConfig()  # ACQUIRE's copies of a taught crop (oneshot.augment)
     copies = augmented_heads(head, config)
     crops = [person_crop(im, bg, CROP) for i0, i1, bg in parts for im in images[i0:i1]]
@@ -56,6 +57,8 @@ def main(argv=None) -> None:
         "F on the whole image (baseline)": lambda: f.heads(list(images), [(4, True)]),
         "find and crop the examiner": lambda: [person_crop(im, bg, CROP) for i0, i1, bg in parts
                                                for im in images[i0:i1]],
+        "find and crop, without the front person's colours (before version 4)": lambda: [
+            person_crop(im, bg, plain) for i0, i1, bg in parts for im in images[i0:i1]],
         "crop, then F on the crop": lambda: [crop_features(f, images[i0:i1], bg, head) for i0, i1, bg in parts],
         f"make the {config.copies} augmented copies of each crop": lambda: augmented_copies(crops, config),
         f"ACQUIRE's keys with augmentation: crop, F on the crop and on its {config.copies} copies": lambda: [
