@@ -473,3 +473,24 @@ def test_the_examiner_alone_paints_a_touching_bystander_over_with_the_empty_room
     heads = {"p": views.PoseHead("dirs"), "q": views.PoseHead("dirs", colours=True)}
     assert list(views.split_views(heads)) == ["pose", "pose_colours"] and views.needs_colours({"q": heads["q"]})
     assert not views.needs_colours({"p": heads["p"]}) and repr(heads["p"]) == "PoseHead(kind='dirs')"
+
+
+def test_cached_features_of_views_that_find_the_person_are_named_by_its_code(monkeypatch, tmp_path):
+    """``views.describe`` (the cached pools' names) holds ``person.code_digest`` for the crop, colour
+    and pose views and not for the whole image's; an edit of the code that finds the person gives
+    another digest, so features it made before are not reused."""
+    import shutil
+    from pathlib import Path
+
+    from eval import views
+    from oneshot import person
+
+    d = person.code_digest()
+    assert d in views.describe(views.CROP_HEADS) and d in views.describe(views.COLOUR_HEADS)
+    assert d in views.describe(views.POSE_HEADS) and d not in views.describe({"cls": 0})
+    for name in ("person.py", "colours.py", "augment.py"):
+        shutil.copy(Path(person.__file__).parent / name, tmp_path / name)
+    monkeypatch.setattr(person, "__file__", str(tmp_path / "person.py"))
+    assert person.code_digest() == d
+    (tmp_path / "colours.py").write_text((tmp_path / "colours.py").read_text() + "\n# edited\n")
+    assert person.code_digest() != d
