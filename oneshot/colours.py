@@ -1,7 +1,8 @@
 """The examiner's own colours: a hue x saturation (x lightness) histogram of their figure in a picture of
-them alone, and how likely each pixel of a later image is under it. The colour crop
-(``CropConfig.colours``, ``oneshot.person.person_mask``) keeps the figure's pixels in these colours,
-so that a bystander in other clothes who touches the examiner leaves the crop.
+them alone (:func:`examiner_colours`), or of the image's own front person, the body reaching lowest
+(:func:`front_colours`, no picture needed), and how likely each pixel of a later image is under it.
+The colour crop (``CropConfig.colours``, ``oneshot.person.person_mask``) keeps the figure's pixels in
+these colours, so that a bystander in other clothes who touches the examiner leaves the crop.
 """
 
 from __future__ import annotations
