@@ -36,7 +36,13 @@ FRONT_DEPTH = 0.5
 inside it (its distance transform): torsos, and heads near the camera; arms and legs are thinner."""
 
 
-def front_colours(image: np.ndarray, figure: np.ndarray, value_bins: int = 0) -> np.ndarray:
+def figure_depth(figure: np.ndarray) -> np.ndarray:
+    """(H, W) float32: each pixel's distance to the nearest pixel outside ``figure`` (OpenCV's L2)."""
+    return cv2.distanceTransform(figure.astype(np.uint8), cv2.DIST_L2, 5)
+
+
+def front_colours(image: np.ndarray, figure: np.ndarray, value_bins: int = 0,
+                  depth: np.ndarray | None = None) -> np.ndarray:
     """The colours of the person nearest the robot, from the image itself: no picture of them alone.
 
     A bystander behind the examiner may touch them in the image, so the changed pixels are one
@@ -51,8 +57,9 @@ def front_colours(image: np.ndarray, figure: np.ndarray, value_bins: int = 0) ->
       figure: (H, W) bool, the figure that differs from the empty room (``person_mask``'s, before
         its colours are used).
       value_bins: as ``CropConfig.value_bins``.
+      depth: the figure's distance transform (:func:`figure_depth`), where the caller has it.
     """
-    dist = cv2.distanceTransform(figure.astype(np.uint8), cv2.DIST_L2, 5)
+    dist = figure_depth(figure) if depth is None else depth
     n, _, stats, _ = cv2.connectedComponentsWithStats((dist >= FRONT_DEPTH * dist.max()).astype(np.uint8),
                                                       connectivity=8)
     rows = np.arange(figure.shape[0])[:, None]
@@ -66,13 +73,13 @@ def front_colours(image: np.ndarray, figure: np.ndarray, value_bins: int = 0) ->
     return figure_colours(image, strip, value_bins)
 
 
-def takes_a_body(figure: np.ndarray, kept: np.ndarray) -> bool:
+def takes_a_body(figure: np.ndarray, kept: np.ndarray, depth: np.ndarray | None = None) -> bool:
     """Whether the pixels of ``figure`` (H, W) bool that ``kept`` leaves out hold a body: some pixel
     at least :data:`FRONT_DEPTH` of the figure's greatest depth inside it. A bystander cut away
     takes their body with them; where only thin parts would go (the examiner's own arms, in a shirt
     the colour of the wall, which then leaves only its outline in the figure), the cut is no
-    bystander's and the crop keeps the figure whole."""
-    dist = cv2.distanceTransform(figure.astype(np.uint8), cv2.DIST_L2, 5)
+    bystander's and the crop keeps the figure whole. ``depth``: as for :func:`front_colours`."""
+    dist = figure_depth(figure) if depth is None else depth
     gone = figure & ~kept
     return bool(gone.any() and dist[gone].max() >= FRONT_DEPTH * dist.max())
 

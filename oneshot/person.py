@@ -142,8 +142,7 @@ def code_digest() -> str:
     import hashlib
     from pathlib import Path
 
-    here = Path(__file__).parent
-    return hashlib.sha256(b"".join(f.encode() + (here / f).read_bytes()
+    return hashlib.sha256(b"".join(f.encode() + (Path(__file__).parent / f).read_bytes()
                                    for f in ("person.py", "colours.py", "augment.py"))).hexdigest()[:16]
 
 
@@ -193,10 +192,11 @@ def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = 
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.close, config.close))
     mask, figures = _figure(cv2.morphologyEx(changed, cv2.MORPH_CLOSE, kernel), config, where)
     if config.colours and config.colours_from == "front":
-        from oneshot.colours import front_colours, takes_a_body
+        from oneshot.colours import figure_depth, front_colours, takes_a_body
 
-        cut = _own_colours(mask, image, front_colours(image, mask, config.value_bins), config, kernel)
-        mask = cut if takes_a_body(mask, cut) else mask
+        depth = figure_depth(mask)  # made once for both
+        cut = _own_colours(mask, image, front_colours(image, mask, config.value_bins, depth), config, kernel)
+        mask = cut if takes_a_body(mask, cut, depth) else mask
     elif config.colours:
         mask = _own_colours(mask, image, colours, config, kernel)
     if config.split > 0:
