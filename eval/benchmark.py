@@ -47,7 +47,7 @@ from oneshot.extractor import QUANTIZE
 from oneshot.paths import build_lock, cache_dir
 from robots.examiner.conditions import LEVELS, perturb, sample_conditions
 
-VERSION = "4"
+VERSION = "5"
 """The benchmark's version: it changes whenever what a spec means changes (levels, pose kinds,
 condition draws), so results of two versions are never compared as if they were one. Version 2:
 a selection or validation pool holds ``select_candidates`` teach candidates and each of its games
@@ -59,7 +59,10 @@ are reported but are candidates for the default only with ``colour_candidates`` 
 before): they need a picture of the person alone, which the live system does not take. Version 4:
 the crop view's crop (``eval.views.CROP``) cuts the figure to the colours of its front person, found
 in each image itself (``oneshot.colours.front_colours``), so that a bystander touching the examiner
-leaves the crop without any picture of the examiner alone."""
+leaves the crop without any picture of the examiner alone. Version 5: the crops' difference with the
+empty room has a weak threshold (``CropConfig.weak`` = 12): pixels that differ by more than 12 join
+the changed pixels they touch, so a shirt of the wall's colour, which differs from the wall by its
+shading only, stays in the examiner's mask."""
 
 POOL_VERSION = "1"
 """What a cached pool's content means (its plan, poses, conditions and heads are in its name too):

@@ -38,13 +38,13 @@ class CropHead:
         return f"CropHead(pool={self.pool}, relative={self.relative}, masked={self.masked}{more})"
 
 
-CROP = CropConfig(colours=0.1, colour_share=0.5, colours_from="front")
+CROP = CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front")
 """The crop of every crop head: the examiner (the largest figure that differs from the empty room,
-cut to the colours of its front person, the one reaching lowest in the image, where half of the
-figure has them: ``oneshot.colours.front_colours``), its bounding box grown by 8% and made square,
-background and bystanders blanked to the ImageNet mean colour. A probe on validation conditions
-(README, "Invariant keys") dropped the torso anchor, the parting of touching people and grey
-levels, and in version 4 took the front person's colours (crowd 10.96 -> 6.04%, the rest alike)."""
+with pixels over 12 that touch it; cut to the colours of its front person, the one reaching lowest
+in the image, where half the figure has them: ``oneshot.colours.front_colours``), its box grown by
+8% and made square, room and bystanders blanked to the ImageNet mean. Validation probes (README,
+"Invariant keys") dropped the torso anchor, parting people and grey levels, took the front colours
+in version 4 (crowd 10.96 -> 6.15%), the weak threshold in version 5 (wall-coloured shirts 7.55 -> 6.00%)."""
 
 CROP_COLOURS = dataclasses.replace(CROP, colours_from="picture")
 """The crop with the examiner's colours from a picture of them alone (:func:`reference_colours`):

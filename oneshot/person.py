@@ -27,6 +27,10 @@ import cv2
 import numpy as np
 
 from oneshot.errors import InputError, NobodyInView
+from oneshot.figures import join_parts, split_figure
+
+PERSON_CODE = ("person.py", "figures.py", "colours.py", "augment.py")
+"""The files of the code that finds and cuts the person (:func:`code_digest`)."""
 
 IMAGENET_MEAN_BGR = (104, 116, 124)
 """The ImageNet mean colour (0.485, 0.456, 0.406) x 255 as BGR uint8: zero after F's normalisation."""
@@ -39,6 +43,9 @@ class CropConfig:
     Attributes:
       threshold: a pixel is changed when some channel differs from the background by more than this
         (0..255).
+      weak: hysteresis (0: off): a pixel that differs by more than ``weak`` (< ``threshold``) is
+        changed too where it touches changed pixels (8-connected through such pixels): a shirt of
+        the wall's colour differs from the wall by its shading only. Set it above the camera's noise.
       close: side [px] of the closing that joins one figure's parts before the figures are labelled.
       margin: the box grows by this fraction of its longer side on every side.
       size: the crop's side [px] (F's input size).
@@ -75,6 +82,7 @@ class CropConfig:
     """
 
     threshold: int = 24
+    weak: int = 0
     close: int = 7
     margin: float = 0.08
     size: int = 224
@@ -95,6 +103,9 @@ class CropConfig:
     def __post_init__(self):
         if not 0 <= self.threshold < 255:
             raise InputError(f"crop threshold {self.threshold}: expected an integer in 0..254")
+        if not (isinstance(self.weak, int) and 0 <= self.weak < max(self.threshold, 1)):
+            raise InputError(f"crop weak {self.weak!r}: expected an integer in 0..{self.threshold - 1} (below the "
+                             f"threshold {self.threshold}; 0: off)")
         if self.close < 1 or self.size < 16 or not 0.0 <= self.margin <= 1.0:
             raise InputError(f"crop settings close={self.close}, size={self.size}, margin={self.margin}: "
                              "expected close >= 1, size >= 16 and margin in 0..1")
@@ -115,7 +126,7 @@ class CropConfig:
 
     def describe(self) -> str:
         """A short stable text of the settings (names caches of cropped features)."""
-        return (f"crop(t{self.threshold},c{self.close},m{self.margin:g},s{self.size},"
+        return (f"crop(t{self.threshold}{f'w{self.weak}' if self.weak else ''},c{self.close},m{self.margin:g},s{self.size},"
                 f"{'blank' if self.blank else 'keep'},{'-'.join(map(str, self.fill))},f{self.min_fraction:g},"
                 f"p{self.split:g}{',gray' if self.gray else ''},{self.anchor}{self.torso_sides:g}"
                 f"{f',j{self.join}' if self.join else ''}"
@@ -137,13 +148,13 @@ class PersonCrop:
 
 
 def code_digest() -> str:
-    """Hash of the code that finds and cuts the person (this module, colours.py, augment.py): it names
-    the cached features of every view that finds the person, so none made by other code is reused."""
+    """Hash of the code that finds and cuts the person (:data:`PERSON_CODE`): it names the cached
+    features of every view that finds the person, so none made by other code is reused."""
     import hashlib
     from pathlib import Path
 
     return hashlib.sha256(b"".join(f.encode() + (Path(__file__).parent / f).read_bytes()
-                                   for f in ("person.py", "colours.py", "augment.py"))).hexdigest()[:16]
+                                   for f in PERSON_CODE)).hexdigest()[:16]
 
 
 def check_background(background: object, image: np.ndarray, where: str = "background") -> np.ndarray:
@@ -160,8 +171,17 @@ def check_background(background: object, image: np.ndarray, where: str = "backgr
 
 def changed_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = CropConfig()) -> np.ndarray:
     """(H, W) bool: the pixels of ``image`` that differ from the empty room ``background`` by more
-    than ``config.threshold`` in some channel (everyone in view, before the figures are told apart)."""
-    return np.abs(image.astype(np.int16) - background.astype(np.int16)).max(axis=-1) > config.threshold
+    than ``config.threshold`` in some channel (everyone in view, before the figures are told apart),
+    and with ``config.weak`` those by more than it in the same 8-connected regions."""
+    diff = np.abs(image.astype(np.int16) - background.astype(np.int16)).max(axis=-1)
+    strong = diff > config.threshold
+    if not config.weak:
+        return strong
+    n, regions = cv2.connectedComponents((diff > config.weak).astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[regions[strong]] = True
+    keep[0] = False
+    return keep[regions]
 
 
 def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = CropConfig(),
@@ -239,94 +259,6 @@ def _own_colours(mask: np.ndarray, image: np.ndarray, colours: np.ndarray, confi
         return mask & mine
     grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * config.regrow + 1,) * 2)
     return mask & cv2.dilate(mine.astype(np.uint8), grow).astype(bool)
-
-
-def join_parts(closed: np.ndarray, labels: np.ndarray, stats: np.ndarray, big: int, reach: int,
-               least: float) -> np.ndarray:
-    """The labels of the examiner's figure ``big`` and of its parts that the difference with the
-    room cut away.
-
-    Where clothes match the room (a dark shirt on a dark backdrop, a pattern of the shirt's colour),
-    the changed pixels fall apart into pieces of one body: the legs below the waist, a forearm. A
-    piece joins the examiner when
-
-    * its columns overlap the columns of the examiner's torso (the pixels at least half the figure's
-      greatest depth inside it, its distance transform): the head above, the legs below; or
-    * it is thin (its own greatest depth is less than half the torso's: a limb, not another
-      person's body) and comes within ``reach`` pixels of what has joined so far.
-
-    Another person stands beside the examiner with a body of their own, so neither holds for them
-    unless they touch the examiner (then they are one figure already; ``split`` parts them).
-
-    Args:
-      closed: (H, W) uint8 0/1, the changed pixels after the closing.
-      labels: (H, W) int32, its connected figures (0: the room).
-      stats: (n, 5) OpenCV's statistics of the figures (``connectedComponentsWithStats``).
-      big: the examiner's label (the largest figure).
-      reach: [px] how far a limb may lie from the body.
-      least: [px] the smallest piece that may join (smaller ones are noise).
-
-    Returns:
-      (k,) int labels, ``big`` first.
-    """
-    n = len(stats)
-    area = stats[:, cv2.CC_STAT_AREA]
-    left, right = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_LEFT] + stats[:, cv2.CC_STAT_WIDTH] - 1
-    dist = cv2.distanceTransform(closed, cv2.DIST_L2, 5)
-    depth = np.zeros(n, np.float32)
-    np.maximum.at(depth, labels.ravel(), dist.ravel())
-    torso = depth[big]
-    cols = np.flatnonzero((dist * (labels == big) >= 0.5 * torso).any(axis=0))
-    pieces = [k for k in range(1, n) if k != big and area[k] >= least]
-    joined = {big} | {k for k in pieces if left[k] <= cols.max() and right[k] >= cols.min()}
-    thin = [k for k in pieces if depth[k] < 0.5 * torso]
-    while True:
-        away = cv2.distanceTransform((~np.isin(labels, list(joined))).astype(np.uint8), cv2.DIST_L2, 5)
-        gap = np.full(n, np.inf, np.float32)
-        np.minimum.at(gap, labels.ravel(), away.ravel())
-        new = {k for k in thin if k not in joined and gap[k] <= reach}
-        if not new:
-            return np.array([big] + sorted(joined - {big}))
-        joined |= new
-
-
-def split_figure(mask: np.ndarray, split: float) -> tuple[np.ndarray, int]:
-    """The front person of a figure in which people touch or overlap (a bystander beside and
-    behind the examiner), and how many others were parted from them.
-
-    The pixels at least ``split`` x the figure's greatest depth inside it (its distance transform)
-    are the bodies' cores: arms, neck and legs are thinner than that and drop out, each torso and
-    head stays. The largest core is the examiner's body. Cores whose columns overlap its
-    columns are the same person (head above, legs below); any other core is another person. Every
-    pixel of the figure goes to its nearest core, and the examiner keeps the pixels nearest to
-    theirs. A figure with one person is returned unchanged.
-
-    Returns:
-      ((H, W) bool mask of the front person, the number of people parted from them).
-    """
-    dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
-    core = (dist >= split * dist.max()).astype(np.uint8)
-    n, seeds, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
-    if n <= 2:
-        return mask, 0
-    areas = stats[1:, cv2.CC_STAT_AREA]
-    big = int(np.argmax(areas))
-    x0 = stats[1:, cv2.CC_STAT_LEFT]
-    x1 = x0 + stats[1:, cv2.CC_STAT_WIDTH]
-    same = (x0 < x1[big]) & (x1 > x0[big])  # columns overlap the body's columns
-    others = (~same) & (areas >= 0.1 * areas[big])
-    if not others.any():
-        return mask, 0
-    # every pixel's nearest core: distances to the zero pixels of (not core) label each pixel with
-    # the core it is nearest to; map the transform's labels back to the cores
-    _, nearest = cv2.distanceTransformWithLabels((core == 0).astype(np.uint8), cv2.DIST_L2, 5,
-                                                 labelType=cv2.DIST_LABEL_CCOMP)
-    mine = np.zeros(int(nearest.max()) + 1, bool)
-    o0, o1 = x0[others], x1[others]
-    theirs = ((x0[:, None] < o1[None]) & (x1[:, None] > o0[None])).any(axis=1)
-    for k in np.flatnonzero(same | ((areas < 0.1 * areas[big]) & ~theirs)):  # the examiner's cores, specks
-        mine[np.unique(nearest[seeds == k + 1])] = True
-    return mask & mine[nearest], int(others.sum())
 
 
 def square_box(mask: np.ndarray, margin: float) -> tuple[float, float, float]:

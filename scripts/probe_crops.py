@@ -1,11 +1,13 @@
 """The probe that chose the crop view's settings, on validation conditions only (training palette).
 
-    python -m scripts.probe_crops [--conditions 4] [--out runs/probe_crops.json]
+    python -m scripts.probe_crops [--conditions 4] [--camouflage] [--out runs/probe_crops.json]
 
 For each crop setting (``oneshot.person.CropConfig``) and head on the crop, it renders the
 benchmark's validation conditions (30 taught poses at ``same``, 8 shown test poses at every level),
 plays 8 games per condition with every cosine memory option set at 30 pairs, and prints the best
-option set's NMAE8 per level next to the whole image's heads. Nothing here touches a test pool.
+option set's NMAE8 per level next to the whole image's heads. With ``--camouflage`` each validation
+person wears a shirt of their room's wall colour (its pattern kept), the case where the difference
+with the empty room sees little of the body. Nothing here touches a test pool.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ SETTINGS = {
     "box, examiner's colours and lightness (4 bins; 0.1, half)": CropConfig(colours=0.1, colour_share=0.5, value_bins=4),
     "box, examiner's colours and lightness (8 bins; 0.1, half)": CropConfig(colours=0.1, colour_share=0.5, value_bins=8),
     "box, the front person's colours (0.1, half)": CropConfig(colours=0.1, colour_share=0.5, colours_from="front"),
+    "front colours, weak 12": CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front"),
+    "front colours, weak 8": CropConfig(weak=8, colours=0.1, colour_share=0.5, colours_from="front"),
 }
 """The settings probed (``--only`` picks some). The examiner's colours come from a picture of them
 alone: the base condition at ``same``, the robot (and the examiner) in the rest pose; the front
@@ -52,8 +56,12 @@ def _features(extractor, images, empty, crop, colours) -> dict:
     return crop_features(extractor, images, empty, heads, crop, colours=colours)
 
 
-def render_pools(spec, generator, extractor, natural, progress=print, settings=SETTINGS) -> dict:
-    """{(setting, head): FeaturePool} on the spec's validation conditions."""
+def render_pools(spec, generator, extractor, natural, progress=print, settings=SETTINGS,
+                 camouflage: bool = False) -> dict:
+    """{(setting, head): FeaturePool} on the spec's validation conditions (each shirt in its wall's
+    colour with ``camouflage``)."""
+    import dataclasses
+
     from eval import benchmark as B
     from eval.pools import FeaturePool
     from eval.views import reference_colours
@@ -63,6 +71,8 @@ def render_pools(spec, generator, extractor, natural, progress=print, settings=S
     plan, levels = B.pool_plan(spec, role), B.pool_levels(spec)
     latents, poses = B.pool_poses(spec, role, generator, natural)
     bases = B.base_conditions(spec, role)
+    if camouflage:
+        bases = [dataclasses.replace(b, shirt_rgb=b.backdrop_rgb) for b in bases]
     feats, t0 = {}, time.perf_counter()
     with World(WorldConfig()) as world:
         for b, base in enumerate(bases):
@@ -113,19 +123,20 @@ def main(argv=None) -> None:
     p.add_argument("--out", default="runs/probe_crops.json", help="JSON of the table (default runs/probe_crops.json)")
     p.add_argument("--only", nargs="+", metavar="SETTING", choices=list(SETTINGS), default=list(SETTINGS),
                    help="the settings to probe (default: all)")
+    p.add_argument("--camouflage", action="store_true", help="each person's shirt in their wall's colour")
     a = p.parse_args(argv)
     out = io.check_output_file(a.out, "--out")  # before minutes of rendering
     spec = B.BenchmarkSpec(name="probe", validation_conditions=a.conditions, select_teach_poses=30, shown_tests=8,
                            tests_per_game=8, select_games_per_condition=8).validate()
     generator, extractor, natural = models(spec, False, print)
-    table = score(render_pools(spec, generator, extractor, natural, settings={n: SETTINGS[n] for n in a.only}),
-                  spec, generator)
+    table = score(render_pools(spec, generator, extractor, natural, settings={n: SETTINGS[n] for n in a.only},
+                               camouflage=a.camouflage), spec, generator)
     levels = [lv for lv in B.pool_levels(spec) if lv != B.RETAKE]
     print(f"\nNMAE8 % at 30 pairs, {a.conditions} validation conditions x 8 games, best cosine option set per row")
     print(f"{'setting / head':46s} {'memory':22s} " + " ".join(f"{lv:>8s}" for lv in levels) + "     mean")
     for (setting, h), (best, v) in table.items():
         print(f"{setting + ' / ' + h:46s} {best:22s} " + " ".join(f"{100 * x:8.2f}" for x in v) + f" {100 * v.mean():8.2f}")
-    io.write_json(out, {"levels": levels, "conditions": a.conditions,
+    io.write_json(out, {"levels": levels, "conditions": a.conditions, "camouflage": a.camouflage,
                         "rows": [{"setting": s, "head": h, "memory": b, "nmae8": v.tolist()}
                                  for (s, h), (b, v) in table.items()]})
 

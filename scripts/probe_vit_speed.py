@@ -8,6 +8,11 @@ on the same 16 pixel blobs. Run it once as it is and once with cuBLASLt on:
     OUT=runs python scripts/probe_vit_speed.py default
     XLA_FLAGS=--xla_gpu_enable_cublaslt=true OUT=runs python scripts/probe_vit_speed.py cublaslt
 
+``--model PATH`` times another ONNX ViT (e.g. the DINOv2 graph with random weights, when the real one
+cannot travel); ``VARIANTS=base`` times the network as it is alone (e.g. under other ``XLA_FLAGS``).
+Two more variants were measured on an H100 and not kept, with a profile of where the time goes:
+``docs/bench/vitspeed_h100_variants.txt``.
+
 Prints a table and writes ``$OUT/vitspeed_<tag>.json`` (``XLA_FLAGS`` recorded). Measured on the
 device's H200 (README, "Performance"): neither the tanh form nor cuBLASLt makes it faster.
 """
@@ -42,13 +47,20 @@ def main(argv=None) -> int:
     from oneshot.extractor.session import load_extractor
     from scripts.bench_extractor import _time
 
-    tag = (argv or sys.argv[1:] or ["default"])[0]
-    base = load_extractor("dinov2-s14")
-    spec, params = read_vit(base.path, base.output_name)
+    args = list(sys.argv[1:] if argv is None else argv)
+    model = args.pop(args.index("--model") + 1) if "--model" in args else None
+    args = [a for a in args if a != "--model"]
+    tag = (args or ["default"])[0]
+    if model is None:
+        base = load_extractor("dinov2-s14")
+        spec, params = read_vit(base.path, base.output_name)
+    else:
+        spec, params = read_vit(model, None)
     params = jax.device_put(params)
     x16 = np.random.default_rng(0).normal(size=(16, 3, 224, 224)).astype(np.float32)
     reference = np.asarray(tokens_fn(spec, "float32", "xla")(params, jnp.asarray(x16)))[:, 0].astype(np.float64)
     variants = {"base": spec, "tanh": dataclasses.replace(spec, gelu="tanh")}
+    variants = {n: v for n, v in variants.items() if n in os.environ.get("VARIANTS", ",".join(variants)).split(",")}
     runs = {}
     for b in BATCHES:
         x = jnp.asarray(np.tile(x16, (b // 16, 1, 1, 1)))
@@ -72,8 +84,8 @@ def main(argv=None) -> int:
         print(f"{tag:10s} {name:7s} {b:5d} {ips:9.1f} {r['compile_s']:9.1f} {r['cls_cos_vs_f32']:9.6f}")
     out = Path(os.environ.get("OUT", "runs"))
     out.mkdir(parents=True, exist_ok=True)
-    result = {"tag": tag, "xla_flags": os.environ.get("XLA_FLAGS", ""), "device": str(jax.devices()[0].device_kind),
-              "rows": rows}
+    result = {"tag": tag, "model": model or "dinov2-s14", "xla_flags": os.environ.get("XLA_FLAGS", ""),
+              "device": str(jax.devices()[0].device_kind), "rows": rows}
     (out / f"vitspeed_{tag}.json").write_text(json.dumps(result, indent=1))
     return 0
 

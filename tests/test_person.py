@@ -376,7 +376,7 @@ def test_the_front_persons_colours_never_cut_the_examiners_own_arms_away():
     img[20:36, 66:78] = (60, 90, 140)  # the head
     # both arms held out sideways, their outlines only (sleeves the wall's colour), 3 px thick
     img[44:47, 20:60], img[44:47, 86:126] = (170, 40, 40), (170, 40, 40)
-    fig, _ = person_mask(img, room, CropConfig())
+    fig, _ = person_mask(img, room, dataclasses.replace(views.CROP, colours=0.0))  # the figure, uncut
     assert fig[44:47, 20:60].all() and fig[44:47, 86:126].all()  # the arms are the examiner's (joined)
     own = front_colours(img, fig)  # the legs' columns: trousers and head, not the arms
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (views.CROP.close,) * 2)
@@ -488,7 +488,7 @@ def test_cached_features_of_views_that_find_the_person_are_named_by_its_code(mon
     d = person.code_digest()
     assert d in views.describe(views.CROP_HEADS) and d in views.describe(views.COLOUR_HEADS)
     assert d in views.describe(views.POSE_HEADS) and d not in views.describe({"cls": 0})
-    for name in ("person.py", "colours.py", "augment.py"):
+    for name in person.PERSON_CODE:
         shutil.copy(Path(person.__file__).parent / name, tmp_path / name)
     monkeypatch.setattr(person, "__file__", str(tmp_path / "person.py"))
     assert person.code_digest() == d

@@ -1,0 +1,96 @@
+"""Telling the figures in view apart: the examiner's figure joined from the pieces the difference with
+the empty room cut it into (:func:`join_parts`), and the front person parted from a bystander who
+touches them (:func:`split_figure`). Masks in, masks out; ``oneshot.person`` finds the figures."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def join_parts(closed: np.ndarray, labels: np.ndarray, stats: np.ndarray, big: int, reach: int,
+               least: float) -> np.ndarray:
+    """The labels of the examiner's figure ``big`` and of its parts that the difference with the
+    room cut away.
+
+    Where clothes match the room (a dark shirt on a dark backdrop, a pattern of the shirt's colour),
+    the changed pixels fall apart into pieces of one body: the legs below the waist, a forearm. A
+    piece joins the examiner when
+
+    * its columns overlap the columns of the examiner's torso (the pixels at least half the figure's
+      greatest depth inside it, its distance transform): the head above, the legs below; or
+    * it is thin (its own greatest depth is less than half the torso's: a limb, not another
+      person's body) and comes within ``reach`` pixels of what has joined so far.
+
+    Another person stands beside the examiner with a body of their own, so neither holds for them
+    unless they touch the examiner (then they are one figure already; ``split`` parts them).
+
+    Args:
+      closed: (H, W) uint8 0/1, the changed pixels after the closing.
+      labels: (H, W) int32, its connected figures (0: the room).
+      stats: (n, 5) OpenCV's statistics of the figures (``connectedComponentsWithStats``).
+      big: the examiner's label (the largest figure).
+      reach: [px] how far a limb may lie from the body.
+      least: [px] the smallest piece that may join (smaller ones are noise).
+
+    Returns:
+      (k,) int labels, ``big`` first.
+    """
+    n = len(stats)
+    area = stats[:, cv2.CC_STAT_AREA]
+    left, right = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_LEFT] + stats[:, cv2.CC_STAT_WIDTH] - 1
+    dist = cv2.distanceTransform(closed, cv2.DIST_L2, 5)
+    depth = np.zeros(n, np.float32)
+    np.maximum.at(depth, labels.ravel(), dist.ravel())
+    torso = depth[big]
+    cols = np.flatnonzero((dist * (labels == big) >= 0.5 * torso).any(axis=0))
+    pieces = [k for k in range(1, n) if k != big and area[k] >= least]
+    joined = {big} | {k for k in pieces if left[k] <= cols.max() and right[k] >= cols.min()}
+    thin = [k for k in pieces if depth[k] < 0.5 * torso]
+    while True:
+        away = cv2.distanceTransform((~np.isin(labels, list(joined))).astype(np.uint8), cv2.DIST_L2, 5)
+        gap = np.full(n, np.inf, np.float32)
+        np.minimum.at(gap, labels.ravel(), away.ravel())
+        new = {k for k in thin if k not in joined and gap[k] <= reach}
+        if not new:
+            return np.array([big] + sorted(joined - {big}))
+        joined |= new
+
+
+def split_figure(mask: np.ndarray, split: float) -> tuple[np.ndarray, int]:
+    """The front person of a figure in which people touch or overlap (a bystander beside and
+    behind the examiner), and how many others were parted from them.
+
+    The pixels at least ``split`` x the figure's greatest depth inside it (its distance transform)
+    are the bodies' cores: arms, neck and legs are thinner than that and drop out, each torso and
+    head stays. The largest core is the examiner's body. Cores whose columns overlap its
+    columns are the same person (head above, legs below); any other core is another person. Every
+    pixel of the figure goes to its nearest core, and the examiner keeps the pixels nearest to
+    theirs. A figure with one person is returned unchanged.
+
+    Returns:
+      ((H, W) bool mask of the front person, the number of people parted from them).
+    """
+    dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+    core = (dist >= split * dist.max()).astype(np.uint8)
+    n, seeds, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
+    if n <= 2:
+        return mask, 0
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    big = int(np.argmax(areas))
+    x0 = stats[1:, cv2.CC_STAT_LEFT]
+    x1 = x0 + stats[1:, cv2.CC_STAT_WIDTH]
+    same = (x0 < x1[big]) & (x1 > x0[big])  # columns overlap the body's columns
+    others = (~same) & (areas >= 0.1 * areas[big])
+    if not others.any():
+        return mask, 0
+    # every pixel's nearest core: distances to the zero pixels of (not core) label each pixel with
+    # the core it is nearest to; map the transform's labels back to the cores
+    _, nearest = cv2.distanceTransformWithLabels((core == 0).astype(np.uint8), cv2.DIST_L2, 5,
+                                                 labelType=cv2.DIST_LABEL_CCOMP)
+    mine = np.zeros(int(nearest.max()) + 1, bool)
+    o0, o1 = x0[others], x1[others]
+    theirs = ((x0[:, None] < o1[None]) & (x1[:, None] > o0[None])).any(axis=1)
+    for k in np.flatnonzero(same | ((areas < 0.1 * areas[big]) & ~theirs)):  # the examiner's cores, specks
+        mine[np.unique(nearest[seeds == k + 1])] = True
+    return mask & mine[nearest], int(others.sum())
