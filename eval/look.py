@@ -71,9 +71,27 @@ def look_first(source, frames: int = LOOK_FRAMES, delay_s: float = LOOK_DELAY_S,
             raise InputError(f"{where}: frame {i} of the empty room is {frame.shape[1]}x{frame.shape[0]}, the first "
                              f"{taken[0].shape[1]}x{taken[0].shape[0]}; expected frames of one size")
         taken.append(np.asarray(frame, np.uint8))
-    empty = np.median(np.stack(taken), axis=0)
-    log("play: took the empty room; the person may step in")
-    return np.round(empty).astype(np.uint8)
+    empty = np.round(np.median(np.stack(taken), axis=0)).astype(np.uint8)
+    noise = camera_noise(taken, empty)
+    log("play: took the empty room; the person may step in"
+        + (f" (the camera's noise: 99.9% of a frame's pixels within {noise:.0f} of it)" if len(taken) > 1 else ""))
+    from eval.views import CROP
+
+    if len(taken) > 1 and CROP.weak and noise >= CROP.weak:
+        log(f"play: warning: this camera's frames of the empty room stray up to {noise:.0f} from it (99.9% of a "
+            f"frame's pixels), at or over the crop's weak threshold {CROP.weak}: noise beside the examiner may join their "
+            "mask; more light or a steadier camera lowers it")
+    return empty
+
+
+def camera_noise(frames, empty: np.ndarray) -> float:
+    """How far a camera's frames of the still, empty room stray from its picture ``empty``: in the
+    median frame (one with something passing does not count), the 99.9th percentile over pixels of
+    the largest channel difference (0..255), what the difference with the room sees of noise alone.
+    The crop's weak threshold (``CropConfig.weak``) assumes it stays below; the simulated camera has
+    no noise."""
+    diff = np.abs(np.stack(frames).astype(np.int16) - empty.astype(np.int16)).max(-1)
+    return float(np.median(np.quantile(diff.reshape(len(diff), -1), 0.999, axis=1)))
 
 
 def read_empty(path: str | Path) -> np.ndarray:

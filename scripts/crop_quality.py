@@ -1,6 +1,7 @@
 """How often the crop view finds the examiner, judged against the simulator's true silhouette.
 
-    python -m scripts.crop_quality [--conditions 24] [--poses 4] [--split train] [--out runs/crop_quality.json]
+    python -m scripts.crop_quality [--conditions 24] [--poses 4] [--split train] [--camouflage]
+        [--out runs/crop_quality.json] [--sheet runs/camouflage_sheet.png]
 
 For each crop setting it renders ``--conditions`` base conditions of a split at every level of
 change (``--poses`` random legal poses each), finds the examiner as the robot does
@@ -28,17 +29,21 @@ def settings() -> dict:
     return {"largest figure (join 0)": CropConfig(join=0), "parts joined (join 21)": CropConfig(),
             "parts joined, people parted (split 0.25)": CropConfig(split=0.25),
             "parts joined, people parted (split 0.4)": CropConfig(split=0.4),
-            "the front person's colours (0.1, half; the crop view's since version 4)": CropConfig(colours=0.1, colour_share=0.5, colours_from="front")}
+            "the front person's colours (0.1, half; the crop view's in version 4)":
+                CropConfig(colours=0.1, colour_share=0.5, colours_from="front"),
+            "and the weak threshold 12 (the crop view's since version 5)":
+                CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front")}
 
 
-def run(split: str, n_conditions: int, per_condition: int, seed: int, log=print) -> dict:
+def run(split: str, n_conditions: int, per_condition: int, seed: int, log=print, camouflage: bool = False) -> dict:
     from eval.crop_pictures import figure_quality
-    from robots.examiner.conditions import perturb, sample_conditions
+    from robots.examiner.conditions import camouflaged, perturb, sample_conditions
     from robots.icub import constants as C
     from robots.scene import World, WorldConfig
 
     configs = settings()
     bases = sample_conditions(split, n_conditions, seed=seed)
+    bases = [camouflaged(b) for b in bases] if camouflage else bases
     rng = np.random.default_rng([seed, 1])
     lo, hi = C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1]
     rows = {}
@@ -54,6 +59,7 @@ def run(split: str, n_conditions: int, per_condition: int, seed: int, log=print)
                         for name, q in got.items()}
             log(f"{lv}: {len(poses)} images, {time.perf_counter() - t:.1f} s")
     return {"split": split, "conditions": n_conditions, "poses_per_condition": per_condition, "seed": seed,
+            "camouflage": camouflage,
             "settings": {n: c.describe() for n, c in configs.items()}, "levels": rows}
 
 
@@ -76,12 +82,37 @@ def main(argv=None) -> None:
     ap.add_argument("--conditions", type=int, default=24)
     ap.add_argument("--poses", type=int, default=4, help="poses per condition and level")
     ap.add_argument("--seed", type=int, default=123)
+    ap.add_argument("--camouflage", action="store_true", help="each person's shirt in their wall's colour")
     ap.add_argument("--out", default="runs/crop_quality.json")
+    ap.add_argument("--sheet", default=None, help="PNG: the crop view of versions 4 and 5 side by side")
     a = ap.parse_args(argv)
-    result = run(a.split, a.conditions, a.poses, a.seed)
+    out = io.check_output_file(a.out, "--out")
+    result = run(a.split, a.conditions, a.poses, a.seed, camouflage=a.camouflage)
     print(table(result))
-    io.write_json(a.out, result)
-    print(f"wrote {a.out}")
+    io.write_json(out, result)
+    print(f"wrote {out}")
+    if a.sheet:
+        print(f"wrote {sheet(a.split, a.seed, a.camouflage, a.sheet)}")
+
+
+def sheet(split: str, seed: int, camouflage: bool, path: str):
+    """The crop view of versions 4 (left) and 5 (right) in the first four conditions at ``same``, the
+    examiner copying one pose, written as a PNG."""
+    import numpy as np
+
+    from eval.crop_pictures import crop_sheet
+    from oneshot import io
+    from robots.examiner.conditions import camouflaged, sample_conditions
+    from robots.scene import World, WorldConfig
+
+    bases = sample_conditions(split, 4, seed=seed)
+    bases = [camouflaged(b) for b in bases] if camouflage else bases
+    both = list(settings().values())[-2:]
+    pose = np.array([-40.0, 40.0, 0.0, 30.0, 0.0, -40.0, 40.0, 0.0, 30.0, 0.0])
+    with World(WorldConfig()) as world:
+        halves = [crop_sheet(world, pose, bases, [f"{split} {i}: {label}" for i in range(len(bases))], crop)
+                  for crop, label in zip(both, ("version 4", "version 5 (weak 12)"))]
+    return io.write_png(path, np.concatenate(halves, axis=1))
 
 
 if __name__ == "__main__":

@@ -59,12 +59,12 @@ def _features(extractor, images, empty, crop, colours) -> dict:
 def render_pools(spec, generator, extractor, natural, progress=print, settings=SETTINGS,
                  camouflage: bool = False) -> dict:
     """{(setting, head): FeaturePool} on the spec's validation conditions (each shirt in its wall's
-    colour with ``camouflage``)."""
-    import dataclasses
+    colour with ``camouflage``: ``robots.examiner.conditions.camouflaged``)."""
 
     from eval import benchmark as B
     from eval.pools import FeaturePool
     from eval.views import reference_colours
+    from robots.examiner.conditions import camouflaged
     from robots.scene import World, WorldConfig
 
     role = "validation"
@@ -72,7 +72,7 @@ def render_pools(spec, generator, extractor, natural, progress=print, settings=S
     latents, poses = B.pool_poses(spec, role, generator, natural)
     bases = B.base_conditions(spec, role)
     if camouflage:
-        bases = [dataclasses.replace(b, shirt_rgb=b.backdrop_rgb) for b in bases]
+        bases = [camouflaged(b) for b in bases]
     feats, t0 = {}, time.perf_counter()
     with World(WorldConfig()) as world:
         for b, base in enumerate(bases):

@@ -57,6 +57,11 @@ def test_look_first_takes_the_median_of_its_frames_after_the_delay():
     assert waited == [2.5] and "everyone out of the camera's view" in said[0] and "9 frames" in said[0]
     np.testing.assert_array_equal(got, np.median(np.stack(noisy), 0).round().astype(np.uint8))
     assert got.dtype == np.uint8 and np.abs(got.astype(int) - room).max() <= 6  # the noise is gone, not the room
+    assert "the camera's noise: 99.9% of a frame's pixels within" in said[1] and len(said) == 2  # +-6: under 12
+    loud = [np.clip(room.astype(int) + rng.integers(-30, 31, room.shape), 0, 255).astype(np.uint8) for _ in range(9)]
+    said.clear()
+    look_first(Frames(loud), frames=9, delay_s=0, log=said.append, sleep=lambda s: None)
+    assert len(said) == 3 and "at or over the crop's weak threshold 12" in said[2]
     with pytest.raises(InputError, match=r"test frames: ended after 2 of the 3 frames of the empty room"):
         look_first(Frames(noisy[:2]), frames=3, delay_s=0, log=said.append)
     with pytest.raises(InputError, match=r"frame 1 of the empty room is 16x8, the first 32x24; expected frames of one size"):

@@ -494,3 +494,52 @@ def test_cached_features_of_views_that_find_the_person_are_named_by_its_code(mon
     assert person.code_digest() == d
     (tmp_path / "colours.py").write_text((tmp_path / "colours.py").read_text() + "\n# edited\n")
     assert person.code_digest() != d
+
+
+def test_the_weak_threshold_joins_faint_pixels_that_touch_the_figure_and_no_others():
+    """Hysteresis (``CropConfig.weak``): a body part that differs from the room by less than the
+    threshold but more than ``weak`` joins where it touches changed pixels (through such pixels);
+    a faint patch that touches none, and a part fainter than ``weak``, stay out."""
+    room = np.full((120, 160, 3), 120, np.uint8)
+    img = room.copy()
+    img[20:40, 70:90] = (180, 120, 120)  # the head: 60 over the room in one channel, over the threshold
+    img[40:100, 60:100] = (135, 120, 120)  # the shirt, the wall's colour but for its shading: 15 over
+    img[60:70, 130:150] = (135, 120, 120)  # a faint patch apart (a reflection): 15 over, touches nothing
+    img[100:110, 60:100] = (128, 120, 120)  # below the shirt: 8 over, under the weak threshold
+    strong, weak = CropConfig(), CropConfig(weak=12)
+    assert changed_mask(img, room, strong).sum() == 20 * 20
+    got = changed_mask(img, room, weak)
+    assert got[20:100, 60:100].sum() == 20 * 20 + 60 * 40 and got.sum() == 20 * 20 + 60 * 40
+    assert not changed_mask(img, room, CropConfig(weak=15))[40:100, 60:100].any()  # 15 is not over 15
+    mask, figures = person_mask(img, room, weak)  # (its closing rounds the head's corners into the shirt)
+    assert mask[20:40, 70:90].all() and mask[40:100, 60:100].all() and figures == 1
+    assert not mask[:, 110:].any() and not mask[101:].any()
+    assert CropConfig(weak=12).describe() != CropConfig().describe() and "w" not in CropConfig().describe().split(",")[0]
+    for bad in (24, -1, 12.5):
+        with pytest.raises(InputError, match="crop weak"):
+            CropConfig(weak=bad)
+
+
+def test_a_shirt_of_the_walls_colour_stays_in_the_mask_with_the_weak_threshold():
+    """Measured against the simulator's true silhouette: training people each in a shirt of their
+    wall's colour (its pattern kept). Without the weak threshold the difference with the room sees
+    the shirt only where its shading differs by more than 24 (a sixth of the body is lost: recall 0.84
+    on these 4 images); with the crop view's weak threshold (12) 0.94, and no more of the room."""
+    from eval import views
+    from robots.examiner.conditions import camouflaged, sample_conditions
+    from robots.icub import constants as C
+    from robots.scene import World, WorldConfig
+
+    conds = [camouflaged(b) for b in sample_conditions("train", 4, seed=3)]
+    assert all(c.shirt_rgb == c.backdrop_rgb and c.validate().split == "train" for c in conds)
+    poses = np.random.default_rng(0).uniform(C.POSE_LIMITS_DEG[:, 0], C.POSE_LIMITS_DEG[:, 1], (4, 10))
+    with World(WorldConfig(threads=1)) as world:
+        eyes, truth, empties = world.render(poses, conds), world.examiner_masks(poses, conds), world.empty(conds)
+    recall, precision = {}, {}
+    for name, cfg in (("strong", dataclasses.replace(views.CROP, weak=0)), ("weak", views.CROP)):
+        masks = [person_mask(e, b, cfg)[0] for e, b in zip(eyes, empties)]
+        recall[name] = np.mean([(m & t).sum() / t.sum() for m, t in zip(masks, truth)])
+        precision[name] = np.mean([(m & t).sum() / m.sum() for m, t in zip(masks, truth)])
+    assert views.CROP.weak == 12
+    assert recall["strong"] < 0.88 and recall["weak"] > 0.92 and recall["weak"] - recall["strong"] > 0.06  # 0.84, 0.94
+    assert precision["weak"] > precision["strong"] - 0.01

@@ -494,3 +494,11 @@ def perturb(condition: Condition, level: str, rng, space: ConditionSpace = DEFAU
     if level == "crowd":
         changes.update(_bystander(rng, c.split, changes["distance_m"], changes["lateral_m"], space))
     return dataclasses.replace(c, **changes).validate()
+
+
+def camouflaged(condition: Condition) -> Condition:
+    """``condition`` with the examiner's shirt in the colour of their room's wall (its pattern kept):
+    the stress case where the difference with the empty room sees the shirt by its shading alone
+    (``oneshot.person.CropConfig.weak``). Drawn from a condition's own palette, so a training
+    condition stays one."""
+    return dataclasses.replace(condition, shirt_rgb=condition.backdrop_rgb)
