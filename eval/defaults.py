@@ -12,13 +12,14 @@ silently). The README's section "The imitation game, measured" gives the numbers
   similarity at temperature 0.05, keys centred on their mean, each query on the running mean of the
   queries seen (momentum 0.8 a query, starting at the keys' mean).
 
-The run recorded is version 4 of the benchmark (each selection game teaching its own 40 of 120
+The run recorded is version 5 of the benchmark (each selection game teaching its own 40 of 120
 candidates; the colour crop's and the pose detector's heads in the pools and reported, but not
 candidates for the default: it is what every command runs, and they need a picture of the person
-alone or the detector; the crop view cut to its front person's colours). Versions 4 and 3
-(``docs/results/benchmark_v3``) chose the same two as version 2 (``docs/results/benchmark_v2``),
-whose candidates included the colour crop; in version 4 the runner-up, the crop with centred
-cosine t = 0.02, is +0.09 points [-0.80, +0.78] behind. Version 1's run of
+alone or the detector; the crop view cut to its front person's colours) with version 5's weak
+threshold in the crop's difference with the empty room. Versions 5, 4 (``docs/results/benchmark_v4``)
+and 3 (``docs/results/benchmark_v3``) chose the same two as version 2 (``docs/results/benchmark_v2``),
+whose candidates included the colour crop; in version 5 the runner-up, the crop with centred
+cosine t = 0.02, is +0.06 points [-0.91, +0.80] behind (version 4: +0.09). Version 1's run of
 the same pools (``docs/results/benchmark_colours``, ``docs/results/benchmark_pose``), whose 16
 selection games of a condition all taught the same 40 pairs, chose ``crop_colours_pool4_relative``
 with ``centred_cosine_t0.1`` instead: a crop head, which needs the pictures of the empty room and of
