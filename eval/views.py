@@ -55,10 +55,10 @@ Chosen on validation conditions (``scripts/probe_crops.py``, README "Invariant k
 COLOUR_HEADS = {"crop_colours_pool4_relative": CropHead(4, True, colours=True)}
 """Heads of the colour crop's view (``BenchmarkSpec.colours``)."""
 
-CROP_HEADS = {"crop_pool4_relative": CropHead(4, True)}
-"""Heads of the crop view. The same probe measured the crop's CLS token, a 2x2 and an 8x8 grid and
-pooling over the mask only: none did better than the 4x4 relative grid, and 8x8 costs 4x the key
-size."""
+CROP_HEADS = {"crop_pool4_relative": CropHead(4, True), "crop_pool8_relative": CropHead(8, True)}
+"""Heads of the crop view: the patch tokens minus their mean on a 4x4 and (since version 6) an 8x8
+grid. The validation probe put the 8x8 grid ahead of the 4x4 in every crop it measured (README,
+"Invariant keys"), at 4x the key size; the CLS token, a 2x2 grid and pooling over the mask did worse."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -546,7 +546,7 @@ def test_views_missing_together_are_built_from_one_rendering(tmp_path, monkeypat
     heads = B.pool_heads(SPEC, "test")  # eight views: the whole image, the crop, the colour crop, the pose, two
     assert len(split_views(heads)) == 8  # mirrored, and the augmented copies of the two crops
     copies = B.augmented_heads({**B.POOL_HEADS, **B.COLOUR_HEADS}, B.augment_config(SPEC))
-    assert set(copies) == {"crop_pool4_relative_aug0", "crop_colours_pool4_relative_aug0"}
+    assert set(copies) == {"crop_pool4_relative_aug0", "crop_pool8_relative_aug0", "crop_colours_pool4_relative_aug0"}
     assert set(heads) == set(B.POOL_HEADS) | set(B.MIRRORED_HEADS) | set(B.COLOUR_HEADS) | set(B.POSE_HEADS) | set(copies)
     # the copies on selection conditions too (choose_augment), not on validation ones; no mirrored twins
     assert set(B.pool_heads(SPEC, "selection")) == set(B.POOL_HEADS) | set(B.COLOUR_HEADS) | set(B.POSE_HEADS) | set(copies)

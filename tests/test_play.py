@@ -421,7 +421,8 @@ def test_a_crop_head_off_play_or_an_unknown_name_is_one_line_before_any_work(tmp
             f"oneshot {command}: error: --head crop_pool4_relative: a head on the examiner's crop needs the room's "
             "empty picture, which oneshot play takes (it looks at the room first) and this command does not; "
             "expected a head on the whole image: cls, pool4_relative")
-    heads = "cls, pool4_relative, crop_pool4_relative (the heads on the whole image and on the examiner's crop)" \
+    heads = "cls, pool4_relative, crop_pool4_relative, crop_pool8_relative (the heads on the whole image and on the " \
+        "examiner's crop)" \
         if command == "play" else "cls, pool4_relative (the heads on the whole image)"
     assert cli_error(capsys, base + ["--head", "pool8"]).endswith(f"--head pool8: expected one of {heads}")
     assert cli_error(capsys, base + ["--memory-config", "cosine"]).startswith(
