@@ -29,7 +29,7 @@ from eval.key_space import without_directions
 from eval.metrics import OPERATIONAL_NMAE
 from eval.peer import PEER_HEAD, peer_results
 from oneshot.errors import InputError
-from eval.selection import choose_augment, choose_nuisance, default_candidates, select_default, validate_mlp
+from eval.selection import choose_augment, choose_nuisance, default_candidates, select_defaults, validate_mlp
 from eval.stats import crossed_bootstrap, level_table, summarise as summarise_result
 from oneshot import io
 from oneshot.compilation import CompileCounter
@@ -329,9 +329,9 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
     t = time.perf_counter()
     with CompileCounter() as compiles:
         candidates = default_candidates(pools["selection"], spec)
-        head, config, choice = select_default(candidates, spec, generator, evaluate)
-        log(f"default chosen on {choice.conditions} selection conditions x {choice.games // choice.conditions} "
-            f"games: {choice.chosen} (best {choice.best}; {len(choice.ties)} within its interval)")
+        (head, config, choice), image = select_defaults(candidates, spec, generator, evaluate)
+        log(f"default chosen on {choice.conditions} selection conditions x {choice.games // choice.conditions} games: "
+            f"{choice.chosen} (best {choice.best}; {len(choice.ties)} tie); whole image: {image and image[2].chosen}")
         mlps = validate_mlp(pools["validation"], spec, generator, evaluate=evaluate)
         log("MLP settings chosen on validation conditions: " + ", ".join(f"{h} {c.chosen}" for h, (_, c) in mlps.items()))
         nuisance = choose_nuisance(pools["validation"], pools["selection"], spec, generator, config, evaluate=evaluate)
@@ -360,6 +360,8 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
     metrics = {
         "benchmark": spec.to_json(), "digest": spec.digest(),
         "default": {"head": head, "memory": choice.chosen.split("/", 1)[1], "selection": choice.to_json()},
+        **({"default_whole_image": {"head": image[0], "memory": image[2].chosen.split("/", 1)[1],
+                                    "selection": image[2].to_json()}} if image else {}),
         "mlp": {h: {"settings": dataclasses.asdict(m), "validation": c.to_json()} for h, (m, c) in mlps.items()},
         "nuisance": {h: {"rank": int(np.shape(u)[1]), "selection": c.to_json()} for h, (u, c) in nuisance.items()},
         **({"augment": {h: c.to_json() for h, c in augment.items()}} if augment else {}),

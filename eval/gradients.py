@@ -183,7 +183,7 @@ def _study_data(cfg: GradientsConfig, world, progress: bool, log) -> _StudyData:
     spec = B.DemoSpec.quick() if cfg.quick else B.DemoSpec()
     generator, extractor, natural = models(spec, progress, lambda s: None)
     train_spec = PoolSpec(cfg.train_poses, "train", cfg.train_conditions, seed=spec.seed)
-    head, default_config = project_default()
+    head, default_config = project_default(whole_image=True)
     heads = {h: B.POOL_HEADS[h] for h in dict.fromkeys(("cls", head))}  # only the views the studies use
     train_pools, _, _ = load_pools(train_spec, world, extractor, generator, progress, 0, heads)
     test_pools = held_out_pools(spec, world, extractor, generator, natural, progress, heads)

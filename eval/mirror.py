@@ -69,8 +69,8 @@ class MirrorSpec:
     teach: int = 60
     counts: tuple[int, ...] = (5, 10, 20, 40, 60)
     examiner_counts: tuple[int, ...] = (0, 2, 5, 10, 20, 40)
-    heads: tuple[str, ...] = (defaults.HEAD, defaults.PAPER_HEAD, "crop_pool4_relative")
-    memory: str = defaults.MEMORY
+    heads: tuple[str, ...] = (defaults.WHOLE_IMAGE_HEAD, defaults.PAPER_HEAD, "crop_pool4_relative")
+    memory: str = defaults.WHOLE_IMAGE_MEMORY
     extractor: str = "dino"
     settle_deg: float = 0.5
     settle_s: float = 6.0
@@ -79,7 +79,7 @@ class MirrorSpec:
     @classmethod
     def quick(cls) -> "MirrorSpec":
         return cls(bases=2, poses=24, teach=14, counts=(2, 5, 14), examiner_counts=(0, 2, 5, 14),
-                   heads=(defaults.HEAD,), extractor="pixels")
+                   heads=(defaults.WHOLE_IMAGE_HEAD,), extractor="pixels")
 
     def validate(self) -> "MirrorSpec":
         if self.bases < 2:

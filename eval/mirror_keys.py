@@ -37,7 +37,7 @@ class MirrorKeys:
         if self.whole or self.crops:
             from oneshot.extractor import load_extractor
 
-            self.extractor = load_extractor(session.extractor_config(defaults.HEAD))
+            self.extractor = load_extractor(session.extractor_config(defaults.WHOLE_IMAGE_HEAD))
 
     @property
     def needs_masks(self) -> bool:

@@ -216,7 +216,7 @@ def _rule_setup(name: str, data: _Data):
     from oneshot.extractor.jax_vit import vit_tokens
 
     head, options = RULES[name]
-    head, options = (head or defaults.HEAD), (options or defaults.MEMORY)
+    head, options = (head or defaults.WHOLE_IMAGE_HEAD), (options or defaults.WHOLE_IMAGE_MEMORY)
     hs = HEADS[head]
     pool, relative = hs if isinstance(hs, tuple) else (hs, False)
     pool_features = data.pools[head].features

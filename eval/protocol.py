@@ -309,7 +309,7 @@ def run(out_dir: str | Path = "runs/protocol", cfg: ProtocolConfig = ProtocolCon
     generator, _ = ensure_generator(path, progress, log=lambda s: None)
     extractor = load_extractor(backend=cfg.backend, dtype=cfg.dtype)
     with World(WorldConfig()) as world:
-        head, default = project_default()
+        head, default = project_default(whole_image=True)
         known = pool_heads(DemoSpec(), "selection")  # the heads a demo pool holds: the default's among them
         heads = {h: known[h] for h in dict.fromkeys(("cls", head))}
         data = []

@@ -172,6 +172,16 @@ def select_default(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpe
     Returns:
       (head, its memory config, the :class:`Choice` over every head x option set).
     """
+    return select_defaults(pools, spec, generator, evaluate, equivalence)[0]
+
+
+def select_defaults(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec, generator,
+                    evaluate: Callable | None = None, equivalence: float | None = EQUIVALENCE) -> tuple:
+    """(:func:`select_default`'s (head, config, Choice), the same rule's choice among the whole image's
+    heads (``eval.game.HEADS``) on the same games, or None where ``pools`` hold none): the default, and
+    the default of what cannot look at the empty room (``teach``, ``answer``, gradients from pixels)."""
+    from eval.game import HEADS
+
     for pool in pools.values():
         trials.refuse_test(pool, "select_default")
     scores, configs, clusters = {}, {}, None
@@ -181,9 +191,14 @@ def select_default(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpe
                                           spec, generator, evaluate)
         for n, v in per_game.items():
             scores[f"{head}/{n}"], configs[f"{head}/{n}"] = v, (head, cands[n])
-    choice = choose(scores, clusters, lambda n: complexity(*configs[n]), spec.seed, equivalence)
-    head, config = configs[choice.chosen]
-    return head, config, choice
+
+    def pick(names):
+        choice = choose({n: scores[n] for n in names}, clusters, lambda n: complexity(*configs[n]), spec.seed,
+                        equivalence)
+        return (*configs[choice.chosen], choice)
+
+    image = [n for n in scores if configs[n][0] in HEADS]
+    return pick(list(scores)), (pick(image) if image else None)
 
 
 def validate_mlp(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec, generator,
@@ -268,12 +283,15 @@ def choose_augment(pools: Mapping[str, trials.FeaturePool], copies: Mapping[str,
     return out
 
 
-def project_default() -> tuple[str, M.MemoryConfig]:
+def project_default(whole_image: bool = False) -> tuple[str, M.MemoryConfig]:
     """(head, memory option set) of the project's default, from ``eval.defaults``: the full
     benchmark's choice on its selection conditions, the one place every command takes it from (the
-    live system, and the studies that reuse it: gradients, protocol). Until the nineteenth session
-    the studies took the demo's own choice, whose selection games then all taught the same pairs.
-    The option set comes at the CLS size; callers set ``key_dim`` to their head's."""
+    live system); with ``whole_image`` the same rule's choice among the whole image's heads (the
+    studies that reuse a default: gradients, protocol). Until the nineteenth session the studies
+    took the demo's own choice, whose selection games then all taught the same pairs. The option
+    set comes at the CLS size; callers set ``key_dim`` to their head's."""
     from eval import defaults
 
+    if whole_image:
+        return defaults.WHOLE_IMAGE_HEAD, trials.candidate_configs()[defaults.WHOLE_IMAGE_MEMORY]
     return defaults.HEAD, trials.candidate_configs()[defaults.MEMORY]

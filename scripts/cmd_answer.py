@@ -112,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
     from oneshot.io import check_output_dir, check_output_file, write_keeping_previous
 
     cfg = settings.from_args(AnswerConfig, args)
-    session.check_setup(cfg.head or defaults.HEAD, cfg.memory_config or defaults.MEMORY, crop=False)  # at once
+    session.check_setup(cfg.head or defaults.WHOLE_IMAGE_HEAD, cfg.memory_config or defaults.WHOLE_IMAGE_MEMORY,
+                        crop=False)  # at once
     out = check_output_file(args.out, "--out")
     render = None
     if args.render is not None:

@@ -21,11 +21,13 @@ from scripts import settings
 from train.dataset import DatasetConfig
 
 HEAD_HELP = (f"F's feature head, on the whole image (dino only): {', '.join(HEADS)} (eval.game.HEADS; "
-             f"{defaults.HEAD}, the project's default, was chosen by the full benchmark, eval/defaults.py)")
+             f"{defaults.WHOLE_IMAGE_HEAD}, the default on the whole image, was chosen by the full benchmark, "
+             "eval/defaults.py)")
 """The help of ``--head`` (``teach``; ``play``'s adds the crop heads)."""
 
 PLAY_HEAD_HELP = (HEAD_HELP + f"; or on the examiner's crop: {', '.join(CROP_HEADS)} (eval.views.CROP_HEADS: "
-                  "the session looks at the empty room first, or takes --empty IMAGE)")
+                  f"the session looks at the empty room first, or takes --empty IMAGE; {defaults.HEAD} is the "
+                  "project's default)")
 """The help of ``play --head``."""
 
 OPTIONS_HELP = (f"the memory option set: {defaults.PAPER} (the paper's rule: dot product, d = n^(1/3)) or one of "

@@ -1,6 +1,6 @@
 """``oneshot teach IMAGES_OR_VIDEO --poses FILE.csv --out memory.npz``: a memory taught offline from
 one's own images and the poses they show (``eval.offline``), with the F, head and memory options of
-``oneshot play`` (``eval.session``: the project's default, ``eval.defaults``, unless ``--head`` and
+``oneshot play`` (``eval.session``: the default on the whole image, ``eval.defaults``, unless ``--head`` and
 ``--memory-config`` name others)."""
 
 from __future__ import annotations
@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
+from eval import defaults
 from eval.session import PERCEPTIONS
 from scripts import settings
 from scripts.cmd_play import HEAD_HELP, OPTIONS_HELP, PlayConfig
@@ -44,8 +45,8 @@ class TeachConfig(GeneratorSettings):
     """
 
     extractor: str = dataclasses.field(default=PlayConfig.extractor, metadata={"choices": PERCEPTIONS})
-    head: str = dataclasses.field(default=PlayConfig.head, metadata={"metavar": "NAME", "help": HEAD_HELP})
-    memory_config: str = dataclasses.field(default=PlayConfig.memory_config,
+    head: str = dataclasses.field(default=defaults.WHOLE_IMAGE_HEAD, metadata={"metavar": "NAME", "help": HEAD_HELP})
+    memory_config: str = dataclasses.field(default=defaults.WHOLE_IMAGE_MEMORY,
                                            metadata={"metavar": "NAME", "help": OPTIONS_HELP})
     capacity: int | None = None
 
