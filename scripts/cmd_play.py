@@ -73,6 +73,8 @@ class PlayConfig:
         summary, the detected arms and the score in the simulated session's GIF.
       mirror: with --sim, ACQUIRE at a mirror: the robot sees itself and stores each pair once its
         encoders say it has settled (no examiner, no whistle); then the examiner steps in for USE.
+        Without --head and --memory-config it takes the whole image's default (the mirror has no
+        empty room to crop against).
       empty: a picture of the empty room taken earlier with this camera (real set-up); none: a
         session whose head is on the examiner's crop looks at the room first (everyone out of
         view for --look-delay seconds, then --look-frames frames, their median); the judge finds
@@ -220,6 +222,9 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = settings.from_args(PlayConfig, args)
     given = getattr(args, settings.GIVEN, set())
+    if cfg.mirror:  # the mirror pictures no empty room: the whole image's default unless named
+        cfg = dataclasses.replace(cfg, **{k: v for k, v in (("head", defaults.WHOLE_IMAGE_HEAD),
+                                          ("memory_config", defaults.WHOLE_IMAGE_MEMORY)) if k not in given})
     _check(cfg, given)
     if cfg.dry_run:
         return _dry_run(cfg)

@@ -123,7 +123,8 @@ def test_empty_memory_in_use_rests_and_says_so():
 
 
 def test_live_use_centres_queries_on_the_running_mean_a_resumed_memory_kept(tmp_path):
-    """The default memory centres each query on the running mean of the queries seen. Resumed from a
+    """The whole image's default memory centres each query on the running mean of the queries seen
+    (``adaptive_cosine_m0.8_t0.05``; the project's default, cosine t = 0.01 on the crop, does not). Resumed from a
     file (``SavedMemory.start``, into more slots) it keeps that mean; the live USE step advances it
     once per answered frame (the agent's warm-up step not at all), and each answer is that of the
     memory as the frames before left it: the step applied frame after frame, bit for bit (one
@@ -132,12 +133,12 @@ def test_live_use_centres_queries_on_the_running_mean_a_resumed_memory_kept(tmp_
 
     rng = np.random.default_rng(3)
     n, mom = 8, 0.8
-    cfg = session.memory_config(5, n, 2)
+    cfg = session.memory_config(5, n, 2, defaults.WHOLE_IMAGE_MEMORY)
     assert cfg.center_queries and cfg.query_momentum == mom
     taught = M.acquire_many(M.init(cfg), jnp.asarray(rng.normal(size=(5, n)) * 3, jnp.float32),
                             jnp.asarray(rng.uniform(-1, 1, size=(5, 2)), jnp.float32))
     seen = M.observe(taught, jnp.asarray(rng.normal(size=(4, n)), jnp.float32))  # an earlier session's frames
-    path = M.save(tmp_path / "memory.npz", seen, {"memory_options": defaults.MEMORY})
+    path = M.save(tmp_path / "memory.npz", seen, {"memory_options": defaults.WHOLE_IMAGE_MEMORY})
     saved = session.SavedMemory.open(path)
     start = saved.start(16, 4)
     assert start.config.capacity == 16
@@ -333,7 +334,8 @@ def _benchmark_default() -> dict:
     """The ``default`` the full benchmark recorded: {"head", "memory", "selection"}."""
     import gzip
 
-    return json.loads(gzip.decompress(BENCHMARK_RECORD.read_bytes()))["default"]
+    record = json.loads(gzip.decompress(BENCHMARK_RECORD.read_bytes()))
+    return {**record["default"], "whole_image": record["default_whole_image"]}
 
 
 def test_the_default_is_the_one_the_full_benchmark_chose():
@@ -341,11 +343,18 @@ def test_the_default_is_the_one_the_full_benchmark_chose():
     from eval.game import HEADS
     from eval.trials import candidate_configs
 
+    from eval.views import CROP_HEADS
+
     chosen = _benchmark_default()
     assert (defaults.HEAD, defaults.MEMORY) == (chosen["head"], chosen["memory"])
     assert chosen["selection"]["chosen"] == f"{defaults.HEAD}/{defaults.MEMORY}"
+    image = chosen["whole_image"]  # the same rule among the whole image's heads, on the same games
+    assert (defaults.WHOLE_IMAGE_HEAD, defaults.WHOLE_IMAGE_MEMORY) == (image["head"], image["memory"])
+    assert image["selection"]["games"] == chosen["selection"]["games"]
+    assert {n: s for n, s in chosen["selection"]["scores"].items() if n.split("/")[0] in HEADS} == image["selection"]["scores"]
     assert defaults.RECORD == BENCHMARK_RECORD
-    assert defaults.HEAD in HEADS and defaults.MEMORY in candidate_configs()
+    assert defaults.HEAD in {**HEADS, **CROP_HEADS} and defaults.MEMORY in candidate_configs()
+    assert defaults.WHOLE_IMAGE_HEAD in HEADS and defaults.WHOLE_IMAGE_MEMORY in candidate_configs()
     # the record is a run of the benchmark as the code defines it now
     from eval.benchmark import VERSION, BenchmarkSpec
 
@@ -368,9 +377,10 @@ class _FakeExtractor:
 
 
 def test_play_builds_the_default_head_and_memory_and_the_papers_by_name(tmp_path, monkeypatch):
-    """``play --sim`` asks F for the 4x4 relative head and builds the benchmark's adaptive cosine
-    memory (t = 0.05, keys and queries centred, momentum 0.8); ``--head cls --memory-config paper``
-    gives the setup every session had before: the CLS token, MemoryConfig's defaults."""
+    """``play --sim`` asks F for the crop's 8x8 relative head and builds the benchmark's cosine memory
+    (t = 0.01, nothing centred); ``--head pool4_relative --memory-config adaptive_cosine_m0.8_t0.05``
+    the whole image's default; ``--head cls --memory-config paper`` gives the setup every session had
+    before: the CLS token, MemoryConfig's defaults."""
     from eval import game, play
     from oneshot import extractor as E
     from scripts.cli import main
@@ -388,12 +398,19 @@ def test_play_builds_the_default_head_and_memory_and_the_papers_by_name(tmp_path
 
     monkeypatch.setattr(play, "run_sim", fake_run_sim)
     assert main(["play", "--sim", "--out", str(tmp_path / "default")]) == 0
+    assert asked == [E.ExtractorConfig(pool=8, relative=True)]
+    c = seen["config"]
+    assert (c.capacity, c.key_dim, c.similarity, c.temperature, c.center_keys, c.center_queries) \
+        == (64, 64 * 384, "cosine", 0.01, False, False)
+    assert seen["options"] == seen["meta"]["memory_options"] == "cosine_t0.01"
+    assert seen["meta"]["features"] == seen["features"] and seen["features"]["head"] == "crop_pool8_relative"
+    asked.clear()
+    assert main(["play", "--sim", "--head", "pool4_relative", "--memory-config", "adaptive_cosine_m0.8_t0.05",
+                 "--out", str(tmp_path / "image")]) == 0
     assert asked == [E.ExtractorConfig(pool=4, relative=True)]
     c = seen["config"]
     assert (c.capacity, c.key_dim, c.similarity, c.temperature, c.center_keys, c.center_queries, c.query_momentum) \
         == (64, 16 * 384, "cosine", 0.05, True, True, 0.8)
-    assert seen["options"] == seen["meta"]["memory_options"] == "adaptive_cosine_m0.8_t0.05"
-    assert seen["meta"]["features"] == seen["features"] and seen["features"]["head"] == "pool4_relative"
     asked.clear()
     assert main(["play", "--sim", "--head", "cls", "--memory-config", "paper", "--out", str(tmp_path / "paper")]) == 0
     assert asked == [E.ExtractorConfig()] and asked[0].pool == 0  # the CLS token

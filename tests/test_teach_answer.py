@@ -192,7 +192,7 @@ def test_answer_on_a_video_answers_its_frames_in_order(tmp_path, scene, generato
     assert main(["teach", str(root / "teach"), "--poses", str(root / "poses.csv"), "--out", str(mem_path),
                  "--quick"]) == 0
     mem = M.load(mem_path)
-    assert M.read_meta(mem_path)["memory_options"] == defaults.MEMORY and mem.config.center_queries
+    assert M.read_meta(mem_path)["memory_options"] == defaults.WHOLE_IMAGE_MEMORY and mem.config.center_queries
     assert main(["answer", str(mem_path), str(video), "--out", str(tmp_path / "a.csv")]) == 0
     _, rows = _read_answers(tmp_path / "a.csv")
     assert [r[:2] for r in rows] == [[str(i), str(i)] for i in range(P)]
@@ -220,11 +220,11 @@ def test_teach_from_latent_columns_and_with_the_real_f(tmp_path, scene, generato
     assert main(["teach", str(root / "teach"), "--poses", str(csv_path), "--out", str(mem_path), "--quick"]) == 0
     mem = M.load(mem_path)
     np.testing.assert_array_equal(np.asarray(mem.values[:P]), latents.astype(np.float32))
-    dino = session.load_perception("dino")
+    dino = session.load_perception("dino", defaults.WHOLE_IMAGE_HEAD)
     meta = M.read_meta(mem_path)
-    assert meta["features"] == dino.record and dino.record["head"] == defaults.HEAD == "pool4_relative"
+    assert meta["features"] == dino.record and dino.record["head"] == defaults.WHOLE_IMAGE_HEAD == "pool4_relative"
     assert (dino.record["pool"], dino.record["relative"]) == (4, True) and mem.config.key_dim == dino.size == 16 * 384
-    assert meta["memory_options"] == defaults.MEMORY and mem.config.center_queries
+    assert meta["memory_options"] == defaults.WHOLE_IMAGE_MEMORY and mem.config.center_queries
     keys = dino.batch(_images(root / "teach"))
     np.testing.assert_allclose(np.asarray(mem.keys[:P]), keys, rtol=0, atol=0)
     assert main(["answer", str(mem_path), str(root / "test"), "--out", str(tmp_path / "a.csv")]) == 0
@@ -391,7 +391,7 @@ def test_answer_takes_the_head_and_options_recorded_and_refuses_others(tmp_path,
         "'meta.features.head'); expected that or no option")
     assert cli_error(capsys, a + [csv, "--memory-config", "paper"]) == (
         f"oneshot answer: error: --memory-config paper: {taught} was taught with the option set "
-        f"'{defaults.MEMORY}' (field 'meta.memory_options'); expected that or no option")
+        f"'{defaults.WHOLE_IMAGE_MEMORY}' (field 'meta.memory_options'); expected that or no option")
     assert cli_error(capsys, ["answer", str(old), str(root / "test"), "--out", csv, "--head", "pool4_relative"]) == (
         f"oneshot answer: error: --head pool4_relative: {old} was taught with the head 'cls' (field "
         "'meta.features.head'); expected that or no option")
@@ -401,7 +401,7 @@ def test_answer_takes_the_head_and_options_recorded_and_refuses_others(tmp_path,
         "options, as a file that records none (field 'meta.memory_options') is taken to hold; give --memory-config "
         "NAME of its options)")
     assert cli_error(capsys, ["answer", str(bare), str(root / "test"), "--out", csv, "--memory-config",
-                              defaults.MEMORY]) == (
+                              defaults.WHOLE_IMAGE_MEMORY]) == (
         f"oneshot answer: error: {bare}: records no feature head (field 'meta.features.head'); expected a file that "
         "does, or --head NAME of its keys")
     assert not (tmp_path / "c.csv").exists()
