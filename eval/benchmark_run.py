@@ -29,7 +29,8 @@ from eval.key_space import without_directions
 from eval.metrics import OPERATIONAL_NMAE
 from eval.peer import PEER_HEAD, peer_results
 from oneshot.errors import InputError
-from eval.selection import choose_augment, choose_nuisance, default_candidates, select_defaults, validate_mlp
+from eval.selection import (choose_augment, choose_nuisance, chosen_record, default_candidates, select_defaults,
+                            validate_mlp)
 from eval.stats import crossed_bootstrap, level_table, summarise as summarise_result
 from oneshot import io
 from oneshot.compilation import CompileCounter
@@ -359,9 +360,8 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
     print_table(summary, spec, head, log, {k: r["tests"] for k, r in results.items()})
     metrics = {
         "benchmark": spec.to_json(), "digest": spec.digest(),
-        "default": {"head": head, "memory": choice.chosen.split("/", 1)[1], "selection": choice.to_json()},
-        **({"default_whole_image": {"head": image[0], "memory": image[2].chosen.split("/", 1)[1],
-                                    "selection": image[2].to_json()}} if image else {}),
+        "default": chosen_record(head, choice),
+        **({"default_whole_image": chosen_record(image[0], image[2])} if image else {}),
         "mlp": {h: {"settings": dataclasses.asdict(m), "validation": c.to_json()} for h, (m, c) in mlps.items()},
         "nuisance": {h: {"rank": int(np.shape(u)[1]), "selection": c.to_json()} for h, (u, c) in nuisance.items()},
         **({"augment": {h: c.to_json() for h, c in augment.items()}} if augment else {}),

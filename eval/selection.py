@@ -201,6 +201,11 @@ def select_defaults(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSp
     return pick(list(scores)), (pick(image) if image else None)
 
 
+def chosen_record(head: str, choice: Choice) -> dict:
+    """What a run records of a chosen default: its head, memory option set and the selection."""
+    return {"head": head, "memory": choice.chosen.split("/", 1)[1], "selection": choice.to_json()}
+
+
 def validate_mlp(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec, generator,
                  grid=MLP_GRID, evaluate: Callable | None = None) -> dict[str, tuple[trials.MLP, Choice]]:
     """The gradual MLP's settings per head, chosen on validation conditions from ``grid``:
