@@ -14,8 +14,9 @@ room): the first ones of the benchmark's held-out test set (``eval.benchmark.bas
 the full spec, whose first 8 are the demo's), each with its own ten poses from the prior and its own
 mild variants. Each curve point (the operational fraction, the mean NMAE8, ... after each step) is
 reported as the mean over conditions with a 95% cluster-bootstrap interval (``eval.stats``), the
-condition the unit. Nothing is selected or fitted here: the option set is the benchmark's default,
-chosen on its selection conditions (``selection.project_default``, from ``eval.defaults``).
+condition the unit. Nothing is selected or fitted here: the option set is the benchmark's default
+on the whole image, chosen on its selection conditions (``selection.project_default(whole_image=True)``,
+from ``eval.defaults``; the project's default until version 6).
 """
 
 from __future__ import annotations
