@@ -72,12 +72,12 @@ def look_first(source, frames: int = LOOK_FRAMES, delay_s: float = LOOK_DELAY_S,
                              f"{taken[0].shape[1]}x{taken[0].shape[0]}; expected frames of one size")
         taken.append(np.asarray(frame, np.uint8))
     empty = np.round(np.median(np.stack(taken), axis=0)).astype(np.uint8)
-    noise = camera_noise(taken, empty)
+    noise = camera_noise(taken, empty) if len(taken) > 1 else None  # one frame is its own median
     log("play: took the empty room; the person may step in"
-        + (f" (the camera's noise: 99.9% of a frame's pixels within {noise:.0f} of it)" if len(taken) > 1 else ""))
+        + (f" (the camera's noise: 99.9% of a frame's pixels within {noise:.0f} of it)" if noise is not None else ""))
     from eval.views import CROP
 
-    if len(taken) > 1 and CROP.weak and noise >= CROP.weak:
+    if noise is not None and CROP.weak and noise >= CROP.weak:
         log(f"play: warning: this camera's frames of the empty room stray up to {noise:.0f} from it (99.9% of a "
             f"frame's pixels), at or over the crop's weak threshold {CROP.weak}: noise beside the examiner may join their "
             "mask; more light or a steadier camera lowers it")

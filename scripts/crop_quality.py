@@ -23,16 +23,19 @@ import numpy as np
 LEVELS = ("same", "mild", "strong", "stranger", "crowd")
 
 
+VERSION_4 = "the front person's colours (0.1, half; the crop view's in version 4)"
+VERSION_5 = "and the weak threshold 12 (the crop view's since version 5)"
+"""The settings' names of the crop view in versions 4 and 5 (``--sheet`` draws the two)."""
+
+
 def settings() -> dict:
     from oneshot.person import CropConfig
 
     return {"largest figure (join 0)": CropConfig(join=0), "parts joined (join 21)": CropConfig(),
             "parts joined, people parted (split 0.25)": CropConfig(split=0.25),
             "parts joined, people parted (split 0.4)": CropConfig(split=0.4),
-            "the front person's colours (0.1, half; the crop view's in version 4)":
-                CropConfig(colours=0.1, colour_share=0.5, colours_from="front"),
-            "and the weak threshold 12 (the crop view's since version 5)":
-                CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front")}
+            VERSION_4: CropConfig(colours=0.1, colour_share=0.5, colours_from="front"),
+            VERSION_5: CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front")}
 
 
 def run(split: str, n_conditions: int, per_condition: int, seed: int, log=print, camouflage: bool = False) -> dict:
@@ -107,7 +110,7 @@ def sheet(split: str, seed: int, camouflage: bool, path: str):
 
     bases = sample_conditions(split, 4, seed=seed)
     bases = [camouflaged(b) for b in bases] if camouflage else bases
-    both = list(settings().values())[-2:]
+    both = [settings()[VERSION_4], settings()[VERSION_5]]
     pose = np.array([-40.0, 40.0, 0.0, 30.0, 0.0, -40.0, 40.0, 0.0, 30.0, 0.0])
     with World(WorldConfig()) as world:
         halves = [crop_sheet(world, pose, bases, [f"{split} {i}: {label}" for i in range(len(bases))], crop)

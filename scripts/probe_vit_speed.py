@@ -19,6 +19,7 @@ device's H200 (README, "Performance"): neither the tanh form nor cuBLASLt makes 
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import os
@@ -39,6 +40,12 @@ def _cosine(a: np.ndarray, r: np.ndarray) -> float:
 
 
 def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python scripts/probe_vit_speed.py", description=__doc__.splitlines()[0])
+    p.add_argument("tag", nargs="?", default="default", help="names the JSON written (default: default)")
+    p.add_argument("--model", default=None, help="another ONNX ViT to time (default: the DINOv2-S/14 cut)")
+    a = p.parse_args(argv)
+    tag, model = a.tag, a.model
+
     import jax
     import jax.numpy as jnp
 
@@ -47,10 +54,6 @@ def main(argv=None) -> int:
     from oneshot.extractor.session import load_extractor
     from scripts.bench_extractor import _time
 
-    args = list(sys.argv[1:] if argv is None else argv)
-    model = args.pop(args.index("--model") + 1) if "--model" in args else None
-    args = [a for a in args if a != "--model"]
-    tag = (args or ["default"])[0]
     if model is None:
         base = load_extractor("dinov2-s14")
         spec, params = read_vit(base.path, base.output_name)
