@@ -1,11 +1,16 @@
 """Benchmark of ``oneshot play --sim``: latency camera frame -> joint command, frames/s of each agent.
 
-Runs the scripted session twice in one process: with the real ONNX F (DINOv2-S/14) and with the
-pixel stand-in F as the baseline (the system's own overhead). ``--view`` adds a third run: DINOv2
-with the live view served (``eval.live_view``, on a free port, its page open in headless Chromium
-where there is one, which polls it as a person's browser does). Prints a table, writes JSON.
+Runs the scripted session several times in one process: with the pixel stand-in F (the system's own
+overhead), with the project's default (DINOv2-S/14 on the examiner's crop found against the empty
+room, ``eval.defaults.HEAD`` and ``MEMORY``) and with the whole image's default (``WHOLE_IMAGE_HEAD``
+and ``WHOLE_IMAGE_MEMORY``: the same F on the whole eye image, the live default until version 6 of
+the benchmark), so that the crop's cost is a ratio measured on the same machine at the same time.
+``--rounds N`` plays the two DINOv2 sessions N times, interleaved, and reports each one's median
+over rounds. ``--view`` adds a run of the default with the live view served (``eval.live_view``, on
+a free port, its page open in headless Chromium where there is one, which polls it as a person's
+browser does). Prints a table, writes JSON.
 
-    python -m scripts.bench_play [--pairs 2] [--view] [--out runs/bench_play]
+    python -m scripts.bench_play [--pairs 2] [--rounds 1] [--view] [--out runs/bench_play]
 """
 
 from __future__ import annotations
@@ -35,10 +40,14 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--pairs", type=int, default=2)
     p.add_argument("--use-poses", type=int, default=2)
+    p.add_argument("--rounds", type=int, default=1, help="sessions of each DINOv2 set-up, interleaved")
     p.add_argument("--view", action="store_true", help="also a run with the live view on")
     p.add_argument("--out", default="runs/bench_play")
     args = p.parse_args(argv)
+    if args.rounds < 1:
+        raise SystemExit(f"error: --rounds {args.rounds}: expected >= 1")
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from eval import defaults, session
     from eval.game import ensure_dataset, ensure_generator
     from eval.play import PlaySpec, pixel_features, run_sim
     from oneshot.io import write_json
@@ -51,9 +60,15 @@ def main(argv=None) -> int:
     spec = PlaySpec(pairs=args.pairs, use_poses=args.use_poses, hold_s=1.5, seconds=90, gif_fps=0.0)
     results = {}
     browser = None
-    runs = [("pixels (baseline)", pixel_features, False), ("dinov2-s14", None, False)]
-    runs += [("dinov2-s14 + view", None, True)] if args.view else []
-    for name, ex, with_view in runs:
+    crop = session.load_perception(head=defaults.HEAD)
+    whole = session.load_perception(head=defaults.WHOLE_IMAGE_HEAD)
+    runs = [("pixels (baseline)", pixel_features, defaults.MEMORY, False)]
+    for r in range(args.rounds):
+        tag = f" #{r + 1}" if args.rounds > 1 else ""
+        runs += [(f"dinov2-s14{tag}", crop, defaults.MEMORY, False),
+                 (f"dinov2-s14 whole image{tag}", whole, defaults.WHOLE_IMAGE_MEMORY, False)]
+    runs += [("dinov2-s14 + view", crop, defaults.MEMORY, True)] if args.view else []
+    for name, ex, options, with_view in runs:
         view = None
         if with_view:
             from eval.live_view import ViewServer
@@ -62,7 +77,7 @@ def main(argv=None) -> int:
             browser = _browser(view.url)
         try:
             with tempfile.TemporaryDirectory() as tmp:
-                s = run_sim(spec, Path(tmp), g, extractor=ex, log=lambda *a: None, view=view)
+                s = run_sim(spec, Path(tmp), g, extractor=ex, log=lambda *a: None, view=view, options=options)
         finally:
             if view is not None:
                 view.close()
@@ -74,18 +89,25 @@ def main(argv=None) -> int:
                          "latency_p95_ms": float(np.percentile(lat, 95) * 1e3), "commands": len(lat),
                          "steps_per_s": {a: v["steps_per_s"] for a, v in s["agents"].items()},
                          "mean_step_ms": {a: (v["mean_step_s"] or 0) * 1e3 for a, v in s["agents"].items()},
-                         "view": with_view,
+                         "head": getattr(ex, "record", {}).get("head"), "options": options, "view": with_view,
                          "browser_polling": view is not None and browser is not None, "cpu": cpu_model(),
                          "pairs": s["pairs"], "answers": s["answers"], "use_nmae8_mean": s.get("use_nmae8_mean")}
     agents = list(next(iter(results.values()))["steps_per_s"])
-    print(f"{'F':<20}{'lat med ms':>11}{'lat p95 ms':>11}" + "".join(f"{a[:10]:>12}" for a in agents))
+    print(f"{'F':<28}{'lat med ms':>11}{'lat p95 ms':>11}" + "".join(f"{a[:10]:>12}" for a in agents))
     for name, r in results.items():
-        print(f"{name:<20}{r['latency_median_ms']:>11.1f}{r['latency_p95_ms']:>11.1f}"
+        print(f"{name:<28}{r['latency_median_ms']:>11.1f}{r['latency_p95_ms']:>11.1f}"
               + "".join(f"{(r['steps_per_s'][a] or 0):>12.1f}" for a in agents))
-    base, dino = results["pixels (baseline)"], results["dinov2-s14"]
-    print(f"latency ratio dinov2/pixels: {dino['latency_median_ms'] / base['latency_median_ms']:.1f}x "
+    summary = {label: float(np.median([r["latency_median_ms"] for n, r in results.items()
+                                       if n.startswith(prefix) and not n.endswith("view")
+                                       and ("whole image" in n) == ("whole" in label)]))
+               for label, prefix in (("default (crop)", "dinov2-s14"), ("whole image", "dinov2-s14"))}
+    summary["crop / whole image"] = summary["default (crop)"] / summary["whole image"]
+    base = results["pixels (baseline)"]["latency_median_ms"]
+    print(f"median over {args.rounds} round(s): the default (crop) {summary['default (crop)']:.1f} ms, the whole "
+          f"image {summary['whole image']:.1f} ms: {summary['crop / whole image']:.2f}x; the pixel stand-in {base:.1f} ms "
           "(agent columns: steps per second; latency excludes the first, compiling, command)")
-    write_json(Path(args.out) / "bench_play.json", {"spec": vars(args), "results": results, "run": run_info()})
+    write_json(Path(args.out) / "bench_play.json", {"spec": vars(args), "results": results, "summary": summary,
+                                                       "run": run_info()})
     return 0
 
 

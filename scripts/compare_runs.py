@@ -4,7 +4,9 @@
 
 Both must be runs of one spec; ``--across-backends`` allows F's implementation to differ (the
 spec's ``backend``, ``dtype`` and ``quantize``: onnxruntime against the JAX port, or float32 against
-int8, the comparison's subject). It says whether they chose the same default, MLP settings and
+int8, the comparison's subject), and ``--without-pose`` a run made with ``--no-pose`` (where the
+pose detector's model is not at hand): the pose view's heads are then left out of the comparison
+(they are never candidates for the default, and the other heads' games do not depend on them). It says whether they chose the same default, MLP settings and
 nuisance ranks, and for every method x head x level of the held-out table at the largest pair
 count, |Δ NMAE8| in points and as a share of A's 95% cluster interval's half-width. It prints a
 line per kind of test pose and every cell beyond its half-width, and writes JSON. Cells whose
@@ -40,6 +42,9 @@ def _load(path: str) -> dict:
 BACKEND_FIELDS = ("backend", "dtype", "quantize")
 """The spec's fields of F's implementation, which ``--across-backends`` lets differ."""
 
+POSE_FIELDS = ("pose",)
+"""The spec's field of the pose view, which ``--without-pose`` lets differ."""
+
 
 def compare(a: dict, b: dict, ignore: tuple[str, ...] = ()) -> dict:
     """The agreement of run b with run a (see the module docstring); the spec's fields in ``ignore``
@@ -48,15 +53,17 @@ def compare(a: dict, b: dict, ignore: tuple[str, ...] = ()) -> dict:
                     if k not in ignore and a["benchmark"].get(k) != b["benchmark"].get(k))
     if differ:
         raise InputError(f"the two runs are of different specs (field 'benchmark' differs in {', '.join(differ)})")
+    heads = [h for h in a["mlp"] if h in b["mlp"]]  # every head of both runs (without the pose view's, if one lacks it)
     choices = {"default": a["default"]["selection"]["chosen"] == b["default"]["selection"]["chosen"],
                "margins_pt": [100 * a["default"]["selection"]["margin"]["mean"],
                               100 * b["default"]["selection"]["margin"]["mean"]],
-               "mlp": {h: a["mlp"][h]["settings"] == b["mlp"][h]["settings"] for h in a["mlp"]},
-               "nuisance_ranks": {h: [a["nuisance"][h]["rank"], b["nuisance"][h]["rank"]] for h in a["nuisance"]}}
+               "mlp": {h: a["mlp"][h]["settings"] == b["mlp"][h]["settings"] for h in heads},
+               "nuisance_ranks": {h: [a["nuisance"][h]["rank"], b["nuisance"][h]["rank"]] for h in heads}}
     kinds = {}
     for kind, ta in a["test"].items():
         diff, ratio, beyond = [], [], []
-        for h, hv in ta["heads"].items():
+        for h in heads:
+            hv = ta["heads"][h]
             for method, r in hv["novel"].items():
                 for level, cell in r["nmae8"].items():
                     other = b["test"][kind]["heads"][h]["novel"][method]["nmae8"][level]
@@ -71,7 +78,8 @@ def compare(a: dict, b: dict, ignore: tuple[str, ...] = ()) -> dict:
         kinds[kind] = {"cells": len(diff), "median_abs_pt": 100 * float(np.median(diff)),
                        "max_abs_pt": 100 * float(np.max(diff)), "median_half_widths": float(np.median(ratio)),
                        "max_half_widths": float(np.max(ratio)), "beyond_half_width": beyond}
-    return {"choices": choices, "kinds": kinds,
+    return {"choices": choices, "kinds": kinds, "heads": heads,
+            "left_out": sorted((set(a["mlp"]) | set(b["mlp"])) - set(heads)),
             "devices": [a.get("run", {}).get("device"), b.get("run", {}).get("device")]}
 
 
@@ -84,13 +92,18 @@ def main(argv=None) -> None:
     ap.add_argument("--across-backends", action="store_true",
                     help="allow F's backend, dtype and quantisation to differ (e.g. onnxruntime on a CPU against JAX "
                          "on a GPU, or float32 against int8)")
+    ap.add_argument("--without-pose", action="store_true",
+                    help="allow one run to be made with --no-pose; the pose view's heads are left out")
     ap.add_argument("--out", default="runs/compare.json")
     args = ap.parse_args(argv)
+    ignore = (BACKEND_FIELDS if args.across_backends else ()) + (POSE_FIELDS if args.without_pose else ())
     try:
-        out = compare(_load(args.a), _load(args.b), BACKEND_FIELDS if args.across_backends else ())
+        out = compare(_load(args.a), _load(args.b), ignore)
     except InputError as e:
         raise SystemExit(f"error: {e}") from None
     c = out["choices"]
+    if out["left_out"]:
+        print(f"heads left out (in one run only): {', '.join(out['left_out'])}")
     print(f"same default: {c['default']} (margins {c['margins_pt'][0]:+.3f}, {c['margins_pt'][1]:+.3f} pt); "
           f"same MLP settings: {c['mlp']}; nuisance ranks: {c['nuisance_ranks']}")
     for kind, k in out["kinds"].items():

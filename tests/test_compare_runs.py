@@ -72,3 +72,22 @@ def test_a_gzipped_run_reads_as_the_plain_one(tmp_path):
     with gzip.open(packed, "wt") as f:
         json.dump(_run(), f)
     assert _load(str(packed)) == _load(str(plain)) == _run()
+
+
+def test_a_run_without_the_pose_view_compares_on_the_heads_of_both():
+    from scripts.compare_runs import POSE_FIELDS
+
+    a = _run()
+    a["benchmark"]["pose"] = True
+    pose = copy.deepcopy(a["test"]["shown"]["heads"]["cls"])
+    pose["novel"]["default"]["nmae8"]["same"]["mean"][-1] = 0.5  # would be 42 pt beyond, were it compared
+    a["test"]["shown"]["heads"]["pose_xy"] = pose
+    a["mlp"]["pose_xy"], a["nuisance"]["pose_xy"] = {"settings": {"hidden": 32}}, {"rank": 0}
+    b = _run()
+    b["benchmark"]["pose"] = False
+    with pytest.raises(InputError, match="differs in pose"):
+        compare(a, b)
+    out = compare(a, b, POSE_FIELDS)
+    assert out["heads"] == ["cls"] and out["left_out"] == ["pose_xy"]
+    assert out["kinds"]["shown"]["cells"] == 4 and out["kinds"]["shown"]["max_abs_pt"] == 0
+    assert list(out["choices"]["mlp"]) == ["cls"]
