@@ -57,16 +57,19 @@ def join_parts(closed: np.ndarray, labels: np.ndarray, stats: np.ndarray, big: i
         joined |= new
 
 
-def split_figure(mask: np.ndarray, split: float) -> tuple[np.ndarray, int]:
+def split_figure(mask: np.ndarray, split: float, front: bool = False) -> tuple[np.ndarray, int]:
     """The front person of a figure in which people touch or overlap (a bystander beside and
     behind the examiner), and how many others were parted from them.
 
     The pixels at least ``split`` x the figure's greatest depth inside it (its distance transform)
     are the bodies' cores: arms, neck and legs are thinner than that and drop out, each torso and
-    head stays. The largest core is the examiner's body. Cores whose columns overlap its
-    columns are the same person (head above, legs below); any other core is another person. Every
-    pixel of the figure goes to its nearest core, and the examiner keeps the pixels nearest to
-    theirs. A figure with one person is returned unchanged.
+    head stays. The largest core is the examiner's body; with ``front``, the core whose pixels (those
+    nearest to it: its person's legs and feet) reach lowest in the image, the person standing
+    nearest the robot (a bystander stands behind the examiner, so their feet meet the floor higher
+    in the view), the larger core where both reach the image's bottom row. Cores whose columns
+    overlap its columns are the same person (head above, legs below); any other core is another
+    person. Every pixel of the figure goes to its nearest core, and the examiner keeps the pixels
+    nearest to theirs. A figure with one person is returned unchanged.
 
     Returns:
       ((H, W) bool mask of the front person, the number of people parted from them).
@@ -88,6 +91,19 @@ def split_figure(mask: np.ndarray, split: float) -> tuple[np.ndarray, int]:
     # the core it is nearest to; map the transform's labels back to the cores
     _, nearest = cv2.distanceTransformWithLabels((core == 0).astype(np.uint8), cv2.DIST_L2, 5,
                                                  labelType=cv2.DIST_LABEL_CCOMP)
+    if front:  # the body whose nearest pixels reach lowest (then the larger) is the examiner's
+        of_core = np.zeros(int(nearest.max()) + 1, np.int64)
+        for k in range(len(areas)):
+            of_core[np.unique(nearest[seeds == k + 1])] = k
+        rows = np.broadcast_to(np.arange(mask.shape[0])[:, None], mask.shape)
+        lowest = np.full(len(areas), -1)
+        np.maximum.at(lowest, of_core[nearest[mask]], rows[mask])
+        bodies = np.flatnonzero(areas >= 0.1 * areas[big])
+        big = int(bodies[np.lexsort((areas[bodies], lowest[bodies]))[-1]])
+        same = (x0 < x1[big]) & (x1 > x0[big])
+        others = (~same) & (areas >= 0.1 * areas[big])
+        if not others.any():
+            return mask, 0
     mine = np.zeros(int(nearest.max()) + 1, bool)
     o0, o1 = x0[others], x1[others]
     theirs = ((x0[:, None] < o1[None]) & (x1[:, None] > o0[None])).any(axis=1)

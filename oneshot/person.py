@@ -55,6 +55,9 @@ class CropConfig:
         nobody in view (ACQUIRE refuses it).
       split: the depth, as a fraction of the figure's greatest, that parts two touching people
         (:func:`split_figure`); 0 keeps touching people as one figure.
+      split_front: the parted examiner is the body that reaches lowest in the image (the person
+        nearest the robot; a bystander stands behind), not the largest body. Measured on
+        validation conditions and not taken into the crop view (README, "Parting the front body").
       gray: give F the crop in grey levels (the same grey in every channel), dropping the colours
         of clothes, skin and hair.
       anchor: "torso" (:func:`torso_box`: the crop is fixed to the body, its side ``torso_sides``
@@ -90,6 +93,7 @@ class CropConfig:
     fill: tuple[int, int, int] = IMAGENET_MEAN_BGR
     min_fraction: float = 0.01
     split: float = 0.0
+    split_front: bool = False
     gray: bool = False
     anchor: str = "box"
     torso_sides: float = 5.0
@@ -128,7 +132,7 @@ class CropConfig:
         """A short stable text of the settings (names caches of cropped features)."""
         return (f"crop(t{self.threshold}{f'w{self.weak}' if self.weak else ''},c{self.close},m{self.margin:g},s{self.size},"
                 f"{'blank' if self.blank else 'keep'},{'-'.join(map(str, self.fill))},f{self.min_fraction:g},"
-                f"p{self.split:g}{',gray' if self.gray else ''},{self.anchor}{self.torso_sides:g}"
+                f"p{self.split:g}{'f' if self.split and self.split_front else ''}{',gray' if self.gray else ''},{self.anchor}{self.torso_sides:g}"
                 f"{f',j{self.join}' if self.join else ''}"
                 f"{f',col{self.colours:g}r{self.regrow}s{self.colour_share:g}' if self.colours else ''}"
                 f"{f'v{self.value_bins}' if self.colours and self.value_bins else ''}"
@@ -220,7 +224,7 @@ def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = 
     elif config.colours:
         mask = _own_colours(mask, image, colours, config, kernel)
     if config.split > 0:
-        mask, parted = split_figure(mask, config.split)
+        mask, parted = split_figure(mask, config.split, config.split_front)
         figures += parted
     return mask, figures
 

@@ -35,7 +35,10 @@ def settings() -> dict:
             "parts joined, people parted (split 0.25)": CropConfig(split=0.25),
             "parts joined, people parted (split 0.4)": CropConfig(split=0.4),
             VERSION_4: CropConfig(colours=0.1, colour_share=0.5, colours_from="front"),
-            VERSION_5: CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front")}
+            VERSION_5: CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front"),
+            **{f"and the front body parted ({d:g})": CropConfig(weak=12, colours=0.1, colour_share=0.5,
+                                                                colours_from="front", split=d, split_front=True)
+               for d in (0.3, 0.4)}}
 
 
 def run(split: str, n_conditions: int, per_condition: int, seed: int, log=print, camouflage: bool = False) -> dict:

@@ -38,21 +38,33 @@ SETTINGS = {
     "box, the front person's colours (0.1, half)": CropConfig(colours=0.1, colour_share=0.5, colours_from="front"),
     "front colours, weak 12": CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front"),
     "front colours, weak 8": CropConfig(weak=8, colours=0.1, colour_share=0.5, colours_from="front"),
+    "weak 12, the front body parted (0.3)": CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front",
+                                                       split=0.3, split_front=True),
+    "weak 12, the front body parted (0.4)": CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front",
+                                                       split=0.4, split_front=True),
 }
 """The settings probed (``--only`` picks some). The examiner's colours come from a picture of them
 alone: the base condition at ``same``, the robot (and the examiner) in the rest pose; the front
 person's, from each image itself."""
+TRUTH = "the true silhouette (the simulator's segmentation)"
+SETTINGS[TRUTH] = CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front")
+"""A bound, not a setting the robot can use: the crop view's crop cut from the examiner's true
+silhouette (``World.examiner_masks``) instead of the figure it finds, so that the gap to the found
+figure's row is what better finding of the person could still gain."""
 HEADS = {"cls": (0, False, False), "pool4_relative": (4, True, False), "pool8_relative": (8, True, False),
          "mask4_relative": (4, True, True)}
 
 
-def _features(extractor, images, empty, crop, colours) -> dict:
-    from eval.views import CropHead, crop_features
+def _features(extractor, images, empty, crop, colours, truth=None) -> dict:
+    from eval.views import CropHead, crop_features, crop_heads
+    from oneshot.person import crop_from_mask
 
     if crop is None:
         got = extractor.heads(list(images), [(0, False), (4, True)])
         return {"cls": got[(0, False)], "pool4_relative": got[(4, True)]}
     heads = {n: CropHead(g, rel, masked) for n, (g, rel, masked) in HEADS.items()}
+    if truth is not None:  # the examiner's true silhouettes (TRUTH)
+        return crop_heads(extractor, [crop_from_mask(im, m, crop) for im, m in zip(images, truth)], heads)
     return crop_features(extractor, images, empty, heads, crop, colours=colours)
 
 
@@ -83,10 +95,14 @@ def render_pools(spec, generator, extractor, natural, progress=print, settings=S
             for sec in plan:
                 for lv in sec.levels:
                     li = levels.index(lv)
-                    images = world.render(poses[sec.start:sec.stop], conds[lv], takes=np.full(sec.stop - sec.start, li))
+                    args = (poses[sec.start:sec.stop], conds[lv])
+                    takes = np.full(sec.stop - sec.start, li)
+                    images = world.render(*args, takes=takes)
+                    truth = world.examiner_masks(*args, takes=takes) if TRUTH in settings else None
                     empty = world.empty([conds[lv]])[0]
                     for setting, crop in settings.items():
-                        for h, f in _features(extractor, images, empty, crop, colours.get(setting)).items():
+                        for h, f in _features(extractor, images, empty, crop, colours.get(setting),
+                                              truth if setting == TRUTH else None).items():
                             arr = feats.setdefault((setting, h), np.full((len(bases), len(levels), len(poses),
                                                                           f.shape[-1]), np.nan, np.float32))
                             arr[b, li, sec.start:sec.stop] = f

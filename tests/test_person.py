@@ -121,6 +121,25 @@ def test_touching_people_are_parted_and_the_front_one_is_kept():
     assert np.array_equal(person_mask(alone, room, CropConfig(split=0.4))[0], lone_mask)
 
 
+def test_the_front_body_is_kept_when_a_larger_bystander_stands_behind():
+    # a bystander of a wider build behind the examiner: their feet meet the floor higher in the view,
+    # their torso is larger in the image; the largest body is theirs, the front body the examiner's
+    room = _room(170, 220)
+    alone = _body(room.copy(), 70, 40, 125, (200, 180, 40), width=20)
+    both = _body(alone.copy(), 150, 26, 120, (40, 200, 200), width=34)  # arms touch; feet at row 145, theirs 164
+    lone_mask, _ = person_mask(alone, room, CropConfig(split=0.0))
+    largest, _ = person_mask(both, room, CropConfig(split=0.4))
+    assert not largest[lone_mask].mean() > 0.5  # the largest body is the bystander's
+    mask, figures = person_mask(both, room, CropConfig(split=0.4, split_front=True))
+    assert figures == 2
+    body = lone_mask.copy()
+    body[:, 70 + 10:] = False  # the arm may be cut between them
+    assert np.all(mask[body]) and not mask[:, 125:].any()
+    assert mask.sum() >= 0.9 * lone_mask.sum()
+    assert np.array_equal(person_mask(alone, room, CropConfig(split=0.4, split_front=True))[0], lone_mask)
+    assert CropConfig(split=0.4, split_front=True).describe() != CropConfig(split=0.4).describe()
+
+
 def test_parts_of_the_examiner_cut_apart_by_the_room_are_joined_and_a_bystander_is_not():
     # The examiner's shirt matches the room across the torso (rows 58..69 show the room itself)
     # and at the right forearm (columns 40..51): gaps wider than the closing, so the difference

@@ -648,6 +648,25 @@ def test_the_crop_quality_probe_reports_every_setting_at_every_level(monkeypatch
     assert "| crowd |" in capsys.readouterr().out
 
 
+def test_the_crop_key_probe_finds_the_true_crop_s_key_alone_and_writes_its_sheet(tmp_path):
+    """``scripts/crop_keys.py`` on one training condition and one pose at ``same`` and ``crowd``: with
+    nobody else in view the found crop's key is the true crop's (cosine >= 0.9; at least 0.989 in 98%
+    of 192 such images, README), every cosine in [-1, 1], the JSON and the sheet written."""
+    import json
+
+    from scripts import crop_keys
+
+    out, png = tmp_path / "k.json", tmp_path / "k.png"
+    crop_keys.main(["--conditions", "1", "--poses", "1", "--levels", "same", "crowd", "--rows", "1",
+                    "--out", str(out), "--sheet", str(png)])
+    r = json.loads(out.read_text())
+    assert list(r["levels"]) == ["same", "crowd"] and len(r["settings"]) == len(crop_keys.settings())
+    for row in r["levels"].values():
+        assert all(-1 <= c["mean"] <= 1 and c["images"] == 1 for c in row.values())
+    assert all(c["mean"] >= 0.9 for c in r["levels"]["same"].values())
+    assert png.stat().st_size > 0
+
+
 def test_the_world_digest_leaves_out_only_modules_the_world_never_imports():
     """``eval.game.world_code_digest`` keys every cached pool; a module it leaves out (``NOT_DRAWN``)
     must not be imported by any module it hashes, so that editing it cannot change an image."""
