@@ -110,3 +110,77 @@ def split_figure(mask: np.ndarray, split: float, front: bool = False) -> tuple[n
     for k in np.flatnonzero(same | ((areas < 0.1 * areas[big]) & ~theirs)):  # the examiner's cores, specks
         mine[np.unique(nearest[seeds == k + 1])] = True
     return mask & mine[nearest], int(others.sum())
+
+
+PART_DEPTHS = (0.5, 0.6, 0.7, 0.8)
+""":func:`part_by_colour`: the depths (shares of the figure's greatest) tried in turn until the
+figure's thick parts fall into bodies apart: two torsos that overlap in the picture merge at the
+lower ones."""
+
+
+def _bodies(depth: np.ndarray, figure: np.ndarray) -> tuple[np.ndarray, list, int] | None:
+    """(the cores' labels, their labels side by side with the front body's first, the front body's
+    label) at the first depth of :data:`PART_DEPTHS` where some core lies in other columns than the
+    front body's (the body whose columns of the figure reach lowest, then the larger); None where
+    the figure holds one body at every depth."""
+    rows = np.arange(figure.shape[0])[:, None]
+    lowest = np.where(figure, rows, -1).max(axis=0)
+    for share in PART_DEPTHS:
+        n, labels, stats, _ = cv2.connectedComponentsWithStats((depth >= share * depth.max()).astype(np.uint8),
+                                                              connectivity=8)
+        area = stats[1:, cv2.CC_STAT_AREA]
+        x0, x1 = stats[1:, cv2.CC_STAT_LEFT], stats[1:, cv2.CC_STAT_LEFT] + stats[1:, cv2.CC_STAT_WIDTH]
+        big = [k for k in range(n - 1) if area[k] >= 0.1 * area.max()]
+        front = max(big, key=lambda k: (lowest[x0[k]:x1[k]].max(), area[k]))
+        others = [k for k in big if x0[k] >= x1[front] or x1[k] <= x0[front]]
+        if others:
+            return labels, others, front + 1
+    return None
+
+
+def part_by_colour(image: np.ndarray, figure: np.ndarray, depth: np.ndarray, start: str = "nearest",
+                   iterations: int = 3) -> np.ndarray:
+    """The front person of a figure that holds two people, parted by colour models of both.
+
+    Where a bystander's body touches or overlaps the examiner's in the picture, and their clothes
+    share the examiner's colours somewhere, neither the examiner's colours nor the figure's shape
+    parts them. Each body's own torso does: the bodies are the figure's thick parts (:func:`_bodies`),
+    the front one (reaching lowest) seeds the examiner's colour model, the others the bystander's
+    together with the room outside the figure, and OpenCV's GrabCut (Gaussian mixtures of both, a
+    smoothness term between neighbours) gives every other pixel of the figure to the more likely
+    side. The examiner is then the piece of their side that holds the front body. A figure of one
+    body is returned as it is.
+
+    Args:
+      image: (H, W, 3) uint8 BGR.
+      figure: (H, W) bool, the figure that differs from the empty room.
+      depth: its distance transform (``oneshot.colours.figure_depth``).
+      start: where GrabCut starts the figure's other pixels: "nearest", on the side of the body each
+        is nearest to (its models then start from each person's own pixels), or "figure", all on the
+        examiner's side (the bystander's model starts from their torso and the room alone; it does
+        not part two overlapping bodies of flat colours, ``tests/test_person.py``).
+      iterations: GrabCut's rounds. OpenCV's random generator is seeded before each call (GrabCut
+        starts its mixtures with k-means), so a figure is parted the same in any process and order.
+    """
+    found = _bodies(depth, figure)
+    if found is None:
+        return figure
+    labels, others, front = found
+    theirs = [k + 1 for k in others]
+    gc = np.where(figure, cv2.GC_PR_FGD, cv2.GC_BGD).astype(np.uint8)
+    if start == "nearest":  # each pixel of the figure on the side of the body it is nearest to
+        _, nearest = cv2.distanceTransformWithLabels((labels == 0).astype(np.uint8), cv2.DIST_L2, 5,
+                                                     labelType=cv2.DIST_LABEL_CCOMP)
+        of_body = np.zeros(int(nearest.max()) + 1, bool)
+        for k in theirs:
+            of_body[np.unique(nearest[labels == k])] = True
+        gc[figure & of_body[nearest]] = cv2.GC_PR_BGD
+    gc[labels == front] = cv2.GC_FGD
+    gc[np.isin(labels, theirs)] = cv2.GC_BGD
+    cv2.setRNGSeed(0)
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    cv2.grabCut(image, gc, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+    mine = figure & ((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD))
+    _, pieces = cv2.connectedComponents(mine.astype(np.uint8), connectivity=8)
+    keep = np.unique(pieces[(labels == front) & mine])
+    return np.isin(pieces, keep[keep > 0])

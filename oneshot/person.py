@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from oneshot.errors import InputError, NobodyInView
-from oneshot.figures import join_parts, split_figure
+from oneshot.figures import join_parts, part_by_colour, split_figure
 
 PERSON_CODE = ("person.py", "figures.py", "colours.py", "augment.py")
 """The files of the code that finds and cuts the person (:func:`code_digest`)."""
@@ -55,6 +55,10 @@ class CropConfig:
         nobody in view (ACQUIRE refuses it).
       split: the depth, as a fraction of the figure's greatest, that parts two touching people
         (:func:`split_figure`); 0 keeps touching people as one figure.
+      part_colours: where the figure holds two bodies, part them by colour models of both
+        (:func:`oneshot.figures.part_by_colour`, after the examiner's colours), GrabCut started as
+        this names ("nearest" or "figure"; "": off). Measured on validation conditions and not
+        taken into the crop view (README, "What finding the person costs").
       split_front: the parted examiner is the body that reaches lowest in the image (the person
         nearest the robot; a bystander stands behind), not the largest body. Measured on
         validation conditions and not taken into the crop view (README, "Parting the front body").
@@ -94,6 +98,7 @@ class CropConfig:
     min_fraction: float = 0.01
     split: float = 0.0
     split_front: bool = False
+    part_colours: str = ""
     gray: bool = False
     anchor: str = "box"
     torso_sides: float = 5.0
@@ -123,6 +128,8 @@ class CropConfig:
                              "expected a likelihood in 0..1 (0: off), 0..100 pixels and a share in 0..1")
         if not (isinstance(self.value_bins, int) and 0 <= self.value_bins <= 64):
             raise InputError(f"crop value_bins {self.value_bins!r}: expected an integer in 0..64 (0: hue and saturation only)")
+        if self.part_colours not in ("", "nearest", "figure"):
+            raise InputError(f"crop part_colours {self.part_colours!r}: expected 'nearest', 'figure' or '' (off)")
         if self.colours_from not in ("picture", "front"):
             raise InputError(f"crop colours_from {self.colours_from!r}: expected 'picture' or 'front'")
         if not 0.0 < self.min_fraction < 1.0:
@@ -132,7 +139,7 @@ class CropConfig:
         """A short stable text of the settings (names caches of cropped features)."""
         return (f"crop(t{self.threshold}{f'w{self.weak}' if self.weak else ''},c{self.close},m{self.margin:g},s{self.size},"
                 f"{'blank' if self.blank else 'keep'},{'-'.join(map(str, self.fill))},f{self.min_fraction:g},"
-                f"p{self.split:g}{'f' if self.split and self.split_front else ''}{',gray' if self.gray else ''},{self.anchor}{self.torso_sides:g}"
+                f"p{self.split:g}{'f' if self.split and self.split_front else ''}{f',gc-{self.part_colours}' if self.part_colours else ''}{',gray' if self.gray else ''},{self.anchor}{self.torso_sides:g}"
                 f"{f',j{self.join}' if self.join else ''}"
                 f"{f',col{self.colours:g}r{self.regrow}s{self.colour_share:g}' if self.colours else ''}"
                 f"{f'v{self.value_bins}' if self.colours and self.value_bins else ''}"
@@ -223,6 +230,10 @@ def person_mask(image: np.ndarray, background: np.ndarray, config: CropConfig = 
         mask = cut if takes_a_body(mask, cut, depth) else mask
     elif config.colours:
         mask = _own_colours(mask, image, colours, config, kernel)
+    if config.part_colours:
+        from oneshot.colours import figure_depth
+
+        mask = part_by_colour(image, mask, figure_depth(mask), config.part_colours)
     if config.split > 0:
         mask, parted = split_figure(mask, config.split, config.split_front)
         figures += parted

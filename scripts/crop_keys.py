@@ -33,7 +33,9 @@ def settings() -> dict:
 
     return {"v6: the crop view (version 6)": CROP,
             **{f"front {d:g}: the front body parted ({d:g})": dataclasses.replace(CROP, split=d, split_front=True)
-               for d in (0.3, 0.4)}}
+               for d in (0.3, 0.4)},
+            **{f"colours {start}: both people's colour models, GrabCut from the {start} start": dataclasses.replace(
+                CROP, part_colours=start) for start in ("nearest", "figure")}}
 
 
 def run(split: str, n_conditions: int, per_condition: int, seed: int, levels, configs: dict, log=print) -> dict:

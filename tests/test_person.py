@@ -140,6 +140,41 @@ def test_the_front_body_is_kept_when_a_larger_bystander_stands_behind():
     assert CropConfig(split=0.4, split_front=True).describe() != CropConfig(split=0.4).describe()
 
 
+def test_two_people_whose_bodies_overlap_are_parted_by_colour_models_of_both():
+    # the bystander stands behind and beside the examiner, their torsos overlapping in the picture (a
+    # single core at half the figure's depth), in a shirt of the examiner's trousers' colour
+    from oneshot.colours import figure_depth
+    from oneshot.figures import part_by_colour
+
+    room = _room(170, 220)
+    shirt, trousers, other = (200, 60, 40), (40, 160, 60), (180, 180, 200)
+    back = _body(room.copy(), 128, 30, 118, other, width=30)
+    back[30 + 90:30 + 118, 108:148] = trousers  # the bystander's legs in the examiner's trousers' colour
+    both = _body(back, 96, 40, 125, shirt, width=30)
+    both[40 + 90:40 + 125, 81:111] = trousers  # the examiner's legs
+    alone = _body(room.copy(), 96, 40, 125, shirt, width=30)
+    alone[40 + 90:40 + 125, 81:111] = trousers
+    true = np.abs(alone.astype(int) - room.astype(int)).max(-1) > 0
+    figure = np.abs(both.astype(int) - room.astype(int)).max(-1) > 0
+    shade = np.random.default_rng(1).integers(-12, 13, both.shape)  # cloth is shaded, not flat
+    both = np.where(figure[..., None], np.clip(both.astype(int) + shade, 0, 255), both).astype(np.uint8)
+    alone = np.where(true[..., None], np.clip(alone.astype(int) + shade, 0, 255), alone).astype(np.uint8)
+    mask = part_by_colour(both, figure, figure_depth(figure))
+    recall, precision = (mask & true).sum() / true.sum(), (mask & true).sum() / mask.sum()
+    assert recall >= 0.9 and precision >= 0.95, (recall, precision)
+    assert np.array_equal(part_by_colour(both, figure, figure_depth(figure)), mask)  # the same every call
+    # started all on the examiner's side, the bystander's model is their torso's and the room's alone:
+    # it keeps them (precision 0.66 here), the case the geometric start is for
+    loose = part_by_colour(both, figure, figure_depth(figure), start="figure")
+    assert (loose & true).sum() / loose.sum() < 0.8
+    assert figure.sum() > 1.3 * true.sum()  # the figure held much of the bystander
+    # one person: returned as it is
+    assert np.array_equal(part_by_colour(alone, true, figure_depth(true)), true)
+    assert CropConfig(part_colours="nearest").describe() != CropConfig().describe()
+    with pytest.raises(InputError, match="part_colours"):
+        CropConfig(part_colours="grabcut")
+
+
 def test_parts_of_the_examiner_cut_apart_by_the_room_are_joined_and_a_bystander_is_not():
     # The examiner's shirt matches the room across the torso (rows 58..69 show the room itself)
     # and at the right forearm (columns 40..51): gaps wider than the closing, so the difference
