@@ -184,3 +184,30 @@ def part_by_colour(image: np.ndarray, figure: np.ndarray, depth: np.ndarray, sta
     _, pieces = cv2.connectedComponents(mine.astype(np.uint8), connectivity=8)
     keep = np.unique(pieces[(labels == front) & mine])
     return np.isin(pieces, keep[keep > 0])
+
+
+FLOOR_BAND = 0.25
+""":func:`off_the_floor`: the bottom band of the examiner's figure, as a share of its height, where
+their legs and feet are and their hands do not reach."""
+
+
+def off_the_floor(labels: np.ndarray, parts: np.ndarray, stats: np.ndarray) -> np.ndarray:
+    """The joined parts (:func:`join_parts`, the examiner's figure first) less the pieces on the floor
+    beside the examiner's legs: a piece wholly in the bottom :data:`FLOOR_BAND` of the figure's height
+    whose columns miss the columns the examiner's own figure takes in that band. A bystander hidden
+    behind the examiner but for their shoes, which share the examiner's colours, leaves those shoes
+    there (they stand behind and beside); the examiner's own cut-away pieces are limbs, which a hand
+    takes above the band, or their feet, which stand under their legs."""
+    big = int(parts[0])
+    top = stats[parts, cv2.CC_STAT_TOP].min()
+    bottom = (stats[parts, cv2.CC_STAT_TOP] + stats[parts, cv2.CC_STAT_HEIGHT]).max()
+    band = bottom - FLOOR_BAND * (bottom - top)
+    own = np.flatnonzero((labels[int(np.ceil(band)):] == big).any(axis=0))
+    keep = [big]
+    for k in parts[1:]:
+        x0, y0 = stats[k, cv2.CC_STAT_LEFT], stats[k, cv2.CC_STAT_TOP]
+        x1 = x0 + stats[k, cv2.CC_STAT_WIDTH]
+        beside = y0 >= band and not (own.size and ((own >= x0) & (own < x1)).any())
+        if not beside:
+            keep.append(int(k))
+    return np.array(keep)

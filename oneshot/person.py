@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from oneshot.errors import InputError, NobodyInView
-from oneshot.figures import join_parts, part_by_colour, split_figure
+from oneshot.figures import join_parts, off_the_floor, part_by_colour, split_figure
 
 PERSON_CODE = ("person.py", "figures.py", "colours.py", "augment.py")
 """The files of the code that finds and cuts the person (:func:`code_digest`)."""
@@ -59,6 +59,8 @@ class CropConfig:
         (:func:`oneshot.figures.part_by_colour`, after the examiner's colours), GrabCut started as
         this names ("nearest" or "figure"; "": off). Measured on validation conditions and not
         taken into the crop view (README, "What finding the person costs").
+      floor_pieces: leave out of the examiner's joined parts the pieces on the floor beside their
+        legs (:func:`oneshot.figures.off_the_floor`: a hidden bystander's shoes).
       split_front: the parted examiner is the body that reaches lowest in the image (the person
         nearest the robot; a bystander stands behind), not the largest body. Measured on
         validation conditions and not taken into the crop view (README, "Parting the front body").
@@ -99,6 +101,7 @@ class CropConfig:
     split: float = 0.0
     split_front: bool = False
     part_colours: str = ""
+    floor_pieces: bool = False
     gray: bool = False
     anchor: str = "box"
     torso_sides: float = 5.0
@@ -139,7 +142,7 @@ class CropConfig:
         """A short stable text of the settings (names caches of cropped features)."""
         return (f"crop(t{self.threshold}{f'w{self.weak}' if self.weak else ''},c{self.close},m{self.margin:g},s{self.size},"
                 f"{'blank' if self.blank else 'keep'},{'-'.join(map(str, self.fill))},f{self.min_fraction:g},"
-                f"p{self.split:g}{'f' if self.split and self.split_front else ''}{f',gc-{self.part_colours}' if self.part_colours else ''}{',gray' if self.gray else ''},{self.anchor}{self.torso_sides:g}"
+                f"p{self.split:g}{'f' if self.split and self.split_front else ''}{f',gc-{self.part_colours}' if self.part_colours else ''}{',floor' if self.floor_pieces else ''}{',gray' if self.gray else ''},{self.anchor}{self.torso_sides:g}"
                 f"{f',j{self.join}' if self.join else ''}"
                 f"{f',col{self.colours:g}r{self.regrow}s{self.colour_share:g}' if self.colours else ''}"
                 f"{f'v{self.value_bins}' if self.colours and self.value_bins else ''}"
@@ -251,6 +254,8 @@ def _figure(closed: np.ndarray, config: CropConfig, where: str) -> tuple[np.ndar
                          f"covers {biggest:.2f}% of the image; expected >= {100 * config.min_fraction:g}%)")
     big = 1 + int(np.argmax(areas))
     parts = join_parts(closed, labels, stats, big, config.join, need / 10) if config.join else np.array([big])
+    if config.floor_pieces and len(parts) > 1:
+        parts = off_the_floor(labels, parts, stats)
     figures = int(np.sum(areas >= need)) - int(np.sum(areas[parts[1:] - 1] >= need))
     return np.isin(labels, parts), figures
 

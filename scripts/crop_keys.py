@@ -35,7 +35,10 @@ def settings() -> dict:
             **{f"front {d:g}: the front body parted ({d:g})": dataclasses.replace(CROP, split=d, split_front=True)
                for d in (0.3, 0.4)},
             **{f"colours {start}: both people's colour models, GrabCut from the {start} start": dataclasses.replace(
-                CROP, part_colours=start) for start in ("nearest", "figure")}}
+                CROP, part_colours=start) for start in ("nearest", "figure")},
+            "floor: a hidden bystander's shoes left out": dataclasses.replace(CROP, floor_pieces=True),
+            "both: shoes left out, colour models from the figure start": dataclasses.replace(
+                CROP, floor_pieces=True, part_colours="figure")}
 
 
 def run(split: str, n_conditions: int, per_condition: int, seed: int, levels, configs: dict, log=print) -> dict:

@@ -44,6 +44,10 @@ SETTINGS = {
                                                        split=0.4, split_front=True),
     **{f"weak 12, both people's colour models ({start} start)": CropConfig(
         weak=12, colours=0.1, colour_share=0.5, colours_from="front", part_colours=start) for start in ("nearest", "figure")},
+    "weak 12, a hidden bystander's shoes left out": CropConfig(weak=12, colours=0.1, colour_share=0.5,
+                                                               colours_from="front", floor_pieces=True),
+    "weak 12, shoes left out and both colour models (figure start)": CropConfig(
+        weak=12, colours=0.1, colour_share=0.5, colours_from="front", floor_pieces=True, part_colours="figure"),
 }
 """The settings probed (``--only`` picks some). The examiner's colours come from a picture of them
 alone: the base condition at ``same``, the robot (and the examiner) in the rest pose; the front

@@ -175,6 +175,23 @@ def test_two_people_whose_bodies_overlap_are_parted_by_colour_models_of_both():
         CropConfig(part_colours="grabcut")
 
 
+def test_a_hidden_bystander_s_shoes_beside_the_examiner_s_feet_are_left_out_and_a_hand_is_not():
+    room = _room(160, 200)
+    img = _body(room.copy(), 100, 20, 120, (200, 180, 40), width=24)  # legs in columns 88-96 and 104-112
+    img[130:138, 60:73] = (30, 200, 200)  # shoes on the floor beside the feet, 16 px from the left leg
+    img[44:53, 40:49] = (200, 180, 40)  # the examiner's hand, cut off the arm's end by 4 px
+    shoes = np.zeros(img.shape[:2], bool)
+    shoes[130:138, 60:73] = True
+    hand = np.zeros_like(shoes)
+    hand[44:53, 40:49] = True
+    joined, _ = person_mask(img, room, CropConfig())
+    assert joined[shoes].all() and joined[hand].all()  # both join as the examiner's own cut-away parts
+    mask, _ = person_mask(img, room, CropConfig(floor_pieces=True))
+    assert not mask[shoes].any() and mask[hand].all()
+    assert np.array_equal(mask | shoes, joined)  # nothing else changes
+    assert CropConfig(floor_pieces=True).describe() != CropConfig().describe()
+
+
 def test_parts_of_the_examiner_cut_apart_by_the_room_are_joined_and_a_bystander_is_not():
     # The examiner's shirt matches the room across the torso (rows 58..69 show the room itself)
     # and at the right forearm (columns 40..51): gaps wider than the closing, so the difference
