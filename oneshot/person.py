@@ -63,7 +63,7 @@ class CropConfig:
         legs (:func:`oneshot.figures.off_the_floor`: a hidden bystander's shoes).
       split_front: the parted examiner is the body that reaches lowest in the image (the person
         nearest the robot; a bystander stands behind), not the largest body. Measured on
-        validation conditions and not taken into the crop view (README, "Parting the front body").
+        validation conditions and not taken into the crop view (README, "What finding the person costs").
       gray: give F the crop in grey levels (the same grey in every channel), dropping the colours
         of clothes, skin and hair.
       anchor: "torso" (:func:`torso_box`: the crop is fixed to the body, its side ``torso_sides``
