@@ -12,6 +12,7 @@ import dataclasses
 import cv2
 import numpy as np
 
+from oneshot.figures import front_body
 from oneshot.person import CropConfig, person_mask
 
 
@@ -59,15 +60,7 @@ def front_colours(image: np.ndarray, figure: np.ndarray, value_bins: int = 0,
       value_bins: as ``CropConfig.value_bins``.
       depth: the figure's distance transform (:func:`figure_depth`), where the caller has it.
     """
-    dist = figure_depth(figure) if depth is None else depth
-    n, _, stats, _ = cv2.connectedComponentsWithStats((dist >= FRONT_DEPTH * dist.max()).astype(np.uint8),
-                                                      connectivity=8)
-    rows = np.arange(figure.shape[0])[:, None]
-    lowest = np.where(figure, rows, -1).max(axis=0)  # each column's lowest pixel of the figure (-1: none)
-    area = stats[1:, cv2.CC_STAT_AREA]
-    x0, x1 = stats[1:, cv2.CC_STAT_LEFT], stats[1:, cv2.CC_STAT_LEFT] + stats[1:, cv2.CC_STAT_WIDTH]
-    reach = np.array([lowest[a:b].max() for a, b in zip(x0, x1)])
-    body = max((k for k in range(n - 1) if area[k] >= 0.1 * area.max()), key=lambda k: (reach[k], area[k]))
+    _, x0, x1, _, body = front_body(figure_depth(figure) if depth is None else depth, figure, FRONT_DEPTH)
     strip = np.zeros_like(figure, dtype=bool)
     strip[:, x0[body]:x1[body]] = figure[:, x0[body]:x1[body]]
     return figure_colours(image, strip, value_bins)

@@ -57,6 +57,41 @@ def join_parts(closed: np.ndarray, labels: np.ndarray, stats: np.ndarray, big: i
         joined |= new
 
 
+def front_body(depth: np.ndarray, figure: np.ndarray, share: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                             list, int]:
+    """The bodies of a figure and the one nearest the robot.
+
+    The bodies are the figure's cores, the 8-connected pixels at least ``share`` of its greatest
+    depth inside it (``depth``, its distance transform), of at least a tenth of the largest core's
+    area. Everyone stands on the floor, and a camera above it sees the floor the lower the nearer it
+    is: the front body is the one whose columns of the figure reach lowest (bodies reaching the same
+    row, the image's bottom edge: the larger).
+
+    Returns:
+      (the cores' labels (H, W) (0: none), their first columns (k,), their ends (k,), the bodies'
+      indices (label - 1), the front body's index).
+    """
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((depth >= share * depth.max()).astype(np.uint8),
+                                                          connectivity=8)
+    area = stats[1:, cv2.CC_STAT_AREA]
+    x0, x1 = stats[1:, cv2.CC_STAT_LEFT], stats[1:, cv2.CC_STAT_LEFT] + stats[1:, cv2.CC_STAT_WIDTH]
+    lowest = np.where(figure, np.arange(figure.shape[0])[:, None], -1).max(axis=0)  # each column's lowest pixel
+    bodies = [k for k in range(n - 1) if area[k] >= 0.1 * area.max()]
+    front = max(bodies, key=lambda k: (lowest[x0[k]:x1[k]].max(), area[k]))
+    return labels, x0, x1, bodies, front
+
+
+def nearest_core(cores: np.ndarray) -> np.ndarray:
+    """(H, W) int: the label of the core (``cores``' labels, 0: none) each pixel is nearest to."""
+    # distances to the zero pixels of (not a core) label each pixel with its nearest zero's component;
+    # each such component lies in one core, so the labels map back to the cores
+    _, nearest = cv2.distanceTransformWithLabels((cores == 0).astype(np.uint8), cv2.DIST_L2, 5,
+                                                 labelType=cv2.DIST_LABEL_CCOMP)
+    of_core = np.zeros(int(nearest.max()) + 1, cores.dtype)
+    of_core[nearest[cores > 0]] = cores[cores > 0]
+    return of_core[nearest]
+
+
 def split_figure(mask: np.ndarray, split: float, front: bool = False) -> tuple[np.ndarray, int]:
     """The front person of a figure in which people touch or overlap (a bystander beside and
     behind the examiner), and how many others were parted from them.
@@ -87,29 +122,21 @@ def split_figure(mask: np.ndarray, split: float, front: bool = False) -> tuple[n
     others = (~same) & (areas >= 0.1 * areas[big])
     if not others.any():
         return mask, 0
-    # every pixel's nearest core: distances to the zero pixels of (not core) label each pixel with
-    # the core it is nearest to; map the transform's labels back to the cores
-    _, nearest = cv2.distanceTransformWithLabels((core == 0).astype(np.uint8), cv2.DIST_L2, 5,
-                                                 labelType=cv2.DIST_LABEL_CCOMP)
+    core_of = nearest_core(seeds)  # every pixel's nearest core
     if front:  # the body whose nearest pixels reach lowest (then the larger) is the examiner's
-        of_core = np.zeros(int(nearest.max()) + 1, np.int64)
-        for k in range(len(areas)):
-            of_core[np.unique(nearest[seeds == k + 1])] = k
         rows = np.broadcast_to(np.arange(mask.shape[0])[:, None], mask.shape)
         lowest = np.full(len(areas), -1)
-        np.maximum.at(lowest, of_core[nearest[mask]], rows[mask])
+        np.maximum.at(lowest, core_of[mask] - 1, rows[mask])
         bodies = np.flatnonzero(areas >= 0.1 * areas[big])
         big = int(bodies[np.lexsort((areas[bodies], lowest[bodies]))[-1]])
         same = (x0 < x1[big]) & (x1 > x0[big])
         others = (~same) & (areas >= 0.1 * areas[big])
         if not others.any():
             return mask, 0
-    mine = np.zeros(int(nearest.max()) + 1, bool)
     o0, o1 = x0[others], x1[others]
     theirs = ((x0[:, None] < o1[None]) & (x1[:, None] > o0[None])).any(axis=1)
-    for k in np.flatnonzero(same | ((areas < 0.1 * areas[big]) & ~theirs)):  # the examiner's cores, specks
-        mine[np.unique(nearest[seeds == k + 1])] = True
-    return mask & mine[nearest], int(others.sum())
+    mine = np.flatnonzero(same | ((areas < 0.1 * areas[big]) & ~theirs)) + 1  # the examiner's cores, specks
+    return mask & np.isin(core_of, mine), int(others.sum())
 
 
 PART_DEPTHS = (0.5, 0.6, 0.7, 0.8)
@@ -119,20 +146,12 @@ lower ones."""
 
 
 def _bodies(depth: np.ndarray, figure: np.ndarray) -> tuple[np.ndarray, list, int] | None:
-    """(the cores' labels, their labels side by side with the front body's first, the front body's
-    label) at the first depth of :data:`PART_DEPTHS` where some core lies in other columns than the
-    front body's (the body whose columns of the figure reach lowest, then the larger); None where
-    the figure holds one body at every depth."""
-    rows = np.arange(figure.shape[0])[:, None]
-    lowest = np.where(figure, rows, -1).max(axis=0)
+    """(the cores' labels, the labels of the bodies side by side with the front body, the front body's
+    label) at the first depth of :data:`PART_DEPTHS` where some body lies in other columns than the
+    front body's (:func:`front_body`); None where the figure holds one body at every depth."""
     for share in PART_DEPTHS:
-        n, labels, stats, _ = cv2.connectedComponentsWithStats((depth >= share * depth.max()).astype(np.uint8),
-                                                              connectivity=8)
-        area = stats[1:, cv2.CC_STAT_AREA]
-        x0, x1 = stats[1:, cv2.CC_STAT_LEFT], stats[1:, cv2.CC_STAT_LEFT] + stats[1:, cv2.CC_STAT_WIDTH]
-        big = [k for k in range(n - 1) if area[k] >= 0.1 * area.max()]
-        front = max(big, key=lambda k: (lowest[x0[k]:x1[k]].max(), area[k]))
-        others = [k for k in big if x0[k] >= x1[front] or x1[k] <= x0[front]]
+        labels, x0, x1, bodies, front = front_body(depth, figure, share)
+        others = [k + 1 for k in bodies if x0[k] >= x1[front] or x1[k] <= x0[front]]
         if others:
             return labels, others, front + 1
     return None
@@ -165,16 +184,10 @@ def part_by_colour(image: np.ndarray, figure: np.ndarray, depth: np.ndarray, sta
     found = _bodies(depth, figure)
     if found is None:
         return figure
-    labels, others, front = found
-    theirs = [k + 1 for k in others]
+    labels, theirs, front = found
     gc = np.where(figure, cv2.GC_PR_FGD, cv2.GC_BGD).astype(np.uint8)
     if start == "nearest":  # each pixel of the figure on the side of the body it is nearest to
-        _, nearest = cv2.distanceTransformWithLabels((labels == 0).astype(np.uint8), cv2.DIST_L2, 5,
-                                                     labelType=cv2.DIST_LABEL_CCOMP)
-        of_body = np.zeros(int(nearest.max()) + 1, bool)
-        for k in theirs:
-            of_body[np.unique(nearest[labels == k])] = True
-        gc[figure & of_body[nearest]] = cv2.GC_PR_BGD
+        gc[figure & np.isin(nearest_core(labels), theirs)] = cv2.GC_PR_BGD
     gc[labels == front] = cv2.GC_FGD
     gc[np.isin(labels, theirs)] = cv2.GC_BGD
     cv2.setRNGSeed(0)
