@@ -62,13 +62,15 @@ def main(argv=None) -> int:
     browser = None
     crop = session.load_perception(head=defaults.HEAD)
     whole = session.load_perception(head=defaults.WHOLE_IMAGE_HEAD)
-    runs = [("pixels (baseline)", pixel_features, defaults.MEMORY, False)]
+    # (name, F, memory options, live view, the summary's group)
+    runs = [("pixels (baseline)", pixel_features, defaults.MEMORY, False, None)]
     for r in range(args.rounds):
         tag = f" #{r + 1}" if args.rounds > 1 else ""
-        runs += [(f"dinov2-s14{tag}", crop, defaults.MEMORY, False),
-                 (f"dinov2-s14 whole image{tag}", whole, defaults.WHOLE_IMAGE_MEMORY, False)]
-    runs += [("dinov2-s14 + view", crop, defaults.MEMORY, True)] if args.view else []
-    for name, ex, options, with_view in runs:
+        runs += [(f"dinov2-s14{tag}", crop, defaults.MEMORY, False, "default (crop)"),
+                 (f"dinov2-s14 whole image{tag}", whole, defaults.WHOLE_IMAGE_MEMORY, False, "whole image")]
+    runs += [("dinov2-s14 + view", crop, defaults.MEMORY, True, None)] if args.view else []
+    grouped = {"default (crop)": [], "whole image": []}
+    for name, ex, options, with_view, group in runs:
         view = None
         if with_view:
             from eval.live_view import ViewServer
@@ -92,15 +94,14 @@ def main(argv=None) -> int:
                          "head": getattr(ex, "record", {}).get("head"), "options": options, "view": with_view,
                          "browser_polling": view is not None and browser is not None, "cpu": cpu_model(),
                          "pairs": s["pairs"], "answers": s["answers"], "use_nmae8_mean": s.get("use_nmae8_mean")}
+        if group is not None:
+            grouped[group].append(results[name]["latency_median_ms"])
     agents = list(next(iter(results.values()))["steps_per_s"])
     print(f"{'F':<28}{'lat med ms':>11}{'lat p95 ms':>11}" + "".join(f"{a[:10]:>12}" for a in agents))
     for name, r in results.items():
         print(f"{name:<28}{r['latency_median_ms']:>11.1f}{r['latency_p95_ms']:>11.1f}"
               + "".join(f"{(r['steps_per_s'][a] or 0):>12.1f}" for a in agents))
-    summary = {label: float(np.median([r["latency_median_ms"] for n, r in results.items()
-                                       if n.startswith(prefix) and not n.endswith("view")
-                                       and ("whole image" in n) == ("whole" in label)]))
-               for label, prefix in (("default (crop)", "dinov2-s14"), ("whole image", "dinov2-s14"))}
+    summary = {group: float(np.median(ms)) for group, ms in grouped.items()}
     summary["crop / whole image"] = summary["default (crop)"] / summary["whole image"]
     base = results["pixels (baseline)"]["latency_median_ms"]
     print(f"median over {args.rounds} round(s): the default (crop) {summary['default (crop)']:.1f} ms, the whole "

@@ -16,6 +16,7 @@ it), and writes JSON. Settings are chosen on ``--split train``; the test split i
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import numpy as np
@@ -31,13 +32,13 @@ VERSION_5 = "and the weak threshold 12 (the crop view's since version 5)"
 def settings() -> dict:
     from oneshot.person import CropConfig
 
+    version_5 = CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front")
     return {"largest figure (join 0)": CropConfig(join=0), "parts joined (join 21)": CropConfig(),
             "parts joined, people parted (split 0.25)": CropConfig(split=0.25),
             "parts joined, people parted (split 0.4)": CropConfig(split=0.4),
             VERSION_4: CropConfig(colours=0.1, colour_share=0.5, colours_from="front"),
-            VERSION_5: CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front"),
-            **{f"and the front body parted ({d:g})": CropConfig(weak=12, colours=0.1, colour_share=0.5,
-                                                                colours_from="front", split=d, split_front=True)
+            VERSION_5: version_5,
+            **{f"and the front body parted ({d:g})": dataclasses.replace(version_5, split=d, split_front=True)
                for d in (0.3, 0.4)}}
 
 

@@ -13,11 +13,16 @@ with the empty room sees little of the body. Nothing here touches a test pool.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import numpy as np
 
 from oneshot.person import CropConfig
+
+WEAK_12 = CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front")
+"""The crop view's crop since version 5 (``eval.views.CROP``), spelled out here so that the probe's
+settings named after it keep their meaning if the crop view moves on."""
 
 SETTINGS = {
     "whole image": None,
@@ -36,24 +41,21 @@ SETTINGS = {
     "box, examiner's colours and lightness (4 bins; 0.1, half)": CropConfig(colours=0.1, colour_share=0.5, value_bins=4),
     "box, examiner's colours and lightness (8 bins; 0.1, half)": CropConfig(colours=0.1, colour_share=0.5, value_bins=8),
     "box, the front person's colours (0.1, half)": CropConfig(colours=0.1, colour_share=0.5, colours_from="front"),
-    "front colours, weak 12": CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front"),
+    "front colours, weak 12": WEAK_12,
     "front colours, weak 8": CropConfig(weak=8, colours=0.1, colour_share=0.5, colours_from="front"),
-    "weak 12, the front body parted (0.3)": CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front",
-                                                       split=0.3, split_front=True),
-    "weak 12, the front body parted (0.4)": CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front",
-                                                       split=0.4, split_front=True),
-    **{f"weak 12, both people's colour models ({start} start)": CropConfig(
-        weak=12, colours=0.1, colour_share=0.5, colours_from="front", part_colours=start) for start in ("nearest", "figure")},
-    "weak 12, a hidden bystander's shoes left out": CropConfig(weak=12, colours=0.1, colour_share=0.5,
-                                                               colours_from="front", floor_pieces=True),
-    "weak 12, shoes left out and both colour models (figure start)": CropConfig(
-        weak=12, colours=0.1, colour_share=0.5, colours_from="front", floor_pieces=True, part_colours="figure"),
+    **{f"weak 12, the front body parted ({d:g})": dataclasses.replace(WEAK_12, split=d, split_front=True)
+       for d in (0.3, 0.4)},
+    **{f"weak 12, both people's colour models ({start} start)": dataclasses.replace(WEAK_12, part_colours=start)
+       for start in ("nearest", "figure")},
+    "weak 12, a hidden bystander's shoes left out": dataclasses.replace(WEAK_12, floor_pieces=True),
+    "weak 12, shoes left out and both colour models (figure start)": dataclasses.replace(
+        WEAK_12, floor_pieces=True, part_colours="figure"),
 }
 """The settings probed (``--only`` picks some). The examiner's colours come from a picture of them
 alone: the base condition at ``same``, the robot (and the examiner) in the rest pose; the front
 person's, from each image itself."""
 TRUTH = "the true silhouette (the simulator's segmentation)"
-SETTINGS[TRUTH] = CropConfig(weak=12, colours=0.1, colour_share=0.5, colours_from="front")
+SETTINGS[TRUTH] = WEAK_12
 """A bound, not a setting the robot can use: the crop view's crop cut from the examiner's true
 silhouette (``World.examiner_masks``) instead of the figure it finds, so that the gap to the found
 figure's row is what better finding of the person could still gain."""
