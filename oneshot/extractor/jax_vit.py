@@ -15,8 +15,9 @@ products' operands and results (each product accumulated in float32 inside, then
 q, k, v and the attention's output; LayerNorm's statistics, the softmax and GELU are computed in
 float32 inside their fused kernels, and the last LayerNorm gives float32 tokens. ViT-S is narrow
 (D = 384): much of its time is element-wise passes over stored tensors, so halving their bytes is
-what makes it fast. On DINOv2-S/14 (12 images, on the CPU) its worst CLS cosine against
-onnxruntime is 0.99991, the pooled and relative heads' 0.99974 or more.
+what makes it fast. On DINOv2-S/14 (four synthetic examiner images, on the CPU,
+``tests/test_extractor_jax.py``) its worst CLS cosine against onnxruntime is 0.99997, the pooled
+and relative heads' 0.99994 or more.
 
 Attention. ``"xla"`` spells it out (the (T, T) logits in float32, softmax, product); ``"cudnn"``
 is cuDNN's fused (flash) attention through ``jax.nn.dot_product_attention``, which never stores the
@@ -152,6 +153,32 @@ class DenseParams(nn.Module):
                 self.param("bias", nn.initializers.zeros, self.shape[1:]))
 
 
+def _standardise(x, eps: float, dtype):
+    """(x - mean) / sqrt(var + eps) over the last axis, computed in float32 (float64 for a float64
+    network) whatever the input's dtype, given in ``dtype``: LayerNorm without its affine."""
+    wide = _wide(dtype)
+    x = x.astype(wide)
+    c = x - x.mean(-1, keepdims=True)
+    return (c / jnp.sqrt((c * c).mean(-1, keepdims=True) + wide(eps))).astype(dtype)
+
+
+def _fold_in(scale, shift, kernel, bias):
+    """The product after an affine, (n * scale + shift) W + b, as n W' + b': W' = scale W (per input
+    row), b' = b + shift W, in the parameters' precision."""
+    return scale[:, None] * kernel, bias + jnp.matmul(shift, kernel, precision=lax.Precision.HIGHEST)
+
+
+class NormParams(nn.Module):
+    """A LayerNorm's scale and shift (n,), applied by the caller."""
+
+    width: int
+
+    @nn.compact
+    def __call__(self):
+        return (self.param("scale", nn.initializers.ones, (self.width,)),
+                self.param("bias", nn.initializers.zeros, (self.width,)))
+
+
 class LayerNorm(nn.Module):
     """LayerNorm over the last axis, as the graph spells it: (x - mean) / sqrt(var + eps), computed in
     float32 whatever the input's dtype, the result given in ``dtype``."""
@@ -161,33 +188,52 @@ class LayerNorm(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        n = x.shape[-1]
-        scale = self.param("scale", nn.initializers.ones, (n,))
-        bias = self.param("bias", nn.initializers.zeros, (n,))
+        scale = self.param("scale", nn.initializers.ones, (x.shape[-1],))
+        bias = self.param("bias", nn.initializers.zeros, (x.shape[-1],))
         wide = _wide(self.dtype)
-        x = x.astype(wide)
-        c = x - x.mean(-1, keepdims=True)
-        y = c / jnp.sqrt((c * c).mean(-1, keepdims=True) + wide(self.eps)) * scale.astype(wide) + bias.astype(wide)
+        y = _standardise(x, self.eps, wide) * scale.astype(wide) + bias.astype(wide)
         return y.astype(self.dtype)
 
 
 class Block(nn.Module):
     """One pre-norm transformer block: x + ls1 * attn(norm1(x)), then + ls2 * mlp(norm2(.)), every
-    tensor between the LayerNorms and the residual adds in ``dtype``."""
+    tensor between the LayerNorms and the residual adds in ``dtype``.
+
+    Computed with every per-channel affine folded into a neighbouring product, inside the program
+    and in the parameters' precision (the same network in exact arithmetic, the same parameters
+    as the graph's): each LayerNorm's scale and shift into the products that read it (q, k, v; fc1),
+    each layer scale into the product before it (proj; fc2). The LayerNorms are then standardisations
+    alone and the residual adds have no multiply. With the three q, k, v products (``_attend``) this
+    made the bfloat16 network 1.10x faster on an H100 (19,055 -> 20,882 images/s at batch 4,096,
+    ``scripts/probe_vit_speed.py``, ``docs/bench/vitspeed_h100_fold.txt``)."""
 
     spec: ViTSpec
     dtype: Any
     attention: str = "xla"
 
-    def _attend(self, h):
+    def _layer_scale(self, name, kernel, bias):
+        """The product before a layer scale with the scale folded in (as it is without one)."""
+        if not self.spec.layer_scale:
+            return kernel, bias
+        ls = self.param(name, nn.initializers.ones, (self.spec.width,))
+        return kernel * ls, bias * ls
+
+    def _attend(self, h, scale, shift):
         s, dt = self.spec, self.dtype
         d = s.width
-        qkv = [DenseParams((d, d), name=n)() for n in ("query", "key", "value")]
-        kernel = jnp.concatenate([k for k, _ in qkv], axis=1)  # one (D, 3D) product instead of three
-        bias = jnp.concatenate([b for _, b in qkv])
-        # (B, T, 3, heads, D / heads): q, k and v in the (batch, token, head, feature) layout that
-        # both attentions read, so no head is transposed
-        q, k, v = (t[:, :, 0] for t in jnp.split(_dense(h, kernel, bias, dt).reshape(*h.shape[:2], 3, s.heads, -1), 3, axis=2))
+        (wq, bq), (wk, bk), (wv, bv) = (_fold_in(scale, shift, *DenseParams((d, d), name=n)())
+                                        for n in ("query", "key", "value"))
+        # q, k and v from three products, each straight into the (batch, token, head, feature)
+        # layout both attentions read: one (D, 3D) product would need a pass that splits it (9% of
+        # the bfloat16 network's time on an H100). Two biases are not added, the same network in
+        # exact arithmetic: k's adds q . b_k to every logit of a query, which the softmax cancels;
+        # v's adds b_v to every output row (the weights sum to one), which is b_v W_proj after the
+        # output product, folded into its bias. This alone: 1.04x on an H100 at batch 4,096 in
+        # bfloat16; three products with all three biases were 0.98x.
+        del bk
+        shape = (*h.shape[:2], s.heads, -1)
+        q = _dense(h, wq, bq, dt).reshape(shape)
+        k, v = (_dot(h, w, dt, dt).reshape(shape) for w in (wk, wv))
         if self.attention == "cudnn":
             o = jax.nn.dot_product_attention(q, k, v, scale=s.scale, implementation="cudnn")
         else:
@@ -197,26 +243,21 @@ class Block(nn.Module):
             p = jax.nn.softmax(logits, axis=-1)
             o = jnp.einsum("bhqk,bkhd->bqhd", p.astype(dt), v, precision=precision, preferred_element_type=dt)
         kernel, bias = DenseParams((d, d), name="proj")()
-        return _dense(o.reshape(h.shape), kernel, bias, dt)
+        bias = bias + jnp.matmul(bv, kernel, precision=lax.Precision.HIGHEST)
+        return _dense(o.reshape(h.shape), *self._layer_scale("ls1", kernel, bias), dt)
 
-    def _mlp(self, h):
+    def _mlp(self, h, scale, shift):
         s, dt = self.spec, self.dtype
-        k1, b1 = DenseParams((s.width, s.mlp), name="fc1")()
-        k2, b2 = DenseParams((s.mlp, s.width), name="fc2")()
+        k1, b1 = _fold_in(scale, shift, *DenseParams((s.width, s.mlp), name="fc1")())
+        k2, b2 = self._layer_scale("ls2", *DenseParams((s.mlp, s.width), name="fc2")())
         g = _gelu(_dense(h, k1, b1, dt).astype(_wide(dt)), s.gelu == "tanh", dt)
         return _dense(g.astype(dt), k2, b2, dt)
 
     @nn.compact
     def __call__(self, x):
         s, dt = self.spec, self.dtype
-        a = self._attend(LayerNorm(s.eps, dt, name="norm1")(x))
-        if s.layer_scale:
-            a = a * self.param("ls1", nn.initializers.ones, (s.width,)).astype(dt)
-        x = x + a
-        m = self._mlp(LayerNorm(s.eps, dt, name="norm2")(x))
-        if s.layer_scale:
-            m = m * self.param("ls2", nn.initializers.ones, (s.width,)).astype(dt)
-        return x + m
+        x = x + self._attend(_standardise(x, s.eps, dt), *NormParams(s.width, name="norm1")())
+        return x + self._mlp(_standardise(x, s.eps, dt), *NormParams(s.width, name="norm2")())
 
 
 def patches(pixels, p: int):
