@@ -55,6 +55,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python scripts/probe_vit_speed.py", description=__doc__.splitlines()[0])
     p.add_argument("tag", nargs="?", default="default", help="names the JSON written (default: default)")
     p.add_argument("--model", default=None, help="another ONNX ViT to time (default: the DINOv2-S/14 cut)")
+    p.add_argument("--dtype", default="bfloat16", choices=("bfloat16", "float32"), help="the network's dtype (default bfloat16)")
     p.add_argument("--previous", default=None, metavar="PATH",
                    help="another copy of oneshot/extractor/jax_vit.py (e.g. from git show) timed as the variant 'previous'")
     a = p.parse_args(argv)
@@ -83,16 +84,16 @@ def main(argv=None) -> int:
     variants = {n: v for n, v in variants.items() if n in os.environ.get("VARIANTS", ",".join(variants)).split(",")}
     runs = {}
     for b in BATCHES:
-        x = jnp.asarray(np.tile(x16, (b // 16, 1, 1, 1)))
+        x = jnp.asarray(np.tile(x16, (-(-b // 16), 1, 1, 1))[:b])
         for name, sp in variants.items():
             t0 = time.perf_counter()
             make = previous_fn if name == "previous" else tokens_fn
-            compiled = make(sp, "bfloat16", "auto").lower(params, x).compile()
+            compiled = make(sp, a.dtype, "auto").lower(params, x).compile()
             cls = np.asarray(compiled(params, x)[:16, 0], np.float64)
             timing, _ = _time(compiled, params, x, target_s=0.3)
             compile_s = time.perf_counter() - t0
             runs[(name, b)] = {"timing": timing, "times": [], "compile_s": compile_s,
-                               "cls_cos_vs_f32": _cosine(cls, reference)}
+                               "cls_cos_vs_f32": _cosine(cls, reference[: len(cls)])}
     for _ in range(5):
         for r in runs.values():
             r["times"].append(r["timing"]())
@@ -105,7 +106,7 @@ def main(argv=None) -> int:
         print(f"{tag:10s} {name:7s} {b:5d} {ips:9.1f} {r['compile_s']:9.1f} {r['cls_cos_vs_f32']:9.6f}")
     out = Path(os.environ.get("OUT", "runs"))
     out.mkdir(parents=True, exist_ok=True)
-    result = {"tag": tag, "model": model or "dinov2-s14", "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    result = {"tag": tag, "model": model or "dinov2-s14", "dtype": a.dtype, "xla_flags": os.environ.get("XLA_FLAGS", ""),
               "device": str(jax.devices()[0].device_kind), "rows": rows}
     (out / f"vitspeed_{tag}.json").write_text(json.dumps(result, indent=1))
     return 0
