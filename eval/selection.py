@@ -64,7 +64,7 @@ def complexity(head: str, config: M.MemoryConfig | None = None, mlp: trials.MLP 
     view = 0 if crop is None else 1 + int(crop.masked) + int(crop.colours)  # the crop, its mask, its colours
     pooled = int(head not in ("cls", "crop_cls"))
     departures = (pooled + view + int(config.similarity != paper.similarity)
-                  + int(config.center_keys) + int(config.center_queries))
+                  + int(config.center_keys) + int(config.center_queries) + int(config.local_linear is not None))
     return (departures,)
 
 

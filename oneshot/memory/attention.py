@@ -17,6 +17,7 @@ from oneshot.errors import InputError
 from oneshot.memory.fold import (_as_softmax, _check_bias, _finish, _nonempty,
                                  _prepare_queries, _scan_keys, _top_weights, _TopK)
 from oneshot.memory.kernel import _kernel_answer, _kernel_refusal
+from oneshot.memory.local import corrected
 from oneshot.memory.state import Memory, _check_last, _neg, is_empty
 
 
@@ -33,7 +34,8 @@ IMPLEMENTATIONS = (None, "xla", "cpu_kernel")
 
 def use(memory: Memory, query: Array, log_scale: Array | None = None, slot_bias: Array | None = None,
         implementation: str | None = None) -> Array:
-    """The memory's answer A(q, K, V) = softmax(s(q, K) / d) V over the stored pairs.
+    """The memory's answer A(q, K, V) = softmax(s(q, K) / d) V over the stored pairs (with
+    ``local_linear``, that answer with its first-order bias removed: :mod:`oneshot.memory.local`).
 
     Args:
       memory: the memory (its config picks similarity, centring, top-k).
@@ -58,11 +60,14 @@ def use(memory: Memory, query: Array, log_scale: Array | None = None, slot_bias:
     q, batch = _flat_queries(memory, query)
     bias = _check_bias(cfg, slot_bias, q.dtype)
     why_not = "" if implementation == "xla" else (
-        "a slot bias is given" if bias is not None else _kernel_refusal(memory, q))
+        "a slot bias is given" if bias is not None else
+        "local_linear is set" if cfg.local_linear is not None else _kernel_refusal(memory, q))
     if implementation == "cpu_kernel" and why_not:
         raise InputError(f"use: the CPU kernel does not apply: {why_not}")
     if implementation != "xla" and not why_not:
         value = _kernel_answer(memory, q, log_scale)
+    elif cfg.local_linear is not None:
+        value = attend(memory, query, log_scale, slot_bias).value.reshape(-1, cfg.value_dim)
     else:
         value = _finish(cfg, _fold(memory, q, log_scale, bias), memory.values.dtype)
     return value.reshape(batch + (cfg.value_dim,))
@@ -91,6 +96,8 @@ def attend(memory: Memory, query: Array, log_scale: Array | None = None, slot_bi
     state, logits = _fold(memory, q, log_scale, bias, keep_logits=True)
     value = _finish(cfg, state, memory.values.dtype)
     weights = _weights(memory, state, logits)
+    if cfg.local_linear is not None:
+        value = corrected(memory, q, weights, value)
     return Attention(
         value=value.reshape(batch + (cfg.value_dim,)),
         weights=weights.reshape(batch + (cfg.capacity,)),

@@ -22,6 +22,8 @@ SIMILARITIES = ("dot", "cosine")
 FULL_POLICIES = ("reject", "ring", "redundant")
 PRECISIONS = {"default": lax.Precision.DEFAULT, "high": lax.Precision.HIGH, "highest": lax.Precision.HIGHEST}
 DTYPES = ("float32", "float64")
+LOCAL_LINEAR_MAX_CAPACITY = 4096
+"""The largest memory that takes ``local_linear``: its answer solves a capacity x capacity system per query."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +49,10 @@ class MemoryConfig:
       precision: matrix-product precision, "default", "high" or "highest" (matters on GPUs, where
         "default" is TF32 and the paper's raw logits, around 200, would lose about 0.1).
       dtype: "float32" or "float64" (the latter needs ``jax.enable_x64``).
+      local_linear: lambda > 0, the relative ridge of the local linear answer
+        (:mod:`oneshot.memory.local`: the softmax's answer with its first-order bias removed by a
+        weighted linear fit around the query); None: the softmax's answer. Cosine similarity only,
+        no top-k, capacity at most ``LOCAL_LINEAR_MAX_CAPACITY``.
     """
 
     capacity: int
@@ -66,6 +72,7 @@ class MemoryConfig:
     max_logits: int = 1 << 26
     precision: str = "highest"
     dtype: str = "float32"
+    local_linear: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("capacity", "key_dim", "value_dim", "max_logits"):
@@ -105,6 +112,16 @@ class MemoryConfig:
             raise _config_error("chunk", "None or a positive integer", self.chunk)
         _check_choice("precision", self.precision, tuple(PRECISIONS))
         _check_choice("dtype", self.dtype, DTYPES)
+        if self.local_linear is not None:
+            if not (_is_real(self.local_linear) and float(self.local_linear) > 0):
+                raise _config_error("local_linear", "None or a number > 0", self.local_linear)
+            object.__setattr__(self, "local_linear", float(self.local_linear))
+            if self.similarity != "cosine" or self.top_k is not None:
+                raise InputError("memory config: local_linear needs similarity 'cosine' and no top_k, got "
+                                 f"similarity {self.similarity!r}, top_k {self.top_k!r}")
+            if self.capacity > LOCAL_LINEAR_MAX_CAPACITY:
+                raise _config_error("capacity", f"at most {LOCAL_LINEAR_MAX_CAPACITY} with local_linear "
+                                    "(a capacity x capacity solve a query)", self.capacity)
 
     @property
     def initial_scale(self) -> float:

@@ -1,0 +1,69 @@
+"""The local linear answer (``MemoryConfig.local_linear``): the softmax's answer with its first-order
+bias removed, by a linear fit of the stored values around the query weighted by the same attention.
+
+The softmax answer vbar = sum_i w_i v_i (w = softmax(s(q, K) / t)) is a locally weighted mean: where
+the stored keys near q lie more on one side of it, vbar is pulled towards them. The local linear
+answer fits v_i ~ a + B (k_i - q) by weighted least squares with the weights w and answers a, the
+fit's value at the query. On the L2-normalised (and, when the memory centres, centred) keys k_i and
+query q that cosine similarity sees, in the dual form that needs only their inner products:
+
+    a = vbar + V_c^T W^1/2 (G + r I)^-1 W^1/2 X_c (q - kbar),
+
+with kbar = sum_i w_i k_i, X_c and V_c the keys and values less kbar and vbar, W = diag(w), G =
+W^1/2 X_c X_c^T W^1/2 (C x C) and the ridge r = lambda trace(G) sum_i w_i^2 + eps: lambda times the
+weighted spread of the keys per effectively attended pair (1 / sum w_i^2 pairs), so that lambda means
+the same for any key size or temperature; eps (the dtype's) keeps the solve defined where one pair
+takes all the weight, and there the answer is that pair's value. Large lambda gives vbar back. The
+products X_c X_c^T and X_c (q - kbar) come from the keys' C x C Gram matrix S and the query's
+similarities s, never from a copy of the keys:
+
+    X_c X_c^T = S - S w 1^T - 1 w^T S + (w^T S w) 1 1^T,   X_c (q - kbar) = s - S w - (w . s) 1 + (w^T S w) 1.
+
+It is one step at USE (a C x C solve a query, C the capacity) and learns nothing; ACQUIRE is
+unchanged. Cosine similarity only, no top-k, capacity at most ``MAX_CAPACITY`` (checked by the
+config). Measured on the benchmark's crop head before it became a candidate (README, "Local linear
+answers").
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+from jax import Array
+
+from oneshot.memory.config import LOCAL_LINEAR_MAX_CAPACITY as MAX_CAPACITY  # noqa: F401 (re-exported)
+from oneshot.memory.fold import _key_centre, _prepare, _query_centre_used
+from oneshot.memory.state import Memory, _dot, _normalise
+
+
+def corrected(memory: Memory, q: Array, weights: Array, answer: Array) -> Array:
+    """The local linear answers (B, m) of queries q (B, n), from the softmax's weights (B, C) and
+    answers (B, m) on the same memory (the prior stays where the memory is empty)."""
+    cfg = memory.config
+    dt = memory.keys.dtype
+    keys = memory.keys
+    centre = _key_centre(memory)
+    if centre is not None:
+        keys = keys - centre
+    keys = jnp.where(memory.valid[:, None], _normalise(keys), 0.0)
+    qn = _prepare(cfg, q.astype(dt), _query_centre_used(memory), jnp.zeros((), dt))
+    gram = _dot(cfg, keys, keys.T)
+    sims = _dot(cfg, qn, keys.T)
+    values = memory.values.astype(dt)
+    eps = jnp.finfo(dt).eps
+    lam = jnp.asarray(cfg.local_linear, dt)
+
+    def one(w, s, vbar):
+        sw = _dot(cfg, gram, w)
+        wsw = _dot(cfg, w, sw)
+        xx = gram - sw[:, None] - sw[None, :] + wsw
+        xq = s - sw - _dot(cfg, w, s) + wsw
+        root = jnp.sqrt(w)
+        g = root[:, None] * xx * root[None, :]
+        ridge = lam * jnp.trace(g) * jnp.sum(w * w) + eps
+        coef = jsl.solve(g + ridge * jnp.eye(g.shape[0], dtype=dt), root * xq, assume_a="pos")
+        return vbar + _dot(cfg, coef * root, values - vbar)
+
+    out = jax.vmap(one)(weights.astype(dt), sims, answer.astype(dt))
+    return out.astype(answer.dtype)
