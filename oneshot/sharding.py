@@ -146,6 +146,8 @@ def use(memory: M.Memory, query: Array, mesh: Mesh, axis: str = PAIRS,
     _check_axis(mesh, axis)
     if cfg.top_k is not None and cfg.top_k < cfg.capacity:
         raise InputError("sharded use: top_k is not supported over sharded pairs (use oneshot.memory.use)")
+    if cfg.local_linear is not None:
+        raise InputError("sharded use: local_linear is not supported over sharded pairs (use oneshot.memory.use)")
     shards = mesh.shape[axis]
     if cfg.capacity % shards:
         raise InputError(f"sharded use: capacity {cfg.capacity} is not a multiple of the {shards} "

@@ -40,6 +40,9 @@ top-k. The options:
   current answer for its key is farther than epsilon (Euclidean, value units) from its value; an
   empty memory always stores. This costs one USE, O(C n).
 * ``prior``: the answer of an empty memory (default the origin of the value space).
+* ``local_linear``: lambda of the local linear answer (:mod:`~oneshot.memory.local`): the
+  softmax's answer with its first-order bias removed by a linear fit of the stored values around
+  the query, weighted by the same attention (a C x C solve a query; cosine, no top-k, C <= 4,096).
 
 USE over many keys and a batch of queries is evaluated in chunks of keys with an online
 (log-sum-exp merging) softmax once the batch × capacity logits would exceed ``max_logits``. On the
@@ -52,7 +55,8 @@ The package's modules: :mod:`~oneshot.memory.config` (the config and its checks)
 :mod:`~oneshot.memory.fold` (the chunked online-softmax and top-k fold), :mod:`~oneshot.memory.attention`
 (:func:`use`, :func:`attend`), :mod:`~oneshot.memory.kernel` (dispatch to the CPU kernel),
 :mod:`~oneshot.memory.acquisition` (ACQUIRE, :func:`of_pairs`) and :mod:`~oneshot.memory.files`
-(:func:`save`, :func:`load`, :func:`read_meta`) and :mod:`~oneshot.memory.combine` (a memory's pairs in
+(:func:`save`, :func:`load`, :func:`read_meta`), :mod:`~oneshot.memory.local` (the local linear
+answer) and :mod:`~oneshot.memory.combine` (a memory's pairs in
 the order it stored them, :func:`resize`, :func:`merge`). Everything is importable from ``oneshot.memory`` itself.
 """
 

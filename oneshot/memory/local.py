@@ -49,7 +49,7 @@ def corrected(memory: Memory, q: Array, weights: Array, answer: Array) -> Array:
     keys = jnp.where(memory.valid[:, None], _normalise(keys), 0.0)
     qn = _prepare(cfg, q.astype(dt), _query_centre_used(memory), jnp.zeros((), dt))
     gram = _dot(cfg, keys, keys.T)
-    sims = _dot(cfg, qn, keys.T)
+    sims = _dot(cfg, keys, qn.T).T  # K q^T, not q K^T: XLA:CPU makes the latter a slow loop for few queries
     values = memory.values.astype(dt)
     eps = jnp.finfo(dt).eps
     lam = jnp.asarray(cfg.local_linear, dt)
