@@ -36,7 +36,7 @@ import numpy as np
 KERNEL_T = (0.05, 0.1, 0.2, 0.5)
 RIDGE = (1e-3, 1e-2)
 LOCAL_T = (0.01, 0.02, 0.05)
-LOCAL_RIDGE = (0.1, 1.0, 10.0)
+LOCAL_RIDGE = (0.03, 0.1, 0.3)
 
 
 def kernel_ridge(t: float, lam: float):

@@ -21,20 +21,47 @@ similarities s, never from a copy of the keys:
 
 It is one step at USE (a C x C solve a query, C the capacity) and learns nothing; ACQUIRE is
 unchanged. Cosine similarity only, no top-k, capacity at most ``MAX_CAPACITY`` (checked by the
-config). Measured on the benchmark's crop head before it became a candidate (README, "Local linear
-answers").
+config). Measured on the benchmark's selection and validation conditions (README, "Local linear
+answers"); not yet a candidate of the benchmark's selection.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
-from jax import Array
+from jax import Array, lax
 
 from oneshot.memory.config import LOCAL_LINEAR_MAX_CAPACITY as MAX_CAPACITY  # noqa: F401 (re-exported)
 from oneshot.memory.fold import _key_centre, _prepare, _query_centre_used
 from oneshot.memory.state import Memory, _dot, _normalise
+
+
+def spd_solve(a: Array, b: Array) -> Array:
+    """x with a x = b for a symmetric positive definite (C, C) ``a``: Cholesky factor a = L L^T column
+    by column, then the two triangular substitutions, in XLA's own operations (a loop of C steps each).
+    Not LAPACK's: with its custom calls (which jaxlib takes from SciPy's OpenBLAS), batched under
+    ``vmap`` over the held-out games, a run of the full benchmark waited on a result that never came,
+    every thread idle (the twenty-fifth session; the cause was not found). The loops cost C
+    sequential steps: 1.6 s for 4,288 systems of 100 (LAPACK's 0.3 s) on the 2-core VM, nothing for
+    a live memory of 64 slots."""
+    n = a.shape[0]
+    idx = jnp.arange(n)
+
+    def column(j, low):
+        v = a[:, j] - low @ low[j, :]  # the columns of ``low`` from j on are still zero
+        return low.at[:, j].set(jnp.where(idx >= j, v * lax.rsqrt(v[j]), 0.0))
+
+    low = lax.fori_loop(0, n, column, jnp.zeros_like(a))
+
+    def forward(j, y):
+        return y.at[j].set((b[j] - low[j, :] @ y) / low[j, j])  # y's entries from j on are zero
+
+    def backward(k, x):
+        j = n - 1 - k
+        return x.at[j].set((y[j] - low[:, j] @ x) / low[j, j])  # x's entries up to j are zero
+
+    y = lax.fori_loop(0, n, forward, jnp.zeros_like(b))
+    return lax.fori_loop(0, n, backward, jnp.zeros_like(b))
 
 
 def corrected(memory: Memory, q: Array, weights: Array, answer: Array) -> Array:
@@ -62,7 +89,7 @@ def corrected(memory: Memory, q: Array, weights: Array, answer: Array) -> Array:
         root = jnp.sqrt(w)
         g = root[:, None] * xx * root[None, :]
         ridge = lam * jnp.trace(g) * jnp.sum(w * w) + eps
-        coef = jsl.solve(g + ridge * jnp.eye(g.shape[0], dtype=dt), root * xq, assume_a="pos")
+        coef = spd_solve(g + ridge * jnp.eye(g.shape[0], dtype=dt), root * xq)
         return vbar + _dot(cfg, coef * root, values - vbar)
 
     out = jax.vmap(one)(weights.astype(dt), sims, answer.astype(dt))
