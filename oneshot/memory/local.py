@@ -39,11 +39,14 @@ from oneshot.memory.state import Memory, _dot, _normalise
 def spd_solve(a: Array, b: Array) -> Array:
     """x with a x = b for a symmetric positive definite (C, C) ``a``: Cholesky factor a = L L^T column
     by column, then the two triangular substitutions, in XLA's own operations (a loop of C steps each).
-    Not LAPACK's: with its custom calls (which jaxlib takes from SciPy's OpenBLAS), batched under
-    ``vmap`` over the held-out games, a run of the full benchmark waited on a result that never came,
-    every thread idle (the twenty-fifth session; the cause was not found). The loops cost C
-    sequential steps: 1.6 s for 4,288 systems of 100 (LAPACK's 0.3 s) on the 2-core VM, nothing for
-    a live memory of 64 slots."""
+    Not LAPACK's: jaxlib's batched LAPACK kernels (here the triangular solve, ``lapack_strsm_ffi``)
+    split their batch over XLA's intra-op thread pool and wait for it (``jax::ParallelBatchMap``);
+    with two such calls running at once on a 2-core machine's 2-thread pool, each waits for work that
+    only the other's thread could run, and the program never finishes (jaxlib 0.10.2, the
+    benchmark's held-out games; native stacks taken with gdb in the twenty-fifth session,
+    ``docs/results/probe_interpolation/hang_gdb_threads.txt``). The loops cost C sequential steps:
+    1.6 s for 4,288 systems of 100 (LAPACK's 0.3 s) on the 2-core VM, nothing for a live memory of
+    64 slots."""
     n = a.shape[0]
     idx = jnp.arange(n)
 
