@@ -1,5 +1,9 @@
 """Does the held-out games' layout with the local linear answer (LAPACK's solve, de09926) finish?
-On the validation pool (no test data); prints timings only."""
+On the validation pool (no test data); prints timings only. Run as it was in the twenty-fifth
+session: ``git worktree add /tmp/wt de09926``, then this file from /tmp/wt with the project's venv;
+it hung within a minute (``hang_gdb_threads.txt``: the native stacks). On later code, where the solve
+is XLA's own (``oneshot.memory.local.spd_solve``), the local linear candidate is not in
+``candidate_configs`` and the lookup below fails: pass the config by hand there."""
 import dataclasses, time, sys
 import numpy as np
 sys.path.insert(0, "/tmp/wt")
