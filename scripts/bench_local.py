@@ -27,6 +27,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="runs/bench/local.json")
     a = p.parse_args(argv)
 
+    import dataclasses
+
     import jax
     import jax.numpy as jnp
 
@@ -45,7 +47,7 @@ def main(argv=None) -> int:
         values = jnp.asarray(rng.normal(size=(c, 2)).astype(np.float32))
         plain = M.MemoryConfig(c, a.key_dim, 2, similarity="cosine", temperature=a.temperature)
         mems = {"softmax": M.of_pairs(plain, keys, values),
-                "local": M.of_pairs(M.MemoryConfig(**{**plain.to_dict(), "local_linear": a.ridge}), keys, values)}
+                "local": M.of_pairs(dataclasses.replace(plain, local_linear=a.ridge), keys, values)}
         for b in a.batches:
             q = jnp.asarray((1.0 + rng.normal(size=(b, a.key_dim))).astype(np.float32))
             row = {"capacity": c, "batch": b, "key_dim": a.key_dim}

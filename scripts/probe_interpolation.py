@@ -41,8 +41,13 @@ LOCAL_RIDGE = (0.03, 0.1, 0.3)
 
 def kernel_ridge(t: float, lam: float):
     """A method (keys (P, n), values (P, m), queries (..., n), valid (P,)) -> latents (..., m): kernel
-    ridge regression on exp((cos - 1) / t) around the valid taught latents' mean."""
+    ridge regression on exp((cos - 1) / t) around the valid taught latents' mean (the solve
+    ``oneshot.memory.local.spd_solve``'s, one value column at a time: LAPACK's batched kernels can
+    deadlock on two cores, README, "Local linear answers")."""
+    import jax
     import jax.numpy as jnp
+
+    from oneshot.memory.local import spd_solve
 
     def method(keys, values, queries, valid=None):
         valid = jnp.ones(keys.shape[0], bool) if valid is None else valid
@@ -52,7 +57,8 @@ def kernel_ridge(t: float, lam: float):
         mean = (w @ values) / jnp.sum(w)
         both = w[:, None] * w[None, :]
         gram = jnp.exp((kn @ kn.T - 1) / t) * both + jnp.diag(1 - w)  # invalid slots: the identity
-        alpha = jnp.linalg.solve(gram + lam * jnp.eye(keys.shape[0]), (values - mean) * w[:, None])
+        system = gram + lam * jnp.eye(keys.shape[0])
+        alpha = jax.vmap(lambda b: spd_solve(system, b), in_axes=1, out_axes=1)((values - mean) * w[:, None])
         kq = jnp.exp((qn @ kn.T - 1) / t) * w
         return mean + kq @ alpha
 

@@ -122,10 +122,8 @@ def test_a_very_large_ridge_gives_the_softmax_answer():
 
 
 def test_an_empty_memory_answers_its_prior():
-    cfg = M.MemoryConfig(CAP, N, M_DIM, similarity="cosine", temperature=0.3, local_linear=0.1, prior=(0.5, -1.0))
-    got = np.asarray(use(M.init(CAP, N, M_DIM, **{k: v for k, v in dataclasses.asdict(cfg).items()
-                                                  if k not in ("capacity", "key_dim", "value_dim")}),
-                         jnp.ones((3, N))))
+    empty = M.init(CAP, N, M_DIM, similarity="cosine", temperature=0.3, local_linear=0.1, prior=(0.5, -1.0))
+    got = np.asarray(use(empty, jnp.ones((3, N))))
     np.testing.assert_array_equal(got, np.tile([0.5, -1.0], (3, 1)).astype(np.float32))
 
 

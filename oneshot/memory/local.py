@@ -20,8 +20,8 @@ similarities s, never from a copy of the keys:
     X_c X_c^T = S - S w 1^T - 1 w^T S + (w^T S w) 1 1^T,   X_c (q - kbar) = s - S w - (w . s) 1 + (w^T S w) 1.
 
 It is one step at USE (a C x C solve a query, C the capacity) and learns nothing; ACQUIRE is
-unchanged. Cosine similarity only, no top-k, capacity at most ``MAX_CAPACITY`` (checked by the
-config). Measured on the benchmark's selection and validation conditions (README, "Local linear
+unchanged. Cosine similarity only, no top-k, capacity at most ``config.LOCAL_LINEAR_MAX_CAPACITY`` (checked by
+the config). Measured on the benchmark's selection and validation conditions (README, "Local linear
 answers"); not yet a candidate of the benchmark's selection.
 """
 
@@ -31,7 +31,6 @@ import jax
 import jax.numpy as jnp
 from jax import Array, lax
 
-from oneshot.memory.config import LOCAL_LINEAR_MAX_CAPACITY as MAX_CAPACITY  # noqa: F401 (re-exported)
 from oneshot.memory.fold import _key_centre, _prepare, _query_centre_used
 from oneshot.memory.state import Memory, _dot, _normalise
 
