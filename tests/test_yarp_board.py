@@ -160,6 +160,18 @@ def _drive(robot, seconds: float = 20.0) -> None:
         time.sleep(0.01)
 
 
+def _read_back(reader, pose, seconds: float = 5.0) -> np.ndarray:
+    """The board's pose once it holds ``pose``, or its reading at the deadline: the client's last
+    setpoints stream to the board, which may not have taken them yet when the client has arrived (a
+    fresh clone's suite on two busy cores read one 1-3 degrees short)."""
+    deadline = time.monotonic() + seconds
+    got = reader.read_pose()
+    while not np.allclose(got, pose, rtol=0, atol=1e-9) and time.monotonic() < deadline:
+        time.sleep(0.01)
+        got = reader.read_pose()
+    return got
+
+
 @pytest.mark.parametrize("backend", Y.BACKENDS)
 def test_the_client_moves_a_real_board_and_reads_it_back(boards, backend, caplog):
     if backend == "official":
@@ -172,7 +184,7 @@ def test_the_client_moves_a_real_board_and_reads_it_back(boards, backend, caplog
             np.testing.assert_allclose(robot.send_pose(pose), pose)
             _drive(robot)
             # the board prints float64 with 16+ significant digits: what was sent comes back
-            np.testing.assert_allclose(robot.read_pose(), pose, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(_read_back(robot, pose), pose, rtol=0, atol=1e-9)
         sent = [v for arm in robot.arms.values() for _, v in arm.sent]
         lim = Y.ARM_LIMITS_DEG
         assert sent and all(np.all((v >= lim[:, 0]) & (v <= lim[:, 1])) for v in sent)
@@ -187,7 +199,7 @@ def test_each_backend_reads_what_the_other_commanded(boards):
             for pose in POSES:
                 mover.send_pose(pose)
                 _drive(mover)
-                np.testing.assert_allclose(reader.read_pose(), pose, rtol=0, atol=1e-9)
+                np.testing.assert_allclose(_read_back(reader, pose), pose, rtol=0, atol=1e-9)
                 # the same 16 encoders through both transports, to the last bit
                 np.testing.assert_array_equal(text.arms["right"].get_encs(), official.arms["right"].get_encs())
         # a [fail] reads the same through both
