@@ -35,17 +35,13 @@ from oneshot.memory.fold import _key_centre, _prepare, _query_centre_used
 from oneshot.memory.state import Memory, _dot, _normalise
 
 
-def spd_solve(a: Array, b: Array) -> Array:
-    """x with a x = b for a symmetric positive definite (C, C) ``a``: Cholesky factor a = L L^T column
-    by column, then the two triangular substitutions, in XLA's own operations (a loop of C steps each).
-    Not LAPACK's: jaxlib's batched LAPACK kernels (here the triangular solve, ``lapack_strsm_ffi``)
-    split their batch over XLA's intra-op thread pool and wait for it (``jax::ParallelBatchMap``);
-    with two such calls running at once on a 2-core machine's 2-thread pool, each waits for work that
-    only the other's thread could run, and the program never finishes (jaxlib 0.10.2, the
-    benchmark's held-out games; native stacks taken with gdb in the twenty-fifth session,
-    ``docs/results/probe_interpolation/hang_gdb_threads.txt``). The loops cost C sequential steps:
-    1.6 s for 4,288 systems of 100 (LAPACK's 0.3 s) on the 2-core VM, nothing for a live memory of
-    64 slots."""
+_HIGHEST = lax.Precision.HIGHEST
+_MAX_BLOCKS = 24  # the unrolled program holds about blocks^2 / 2 small products
+_BLOCK = 24  # columns a block; 20-25 ran as fast as LAPACK for 100 x 100 systems on the 2-core VM
+
+
+def _cholesky_unblocked(a: Array) -> Array:
+    """The lower Cholesky factor of a small SPD ``a``, column by column (a loop of its size)."""
     n = a.shape[0]
     idx = jnp.arange(n)
 
@@ -53,17 +49,69 @@ def spd_solve(a: Array, b: Array) -> Array:
         v = a[:, j] - low @ low[j, :]  # the columns of ``low`` from j on are still zero
         return low.at[:, j].set(jnp.where(idx >= j, v * lax.rsqrt(v[j]), 0.0))
 
-    low = lax.fori_loop(0, n, column, jnp.zeros_like(a))
+    return lax.fori_loop(0, n, column, jnp.zeros_like(a))
 
-    def forward(j, y):
-        return y.at[j].set((b[j] - low[j, :] @ y) / low[j, j])  # y's entries from j on are zero
 
-    def backward(k, x):
-        j = n - 1 - k
-        return x.at[j].set((y[j] - low[:, j] @ x) / low[j, j])  # x's entries up to j are zero
+def _lower_inverse(low: Array) -> Array:
+    """The inverse of a small lower triangular ``low``, row by row (a loop of its size)."""
+    eye = jnp.eye(low.shape[0], dtype=low.dtype)
 
-    y = lax.fori_loop(0, n, forward, jnp.zeros_like(b))
-    return lax.fori_loop(0, n, backward, jnp.zeros_like(b))
+    def row(j, y):
+        return y.at[j].set((eye[j] - low[j, :] @ y) / low[j, j])  # y's rows from j on are zero
+
+    return lax.fori_loop(0, low.shape[0], row, jnp.zeros_like(low))
+
+
+def spd_solve(a: Array, b: Array, blocks: int | None = None) -> Array:
+    """x with a x = b for a symmetric positive definite (C, C) ``a`` and b of shape (C,) or (C, k).
+
+    A blocked Cholesky factorisation a = L L^T in XLA's own operations: the columns in blocks of
+    about ``_BLOCK`` (a padded tail is the identity), each diagonal block factored and inverted by
+    short loops, the panel below it and the trailing update as matrix products; then the two block
+    substitutions as products with the diagonal blocks' inverses. Under vmap every step is a batched
+    product, so the batch is not streamed through memory once per column as a column-by-column loop
+    would do (5.5x slower for 4,288 systems of 100 on the 2-core VM, ``scripts/bench_local.py``).
+    Not LAPACK's: jaxlib's batched LAPACK kernels (the triangular solve, ``lapack_strsm_ffi``) split
+    their batch over XLA's intra-op thread pool and wait for it (``jax::ParallelBatchMap``); with two
+    such calls running at once on a 2-core machine's 2-thread pool each waits for work only the
+    other's thread could run, and the program never finishes (jaxlib 0.10.2, the benchmark's
+    held-out games; native stacks in ``docs/results/probe_interpolation/hang_gdb_threads.txt``).
+    ``blocks`` (default: C / ``_BLOCK`` rounded, at most ``_MAX_BLOCKS``) = 1 is the column-by-column
+    factorisation, the benchmark's baseline."""
+    n = a.shape[0]
+    if blocks is None:
+        blocks = max(1, min(_MAX_BLOCKS, round(n / _BLOCK)))
+    size = -(-n // blocks)
+    pad = blocks * size - n
+    rhs = b.reshape(n, -1)
+    if pad:
+        a = jnp.block([[a, jnp.zeros((n, pad), a.dtype)], [jnp.zeros((pad, n), a.dtype), jnp.eye(pad, dtype=a.dtype)]])
+        rhs = jnp.concatenate([rhs, jnp.zeros((pad, rhs.shape[1]), rhs.dtype)])
+    inverses, panels = [], []  # panels[j]: L's rows below diagonal block j, in its columns
+    rest = a
+    for _ in range(blocks):
+        inverse = _lower_inverse(_cholesky_unblocked(rest[:size, :size]))
+        panel = jnp.matmul(rest[size:, :size], inverse.T, precision=_HIGHEST)
+        rest = rest[size:, size:] - jnp.matmul(panel, panel.T, precision=_HIGHEST)
+        inverses.append(inverse)
+        panels.append(panel)
+
+    def below(k: int, j: int) -> Array:  # L's block (j, k) for j > k
+        return panels[k][(j - k - 1) * size:(j - k) * size]
+
+    ys: list[Array] = []
+    for j in range(blocks):  # L y = rhs
+        r = rhs[j * size:(j + 1) * size]
+        for k in range(j):
+            r = r - jnp.matmul(below(k, j), ys[k], precision=_HIGHEST)
+        ys.append(jnp.matmul(inverses[j], r, precision=_HIGHEST))
+    xs: list[Array] = [ys[0]] * blocks
+    for j in reversed(range(blocks)):  # L^T x = y
+        r = ys[j]
+        for k in range(j + 1, blocks):
+            r = r - jnp.matmul(below(j, k).T, xs[k], precision=_HIGHEST)
+        xs[j] = jnp.matmul(inverses[j].T, r, precision=_HIGHEST)
+    return jnp.concatenate(xs)[:n].reshape(b.shape)
 
 
 def corrected(memory: Memory, q: Array, weights: Array, answer: Array) -> Array:
