@@ -47,7 +47,7 @@ from oneshot.extractor import QUANTIZE
 from oneshot.paths import build_lock, cache_dir
 from robots.examiner.conditions import LEVELS, perturb, sample_conditions
 
-VERSION = "7"
+VERSION = "6"
 """The benchmark's version: it changes whenever what a spec means changes (levels, pose kinds,
 condition draws), so results of two versions are never compared as if they were one. Version 2:
 a selection or validation pool holds ``select_candidates`` teach candidates and each of its games
@@ -64,9 +64,9 @@ empty room has a weak threshold (``CropConfig.weak`` = 12): pixels that differ b
 the changed pixels they touch, so a shirt of the wall's colour, which differs from the wall by its
 shading only, stays in the examiner's mask. Version 6: the crop view has a second head, the patch
 tokens on an 8x8 grid (``crop_pool8_relative``), a candidate for the default like every head.
-Version 7: the memory's candidates include the local linear answer (``MemoryConfig.local_linear``,
-``eval.trials.LOCAL_LINEAR_T`` x ``LOCAL_LINEAR_RIDGES``): the softmax's answer with its first-order
-bias removed by a weighted linear fit around the query; the pools are version 6's."""
+Version 7 was run and not kept (README, "Local linear answers"): version 6 with nine local linear
+candidates (``MemoryConfig.local_linear``); its games took 4,011 s on the 2-core CPU against version
+6's 560 s, so the candidates are out again and the version is 6."""
 
 POOL_VERSION = "1"
 """What a cached pool's content means (its plan, poses, conditions and heads are in its name too):

@@ -107,18 +107,7 @@ def candidate_configs(key_dim: int = 384, value_dim: int = 2) -> dict[str, M.Mem
         for t in (0.05, 0.1):
             out[f"adaptive_cosine_m{m:g}_t{t:g}"] = dataclasses.replace(
                 base, similarity="cosine", temperature=t, center_keys=True, center_queries=True, query_momentum=m)
-    for t in LOCAL_LINEAR_T:
-        for r in LOCAL_LINEAR_RIDGES:
-            out[f"local_linear_cosine_t{t:g}_r{r:g}"] = dataclasses.replace(
-                base, similarity="cosine", temperature=t, local_linear=r)
     return out
-
-
-LOCAL_LINEAR_T = (0.01, 0.02, 0.05)
-LOCAL_LINEAR_RIDGES = (0.03, 0.1, 0.3)
-"""The local linear candidates (``MemoryConfig.local_linear``, since benchmark version 7): cosine
-weights at these temperatures, these relative ridges. The grid was set after a probe on selection
-and validation conditions only (``scripts/probe_interpolation.py``; README, "Local linear answers")."""
 
 
 ADAPTIVE_MOMENTA = (0.5, 0.8)

@@ -28,6 +28,7 @@ from oneshot.game import play
 
 N, M_DIM, CAP, COUNT = 8, 2, 20, 13
 EPS64, EPS32 = float(np.finfo(np.float64).eps), float(np.finfo(np.float32).eps)
+FLOOR = 3 * COUNT + 4  # the ridge's floor for COUNT pairs, in the dtype's eps (oneshot.memory.local)
 played = jax.jit(play, static_argnames=("method",))
 
 OPTIONS = {"cosine": {}, "centred cosine": {"center_keys": True}}
@@ -39,7 +40,8 @@ def _unit(x):
 
 
 def reference(keys, values, q, t, lam, centre_keys=False, eps=EPS64):
-    """(answers (B, m), condition numbers (B,)) of the local linear fit in the primal form, float64."""
+    """(answers (B, m), condition numbers (B,)) of the local linear fit in the primal form, float64;
+    the condition number is the larger of the primal system's and the dual one's that the code solves."""
     keys, values, q = (np.asarray(x, np.float64) for x in (keys, values, q))
     c = keys.mean(0) if centre_keys else 0.0
     kn, qn = _unit(keys - c), _unit(q - c)
@@ -53,7 +55,10 @@ def reference(keys, values, q, t, lam, centre_keys=False, eps=EPS64):
         r = lam * float(w @ (xc * xc).sum(1)) * float(w @ w) + eps
         a = xc.T @ (w[:, None] * xc) + r * np.eye(kn.shape[1])
         out.append(vbar + vc.T @ (w[:, None] * xc) @ np.linalg.solve(a, qi - kbar))
-        conds.append(np.linalg.cond(a))
+        # the code solves the dual (C x C) system, whose condition number is at least the primal's:
+        # G's nonzero eigenvalues are the primal's less r, its other C - rank ones are 0
+        dual = np.linalg.eigvalsh(np.sqrt(w)[:, None] * (xc @ xc.T) * np.sqrt(w)[None, :])
+        conds.append(max(np.linalg.cond(a), (dual.max() + r) / r))
     return np.array(out), np.array(conds)
 
 
@@ -75,7 +80,7 @@ def test_the_dual_answer_equals_the_primal_weighted_ridge_fit_in_float64(name, l
         got = np.asarray(use(mem, jnp.asarray(q)))
         softmax = np.asarray(use(dataclasses.replace(mem, config=dataclasses.replace(mem.config, local_linear=None)),
                                  jnp.asarray(q)))
-    want, cond = reference(keys, values, q, 0.3, lam, OPTIONS[name].get("center_keys", False))
+    want, cond = reference(keys, values, q, 0.3, lam, OPTIONS[name].get("center_keys", False), eps=FLOOR * EPS64)
     bound = EPS64 * cond.max() * (CAP + N) * max(np.abs(want).max(), 1.0)
     np.testing.assert_allclose(got, want, rtol=0, atol=bound)
     assert np.abs(softmax - want).max() > 1e3 * bound  # the correction is not nothing
@@ -84,7 +89,7 @@ def test_the_dual_answer_equals_the_primal_weighted_ridge_fit_in_float64(name, l
 def test_float32_answer_within_the_solves_rounding_of_float64():
     mem, keys, values, q = memory(np.float32, lam=0.1)
     got = np.asarray(use(mem, jnp.asarray(q)))
-    want, cond = reference(keys, values, q, 0.3, 0.1, eps=EPS32)
+    want, cond = reference(keys, values, q, 0.3, 0.1, eps=FLOOR * EPS32)
     bound = EPS32 * cond.max() * (CAP + N) * max(np.abs(want).max(), 1.0)
     np.testing.assert_allclose(got, want, rtol=0, atol=bound)
 
@@ -108,6 +113,26 @@ def test_values_linear_in_the_keys_are_answered_exactly():
     bound = (4e-10 * cond.max() + EPS64 * cond.max() * 4 * N) * np.abs(a).sum()
     np.testing.assert_allclose(got, truth, rtol=0, atol=bound)
     assert np.abs(plain - truth).max() > 0.05
+
+
+def test_duplicated_keys_give_finite_answers_and_the_mean_where_they_take_the_weight():
+    """Pairs whose keys coincide (the pose heads' pools hold such) leave G ~ 0 where they take the
+    weight: the ridge's floor keeps the factorisation defined (an eps-only ridge gave NaN here),
+    and where they take all the weight the answer is their values' mean, the fit's limit."""
+    rng = np.random.default_rng(2)
+    cfg = M.MemoryConfig(100, 12, M_DIM, similarity="cosine", temperature=0.02, local_linear=0.1)
+    answers, alone = [], []
+    for _ in range(20):
+        keys = (1 + rng.normal(size=(100, 12))).astype(np.float32)
+        keys[1:5] = keys[0]
+        values = rng.normal(size=(100, M_DIM)).astype(np.float32)
+        mem = M.of_pairs(cfg, jnp.asarray(keys), jnp.asarray(values))
+        q = keys[:1] + rng.normal(size=(20, 12)) * np.logspace(-7, -1, 20)[:, None]
+        answers.append(np.asarray(use(mem, jnp.asarray(q.astype(np.float32)))))
+        cold = M.of_pairs(dataclasses.replace(cfg, temperature=1e-4), jnp.asarray(keys), jnp.asarray(values))
+        alone.append(np.asarray(use(cold, jnp.asarray(keys[:1]))) - values[:5].mean(0))
+    assert np.all(np.isfinite(answers))
+    assert np.abs(alone).max() <= 8 * EPS32 * np.abs(values).max() * 100
 
 
 def test_a_very_large_ridge_gives_the_softmax_answer():
@@ -140,7 +165,7 @@ def test_a_padded_game_answers_as_the_game_of_its_valid_pairs_float64():
             padded = np.asarray(played(f, latents, teach, test, method, jnp.int32(k)))
             alone = np.asarray(played(f, latents, teach[:k], test, method))
             want, cond = reference(np.asarray(f[0, teach[:k]]), np.asarray(latents[teach[:k]]),
-                                   np.asarray(f[:, test]).reshape(-1, N), 0.1, 0.1)
+                                   np.asarray(f[:, test]).reshape(-1, N), 0.1, 0.1, eps=(3 * k + 4) * EPS64)
             bound = EPS64 * cond.max() * (20 + N) * max(np.abs(want).max(), 1.0)
             np.testing.assert_allclose(padded, alone, rtol=0, atol=bound, err_msg=f"k = {k}")
             np.testing.assert_allclose(alone.reshape(-1, M_DIM), want, rtol=0, atol=bound, err_msg=f"k = {k}")

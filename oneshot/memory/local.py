@@ -10,10 +10,18 @@ query q that cosine similarity sees, in the dual form that needs only their inne
     a = vbar + V_c^T W^1/2 (G + r I)^-1 W^1/2 X_c (q - kbar),
 
 with kbar = sum_i w_i k_i, X_c and V_c the keys and values less kbar and vbar, W = diag(w), G =
-W^1/2 X_c X_c^T W^1/2 (C x C) and the ridge r = lambda trace(G) sum_i w_i^2 + eps: lambda times the
-weighted spread of the keys per effectively attended pair (1 / sum w_i^2 pairs), so that lambda means
-the same for any key size or temperature; eps (the dtype's) keeps the solve defined where one pair
-takes all the weight, and there the answer is that pair's value. Large lambda gives vbar back. The
+W^1/2 X_c X_c^T W^1/2 (C x C) and the ridge r = lambda trace(G) sum_i w_i^2 + (3P + 4) eps: lambda
+times the weighted spread of the keys per effectively attended pair (1 / sum w_i^2 pairs), so that
+lambda means the same for any key size or temperature, plus a floor that keeps the factorisation
+defined where the weight falls on pairs whose keys (nearly) coincide, G ~ 0. The floor is the
+rounding of G's centring: each entry of X_c X_c^T below sums the P stored pairs' unit keys'
+similarities in rounded terms (at most (3P + 4) eps off; P the valid pairs, so a padded game's
+answers are its valid pairs') and W^1/2 (.) W^1/2 keeps the error's norm within that, as the
+weights sum to 1; the pose heads' pools hold duplicated keys, on which the eps-only ridge of the
+twenty-fifth session left 16 of 4,000 answers NaN in a probe. Where the answer still comes out
+non-finite (a NaN query answers NaN as the softmax does; otherwise it does not happen), the softmax's
+answer vbar is given: the fit's limit when the attended keys have no spread. Large lambda gives vbar
+back. The
 products X_c X_c^T and X_c (q - kbar) come from the keys' C x C Gram matrix S and the query's
 similarities s, never from a copy of the keys:
 
@@ -128,7 +136,7 @@ def corrected(memory: Memory, q: Array, weights: Array, answer: Array) -> Array:
     gram = _dot(cfg, keys, keys.T)
     sims = _dot(cfg, keys, qn.T).T  # K q^T, not q K^T: XLA:CPU makes the latter a slow loop for few queries
     values = memory.values.astype(dt)
-    eps = jnp.finfo(dt).eps
+    floor = (3 * jnp.sum(memory.valid).astype(dt) + 4) * jnp.finfo(dt).eps
     lam = jnp.asarray(cfg.local_linear, dt)
 
     def one(w, s, vbar):
@@ -138,9 +146,10 @@ def corrected(memory: Memory, q: Array, weights: Array, answer: Array) -> Array:
         xq = s - sw - _dot(cfg, w, s) + wsw
         root = jnp.sqrt(w)
         g = root[:, None] * xx * root[None, :]
-        ridge = lam * jnp.trace(g) * jnp.sum(w * w) + eps
+        ridge = lam * jnp.trace(g) * jnp.sum(w * w) + floor
         coef = spd_solve(g + ridge * jnp.eye(g.shape[0], dtype=dt), root * xq)
-        return vbar + _dot(cfg, coef * root, values - vbar)
+        a = vbar + _dot(cfg, coef * root, values - vbar)
+        return jnp.where(jnp.all(jnp.isfinite(a)) | jnp.any(jnp.isnan(s)), a, vbar)
 
     out = jax.vmap(one)(weights.astype(dt), sims, answer.astype(dt))
     return out.astype(answer.dtype)
