@@ -117,22 +117,22 @@ def test_values_linear_in_the_keys_are_answered_exactly():
 
 def test_duplicated_keys_give_finite_answers_and_the_mean_where_they_take_the_weight():
     """Pairs whose keys coincide (the pose heads' pools hold such) leave G ~ 0 where they take the
-    weight: the ridge's floor keeps the factorisation defined (an eps-only ridge gave NaN here),
-    and where they take all the weight the answer is their values' mean, the fit's limit."""
+    weight: the ridge's floor keeps the factorisation defined, and where they take all the weight
+    the answer is their values' mean, the fit's limit. The memory is the 25th of a probe's draws
+    (seed 2), on which the eps-only ridge answered NaN for 16 of these 20 queries."""
     rng = np.random.default_rng(2)
-    cfg = M.MemoryConfig(100, 12, M_DIM, similarity="cosine", temperature=0.02, local_linear=0.1)
-    answers, alone = [], []
-    for _ in range(20):
+    for _ in range(25):  # replay the probe's draws to its 25th memory
         keys = (1 + rng.normal(size=(100, 12))).astype(np.float32)
-        keys[1:5] = keys[0]
+        copies = int(rng.integers(1, 5))
+        keys[1:1 + copies] = keys[0]
         values = rng.normal(size=(100, M_DIM)).astype(np.float32)
-        mem = M.of_pairs(cfg, jnp.asarray(keys), jnp.asarray(values))
-        q = keys[:1] + rng.normal(size=(20, 12)) * np.logspace(-7, -1, 20)[:, None]
-        answers.append(np.asarray(use(mem, jnp.asarray(q.astype(np.float32)))))
-        cold = M.of_pairs(dataclasses.replace(cfg, temperature=1e-4), jnp.asarray(keys), jnp.asarray(values))
-        alone.append(np.asarray(use(cold, jnp.asarray(keys[:1]))) - values[:5].mean(0))
+        q = (keys[:1] + rng.normal(size=(20, 12)) * np.logspace(-7, -1, 20)[:, None]).astype(np.float32)
+    cfg = M.MemoryConfig(100, 12, M_DIM, similarity="cosine", temperature=0.02, local_linear=0.1)
+    answers = np.asarray(use(M.of_pairs(cfg, jnp.asarray(keys), jnp.asarray(values)), jnp.asarray(q)))
     assert np.all(np.isfinite(answers))
-    assert np.abs(alone).max() <= 8 * EPS32 * np.abs(values).max() * 100
+    cold = M.of_pairs(dataclasses.replace(cfg, temperature=1e-4), jnp.asarray(keys), jnp.asarray(values))
+    alone = np.asarray(use(cold, jnp.asarray(keys[:1]))) - values[:1 + copies].mean(0)
+    assert np.abs(alone).max() <= 8 * EPS32 * np.abs(values).max() * 100  # eps x the sum's length x |v|, x 8
 
 
 def test_a_very_large_ridge_gives_the_softmax_answer():

@@ -18,9 +18,10 @@ rounding of G's centring: each entry of X_c X_c^T below sums the P stored pairs'
 similarities in rounded terms (at most (3P + 4) eps off; P the valid pairs, so a padded game's
 answers are its valid pairs') and W^1/2 (.) W^1/2 keeps the error's norm within that, as the
 weights sum to 1; the pose heads' pools hold duplicated keys, on which the eps-only ridge of the
-twenty-fifth session left 16 of 4,000 answers NaN in a probe. Where the answer still comes out
-non-finite (a NaN query answers NaN as the softmax does; otherwise it does not happen), the softmax's
-answer vbar is given: the fit's limit when the attended keys have no spread. Large lambda gives vbar
+twenty-fifth session left 16 of 4,000 answers NaN in a probe (none with the floor; a test keeps
+one such memory). Should an answer still come out non-finite for a finite query (not seen with the
+floor), the softmax's answer vbar is given, the fit's limit when the attended keys have no spread; a
+NaN query answers NaN, as the softmax does. Large lambda gives vbar
 back. The
 products X_c X_c^T and X_c (q - kbar) come from the keys' C x C Gram matrix S and the query's
 similarities s, never from a copy of the keys:
