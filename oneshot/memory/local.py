@@ -30,8 +30,9 @@ similarities s, never from a copy of the keys:
 
 It is one step at USE (a C x C solve a query, C the capacity) and learns nothing; ACQUIRE is
 unchanged. Cosine similarity only, no top-k, capacity at most ``config.LOCAL_LINEAR_MAX_CAPACITY`` (checked by
-the config). Measured on the benchmark's selection and validation conditions (README, "Local linear
-answers"); not yet a candidate of the benchmark's selection.
+the config). Measured on the benchmark's selection and validation conditions, then as version 7's
+candidates through the whole benchmark, and not kept: better held out at `same`, worse under
+appearance change, and 7x the games' time on a 2-core CPU (README, "Local linear answers").
 """
 
 from __future__ import annotations
