@@ -42,9 +42,8 @@ LOCAL_RIDGE = (0.03, 0.1, 0.3)
 def kernel_ridge(t: float, lam: float):
     """A method (keys (P, n), values (P, m), queries (..., n), valid (P,)) -> latents (..., m): kernel
     ridge regression on exp((cos - 1) / t) around the valid taught latents' mean (the solve
-    ``oneshot.memory.local.spd_solve``'s, one value column at a time: LAPACK's batched kernels can
+    ``oneshot.memory.local.spd_solve``'s, all value columns at once: LAPACK's batched kernels can
     deadlock on two cores, README, "Local linear answers")."""
-    import jax
     import jax.numpy as jnp
 
     from oneshot.memory.local import spd_solve
@@ -57,8 +56,7 @@ def kernel_ridge(t: float, lam: float):
         mean = (w @ values) / jnp.sum(w)
         both = w[:, None] * w[None, :]
         gram = jnp.exp((kn @ kn.T - 1) / t) * both + jnp.diag(1 - w)  # invalid slots: the identity
-        system = gram + lam * jnp.eye(keys.shape[0])
-        alpha = jax.vmap(lambda b: spd_solve(system, b), in_axes=1, out_axes=1)((values - mean) * w[:, None])
+        alpha = spd_solve(gram + lam * jnp.eye(keys.shape[0]), (values - mean) * w[:, None])
         kq = jnp.exp((qn @ kn.T - 1) / t) * w
         return mean + kq @ alpha
 
@@ -83,6 +81,16 @@ def _pool_path(role: str, head: str, candidates: int) -> Path:
     return Path(max(found, key=os.path.getmtime))
 
 
+def read_crop_pool(role: str, head: str, spec):
+    """(path, pool): the newest cached benchmark pool of ``role`` with the crop head ``head``, for
+    ``spec``'s candidates, read as that head's feature pool."""
+    from eval import benchmark as B
+    from eval.views import CROP_HEADS
+
+    path = _pool_path(role, head, spec.select_candidates)
+    return path, B._read_pool(path, spec, role, {head: CROP_HEADS[head]})[0][head]
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m scripts.probe_interpolation", description=__doc__.splitlines()[0])
     p.add_argument("--role", default="selection", choices=("selection", "validation"))
@@ -99,13 +107,10 @@ def main(argv=None) -> int:
     from eval import benchmark as B
     from eval import selection, trials
     from eval.benchmark_run import models
-    from eval.views import CROP_HEADS
     from oneshot.io import write_json
 
     spec = dataclasses.replace(B.BenchmarkSpec(), select_teach_poses=a.pairs, pose=False)
-    path = _pool_path(a.role, a.head, spec.select_candidates)
-    pools, _ = B._read_pool(path, spec, a.role, {a.head: CROP_HEADS[a.head]})
-    pool = pools[a.head]
+    path, pool = read_crop_pool(a.role, a.head, spec)
     generator, _, _ = models(spec, progress=False, log=lambda *_: None)
     _, default = selection.project_default()
     methods = {"default (softmax, cosine t = 0.01)": trials.memory_method(

@@ -80,7 +80,7 @@ def spd_solve(a: Array, b: Array, blocks: int | None = None) -> Array:
     short loops, the panel below it and the trailing update as matrix products; then the two block
     substitutions as products with the diagonal blocks' inverses. Under vmap every step is a batched
     product, so the batch is not streamed through memory once per column as a column-by-column loop
-    would do (5.5x slower for 4,288 systems of 100 on the 2-core VM, ``scripts/bench_local.py``).
+    would do (5.7x slower for 4,288 systems of 100 on the 2-core VM, ``scripts/bench_local.py``).
     Not LAPACK's: jaxlib's batched LAPACK kernels (the triangular solve, ``lapack_strsm_ffi``) split
     their batch over XLA's intra-op thread pool and wait for it (``jax::ParallelBatchMap``); with two
     such calls running at once on a 2-core machine's 2-thread pool each waits for work only the

@@ -30,14 +30,10 @@ def main() -> int:
     p.add_argument("--t", type=float, default=0.02)
     a = p.parse_args()
     from eval import benchmark as B
-    from eval.views import CROP_HEADS
-    from scripts.probe_interpolation import _pool_path
+    from scripts.probe_interpolation import read_crop_pool
 
     spec = dataclasses.replace(B.BenchmarkSpec(), pose=False)
-    head = "crop_pool8_relative"
-    path = _pool_path("validation", head, spec.select_candidates)
-    pools, _ = B._read_pool(path, spec, "validation", {head: CROP_HEADS[head]})
-    pool = pools[head]
+    path, pool = read_crop_pool("validation", "crop_pool8_relative", spec)
     f = np.asarray(pool.features, np.float64)  # (conditions, levels, poses, n)
     shown = pool.section("shown")
     unit = lambda x: x / np.linalg.norm(x, axis=-1, keepdims=True)

@@ -10,12 +10,10 @@ import dataclasses
 import numpy as np
 
 from eval import benchmark as B, selection
-from eval.views import CROP_HEADS
-from scripts.probe_interpolation import _pool_path
+from scripts.probe_interpolation import read_crop_pool
 
 spec = dataclasses.replace(B.BenchmarkSpec(), select_teach_poses=100, pose=False)
-path = _pool_path("validation", "crop_pool8_relative", spec.select_candidates)
-pool = B._read_pool(path, spec, "validation", {"crop_pool8_relative": CROP_HEADS["crop_pool8_relative"]})[0]["crop_pool8_relative"]
+path, pool = read_crop_pool("validation", "crop_pool8_relative", spec)
 games = selection.selection_games(pool, spec)
 f = np.asarray(pool.features, np.float64)
 levels = [pool.levels.index(lv) for lv in pool.section("shown").levels]
