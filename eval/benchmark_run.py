@@ -1,14 +1,14 @@
 """``oneshot benchmark``: build (or reuse) the three pools, choose on selection and validation
 conditions, then report on the held-out test conditions with clustered intervals.
 
-Stages: the natural-pose dataset, G and F; the pools of every role (``eval.benchmark``); the
-default memory and head chosen on selection conditions, the MLP's settings on validation
-conditions, and the nuisance directions removed in the ``default_nuisance`` row (estimated on
-validation conditions, their number chosen on selection conditions; ``eval.selection``); then every method on every feature head on the same test games,
-for ``shown`` and ``natural`` test poses apart; the summary (NMAE8 with 95% cluster-bootstrap
-intervals over base conditions, the spread between them, NMAE10 named, per-joint errors, elbow and
-wrist error in mm, the operational fraction), the taught poses seen again on another take, and the
-figures.
+Stages: the natural-pose dataset, G and F; the pools of every role (``eval.benchmark``); the default memory
+and head chosen on selection conditions, the MLP's settings on validation conditions, and the nuisance
+directions removed in the ``default_nuisance`` row (estimated on validation conditions, their number chosen on
+selection conditions; ``eval.selection``); then every method on every feature head on the same test games
+(all games on the host's CPU unless asked otherwise: ``eval.sharded.games_on``), for ``shown`` and
+``natural`` test poses apart; the summary (NMAE8 with 95% cluster-bootstrap intervals over base conditions,
+the spread between them, NMAE10 named, per-joint errors, elbow and wrist error in mm, the operational
+fraction), the taught poses seen again on another take, and the figures.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from eval.key_space import without_directions
 from eval.metrics import OPERATIONAL_NMAE
 from eval.peer import PEER_HEAD, peer_results
 from oneshot.errors import InputError
+from eval.sharded import games_on
 from eval.selection import (choose_augment, choose_nuisance, chosen_record, default_candidates, select_defaults,
                             validate_mlp)
 from eval.stats import crossed_bootstrap, level_table, summarise as summarise_result
@@ -42,8 +43,8 @@ OUTPUT_FILES = ("benchmark.json", "per_condition.png", "learning_curves.png", "a
 SCALAR_METRICS = ("nmae8", "nmae10", "elbow_mm", "wrist_mm", "operational")
 CURVE_METHODS = ("paper", "default", "nearest", "sqrt_n", "cosine", "mean", "default_nuisance", "default_mirrored",
                  "default_augmented", "default_nuisance_augmented")
-"""Methods run at every pair count; the MLP runs at the largest only (its 100s of Adam steps per
-game and count are most of a run's time), the oracle needs no pairs."""
+"""Methods run at every pair count; the MLP at the largest only (its Adam steps: most of a run's time)
+and the oracle at none (it needs no pairs)."""
 
 
 def models(spec: B.BenchmarkSpec, progress: bool, log):
@@ -314,12 +315,12 @@ class Measured:
 
 
 def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: Callable | None = None,
-            keep_images: int = 0) -> Measured:
-    """The benchmark's stages (module docstring), printing its table; nothing is written."""
+            keep_images: int = 0, games_device: str = "cpu") -> Measured:
+    """The benchmark's stages (module docstring), printing its table, the games on ``games_device``."""
     from eval.render_pool import render_workers
 
     spec.validate()
-    render_workers()  # a bad ONESHOT_RENDER_WORKERS is said before any work
+    render_workers(), games_on(games_device)  # a bad ONESHOT_RENDER_WORKERS or device is said before any work
     t0 = time.perf_counter()
     generator, extractor, natural = models(spec, progress, log)
     pools, images, seconds, hands = _pools(spec, extractor, generator, natural, progress, log, keep_images)
@@ -328,7 +329,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
     mirrored, augmented = split_copies(pools["test"])
     _, selection_copies = split_copies(pools["selection"])
     t = time.perf_counter()
-    with CompileCounter() as compiles:
+    with games_on(games_device), CompileCounter() as compiles:
         candidates = default_candidates(pools["selection"], spec)
         (head, config, choice), image = select_defaults(candidates, spec, generator, evaluate)
         log(f"default chosen on {choice.conditions} selection conditions x {choice.games // choice.conditions} games: "
@@ -355,7 +356,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
         results = held_out_results(pools["test"], spec, generator, config, mlps, evaluate, nuisance, mirrored,
                                    augmented, adapters, learned)
     games_s = time.perf_counter() - t
-    log(f"games: {games_s:.1f} s ({compiles.describe()})")
+    log(f"games: {games_s:.1f} s on {games_device} ({compiles.describe()})")
     summary = summarise(results, pools["test"], spec.seed)
     print_table(summary, spec, head, log, {k: r["tests"] for k, r in results.items()})
     metrics = {
@@ -369,7 +370,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
                         for h, f in adapters.items()},
             "learned_adapter": {h: rec for h, (_, rec) in learned.items()}} if adapters else {}),
         "operational_nmae8": OPERATIONAL_NMAE, "counts": list(spec.counts), "test": summary,
-        "timings": {**seconds, "games_s": games_s, "compiled": compiles.compiled, "total_s": time.perf_counter() - t0},
+        "timings": {**seconds, "games_s": games_s, "games_device": games_device, "compiled": compiles.compiled, "total_s": time.perf_counter() - t0},
         "run": run_info(spec), "extractor": extractor.describe(), "hands_out_of_view": hands,
     }
     return Measured(metrics, head, pools["test"], images, config, generator, nuisance)
@@ -389,11 +390,10 @@ def write_figures(m: Measured, out_dir: Path) -> list[Path]:
 
 
 def run(spec: B.BenchmarkSpec, out_dir: str | Path = "runs/benchmark", progress: bool = True, log=print,
-        evaluate: Callable | None = None) -> dict:
+        evaluate: Callable | None = None, games_device: str = "cpu") -> dict:
     """The whole benchmark; writes ``OUTPUT_FILES`` into ``out_dir`` and returns the metrics."""
-    spec.validate()
-    out_dir = io.check_output_dir(out_dir, "--out", OUTPUT_FILES)  # before minutes of work
-    m = measure(spec, progress, log, evaluate)
+    out_dir = io.check_output_dir(out_dir, "--out", OUTPUT_FILES)  # before minutes of work (measure validates)
+    m = measure(spec, progress, log, evaluate, games_device=games_device)
     figures = write_figures(m, out_dir)
     io.write_json(out_dir / "benchmark.json", m.metrics)
     log(f"wrote {out_dir / 'benchmark.json'}, " + ", ".join(str(f) for f in figures))

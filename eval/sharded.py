@@ -71,3 +71,26 @@ class _GamesSplit:
 def _take(metrics: dict, n: int) -> dict:
     """Per-game metrics (L, G_padded) gathered to the host, the first n games."""
     return {m: gather(v)[..., :n] for m, v in metrics.items()}
+
+
+GAMES_DEVICES = ("cpu", "default")
+"""Where a benchmark's games run (``benchmark --games-on``): the host's CPU, or JAX's default device
+(the GPU where JAX has one)."""
+
+
+def games_on(where: str):
+    """A context in which the games' programs run on ``where`` (:data:`GAMES_DEVICES`).
+
+    "cpu" makes the host's CPU JAX's default device for the block, also where F runs on a GPU: the
+    games are many small vmapped programs, and on the 16-core GPU host their compilation for the
+    GPU was most of the cold benchmark's games stage (README's performance table). "default"
+    leaves the placement to JAX. Arrays already on another device move with the first program that
+    takes them (they are uncommitted), so the numbers are the same computation either way.
+    """
+    import contextlib
+
+    if where not in GAMES_DEVICES:
+        from oneshot.errors import InputError
+
+        raise InputError(f"games device {where!r}: expected one of {list(GAMES_DEVICES)}")
+    return jax.default_device(jax.devices("cpu")[0]) if where == "cpu" else contextlib.nullcontext()

@@ -17,6 +17,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "conditions, then reports every method on every feature head on held-out "
                                    "people x rooms: NMAE8 with 95% cluster-bootstrap intervals.")
     add_spec_options(p, "runs/benchmark")
+    from eval.sharded import GAMES_DEVICES
+
+    p.add_argument("--games-on", choices=GAMES_DEVICES, default="cpu",
+                   help="where the games run: the host's CPU, also where F runs on a GPU (the games' many small "
+                        "programs compile and run faster there on the GPU host; README), or JAX's default device "
+                        "(default: %(default)s)")
     p.set_defaults(func=run)
 
 
@@ -39,5 +45,5 @@ def run(args: argparse.Namespace) -> int:
 
     spec = settings.from_args(BenchmarkSpec, args).validate()
     check_output_dir(args.out, "--out", OUTPUT_FILES)
-    run_benchmark(spec, args.out, progress=not args.quiet)
+    run_benchmark(spec, args.out, progress=not args.quiet, games_device=args.games_on)
     return 0

@@ -241,3 +241,20 @@ def test_cli_devices_out_of_range(capsys):
     assert f"--devices must be in 1..{n}" in capsys.readouterr().err
     assert main(["gradients", "--devices", "0", "--quick"]) == 2
     assert "--devices must be >= 1" in capsys.readouterr().err
+
+
+def test_games_device(monkeypatch):
+    """The games' placement: "cpu" makes the host's CPU the default device of the block (where F runs
+    on a GPU, the games do not), and a device the benchmark does not know is said before any work."""
+    import jax
+    import jax.numpy as jnp
+
+    from eval import benchmark as B, benchmark_run, sharded
+
+    with sharded.games_on("cpu"):
+        assert jax.jit(lambda x: x + 1)(jnp.ones(3)).devices() == {jax.devices("cpu")[0]}
+    with sharded.games_on("default"):
+        assert jax.jit(lambda x: x + 1)(jnp.ones(3)).devices() == {jax.devices()[0]}
+    monkeypatch.setattr(benchmark_run, "models", lambda *a: pytest.fail("work began before the check"))
+    with pytest.raises(InputError, match=r"games device 'gpu': expected one of \['cpu', 'default'\]"):
+        benchmark_run.measure(B.BenchmarkSpec.quick(), progress=False, log=lambda s: None, games_device="gpu")
