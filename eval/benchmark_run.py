@@ -5,7 +5,7 @@ Stages: the natural-pose dataset, G and F; the pools of every role (``eval.bench
 and head chosen on selection conditions, the MLP's settings on validation conditions, and the nuisance
 directions removed in the ``default_nuisance`` row (estimated on validation conditions, their number chosen on
 selection conditions; ``eval.selection``); then every method on every feature head on the same test games
-(all games on the host's CPU unless asked otherwise: ``eval.sharded.games_on``), for ``shown`` and
+(on JAX's default device, or the host's CPU if asked: ``eval.sharded.games_on``), for ``shown`` and
 ``natural`` test poses apart; the summary (NMAE8 with 95% cluster-bootstrap intervals over base conditions,
 the spread between them, NMAE10 named, per-joint errors, elbow and wrist error in mm, the operational
 fraction), the taught poses seen again on another take, and the figures.
@@ -315,7 +315,7 @@ class Measured:
 
 
 def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: Callable | None = None,
-            keep_images: int = 0, games_device: str = "cpu") -> Measured:
+            keep_images: int = 0, games_device: str = "default") -> Measured:
     """The benchmark's stages (module docstring), printing its table, the games on ``games_device``."""
     from eval.render_pool import render_workers
 
@@ -390,7 +390,7 @@ def write_figures(m: Measured, out_dir: Path) -> list[Path]:
 
 
 def run(spec: B.BenchmarkSpec, out_dir: str | Path = "runs/benchmark", progress: bool = True, log=print,
-        evaluate: Callable | None = None, games_device: str = "cpu") -> dict:
+        evaluate: Callable | None = None, games_device: str = "default") -> dict:
     """The whole benchmark; writes ``OUTPUT_FILES`` into ``out_dir`` and returns the metrics."""
     out_dir = io.check_output_dir(out_dir, "--out", OUTPUT_FILES)  # before minutes of work (measure validates)
     m = measure(spec, progress, log, evaluate, games_device=games_device)

@@ -57,9 +57,7 @@ def check(cfg: DemoSpec) -> DemoSpec:
 def run(out_dir: str | Path = "runs/demo", cfg: DemoSpec = DemoSpec(), progress: bool = True, log=print) -> dict:
     """The demo (module docstring): measure, then write the metrics JSON and the figures."""
     out_dir = io.check_output_dir(out_dir, "output folder", OUTPUT_FILES)  # before minutes of work
-    # sharded games are placed on the devices asked for; one device's on the host's CPU
-    m = benchmark_run.measure(check(cfg), progress, log, _evaluate(cfg), keep_images=cfg.picture_poses,
-                              games_device="cpu" if cfg.devices is None else "default")
+    m = benchmark_run.measure(check(cfg), progress, log, _evaluate(cfg), keep_images=cfg.picture_poses)
     figures = benchmark_run.write_figures(m, out_dir)
     figures.append(_picture(m, cfg, out_dir / "game.png"))
     figures.append(_nearest_keys(m, cfg, out_dir / "nearest_keys.png"))

@@ -73,19 +73,20 @@ def _take(metrics: dict, n: int) -> dict:
     return {m: gather(v)[..., :n] for m, v in metrics.items()}
 
 
-GAMES_DEVICES = ("cpu", "default")
-"""Where a benchmark's games run (``benchmark --games-on``): the host's CPU, or JAX's default device
-(the GPU where JAX has one)."""
+GAMES_DEVICES = ("default", "cpu")
+"""Where a benchmark's games run (``benchmark --games-on``): JAX's default device (the GPU where JAX
+has one), or the host's CPU."""
 
 
 def games_on(where: str):
     """A context in which the games' programs run on ``where`` (:data:`GAMES_DEVICES`).
 
-    "cpu" makes the host's CPU JAX's default device for the block, also where F runs on a GPU: the
-    games are many small vmapped programs, and on the 16-core GPU host their compilation for the
-    GPU was most of the cold benchmark's games stage (README's performance table). "default"
-    leaves the placement to JAX. Arrays already on another device move with the first program that
-    takes them (they are uncommitted), so the numbers are the same computation either way.
+    "default" leaves the placement to JAX; "cpu" makes the host's CPU JAX's default device for the
+    block, also where F runs on a GPU. Arrays already on another device move with the first program
+    that takes them (they are uncommitted), so the numbers are the same computation either way. On
+    the 16-core GPU host the games on its CPU compiled in 15.5 s instead of 97.6 s but ran longer:
+    343 s against 308 s on the GPU in the same session (README's performance table), so the default
+    stays JAX's.
     """
     import contextlib
 

@@ -19,9 +19,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_spec_options(p, "runs/benchmark")
     from eval.sharded import GAMES_DEVICES
 
-    p.add_argument("--games-on", choices=GAMES_DEVICES, default="cpu",
-                   help="where the games run: the host's CPU, also where F runs on a GPU (the games' many small "
-                        "programs compile and run faster there on the GPU host; README), or JAX's default device "
+    p.add_argument("--games-on", choices=GAMES_DEVICES, default="default",
+                   help="where the games run: JAX's default device (the GPU where there is one), or the host's CPU "
+                        "(on the 16-core GPU host it compiles the games 6x faster but runs them slower; README) "
                         "(default: %(default)s)")
     p.set_defaults(func=run)
 

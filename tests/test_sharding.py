@@ -256,5 +256,5 @@ def test_games_device(monkeypatch):
     with sharded.games_on("default"):
         assert jax.jit(lambda x: x + 1)(jnp.ones(3)).devices() == {jax.devices()[0]}
     monkeypatch.setattr(benchmark_run, "models", lambda *a: pytest.fail("work began before the check"))
-    with pytest.raises(InputError, match=r"games device 'gpu': expected one of \['cpu', 'default'\]"):
+    with pytest.raises(InputError, match=r"games device 'gpu': expected one of \['default', 'cpu'\]"):
         benchmark_run.measure(B.BenchmarkSpec.quick(), progress=False, log=lambda s: None, games_device="gpu")
