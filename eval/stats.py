@@ -30,6 +30,7 @@ What to expect of it, in the model above (derived in ``tests/test_stats.py`` and
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -97,8 +98,18 @@ def bootstrap_weights(clusters: np.ndarray, n_boot: int, seed: int = 0, within: 
       within: resample the games within each drawn cluster too (the second stage).
 
     Returns:
-      (n_boot, G) float64 weights W: a resample's statistic of values v (..., G) is v @ W.T.
+      (n_boot, G) float64 weights W, read-only: a resample's statistic of values v (..., G) is
+      v @ W.T. The same arguments give the same weights, so they are kept for the next call (a
+      benchmark's summary asks for one set of clusters a few thousand times; each draw costs ~14 ms
+      at 2,000 resamples of 128 games).
     """
+    ids = np.ascontiguousarray(clusters)
+    return _weights(ids.tobytes(), ids.dtype.str, ids.shape, int(n_boot), int(seed), bool(within))
+
+
+@functools.lru_cache(maxsize=16)
+def _weights(ids: bytes, dtype: str, shape: tuple, n_boot: int, seed: int, within: bool) -> np.ndarray:
+    clusters = np.frombuffer(ids, dtype).reshape(shape)
     _, inverse, sizes = np.unique(clusters, return_inverse=True, return_counts=True)
     c = len(sizes)
     rng = np.random.default_rng(seed)
@@ -111,6 +122,7 @@ def bootstrap_weights(clusters: np.ndarray, n_boot: int, seed: int = 0, within: 
         else:
             picks = np.repeat(times[:, k:k + 1], n_k, axis=1)
         w[:, members] = picks / (n_k * c)
+    w.flags.writeable = False
     return w
 
 

@@ -127,6 +127,25 @@ def test_bootstrap_variance_is_the_two_stage_formula_for_unbalanced_clusters():
     assert stage2 > 0.5 * stage1  # the data make the two variances differ
 
 
+def test_bootstrap_weights_kept_between_calls_are_the_drawn_ones():
+    """The weights are kept for the next call with the same arguments: the kept ones equal a fresh
+    draw, are read-only, and other arguments get
+    their own (ids of another dtype too)."""
+    from eval import stats
+
+    clusters = np.repeat(np.arange(5), 3)
+    first = bootstrap_weights(clusters, 300, seed=4)
+    stats._weights.cache_clear()
+    fresh = bootstrap_weights(list(clusters), 300, seed=4)
+    np.testing.assert_array_equal(first, fresh)
+    assert bootstrap_weights(clusters, 300, seed=4) is fresh  # kept
+    with pytest.raises(ValueError):
+        first[0, 0] = 1.0
+    assert not np.array_equal(bootstrap_weights(clusters, 300, seed=5), first)
+    assert bootstrap_weights(clusters.astype(np.int32), 300, seed=4).shape == first.shape
+    assert not np.array_equal(bootstrap_weights(clusters, 300, seed=4, within=False), first)
+
+
 def test_point_estimate_weighs_clusters_equally_and_leading_axes_are_independent():
     rng = np.random.default_rng(5)
     clusters = np.array([0, 0, 0, 0, 1, 2, 2])
