@@ -12,6 +12,9 @@ numbers.
 - :data:`MEMORY`: ``cosine_t0.01``, a key of ``eval.trials.candidate_configs``: cosine similarity at
   temperature 0.01 (the simplest of the option sets that tie with the best on the selection games,
   centred cosine t = 0.05).
+- :data:`NUISANCE`: the 8 nuisance directions of :data:`HEAD` that the benchmark's selection chose to
+  remove (``eval.nuisance``; the benchmark's ``default_nuisance`` rows), shipped as a file, since the
+  twenty-seventh session part of the live system's default (README, "Where it stands").
 - :data:`WHOLE_IMAGE_HEAD` and :data:`WHOLE_IMAGE_MEMORY`: the same rule's choice among the whole
   image's heads (``eval.game.HEADS``) on the same selection games: ``pool4_relative`` (the patch
   tokens on a 4x4 grid minus their mean) with ``adaptive_cosine_m0.8_t0.05``. ``oneshot teach`` and ``answer``
@@ -42,6 +45,12 @@ HEAD = "crop_pool8_relative"
 
 MEMORY = "cosine_t0.01"
 """The default memory option set (a name of ``eval.trials.candidate_configs``)."""
+
+NUISANCE = "crop_pool8_relative-r8"
+"""The nuisance directions the live system removes from :data:`HEAD`'s keys and queries (a name of
+``eval.nuisance.NAMES``): the full benchmark's 8 for this head, estimated on its validation conditions,
+their number chosen on its selection conditions (the run's ``nuisance`` field; its test rows
+``default_nuisance``). The project's default is :data:`HEAD` and :data:`MEMORY` with these removed."""
 
 WHOLE_IMAGE_HEAD = "pool4_relative"
 """The default head on the whole image (a name of ``eval.game.HEADS``), for what has no empty room."""

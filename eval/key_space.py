@@ -99,8 +99,8 @@ def without_directions(pool: trials.FeaturePool, u: np.ndarray) -> trials.Featur
     """The pool with every feature's component along the orthonormal columns of ``u`` (n, r)
     removed: x - (x U) U^T, that is T = I - U U^T applied to keys and queries alike, in the
     features' dtype. ``u`` with no column gives the pool itself."""
+    from eval.nuisance import remove
+
     if np.shape(u)[1] == 0:
         return pool
-    f = np.asarray(pool.features)
-    u = np.asarray(u, f.dtype)
-    return dataclasses.replace(pool, features=f - (f @ u) @ u.T)
+    return dataclasses.replace(pool, features=remove(pool.features, u))  # a live session's arithmetic too

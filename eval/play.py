@@ -391,7 +391,8 @@ def _first_lines(recorder: RecorderAgent, extractor, options: str, resumed: dict
     if resumed:
         recorder.lines.append({"event": "resumed", **resumed})
     head = f", head {setup['head']}" if setup["head"] else ""
-    log(f"play: F {setup['extractor'] or 'given by the caller'}{head}, memory options {options}")
+    removed = f", nuisance directions {setup['nuisance']} removed" if setup.get("nuisance") else ""
+    log(f"play: F {setup['extractor'] or 'given by the caller'}{head}, memory options {options}{removed}")
     return setup
 
 

@@ -151,7 +151,20 @@ class Perception:
 
 
 def load_perception(name: str = "dino", head: str | None = None, backend: str = "onnx",
-                    quantize: str = "none") -> Perception:
+                    quantize: str = "none", nuisance: str | None = "auto") -> Perception:
+    """F (:func:`load_dino`) with the nuisance directions of ``eval.nuisance.resolve(head, nuisance)``
+    removed from every feature (``eval.nuisance.applied``; its record and identity name them)."""
+    from eval import nuisance as N
+
+    perception = load_dino(name, head, backend, quantize)
+    chosen = None if name == "pixels" else N.resolve(head, nuisance)
+    if chosen is None:
+        return perception
+    return N.applied(perception, N.load(chosen, perception.size, perception.record.get("head")))
+
+
+def load_dino(name: str = "dino", head: str | None = None, backend: str = "onnx",
+              quantize: str = "none") -> Perception:
     """The F named ``name`` (one of :data:`PERCEPTIONS`), loaded (the ONNX model opened); ``dino``
     with the feature head ``head`` (none: ``defaults.HEAD``), which ``pixels`` has not, run by
     ``backend`` (onnx, or jax: the same ViT in JAX; its identity, and so the memory's record, names it)
@@ -209,9 +222,11 @@ def check_pixels_head(extractor: str, head_given: bool) -> None:
 
 def setup_record(perception, options: str) -> dict:
     """What a session's log and summary say it ran with: F (``extractor``: its name, None for an F
-    not made by :func:`load_perception`), its ``head`` (None for ``pixels``) and ``memory_options``."""
+    not made by :func:`load_perception`), its ``head`` (None for ``pixels``), ``memory_options`` and the
+    ``nuisance`` directions removed (their name, or None)."""
     record = getattr(perception, "record", None) or {}
-    return {"extractor": record.get("name"), "head": record.get("head"), "memory_options": options}
+    return {"extractor": record.get("name"), "head": record.get("head"), "memory_options": options,
+            "nuisance": (record.get("nuisance") or {}).get("name")}
 
 
 def describe_features(record: dict | None) -> str:

@@ -30,6 +30,9 @@ PLAY_HEAD_HELP = (HEAD_HELP + f"; or on the examiner's crop: {', '.join(CROP_HEA
                   "project's default)")
 """The help of ``play --head``."""
 
+NUISANCE_HELP = (f"nuisance directions removed from every key and query (eval/nuisance.py): auto ({defaults.NUISANCE} "
+                 f"with the default head {defaults.HEAD}, the project's default; none with another head), none, or a "
+                 "name of eval.nuisance.NAMES; a resumed memory goes on with those it records")
 OPTIONS_HELP = (f"the memory option set: {defaults.PAPER} (the paper's rule: dot product, d = n^(1/3)) or one of "
                 f"eval.trials.candidate_configs: {', '.join(option_sets()[1:])} ({defaults.MEMORY}, the project's "
                 "default, was chosen by the full benchmark, eval/defaults.py)")
@@ -105,6 +108,7 @@ class PlayConfig:
     head: str = dataclasses.field(default=defaults.HEAD, metadata={"metavar": "NAME", "help": PLAY_HEAD_HELP})
     memory_config: str = dataclasses.field(default=defaults.MEMORY, metadata={"metavar": "NAME", "help": OPTIONS_HELP})
     memory: str | None = dataclasses.field(default=None, metadata={"metavar": "FILE.npz"})
+    nuisance: str = dataclasses.field(default="auto", metadata={"metavar": "auto|none|NAME", "help": NUISANCE_HELP})
     backend: str = dataclasses.field(default="onnx", metadata={"choices": ("onnx", "jax")})
     quantize: str = dataclasses.field(default="none", metadata={"choices": QUANTIZE})
     seed: int = PlaySpec.seed
@@ -163,6 +167,7 @@ def _dry_run(cfg: PlayConfig) -> int:
 def _check(cfg: PlayConfig, given: set[str]) -> None:
     """Every option checked before any work: a bad one is one line (InputError)."""
     from eval import session
+    from eval.nuisance import resolve
     from oneshot.errors import InputError
     from oneshot.extractor import ExtractorConfig
 
@@ -193,6 +198,7 @@ def _check(cfg: PlayConfig, given: set[str]) -> None:
 
         bindings()  # importable before any long work
     session.check_setup(cfg.head, cfg.memory_config)
+    resolve(cfg.head, cfg.nuisance)  # an unknown name, before any work
     session.check_pixels_head(cfg.extractor, "head" in given)
     if cfg.quantize != "none" and cfg.extractor != "dino":
         raise InputError(f"--quantize {cfg.quantize}: quantises the DINOv2; expected --extractor dino")
@@ -249,6 +255,7 @@ def _open_view(cfg):
 
 def _run(cfg, given, out, view) -> int:
     from eval import session
+    from eval.nuisance import recorded
     from eval.game import ensure_dataset, ensure_generator
     from eval.play import run_sim
     from oneshot.provenance import stamp
@@ -266,13 +273,15 @@ def _run(cfg, given, out, view) -> int:
     resume = session.SavedMemory.open(cfg.memory) if cfg.memory is not None else None
     if (out / "memory.npz").is_file():
         print(f"play: {out / 'memory.npz'} from an earlier session will be kept (moved to memory.N.npz)")
-    head, options = cfg.head, cfg.memory_config
-    if resume is not None:  # a resumed memory goes on with the head and options it records
+    head, options, nuisance = cfg.head, cfg.memory_config, cfg.nuisance
+    if resume is not None:  # a resumed memory goes on with the head, options and directions it records
         head, options = session.recorded_setup(resume.path, resume.memory, resume.meta,
                                                head if "head" in given else None,
                                                options if "memory_config" in given else None)
+        nuisance = nuisance if "nuisance" in given else recorded(resume.meta)
         cfg = dataclasses.replace(cfg, head=head or cfg.head, memory_config=options)  # as the summary records them
-    extractor = session.load_perception(cfg.extractor, head, backend=cfg.backend, quantize=cfg.quantize)
+    extractor = session.load_perception(cfg.extractor, head, backend=cfg.backend, quantize=cfg.quantize,
+                                        nuisance=nuisance)
     if resume is not None:
         session.check_features(resume.path, resume.memory, resume.meta, extractor)
     dataset, _ = ensure_dataset(progress=False, step_mm=cfg.dataset_step_mm, samples=cfg.dataset_samples)

@@ -192,7 +192,7 @@ def test_play_sim_end_to_end_matches_the_offline_memory(tmp_path, generator):
                 options="paper")
     assert s["stop_reasons"] == ["examiner: the script is done"] and not s["errors"] and not s["stuck"]
     lines = _lines(out)
-    setup = {"extractor": "pixels", "head": None, "memory_options": "paper"}
+    setup = {"extractor": "pixels", "head": None, "memory_options": "paper", "nuisance": None}
     assert lines[0] == {"event": "setup", **setup} and s["setup"] == setup
     stored = [l for l in lines if l["event"] == "stored"]
     uses = [l for l in lines if l["event"] == "use"]
@@ -314,7 +314,7 @@ def test_play_cli_with_yarp_robot_stops_when_the_server_goes_away(tmp_path, gene
     chosen = _benchmark_default()["memory"]
     assert mem.config == dataclasses.replace(candidate_configs(mem.config.key_dim, 2)[chosen], capacity=64)
     # a YARP robot's joint ranges are recorded with the setup (the fake's boards do not tell theirs)
-    assert s["setup"] == {"extractor": "pixels", "head": None, "memory_options": chosen,
+    assert s["setup"] == {"extractor": "pixels", "head": None, "memory_options": chosen, "nuisance": None,
                           "robot_limits": "iCub_SIM's ranges"}
     assert {k: v for k, v in s["setup"].items() if k != "robot_limits"} == {
         k: v for k, v in _lines(out)[0].items() if k != "event"}
@@ -628,7 +628,8 @@ def test_play_resumes_a_saved_memory_and_appends_to_it(tmp_path, capsys, generat
     lines = _lines(out)
     # the 4-slot file, grown to a session's capacity (room for the 2 pairs asked for and more)
     summary = json.loads((out / "summary.json").read_text())
-    assert lines[0] == {"event": "setup", "extractor": "pixels", "head": None, "memory_options": "paper"}
+    assert lines[0] == {"event": "setup", "extractor": "pixels", "head": None, "memory_options": "paper",
+                        "nuisance": None}
     assert lines[1] == {"event": "resumed", "from": str(saved), "pairs": 3, "capacity": 64, "capacity_in_file": 4}
     assert summary["resumed"] == {k: v for k, v in lines[1].items() if k != "event"}
     assert summary["setup"] == {k: v for k, v in lines[0].items() if k != "event"}
