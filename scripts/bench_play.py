@@ -2,7 +2,7 @@
 
 Runs the scripted session several times in one process: with the pixel stand-in F (the system's own
 overhead), with the project's default (DINOv2-S/14 on the examiner's crop found against the empty
-room, ``eval.defaults.HEAD`` and ``MEMORY``) and with the whole image's default (``WHOLE_IMAGE_HEAD``
+room, ``eval.defaults.HEAD`` and ``MEMORY``, its nuisance directions removed), the same with raw keys and with the whole image's default (``WHOLE_IMAGE_HEAD``
 and ``WHOLE_IMAGE_MEMORY``: the same F on the whole eye image, the live default until version 6 of
 the benchmark), so that the crop's cost is a ratio measured on the same machine at the same time.
 ``--rounds N`` plays the two DINOv2 sessions N times, interleaved, and reports each one's median
@@ -60,16 +60,18 @@ def main(argv=None) -> int:
     spec = PlaySpec(pairs=args.pairs, use_poses=args.use_poses, hold_s=1.5, seconds=90, gif_fps=0.0)
     results = {}
     browser = None
-    crop = session.load_perception(head=defaults.HEAD)
+    crop = session.load_perception(head=defaults.HEAD)  # with the default's nuisance directions removed
+    raw = session.load_perception(head=defaults.HEAD, nuisance="none")
     whole = session.load_perception(head=defaults.WHOLE_IMAGE_HEAD)
     # (name, F, memory options, live view, the summary's group)
     runs = [("pixels (baseline)", pixel_features, defaults.MEMORY, False, None)]
     for r in range(args.rounds):
         tag = f" #{r + 1}" if args.rounds > 1 else ""
         runs += [(f"dinov2-s14{tag}", crop, defaults.MEMORY, False, "default (crop)"),
+                 (f"dinov2-s14 crop raw keys{tag}", raw, defaults.MEMORY, False, "crop, raw keys"),
                  (f"dinov2-s14 whole image{tag}", whole, defaults.WHOLE_IMAGE_MEMORY, False, "whole image")]
     runs += [("dinov2-s14 + view", crop, defaults.MEMORY, True, None)] if args.view else []
-    grouped = {"default (crop)": [], "whole image": []}
+    grouped = {"default (crop)": [], "crop, raw keys": [], "whole image": []}
     for name, ex, options, with_view, group in runs:
         view = None
         if with_view:
@@ -91,7 +93,8 @@ def main(argv=None) -> int:
                          "latency_p95_ms": float(np.percentile(lat, 95) * 1e3), "commands": len(lat),
                          "steps_per_s": {a: v["steps_per_s"] for a, v in s["agents"].items()},
                          "mean_step_ms": {a: (v["mean_step_s"] or 0) * 1e3 for a, v in s["agents"].items()},
-                         "head": getattr(ex, "record", {}).get("head"), "options": options, "view": with_view,
+                         "head": getattr(ex, "record", {}).get("head"), "options": options,
+                         "nuisance": (getattr(ex, "record", {}).get("nuisance") or {}).get("name"), "view": with_view,
                          "browser_polling": view is not None and browser is not None, "cpu": cpu_model(),
                          "pairs": s["pairs"], "answers": s["answers"], "use_nmae8_mean": s.get("use_nmae8_mean")}
         if group is not None:
@@ -103,9 +106,11 @@ def main(argv=None) -> int:
               + "".join(f"{(r['steps_per_s'][a] or 0):>12.1f}" for a in agents))
     summary = {group: float(np.median(ms)) for group, ms in grouped.items()}
     summary["crop / whole image"] = summary["default (crop)"] / summary["whole image"]
+    summary["nuisance removed / raw keys"] = summary["default (crop)"] / summary["crop, raw keys"]
     base = results["pixels (baseline)"]["latency_median_ms"]
     print(f"median over {args.rounds} round(s): the default (crop) {summary['default (crop)']:.1f} ms, the whole "
-          f"image {summary['whole image']:.1f} ms: {summary['crop / whole image']:.2f}x; the pixel stand-in {base:.1f} ms "
+          f"image {summary['whole image']:.1f} ms: {summary['crop / whole image']:.2f}x; the crop with raw keys "
+          f"{summary['crop, raw keys']:.1f} ms ({summary['nuisance removed / raw keys']:.2f}x); the pixel stand-in {base:.1f} ms "
           "(agent columns: steps per second; latency excludes the first, compiling, command)")
     write_json(Path(args.out) / "bench_play.json", {"spec": vars(args), "results": results, "summary": summary,
                                                        "run": run_info()})
