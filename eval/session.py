@@ -230,15 +230,18 @@ def setup_record(perception, options: str) -> dict:
 
 
 def describe_features(record: dict | None) -> str:
-    """F in words, from a ``features`` record ("dinov2-s14, CLS token")."""
+    """F in words, from a ``features`` record ("dinov2-s14, CLS token"), and the nuisance directions
+    removed from its features where there are any."""
     if not record:
         return "not recorded"
+    removed = f", nuisance directions {record['nuisance'].get('name')} removed" \
+        if isinstance(record.get("nuisance"), dict) else ""
     if record.get("name") == "pixels":
-        return "pixels (16x12 grey, standardised)"
+        return "pixels (16x12 grey, standardised)" + removed
     pool = record.get("pool", 0)
     head = "CLS token" if not pool else f"patch tokens pooled {pool}x{pool}{' relative' if record.get('relative') else ''}"
     named = f" (head {record['head']})" if record.get("head") else ""
-    return f"{record.get('model', record.get('name', '?'))}, {head}{named}"
+    return f"{record.get('model', record.get('name', '?'))}, {head}{named}{removed}"
 
 
 def generator_record(generator, dataset_step_mm: float, dataset_samples: int) -> dict:

@@ -94,6 +94,8 @@ def test_memory_of_raw_keys_is_refused_by_the_projected_f(tmp_path):
     with pytest.raises(InputError, match=r"raw.npz: field 'meta.features' records keys .* expected .*nuisance-"):
         session.check_features("raw.npz", memory, raw, f)
     assert N.recorded({"features": f.record}) == "test" and N.recorded(raw) == N.recorded(None) == "none"
+    assert session.describe_features(f.record).endswith(", nuisance directions test removed")
+    assert "nuisance" not in session.describe_features(base.record)
 
 
 def test_bad_directions_files(tmp_path):
