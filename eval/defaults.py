@@ -1,5 +1,5 @@
-"""The project's default setup, named once: the feature head of F and the memory option set, and
-the same for what cannot look at the empty room.
+"""The project's default setup, named once: the feature head of F, the memory option set and the
+nuisance directions removed from the keys, and the same for what cannot look at the empty room.
 Both were chosen by the full benchmark (``oneshot benchmark``, the ``full`` spec) on its selection
 conditions only, by the selection rule of ``eval.selection`` (the best candidate, or the simplest of
 those shown to tie with it); the run is recorded in :data:`RECORD`, whose ``"default"`` and
