@@ -152,19 +152,19 @@ class Perception:
 
 def load_perception(name: str = "dino", head: str | None = None, backend: str = "onnx",
                     quantize: str = "none", nuisance: str | None = "auto") -> Perception:
-    """F (:func:`load_dino`) with the nuisance directions of ``eval.nuisance.resolve(head, nuisance)``
+    """F (:func:`_raw_perception`) with the nuisance directions of ``eval.nuisance.resolve(head, nuisance)``
     removed from every feature (``eval.nuisance.applied``; its record and identity name them)."""
     from eval import nuisance as N
 
-    perception = load_dino(name, head, backend, quantize)
+    perception = _raw_perception(name, head, backend, quantize)
     chosen = None if name == "pixels" else N.resolve(head, nuisance)
     if chosen is None:
         return perception
     return N.applied(perception, N.load(chosen, perception.size, perception.record.get("head")))
 
 
-def load_dino(name: str = "dino", head: str | None = None, backend: str = "onnx",
-              quantize: str = "none") -> Perception:
+def _raw_perception(name: str = "dino", head: str | None = None, backend: str = "onnx",
+                    quantize: str = "none") -> Perception:
     """The F named ``name`` (one of :data:`PERCEPTIONS`), loaded (the ONNX model opened); ``dino``
     with the feature head ``head`` (none: ``defaults.HEAD``), which ``pixels`` has not, run by
     ``backend`` (onnx, or jax: the same ViT in JAX; its identity, and so the memory's record, names it)
