@@ -248,6 +248,7 @@ def copies_of(pool, copies: int, seed: int, amplitude=2.0):
     return out
 
 
+@pytest.mark.slow
 def test_augmented_copies_that_span_the_nuisance_are_chosen_on_selection_and_help_held_out():
     """Where the copies' looks move the features as a new room or wardrobe does (along the planted
     directions), the selection takes them, and on held-out conditions the default taught each pair

@@ -20,6 +20,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from tests import figcheck
 from tests.helpers import checkpoint_f64
@@ -27,6 +28,7 @@ from tests.helpers import checkpoint_f64
 METHODS = ("paper", "default", "nearest", "sqrt_n", "cosine", "mean", "mlp", "default_nuisance")
 
 
+@pytest.mark.slow
 def test_demo_quick_end_to_end(tmp_path):
     out = tmp_path / "demo"
     proc = subprocess.run([sys.executable, "-m", "scripts.cli", "demo", "--quick", "--quiet", "--out", str(out)],
@@ -254,6 +256,7 @@ def _reference(r):
     return out, mean_guess
 
 
+@pytest.mark.slow
 def test_gradients_quick_end_to_end(tmp_path):
     out = tmp_path / "grad"
     proc = subprocess.run([sys.executable, "-m", "scripts.cli", "gradients", "--quick", "--quiet", "--out", str(out)],

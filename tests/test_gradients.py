@@ -56,6 +56,7 @@ def test_losses_equal_the_metrics_without_smoothing():
     assert np.all(np.asarray(GR.icub_cartesian_error(a, a)) == 0) and np.all(np.asarray(GR.icub_joint_error(a, a)) == 0)
 
 
+@pytest.mark.slow
 def test_check_grads_whole_chain_memory_generator_kinematics_cartesian(decoder64):
     """d/d(query, keys, values, log d) of the Cartesian error of G(A(q, K, V)), float64, fwd + rev."""
     rng = np.random.default_rng(1)

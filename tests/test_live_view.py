@@ -86,6 +86,7 @@ def _dom(url: str) -> dict:
     return dict(re.findall(r'<td id="(\w+)">([^<]*)</td>', html))
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(CHROMIUM is None, reason="no chromium (scripts/setup.sh installs it when run as root)")
 def test_a_session_s_page_in_headless_chromium_shows_the_frame_and_updating_numbers(tmp_path):
     """``oneshot play --sim --quick --view`` (the pixel stand-in for F, so that the session is

@@ -122,6 +122,7 @@ def quick_run(tmp_path_factory):
     return out, json.loads((out / "mirror.json").read_text())
 
 
+@pytest.mark.slow
 def test_oneshot_mirror_quick_writes_its_results_and_figures(quick_run):
     out, s = quick_run
     for name in ("mirror_game.png", "mirror_curves.png"):

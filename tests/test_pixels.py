@@ -201,11 +201,13 @@ def _chain_check(tiny, rule: str, wrong: float = 0.0, flax: bool = False) -> Non
         check_grads(f, (x,), order=1, modes=("fwd", "rev"), atol=atol, rtol=EPS64, eps=1e-2)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rule", list(RULES))
 def test_check_grads_pixels_to_joints_through_a_tiny_vit(tiny, rule):
     _chain_check(tiny, rule)
 
 
+@pytest.mark.slow
 def test_check_grads_pixels_to_joints_through_the_flax_port_in_float64(tiny):
     """The same chain with F the project's own Flax ViT (``jax_vit``, dtype float64), under the
     default's rule (the paper's differs from it only after F, and the chain above checks both)."""
@@ -384,6 +386,7 @@ def test_pixels_out_is_checked_before_any_work(tmp_path, capsys, no_work):
     assert f"{tmp_path / 'out' / 'saliency.png'} is a folder, expected a file there" in line
 
 
+@pytest.mark.slow
 def test_pixels_quick_end_to_end(tmp_path):
     """``oneshot gradients --pixels --quick``: one held-out image of the quick demo, two steps at
     eps 8; what it writes holds together."""

@@ -188,6 +188,7 @@ def test_bad_images_are_one_line_errors(detector):
         detector(np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64), np.uint8))
 
 
+@pytest.mark.slow
 def test_pose_eval_quick_end_to_end(tmp_path):
     """``oneshot pose-eval --quick``: the detector on the quick benchmark's held-out images. Its
     pixel error per level lies within the bound above wherever nobody stands beside the examiner; the

@@ -171,6 +171,7 @@ def child():
     return json.loads(line[len("RESULT"):])
 
 
+@pytest.mark.slow
 def test_four_devices(child):
     assert child["devices"] == 4
 

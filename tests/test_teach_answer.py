@@ -348,6 +348,7 @@ def test_answer_refuses_another_f_and_teach_keeps_an_earlier_memory(tmp_path, sc
                     "'meta.features.name'); expected that or no option")
 
 
+@pytest.mark.slow
 def test_answer_takes_the_head_and_options_recorded_and_refuses_others(tmp_path, scene, capsys, monkeypatch):
     """``answer`` builds F with the head the memory records and answers with its option set; a file
     saved before the record (a CLS head as its pool grid, no option set) is the old CLS/paper setup
