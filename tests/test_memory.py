@@ -607,5 +607,5 @@ def test_slot_bias_weights_pairs_as_numpy_and_minus_inf_removes_them(options):
         ref2, _ = np_attention(q, keys[keep], values[keep], np.ones(count - 1, bool), d,
                                top_k=options.get("top_k"))
         np.testing.assert_allclose(M.use(mem, q, slot_bias=jnp.asarray(removed)), ref2, rtol=1e-10, atol=1e-12)
-    with pytest.raises(InputError, match=r"slot_bias must have shape \(capacity,\) = \(12,\)"):
-        M.use(mem, q, slot_bias=jnp.zeros(5))
+        with pytest.raises(InputError, match=r"slot_bias must have shape \(capacity,\) = \(12,\)"):
+            M.use(mem, q, slot_bias=jnp.zeros(5))  # inside x64: the float64 memory stays float64
