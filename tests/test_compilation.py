@@ -31,7 +31,9 @@ print("RESULT", float(y.sum()), sum(e.endswith("cache_hits") for e in events),
 def _probe(tmp_path: Path, *args: str, env: dict | None = None) -> tuple[float, int, int, str, str]:
     script = tmp_path / "probe.py"
     script.write_text(PROBE)
-    full_env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu", **(env or {})}
+    # the child starts with the cache switched on whatever the suite runs with (env may turn it off)
+    inherited = {k: v for k, v in os.environ.items() if k != compilation.ENV}
+    full_env = {**inherited, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu", **(env or {})}
     r = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, env=full_env,
                        cwd=tmp_path, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
