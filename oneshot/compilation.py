@@ -54,9 +54,11 @@ def enabled() -> bool:
     return os.environ.get(ENV, "1").strip().lower() not in ("0", "false", "no", "off")
 
 
-def enable(folder: str | os.PathLike | None = None) -> Path | None:
+def enable(folder: str | os.PathLike | None = None, min_compile_seconds: float = 0.0) -> Path | None:
     """Switch JAX's persistent compilation cache on (in ``folder``, default the project's cache:
-    ``<cache>/jax/<cache_key()>``), caching every executable whatever its size or compile time.
+    ``<cache>/jax/<cache_key()>``), caching every executable whatever its size that took at least
+    ``min_compile_seconds`` to compile (0: every one, as the CLI does; the test suite keeps those of
+    1 s or more, where writing them costs less than it saves).
 
     Returns the folder, or None when ``ONESHOT_COMPILATION_CACHE=0`` turns the cache off.
     """
@@ -71,7 +73,7 @@ def enable(folder: str | os.PathLike | None = None) -> Path | None:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(folder))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return folder
 

@@ -12,10 +12,7 @@ from oneshot import compilation  # noqa: E402  (after the environment it reads)
 # those; warm: 38 s and 59 s). A program one process compiled is then loaded by the other worker
 # and by later runs. ONESHOT_COMPILATION_CACHE=0 turns it off here too. It must be on before the
 # first JAX computation of the process, hence here, before any test module is imported.
-if compilation.enable() is not None:
-    import jax
-
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)  # JAX's default
+compilation.enable(min_compile_seconds=1.0)  # JAX's own default floor
 
 
 def pytest_collection_modifyitems(config, items):
