@@ -30,8 +30,8 @@ from eval.metrics import OPERATIONAL_NMAE
 from eval.peer import PEER_HEAD, peer_results
 from oneshot.errors import InputError
 from eval.sharded import games_on
-from eval.selection import (choose_augment, choose_nuisance, chosen_record, default_candidates, select_defaults,
-                            validate_mlp)
+from eval.selection import (choose_augment, choose_nuisance, chosen_record, default_candidates, project_row,
+                            select_defaults, validate_mlp)
 from eval.stats import crossed_bootstrap, level_table, summarise as summarise_result
 from oneshot import io
 from oneshot.compilation import CompileCounter
@@ -301,9 +301,9 @@ def paired_difference(a: np.ndarray, b: np.ndarray, clusters: np.ndarray, levels
 
 @dataclasses.dataclass
 class Measured:
-    """What :func:`measure` found: the metrics (JSON-ready), the summary's head, the test pools, the
-    kept test images, the default's memory config, G (for pictures of the game) and the nuisance
-    directions removed per head ({head: (U, Choice)})."""
+    """What :func:`measure` found: the metrics (JSON-ready), the summary's head, the test pools, the kept test
+    images, the default's memory config, G (for pictures of the game), the nuisance directions removed per head
+    ({head: (U, Choice)}) and the project default's row on ``head`` (``eval.selection.project_row``)."""
 
     metrics: dict
     head: str
@@ -312,6 +312,7 @@ class Measured:
     config: object
     generator: object
     nuisance: dict | None = None
+    row: str = "default"
 
 
 def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: Callable | None = None,
@@ -358,10 +359,10 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
     games_s = time.perf_counter() - t
     log(f"games: {games_s:.1f} s on {games_device} ({compiles.describe()})")
     summary = summarise(results, pools["test"], spec.seed)
-    print_table(summary, spec, head, log, {k: r["tests"] for k, r in results.items()})
+    print_table(summary, spec, head, log, {k: r["tests"] for k, r in results.items()}, row := project_row(head, nuisance))
     metrics = {
         "benchmark": spec.to_json(), "digest": spec.digest(),
-        "default": chosen_record(head, choice),
+        "default": chosen_record(head, choice, nuisance),
         **({"default_whole_image": chosen_record(image[0], image[2])} if image else {}),
         "mlp": {h: {"settings": dataclasses.asdict(m), "validation": c.to_json()} for h, (m, c) in mlps.items()},
         "nuisance": {h: {"rank": int(np.shape(u)[1]), "selection": c.to_json()} for h, (u, c) in nuisance.items()},
@@ -373,7 +374,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
         "timings": {**seconds, "games_s": games_s, "games_device": games_device, "compiled": compiles.compiled, "total_s": time.perf_counter() - t0},
         "run": run_info(spec), "extractor": extractor.describe(), "hands_out_of_view": hands,
     }
-    return Measured(metrics, head, pools["test"], images, config, generator, nuisance)
+    return Measured(metrics, head, pools["test"], images, config, generator, nuisance, row)
 
 
 def write_figures(m: Measured, out_dir: Path) -> list[Path]:
@@ -382,8 +383,8 @@ def write_figures(m: Measured, out_dir: Path) -> list[Path]:
     from eval.figures_benchmark import adapter_curve, learning_curves, per_condition
 
     summary, backbone = m.metrics["test"], m.metrics["benchmark"]["extractor"]
-    out = [per_condition(summary, m.head, out_dir / "per_condition.png", backbone),
-           learning_curves(summary, m.metrics["counts"], m.head, out_dir / "learning_curves.png", backbone)]
+    out = [per_condition(summary, m.head, out_dir / "per_condition.png", backbone, m.row),
+           learning_curves(summary, m.metrics["counts"], m.head, out_dir / "learning_curves.png", backbone, m.row)]
     if "adapter" in m.metrics:
         out.append(adapter_curve(summary, out_dir / "adapter_curve.png", backbone))
     return out
@@ -393,8 +394,7 @@ def run(spec: B.BenchmarkSpec, out_dir: str | Path = "runs/benchmark", progress:
         evaluate: Callable | None = None, games_device: str = "default") -> dict:
     """The whole benchmark; writes ``OUTPUT_FILES`` into ``out_dir`` and returns the metrics."""
     out_dir = io.check_output_dir(out_dir, "--out", OUTPUT_FILES)  # before minutes of work (measure validates)
-    m = measure(spec, progress, log, evaluate, games_device=games_device)
-    figures = write_figures(m, out_dir)
+    figures = write_figures(m := measure(spec, progress, log, evaluate, games_device=games_device), out_dir)
     io.write_json(out_dir / "benchmark.json", m.metrics)
     log(f"wrote {out_dir / 'benchmark.json'}, " + ", ".join(str(f) for f in figures))
     return m.metrics

@@ -28,9 +28,10 @@ def _cell(s: dict, level: str, i: int = -1) -> str:
     return _point({q: s[level][q][i] for q in ("mean", "lo", "hi")})
 
 
-def print_table(summary: dict, spec, head: str, log, tests: dict | None = None) -> None:
+def print_table(summary: dict, spec, head: str, log, tests: dict | None = None, row: str = "default") -> None:
     """NMAE8 mean [95% cluster interval] per level at the largest count, per kind of test pose; with
-    ``tests`` ({kind: (G, T) test poses}) the default's interval resampling the poses too."""
+    ``tests`` ({kind: (G, T) test poses}) the default's interval resampling the poses too. The row
+    ``head/row`` (``eval.selection.project_row``) is marked * as the project's default."""
     for kind, s in summary.items():
         levels = s["levels"]
         log(f"\n{kind} test poses, F = {spec.extractor}: {s['conditions']} held-out base conditions, {s['games']} games, "
@@ -46,7 +47,7 @@ def print_table(summary: dict, spec, head: str, log, tests: dict | None = None) 
         rows += [("peer (pose detector)", s["peer"])] if "peer" in s else []
         for name, r in rows:
             op = np.mean([r["operational"][lv]["mean"][-1] for lv in levels])
-            mark = " *" if name == f"{head}/default" else "  "
+            mark = " *" if name == f"{head}/{row}" else "  "
             log(f"{name + mark:28s} " + " ".join(f"{_cell(r['nmae8'], lv):>22s}" for lv in levels)
                 + f" {100 * op:10.1f}%")
         novel = s["heads"].get(head, {}).get("novel", {})
@@ -56,9 +57,11 @@ def print_table(summary: dict, spec, head: str, log, tests: dict | None = None) 
             log(f"the {len(np.unique(tests[kind]))} {kind} test poses are shared by every condition; resampled "
                 "as well, the intervals of the default's rows are:")
         for m, iv in crossed:
-            log(f"{head + '/' + m + ' *':28s} " + " ".join(
+            log(f"{head + '/' + m + (' *' if m == row else '  '):28s} " + " ".join(
                 f"{_cell({lv: {'mean': iv[lv]['mean'], 'lo': iv[lv]['lo_poses'], 'hi': iv[lv]['hi_poses']}}, lv):>22s}"
                 for lv in levels))
+        log(f"* the project's default: {head}/{row}" + (" (the default's option set, its head's chosen nuisance "
+                                                         "directions removed)" if row != "default" else ""))
         for h, hs in s["heads"].items():
             for name, d in ((n, hs[n]) for n in PAIRED if n in hs):
                 log(f"{h + ' ' + name.replace('_minus_', ' - ').replace('_', ' '):28s} " + " ".join(
@@ -68,5 +71,5 @@ def print_table(summary: dict, spec, head: str, log, tests: dict | None = None) 
             if hs.get("adapter_curve"):
                 log(f"{h}: the key adapter fitted on N training people x rooms (its rank chosen on validation "
                     "conditions), NMAE8 % at the largest count")
-                for k, row in hs["adapter_curve"].items():
-                    log(f"{'  N = ' + str(k):28s} " + " ".join(f"{_point(row[lv]):>22s}" for lv in levels))
+                for k, point in hs["adapter_curve"].items():
+                    log(f"{'  N = ' + str(k):28s} " + " ".join(f"{_point(point[lv]):>22s}" for lv in levels))

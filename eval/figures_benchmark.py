@@ -39,39 +39,40 @@ COLOURS = {name: PALETTE[i] for i, (name, _) in enumerate(ROWS + (("oracle", "")
 """One colour per method in every panel and figure."""
 
 
-def _label(name: str, head: str, backbone: str = "") -> str:
+def _label(name: str, head: str, backbone: str = "", row: str = "default") -> str:
     """A method's legend label; the paper's rule names its backbone (this project runs the rule on F's
-    features, by default DINOv2-S/14, not the paper's ViT-S/8)."""
+    features, by default DINOv2-S/14, not the paper's ViT-S/8); ``row`` (``eval.selection.project_row``)
+    is labelled the project's default."""
     if name == "paper":
         return dict(ROWS)[name] + f", {backbone + ' ' if backbone else ''}cls keys"
-    return dict(ROWS)[name] + f", {head} keys"
+    return ("* the project's default: " if name == row else "") + dict(ROWS)[name] + f", {head} keys"
 
 
-def _rows(kind_summary: dict, head: str, backbone: str = "") -> list[tuple[str, str, dict]]:
+def _rows(kind_summary: dict, head: str, backbone: str = "", row: str = "default") -> list[tuple[str, str, dict]]:
     """(method, label, method summary) of the default's head, the paper's rule on CLS keys, and the oracle."""
     heads = kind_summary["heads"]
     out = []
     for name, _ in ROWS:
         h = "cls" if name == "paper" else head
         if name in heads.get(h, {}).get("novel", {}):
-            out.append((name, _label(name, head, backbone), heads[h]["novel"][name]))
+            out.append((name, _label(name, head, backbone, row), heads[h]["novel"][name]))
     out.append(("oracle", "oracle G(E(p))", kind_summary["oracle"]))
     if "peer" in kind_summary:  # the pose detector retargeted (BenchmarkSpec.pose)
         out.append(("peer", "peer: pose detector retargeted", kind_summary["peer"]))
     return out
 
 
-def per_condition(summary: dict, head: str, path: str | Path, backbone: str = "") -> Path:
+def per_condition(summary: dict, head: str, path: str | Path, backbone: str = "", row: str = "default") -> Path:
     """One dot per held-out test condition (person x room) per level and method, at the largest pair
     count, with the mean and its 95% cluster interval as a bar; one panel per kind of test pose.
-    ``backbone`` (F's name) labels the paper's row and the title."""
+    ``backbone`` (F's name) labels the paper's row and the title, ``row`` the project's default."""
     plt = _plt()
     kinds = list(summary)
     fig, axes = plt.subplots(1, len(kinds), figsize=(7 * len(kinds), 4.6), sharey=True, squeeze=False,
                              layout="constrained")
     for ax, kind in zip(axes[0], kinds):
         s = summary[kind]
-        levels, rows = s["levels"], _rows(s, head, backbone)
+        levels, rows = s["levels"], _rows(s, head, backbone, row)
         width = 0.8 / len(rows)
         for r, (name, label, m) in enumerate(rows):
             for li, lv in enumerate(levels):
@@ -98,9 +99,11 @@ def _f(backbone: str) -> str:
     return f"F = {backbone}. " if backbone else ""
 
 
-def learning_curves(summary: dict, counts: Sequence[int], head: str, path: str | Path, backbone: str = "") -> Path:
+def learning_curves(summary: dict, counts: Sequence[int], head: str, path: str | Path, backbone: str = "",
+                    row: str = "default") -> Path:
     """NMAE8 on novel shown poses against taught pairs, one panel per level, 95% cluster bands; a
-    last panel: taught poses seen again on another take of the same condition (never the taught image)."""
+    last panel: taught poses seen again on another take of the same condition (never the taught image).
+    ``row`` (``eval.selection.project_row``) is labelled the project's default."""
     from eval.figures import pair_count_axis
 
     plt = _plt()
@@ -108,11 +111,12 @@ def learning_curves(summary: dict, counts: Sequence[int], head: str, path: str |
     levels = s["levels"]
     fig, axes = plt.subplots(1, len(levels) + 1, figsize=(3.6 * (len(levels) + 1), 3.8), sharey=True,
                              squeeze=False, layout="constrained")
-    panels = [(lv, [(name, label, m["nmae8"][lv]) for name, label, m in _rows(s, head, backbone)
+    panels = [(lv, [(name, label, m["nmae8"][lv]) for name, label, m in _rows(s, head, backbone, row)
                     if len(m["nmae8"][lv]["mean"]) == len(counts)]) for lv in levels]
     taught = s["heads"][head]["taught_retake"]
-    panels.append(("taught poses, another take", [(n, _label(n, head), taught[n]["nmae8"]["retake"])
-                                                  for n in ("default", "nearest", "mean") if n in taught]))
+    panels.append(("taught poses, another take", [(n, _label(n, head, row=row), taught[n]["nmae8"]["retake"])
+                                                  for n in dict.fromkeys(("default", row, "nearest", "mean"))
+                                                  if n in taught]))
     for ax, (title, lines) in zip(axes[0], panels):
         for name, label, iv in lines:
             c = COLOURS[name]

@@ -201,9 +201,22 @@ def select_defaults(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSp
     return pick(list(scores)), (pick(image) if image else None)
 
 
-def chosen_record(head: str, choice: Choice) -> dict:
-    """What a run records of a chosen default: its head, memory option set and the selection."""
-    return {"head": head, "memory": choice.chosen.split("/", 1)[1], "selection": choice.to_json()}
+def project_row(head: str, nuisance: Mapping | None = None) -> str:
+    """The benchmark row of the project's default on ``head``: ``default_nuisance`` where
+    :func:`choose_nuisance` ({head: (U, Choice)}) removed one or more directions from the head's keys,
+    else ``default``. The project's default is the chosen head and option set with that rank's directions
+    removed (``eval.defaults``: HEAD, MEMORY, NUISANCE), so this row is the one the live system plays."""
+    return "default_nuisance" if nuisance and head in nuisance and np.shape(nuisance[head][0])[1] > 0 else "default"
+
+
+def chosen_record(head: str, choice: Choice, nuisance: Mapping | None = None) -> dict:
+    """What a run records of a chosen default: its head, memory option set and the selection; with
+    ``nuisance`` ({head: (U, Choice)}) also the rank removed on the head and its row (:func:`project_row`)."""
+    out = {"head": head, "memory": choice.chosen.split("/", 1)[1], "selection": choice.to_json()}
+    if nuisance is not None:
+        out.update(nuisance_rank=int(np.shape(nuisance[head][0])[1]) if head in nuisance else 0,
+                   row=project_row(head, nuisance))
+    return out
 
 
 def validate_mlp(pools: Mapping[str, trials.FeaturePool], spec: B.BenchmarkSpec, generator,

@@ -15,6 +15,7 @@ from eval.views import split_views
 from eval import selection as S
 from eval import trials
 from eval.benchmark_run import summarise, held_out_results
+from eval.benchmark_table import print_table
 from oneshot.errors import InputError
 
 SPEC = B.BenchmarkSpec.quick()
@@ -352,6 +353,16 @@ def test_nuisance_directions_are_found_on_validation_and_help_on_held_out_condit
         assert "default_nuisance" in summary[kind]["heads"]["cls"]["taught_retake"]
     d = summary["shown"]["heads"]["cls"]["nuisance_minus_default"]  # the paired difference, its interval
     assert set(d) == {*summary["shown"]["levels"], "all"} and d["all"]["lo"] <= d["all"]["mean"] <= d["all"]["hi"] < 0
+    # the project's default is that row: recorded with its rank, starred in the table (and only it)
+    chosen = {"cls": (u, choice)}
+    record = S.chosen_record("cls", S.Choice("cls/centred_dot_d1", "cls/centred_dot_d1", (), {}, {}, 8, 1), chosen)
+    assert (record["memory"], record["nuisance_rank"], record["row"]) == ("centred_dot_d1", r, "default_nuisance")
+    assert S.project_row("cls", {"cls": (u[:, :0], choice)}) == S.project_row("cls", None) == "default"
+    lines = []
+    print_table(summary, spec, "cls", lines.append, row=S.project_row("cls", chosen))
+    starred = [line.split()[0] for line in lines if line.split()[1:2] == ["*"]]
+    assert set(starred) == {"cls/default_nuisance"} and len(starred) == 4, starred  # 2 kinds: its row, its crossed row
+    assert "* the project's default: cls/default_nuisance" in "\n".join(lines)
 
 
 def test_choice_rule_takes_the_simpler_of_tied_candidates_and_the_best_when_separated():
