@@ -35,6 +35,7 @@ from eval.mlp import MLP, mlp_method  # noqa: F401 (re-exported)
 from eval.scoring import SCORE_BUCKET, arm_points, pose_points_shape, pose_scores, score  # noqa: F401 (re-exported)
 from eval.pools import ROLES, FeaturePool, Games, Section, _rendered, condition_span, draw_games, refuse_test  # noqa: F401 (re-exported)
 from oneshot import memory as M
+from oneshot.compilation import compile_together
 from oneshot.errors import InputError
 from oneshot.game import Method, game_arrays, play, recall
 
@@ -207,7 +208,7 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
     if {"novel", "taught"} & set(extra_tests):
         raise InputError(f"extra test sets may not be called 'novel' or 'taught': {list(extra_tests)}")
     where = placement or _OneDevice()
-    placed, points = {}, None
+    placed, points, plan = {}, None, {}
     out = {"novel": {}, "taught": {}, **{name: {} for name in extra_tests}}
     for name, method in methods.items():
         span = inner_product_only(method)
@@ -217,8 +218,14 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
             placed[span] = dataclasses.replace(src, features=features, latents=latents, poses=poses)
             if points is None:  # a span keeps the poses: their arm points are made once
                 points = arm_points(poses)
-        per_count = [_evaluate_count(games, placed[span], points, method, int(k), generator, taught, where,
-                                     batch_games, per_pose, extra_tests) for k in counts]
+        plan[name] = placed[span]
+    run = functools.partial(_evaluate_count, games, points=points, generator=generator, taught=taught, where=where,
+                            batch_games=batch_games, per_pose=per_pose, extra_tests=extra_tests)
+    distinct = {(_args(m, 1, taught, int(np.shape(plan[n].features)[-1]))[0], id(plan[n])): (n, m)
+                for n, m in methods.items()}  # the programs: the methods that share one compile it once
+    compile_together([run(plan[n], method=m, k=int(counts[0]), lower_only=True) for n, m in distinct.values()])
+    for name, method in methods.items():
+        per_count = [run(plan[name], method=method, k=int(k)) for k in counts]
         for part in out:
             if per_count[0][part]:
                 out[part][name] = {m: np.stack([c[part][m] for c in per_count]) for m in per_count[0][part]}
@@ -255,9 +262,10 @@ def _span(pool: FeaturePool) -> FeaturePool:
 
 def _evaluate_count(games: Games, pool: FeaturePool, points: Array, method: Method, k: int, generator,
                     taught: bool, where, batch_games: int | None, per_pose: tuple[str, ...] = (),
-                    extra_tests: Mapping[str, np.ndarray] | None = None) -> dict:
+                    extra_tests: Mapping[str, np.ndarray] | None = None, lower_only: bool = False) -> dict:
     """{"novel"/"taught"/each extra test set: {metric: (L, G)}} of every game at k taught pairs, in
-    batches; ``points`` are the arm points of the pool's poses (:func:`arm_points`)."""
+    batches; ``points`` are the arm points of the pool's poses (:func:`arm_points`). With ``lower_only``,
+    the first batch's :func:`answers` lowered, not run (the program every batch and count calls)."""
     n_games = len(games)
     whole = padded_batch(n_games)
     batch = where.batch(min(batch_games or whole, whole))
@@ -271,9 +279,11 @@ def _evaluate_count(games: Games, pool: FeaturePool, points: Array, method: Meth
         e = min(s + batch, n_games)
         cond, teach, test = (pad_rows(a[s:e], batch) for a in (games.condition, games.teach, games.test))
         more = [pad_rows(np.asarray(t)[s:e], batch) for t in extra.values()]
-        v_novel, v_taught, v_more = answers(Games(pool, *(where.games(a, batch) for a in (cond, teach, test))),
-                                            compiled, count, taught, numbers,
-                                            tuple(where.games(t, batch) for t in more))
+        args = (Games(pool, *(where.games(a, batch) for a in (cond, teach, test))), compiled, count, taught, numbers,
+                tuple(where.games(t, batch) for t in more))
+        if lower_only:
+            return answers.lower(*args)
+        v_novel, v_taught, v_more = answers(*args)
         for name, v, t in zip(["novel", *extra], [v_novel, *v_more], [test, *more]):
             chunks[name].append(where.results(score(v, poses[t], generator, target_points=points[t],
                                                     per_pose=per_pose), e - s))

@@ -23,6 +23,9 @@ from pathlib import Path
 ENV = "ONESHOT_COMPILATION_CACHE"
 """Environment variable: "0" turns the persistent compilation cache off."""
 
+THREADS_ENV = "ONESHOT_COMPILE_THREADS"
+"""Environment variable: how many programs :func:`compile_together` compiles at once (1: one by one)."""
+
 
 def host_signature() -> str:
     """What a CPU executable depends on: the CPU model and its instruction-set flags."""
@@ -122,3 +125,34 @@ class CompileCounter:
     def describe(self) -> str:
         return (f"{self.requested} programs ({self.compiled} compiled, {self.cache_hits} from the "
                 f"persistent cache; {self.seconds:.1f} s)")
+
+
+def compile_threads() -> int:
+    """Programs compiled side by side by :func:`compile_together`: ``ONESHOT_COMPILE_THREADS``, else half
+    the CPU cores this process may use (the other half runs what is compiled), at most 8: 1 on two
+    cores. An InputError names the variable if it is not a positive integer."""
+    value = os.environ.get(THREADS_ENV, "").strip()
+    if not value:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        return max(1, min(8, cores // 2))
+    if not value.isdigit() or int(value) < 1:
+        from oneshot.errors import InputError
+
+        raise InputError(f"{THREADS_ENV}={value!r}: expected a positive integer (1 compiles one program at a time)")
+    return int(value)
+
+
+def compile_together(lowered: list, threads: int | None = None) -> None:
+    """Compile lowered programs (``jax.jit(f).lower(...)``) side by side in ``threads`` threads
+    (:func:`compile_threads` when None), so that their later calls find them compiled. XLA compiles
+    outside Python's interpreter lock, so a batch of programs costs about its longest one where cores
+    are free; tracing and lowering stay sequential (they hold the lock). One program, or one
+    thread, compiles nothing here: the calls compile as before. ``CompileCounter.seconds`` then
+    sums the programs' compile times, which overlap."""
+    threads = compile_threads() if threads is None else threads
+    if threads < 2 or len(lowered) < 2:
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(min(threads, len(lowered))) as pool:
+        list(pool.map(lambda low: low.compile(), lowered))

@@ -155,3 +155,31 @@ def test_mlps_that_differ_only_in_learning_rate_and_steps_share_one_program():
                 f, latents, numbers))
             bound = EPS64 * method.steps * (P + N + method.hidden) * np.abs(own).max()
             np.testing.assert_allclose(as_data, own, rtol=0, atol=bound, err_msg=name)
+
+
+def test_programs_compiled_side_by_side_answer_the_same_and_compile_once(monkeypatch):
+    """``evaluate`` compiles its methods' programs in threads (``ONESHOT_COMPILE_THREADS``) before
+    running them: the same answers to the bit, and no program compiled twice (the calls find them)."""
+    from oneshot.compilation import CompileCounter, compile_threads
+    from oneshot.errors import InputError
+
+    games = _pool_and_games()
+    ms = {name: m for name, m in methods("float32").items() if name in ("dot d=3", "centred cosine", "centred queries",
+                                                                       "nearest", "mlp")}
+    runs = {}
+    for threads in ("1", "3"):
+        monkeypatch.setenv("ONESHOT_COMPILE_THREADS", threads)
+        assert compile_threads() == int(threads)
+        jax.clear_caches()
+        with CompileCounter() as c:
+            runs[threads] = (trials.evaluate(games, ms, [4, P], _generator), c.requested)
+    (one, n_one), (three, n_three) = runs.values()
+    assert n_three == n_one >= len(ms)
+    for part in ("novel", "taught"):
+        for name in ms:
+            for metric, v in one[part][name].items():
+                np.testing.assert_array_equal(three[part][name][metric], v, err_msg=f"{part} {name} {metric}")
+    for bad in ("0", "two", "-1"):
+        monkeypatch.setenv("ONESHOT_COMPILE_THREADS", bad)
+        with pytest.raises(InputError, match=f"ONESHOT_COMPILE_THREADS='{bad}': expected a positive integer"):
+            compile_threads()
