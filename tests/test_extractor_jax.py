@@ -388,3 +388,23 @@ def test_attention_auto_takes_cudnn_only_for_bfloat16_on_an_nvidia_gpu():
         resolve_attention("cudnn", "float32", gpu)
     with pytest.raises(InputError, match="attention 'flash': expected one of auto, xla, cudnn"):
         resolve_attention("flash", "bfloat16")
+
+
+def test_f_compiles_ahead_while_the_caller_works_and_its_first_batch_compiles_nothing(tmp_path):
+    """``load_extractor(backend="jax")`` starts F's compilation in a background thread
+    (``JaxViT.compile_ahead``); the first batch waits for it and compiles no program of its own, and
+    its features equal those of a network compiled at its first call."""
+    from oneshot.compilation import CompileCounter
+
+    path = tmp_path / "vit.onnx"
+    write_tiny_vit(path, "dinov2", patch=14, width=32, depth=2, heads=2, mlp=64, pos_grid=16)
+    images = list(np.random.default_rng(0).integers(0, 256, (3, 240, 320, 3), dtype=np.uint8))
+    with CompileCounter() as ahead:
+        ex = load_extractor(str(path), backend="jax", pool=2, relative=True, batch_size=4)
+        ex.jax._ahead.join()  # the thread's own program, for the count below
+    with CompileCounter() as first:
+        got = ex(images)
+    assert ahead.requested >= 1 and first.requested == 0, (ahead.describe(), first.describe())
+    plain = JaxViT(path, dtype="float32", batch_size=4)  # compiled at its first call
+    want = head(plain(np.stack([preprocess(i, ex.input_size) for i in images])), 2, True)
+    np.testing.assert_array_equal(got, want)

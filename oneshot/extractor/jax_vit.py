@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import threading
 from pathlib import Path
 from typing import Any, Callable
 
@@ -396,6 +397,25 @@ class JaxViT:
         self.attention = resolve_attention(attention, dtype, self.device)
         self._tokens = tokens_fn(self.spec, dtype, self.attention)
         self.params = jax.device_put(params, self.device)
+        self._ahead: threading.Thread | None = None
+
+    def compile_ahead(self, size: int) -> None:
+        """Compile the network for a batch of (3, size, size) pixels in a background thread, so that its
+        compilation overlaps what the caller does before the first batch (the benchmark: the dataset,
+        the world and the render workers' first images; on a GPU F's float32 program takes tens of
+        seconds to compile). The first call waits for it; a failure here is left to that call, which
+        compiles as it would have."""
+        pixels = jax.ShapeDtypeStruct((self.batch_size, 3, size, size), jnp.float32,
+                                      sharding=jax.sharding.SingleDeviceSharding(self.device))
+
+        def work():
+            try:
+                self._tokens.lower(self.params, pixels).compile()
+            except Exception as e:  # noqa: BLE001 - said by the first call, which compiles anew
+                log.debug("F compile ahead failed: %s", e)
+
+        self._ahead = threading.Thread(target=work, name="F compile ahead", daemon=True)
+        self._ahead.start()
 
     def check_size(self, size: int, path) -> None:
         """InputError unless the graph's position embedding covers a size x size input."""
@@ -406,6 +426,9 @@ class JaxViT:
 
     def __call__(self, blob: np.ndarray) -> np.ndarray:
         """The output for (B, C, S, S) float32 pixels, as a float32 NumPy array."""
+        if self._ahead is not None:
+            self._ahead.join()
+            self._ahead = None
         outs, step = [], self.batch_size
         for start in range(0, blob.shape[0], step):
             chunk = blob[start : start + step]

@@ -183,6 +183,7 @@ class Extractor:
 
         vit = JaxViT(self.path, self.output_name, self.config.dtype, self.fixed_batch or self.config.batch_size)
         vit.check_size(self.input_size, self.path)
+        vit.compile_ahead(self.input_size)
         return vit
 
     @property
