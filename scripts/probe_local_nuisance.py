@@ -12,9 +12,10 @@ the loss elsewhere, in two stages that are never mixed:
    removed (estimated on validation conditions, as ``eval.selection.choose_nuisance`` does), chosen by
    ``eval.selection.choose`` (the simpler of tied candidates: no local linear answer, then fewer
    directions). Per level and the mean over levels, with 95% cluster intervals.
-2. ``--held-out``: the chosen candidate and the project's default on the full benchmark's held-out
-   test games (16 conditions x 8 games, 100 pairs, shown and natural poses; the very games of
-   ``oneshot benchmark``), with the paired difference. Run only after stage 1 has chosen.
+2. ``--held-out``: the chosen candidate (or ``--candidate NAME``: a row reported, never a choice) and
+   the project's default on the full benchmark's held-out test games (16 conditions x 8 games, 100
+   pairs, shown and natural poses; the very games of ``oneshot benchmark``), with the paired
+   difference. Run only after stage 1 has chosen.
 
 Reads the full benchmark's cached pools (``oneshot benchmark`` builds them). Writes JSON.
 
@@ -115,6 +116,8 @@ def held_out_stage(pools: dict, spec, generator, head: str, chosen: str, u: np.n
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m scripts.probe_local_nuisance", description=__doc__.splitlines()[0])
     p.add_argument("--held-out", action="store_true", help="stage 2: the chosen candidate on the held-out test games")
+    p.add_argument("--candidate", help="stage 2 plays this candidate (NAME/rR) instead of the chosen one: a row "
+                                       "measured and reported, never a choice (the choice is stage 1's)")
     p.add_argument("--out", default="runs/probe_local_nuisance.json")
     a = p.parse_args(argv)
     from eval import benchmark as B
@@ -137,7 +140,12 @@ def main(argv=None) -> int:
           f"[{100 * choice.margin['lo']:+.2f}, {100 * choice.margin['hi']:+.2f}])")
     result = {"machine": machine(), "head": head, "selection": rows, "choice": choice.to_json()}
     if a.held_out:
-        result["held_out"] = held_out_stage(pools, spec, generator, head, choice.chosen, u)
+        if a.candidate and a.candidate not in rows:
+            raise SystemExit(f"--candidate {a.candidate}: expected one of {', '.join(rows)}")
+        played = a.candidate or choice.chosen
+        print(f"held out: {played}" + (" (named, not chosen: measured, not adopted)" if a.candidate else " (chosen)"))
+        result["held_out"] = {"played": played, "chosen": played == choice.chosen,
+                              **held_out_stage(pools, spec, generator, head, played, u)}
     io.write_json(a.out, result)
     print(f"wrote {a.out}")
     return 0
