@@ -128,11 +128,17 @@ class CompileCounter:
 
 
 def compile_threads() -> int:
-    """Programs compiled side by side by :func:`compile_together`: ``ONESHOT_COMPILE_THREADS``, else half
-    the CPU cores this process may use (the other half runs what is compiled), at most 8: 1 on two
-    cores. An InputError names the variable if it is not a positive integer."""
+    """Programs compiled side by side by :func:`compile_together`: ``ONESHOT_COMPILE_THREADS``, else 1 where
+    JAX's default backend is the CPU (XLA already spreads one CPU program's compilation over the cores:
+    on the 2-core AMD EPYC VM, six of the games' programs compiled in 4.9 s one at a time and in
+    5.7-6.0 s two at a time), and on an accelerator half the host's cores this process may use, at
+    most 8. An InputError names the variable if it is not a positive integer."""
     value = os.environ.get(THREADS_ENV, "").strip()
     if not value:
+        import jax
+
+        if jax.default_backend() == "cpu":
+            return 1
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
         return max(1, min(8, cores // 2))
     if not value.isdigit() or int(value) < 1:

@@ -77,7 +77,7 @@ def selection_stage(pools: dict, spec, generator, head: str, log=print) -> tuple
 
 
 def held_out_stage(pools: dict, spec, generator, head: str, chosen: str, u: np.ndarray, log=print) -> dict:
-    """{kind: {row: {level: interval}, "chosen - default": {level: paired interval}}} on the benchmark's
+    """{kind: {row: {level: interval}, "played - default": {level: paired interval}}} on the benchmark's
     held-out games (``eval.benchmark_run.held_out_results`` draws the same), 100 pairs."""
     from eval import benchmark as B
     from eval import key_space, trials
@@ -105,7 +105,7 @@ def held_out_stage(pools: dict, spec, generator, head: str, chosen: str, u: np.n
                    for row, v in res.items()}
         out[kind] = {row: {lv: {q: s[lv][q][-1] for q in ("mean", "lo", "hi")} for lv in tested}
                      for row, s in summary.items()}
-        out[kind]["chosen - default"] = paired_difference(res[chosen]["nmae8"], res["default_nuisance"]["nmae8"],
+        out[kind]["played - default"] = paired_difference(res[chosen]["nmae8"], res["default_nuisance"]["nmae8"],
                                                           games.condition, test.levels, tested, spec.seed)
         log(f"{kind} test poses, 100 pairs, held out:")
         for row, v in out[kind].items():
