@@ -35,7 +35,7 @@ from eval.mlp import MLP, mlp_method  # noqa: F401 (re-exported)
 from eval.scoring import SCORE_BUCKET, arm_points, pose_points_shape, pose_scores, score  # noqa: F401 (re-exported)
 from eval.pools import ROLES, FeaturePool, Games, Section, _rendered, condition_span, draw_games, refuse_test  # noqa: F401 (re-exported)
 from oneshot import memory as M
-from oneshot.compilation import compile_together
+from oneshot.compilation import compile_threads, compile_together
 from oneshot.errors import InputError
 from oneshot.game import Method, game_arrays, play, recall
 
@@ -223,7 +223,8 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
                             batch_games=batch_games, per_pose=per_pose, extra_tests=extra_tests)
     distinct = {(_args(m, 1, taught, int(np.shape(plan[n].features)[-1]))[0], id(plan[n])): (n, m)
                 for n, m in methods.items()}  # the programs: the methods that share one compile it once
-    compile_together([run(plan[n], method=m, k=int(counts[0]), lower_only=True) for n, m in distinct.values()])
+    if len(distinct) > 1 and compile_threads() > 1:  # lowered here only to be compiled side by side
+        compile_together([run(plan[n], method=m, k=int(counts[0]), lower_only=True) for n, m in distinct.values()])
     for name, method in methods.items():
         per_count = [run(plan[name], method=method, k=int(k)) for k in counts]
         for part in out:
