@@ -130,8 +130,9 @@ class CompileCounter:
 def compile_threads() -> int:
     """Programs compiled side by side by :func:`compile_together`: ``ONESHOT_COMPILE_THREADS``, else 1 where
     JAX's default backend is the CPU (XLA already spreads one CPU program's compilation over the cores:
-    on the 2-core AMD EPYC VM, six of the games' programs compiled in 4.9 s one at a time and in
-    5.7-6.0 s two at a time), and on an accelerator half the host's cores this process may use, at
+    on the 2-core AMD EPYC VM one head's five games' programs compiled in 3.73 s one at a time and in
+    3.92 s two at a time, ``scripts/bench_compile_threads.py``), and on an accelerator half the host's
+    cores this process may use, at
     most 8. An InputError names the variable if it is not a positive integer."""
     value = os.environ.get(THREADS_ENV, "").strip()
     if not value:
