@@ -414,7 +414,9 @@ class JaxViT:
             except Exception as e:  # noqa: BLE001 - said by the first call, which compiles anew
                 log.debug("F compile ahead failed: %s", e)
 
-        self._ahead = threading.Thread(target=work, name="F compile ahead", daemon=True)
+        # not a daemon: a process that ends before its first batch waits for the compilation rather than
+        # tear down a thread inside XLA (an interpreter that exits kills daemon threads mid-call)
+        self._ahead = threading.Thread(target=work, name="F compile ahead", daemon=False)
         self._ahead.start()
 
     def check_size(self, size: int, path) -> None:
