@@ -118,6 +118,8 @@ def main(argv=None) -> int:
     p.add_argument("--held-out", action="store_true", help="stage 2: the chosen candidate on the held-out test games")
     p.add_argument("--candidate", help="stage 2 plays this candidate (NAME/rR) instead of the chosen one: a row "
                                        "measured and reported, never a choice (the choice is stage 1's)")
+    p.add_argument("--select-pairs", type=int, default=None,
+                   help="pairs taught in the selection games (default: the spec's select_teach_poses, 40)")
     p.add_argument("--out", default="runs/probe_local_nuisance.json")
     a = p.parse_args(argv)
     from eval import benchmark as B
@@ -132,6 +134,10 @@ def main(argv=None) -> int:
     with World(WorldConfig()) as world:  # the cached pools (a missing one is built, as the benchmark would)
         pools = {role: B.load_pool(spec, role, world, extractor, generator, natural, False, 0, print)[0]
                  for role in ("selection", "validation") + (("test",) if a.held_out else ())}
+    if a.select_pairs is not None:  # the pools hold select_candidates poses to teach from; the games draw fewer
+        if not 1 <= a.select_pairs <= spec.select_candidates:
+            raise SystemExit(f"--select-pairs {a.select_pairs}: expected 1..{spec.select_candidates}")
+        spec = dataclasses.replace(spec, select_teach_poses=a.select_pairs)
     print(f"selection conditions ({spec.selection_conditions} x {spec.select_games_per_condition} games, "
           f"{spec.select_teach_poses} pairs), head {head}, NMAE8 % [95% cluster interval]:")
     rows, choice, u = selection_stage(pools, spec, generator, head)
