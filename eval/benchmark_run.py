@@ -34,7 +34,7 @@ from eval.selection import (choose_augment, choose_nuisance, chosen_record, defa
                             select_defaults, validate_mlp)
 from eval.stats import crossed_bootstrap, level_table, summarise as summarise_result
 from oneshot import io
-from oneshot.compilation import CompileCounter
+from oneshot.compilation import CompileCounter, compile_threads
 from oneshot.provenance import run_info
 
 OUTPUT_FILES = ("benchmark.json", "per_condition.png", "learning_curves.png", "adapter_curve.png")
@@ -321,7 +321,7 @@ def measure(spec: B.BenchmarkSpec, progress: bool = True, log=print, evaluate: C
     from eval.render_pool import render_workers
 
     spec.validate()
-    render_workers(), games_on(games_device)  # a bad ONESHOT_RENDER_WORKERS or device is said before any work
+    render_workers(), games_on(games_device), compile_threads()  # bad variables or device: said before any work
     t0 = time.perf_counter()
     generator, extractor, natural = models(spec, progress, log)
     pools, images, seconds, hands = _pools(spec, extractor, generator, natural, progress, log, keep_images)

@@ -132,8 +132,8 @@ def compile_threads() -> int:
     JAX's default backend is the CPU (XLA already spreads one CPU program's compilation over the cores:
     on the 2-core AMD EPYC VM one head's five games' programs compiled in 3.73 s one at a time and in
     3.92 s two at a time, ``scripts/bench_compile_threads.py``), and on an accelerator half the host's
-    cores this process may use, at
-    most 8. An InputError names the variable if it is not a positive integer."""
+    cores this process may use, at most 8. An InputError names the variable if it is not a positive
+    integer."""
     value = os.environ.get(THREADS_ENV, "").strip()
     if not value:
         import jax
