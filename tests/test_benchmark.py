@@ -444,6 +444,15 @@ def test_cli_refuses_a_spec_that_cannot_be_met_before_any_work(capsys, monkeypat
         assert line.startswith("oneshot benchmark: error: benchmark spec ") and message in line, line
 
 
+def test_a_bad_compile_thread_count_is_said_before_any_work(monkeypatch):
+    from eval import benchmark_run
+
+    monkeypatch.setenv("ONESHOT_COMPILE_THREADS", "many")
+    monkeypatch.setattr(benchmark_run, "models", lambda *a, **k: pytest.fail("started work"))
+    with pytest.raises(InputError, match="ONESHOT_COMPILE_THREADS='many': expected a positive integer"):
+        benchmark_run.measure(SPEC, progress=False, log=lambda *_: None)
+
+
 def test_a_corrupt_cached_pool_is_said_and_rebuilt(tmp_path, monkeypatch):
     from pathlib import Path
     from types import SimpleNamespace
