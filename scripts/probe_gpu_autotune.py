@@ -13,7 +13,7 @@ and the MLP), on synthetic pools of the two key sizes of the benchmark's heads (
 (run). The parent prints a table, the ratios to the default setting, and how far the settings' features
 and answers are apart, and writes JSON.
 
-    python -m scripts.probe_gpu_autotune [--threads 8] [--out runs/bench/gpu_autotune.json]
+    python -m scripts.probe_gpu_autotune [--threads 8] [--key-sizes 6144 24576] [--out runs/bench/gpu_autotune.json]
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ AUTOTUNE = {"default": "", "autotune 0": "--xla_gpu_autotune_level=0"}
 KEY_SIZES = (6144, 24576)
 
 
-def child(model: str, out: str, with_f: bool) -> None:
+def child(model: str, out: str, with_f: bool, key_sizes=KEY_SIZES) -> None:
     import jax
     import numpy as np
 
@@ -56,7 +56,7 @@ def child(model: str, out: str, with_f: bool) -> None:
         row["F_run_s"] = (time.perf_counter() - t0) / 3
     first = run = compile_s = 0.0
     programs = 0
-    for n in KEY_SIZES:
+    for n in key_sizes:
         pool, generator = synthetic_pool(240, key_dim=n)
         games = trials.draw_games(pool, 128, 100, 12, seed=3)
         methods = {**head_methods(n, trials.candidate_configs(n)["cosine_t0.01"]), "mlp": trials.mlp_method(steps=100)}
@@ -78,10 +78,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m scripts.probe_gpu_autotune", description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=8, help="compile threads of the side-by-side settings")
     ap.add_argument("--out", default="runs/bench/gpu_autotune.json")
+    ap.add_argument("--key-sizes", type=int, nargs="+", default=list(KEY_SIZES), help="feature sizes of the games' pools")
     ap.add_argument("--child", nargs=3, metavar=("MODEL", "OUT", "WITH_F"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
-        child(a.child[0], a.child[1], a.child[2] == "1")
+        child(a.child[0], a.child[1], a.child[2] == "1", a.key_sizes)
         return 0
     import numpy as np
 
@@ -100,7 +101,7 @@ def main(argv=None) -> int:
             env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip(),
                    "ONESHOT_COMPILATION_CACHE": "0", "ONESHOT_COMPILE_THREADS": str(threads)}
             subprocess.run([sys.executable, "-m", "scripts.probe_gpu_autotune", "--child", str(model), out,
-                            str(int(threads == 1))], env=env, check=True)
+                            str(int(threads == 1)), "--key-sizes", *map(str, a.key_sizes)], env=env, check=True)
             rows.append({"setting": setting, "xla_flags": flags, "threads": threads, **json.loads(Path(out).read_text())})
             arrays[setting] = dict(np.load(out + ".npz"))
             print(json.dumps(rows[-1]), flush=True)
