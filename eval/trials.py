@@ -221,10 +221,7 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
         plan[name] = placed[span]
     run = functools.partial(_evaluate_count, games, points=points, generator=generator, taught=taught, where=where,
                             batch_games=batch_games, per_pose=per_pose, extra_tests=extra_tests)
-    distinct = {(_args(m, 1, taught, int(np.shape(plan[n].features)[-1]))[0], id(plan[n])): (n, m)
-                for n, m in methods.items()}  # the programs: the methods that share one compile it once
-    if len(distinct) > 1 and compile_threads() > 1:  # lowered here only to be compiled side by side
-        compile_together([run(plan[n], method=m, k=int(counts[0]), lower_only=True) for n, m in distinct.values()])
+    _compile_ahead(methods, plan, run, int(counts[0]), taught)
     for name, method in methods.items():
         per_count = [run(plan[name], method=method, k=int(k)) for k in counts]
         for part in out:
@@ -233,6 +230,18 @@ def evaluate(games: Games, methods: Mapping[str, Method], counts: Sequence[int],
     if oracle is not None:
         out["novel"]["oracle"] = _oracle(games, oracle, len(counts))
     return out
+
+
+def _compile_ahead(methods: Mapping[str, Method], plan: Mapping[str, FeaturePool], run: Callable, k: int,
+                   taught: bool) -> None:
+    """Where :func:`oneshot.compilation.compile_threads` is above 1, lower the distinct programs of
+    ``methods`` (those that share one, once) on their pools ``plan`` and compile them side by side, so
+    that ``run`` (:func:`_evaluate_count` bound to the games) finds them compiled."""
+    if (threads := compile_threads()) < 2:
+        return
+    distinct = {(_args(m, 1, taught, int(np.shape(plan[n].features)[-1]))[0], id(plan[n])): (n, m)
+                for n, m in methods.items()}
+    compile_together([run(plan[n], method=m, k=k, lower_only=True) for n, m in distinct.values()], threads)
 
 
 def inner_product_only(method: Method) -> bool:

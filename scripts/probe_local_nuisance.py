@@ -35,11 +35,22 @@ LOCAL_RIDGES = (0.03, 0.1, 0.3)
 RANKS = (0, 8)
 
 
-def _row(values: np.ndarray, clusters: np.ndarray, seed: int) -> dict:
-    from eval.stats import cluster_bootstrap
+def _local_name(t: float, lam: float) -> str:
+    return f"local_linear_cosine_t{t:g}_r{lam:g}"
 
-    r = cluster_bootstrap(values, clusters, seed=seed)
-    return {"mean": float(r.mean), "lo": float(r.lo), "hi": float(r.hi)}
+
+CANDIDATE_NAMES = tuple(f"{name}/r{r}" for r in RANKS for name in
+                        ("cosine_t0.01", *(_local_name(t, lam) for t in LOCAL_T for lam in LOCAL_RIDGES)))
+"""The names stage 1 scores (and ``--candidate`` may name): option set / number of directions removed."""
+
+
+def candidates(n: int) -> dict:
+    """{name: MemoryConfig} for keys of n numbers: the default's option set and the local linear grid."""
+    from eval import trials
+
+    base = trials.candidate_configs(n)["cosine_t0.01"]
+    return {"cosine_t0.01": base} | {_local_name(t, lam): dataclasses.replace(base, temperature=t, local_linear=lam)
+                                     for t in LOCAL_T for lam in LOCAL_RIDGES}
 
 
 def _show(name: str, row: dict) -> str:
@@ -53,11 +64,7 @@ def selection_stage(pools: dict, spec, generator, head: str, log=print) -> tuple
 
     sel, val = pools["selection"][head], pools["validation"][head]
     u, _ = key_space.within_pose_directions(key_space.shown_features(val))
-    base = trials.candidate_configs(int(np.shape(sel.features)[-1]))["cosine_t0.01"]
-    configs = {"cosine_t0.01": base} | {
-        f"local_linear_cosine_t{t:g}_r{lam:g}": dataclasses.replace(base, temperature=t, local_linear=lam)
-        for t in LOCAL_T for lam in LOCAL_RIDGES}
-    methods = {n: trials.memory_method(c) for n, c in configs.items()}
+    methods = {n: trials.memory_method(c) for n, c in candidates(int(np.shape(sel.features)[-1])).items()}
     tested = sel.section("shown").levels
     idx = [sel.levels.index(lv) for lv in tested]
     scores, rows, clusters = {}, {}, None
@@ -68,8 +75,9 @@ def selection_stage(pools: dict, spec, generator, head: str, log=print) -> tuple
         for n, res in out.items():
             per_level = np.asarray(res["nmae8"])[0, idx]  # (levels, G)
             scores[f"{n}/r{r}"] = per_level.mean(0)
-            rows[f"{n}/r{r}"] = {**{lv: _row(per_level[i], clusters, spec.seed) for i, lv in enumerate(tested)},
-                                 "mean": _row(per_level.mean(0), clusters, spec.seed)}
+            rows[f"{n}/r{r}"] = {**{lv: selection._interval(per_level[i], clusters, spec.seed)
+                                    for i, lv in enumerate(tested)},
+                                 "mean": selection._interval(per_level.mean(0), clusters, spec.seed)}
             log(_show(f"{n}/r{r}", rows[f"{n}/r{r}"]))
     choice = selection.choose(scores, clusters, lambda s: (int("local_linear" in s), int(s.rsplit("/r", 1)[1])),
                               spec.seed)
@@ -86,11 +94,8 @@ def held_out_stage(pools: dict, spec, generator, head: str, chosen: str, u: np.n
     test = pools["test"][head]
     first = next(iter(pools["test"].values()))
     name, r = chosen.rsplit("/r", 1)
-    base = trials.candidate_configs(int(np.shape(test.features)[-1]))["cosine_t0.01"]
-    lam_t = {f"local_linear_cosine_t{t:g}_r{lam:g}": (t, lam) for t in LOCAL_T for lam in LOCAL_RIDGES}
-    config = base if name == "cosine_t0.01" else dataclasses.replace(base, temperature=lam_t[name][0],
-                                                                   local_linear=lam_t[name][1])
-    rows = {"default_nuisance": (base, 8), chosen: (config, int(r))}
+    configs = candidates(int(np.shape(test.features)[-1]))
+    rows = {"default_nuisance": (configs["cosine_t0.01"], 8), chosen: (configs[name], int(r))}
     out = {}
     for kind in KINDS:
         games = B.draw_games(first, kind, spec.teach_poses, spec.tests_per_game, spec.games_per_condition,
@@ -122,6 +127,8 @@ def main(argv=None) -> int:
                    help="pairs taught in the selection games (default: the spec's select_teach_poses, 40)")
     p.add_argument("--out", default="runs/probe_local_nuisance.json")
     a = p.parse_args(argv)
+    if a.candidate and a.candidate not in CANDIDATE_NAMES:  # said before minutes of loading and games
+        p.error(f"--candidate {a.candidate}: expected one of {', '.join(CANDIDATE_NAMES)}")
     from eval import benchmark as B
     from eval import defaults
     from eval.benchmark_run import models
@@ -130,13 +137,13 @@ def main(argv=None) -> int:
     from scripts.benchutil import machine
 
     spec, head = B.BenchmarkSpec(), defaults.HEAD
+    if a.select_pairs is not None and not 1 <= a.select_pairs <= spec.select_candidates:
+        p.error(f"--select-pairs {a.select_pairs}: expected 1..{spec.select_candidates}")
     generator, extractor, natural = models(spec, progress=False, log=lambda *_: None)
     with World(WorldConfig()) as world:  # the cached pools (a missing one is built, as the benchmark would)
         pools = {role: B.load_pool(spec, role, world, extractor, generator, natural, False, 0, print)[0]
                  for role in ("selection", "validation") + (("test",) if a.held_out else ())}
-    if a.select_pairs is not None:  # the pools hold select_candidates poses to teach from; the games draw fewer
-        if not 1 <= a.select_pairs <= spec.select_candidates:
-            raise SystemExit(f"--select-pairs {a.select_pairs}: expected 1..{spec.select_candidates}")
+    if a.select_pairs is not None:  # the pools (and their identity) are the spec's; the games teach fewer
         spec = dataclasses.replace(spec, select_teach_poses=a.select_pairs)
     print(f"selection conditions ({spec.selection_conditions} x {spec.select_games_per_condition} games, "
           f"{spec.select_teach_poses} pairs), head {head}, NMAE8 % [95% cluster interval]:")
@@ -146,8 +153,6 @@ def main(argv=None) -> int:
           f"[{100 * choice.margin['lo']:+.2f}, {100 * choice.margin['hi']:+.2f}])")
     result = {"machine": machine(), "head": head, "selection": rows, "choice": choice.to_json()}
     if a.held_out:
-        if a.candidate and a.candidate not in rows:
-            raise SystemExit(f"--candidate {a.candidate}: expected one of {', '.join(rows)}")
         played = a.candidate or choice.chosen
         print(f"held out: {played}" + (" (named, not chosen: measured, not adopted)" if a.candidate else " (chosen)"))
         result["held_out"] = {"played": played, "chosen": played == choice.chosen,
